@@ -1,0 +1,186 @@
+"""Step 0: scene extraction. Camera, the one point/spot light and the homogeneous medium.
+
+The Mitsuba scene itself is kept for ray tracing (Embree), camera rays and BSDFs.
+Supported: one perspective camera whose ``medium`` is a homogeneous medium (isotropic or HG
+phase), one ``point`` or ``spot`` emitter. Anything else raises ``SceneError`` naming what was
+found and what is supported.
+"""
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+
+import mitsuba as mi
+import numpy as np
+
+
+class SceneError(ValueError):
+    """The scene cannot be rendered by epi_scatter (unsupported or invalid content)."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Perspective camera. ``to_world`` is 4x4 (camera looks along its local +z)."""
+    origin: np.ndarray      # (3,) world units
+    to_world: np.ndarray    # (4, 4)
+    fov_x: float            # degrees
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class Light:
+    """Point or spot light of radiant intensity ``intensity`` (RGB, W/sr).
+
+    Spot (Mitsuba 3.9): ``I / d^2 * clamp((cutoff - theta) / (cutoff - beam_width), 0, 1)``,
+    ``theta`` the angle from ``axis``; angles in radians.
+    """
+    kind: str               # "point" or "spot"
+    position: np.ndarray    # (3,)
+    intensity: np.ndarray   # (3,)
+    axis: np.ndarray | None = None
+    cutoff: float = math.pi
+    beam_width: float = math.pi
+
+    def falloff(self, cos_theta):
+        """Angular weight w of a direction with ``cos_theta`` to the spot axis (1 for a point)."""
+        if self.kind == "point":
+            return np.ones_like(np.asarray(cos_theta, dtype=np.float64))
+        theta = np.arccos(np.clip(cos_theta, -1.0, 1.0))
+        return np.clip((self.cutoff - theta) / (self.cutoff - self.beam_width), 0.0, 1.0)
+
+
+@dataclass(frozen=True)
+class Medium:
+    """Homogeneous medium: extinction ``sigma_t`` (1/world unit, RGB), ``albedo`` (RGB), HG ``g``."""
+    sigma_t: np.ndarray
+    albedo: np.ndarray
+    g: float = 0.0
+
+    @property
+    def sigma_s(self) -> np.ndarray:
+        return self.albedo * self.sigma_t
+
+    @property
+    def grey(self) -> bool:
+        """True when all channels have the same sigma_t (one set of tables serves all)."""
+        return bool(np.all(self.sigma_t == self.sigma_t[0]))
+
+
+@dataclass(frozen=True)
+class SceneSetup:
+    """Everything the stages need from a scene."""
+    scene: mi.Scene
+    camera: Camera
+    light: Light
+    medium: Medium | None   # None: no medium, surfaces only
+    source: str             # file name or "<dict>" / "<Scene>", for messages
+
+    @property
+    def camera_light_distance(self) -> float:
+        return float(np.linalg.norm(self.light.position - self.camera.origin))
+
+
+def load_scene(scene, **params) -> SceneSetup:
+    """Load ``scene`` (XML path, ``load_dict`` dict or ``mitsuba.Scene``) and extract it.
+
+    ``params`` replace the XML's ``<default>`` values (e.g. ``res=64``).
+    """
+    if isinstance(scene, mi.Scene):
+        return extract(scene, "<Scene>")
+    if isinstance(scene, dict):
+        try:
+            return extract(mi.load_dict(scene, optimize=False), "<dict>")
+        except SceneError:
+            raise
+        except Exception as exc:  # Mitsuba's own parse errors
+            raise SceneError(f"scene dict could not be loaded: {exc}") from exc
+    path = os.fspath(scene)
+    if not os.path.isfile(path):
+        raise SceneError(f"scene file not found: {path}")
+    try:
+        loaded = mi.load_file(path, optimize=False, **{k: str(v) for k, v in params.items()})
+    except Exception as exc:
+        raise SceneError(f"{path}: Mitsuba could not load the scene: {exc}") from exc
+    return extract(loaded, path)
+
+
+def _vec(x) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64).ravel()
+    return np.repeat(a, 3) if a.size == 1 else a[:3]
+
+
+def _matrix(transform) -> np.ndarray:
+    return np.asarray(transform.matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
+
+
+def _camera(scene, source) -> Camera:
+    sensors = scene.sensors()
+    if len(sensors) != 1:
+        raise SceneError(f"{source}: expected one sensor, found {len(sensors)}")
+    s = sensors[0]
+    if s.class_name() != "PerspectiveCamera":
+        raise SceneError(f"{source}: sensor is a {s.class_name()}; only 'perspective' is supported")
+    m = _matrix(s.world_transform())
+    w, h = (int(v) for v in s.film().size())
+    return Camera(origin=m[:3, 3].copy(), to_world=m, fov_x=float(mi.traverse(s)["x_fov"][0]),
+                  width=w, height=h)
+
+
+def _light(scene, source) -> Light:
+    emitters = scene.emitters()
+    if len(emitters) != 1:
+        raise SceneError(f"{source}: expected exactly one emitter (point or spot), found "
+                         f"{len(emitters)}" + (": " + ", ".join(e.class_name() for e in emitters)
+                                                if emitters else ""))
+    e = emitters[0]
+    p = mi.traverse(e)
+    kind = {"PointLight": "point", "SpotLight": "spot"}.get(e.class_name())
+    if kind is None:
+        raise SceneError(f"{source}: emitter '{e.id()}' is a {e.class_name()}; "
+                         "only 'point' and 'spot' emitters are supported")
+    intensity = _vec(p["intensity.value"])
+    if not np.all(np.isfinite(intensity)) or np.any(intensity < 0):
+        raise SceneError(f"{source}: emitter intensity must be finite and >= 0, got {intensity}")
+    if kind == "point":
+        return Light("point", _vec(p["position"]), intensity)
+    m = _matrix(p["to_world"])
+    axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
+    cutoff = math.radians(float(p["cutoff_angle"][0]))
+    beam = min(math.radians(float(p["beam_width"][0])), cutoff * (1 - 1e-6))
+    if "texture.data" in p:
+        raise SceneError(f"{source}: textured spot lights are not supported")
+    return Light("spot", m[:3, 3].copy(), intensity * float(_vec(p["texture.value"])[0]),
+                 axis, cutoff, beam)
+
+
+def _medium(sensor, source) -> Medium | None:
+    med = sensor.get_medium()
+    if med is None:
+        return None
+    if not med.is_homogeneous():
+        raise SceneError(f"{source}: the camera's medium is heterogeneous; "
+                         "only 'homogeneous' media are supported")
+    p = mi.traverse(med)
+    scale = float(p["scale"]) if "scale" in p else 1.0
+    sigma_t = _vec(p["sigma_t.value.value"]) * scale
+    albedo = _vec(p["albedo.value.value"])
+    g = float(p["phase_function.g"][0]) if "phase_function.g" in p else 0.0
+    if not np.all(np.isfinite(sigma_t)) or np.any(sigma_t < 0):
+        raise SceneError(f"{source}: medium sigma_t must be finite and >= 0, got {sigma_t}")
+    if not np.all(np.isfinite(albedo)) or np.any((albedo < 0) | (albedo > 1)):
+        raise SceneError(f"{source}: medium albedo must lie in [0, 1], got {albedo}")
+    if not abs(g) < 1:
+        raise SceneError(f"{source}: HG asymmetry g must satisfy |g| < 1, got {g}")
+    phase = med.phase_function().class_name()
+    if phase not in ("HGPhaseFunction", "IsotropicPhaseFunction"):
+        raise SceneError(f"{source}: phase function {phase} is not supported (isotropic, hg)")
+    return Medium(sigma_t, albedo, g)
+
+
+def extract(scene: mi.Scene, source: str = "<Scene>") -> SceneSetup:
+    """Camera, light and medium of a loaded Mitsuba scene (see module docstring)."""
+    camera = _camera(scene, source)
+    return SceneSetup(scene, camera, _light(scene, source), _medium(scene.sensors()[0], source),
+                      source)
