@@ -16,3 +16,8 @@ if mi.variant() is None:
     mi.set_variant(os.environ.get("EPI_SCATTER_VARIANT", "llvm_ad_rgb"))
 
 __all__ = ["LLVMNotFoundError", "mi"]
+
+from .pipeline import Result, Settings, render  # noqa: E402
+from .scene import SceneError, load_scene  # noqa: E402
+
+__all__ += ["Result", "SceneError", "Settings", "load_scene", "render"]

@@ -106,6 +106,11 @@ def load_scene(scene, **params) -> SceneSetup:
     return extract(loaded, path)
 
 
+def vec3(x, cls=None):
+    """A numpy 3-vector as a Dr.Jit array of type ``cls`` (default mi.Vector3f)."""
+    return (cls or mi.Vector3f)(*(float(c) for c in np.asarray(x).ravel()[:3]))
+
+
 def _vec(x) -> np.ndarray:
     a = np.asarray(x, dtype=np.float64).ravel()
     return np.repeat(a, 3) if a.size == 1 else a[:3]

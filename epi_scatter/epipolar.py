@@ -1,0 +1,141 @@
+"""Epipolar geometry shared by all stages (DESIGN.md §1).
+
+``C`` camera, ``L`` light, ``D = |L - C|``, axis ``a = (L - C) / D``, frame ``(a, e1, e2)``.
+View direction ``w``: ``beta = acos(w.a)`` in [0, pi], slice angle ``alpha = atan2(w.e2, w.e1)``.
+Light ray of slice alpha at angle gamma (at L, from L->C): ``d = -cos(gamma) a + sin(gamma) e(alpha)``.
+A view-ray point at distance t sees the light under ``gamma = atan2(t sin(beta), D - t cos(beta))``.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .scene import vec3
+
+TWO_PI = 2.0 * math.pi
+MIN_DISTANCE = 1e-4   # world units: a camera closer than this to the light is "at the light"
+
+
+@dataclass(frozen=True)
+class Frame:
+    """Orthonormal epipolar frame (numpy float64, world units)."""
+    C: np.ndarray
+    L: np.ndarray
+    D: float
+    a: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+
+
+def make_frame(camera_origin, light_position, forward=(0.0, 0.0, 1.0)) -> Frame:
+    """Frame for camera at ``camera_origin`` and light at ``light_position``.
+
+    When the camera sits at the light (D < MIN_DISTANCE) the axis falls back to ``forward``
+    (any unit vector works: every view ray then leaves from the light, gamma = pi - beta).
+    """
+    C = np.asarray(camera_origin, np.float64)
+    L = np.asarray(light_position, np.float64)
+    D = float(np.linalg.norm(L - C))
+    a = (L - C) / D if D >= MIN_DISTANCE else np.asarray(forward, np.float64)
+    a = a / np.linalg.norm(a)
+    e1, e2 = mi.scalar_rgb.coordinate_system(mi.ScalarVector3f(a))
+    return Frame(C, L, max(D, 0.0), a, np.array(e1, np.float64), np.array(e2, np.float64))
+
+
+def view_angles(frame: Frame, w: mi.Vector3f):
+    """(beta, alpha) of unit view directions ``w`` (radians)."""
+    ca = dr.clip(dr.dot(w, vec3(frame.a)), -1.0, 1.0)
+    beta = dr.acos(ca)
+    alpha = dr.atan2(dr.dot(w, vec3(frame.e2)), dr.dot(w, vec3(frame.e1)))
+    return beta, alpha
+
+
+def gamma_at(beta, t, D):
+    """Angle at the light under which a view-ray point at distance ``t`` is seen (t = inf ok)."""
+    finite = dr.isfinite(t)
+    g = dr.atan2(dr.select(finite, t, 1.0) * dr.sin(beta), dr.select(finite, D - t * dr.cos(beta), 0.0))
+    return dr.select(finite, g, dr.pi - beta)
+
+
+def light_direction(frame: Frame, alpha, gamma) -> mi.Vector3f:
+    """Unit direction from L of the light ray (alpha, gamma)."""
+    e = dr.cos(alpha) * vec3(frame.e1) + dr.sin(alpha) * vec3(frame.e2)
+    return -dr.cos(gamma) * vec3(frame.a) + dr.sin(gamma) * e
+
+
+@dataclass(frozen=True)
+class Slices:
+    """Epipolar slices covering the screen: slice i has angle ``alpha0 + (i + 0.5) * dalpha``.
+
+    ``full_circle``: the epipole (or the anti-epipole, light behind the camera) is on screen,
+    every alpha occurs and slice indices wrap; otherwise they clamp.
+    ``beta_range``: the view angles the screen needs (radians).
+    """
+    count: int
+    alpha0: float
+    dalpha: float
+    full_circle: bool
+    beta_range: tuple[float, float]
+
+    @property
+    def alphas(self) -> np.ndarray:
+        return self.alpha0 + (np.arange(self.count) + 0.5) * self.dalpha
+
+    def coordinate(self, alpha):
+        """Continuous slice coordinate of ``alpha`` (slice i has coordinate i)."""
+        rel = alpha - self.alpha0
+        rel = rel - TWO_PI * dr.floor(rel / TWO_PI)          # [0, 2 pi)
+        if not self.full_circle:                               # pixels just before alpha0
+            rel = dr.select(rel > 0.5 * (TWO_PI + self.count * self.dalpha), rel - TWO_PI, rel)
+        return rel / self.dalpha - 0.5
+
+    def index(self, i):
+        """Valid slice index for an integer coordinate (wraps on the full circle, else clamps)."""
+        n = self.count
+        if self.full_circle:
+            return mi.UInt32(mi.Int32(i) - n * mi.Int32(dr.floor(mi.Float(mi.Int32(i)) / n)))
+        return mi.UInt32(dr.clip(mi.Int32(i), 0, n - 1))
+
+
+def _film_border_directions(sensor, samples_per_edge: int) -> np.ndarray:
+    """Unit world directions of camera rays through points on the film's border."""
+    s = np.linspace(0.0, 1.0, samples_per_edge)
+    z, o = np.zeros_like(s), np.ones_like(s)
+    u = np.concatenate([s, o, s[::-1], z])
+    v = np.concatenate([z, s, o, s[::-1]])
+    ray, _ = sensor.sample_ray(0.0, 0.0, mi.Point2f(mi.Float(u), mi.Float(v)), mi.Point2f(0.5))
+    d = np.array(ray.d, dtype=np.float64).T
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _on_screen(camera, direction) -> bool:
+    """Whether world ``direction`` lies inside the (centred) perspective frustum."""
+    local = np.linalg.inv(camera.to_world[:3, :3]) @ direction
+    if local[2] <= 0:
+        return False
+    tx = math.tan(math.radians(camera.fov_x) / 2)
+    ty = tx * camera.height / camera.width
+    return abs(local[0] / local[2]) <= tx and abs(local[1] / local[2]) <= ty
+
+
+def screen_slices(frame: Frame, camera, sensor, count: int) -> Slices:
+    """The ``count`` slices that cover exactly the screen's range of alpha, and its beta range."""
+    d = _film_border_directions(sensor, max(64, 2 * max(camera.width, camera.height)))
+    beta = np.arccos(np.clip(d @ frame.a, -1, 1))
+    alpha = np.arctan2(d @ frame.e2, d @ frame.e1)
+    epi, anti = _on_screen(camera, frame.a), _on_screen(camera, -frame.a)
+    margin = 1e-3
+    beta_lo = 0.0 if epi else max(0.0, beta.min() - margin)
+    beta_hi = math.pi if anti else min(math.pi, beta.max() + margin)
+    if epi or anti:
+        return Slices(count, -math.pi, TWO_PI / count, True, (beta_lo, beta_hi))
+    srt = np.sort(alpha)
+    gaps = np.diff(np.concatenate([srt, srt[:1] + TWO_PI]))
+    k = int(np.argmax(gaps))                     # the arc not covered follows srt[k]
+    start = srt[(k + 1) % srt.size] - margin
+    width = TWO_PI - gaps[k] + 2 * margin
+    return Slices(count, float(start), float(width / count), False, (beta_lo, beta_hi))

@@ -1,0 +1,81 @@
+"""Step 4: low-rank (SVD) tables of the visibility-free scattering kernel (DESIGN.md §2).
+
+Kernel, with ``u = gamma / (pi - beta)`` in [0, 1] (the normalised coordinate that makes the
+triangular domain ``gamma < pi - beta`` a square; the naive (beta, gamma) domain is not low rank):
+
+    k(beta, u) = rho(beta + gamma) * exp(-sigma_t D (sin beta + sin gamma) / sin(beta + gamma))
+
+A ``K_beta x K_u`` grid is factored, ``M = U S V^T``, and rank r kept. The 1D tables are the
+exact projections of the kernel on the kept singular vectors, sampled finely:
+``A_m(beta) = sum_j k(beta, u_j) V_jm`` and ``G_m(u) = (1/s_m) Int_0^u sum_i U_im k(beta_i, u') du'``,
+so that ``Int_ga^gb k dgamma ~ (pi - beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))``.
+Per colour channel when sigma_t is chromatic; one channel for a grey medium.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
+
+
+def phase_hg(cos_theta, g: float):
+    """Henyey-Greenstein phase function of the deviation angle (1/sr); g = 0 is isotropic."""
+    return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
+
+
+def kernel(beta, u, sigma_t_D: float, g: float):
+    """k(beta, u) of the module docstring (numpy, float64, broadcasting)."""
+    beta = np.minimum(np.asarray(beta, np.float64), math.pi - BETA_EPS)
+    gamma = np.asarray(u, np.float64) * (math.pi - beta)
+    theta = beta + gamma
+    s = np.sin(theta)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        tau = sigma_t_D * (np.sin(beta) + np.sin(gamma)) / s
+    atten = np.where(s > 0, np.exp(-np.where(s > 0, tau, 0.0)), 0.0 if sigma_t_D > 0 else 1.0)
+    return phase_hg(np.cos(theta), g) * atten
+
+
+@dataclass
+class LowRankTables:
+    """Tables for ``C`` channels and rank ``r`` (numpy float64)."""
+    A: np.ndarray              # (C, r, n_beta): A_m(beta) on beta0 + i * dbeta
+    G: np.ndarray              # (C, r, n_u): G_m(u) on u = j / (n_u - 1)
+    singular_values: np.ndarray  # (C, K) all singular values of the grid, descending
+    rank: int
+    beta0: float
+    dbeta: float
+
+    @property
+    def channels(self) -> int:
+        return self.A.shape[0]
+
+
+def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: int = 4,
+                 fine=1024) -> LowRankTables:
+    """SVD tables over ``beta_range`` for each distinct channel of ``sigma_t`` (see module)."""
+    kb, ku = grid
+    if not 1 <= rank <= min(kb, ku):
+        raise ValueError(f"rank must be in 1..{min(kb, ku)} (the kernel grid size), got {rank}")
+    b_lo, b_hi = beta_range
+    beta = np.linspace(b_lo, b_hi, kb)
+    u = (np.arange(ku) + 0.5) / ku
+    beta_f = np.linspace(b_lo, b_hi, fine)
+    u_f = np.linspace(0.0, 1.0, fine)
+    sigma_t = np.asarray(sigma_t, np.float64)
+    channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
+    A, G, S = [], [], []
+    for s_t in channels:
+        M = kernel(beta[:, None], u[None, :], s_t * D, g)
+        Um, s, Vt = np.linalg.svd(M, full_matrices=False)
+        s_kept = np.where(s[:rank] > s[0] * 1e-12, s[:rank], np.inf)   # drop null directions
+        A.append((kernel(beta_f[:, None], u[None, :], s_t * D, g) @ Vt[:rank].T).T)
+        b = kernel(beta[:, None], u_f[None, :], s_t * D, g).T @ Um[:, :rank] / s_kept
+        inc = 0.5 * (b[1:] + b[:-1]) * np.diff(u_f)[:, None]
+        G.append(np.vstack([np.zeros((1, rank)), np.cumsum(inc, axis=0)]).T)
+        S.append(s)
+    return LowRankTables(np.array(A), np.array(G), np.array(S), rank, b_lo, (b_hi - b_lo) / (fine - 1))

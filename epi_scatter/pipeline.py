@@ -1,0 +1,138 @@
+"""The pipeline: compose the stages (scene -> depth/surface -> shadow map -> rectified map ->
+min-max trees -> low-rank tables -> radiance). Each stage lives in its own module."""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .depth import trace_camera
+from .epipolar import gamma_at, make_frame, screen_slices, view_angles
+from .lowrank import build_tables
+from .minmax import build_tree
+from .radiance import integrate
+from .rectify import rectify
+from .scene import SceneSetup, load_scene
+from .shadow_map import render_shadow_map
+
+RECTIFICATION_MODES = ("trace", "resample")
+SLICE_INTERPOLATION = ("linear", "nearest")
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Algorithm settings. Defaults give the accuracy the project promises (README)."""
+    slices: int = 1024                 # epipolar slices over the screen's alpha range
+    gamma_samples: int = 1024          # rectified samples per slice (power of two: tree leaves)
+    rectification: str = "trace"       # "trace" the light rays, or "resample" a shadow map
+    shadow_map_size: int = 1024        # texels per face edge (resample mode only)
+    kernel_grid: tuple[int, int] = (64, 64)   # (K_beta, K_u) samples for the SVD
+    rank: int = 4                      # kept singular values
+    table_samples: int = 1024          # samples of the 1D tables A_m(beta), G_m(u)
+    slice_interpolation: str = "linear"  # "linear" between the two nearest slices, or "nearest"
+    subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
+
+    def __post_init__(self):
+        def need(ok, name, what):
+            if not ok:
+                raise ValueError(f"Settings.{name}={getattr(self, name)!r}: {what}")
+        need(isinstance(self.slices, int) and self.slices >= 1, "slices", "must be an integer >= 1")
+        g = self.gamma_samples
+        need(isinstance(g, int) and g >= 2 and g & (g - 1) == 0, "gamma_samples",
+             "must be a power of two >= 2")
+        need(self.rectification in RECTIFICATION_MODES, "rectification",
+             f"supported: {', '.join(RECTIFICATION_MODES)}")
+        need(isinstance(self.shadow_map_size, int) and self.shadow_map_size >= 1,
+             "shadow_map_size", "must be an integer >= 1")
+        kb, ku = self.kernel_grid
+        need(kb >= 2 and ku >= 2, "kernel_grid", "needs at least 2 x 2 samples")
+        need(1 <= self.rank <= min(kb, ku), "rank", f"must be in 1..{min(kb, ku)} (kernel grid)")
+        need(self.table_samples >= 2, "table_samples", "must be >= 2")
+        need(self.slice_interpolation in SLICE_INTERPOLATION, "slice_interpolation",
+             f"supported: {', '.join(SLICE_INTERPOLATION)}")
+        need(isinstance(self.subpixels, int) and self.subpixels >= 1, "subpixels",
+             "must be an integer >= 1")
+
+
+@dataclass
+class Result:
+    """Images (numpy HxWx3, linear radiance), the stages' tensors and per-stage seconds."""
+    image: np.ndarray
+    inscatter: np.ndarray
+    surface: np.ndarray
+    stages: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    settings: dict = field(default_factory=dict)
+
+
+class _Clock:
+    """Per-stage wall time; Dr.Jit work is evaluated and synchronised before each reading."""
+
+    def __init__(self):
+        self.timings, self._t = {}, time.perf_counter()
+
+    def lap(self, name, *values):
+        dr.eval(*values)
+        dr.sync_thread()
+        now = time.perf_counter()
+        self.timings[name] = now - self._t
+        self._t = now
+
+
+def _pixels(values, cam, n) -> np.ndarray:
+    """Average n x n subpixel rays into an HxW(x3) numpy image."""
+    a = np.asarray(values, dtype=np.float64)
+    a = a.T if a.ndim == 2 else a
+    return a.reshape(cam.height, cam.width, n * n, *a.shape[1:]).mean(axis=2).astype(np.float32)
+
+
+def render(scene, settings: Settings | None = None) -> Result:
+    """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm."""
+    settings = settings or Settings()
+    setup = scene if isinstance(scene, SceneSetup) else load_scene(scene)
+    cam, light, med = setup.camera, setup.light, setup.medium
+    clock = _Clock()
+    rays = trace_camera(setup, settings.subpixels)
+    clock.lap("depth", rays.depth, rays.surface)
+    stages = {"depth": rays.depth, "surface": rays.surface}
+    inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
+    if med is not None and np.any(med.sigma_s > 0):
+        frame = make_frame(cam.origin, light.position)
+        slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices)
+        beta, alpha = view_angles(frame, rays.direction)
+        gamma_max = gamma_at(beta, rays.depth, frame.D)
+        gamma_range = math.pi - slices.beta_range[0]
+        clock.lap("epipolar", beta, alpha, gamma_max)
+        if settings.rectification == "resample":
+            smap = render_shadow_map(setup.scene, light, settings.shadow_map_size)
+            clock.lap("shadow_map", smap.distance)
+            stages["shadow_map"] = smap.distance
+            source = smap
+        else:
+            source = setup.scene
+        rect = rectify(frame, slices, settings.gamma_samples, gamma_range, light, source)
+        clock.lap("rectify", rect.B)
+        tree = build_tree(rect)
+        clock.lap("minmax", tree.tmin, tree.tmax)
+        tables = build_tables(med.sigma_t, frame.D, med.g, slices.beta_range,
+                              settings.kernel_grid, settings.rank, settings.table_samples)
+        clock.lap("lowrank")
+        ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
+                        beta, alpha, gamma_max, settings.slice_interpolation == "linear")
+        inscatter = ins.radiance
+        clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
+        stages.update(beta=beta, alpha=alpha, gamma_max=gamma_max, rectified=rect.B,
+                      minmax_min=tree.tmin, minmax_max=tree.tmax, lowrank_A=tables.A,
+                      lowrank_G=tables.G, singular_values=tables.singular_values,
+                      slice=slices.coordinate(alpha), intervals=ins.intervals,
+                      iterations=ins.iterations, unfinished=ins.unfinished,
+                      slices=slices, frame=frame)
+    n = settings.subpixels
+    surface = _pixels(rays.surface, cam, n)
+    ins_img = _pixels(inscatter, cam, n)
+    clock.timings["total"] = sum(clock.timings.values())
+    return Result(surface + ins_img, ins_img, surface, stages, clock.timings, asdict(settings))

@@ -1,0 +1,90 @@
+"""Step 5: final radiance per camera ray.
+
+The pixel's slice tree gives the lit gamma intervals of its view ray; each lit interval adds
+``sum_m A_m(beta) (G_m(u_b) - G_m(u_a))`` (u = gamma / (pi - beta)), so that
+
+    L_in = sigma_s I (pi - beta) / (D sin beta) * sum_m A_m(beta) * sum_intervals dG_m
+
+and the pixel radiance is ``L_surf + L_in``. The in-scatter is taken from the nearest slice or
+blended linearly between the two nearest slices.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .epipolar import Frame, Slices
+from .lowrank import LowRankTables
+from .minmax import MinMaxTree, traverse
+from .rectify import Rectified
+from .scene import vec3
+
+
+@dataclass
+class Inscatter:
+    """Per camera ray: in-scatter radiance and traversal statistics."""
+    radiance: mi.Color3f
+    intervals: mi.UInt32     # lit intervals found (summed over the slices used)
+    iterations: mi.UInt32    # tree nodes visited
+    unfinished: mi.Bool      # traversal stopped by its iteration bound (corrupt tree)
+
+
+def _lerp_table(table: mi.Float, row: int, n: int, x):
+    """Linear interpolation of row ``row`` of a flat table with ``n`` samples, ``x`` in [0, n-1]."""
+    x = dr.clip(x, 0.0, n - 1.0)
+    i = mi.UInt32(dr.minimum(dr.floor(x), n - 2.0))
+    f = x - mi.Float(i)
+    v0 = dr.gather(mi.Float, table, row * n + i)
+    v1 = dr.gather(mi.Float, table, row * n + i + 1)
+    return dr.fma(f, v1 - v0, v0)
+
+
+def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
+              tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_max,
+              interpolate: bool = True) -> Inscatter:
+    """In-scatter of view rays with angles (beta, alpha) ending at ``gamma_max`` (radians)."""
+    C, r = tables.channels, tables.rank
+    nu = tables.G.shape[2]
+    G = mi.Float(tables.G.reshape(-1).astype(np.float32))
+    A = mi.Float(tables.A.reshape(-1).astype(np.float32))
+    inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
+
+    def accumulate(acc, ga, gb, w, active):
+        ua, ub = ga * inv_span * (nu - 1), gb * inv_span * (nu - 1)
+        return tuple(dr.select(active, a + w * (_lerp_table(G, row, nu, ub) - _lerp_table(G, row, nu, ua)), a)
+                     for row, a in enumerate(acc))
+
+    s = slices.coordinate(alpha)
+    if interpolate:
+        s0 = dr.floor(s)
+        picks = [(s0, 1.0 - (s - s0)), (s0 + 1.0, s - s0)]
+    else:
+        picks = [(dr.floor(s + 0.5), mi.Float(1.0))]
+    width = dr.width(beta)
+    acc = tuple(dr.zeros(mi.Float, width) for _ in range(C * r))
+    intervals = dr.zeros(mi.UInt32, width)
+    iterations = dr.zeros(mi.UInt32, width)
+    unfinished = dr.zeros(mi.Bool, width)
+    for coord, weight in picks:
+        part, n_int, n_it, done = traverse(tree, rect, slices.index(mi.Int32(coord)), beta,
+                                           gamma_max, tuple(dr.zeros(mi.Float, width) for _ in acc),
+                                           accumulate)
+        acc = tuple(a + weight * p for a, p in zip(acc, part))
+        intervals += n_int
+        iterations += n_it
+        unfinished |= ~done
+    fb = (beta - tables.beta0) / tables.dbeta
+    nb = tables.A.shape[2]
+    total = [sum(_lerp_table(A, c * r + m, nb, fb) * acc[c * r + m] for m in range(r)) for c in range(C)]
+    if C == 1:
+        total = total * 3
+    pre = (dr.pi - beta) / (frame.D * dr.maximum(dr.sin(beta), 1e-12)) if frame.D > 0 else mi.Float(0.0)
+    k = mi.Color3f(*total) * pre
+    radiance = dr.maximum(k * vec3(sigma_s_I, mi.Color3f), 0.0)
+    return Inscatter(radiance, intervals, iterations, unfinished)
+
+
+
