@@ -1,0 +1,498 @@
+"""Generate the Mitsuba 3 scene set (XML + metadata JSON) of ``mitsuba_scenes/``.
+
+The XML files are the artefacts (loadable with ``mi.load_file``); this script is how they were
+written, so that geometry and metadata (camera-light distance ``D``, ``sigma_t * D``, epipole
+class) stay consistent. It needs neither Mitsuba nor Dr.Jit::
+
+    python mitsuba_scenes/generate.py            # rewrites every scene of SCENES
+    python mitsuba_scenes/generate.py dense      # only the named stems
+
+Conventions: ``y`` is up, the floor is the plane ``y = 0``. Every surface is an opaque diffuse
+BSDF with a constant reflectance (no textures, no interior/exterior media: all rays stay in the
+sensor's medium ``fog``). Walls, slats and bars are thin cubes, so both of their sides face
+outward (Mitsuba's ``diffuse`` is one-sided).
+"""
+from __future__ import annotations
+
+import json
+import math
+import random
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+
+DEFAULT_THRESHOLDS = {"relmse": 2e-4, "flip_mean": 0.02, "reason": None}
+
+
+# --------------------------------------------------------------------------------------------
+# Shapes
+# --------------------------------------------------------------------------------------------
+def _v(p) -> str:
+    return ", ".join(_f(x) for x in p)
+
+
+def _f(x: float) -> str:
+    s = f"{x:.6g}"
+    return "0" if s == "-0" else s
+
+
+def _bsdf(rgb) -> str:
+    return (f'        <bsdf type="diffuse">\n'
+            f'            <rgb name="reflectance" value="{_v(rgb)}"/>\n'
+            f'        </bsdf>\n')
+
+
+def box(lo, hi, rgb=(0.5, 0.5, 0.5)) -> str:
+    """Axis-aligned box from corner ``lo`` to corner ``hi`` (Mitsuba cube is [-1, 1]^3)."""
+    c = [(a + b) / 2 for a, b in zip(lo, hi)]
+    h = [(b - a) / 2 for a, b in zip(lo, hi)]
+    assert all(x > 0 for x in h), (lo, hi)
+    return (f'    <shape type="cube">\n'
+            f'        <transform name="to_world">\n'
+            f'            <scale value="{_v(h)}"/>\n'
+            f'            <translate value="{_v(c)}"/>\n'
+            f'        </transform>\n'
+            + _bsdf(rgb) +
+            f'    </shape>\n')
+
+
+def floor(half: float, y: float = 0.0, rgb=(0.5, 0.5, 0.5), cx: float = 0.0, cz: float = 0.0) -> str:
+    """Square rectangle in the plane ``y``, normal +y (rectangle is [-1, 1]^2 in xy, normal +z)."""
+    return (f'    <shape type="rectangle">\n'
+            f'        <transform name="to_world">\n'
+            f'            <scale value="{_v((half, half, 1))}"/>\n'
+            f'            <rotate x="1" angle="-90"/>\n'
+            f'            <translate value="{_v((cx, y, cz))}"/>\n'
+            f'        </transform>\n'
+            + _bsdf(rgb) +
+            f'    </shape>\n')
+
+
+def sphere(center, radius, rgb=(0.5, 0.5, 0.5)) -> str:
+    return (f'    <shape type="sphere">\n'
+            f'        <point name="center" value="{_v(center)}"/>\n'
+            f'        <float name="radius" value="{_f(radius)}"/>\n'
+            + _bsdf(rgb) +
+            f'    </shape>\n')
+
+
+def cylinder(p0, p1, radius, rgb=(0.5, 0.5, 0.5)) -> str:
+    """Open cylinder (no caps) from ``p0`` to ``p1``."""
+    return (f'    <shape type="cylinder">\n'
+            f'        <point name="p0" value="{_v(p0)}"/>\n'
+            f'        <point name="p1" value="{_v(p1)}"/>\n'
+            f'        <float name="radius" value="{_f(radius)}"/>\n'
+            + _bsdf(rgb) +
+            f'    </shape>\n')
+
+
+def disk(center, radius, normal_axis: str = "+y", rgb=(0.5, 0.5, 0.5)) -> str:
+    """Disk of ``radius`` at ``center`` facing ``+y`` or ``-y`` (Mitsuba disk: unit, normal +z)."""
+    angle = {"+y": -90, "-y": 90}[normal_axis]
+    return (f'    <shape type="disk">\n'
+            f'        <transform name="to_world">\n'
+            f'            <scale value="{_v((radius, radius, 1))}"/>\n'
+            f'            <rotate x="1" angle="{angle}"/>\n'
+            f'            <translate value="{_v(center)}"/>\n'
+            f'        </transform>\n'
+            + _bsdf(rgb) +
+            f'    </shape>\n')
+
+
+# --------------------------------------------------------------------------------------------
+# Scene description
+# --------------------------------------------------------------------------------------------
+@dataclass
+class Scene:
+    name: str
+    description: str
+    stresses: list[str]
+    cam_origin: tuple
+    cam_target: tuple
+    fov: float
+    light: dict                       # {"type": "point", "position", "intensity"} or spot
+    sigma_t: tuple                    # rgb in [0, 1] (or a grey float)
+    scale: float                      # effective sigma_t = sigma_t * scale
+    albedo: tuple
+    phase: dict                       # {"type": "isotropic"} or {"type": "hg", "g": ...}
+    shapes: list[str] = field(default_factory=list)
+    cam_up: tuple = (0.0, 1.0, 0.0)
+    thresholds: dict = field(default_factory=lambda: dict(DEFAULT_THRESHOLDS))
+
+    # ---- derived quantities ------------------------------------------------------------
+    @property
+    def light_position(self):
+        return tuple(self.light["position"])
+
+    @property
+    def D(self) -> float:
+        return math.dist(self.cam_origin, self.light_position)
+
+    @property
+    def sigma_t_eff(self):
+        return [s * self.scale for s in self.sigma_t]
+
+    def epipole(self, aspect: float = 1.0) -> str:
+        """Where the light projects: ``on_screen``, ``off_screen`` or ``behind_camera``."""
+        C, T, L = self.cam_origin, self.cam_target, self.light_position
+        fwd = _norm(_sub(T, C))
+        right = _norm(_cross(fwd, self.cam_up))
+        up = _cross(right, fwd)
+        d = _sub(L, C)
+        z = _dot(d, fwd)
+        if z <= 0:
+            return "behind_camera"
+        tx = math.tan(math.radians(self.fov) / 2)   # fov_axis "x" (Mitsuba's default)
+        ty = tx / aspect
+        x, y = _dot(d, right) / z / tx, _dot(d, up) / z / ty
+        return "on_screen" if abs(x) < 1 and abs(y) < 1 else "off_screen"
+
+    # ---- writers -----------------------------------------------------------------------
+    def xml(self) -> str:
+        out = ['<?xml version="1.0" encoding="utf-8"?>',
+               f"<!-- {self.name}: {self.description}",
+               "     Generated by mitsuba_scenes/generate.py; metadata in the JSON of the same stem. -->",
+               '<scene version="3.0.0">',
+               '    <default name="res" value="256"/>',
+               '    <default name="spp" value="64"/>',
+               "",
+               '    <integrator type="volpath">',
+               '        <integer name="max_depth" value="2"/>',
+               "    </integrator>",
+               "",
+               '    <medium type="homogeneous" id="fog">']
+        if len(set(self.sigma_t)) == 1:
+            out.append(f'        <float name="sigma_t" value="{_f(self.sigma_t[0])}"/>')
+        else:
+            out.append(f'        <rgb name="sigma_t" value="{_v(self.sigma_t)}"/>')
+        out.append(f'        <float name="scale" value="{_f(self.scale)}"/>')
+        if len(set(self.albedo)) == 1:
+            out.append(f'        <float name="albedo" value="{_f(self.albedo[0])}"/>')
+        else:
+            out.append(f'        <rgb name="albedo" value="{_v(self.albedo)}"/>')
+        if self.phase["type"] == "hg":
+            out += ['        <phase type="hg">',
+                    f'            <float name="g" value="{_f(self.phase["g"])}"/>',
+                    "        </phase>"]
+        else:
+            out.append('        <phase type="isotropic"/>')
+        out += ["    </medium>", "",
+                '    <sensor type="perspective" id="camera">',
+                f'        <float name="fov" value="{_f(self.fov)}"/>',
+                '        <transform name="to_world">',
+                f'            <lookat origin="{_v(self.cam_origin)}" target="{_v(self.cam_target)}" '
+                f'up="{_v(self.cam_up)}"/>',
+                "        </transform>",
+                '        <ref id="fog" name="medium"/>',
+                '        <sampler type="independent">',
+                '            <integer name="sample_count" value="$spp"/>',
+                "        </sampler>",
+                '        <film type="hdrfilm">',
+                '            <integer name="width" value="$res"/>',
+                '            <integer name="height" value="$res"/>',
+                '            <string name="pixel_format" value="rgb"/>',
+                '            <rfilter type="box"/>',
+                "        </film>",
+                "    </sensor>", ""]
+        lt = self.light
+        if lt["type"] == "point":
+            out += ['    <emitter type="point" id="light">',
+                    f'        <point name="position" value="{_v(lt["position"])}"/>',
+                    f'        <rgb name="intensity" value="{_v(lt["intensity"])}"/>',
+                    "    </emitter>"]
+        elif lt["type"] == "spot":
+            out += ['    <emitter type="spot" id="light">',
+                    '        <transform name="to_world">',
+                    f'            <lookat origin="{_v(lt["position"])}" target="{_v(lt["target"])}" '
+                    f'up="{_v(lt.get("up", (0, 1, 0)))}"/>',
+                    "        </transform>",
+                    f'        <float name="cutoff_angle" value="{_f(lt["cutoff_angle"])}"/>',
+                    f'        <float name="beam_width" value="{_f(lt["beam_width"])}"/>',
+                    f'        <rgb name="intensity" value="{_v(lt["intensity"])}"/>',
+                    "    </emitter>"]
+        else:
+            raise ValueError(lt["type"])
+        if self.shapes:
+            out.append("")
+            out.append("".join(self.shapes).rstrip("\n"))
+        out.append("</scene>")
+        return "\n".join(out) + "\n"
+
+    def metadata(self) -> dict:
+        st = self.sigma_t_eff
+        D = self.D
+        return {
+            "name": self.name,
+            "description": self.description,
+            "stresses": list(self.stresses),
+            "light": self.light["type"],
+            "camera_light_distance": round(D, 6),
+            "sigma_t": [round(s, 6) for s in st],
+            "albedo": [round(a, 6) for a in self.albedo],
+            "phase": dict(self.phase),
+            "sigma_t_D": [round(s * D, 6) for s in st],
+            "epipole": self.epipole(),
+            "reference": {"resolution": [256, 256], "spp": None},
+            "thresholds": dict(self.thresholds),
+        }
+
+    def write(self, directory: Path = HERE) -> None:
+        (directory / f"{self.name}.xml").write_text(self.xml())
+        meta_path = directory / f"{self.name}.json"
+        meta = self.metadata()
+        if meta_path.exists():   # keep what others filled in later (reference spp, thresholds)
+            old = json.loads(meta_path.read_text())
+            meta["reference"] = old.get("reference", meta["reference"])
+            meta["thresholds"] = old.get("thresholds", meta["thresholds"])
+        meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _sub(a, b):
+    return tuple(x - y for x, y in zip(a, b))
+
+
+def _dot(a, b):
+    return sum(x * y for x, y in zip(a, b))
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _norm(a):
+    n = math.sqrt(_dot(a, a))
+    return tuple(x / n for x in a)
+
+
+def grey(x):
+    return (x, x, x)
+
+
+# --------------------------------------------------------------------------------------------
+# The scenes
+# --------------------------------------------------------------------------------------------
+def shafts_point() -> Scene:
+    shapes = [floor(16.0, rgb=grey(0.5))]
+    # A grate 1.2 below the light: thin slats along z (seen nearly edge-on by the camera, so
+    # every gap gives a separate sheet of light) crossed by a few bars along x.
+    y0, y1, half, pitch, w = 2.9, 3.0, 1.65, 0.3, 0.06
+    n = int(round(2 * half / pitch))
+    for i in range(n + 1):
+        c = -half + i * pitch
+        shapes.append(box((c - w, y0, -half), (c + w, y1, half), grey(0.6)))           # along z
+    for c in (-half, -0.55, 0.55, half):
+        shapes.append(box((-half - w, y1, c - w), (half + w, y1 + 0.1, c + w), grey(0.6)))  # along x
+    return Scene(
+        name="shafts_point",
+        description="Point light 1.2 above a square grate of thin crossed slats: a dense fan of "
+                    "thin light shafts down to the floor (the default demo scene).",
+        stresses=["many thin shafts", "high-frequency shadow map", "light on screen (halo)"],
+        cam_origin=(0.0, 1.8, 9.0), cam_target=(0.0, 2.0, 0.0), fov=55.0,
+        light={"type": "point", "position": (0.0, 4.2, 0.0), "intensity": grey(60.0)},
+        sigma_t=grey(1.0), scale=0.12, albedo=grey(0.8), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def spot_window() -> Scene:
+    shapes = [floor(12.0, rgb=grey(0.5))]
+    # Wall x in [-0.1, 0.1], z in [-5, 5], y in [0, 5], window z in [-1, 1], y in [1.5, 3].
+    t, z0, z1, y0, y1, H, Z = 0.1, -1.0, 1.0, 1.5, 3.0, 5.0, 5.0
+    wall = grey(0.6)
+    shapes += [box((-t, 0.0, -Z), (t, y0, Z), wall),          # below the window
+               box((-t, y1, -Z), (t, H, Z), wall),            # above
+               box((-t, y0, -Z), (t, y1, z0), wall),          # left
+               box((-t, y0, z1), (t, y1, Z), wall),           # right
+               box((-0.06, y0, -0.1), (0.06, y1, 0.1), wall),                     # mullion
+               box((-0.06, 2.25 - 0.1, z0), (0.06, 2.25 + 0.1, z1), wall)]         # transom
+    return Scene(
+        name="spot_window",
+        description="Spot light outside a wall shining through a four-pane window into the room "
+                    "seen by the camera: four beams cut out of the spot cone.",
+        stresses=["spot cone and angular falloff", "window-shaped shafts", "light hidden behind a wall"],
+        cam_origin=(5.5, 1.5, -2.5), cam_target=(0.8, 1.3, 0.5), fov=60.0,
+        light={"type": "spot", "position": (-4.0, 4.6, 0.6), "target": (0.0, 2.25, 0.0),
+               "cutoff_angle": 28.0, "beam_width": 18.0, "intensity": grey(1200.0)},
+        sigma_t=grey(1.0), scale=0.15, albedo=grey(0.9), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def facing_light() -> Scene:
+    shapes = [floor(12.0, rgb=grey(0.5))]
+    L = (0.0, 2.5, -5.0)
+    C = (0.6, 1.7, 5.0)
+    # Thin rods radiating from a hub slightly off the camera-light axis, 1.2 in front of the
+    # light (a "wheel" without rim): their shadow sheets are nearly epipolar planes, seen by the
+    # camera as dark rays radiating from the light. Two spheres further out cast cones.
+    a = _norm(_sub(C, L))
+    e1 = _norm(_cross(a, (0.0, 1.0, 0.0)))
+    e2 = _cross(e1, a)
+    hub = [l + 1.2 * ai + 0.15 * x + 0.1 * y for l, ai, x, y in zip(L, a, e1, e2)]
+    for k in range(9):
+        phi = 2 * math.pi * (k + 0.3) / 9
+        d = [math.cos(phi) * x + math.sin(phi) * y for x, y in zip(e1, e2)]
+        p0 = tuple(h + 0.35 * di for h, di in zip(hub, d))
+        p1 = tuple(h + 2.3 * di for h, di in zip(hub, d))
+        shapes.append(cylinder(p0, p1, 0.04, grey(0.6)))
+    for c, r in (((1.1, 3.4, -3.0), 0.3), ((-1.3, 1.5, -3.4), 0.25)):
+        shapes.append(sphere(c, r, grey(0.7)))
+    return Scene(
+        name="facing_light",
+        description="Camera looking at a point light (light on screen, epipole inside the "
+                    "image), forward-scattering HG g = 0.6; rods radiating in front of the light "
+                    "and two spheres cast shadow shafts toward the camera.",
+        stresses=["epipole on screen", "beta -> 0 halo", "forward HG phase", "shadows toward camera"],
+        cam_origin=C, cam_target=(0.0, 2.3, -5.0), fov=50.0,
+        light={"type": "point", "position": L, "intensity": grey(25.0)},
+        sigma_t=grey(1.0), scale=0.1, albedo=grey(0.9), phase={"type": "hg", "g": 0.6},
+        shapes=shapes)
+
+
+def light_behind() -> Scene:
+    shapes = [floor(16.0, rgb=grey(0.5)),
+              box((-8.0, 0.0, -9.0), (8.0, 6.0, -8.8), grey(0.6))]           # back wall
+    # A fence of vertical slats behind the camera (outside the view), between it and the light:
+    # its sheets of light run forward, away from the camera, converging to the anti-epipole.
+    for i in range(17):
+        x = -4.0 + 0.5 * i
+        shapes.append(box((x - 0.12, 0.0, 5.9), (x + 0.12, 5.0, 6.1), grey(0.6)))
+    # Pillars in front of the camera.
+    for x in (-2.0, 2.0):
+        for z in (0.0, -3.0, -6.0):
+            shapes.append(box((x - 0.2, 0.0, z - 0.2), (x + 0.2, 2.6, z + 0.2), grey(0.6)))
+    return Scene(
+        name="light_behind",
+        description="Point light behind the camera (behind the image plane), a slatted fence "
+                    "behind the camera outside the view: sheets of light and the shadows of pillars stretch away "
+                    "from the camera toward the anti-epipole.",
+        stresses=["light behind the camera", "beta -> pi", "shadows pointing away"],
+        cam_origin=(0.0, 1.8, 4.0), cam_target=(0.0, 1.4, -4.0), fov=60.0,
+        light={"type": "point", "position": (0.4, 2.5, 8.0), "intensity": grey(250.0)},
+        sigma_t=grey(1.0), scale=0.15, albedo=grey(0.8), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def dense() -> Scene:
+    shapes = [floor(10.0, rgb=grey(0.5))]
+    # Vertical slats of a fence between the light and the camera, a roof slab with holes above.
+    for i in range(9):
+        x = -1.6 + 0.4 * i
+        shapes.append(box((x - 0.08, 0.0, 0.9), (x + 0.08, 3.2, 1.0), grey(0.6)))
+    for i in range(5):
+        x = -2.0 + 1.0 * i
+        shapes.append(box((x - 0.3, 3.0, -2.0), (x + 0.3, 3.1, 2.0), grey(0.6)))
+    return Scene(
+        name="dense",
+        description="Dense fog (sigma_t * D = 6): point light behind a slatted fence; most light "
+                    "is absorbed within a few units, the shafts fade quickly.",
+        stresses=["sigma_t * D large", "kernel underflow", "strong attenuation"],
+        cam_origin=(0.0, 1.6, 5.0), cam_target=(0.0, 1.6, 0.0), fov=60.0,
+        light={"type": "point", "position": (0.3, 2.0, 0.0), "intensity": grey(400.0)},
+        sigma_t=grey(1.0), scale=1.2, albedo=grey(0.95), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def thin_haze() -> Scene:
+    shapes = [floor(12.0, rgb=grey(0.5))]
+    # A lattice of slats (pergola) under a spot light pointing down.
+    for i in range(8):
+        x = -2.1 + 0.6 * i
+        shapes.append(box((x - 0.1, 3.5, -2.5), (x + 0.1, 3.6, 2.5), grey(0.6)))
+    for i in range(4):
+        z = -1.8 + 1.2 * i
+        shapes.append(box((-2.5, 3.6, z - 0.1), (2.5, 3.7, z + 0.1), grey(0.6)))
+    return Scene(
+        name="thin_haze",
+        description="Very thin haze (sigma_t * D < 0.1): a spot light pointing down through a "
+                    "lattice; the in-scatter is faint relative to the lit floor.",
+        stresses=["sigma_t * D small", "in-scatter much dimmer than surfaces", "spot from above"],
+        cam_origin=(0.0, 2.0, 8.0), cam_target=(0.0, 1.8, 0.0), fov=55.0,
+        light={"type": "spot", "position": (0.0, 5.0, 0.0), "target": (0.0, 0.0, 0.0),
+               "up": (0, 0, 1), "cutoff_angle": 35.0, "beam_width": 25.0,
+               "intensity": grey(1500.0)},
+        sigma_t=grey(1.0), scale=0.01, albedo=grey(0.9), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def chromatic_back() -> Scene:
+    shapes = [floor(16.0, rgb=(0.55, 0.5, 0.45)),
+              box((-8.0, 0.0, -8.2), (8.0, 6.0, -8.0), grey(0.6))]            # back wall
+    # Rods parallel to the camera-light axis, in a layer above it and behind the camera (outside
+    # the view): every shadow boundary is an epipolar plane, i.e. a line through the
+    # anti-epipole in the image.
+    L, C = (2.5, 3.2, 8.0), (0.0, 1.7, 4.0)
+    D = math.dist(L, C)
+    a = _norm(_sub(C, L))
+    v = _norm(_cross(a, (0.0, 1.0, 0.0)))       # horizontal, perpendicular to the axis
+    u = _cross(v, a)                             # "up", perpendicular to the axis
+    if u[1] < 0:
+        u = tuple(-x for x in u)
+    for k in range(12):
+        o = [0.6 * ui + 0.3 * (k - 5.5) * vi for ui, vi in zip(u, v)]
+        p0 = tuple(li + 0.4 * ai + oi for li, ai, oi in zip(L, a, o))
+        p1 = tuple(li + (D - 0.3) * ai + oi for li, ai, oi in zip(L, a, o))
+        shapes.append(cylinder(p0, p1, 0.07, grey(0.6)))
+    return Scene(
+        name="chromatic_back",
+        description="Chromatic fog (sigma_t = (0.5, 0.25, 0.1)) with back-scattering HG g = -0.4; "
+                    "the point light is behind and to the right of the camera; rods parallel to the "
+                    "camera-light axis cut sheets of light that run away from the camera.",
+        stresses=["RGB sigma_t (one table per channel)", "back-scattering HG g < 0", "colour shift",
+                  "light behind the camera", "shadow edges along epipolar planes"],
+        cam_origin=C, cam_target=(0.0, 1.3, -4.0), fov=60.0,
+        light={"type": "point", "position": L, "intensity": grey(400.0)},
+        sigma_t=(1.0, 0.5, 0.2), scale=0.5, albedo=(0.9, 0.85, 0.8),
+        phase={"type": "hg", "g": -0.4}, shapes=shapes)
+
+
+def colonnade() -> Scene:
+    shapes = [floor(14.0, rgb=grey(0.5))]
+    for i in range(7):
+        for j in range(7):
+            x, z = -3.6 + 1.2 * i, -3.6 + 1.2 * j
+            shapes.append(cylinder((x, 0.0, z), (x, 3.5, z), 0.12, grey(0.6)))
+    rng = random.Random(7)   # "foliage": small cubes above the light
+    for _ in range(60):
+        c = (rng.uniform(-4.0, 4.0), rng.uniform(3.0, 4.5), rng.uniform(-4.0, 4.0))
+        h = rng.uniform(0.08, 0.2)
+        shapes.append(box(tuple(x - h for x in c), tuple(x + h for x in c), (0.35, 0.5, 0.3)))
+    return Scene(
+        name="colonnade",
+        description="A 7 x 7 colonnade of thin columns with a canopy of small cubes above; the "
+                    "point light stands between the first two rows, so view rays crossing the "
+                    "colonnade cross many shadow wedges (many lit intervals per ray).",
+        stresses=["many lit intervals per view ray", "deep min-max traversal", "divergent lanes"],
+        cam_origin=(1.8, 2.2, 10.0), cam_target=(0.0, 1.6, 0.0), fov=60.0,
+        light={"type": "point", "position": (0.5, 2.2, 2.9), "intensity": grey(40.0)},
+        sigma_t=grey(1.0), scale=0.1, albedo=grey(0.9), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def open_fog() -> Scene:
+    return Scene(
+        name="open_fog",
+        description="No shape at all: only the fog, the point light (on screen) and the camera. "
+                    "Every pixel is sky; the in-scatter has a closed form (Sun et al. 2005).",
+        stresses=["analytic closed-form check", "empty scene", "t_max = inf everywhere"],
+        cam_origin=(0.0, 0.0, 6.0), cam_target=(0.0, 0.0, 0.0), fov=50.0,
+        light={"type": "point", "position": (0.8, 1.2, 0.0), "intensity": grey(20.0)},
+        sigma_t=grey(1.0), scale=0.15, albedo=grey(0.8), phase={"type": "isotropic"},
+        shapes=[])
+
+
+SCENES = {f.__name__: f for f in [shafts_point, spot_window, facing_light, light_behind, dense,
+                                  thin_haze, chromatic_back, colonnade, open_fog]}
+
+
+def main(argv: list[str]) -> None:
+    names = argv or list(SCENES)
+    for n in names:
+        s = SCENES[n]()
+        s.write()
+        print(f"{n:16s} D={s.D:7.3f}  sigma_t*D={[round(x * s.D, 3) for x in s.sigma_t_eff]}  "
+              f"{s.light['type']:5s}  epipole={s.epipole()}  shapes={len(s.shapes)}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
