@@ -1,6 +1,8 @@
 """Step 1a: depth map and attenuated surface radiance from the camera.
 
-One ray per pixel centre (or an n x n stratified grid per pixel). For a surface hit at ``t_s``:
+One ray per pixel centre (or an n x n stratified grid per pixel), Mitsuba's own camera rays:
+they start at the near clip and end at the far clip, as volpath's do, and distances are
+measured from the camera position. For a surface hit at ``t_s`` from the ray origin:
 ``L_surf = exp(-sigma_t t_s) * f_r cos * I w / d^2 * exp(-sigma_t d) * V`` with ``d`` the
 hit-light distance, ``w`` the spot weight, ``V`` exact visibility (``scene.ray_test``).
 """
@@ -19,7 +21,8 @@ from .scene import SceneSetup, vec3
 class CameraRays:
     """Per camera ray (flattened, ``width * height * subpixels^2`` entries, pixel-major)."""
     direction: mi.Vector3f    # unit world direction
-    depth: mi.Float           # distance to the first surface, inf for the sky
+    start: mi.Float           # distance from the camera to the ray origin (near clip)
+    depth: mi.Float           # distance from the camera to the first surface or the far clip
     surface: mi.Color3f       # attenuated, shadowed direct light from the surface
     width: int
     height: int
@@ -53,7 +56,8 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1) -> CameraRays:
                                mi.Point2f(0.5))
     si = setup.scene.ray_intersect(ray)
     hit = si.is_valid()
-    depth = dr.select(hit, si.t, dr.inf)
+    start = dr.norm(ray.o - vec3(cam.origin, mi.Point3f))
+    depth = start + dr.select(hit, si.t, ray.maxt)
     to_light = vec3(light.position, mi.Point3f) - si.p
     dist = dr.norm(to_light)
     wl = to_light / dist
@@ -63,4 +67,4 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1) -> CameraRays:
     atten = dr.exp(-sig * (dr.select(hit, si.t, 0.0) + dist))
     surface = dr.select(visible, f * vec3(light.intensity, mi.Color3f) * spot_weight(light, -wl)
                         * atten / dr.square(dist), 0.0)
-    return CameraRays(ray.d, depth, surface, cam.width, cam.height, subpixels)
+    return CameraRays(ray.d, start, depth, surface, cam.width, cam.height, subpixels)

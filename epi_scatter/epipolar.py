@@ -112,18 +112,42 @@ def _film_border_directions(sensor, samples_per_edge: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def _on_screen(camera, direction) -> bool:
-    """Whether world ``direction`` lies inside the (centred) perspective frustum."""
+def _film_position(camera, direction):
+    """Pixel offsets from the film centre of the image of ``direction`` (and whether it is in
+    front of the camera); None when the direction is parallel to the film."""
     local = np.linalg.inv(camera.to_world[:3, :3]) @ direction
-    if local[2] <= 0:
-        return False
+    if abs(local[2]) < 1e-12:
+        return None
     tx = math.tan(math.radians(camera.fov_x) / 2)
     ty = tx * camera.height / camera.width
-    return abs(local[0] / local[2]) <= tx and abs(local[1] / local[2]) <= ty
+    return (local[0] / local[2] / tx * camera.width / 2,
+            local[1] / local[2] / ty * camera.height / 2, local[2] > 0)
 
 
-def screen_slices(frame: Frame, camera, sensor, count: int) -> Slices:
-    """The ``count`` slices that cover exactly the screen's range of alpha, and its beta range."""
+def _on_screen(camera, direction) -> bool:
+    """Whether world ``direction`` lies inside the (centred) perspective frustum."""
+    p = _film_position(camera, direction)
+    return p is not None and p[2] and abs(p[0]) <= camera.width / 2 and abs(p[1]) <= camera.height / 2
+
+
+MAX_AUTO_SLICES = 8192
+
+
+def auto_slice_count(frame: Frame, camera, arc: float, spacing: float) -> int:
+    """Slices such that neighbours are at most ``spacing`` pixels apart anywhere on screen:
+    ``arc * R_max / spacing``, R_max the largest epipole-to-corner distance in pixels."""
+    p = _film_position(camera, frame.a)
+    if p is None:
+        return MAX_AUTO_SLICES
+    r = max(math.hypot(p[0] - sx * camera.width / 2, p[1] - sy * camera.height / 2)
+            for sx in (-1, 1) for sy in (-1, 1))
+    return int(min(MAX_AUTO_SLICES, max(16, math.ceil(arc * r / spacing))))
+
+
+def screen_slices(frame: Frame, camera, sensor, count: int | None, spacing: float = 1.0) -> Slices:
+    """Slices that cover exactly the screen's range of alpha, and its beta range.
+
+    ``count=None`` chooses it with ``auto_slice_count`` for ``spacing`` pixels."""
     d = _film_border_directions(sensor, max(64, 2 * max(camera.width, camera.height)))
     beta = np.arccos(np.clip(d @ frame.a, -1, 1))
     alpha = np.arctan2(d @ frame.e2, d @ frame.e1)
@@ -132,10 +156,11 @@ def screen_slices(frame: Frame, camera, sensor, count: int) -> Slices:
     beta_lo = 0.0 if epi else max(0.0, beta.min() - margin)
     beta_hi = math.pi if anti else min(math.pi, beta.max() + margin)
     if epi or anti:
-        return Slices(count, -math.pi, TWO_PI / count, True, (beta_lo, beta_hi))
-    srt = np.sort(alpha)
-    gaps = np.diff(np.concatenate([srt, srt[:1] + TWO_PI]))
-    k = int(np.argmax(gaps))                     # the arc not covered follows srt[k]
-    start = srt[(k + 1) % srt.size] - margin
-    width = TWO_PI - gaps[k] + 2 * margin
-    return Slices(count, float(start), float(width / count), False, (beta_lo, beta_hi))
+        start, width = -math.pi, TWO_PI
+    else:
+        srt = np.sort(alpha)
+        gaps = np.diff(np.concatenate([srt, srt[:1] + TWO_PI]))
+        k = int(np.argmax(gaps))                     # the arc not covered follows srt[k]
+        start, width = srt[(k + 1) % srt.size] - margin, TWO_PI - gaps[k] + 2 * margin
+    count = count or auto_slice_count(frame, camera, width, spacing)
+    return Slices(count, float(start), float(width / count), epi or anti, (beta_lo, beta_hi))

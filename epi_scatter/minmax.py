@@ -60,11 +60,12 @@ def build_tree(rect: Rectified) -> MinMaxTree:
     return MinMaxTree(tmin, tmax, S, n)
 
 
-def traverse(tree: MinMaxTree, rect: Rectified, slice_idx, beta, gamma_max, acc, accumulate):
-    """Find the lit gamma intervals of view rays and fold them into ``acc``.
+def traverse(tree: MinMaxTree, rect: Rectified, slice_idx, beta, gamma_min, gamma_max, acc,
+             accumulate):
+    """Find the lit gamma intervals in ``[gamma_min, gamma_max]`` of view rays, fold them into ``acc``.
 
     ``accumulate(acc, ga, gb, weight, active) -> acc`` is called for each maximal lit run
-    (weight 1) and for each weighted spot leaf, with ``ga < gb <= gamma_max`` in radians.
+    (weight 1) and for each weighted spot leaf, with ``gamma_min <= ga < gb <= gamma_max``.
     Each node is visited at most once, so the loop is bounded by ``2 n`` iterations even for
     corrupt trees. Returns ``(acc, intervals, iterations, finished)``.
     """
@@ -81,17 +82,18 @@ def traverse(tree: MinMaxTree, rect: Rectified, slice_idx, beta, gamma_max, acc,
         level = 31 - mi.UInt32(dr.lzcnt(k))
         span = mi.UInt32(n) >> level
         lo = (k - (mi.UInt32(1) << level)) * span
-        glo = mi.Float(lo) * dg
+        glo = dr.maximum(mi.Float(lo) * dg, gamma_min)
         ghi = dr.minimum(mi.Float(lo + span) * dg, gamma_max)
         beyond = glo >= gamma_max
+        before = ghi <= gamma_min                # wholly in front of the near clip: skip
         leaf = span == 1
         bmin = dr.gather(mi.Float, tree.tmin, base + k)
         bmax = dr.gather(mi.Float, tree.tmax, base + k)
         b = dr.gather(mi.Float, rect.B, row + lo, leaf)
         w = dr.gather(mi.Float, rect.weight, row + lo, leaf) if has_weight else mi.Float(1.0)
-        lit = ~beyond & dr.select(leaf, b > beta, bmin > beta)
+        lit = ~beyond & ~before & dr.select(leaf, b > beta, bmin > beta)
         shadow = ~beyond & ~lit & (leaf | (bmax <= beta))
-        descend = ~beyond & ~lit & ~shadow
+        descend = ~beyond & ~lit & ~shadow & ~before
         plain = lit & (~leaf | (w >= 1))
         weighted = lit & ~plain
         close = is_open & ~plain & ~descend

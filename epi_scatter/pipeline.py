@@ -26,7 +26,8 @@ SLICE_INTERPOLATION = ("linear", "nearest")
 @dataclass(frozen=True)
 class Settings:
     """Algorithm settings. Defaults give the accuracy the project promises (README)."""
-    slices: int = 1024                 # epipolar slices over the screen's alpha range
+    slices: int | None = None          # epipolar slices over the screen's alpha range (None: auto)
+    slice_spacing: float = 1.0         # auto slices: largest distance between slices, pixels
     gamma_samples: int = 1024          # rectified samples per slice (power of two: tree leaves)
     rectification: str = "trace"       # "trace" the light rays, or "resample" a shadow map
     shadow_map_size: int = 1024        # texels per face edge (resample mode only)
@@ -40,7 +41,9 @@ class Settings:
         def need(ok, name, what):
             if not ok:
                 raise ValueError(f"Settings.{name}={getattr(self, name)!r}: {what}")
-        need(isinstance(self.slices, int) and self.slices >= 1, "slices", "must be an integer >= 1")
+        need(self.slices is None or (isinstance(self.slices, int) and self.slices >= 1), "slices",
+             "must be None (auto) or an integer >= 1")
+        need(self.slice_spacing > 0, "slice_spacing", "must be > 0 pixels")
         g = self.gamma_samples
         need(isinstance(g, int) and g >= 2 and g & (g - 1) == 0, "gamma_samples",
              "must be a power of two >= 2")
@@ -102,11 +105,13 @@ def render(scene, settings: Settings | None = None) -> Result:
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
     if med is not None and np.any(med.sigma_s > 0):
         frame = make_frame(cam.origin, light.position)
-        slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices)
+        slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
+                               settings.slice_spacing)
         beta, alpha = view_angles(frame, rays.direction)
+        gamma_min = gamma_at(beta, rays.start, frame.D)
         gamma_max = gamma_at(beta, rays.depth, frame.D)
         gamma_range = math.pi - slices.beta_range[0]
-        clock.lap("epipolar", beta, alpha, gamma_max)
+        clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
         if settings.rectification == "resample":
             smap = render_shadow_map(setup.scene, light, settings.shadow_map_size)
             clock.lap("shadow_map", smap.distance)
@@ -122,7 +127,7 @@ def render(scene, settings: Settings | None = None) -> Result:
                               settings.kernel_grid, settings.rank, settings.table_samples)
         clock.lap("lowrank")
         ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
-                        beta, alpha, gamma_max, settings.slice_interpolation == "linear")
+                        beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear")
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         stages.update(beta=beta, alpha=alpha, gamma_max=gamma_max, rectified=rect.B,

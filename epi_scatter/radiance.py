@@ -43,9 +43,9 @@ def _lerp_table(table: mi.Float, row: int, n: int, x):
 
 
 def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
-              tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_max,
+              tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
               interpolate: bool = True) -> Inscatter:
-    """In-scatter of view rays with angles (beta, alpha) ending at ``gamma_max`` (radians)."""
+    """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians)."""
     C, r = tables.channels, tables.rank
     nu = tables.G.shape[2]
     G = mi.Float(tables.G.reshape(-1).astype(np.float32))
@@ -70,7 +70,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     unfinished = dr.zeros(mi.Bool, width)
     for coord, weight in picks:
         part, n_int, n_it, done = traverse(tree, rect, slices.index(mi.Int32(coord)), beta,
-                                           gamma_max, tuple(dr.zeros(mi.Float, width) for _ in acc),
+                                           gamma_min, gamma_max, tuple(dr.zeros(mi.Float, width) for _ in acc),
                                            accumulate)
         acc = tuple(a + weight * p for a, p in zip(acc, part))
         intervals += n_int
