@@ -41,22 +41,19 @@ def build_tree(rect: Rectified) -> MinMaxTree:
         lo, hi = dr.select(ramp, -dr.inf, lo), dr.select(ramp, dr.inf, hi)
     tmin = dr.zeros(mi.Float, S * 2 * n)
     tmax = dr.zeros(mi.Float, S * 2 * n)
-    idx = dr.arange(mi.UInt32, S * n)
-    dst = (idx // n) * (2 * n) + n + idx % n
-    dr.scatter(tmin, lo, dst)
-    dr.scatter(tmax, hi, dst)
-    dr.eval(tmin, tmax)
-    count = n // 2
-    while count >= 1:
+    count = n
+    while count >= 1:                 # level of `count` nodes per slice, from the leaves up
+        if count < n:                 # reduce the level below: a fresh array, no in-place update
+            idx = dr.arange(mi.UInt32, S * count)
+            lo = dr.minimum(dr.gather(mi.Float, lo, 2 * idx), dr.gather(mi.Float, lo, 2 * idx + 1))
+            hi = dr.maximum(dr.gather(mi.Float, hi, 2 * idx), dr.gather(mi.Float, hi, 2 * idx + 1))
+            dr.eval(lo, hi)
         idx = dr.arange(mi.UInt32, S * count)
-        node = (idx // count) * (2 * n) + count + idx % count
-        left = (idx // count) * (2 * n) + 2 * (count + idx % count)
-        mn = dr.minimum(dr.gather(mi.Float, tmin, left), dr.gather(mi.Float, tmin, left + 1))
-        mx = dr.maximum(dr.gather(mi.Float, tmax, left), dr.gather(mi.Float, tmax, left + 1))
-        dr.scatter(tmin, mn, node)
-        dr.scatter(tmax, mx, node)
-        dr.eval(tmin, tmax)
+        dst = (idx // count) * (2 * n) + count + idx % count
+        dr.scatter(tmin, lo, dst)
+        dr.scatter(tmax, hi, dst)
         count //= 2
+    dr.eval(tmin, tmax)
     return MinMaxTree(tmin, tmax, S, n)
 
 
