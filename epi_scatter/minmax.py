@@ -57,58 +57,67 @@ def build_tree(rect: Rectified) -> MinMaxTree:
     return MinMaxTree(tmin, tmax, S, n)
 
 
-def traverse(tree: MinMaxTree, rect: Rectified, slice_idx, beta, gamma_min, gamma_max, acc,
+def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
              accumulate):
-    """Find the lit gamma intervals in ``[gamma_min, gamma_max]`` of view rays, fold them into ``acc``.
+    """Walk the trees of one or two slices along view rays and fold the lit parts into ``acc``.
 
-    ``accumulate(acc, ga, gb, weight, active) -> acc`` is called for each maximal lit run
-    (weight 1) and for each weighted spot leaf, with ``gamma_min <= ga < gb <= gamma_max``.
-    Each node is visited at most once, so the loop is bounded by ``2 n`` iterations even for
-    corrupt trees. Returns ``(acc, intervals, iterations, finished)``.
+    ``slices`` is ``[(index, weight), ...]`` (one slice, or two blended linearly). Over
+    ``[gamma_min, gamma_max]`` the ray's light weight ``w(gamma)`` (sum of the slices'
+    ``weight * V``, times the spot falloff) is piecewise constant on tree nodes, so
+    ``Int w f dgamma = sum_b (w_before(b) - w_after(b)) F(b)`` over the points b where w
+    changes, F an antiderivative. ``accumulate(acc, gamma, coeff, active) -> acc`` must add
+    ``coeff * F(gamma)``; it is called once per visited node (masked) and once at the end.
+    A node is taken whole when it is uniform (``min > beta``: lit, ``max <= beta``: shadowed)
+    in every slice, else its children are visited. Each node is visited at most once, so
+    the loop stops within ``2 n`` iterations even for corrupt trees.
+    Returns ``(acc, lit_runs, iterations, finished)``.
     """
     n, dg = tree.n_leaves, rect.dgamma
-    base = mi.UInt32(slice_idx) * (2 * n)
-    row = mi.UInt32(slice_idx) * n
+    bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
     has_weight = rect.weight is not None
     bound = 2 * n
 
-    def cond(k, is_open, start, end, count, it, acc):
+    def cond(k, w_prev, end, runs, it, acc):
         return (k != 0) & (it < bound)
 
-    def body(k, is_open, start, end, count, it, acc):
+    def body(k, w_prev, end, runs, it, acc):
         level = 31 - mi.UInt32(dr.lzcnt(k))
         span = mi.UInt32(n) >> level
         lo = (k - (mi.UInt32(1) << level)) * span
         glo = dr.maximum(mi.Float(lo) * dg, gamma_min)
         ghi = dr.minimum(mi.Float(lo + span) * dg, gamma_max)
         beyond = glo >= gamma_max
-        before = ghi <= gamma_min                # wholly in front of the near clip: skip
+        before = ghi <= gamma_min                # wholly in front of the near clip
         leaf = span == 1
-        bmin = dr.gather(mi.Float, tree.tmin, base + k)
-        bmax = dr.gather(mi.Float, tree.tmax, base + k)
-        b = dr.gather(mi.Float, rect.B, row + lo, leaf)
-        w = dr.gather(mi.Float, rect.weight, row + lo, leaf) if has_weight else mi.Float(1.0)
-        lit = ~beyond & ~before & dr.select(leaf, b > beta, bmin > beta)
-        shadow = ~beyond & ~lit & (leaf | (bmax <= beta))
-        descend = ~beyond & ~lit & ~shadow & ~before
-        plain = lit & (~leaf | (w >= 1))
-        weighted = lit & ~plain
-        close = is_open & ~plain & ~descend
-        acc = accumulate(acc, start, end, mi.Float(1.0), close)
-        acc = accumulate(acc, glo, ghi, w, weighted)
-        count += mi.UInt32(close) + mi.UInt32(weighted)
-        start = dr.select(plain & ~is_open, glo, start)
-        end = dr.select(plain, ghi, end)
-        is_open = plain | (is_open & descend)
+        uniform, w = mi.Bool(True), mi.Float(0.0)
+        for base, row, weight in bases:
+            bmin = dr.gather(mi.Float, tree.tmin, base + k)
+            bmax = dr.gather(mi.Float, tree.tmax, base + k)
+            lit = bmin > beta
+            if has_weight:                       # spot ramp leaves are stored (-inf, inf)
+                ramp = leaf & (bmin == -dr.inf) & (bmax == dr.inf)
+                b = dr.gather(mi.Float, rect.B, row + lo, ramp)
+                lw = dr.gather(mi.Float, rect.weight, row + lo, ramp)
+                w += weight * dr.select(ramp, dr.select(b > beta, lw, 0.0), dr.select(lit, 1.0, 0.0))
+                uniform &= lit | (bmax <= beta) | ramp
+            else:
+                w += dr.select(lit, weight, 0.0)
+                uniform &= lit | (bmax <= beta)
+        take = ~beyond & ~before & (uniform | leaf)
+        change = take & (w != w_prev)
+        acc = accumulate(acc, glo, w_prev - w, change)
+        runs += mi.UInt32(change & (w_prev == 0))
+        w_prev = dr.select(take, w, w_prev)
+        end = dr.select(take, ghi, end)
+        descend = ~beyond & ~before & ~take
         up = k >> dr.tzcnt(~k)                   # climb while k is a right child
         skip = dr.select(up == 0, 0, up + 1)
         k = dr.select(beyond, 0, dr.select(descend, 2 * k, skip))
-        return k, is_open, start, end, count, it + 1, acc
+        return k, w_prev, end, runs, it + 1, acc
 
-    zero = dr.zeros(mi.Float, dr.width(beta))
-    state = (dr.full(mi.UInt32, 1, dr.width(beta)), dr.zeros(mi.Bool, dr.width(beta)), zero,
-             zero, dr.zeros(mi.UInt32, dr.width(beta)), dr.zeros(mi.UInt32, dr.width(beta)), acc)
-    k, is_open, start, end, count, it, acc = dr.while_loop(state, cond, body,
-                                                          label="minmax_traverse")
-    acc = accumulate(acc, start, end, mi.Float(1.0), is_open)
-    return acc, count + mi.UInt32(is_open), it, k == 0
+    width = dr.width(beta)
+    state = (dr.full(mi.UInt32, 1, width), dr.zeros(mi.Float, width), dr.zeros(mi.Float, width),
+             dr.zeros(mi.UInt32, width), dr.zeros(mi.UInt32, width), acc)
+    k, w_prev, end, runs, it, acc = dr.while_loop(state, cond, body, label="minmax_traverse")
+    acc = accumulate(acc, end, w_prev, w_prev != 0)
+    return acc, runs, it, k == 0

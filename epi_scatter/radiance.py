@@ -27,7 +27,7 @@ from .scene import vec3
 class Inscatter:
     """Per camera ray: in-scatter radiance and traversal statistics."""
     radiance: mi.Color3f
-    intervals: mi.UInt32     # lit intervals found (summed over the slices used)
+    intervals: mi.UInt32     # lit runs found along the ray
     iterations: mi.UInt32    # tree nodes visited
     unfinished: mi.Bool      # traversal stopped by its iteration bound (corrupt tree)
 
@@ -52,30 +52,22 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     A = mi.Float(tables.A.reshape(-1).astype(np.float32))
     inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
 
-    def accumulate(acc, ga, gb, w, active):
-        ua, ub = ga * inv_span * (nu - 1), gb * inv_span * (nu - 1)
-        return tuple(dr.select(active, a + w * (_lerp_table(G, row, nu, ub) - _lerp_table(G, row, nu, ua)), a)
+    def accumulate(acc, gamma, coeff, active):      # acc_m += coeff * G_m(u(gamma))
+        u = gamma * inv_span * (nu - 1)
+        return tuple(dr.select(active, dr.fma(coeff, _lerp_table(G, row, nu, u), a), a)
                      for row, a in enumerate(acc))
 
     s = slices.coordinate(alpha)
     if interpolate:
         s0 = dr.floor(s)
-        picks = [(s0, 1.0 - (s - s0)), (s0 + 1.0, s - s0)]
+        picks = [(slices.index(mi.Int32(s0)), 1.0 - (s - s0)),
+                 (slices.index(mi.Int32(s0) + 1), s - s0)]
     else:
-        picks = [(dr.floor(s + 0.5), mi.Float(1.0))]
-    width = dr.width(beta)
-    acc = tuple(dr.zeros(mi.Float, width) for _ in range(C * r))
-    intervals = dr.zeros(mi.UInt32, width)
-    iterations = dr.zeros(mi.UInt32, width)
-    unfinished = dr.zeros(mi.Bool, width)
-    for coord, weight in picks:
-        part, n_int, n_it, done = traverse(tree, rect, slices.index(mi.Int32(coord)), beta,
-                                           gamma_min, gamma_max, tuple(dr.zeros(mi.Float, width) for _ in acc),
-                                           accumulate)
-        acc = tuple(a + weight * p for a, p in zip(acc, part))
-        intervals += n_int
-        iterations += n_it
-        unfinished |= ~done
+        picks = [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0))]
+    acc = tuple(dr.zeros(mi.Float, dr.width(beta)) for _ in range(C * r))
+    acc, intervals, iterations, finished = traverse(tree, rect, picks, beta, gamma_min,
+                                                    gamma_max, acc, accumulate)
+    unfinished = ~finished
     fb = (beta - tables.beta0) / tables.dbeta
     nb = tables.A.shape[2]
     total = [sum(_lerp_table(A, c * r + m, nb, fb) * acc[c * r + m] for m in range(r)) for c in range(C)]
