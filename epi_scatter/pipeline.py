@@ -63,13 +63,27 @@ class Settings:
 
 @dataclass
 class Result:
-    """Images (numpy HxWx3, linear radiance), the stages' tensors and per-stage seconds."""
+    """What ``render`` returns.
+
+    ``image``, ``inscatter``, ``surface``: numpy HxWx3 float32 linear radiance.
+    ``stages``: numpy tensors of every stage. Per camera ray (HxW, or HxWxN for N subpixel
+    rays; x3 for colours): depth, surface, beta, alpha, gamma_min, gamma_max, slice,
+    intervals (lit runs), iterations (tree nodes visited), unfinished. Per slice:
+    rectified (S x n, radians), minmax_min / minmax_max (S x 2n heap), alphas (S), and
+    shadow_map (F x res x res) in resample mode. Tables: lowrank_A (C x r x n_beta),
+    lowrank_G (C x r x n_u), singular_values (C x K).
+    ``parts``: the stages' own result objects (Slices, Rectified, MinMaxTree, LowRankTables,
+    ...), to call single stages again. ``timings``: seconds per stage (Dr.Jit synchronised).
+    ``skipped``: stages not run, with the reason.
+    """
     image: np.ndarray
     inscatter: np.ndarray
     surface: np.ndarray
     stages: dict = field(default_factory=dict)
+    parts: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)
 
 
 class _Clock:
@@ -84,6 +98,14 @@ class _Clock:
         now = time.perf_counter()
         self.timings[name] = now - self._t
         self._t = now
+
+
+def _per_ray(values, cam, n) -> np.ndarray:
+    """Per-ray Dr.Jit values as numpy HxW(xN)(x3), N = n*n subpixel rays."""
+    a = np.asarray(values)
+    a = a.T if a.ndim == 2 else a
+    a = a.reshape(cam.height, cam.width, n * n, *a.shape[1:])
+    return a[:, :, 0] if n == 1 else a
 
 
 def _pixels(values, cam, n) -> np.ndarray:
@@ -101,9 +123,14 @@ def render(scene, settings: Settings | None = None) -> Result:
     clock = _Clock()
     rays = trace_camera(setup, settings.subpixels)
     clock.lap("depth", rays.depth, rays.surface)
-    stages = {"depth": rays.depth, "surface": rays.surface}
+    n = settings.subpixels
+    per_ray = {"depth": rays.depth, "surface": rays.surface}
+    stages, parts, skipped = {}, {"rays": rays}, {}
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
-    if med is not None and np.any(med.sigma_s > 0):
+    if med is None or not np.any(med.sigma_s > 0):
+        skipped["inscatter"] = ("the scene has no medium" if med is None
+                                else "the medium does not scatter (sigma_s = 0)")
+    else:
         frame = make_frame(cam.origin, light.position)
         slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
                                settings.slice_spacing)
@@ -115,10 +142,11 @@ def render(scene, settings: Settings | None = None) -> Result:
         if settings.rectification == "resample":
             smap = render_shadow_map(setup.scene, light, settings.shadow_map_size)
             clock.lap("shadow_map", smap.distance)
-            stages["shadow_map"] = smap.distance
-            source = smap
+            stages["shadow_map"] = np.asarray(smap.distance).reshape(-1, smap.res, smap.res)
+            parts["shadow_map"] = source = smap
         else:
             source = setup.scene
+            skipped["shadow_map"] = "rectification='trace' traces the rectified light rays"
         rect = rectify(frame, slices, settings.gamma_samples, gamma_range, light, source)
         clock.lap("rectify", rect.B)
         tree = build_tree(rect)
@@ -130,14 +158,22 @@ def render(scene, settings: Settings | None = None) -> Result:
                         beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear")
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
-        stages.update(beta=beta, alpha=alpha, gamma_max=gamma_max, rectified=rect.B,
-                      minmax_min=tree.tmin, minmax_max=tree.tmax, lowrank_A=tables.A,
-                      lowrank_G=tables.G, singular_values=tables.singular_values,
-                      slice=slices.coordinate(alpha), intervals=ins.intervals,
-                      iterations=ins.iterations, unfinished=ins.unfinished,
-                      slices=slices, frame=frame)
-    n = settings.subpixels
+        per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,
+                       slice=slices.coordinate(alpha), intervals=ins.intervals,
+                       iterations=ins.iterations, unfinished=ins.unfinished)
+        S, g = slices.count, settings.gamma_samples
+        stages.update(rectified=np.asarray(rect.B).reshape(S, g),
+                      minmax_min=np.asarray(tree.tmin).reshape(S, 2 * g),
+                      minmax_max=np.asarray(tree.tmax).reshape(S, 2 * g),
+                      alphas=slices.alphas, lowrank_A=tables.A, lowrank_G=tables.G,
+                      singular_values=tables.singular_values)
+        if rect.weight is not None:
+            stages["spot_weight"] = np.asarray(rect.weight).reshape(S, g)
+        parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree, lowrank=tables,
+                     inscatter=ins)
+    stages.update({k: _per_ray(v, cam, n) for k, v in per_ray.items()})
     surface = _pixels(rays.surface, cam, n)
     ins_img = _pixels(inscatter, cam, n)
     clock.timings["total"] = sum(clock.timings.values())
-    return Result(surface + ins_img, ins_img, surface, stages, clock.timings, asdict(settings))
+    return Result(surface + ins_img, ins_img, surface, stages, parts, clock.timings,
+                  asdict(settings), skipped)

@@ -1,0 +1,130 @@
+"""Command line: ``epi-scatter render | demo | accuracy | reference``."""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+
+DEFAULT_SCENE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
+                             "mitsuba_scenes", "shafts_point.xml")
+
+
+def _add_settings(p: argparse.ArgumentParser) -> None:
+    from .pipeline import Settings
+    g = p.add_argument_group("algorithm settings (defaults: epi_scatter.Settings)")
+    for f in dataclasses.fields(Settings):
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(f.default, tuple):
+            g.add_argument(flag, metavar="KxK", help=f"default {'x'.join(map(str, f.default))}")
+        else:
+            kind = int if f.default is None else type(f.default)
+            g.add_argument(flag, type=kind, metavar=kind.__name__.upper(),
+                           help=f"default {f.default}")
+
+
+def _settings(args):
+    from .pipeline import Settings
+    kw = {}
+    for f in dataclasses.fields(Settings):
+        v = getattr(args, f.name)
+        if v is None:
+            continue
+        if isinstance(f.default, tuple):
+            try:
+                v = tuple(int(x) for x in v.lower().split("x"))
+            except ValueError:
+                raise ValueError(f"--{f.name.replace('_', '-')} {v!r}: expected e.g. 64x64") from None
+        kw[f.name] = v
+    return Settings(**kw)
+
+
+def _load(args):
+    from .scene import load_scene
+    return load_scene(args.scene, **({"res": args.res} if args.res else {}))
+
+
+def cmd_render(args) -> int:
+    from .dump import dump_stages
+    from .exr import write_exr
+    from .pipeline import render
+    settings = _settings(args)
+    if not args.output.lower().endswith(".exr"):
+        raise ValueError(f"-o {args.output}: the output must be an .exr file")
+    result = render(_load(args), settings)
+    write_exr(args.output, result.image)
+    if args.inscatter:
+        write_exr(args.inscatter, result.inscatter)
+    print(f"wrote {args.output}")
+    if args.dump_stages:
+        files = dump_stages(result, args.dump_stages, args.dot_slice)
+        print(f"wrote {len(files)} stage files to {args.dump_stages}")
+    _print_timings(result)
+    return 0
+
+
+def _print_timings(result) -> None:
+    print("time per stage (ms): " + ", ".join(f"{k} {v * 1e3:.1f}" for k, v in result.timings.items()))
+    for k, why in result.skipped.items():
+        print(f"skipped {k}: {why}")
+
+
+def cmd_demo(args) -> int:
+    from validation.accuracy import compare_scene
+    row = compare_scene(args.scene, _settings(args), out_dir=args.out, res=args.res)
+    print(f"scene {row['scene']} ({row['resolution']}), reference: {row['reference']}")
+    for term in ("inscatter", "full"):
+        print(f"  {term:9s} " + "  ".join(f"{k} {v:.3g}" for k, v in row[term].items()))
+    print("warm time per stage (ms, median): "
+          + ", ".join(f"{k} {v:.1f}" for k, v in row["timings_ms"].items()))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_accuracy(args) -> int:
+    from validation.accuracy import accuracy_table
+    rows = accuracy_table(args.scenes, _settings(args), args.output)
+    failed = [r["scene"] for r in rows if not r["pass"]]
+    print(f"wrote {args.output}.md and .json; {len(rows) - len(failed)}/{len(rows)} scenes within "
+          "their thresholds" + (f"; over: {', '.join(failed)}" if failed else ""))
+    return 0
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="epi-scatter", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("render", help="render a scene with the epipolar algorithm")
+    p.add_argument("scene", help="Mitsuba XML scene file")
+    p.add_argument("-o", "--output", required=True, help="output EXR (full image)")
+    p.add_argument("--inscatter", help="also write the in-scatter-only EXR here")
+    p.add_argument("--res", type=int, help="override the scene's $res default")
+    p.add_argument("--dump-stages", metavar="DIR", help="write every stage into DIR")
+    p.add_argument("--dot-slice", type=int, help="slice whose min-max tree goes to .dot")
+    _add_settings(p)
+    p.set_defaults(func=cmd_render)
+    p = sub.add_parser("demo", help="render a scene and print its error against the oracle")
+    p.add_argument("scene", nargs="?", default=DEFAULT_SCENE)
+    p.add_argument("--res", type=int)
+    p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
+    _add_settings(p)
+    p.set_defaults(func=cmd_demo)
+    p = sub.add_parser("accuracy", help="metrics and stage times of every scene vs the oracle")
+    p.add_argument("--scenes", nargs="*", help="scene stems (default: all)")
+    p.add_argument("-o", "--output", default="reports/accuracy", help="path without extension")
+    _add_settings(p)
+    p.set_defaults(func=cmd_accuracy)
+    p = sub.add_parser("reference", help="volpath ground truth (python -m validation.ground_truth)",
+                       add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=lambda a: __import__("validation.ground_truth", fromlist=["main"]).main(a.rest))
+    args = ap.parse_args(argv)
+    try:
+        import epi_scatter  # noqa: F401  (LLVM selection; its error is reported below)
+        return args.func(args)
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"epi-scatter {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

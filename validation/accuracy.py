@@ -1,0 +1,144 @@
+"""Accuracy of the epipolar renderer against the pixel-centre oracle, per scene.
+
+``compare_scene`` renders one scene (warm: the first render compiles the kernels and is not
+timed; the reported stage times are medians of ``repeats`` warm renders), compares in-scatter
+and full image with the committed pixel-centre oracle (``validation/references/<stem>/``;
+computed on the fly when missing or of another resolution) and checks the scene's thresholds
+(metadata ``thresholds.relmse`` and ``thresholds.flip_mean``, on both terms).
+``accuracy_table`` does it for every scene and writes ``<output>.md`` and ``<output>.json``:
+
+    epi-scatter accuracy -o reports/accuracy
+"""
+from __future__ import annotations
+
+import json
+import os
+import platform
+import subprocess
+
+import numpy as np
+
+from epi_scatter import Settings, load_scene, render
+from epi_scatter.exr import read_exr, write_exr
+from validation import metrics
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+SCENE_DIR = os.path.join(ROOT, "mitsuba_scenes")
+REFERENCE_DIR = os.path.join(ROOT, "validation", "references")
+METRICS = ("relmse", "flip", "smape", "mape", "rmse", "delta_e_itp", "bias_percent")
+ORACLE_STEPS = 1024
+
+
+def scene_path(scene: str) -> str:
+    """A scene file path from a path or a stem of ``mitsuba_scenes/``."""
+    if os.path.isfile(scene):
+        return scene
+    path = os.path.join(SCENE_DIR, scene + ".xml")
+    if not os.path.isfile(path):
+        known = sorted(f[:-4] for f in os.listdir(SCENE_DIR) if f.endswith(".xml"))
+        raise FileNotFoundError(f"scene {scene!r} not found (a file, or one of: {', '.join(known)})")
+    return path
+
+
+def scene_metadata(path: str) -> dict:
+    meta = os.path.splitext(path)[0] + ".json"
+    if not os.path.isfile(meta):
+        return {}
+    with open(meta) as f:
+        return json.load(f)
+
+
+def pixel_oracle(setup, stem: str):
+    """(full, inscatter, source) of the pixel-centre oracle for ``setup``'s resolution."""
+    base = os.path.join(REFERENCE_DIR, stem, f"{stem}_oracle_px_")
+    if os.path.isfile(base + "full.exr") and os.path.isfile(base + "inscatter.exr"):
+        full, ins = read_exr(base + "full.exr"), read_exr(base + "inscatter.exr")
+        if full.shape[:2] == (setup.camera.height, setup.camera.width):
+            return full, ins, os.path.relpath(base + "*.exr", ROOT)
+    from validation.oracle import render_oracle
+    o = render_oracle(setup, steps=ORACLE_STEPS, subpixels=1, progress=True)
+    return o.full, o.inscatter, f"oracle computed now ({ORACLE_STEPS} steps, pixel centres)"
+
+
+def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | None = None,
+                  res: int | None = None, repeats: int = 3) -> dict:
+    """Metrics, thresholds and warm stage times (ms) of one scene; see the module docstring."""
+    settings = settings or Settings()
+    path = scene_path(scene)
+    stem = os.path.splitext(os.path.basename(path))[0]
+    setup = load_scene(path, **({"res": res} if res else {}))
+    runs = [render(setup, settings) for _ in range(repeats + 1)]
+    result = runs[-1]
+    full, ins, source = pixel_oracle(setup, stem)
+    th = scene_metadata(path).get("thresholds", {})
+    limits = {"relmse": th.get("relmse", 2e-4), "flip": th.get("flip_mean", 0.02)}
+    row = {"scene": stem, "resolution": f"{setup.camera.width}x{setup.camera.height}",
+           "reference": source, "thresholds": limits, "threshold_reason": th.get("reason")}
+    ok = True
+    for term, ref, img in (("inscatter", ins, result.inscatter), ("full", full, result.image)):
+        row[term] = {m: float(metrics.compute(m, ref, img)) for m in METRICS}
+        ok &= all(row[term][m] <= limits[m] for m in limits)
+    row["pass"] = bool(ok)
+    row["timings_ms"] = {k: 1e3 * float(np.median([r.timings[k] for r in runs[1:]]))
+                         for k in result.timings}
+    row["slices"] = int(result.stages["rectified"].shape[0]) if "rectified" in result.stages else 0
+    row["mean_iterations"] = float(result.stages["iterations"].mean()) if "iterations" in result.stages else 0.0
+    if out_dir:
+        os.makedirs(out_dir, exist_ok=True)
+        write_exr(os.path.join(out_dir, f"{stem}.exr"), result.image)
+        write_exr(os.path.join(out_dir, f"{stem}_inscatter.exr"), result.inscatter)
+        from epi_scatter.dump import _png
+        _png(os.path.join(out_dir, f"{stem}.png"), result.image)
+        with open(os.path.join(out_dir, f"{stem}_metrics.json"), "w") as f:
+            json.dump(row, f, indent=2)
+    return row
+
+
+def provenance() -> dict:
+    import drjit
+    import mitsuba
+    try:
+        commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, text=True,
+                                capture_output=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = "unknown"
+    return {"commit": commit, "mitsuba": mitsuba.__version__, "drjit": drjit.__version__,
+            "cores": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version()}
+
+
+def accuracy_table(stems=None, settings: Settings | None = None,
+                   output: str = os.path.join(ROOT, "reports", "accuracy")) -> list[dict]:
+    """Rows of ``compare_scene`` for ``stems`` (default: all scenes), written as .md and .json."""
+    from tqdm import tqdm
+    settings = settings or Settings()
+    stems = stems or sorted(f[:-4] for f in os.listdir(SCENE_DIR) if f.endswith(".xml"))
+    rows = [compare_scene(s, settings) for s in tqdm(stems, desc="scenes", unit="scene")]
+    doc = {"settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance(),
+           "command": "epi-scatter accuracy", "rows": rows}
+    os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
+    with open(output + ".json", "w") as f:
+        json.dump(doc, f, indent=2)
+    stages = [k for k in rows[0]["timings_ms"] if k != "total"] + ["total"]
+    lines = ["# Accuracy against the pixel-centre oracle", "",
+             "Produced by `epi-scatter accuracy` (default settings; "
+             f"commit {doc['provenance']['commit']}, {doc['provenance']['cores']} cores). "
+             "relMSE, SMAPE and MAPE after dividing both images by the reference's 99th "
+             "percentile (validation/metrics.py); FLIP is HDR-FLIP mean; times are medians of "
+             "3 warm renders in ms.", "",
+             "| scene | res | slices | term | relMSE | FLIP | SMAPE | ΔE ITP | bias % | pass |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        for term in ("inscatter", "full"):
+            m = r[term]
+            lines.append(f"| {r['scene']} | {r['resolution']} | {r['slices']} | {term} | "
+                         f"{m['relmse']:.2e} | {m['flip']:.4f} | {m['smape']:.2e} | "
+                         f"{m['delta_e_itp']:.3f} | {m['bias_percent']:+.3f} | "
+                         f"{'yes' if r['pass'] else '**no**'} |")
+    lines += ["", "Time per stage (ms, warm median):", "",
+              "| scene | " + " | ".join(stages) + " |", "|---" * (len(stages) + 1) + "|"]
+    for r in rows:
+        lines.append(f"| {r['scene']} | " + " | ".join(f"{r['timings_ms'].get(s, 0):.1f}"
+                                                      for s in stages) + " |")
+    with open(output + ".md", "w") as f:
+        f.write("\n".join(lines) + "\n")
+    return rows
