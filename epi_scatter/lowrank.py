@@ -28,16 +28,28 @@ def phase_hg(cos_theta, g: float):
     return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
 
 
-def kernel(beta, u, sigma_t_D: float, g: float):
-    """k(beta, u) of the module docstring (numpy, float64, broadcasting)."""
+def kernel_parts(beta, u, g: float):
+    """(rho(beta + gamma), (sin beta + sin gamma) / sin(beta + gamma)) with gamma = u (pi - beta);
+    the geometric factor is +inf at u = 1 (points at infinity) and 1 at beta = gamma = 0."""
     beta = np.minimum(np.asarray(beta, np.float64), math.pi - BETA_EPS)
     gamma = np.asarray(u, np.float64) * (math.pi - beta)
     theta = beta + gamma
     s = np.sin(theta)
-    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-        tau = sigma_t_D * (np.sin(beta) + np.sin(gamma)) / s
-    atten = np.where(s > 0, np.exp(-np.where(s > 0, tau, 0.0)), 0.0 if sigma_t_D > 0 else 1.0)
-    return phase_hg(np.cos(theta), g) * atten
+    with np.errstate(divide="ignore", invalid="ignore"):
+        geo = np.where(s > 0, (np.sin(beta) + np.sin(gamma)) / np.where(s > 0, s, 1.0),
+                       np.where(theta < 1.0, 1.0, np.inf))
+    return phase_hg(np.cos(theta), g), geo
+
+
+def attenuate(parts, sigma_t_D: float):
+    """k = rho * exp(-sigma_t D geo) from ``kernel_parts`` (the limit 1 at infinity if sigma_t = 0)."""
+    rho, geo = parts
+    return rho if sigma_t_D == 0 else rho * np.exp(-sigma_t_D * geo)
+
+
+def kernel(beta, u, sigma_t_D: float, g: float):
+    """k(beta, u) of the module docstring (numpy, float64, broadcasting)."""
+    return attenuate(kernel_parts(beta, u, g), sigma_t_D)
 
 
 @dataclass
@@ -68,13 +80,14 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
     u_f = np.linspace(0.0, 1.0, fine)
     sigma_t = np.asarray(sigma_t, np.float64)
     channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
+    grid, rows, cols = (kernel_parts(b[:, None], x[None, :], g)
+                        for b, x in ((beta, u), (beta_f, u), (beta, u_f)))
     A, G, S = [], [], []
     for s_t in channels:
-        M = kernel(beta[:, None], u[None, :], s_t * D, g)
-        Um, s, Vt = np.linalg.svd(M, full_matrices=False)
+        Um, s, Vt = np.linalg.svd(attenuate(grid, s_t * D), full_matrices=False)
         s_kept = np.where(s[:rank] > s[0] * 1e-12, s[:rank], np.inf)   # drop null directions
-        A.append((kernel(beta_f[:, None], u[None, :], s_t * D, g) @ Vt[:rank].T).T)
-        b = kernel(beta[:, None], u_f[None, :], s_t * D, g).T @ Um[:, :rank] / s_kept
+        A.append((attenuate(rows, s_t * D) @ Vt[:rank].T).T)
+        b = attenuate(cols, s_t * D).T @ Um[:, :rank] / s_kept
         inc = 0.5 * (b[1:] + b[:-1]) * np.diff(u_f)[:, None]
         G.append(np.vstack([np.zeros((1, rank)), np.cumsum(inc, axis=0)]).T)
         S.append(s)

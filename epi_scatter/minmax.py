@@ -19,15 +19,27 @@ from .rectify import Rectified
 
 @dataclass
 class MinMaxTree:
-    """``tmin``/``tmax`` flattened ``[slice, node]`` with ``2 n`` nodes per slice (node 0 unused)."""
-    tmin: mi.Float
-    tmax: mi.Float
+    """``nodes`` flattened ``[slice, node, (min, max)]``, ``2 n`` nodes per slice (node 0 unused).
+
+    Min and max of a node sit side by side so that traversal reads both with one packet gather.
+    """
+    nodes: mi.Float
     n_slices: int
     n_leaves: int
 
     @property
     def levels(self) -> int:
         return self.n_leaves.bit_length() - 1
+
+    @property
+    def tmin(self) -> mi.Float:
+        """Node minima, flattened ``[slice, node]``."""
+        return dr.gather(mi.Float, self.nodes, 2 * dr.arange(mi.UInt32, dr.width(self.nodes) // 2))
+
+    @property
+    def tmax(self) -> mi.Float:
+        """Node maxima, flattened ``[slice, node]``."""
+        return dr.gather(mi.Float, self.nodes, 2 * dr.arange(mi.UInt32, dr.width(self.nodes) // 2) + 1)
 
 
 def build_tree(rect: Rectified) -> MinMaxTree:
@@ -39,8 +51,7 @@ def build_tree(rect: Rectified) -> MinMaxTree:
     if rect.weight is not None:
         ramp = (rect.weight > 0) & (rect.weight < 1)
         lo, hi = dr.select(ramp, -dr.inf, lo), dr.select(ramp, dr.inf, hi)
-    tmin = dr.zeros(mi.Float, S * 2 * n)
-    tmax = dr.zeros(mi.Float, S * 2 * n)
+    nodes = dr.zeros(mi.Float, S * 2 * n * 2)
     count = n
     while count >= 1:                 # level of `count` nodes per slice, from the leaves up
         if count < n:                 # reduce the level below: a fresh array, no in-place update
@@ -50,11 +61,11 @@ def build_tree(rect: Rectified) -> MinMaxTree:
             dr.eval(lo, hi)
         idx = dr.arange(mi.UInt32, S * count)
         dst = (idx // count) * (2 * n) + count + idx % count
-        dr.scatter(tmin, lo, dst)
-        dr.scatter(tmax, hi, dst)
+        dr.scatter(nodes, lo, 2 * dst)
+        dr.scatter(nodes, hi, 2 * dst + 1)
         count //= 2
-    dr.eval(tmin, tmax)
-    return MinMaxTree(tmin, tmax, S, n)
+    dr.eval(nodes)
+    return MinMaxTree(nodes, S, n)
 
 
 def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
@@ -91,8 +102,7 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
         leaf = span == 1
         uniform, w = mi.Bool(True), mi.Float(0.0)
         for base, row, weight in bases:
-            bmin = dr.gather(mi.Float, tree.tmin, base + k)
-            bmax = dr.gather(mi.Float, tree.tmax, base + k)
+            bmin, bmax = dr.gather(mi.Array2f, tree.nodes, base + k)
             lit = bmin > beta
             if has_weight:                       # spot ramp leaves are stored (-inf, inf)
                 ramp = leaf & (bmin == -dr.inf) & (bmax == dr.inf)

@@ -150,7 +150,7 @@ def render(scene, settings: Settings | None = None) -> Result:
         rect = rectify(frame, slices, settings.gamma_samples, gamma_range, light, source)
         clock.lap("rectify", rect.B)
         tree = build_tree(rect)
-        clock.lap("minmax", tree.tmin, tree.tmax)
+        clock.lap("minmax", tree.nodes)
         tables = build_tables(med.sigma_t, frame.D, med.g, slices.beta_range,
                               settings.kernel_grid, settings.rank, settings.table_samples)
         clock.lap("lowrank")
@@ -163,8 +163,8 @@ def render(scene, settings: Settings | None = None) -> Result:
                        iterations=ins.iterations, unfinished=ins.unfinished)
         S, g = slices.count, settings.gamma_samples
         stages.update(rectified=np.asarray(rect.B).reshape(S, g),
-                      minmax_min=np.asarray(tree.tmin).reshape(S, 2 * g),
-                      minmax_max=np.asarray(tree.tmax).reshape(S, 2 * g),
+                      minmax_min=np.asarray(tree.nodes)[0::2].reshape(S, 2 * g),
+                      minmax_max=np.asarray(tree.nodes)[1::2].reshape(S, 2 * g),
                       alphas=slices.alphas, lowrank_A=tables.A, lowrank_G=tables.G,
                       singular_values=tables.singular_values)
         if rect.weight is not None:

@@ -42,20 +42,41 @@ def _lerp_table(table: mi.Float, row: int, n: int, x):
     return dr.fma(f, v1 - v0, v0)
 
 
+def _packed(G: np.ndarray):
+    """G (C, r, n_u) as packets: per channel and u sample i, ``G(i)`` then ``G(i+1)``, each
+    padded to a multiple of 4 ranks, so that one lerp reads 2 packets of 4 per block of ranks."""
+    C, r, nu = G.shape
+    blocks = -(-r // 4)
+    pad = np.zeros((C, nu + 1, 4 * blocks), np.float32)
+    pad[:, :nu, :r] = np.moveaxis(G, 1, 2)
+    pad[:, nu, :r] = G[:, :, -1]
+    pairs = np.stack([pad[:, :nu], pad[:, 1:]], axis=2)          # (C, nu, 2, 4 blocks)
+    return mi.Float(pairs.reshape(-1)), blocks
+
+
 def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
               tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
               interpolate: bool = True) -> Inscatter:
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians)."""
     C, r = tables.channels, tables.rank
     nu = tables.G.shape[2]
-    G = mi.Float(tables.G.reshape(-1).astype(np.float32))
+    G, blocks = _packed(tables.G)
     A = mi.Float(tables.A.reshape(-1).astype(np.float32))
     inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
 
     def accumulate(acc, gamma, coeff, active):      # acc_m += coeff * G_m(u(gamma))
-        u = gamma * inv_span * (nu - 1)
-        return tuple(dr.select(active, dr.fma(coeff, _lerp_table(G, row, nu, u), a), a)
-                     for row, a in enumerate(acc))
+        x = dr.clip(gamma * inv_span * (nu - 1), 0.0, nu - 1.0)
+        i = mi.UInt32(dr.minimum(dr.floor(x), nu - 2.0))
+        f = x - mi.Float(i)
+        out = list(acc)
+        for c in range(C):
+            for b in range(blocks):
+                g0 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2) * blocks + b, active)
+                g1 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2 + 1) * blocks + b, active)
+                for q in range(min(4, r - 4 * b)):
+                    m = c * r + 4 * b + q
+                    out[m] = dr.select(active, dr.fma(coeff, dr.fma(f, g1[q] - g0[q], g0[q]), out[m]), out[m])
+        return tuple(out)
 
     s = slices.coordinate(alpha)
     if interpolate:
