@@ -89,5 +89,5 @@ def render_shadow_map(scene: mi.Scene, light, res: int) -> ShadowMap:
 
 def trace_distance(scene: mi.Scene, origin, d: mi.Vector3f) -> mi.Float:
     """Distance from ``origin`` along unit ``d`` to the first surface (inf if none)."""
-    si = scene.ray_intersect(mi.Ray3f(vec3(origin, mi.Point3f), d))
-    return dr.select(si.is_valid(), si.t, dr.inf)
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(origin, mi.Point3f), d))
+    return dr.select(pi.is_valid(), pi.t, dr.inf)

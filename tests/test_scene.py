@@ -1,0 +1,90 @@
+"""Scene extraction (epi_scatter/scene.py): what is read, and clear errors for what is not supported."""
+import math
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from epi_scatter.scene import SceneError, load_scene
+
+T = mi.ScalarTransform4f
+
+
+def scene_dict(**over):
+    d = {"type": "scene",
+         "fog": {"type": "homogeneous", "sigma_t": 0.5, "albedo": {"type": "rgb", "value": [0.9, 0.5, 0.25]},
+                 "phase": {"type": "hg", "g": 0.3}},
+         "camera": {"type": "perspective", "fov": 40, "medium": {"type": "ref", "id": "fog"},
+                    "to_world": T().look_at(origin=[0, 0, 5], target=[0, 0, 0], up=[0, 1, 0]),
+                    "film": {"type": "hdrfilm", "width": 8, "height": 6}},
+         "light": {"type": "point", "position": [1, 2, 3], "intensity": {"type": "rgb", "value": [4, 5, 6]}}}
+    d.update(over)
+    return {k: v for k, v in d.items() if v is not None}
+
+
+def test_extracts_camera_light_medium():
+    s = load_scene(scene_dict())
+    np.testing.assert_allclose(s.camera.origin, [0, 0, 5], atol=1e-6)
+    assert (s.camera.width, s.camera.height, s.camera.fov_x) == (8, 6, pytest.approx(40))
+    assert s.light.kind == "point"
+    np.testing.assert_allclose(s.light.position, [1, 2, 3], atol=1e-6)
+    np.testing.assert_allclose(s.light.intensity, [4, 5, 6], atol=1e-5)
+    np.testing.assert_allclose(s.medium.sigma_t, 0.5, atol=1e-6)
+    np.testing.assert_allclose(s.medium.sigma_s, [0.45, 0.25, 0.125], atol=1e-6)
+    assert s.medium.g == pytest.approx(0.3) and s.medium.grey
+    assert s.camera_light_distance == pytest.approx(math.sqrt(1 + 4 + 4))
+
+
+def test_spot_cone_in_radians():
+    s = load_scene(scene_dict(light={"type": "spot", "cutoff_angle": 30, "beam_width": 20,
+                                     "to_world": T().look_at(origin=[0, 3, 0], target=[0, 0, 0], up=[0, 0, 1])}))
+    assert s.light.kind == "spot"
+    assert s.light.cutoff == pytest.approx(math.radians(30)) and s.light.beam_width == pytest.approx(math.radians(20))
+    np.testing.assert_allclose(s.light.axis, [0, -1, 0], atol=1e-6)
+    assert s.light.falloff(math.cos(math.radians(25))) == pytest.approx(0.5, abs=1e-6)
+
+
+def test_no_medium_is_surfaces_only():
+    d = scene_dict()
+    del d["fog"], d["camera"]["medium"]
+    assert load_scene(d).medium is None
+
+
+@pytest.mark.parametrize("over, message", [
+    ({"light": None}, "expected exactly one emitter .* found 0"),
+    ({"light2": {"type": "point", "position": [0, 1, 0]}}, "found 2: PointLight, PointLight"),
+    ({"light": {"type": "constant"}}, "only 'point' and 'spot' emitters are supported"),
+    ({"light": {"type": "directional", "direction": [0, -1, 0]}}, "only 'point' and 'spot'"),
+    ({"camera": {"type": "orthographic"}}, "only 'perspective' is supported"),
+])
+def test_unsupported_content_is_named(over, message):
+    with pytest.raises(SceneError, match=message):
+        load_scene(scene_dict(**over))
+
+
+def test_heterogeneous_medium_refused():
+    grid = mi.VolumeGrid(np.ones((2, 2, 2, 1), np.float32))
+    d = scene_dict(fog={"type": "heterogeneous", "sigma_t": {"type": "gridvolume", "grid": grid}})
+    with pytest.raises(SceneError, match="heterogeneous"):
+        load_scene(d)
+
+
+def test_missing_and_malformed_files(tmp_path):
+    with pytest.raises(SceneError, match="scene file not found: .*nope.xml"):
+        load_scene(tmp_path / "nope.xml")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<scene version='3.0.0'><shape type='sphere'")
+    with pytest.raises(SceneError, match="bad.xml: Mitsuba could not load the scene"):
+        load_scene(bad)
+
+
+@pytest.mark.parametrize("fog, message", [
+    ({"type": "homogeneous", "sigma_t": -1.0}, "sigma_t must be finite and >= 0"),
+    ({"type": "homogeneous", "sigma_t": float("nan")}, "sigma_t must be finite and >= 0"),
+    ({"type": "homogeneous", "sigma_t": 1.0, "albedo": 1.5}, r"albedo must lie in \[0, 1\]"),
+    ({"type": "homogeneous", "sigma_t": 1.0, "phase": {"type": "hg", "g": 1.0}}, "hg"),
+    ({"type": "homogeneous", "sigma_t": 1.0, "phase": {"type": "rayleigh"}}, "Rayleigh.* not supported"),
+])
+def test_invalid_medium_parameters(fog, message):
+    with pytest.raises(SceneError, match=message):
+        load_scene(scene_dict(fog=fog))
