@@ -1,0 +1,36 @@
+"""Command line: outputs on success; clear message, exit code 2 and no output on bad input."""
+import os
+
+import pytest
+
+from epi_scatter.cli import main
+from epi_scatter.exr import read_exr
+
+SCENE = os.path.join(os.path.dirname(__file__), "..", "mitsuba_scenes", "spot_window.xml")
+
+
+def test_render_writes_exr_and_stages(tmp_path, capsys):
+    out, stages = tmp_path / "o.exr", tmp_path / "stages"
+    assert main(["render", SCENE, "--res", "16", "-o", str(out), "--dump-stages", str(stages),
+                 "--gamma-samples", "256", "--kernel-grid", "32x32"]) == 0
+    assert read_exr(out).shape == (16, 16, 3)
+    files = os.listdir(stages)
+    assert {"image.exr", "rectified.exr", "lowrank_tables.png", "result.json"} <= set(files)
+    dot = [f for f in files if f.endswith(".dot")]
+    assert len(dot) == 1 and "digraph" in (stages / dot[0]).read_text()
+    assert "time per stage" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("args, message", [
+    (["render", "missing.xml", "-o", "{out}"], "scene file not found: missing.xml"),
+    (["render", SCENE, "-o", "{out}", "--slices", "0"], "Settings.slices=0"),
+    (["render", SCENE, "-o", "{out}", "--rank", "65"], "Settings.rank=65: must be in 1..64"),
+    (["render", SCENE, "-o", "{out}", "--rectification", "magic"], "supported: trace, resample"),
+    (["render", SCENE, "-o", "{out}", "--kernel-grid", "big"], "expected e.g. 64x64"),
+    (["render", SCENE, "-o", "{out}.png"], "must be an .exr file"),
+])
+def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
+    out = str(tmp_path / "o.exr")
+    assert main([a.replace("{out}", out) for a in args] + ["--res", "8"]) == 2
+    assert message in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
