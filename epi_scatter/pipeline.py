@@ -16,7 +16,7 @@ from .lowrank import build_tables
 from .minmax import build_tree
 from .radiance import integrate
 from .rectify import rectify
-from .scene import SceneSetup, load_scene
+from .scene import SceneSetup, load_scene, vec3
 from .shadow_map import render_shadow_map
 
 RECTIFICATION_MODES = ("trace", "resample")
@@ -156,7 +156,9 @@ def render(scene, settings: Settings | None = None) -> Result:
         clock.lap("lowrank")
         ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
                         beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear")
-        inscatter = ins.radiance
+        # Mitsuba's camera rays start at the near clip (``rays.start`` from the camera): the
+        # medium in front of it neither scatters (gamma_min) nor attenuates, as in volpath.
+        inscatter = ins.radiance * dr.exp(vec3(med.sigma_t, mi.Color3f) * rays.start)
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,
                        slice=slices.coordinate(alpha), intervals=ins.intervals,
