@@ -1,0 +1,185 @@
+"""epi_scatter.depth: camera rays, depth and the attenuated surface term, against numpy ray /
+plane / sphere intersection and the hand formula
+``rho/pi * cos * I w / d^2 * exp(-sigma_t (t_s + d))`` (shadowed where the sphere blocks)."""
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from conftest import (camera_dict, camera_directions, camera_local_directions, film_grid,
+                      floor_dict, point_light, scene_dict, setup_of, sphere_dict, spot_light,
+                      to_np, to_vec3)
+from epi_scatter.depth import pixel_samples, spot_weight, trace_camera
+
+WIDTH, HEIGHT = 32, 24
+HALF = 3.0                                  # floor |x|, |z| <= HALF at y = 0
+SPHERE_C, SPHERE_R = np.array([0.3, 0.6, 0.0]), 0.5
+R_FLOOR, R_SPHERE = 0.6, 0.4
+SIGMA_T = 0.1
+NEAR = 0.01
+
+
+def _scene(light="point", medium=True, near_clip=NEAR):
+    cam = camera_dict((0.0, 1.5, 4.0), (0.2, 0.4, 0.0), fov=55, width=WIDTH, height=HEIGHT,
+                      medium=medium, sigma_t=SIGMA_T, near_clip=near_clip)
+    if light == "point":
+        em = point_light((1.5, 3.0, 1.0), 10.0)
+    else:
+        em = spot_light((1.5, 3.0, 1.0), (0.0, 0.0, -0.3), 40.0, cutoff=35.0, beam=20.0)
+    return setup_of(scene_dict(cam, em, floor=floor_dict(HALF, r=R_FLOOR),
+                               ball=sphere_dict(SPHERE_C, SPHERE_R, r=R_SPHERE)))
+
+
+def _sphere_hit(o, d, c, r):
+    """First t >= 0 of rays o + t d (unit d) on the sphere, inf; and the robustness margin."""
+    oc = o - c
+    b = np.sum(d * oc, axis=-1)
+    disc = b * b - (np.sum(oc * oc, axis=-1) - r * r)
+    sq = np.sqrt(np.maximum(disc, 0.0))
+    t = np.where(disc > 0, -b - sq, np.inf)
+    t = np.where(t > 0, t, np.inf)
+    return t, np.abs(disc)
+
+
+def brute_force(setup):
+    """numpy depth (from the camera), surface radiance (N, 3) and a per-pixel 'robust' mask
+    (away from silhouettes, the floor's edge and shadow boundaries)."""
+    cam, light = setup.camera, setup.light
+    u, v = film_grid(WIDTH, HEIGHT)
+    d = camera_directions(cam, u, v)
+    dz = camera_local_directions(cam, u, v)[:, 2]
+    C = cam.origin
+    start = NEAR / dz
+    # floor y = 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tf = np.where(d[:, 1] < 0, -C[1] / d[:, 1], np.inf)
+    pf = C + np.where(np.isfinite(tf), tf, 0)[:, None] * d
+    edge = HALF - np.maximum(np.abs(pf[:, 0]), np.abs(pf[:, 2]))
+    tf = np.where((edge >= 0) & (tf > start), tf, np.inf)
+    ts, disc = _sphere_hit(C, d, SPHERE_C, SPHERE_R)
+    on_sphere = ts < tf
+    t = np.minimum(tf, ts)
+    hit = np.isfinite(t)
+    depth = np.where(hit, t, 1e4 / dz)           # far clip: the plane z_local = 1e4
+    robust = (np.abs(edge) > 2e-3) | ~np.isfinite(tf) | on_sphere
+    robust &= disc > 1e-3
+    # surface term
+    p = C + np.where(hit, t, 0)[:, None] * d
+    n = np.where(on_sphere[:, None], (p - SPHERE_C) / SPHERE_R, [0.0, 1.0, 0.0])
+    to_l = light.position - p
+    dist = np.linalg.norm(to_l, axis=1)
+    wl = to_l / dist[:, None]
+    cos = np.maximum(np.sum(n * wl, axis=1), 0.0)
+    robust &= (cos > 1e-3) | (np.sum(n * wl, axis=1) < -1e-3) | ~hit
+    # shadow: the floor only, by the sphere (distance of the segment to the centre vs R)
+    s = np.clip(np.sum((SPHERE_C - p) * wl, axis=1), 0, dist)
+    gap = np.linalg.norm(p + s[:, None] * wl - SPHERE_C, axis=1) - SPHERE_R
+    shadow = ~on_sphere & (gap < 0)
+    robust &= on_sphere | (np.abs(gap) > 2e-3) | ~hit
+    refl = np.where(on_sphere, R_SPHERE, R_FLOOR)
+    w = light.falloff(-wl @ light.axis) if light.kind == "spot" else 1.0
+    sig = SIGMA_T if setup.medium is not None else 0.0
+    L = refl / math.pi * cos * w * light.intensity[0] / dist ** 2 * np.exp(-sig * (np.where(hit, t, 0) - start + dist))
+    L = np.where(hit & ~shadow, L, 0.0)
+    return d, start, depth, np.repeat(L[:, None], 3, axis=1), robust, hit, shadow
+
+
+def test_pixel_samples_match_film_grid():
+    for n in (1, 2, 3):
+        p = to_np(pixel_samples(5, 3, n))
+        u, v = film_grid(5, 3, n)
+        np.testing.assert_allclose(p, np.stack([u, v], 1), atol=1e-7)
+
+
+def test_camera_rays_direction_and_start():
+    setup = _scene()
+    rays = trace_camera(setup)
+    d, start, *_ = brute_force(setup)
+    assert (rays.width, rays.height, rays.subpixels) == (WIDTH, HEIGHT, 1)
+    np.testing.assert_allclose(to_np(rays.direction), d, atol=1e-6)
+    np.testing.assert_allclose(to_np(rays.start), start, atol=1e-6)   # float32 |o - C|
+
+
+@pytest.mark.parametrize("light", ["point", "spot"])
+@pytest.mark.parametrize("medium", [True, False])
+def test_depth_and_surface_vs_brute_force(light, medium):
+    setup = _scene(light, medium)
+    rays = trace_camera(setup)
+    _, _, depth, L, robust, hit, shadow = brute_force(setup)
+    # the scene must exercise every case: sky, floor lit, floor in shadow, sphere
+    assert hit.sum() > 100 and (~hit).sum() > 20 and shadow.sum() > 5
+    assert robust.mean() > 0.95
+    got_depth = to_np(rays.depth)
+    np.testing.assert_allclose(got_depth[robust], depth[robust], rtol=2e-5)
+    got = to_np(rays.surface)
+    assert got.shape == (WIDTH * HEIGHT, 3)
+    np.testing.assert_allclose(got[robust], L[robust], rtol=2e-4, atol=1e-7)
+    assert np.all(np.isfinite(got)) and np.all(got >= 0)
+
+
+def test_near_clip_measured_from_camera():
+    """Depth is the distance from the camera position, not from the near-clip origin; the
+    camera-side attenuation runs from the ray origin (as volpath's)."""
+    sa_, sb_ = _scene(), _scene(near_clip=0.5)       # keep the scenes alive (see below)
+    a, b = trace_camera(sa_), trace_camera(sb_)
+    da, db = to_np(a.depth), to_np(b.depth)
+    hit = da < 1e3
+    np.testing.assert_allclose(da[hit], db[hit], rtol=2e-5)
+    ratio = to_np(b.surface)[:, 0] / np.maximum(to_np(a.surface)[:, 0], 1e-30)
+    lit = to_np(a.surface)[:, 0] > 1e-4
+    sb, sa = to_np(b.start), to_np(a.start)
+    np.testing.assert_allclose(ratio[lit], np.exp(SIGMA_T * (sb - sa))[lit], rtol=1e-4)
+
+
+def test_subpixel_rays():
+    setup = _scene()
+    rays = trace_camera(setup, subpixels=2)
+    assert rays.subpixels == 2 and dr.width(rays.depth) == WIDTH * HEIGHT * 4
+    u, v = film_grid(WIDTH, HEIGHT, 2)
+    np.testing.assert_allclose(to_np(rays.direction), camera_directions(setup.camera, u, v),
+                               atol=1e-6)
+
+
+def test_spot_weight_matches_light_falloff(rng):
+    setup = _scene("spot")
+    light = setup.light
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:2000] = light.axis + 0.4 * d[:2000]         # many inside the cone and its ramp
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    w = to_np(spot_weight(light, to_vec3(d)))
+    ref = light.falloff(d @ light.axis)
+    assert np.any((ref > 0) & (ref < 1)) and np.any(ref == 1) and np.any(ref == 0)
+    np.testing.assert_allclose(w, ref, atol=2e-4)
+    assert float(to_np(spot_weight(_scene().light, to_vec3(d)))[0]) == 1.0
+
+
+LIFETIME_SCRIPT = """
+import sys, gc
+sys.path.insert(0, {tests!r})
+import conftest as c
+import numpy as np
+from epi_scatter.depth import trace_camera
+rays = trace_camera(c.setup_of(c.scene_dict(
+    c.camera_dict((0, 1.5, 4), (0.2, 0.4, 0), width=8, height=8), c.point_light((1.5, 3, 1)),
+    floor=c.floor_dict(), ball=c.sphere_dict((0.3, 0.6, 0), 0.5))))
+gc.collect()
+print(float(np.array(rays.surface).sum()), float(np.array(rays.depth).sum()))
+"""
+
+
+@pytest.mark.xfail(strict=True, reason="bug: trace_camera returns unevaluated Dr.Jit arrays that "
+                   "reference the Mitsuba scene (BVH, BSDF pointers); evaluating them after the "
+                   "SceneSetup is freed segfaults. Fix: dr.eval(ray.d, start, depth, surface) "
+                   "before returning CameraRays")
+def test_camera_rays_outlive_the_scene():
+    code = LIFETIME_SCRIPT.format(tests=str(Path(__file__).resolve().parent))
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, f"exit {proc.returncode}: {proc.stderr[-500:]}"

@@ -1,0 +1,282 @@
+"""epi_scatter.epipolar: frame, view angles, gamma, light rays and the screen's slices, each
+checked against a numpy brute force (float64 vectors, every camera ray of the film)."""
+import math
+
+import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from conftest import (camera_dict, camera_directions, film_grid, film_point_direction,
+                      point_light, scene_dict, setup_of, to_np, to_vec3)
+from epi_scatter.epipolar import (MIN_DISTANCE, TWO_PI, Slices, gamma_at, light_direction,
+                                  make_frame, screen_slices, view_angles)
+
+
+def random_unit(rng, n):
+    v = rng.normal(size=(n, 3))
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+# ------------------------------------------------------------------------------------------
+# Frame and angles
+# ------------------------------------------------------------------------------------------
+def test_frame_orthonormal(rng):
+    for _ in range(20):
+        C, L = rng.normal(size=3) * 5, rng.normal(size=3) * 5
+        f = make_frame(C, L)
+        assert f.D == pytest.approx(np.linalg.norm(L - C), rel=1e-12)
+        np.testing.assert_allclose(f.a, (L - C) / f.D, atol=1e-12)
+        M = np.stack([f.a, f.e1, f.e2])
+        np.testing.assert_allclose(M @ M.T, np.eye(3), atol=1e-6)
+        assert abs(np.linalg.det(M)) == pytest.approx(1.0, abs=1e-6)
+
+
+def test_frame_camera_at_light_falls_back_to_forward():
+    f = make_frame([1.0, 2.0, 3.0], [1.0, 2.0, 3.0 + MIN_DISTANCE / 10], forward=(0, 0, 2))
+    np.testing.assert_allclose(f.a, [0, 0, 1])
+    assert 0 <= f.D < MIN_DISTANCE
+    M = np.stack([f.a, f.e1, f.e2])
+    np.testing.assert_allclose(M @ M.T, np.eye(3), atol=1e-6)
+
+
+def test_view_angles_reconstruct_direction(rng):
+    f = make_frame(rng.normal(size=3), rng.normal(size=3) + 4)
+    w = random_unit(rng, 2000)
+    w[:3] = [f.a, -f.a, f.e1]                     # beta = 0, pi, pi/2 exactly
+    beta, alpha = (to_np(x) for x in view_angles(f, to_vec3(w)))
+    pi32 = math.pi + 1e-6                          # float32(pi) > pi
+    assert np.all((beta >= 0) & (beta <= pi32)) and np.all(np.abs(alpha) <= pi32)
+    e = np.cos(alpha)[:, None] * f.e1 + np.sin(alpha)[:, None] * f.e2
+    rec = np.cos(beta)[:, None] * f.a + np.sin(beta)[:, None] * e
+    np.testing.assert_allclose(rec, w, atol=2e-5)
+    # brute force: the angle to the axis by vector algebra
+    ref_beta = np.arctan2(np.linalg.norm(np.cross(w, f.a), axis=1), w @ f.a)
+    np.testing.assert_allclose(beta, ref_beta, atol=1e-3)     # acos in float32 near 0, pi
+    mid = (ref_beta > 0.05) & (ref_beta < math.pi - 0.05)
+    np.testing.assert_allclose(beta[mid], ref_beta[mid], atol=2e-6)
+
+
+def test_gamma_at_matches_geometry_and_inverse(rng):
+    D = 3.7
+    beta = rng.uniform(0.01, math.pi - 0.01, 4000)
+    t = rng.uniform(0.0, 40.0, beta.size) * rng.choice([0.01, 1.0], beta.size)
+    g = to_np(gamma_at(mi.Float(beta), mi.Float(t), D))
+    assert np.all((g >= 0) & (g < math.pi - beta + 1e-6))
+    # brute force: the angle at L between L->C and L->X, X = C + t w (C = 0, a = +z)
+    w = np.stack([np.sin(beta), np.zeros_like(beta), np.cos(beta)], 1)
+    X, L = t[:, None] * w, np.array([0, 0, D])
+    u, v = -L, X - L
+    ref = np.arctan2(np.linalg.norm(np.cross(u, v), axis=1), v @ u)
+    np.testing.assert_allclose(g, ref, atol=2e-6)
+    # the inverse t = D sin(gamma) / sin(beta + gamma) (away from beta + gamma ~ pi)
+    ok = np.sin(beta + g) > 0.05
+    np.testing.assert_allclose(D * np.sin(g[ok]) / np.sin(beta[ok] + g[ok]), t[ok],
+                               rtol=1e-3, atol=1e-4)
+
+
+def test_gamma_at_infinity():
+    beta = np.linspace(0.0, math.pi, 17)
+    g = to_np(gamma_at(mi.Float(beta), mi.Float(np.full(17, np.inf)), 2.0))
+    np.testing.assert_allclose(g, math.pi - beta, atol=1e-6)
+
+
+def test_light_direction_unit_angle_and_plane(rng):
+    f = make_frame([0.3, -1, 2], [2, 1, -1])
+    alpha = rng.uniform(-math.pi, math.pi, 3000)
+    gamma = rng.uniform(0, math.pi, 3000)
+    d = to_np(light_direction(f, mi.Float(alpha), mi.Float(gamma)))
+    np.testing.assert_allclose(np.linalg.norm(d, axis=1), 1.0, atol=1e-6)
+    ang = np.arctan2(np.linalg.norm(np.cross(d, -f.a), axis=1), d @ -f.a)
+    np.testing.assert_allclose(ang, gamma, atol=1e-5)
+    # the light ray lies in the half plane of slice alpha, where it meets the view ray
+    beta = rng.uniform(0.05, math.pi - 0.05, 3000)
+    gamma = rng.uniform(0, 1, 3000) * (math.pi - beta) * 0.98
+    d = to_np(light_direction(f, mi.Float(alpha), mi.Float(gamma)))
+    e = np.cos(alpha)[:, None] * f.e1 + np.sin(alpha)[:, None] * f.e2
+    w = np.cos(beta)[:, None] * f.a + np.sin(beta)[:, None] * e
+    s = np.sin(beta + gamma)
+    t, dl = f.D * np.sin(gamma) / s, f.D * np.sin(beta) / s
+    np.testing.assert_allclose(f.C + t[:, None] * w, f.L + dl[:, None] * d,
+                               atol=2e-5 * (1 + t.max()))
+
+
+# ------------------------------------------------------------------------------------------
+# Screen slices
+# ------------------------------------------------------------------------------------------
+W, H = 40, 24     # non-square on purpose: fov is along x
+
+
+def _setup_with_light(light_pos, fov=50.0, origin=(0.0, 1.0, 4.0), target=(0.3, 0.5, 0.0),
+                      up=(0, 1, 0), width=W, height=H):
+    return setup_of(scene_dict(camera_dict(origin, target, up=up, fov=fov, width=width,
+                                           height=height), point_light(light_pos)))
+
+
+def _base_camera():
+    return _setup_with_light([0.0, 3.0, 0.0]).camera
+
+
+def _film_dense(cam, k=4):
+    """Film positions: a k-times finer grid than the pixels, borders included."""
+    u, v = np.meshgrid(np.linspace(0, 1, k * cam.width + 1), np.linspace(0, 1, k * cam.height + 1))
+    return u.ravel(), v.ravel()
+
+
+def _check_cover(setup, expect_full):
+    cam = setup.camera
+    frame = make_frame(cam.origin, setup.light.position)
+    sl = screen_slices(frame, cam, setup.scene.sensors()[0], count=None)
+    assert bool(sl.full_circle) is expect_full
+    assert sl.count >= 16 and sl.dalpha > 0
+    width = sl.count * sl.dalpha
+    for u, v in (film_grid(cam.width, cam.height), _film_dense(cam)):
+        d = camera_directions(cam, u, v)
+        beta = np.arccos(np.clip(d @ frame.a, -1, 1))
+        alpha = np.arctan2(d @ frame.e2, d @ frame.e1)
+        # brute force: position of alpha inside the arc [alpha0, alpha0 + width]
+        rel = np.mod(alpha - sl.alpha0, TWO_PI)
+        if not expect_full:
+            rel = np.where(rel > 0.5 * (TWO_PI + width), rel - TWO_PI, rel)
+            assert rel.min() >= 0 and rel.max() <= width, "pixel outside the covered arc"
+        s = to_np(sl.coordinate(mi.Float(alpha)))
+        assert s.min() >= -0.5 - 1e-4 and s.max() <= sl.count - 0.5 + 1e-4
+        np.testing.assert_allclose(s, rel / sl.dalpha - 0.5, atol=2e-3)
+        lo, hi = sl.beta_range
+        assert lo <= beta.min() + 1e-6 and beta.max() <= hi + 1e-6
+    if expect_full:
+        assert sl.alpha0 == pytest.approx(-math.pi) and width == pytest.approx(TWO_PI)
+    else:
+        # tight: the arc is the alphas' range plus the small margin
+        srt = np.sort(alpha)
+        gaps = np.diff(np.concatenate([srt, srt[:1] + TWO_PI]))
+        assert width <= TWO_PI - gaps.max() + 0.01
+        assert sl.beta_range[0] >= beta.min() - 0.01 and sl.beta_range[1] <= beta.max() + 0.01
+    return frame, sl, alpha
+
+
+@pytest.mark.parametrize("uv", [(0.5, 0.5), (0.97, 0.45), (0.02, 0.97), (0.3, 0.04)])
+def test_light_on_screen_is_full_circle(uv):
+    cam = _base_camera()
+    L = cam.origin + 6.0 * film_point_direction(cam, *uv)
+    frame, sl, _ = _check_cover(_setup_with_light(L), expect_full=True)
+    assert sl.beta_range[0] == 0.0
+
+
+@pytest.mark.parametrize("uv", [(0.5, 0.5), (0.9, 0.2), (0.05, 0.6)])
+def test_light_behind_camera_antiepipole_on_screen_is_full_circle(uv):
+    cam = _base_camera()
+    L = cam.origin - 3.0 * film_point_direction(cam, *uv)
+    frame, sl, _ = _check_cover(_setup_with_light(L), expect_full=True)
+    assert sl.beta_range[1] == math.pi
+
+
+@pytest.mark.parametrize("uv,behind", [((1.06, 0.5), False), ((0.5, -0.1), False),
+                                       ((2.5, 1.8), False), ((1.3, 0.5), True),
+                                       ((0.5, 1.2), True)])
+def test_light_off_screen_is_an_arc(uv, behind):
+    cam = _base_camera()
+    L = cam.origin + (-3.0 if behind else 6.0) * film_point_direction(cam, *uv)
+    frame, sl, _ = _check_cover(_setup_with_light(L), expect_full=False)
+    assert sl.count * sl.dalpha < math.pi + 0.01     # a convex screen seen from outside
+
+
+def test_light_perpendicular_to_view_is_an_arc():
+    # light exactly to the side (parallel to the film): no epipole on the film plane
+    _check_cover(_setup_with_light([5.0, 1.0, 4.0], origin=(0, 1, 4), target=(0, 1, 0)),
+                 expect_full=False)
+
+
+def test_arc_wrapping_across_pi():
+    """The camera looks at alpha = pi (the branch cut of atan2) with the light off screen."""
+    C, L = np.array([0.0, 1.0, 4.0]), np.array([1.0, 2.5, -1.0])
+    frame = make_frame(C, L)
+    b0 = math.radians(60)
+    w0 = math.cos(b0) * frame.a - math.sin(b0) * frame.e1      # alpha = pi
+    up = frame.a - (frame.a @ w0) * w0
+    setup = _setup_with_light(L, fov=30.0, origin=C, target=C + w0, up=up)
+    _, sl, alpha = _check_cover(setup, expect_full=False)
+    assert alpha.min() < -3.0 and alpha.max() > 3.0          # the screen straddles +-pi
+    assert sl.alpha0 < math.pi < sl.alpha0 + sl.count * sl.dalpha
+
+
+def test_slices_alphas_and_coordinate():
+    sl = Slices(8, -1.0, 0.25, False, (0.1, 0.5))
+    np.testing.assert_allclose(sl.alphas, -1.0 + (np.arange(8) + 0.5) * 0.25)
+    np.testing.assert_allclose(to_np(sl.coordinate(mi.Float(sl.alphas))), np.arange(8), atol=1e-5)
+    np.testing.assert_allclose(to_np(sl.coordinate(mi.Float(sl.alphas + TWO_PI))), np.arange(8),
+                               atol=1e-4)
+
+
+def test_slices_index_wraps_and_clamps():
+    n = 10
+    i = mi.Int32([-21, -11, -10, -1, 0, 3, 9, 10, 11, 25])
+    full = Slices(n, -math.pi, TWO_PI / n, True, (0.0, 1.0))
+    arc = Slices(n, 0.0, 0.1, False, (0.2, 1.0))
+    assert list(to_np(full.index(i)).astype(int)) == [9, 9, 0, 9, 0, 3, 9, 0, 1, 5]
+    assert list(to_np(arc.index(i)).astype(int)) == [0, 0, 0, 0, 0, 3, 9, 9, 9, 9]
+
+
+def test_auto_slice_count_grows_with_resolution(scene_path):
+    from epi_scatter.scene import load_scene
+    counts = []
+    for res in (16, 32, 64):
+        s = load_scene(scene_path("open_fog"), res=res)
+        f = make_frame(s.camera.origin, s.light.position)
+        counts.append(screen_slices(f, s.camera, s.scene.sensors()[0], None).count)
+        if res == 32:
+            fine = screen_slices(f, s.camera, s.scene.sensors()[0], None, spacing=0.5).count
+            assert fine == pytest.approx(2 * counts[-1], abs=2)
+    assert counts[0] < counts[1] < counts[2]
+    assert counts[2] / counts[1] == pytest.approx(2.0, rel=0.05)
+
+
+def _min_slice_density(setup, spacing):
+    """Brute force: the least |grad s| (slices per pixel) over the film, s the slice coordinate
+    of every pixel centre; neighbouring slices are ``1 / density`` pixels apart there."""
+    cam = setup.camera
+    frame = make_frame(cam.origin, setup.light.position)
+    sl = screen_slices(frame, cam, setup.scene.sensors()[0], None, spacing=spacing)
+    u, v = film_grid(cam.width, cam.height)
+    d = camera_directions(cam, u, v)
+    alpha = np.arctan2(d @ frame.e2, d @ frame.e1).reshape(cam.height, cam.width)
+    wrap = lambda x: (x + math.pi) % TWO_PI - math.pi   # noqa: E731
+    gx = wrap(np.diff(alpha, axis=1))[:-1, :]
+    gy = wrap(np.diff(alpha, axis=0))[:, :-1]
+    return float(np.hypot(gx, gy).min() / sl.dalpha), sl
+
+
+@pytest.mark.parametrize("uv,fov", [((0.5, 0.5), 50), ((0.9, 0.2), 50), ((1.4, 0.5), 50),
+                                    ((0.95, 0.1), 120), ((0.5, 1.5), 120)])
+def test_auto_slice_count_spacing_guarantee(uv, fov):
+    """``auto_slice_count``: neighbouring slices at most ``spacing`` pixels apart everywhere
+    (measured: least density 1.05 slices/pixel at the centre, more elsewhere)."""
+    cam = _setup_with_light([0.0, 3.0, 0.0], fov=fov).camera
+    L = cam.origin + 6.0 * film_point_direction(cam, *uv)
+    density, sl = _min_slice_density(_setup_with_light(L, fov=fov), spacing=1.0)
+    assert density >= 0.95, f"slices {1 / density:.2f} px apart with {sl.count} slices"
+
+
+@pytest.mark.parametrize("uv", [(0.5, 0.5), (0.9, 0.2), (1.4, 0.5), (3.0, 3.0)])
+def test_auto_slice_count_not_wasteful(uv):
+    """Measured least density (slices per pixel where they are sparsest): 1.05, 1.11, 1.29,
+    2.71; i.e. the auto count is at most ~3x what the spacing needs."""
+    cam = _base_camera()
+    L = cam.origin + 6.0 * film_point_direction(cam, *uv)
+    density, sl = _min_slice_density(_setup_with_light(L), spacing=1.0)
+    assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"
+
+
+@pytest.mark.xfail(strict=True, reason="bug (performance): auto_slice_count uses arc * R_max with R_max "
+                   "the epipole-to-corner distance on the film; when the light is (nearly) parallel to "
+                   "the film the epipole is far away and the count hits MAX_AUTO_SLICES = 8192 (light "
+                   "exactly to the side, 327x more slices than 1-pixel spacing needs) or 1197 (47x, a "
+                   "light 1.1 deg off the film plane) on a 40 x 24 image. Fix: size the count from the "
+                   "film-plane gradient of alpha, count = arc / (spacing * min over the film of "
+                   "|grad alpha|) (finite differences of alpha at the border samples)")
+@pytest.mark.parametrize("z", [4.0, 3.9])
+def test_auto_slice_count_light_beside_the_camera(z):
+    setup = _setup_with_light([5.0, 1.0, z], origin=(0, 1, 4), target=(0, 1, 0))
+    density, sl = _min_slice_density(setup, spacing=1.0)
+    assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"

@@ -1,0 +1,193 @@
+"""epi_scatter.lowrank: the kernel against the geometry of DESIGN §1, the SVD tables' interval
+integrals against a fine numpy quadrature of the same kernel, channels and validation."""
+import math
+
+import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from epi_scatter.lowrank import build_tables, kernel, phase_hg
+
+XG, WG = np.polynomial.legendre.leggauss(24)
+
+
+def quad_u(beta, ua, ub, sigma_t_D, g, panels=32):
+    """Brute force: Int_ua^ub k(beta, u) du, composite Gauss-Legendre (numpy, float64)."""
+    total = np.zeros_like(beta)
+    edges = np.linspace(0, 1, panels + 1)
+    for a0, b0 in zip(edges[:-1], edges[1:]):
+        a, b = np.clip(a0, ua, ub), np.clip(b0, ua, ub)
+        u = 0.5 * (b - a)[:, None] * XG + 0.5 * (a + b)[:, None]
+        total += 0.5 * (b - a) * np.sum(WG * kernel(beta[:, None], u, sigma_t_D, g), axis=1)
+    return total
+
+
+def table_integral(T, c, beta, ua, ub):
+    """Int_ua^ub k du from the tables, with the same linear interpolation as the radiance
+    stage: sum_m A_m(beta) (G_m(ub) - G_m(ua))."""
+    bgrid = T.beta0 + np.arange(T.A.shape[2]) * T.dbeta
+    ugrid = np.linspace(0, 1, T.G.shape[2])
+    return sum(np.interp(beta, bgrid, T.A[c, m])
+               * (np.interp(ub, ugrid, T.G[c, m]) - np.interp(ua, ugrid, T.G[c, m]))
+               for m in range(T.rank))
+
+
+def median_rel(got, ref):
+    """Median relative error over the intervals whose reference did not underflow."""
+    ok = ref > 0
+    return float(np.median(np.abs(got[ok] - ref[ok]) / ref[ok]))
+
+
+def random_intervals(rng, beta_range, n=1500):
+    beta = rng.uniform(*beta_range, n)
+    ua, ub = np.sort(rng.uniform(0, 1, (2, n)), axis=0)
+    return beta, ua, ub
+
+
+# (sigma_t, D, g, beta_range): open_fog-like, dense, forward HG, back HG behind the camera
+CASES = {"open_fog": (0.15, 6.17, 0.0, (0.0, 0.82)),
+         "dense": (1.2, 5.02, 0.0, (0.0, 1.0)),
+         "hg_forward": (0.1, 10.05, 0.6, (0.0, 0.7)),
+         "hg_back": (0.5, 4.95, -0.4, (1.2, math.pi))}
+# Measured at rank 4 (grid 64 x 64, 1024 table samples, 3000 random intervals):
+#   per-interval relative error median / error relative to the whole ray's integral, p99
+#   open_fog 1.5e-3 / 2.5e-3, dense 1.6e-2 / 1.6e-2, hg_forward 4.7e-4 / 3.6e-4,
+#   hg_back 5.1e-4 / 4.8e-4.  (The per-interval relative error's p99 is large, 0.15 for
+#   open_fog, 5e9 for dense: short intervals near u = 1 where the kernel underflows; relative
+#   to the whole ray, what a pixel sees, it is small.)
+BOUNDS = {"open_fog": (3e-3, 4e-3), "dense": (3e-2, 2.5e-2), "hg_forward": (1e-3, 6e-4),
+          "hg_back": (1e-3, 8e-4)}
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_interval_integrals_vs_quadrature(rng, case):
+    sigma_t, D, g, br = CASES[case]
+    T = build_tables([sigma_t] * 3, D, g, br)
+    beta, ua, ub = random_intervals(rng, br)
+    got = table_integral(T, 0, beta, ua, ub)
+    ref = quad_u(beta, ua, ub, sigma_t * D, g)
+    whole = quad_u(beta, np.zeros_like(beta), np.ones_like(beta), sigma_t * D, g)
+    err = np.abs(got - ref)
+    rel_whole = err / whole
+    rel = np.divide(err, ref, out=rel_whole.copy(), where=ref > 0)   # ref underflows to 0 near u = 1
+    med, p99 = BOUNDS[case]
+    assert np.median(rel) <= med, np.median(rel)
+    assert np.percentile(rel_whole, 99) <= p99, np.percentile(rel_whole, 99)
+
+
+def test_higher_rank_is_more_accurate(rng):
+    sigma_t, D, g, br = CASES["open_fog"]
+    beta, ua, ub = random_intervals(rng, br, 1000)
+    ref = quad_u(beta, ua, ub, sigma_t * D, g)
+    err = [median_rel(table_integral(build_tables([sigma_t] * 3, D, g, br, rank=r), 0,
+                                     beta, ua, ub), ref) for r in (1, 2, 4, 8)]
+    assert err[0] > err[1] > err[2] > err[3]                 # measured 7e-2 1e-2 1.5e-3 2e-6
+
+
+@pytest.mark.parametrize("case", ["open_fog", "dense", "hg_back"])
+def test_full_rank_reproduces_the_kernel(rng, case):
+    """Rank 64 on a 64 x 64 grid reproduces the kernel on the grid's beta rows:
+    sum_m A_m(beta_i) dG_m / du over every table cell equals the cell's trapezoid of
+    k(beta_i, u). Measured, cells with u <= 0.95: rank 64 2.7e-10 (open_fog) 7e-10 (dense)
+    8e-13 (hg_back) of max k; rank 4 2.8e-2, 7.6e-2, 3.8e-4. (Beyond u = 0.95 the rows
+    beta_i < 0.05 fall from k(0, u) to 0 within ~beta / pi in u, which 64 u samples do not
+    resolve: 3.7e-2 in the last cells for open_fog, even at full rank.) The interval
+    integrals then match the quadrature (median relative error 4e-7 to 1e-5)."""
+    sigma_t, D, g, br = CASES[case]
+    beta_i = np.linspace(*br, 64)
+    errs = {}
+    for rank in (64, 4):
+        T = build_tables([sigma_t] * 3, D, g, br, rank=rank, fine=63 * 16 + 1)
+        uf = np.linspace(0, 1, T.G.shape[2])
+        K = kernel(beta_i[:, None], uf[None, :], sigma_t * D, g)
+        rec = T.A[0][:, ::16].T @ (np.diff(T.G[0], axis=1) / np.diff(uf))   # beta_i = 16 i
+        E = np.abs(rec - 0.5 * (K[:, 1:] + K[:, :-1])) / K.max()
+        errs[rank] = E[:, uf[1:] <= 0.95].max()
+        if rank == 64:
+            beta, ua, ub = random_intervals(rng, br, 1000)
+            ref = quad_u(beta, ua, ub, sigma_t * D, g)
+            assert median_rel(table_integral(T, 0, beta, ua, ub), ref) < 3e-5
+    assert errs[64] < 1e-8, errs
+    assert errs[4] > 1e3 * errs[64], errs
+
+
+def test_kernel_vs_geometry(rng):
+    """k = rho(theta) exp(-sigma_t (t + d_l)), t and d_l and theta measured on actual points:
+    C = 0, L = D a, X = t w; theta the angle between w and X -> L."""
+    D, sigma_t = 3.0, 0.4
+    beta = rng.uniform(0.01, math.pi - 0.01, 5000)
+    u = rng.uniform(0, 0.97, 5000)
+    gamma = u * (math.pi - beta)
+    a = np.array([0.0, 0.0, 1.0])
+    w = np.stack([np.sin(beta), np.zeros_like(beta), np.cos(beta)], 1)
+    t = D * np.sin(gamma) / np.sin(beta + gamma)
+    X = t[:, None] * w
+    to_l = D * a - X
+    d_l = np.linalg.norm(to_l, axis=1)
+    # gamma really is the angle at L between L -> C and L -> X
+    g_chk = np.arctan2(np.linalg.norm(np.cross(-a, -to_l), axis=1), (-to_l) @ -a)
+    np.testing.assert_allclose(g_chk, gamma, atol=1e-9)
+    cos_theta = np.sum(w * to_l, axis=1) / d_l
+    for g in (0.0, 0.6, -0.4):
+        rho = (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
+        ref = rho * np.exp(-sigma_t * (t + d_l))
+        np.testing.assert_allclose(kernel(beta, u, sigma_t * D, g), ref, rtol=1e-9, atol=1e-300)
+
+
+def test_kernel_limits():
+    beta = np.linspace(0, math.pi, 9)
+    # no extinction: the phase function alone, also at infinity (u = 1)
+    np.testing.assert_allclose(kernel(beta, np.ones(9), 0.0, 0.0), 1 / (4 * math.pi))
+    # with extinction nothing comes from infinity (beta = 0 excluded: there u = 1 is every
+    # point beyond the light, and sin(pi) = 1.2e-16 > 0 makes the factor 1, k = rho e^-sigma_t D)
+    assert np.all(kernel(beta[1:-1], np.ones(7), 0.5, 0.0) == 0)
+    assert np.all(np.isfinite(kernel(beta, np.linspace(0, 1, 9), 40.0, 0.9)))
+
+
+def test_phase_convention_matches_mitsuba_hg():
+    """theta = 0 (light straight ahead along the view ray) is forward scattering: Mitsuba's hg
+    with wi = -w (back to the camera) and wo = direction to the light."""
+    g = 0.6
+    phase = mi.load_dict({"type": "hg", "g": g})
+    ang = np.linspace(0, math.pi, 7)
+    wo = np.stack([np.sin(ang), np.zeros(7), np.cos(ang)], 1)     # w = +z
+    mei = dr.zeros(mi.MediumInteraction3f, 7)
+    mei.wi = mi.Vector3f(0, 0, -1)
+    mei.sh_frame = mi.Frame3f(mei.wi)
+    val, _ = phase.eval_pdf(mi.PhaseFunctionContext(None), mei,
+                            mi.Vector3f(*[mi.Float(wo[:, k].astype(np.float32)) for k in range(3)]))
+    np.testing.assert_allclose(np.array(val)[0] if np.ndim(val) > 1 else np.array(val),
+                               phase_hg(np.cos(ang), g), rtol=1e-5)
+
+
+def test_channels():
+    chroma = build_tables([0.5, 0.25, 0.1], 4.95, -0.4, (1.2, math.pi))
+    grey = build_tables([0.2, 0.2, 0.2], 4.95, -0.4, (1.2, math.pi))
+    assert chroma.channels == 3 and grey.channels == 1
+    assert chroma.A.shape == (3, 4, 1024) and chroma.G.shape == (3, 4, 1024)
+    assert chroma.singular_values.shape == (3, 64)
+    for c, s in enumerate([0.5, 0.25, 0.1]):                    # each channel its own medium
+        one = build_tables([s] * 3, 4.95, -0.4, (1.2, math.pi))
+        np.testing.assert_allclose(chroma.A[c], one.A[0], rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(chroma.G[c], one.G[0], rtol=1e-12, atol=1e-300)
+    assert not np.allclose(chroma.A[0], chroma.A[2])
+    np.testing.assert_array_equal(grey.G[:, :, 0], 0.0)
+    assert grey.beta0 == 1.2 and grey.dbeta == pytest.approx((math.pi - 1.2) / 1023)
+
+
+def test_singular_values_of_the_grid():
+    sigma_t, D, g, br = CASES["hg_forward"]
+    T = build_tables([sigma_t] * 3, D, g, br)
+    M = kernel(np.linspace(*br, 64)[:, None], ((np.arange(64) + 0.5) / 64)[None, :],
+               sigma_t * D, g)
+    np.testing.assert_allclose(T.singular_values[0], np.linalg.svd(M, compute_uv=False),
+                               rtol=1e-8, atol=1e-14 * T.singular_values[0, 0])
+
+
+@pytest.mark.parametrize("rank,grid", [(0, (64, 64)), (-1, (64, 64)), (65, (64, 64)),
+                                       (9, (8, 16))])
+def test_bad_rank_raises(rank, grid):
+    with pytest.raises(ValueError, match="rank"):
+        build_tables([0.1] * 3, 5.0, 0.0, (0.0, 1.0), grid=grid, rank=rank)

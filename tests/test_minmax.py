@@ -1,0 +1,267 @@
+"""epi_scatter.minmax: node min/max against a numpy per-node reduction, and the traversal's lit
+intervals against a brute-force numpy scan of the leaves (lit iff B > beta), on random trees."""
+import math
+
+import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from conftest import to_np
+from epi_scatter.minmax import MinMaxTree, build_tree, traverse
+from epi_scatter.rectify import Rectified
+
+
+def random_B(rng, S, n, p_inf=0.15):
+    """Piecewise-constant random rows (runs of leaves, as occluders give), with +-inf."""
+    B = np.empty((S, n))
+    for s in range(S):
+        j = 0
+        while j < n:
+            run = int(rng.integers(1, max(2, n // 6)))
+            u = rng.uniform()
+            val = np.inf if u < p_inf else (-np.inf if u < p_inf + 0.03 else rng.uniform(0, 1.6))
+            B[s, j:j + run] = val
+            j += run
+    return B
+
+
+def make_rect(B, weight=None, gamma_range=math.pi):
+    S, n = B.shape
+    w = None if weight is None else mi.Float(weight.ravel().astype(np.float32))
+    return Rectified(mi.Float(B.ravel().astype(np.float32)), w, S, n, gamma_range / n)
+
+
+def brute_tree(leaves_lo, leaves_hi):
+    """numpy: (S, 2n) min / max of every heap node (node 0 unused, left at 0)."""
+    S, n = leaves_lo.shape
+    tmin, tmax = np.zeros((S, 2 * n)), np.zeros((S, 2 * n))
+    for k in range(1, 2 * n):
+        level = k.bit_length() - 1
+        span = n >> level
+        lo = (k - (1 << level)) * span
+        tmin[:, k] = leaves_lo[:, lo:lo + span].min(axis=1)
+        tmax[:, k] = leaves_hi[:, lo:lo + span].max(axis=1)
+    return tmin, tmax
+
+
+# f(gamma) and antiderivatives F of the probe integrands: Int w f dgamma for each
+PROBES = [(lambda g: np.ones_like(g), lambda g: g, lambda g: g),
+          (lambda g: 2 * g, lambda g: g * g, lambda g: g * g),
+          (lambda g: 3 * np.cos(3 * g), lambda g: np.sin(3 * g), lambda g: dr.sin(3 * g))]
+
+
+def brute_traverse(B, W, dg, picks, beta, gmin, gmax):
+    """numpy scan of the leaves: per lane, Int w F' over [gmin, gmax] for each probe, and the
+    number of lit runs (w turning non-zero), with the light weight of leaf j
+    ``w_j = sum over picked slices of weight * (B[s, j] > beta) * W[s, j]``.
+    """
+    n = B.shape[1]
+    ints = np.zeros((len(PROBES), beta.size))
+    runs = np.zeros(beta.size, int)
+    w_prev = np.zeros(beta.size)
+    for j in range(n):
+        lo, hi = np.maximum(j * dg, gmin), np.minimum((j + 1) * dg, gmax)
+        inside = hi > lo
+        w = np.zeros(beta.size)
+        for sl, weight in picks:
+            lw = np.ones(beta.size) if W is None else W[sl, j]
+            w += weight * np.where(B[sl, j] > beta, lw, 0.0)
+        w = np.where(inside, w, 0.0)
+        for p, (_, F, _) in enumerate(PROBES):
+            ints[p] += np.where(inside, w * (F(hi) - F(lo)), 0.0)
+        runs += inside & (w != 0) & (w_prev == 0)
+        w_prev = np.where(inside, w, w_prev)
+    return ints, runs
+
+
+def run_traverse(tree, rect, picks, beta, gmin, gmax):
+    """traverse() with an accumulator of the probes' F, checking that every point it is given
+    lies in [gamma_min, gamma_max]."""
+    g0, g1 = mi.Float(gmin.astype(np.float32)), mi.Float(gmax.astype(np.float32))
+    eps = 1e-6
+
+    def accumulate(acc, gamma, coeff, active):
+        *vals, bad = acc
+        out = [dr.select(active, v + coeff * F(gamma), v) for v, (_, _, F) in zip(vals, PROBES)]
+        return (*out, bad | (active & ((gamma < g0 - eps) | (gamma > g1 + eps))))
+
+    width = beta.size
+    acc0 = tuple(dr.zeros(mi.Float, width) for _ in PROBES) + (dr.zeros(mi.Bool, width),)
+    dpicks = [(mi.UInt32(np.asarray(sl).astype(np.uint32)), mi.Float(np.float32(1.0) * w))
+              for sl, w in picks]
+    walk = traverse(tree, rect, dpicks, mi.Float(beta.astype(np.float32)), g0, g1, acc0,
+                    accumulate)
+    if hasattr(walk, "acc"):                                  # a Walk record
+        acc, runs, it, done = walk.acc, walk.lit_runs, walk.iterations, walk.finished
+    else:                                                     # (acc, lit_runs, iterations, finished)
+        acc, runs, it, done = walk
+    *vals, bad = acc
+    return (np.stack([to_np(v) for v in vals]), to_np(runs).astype(int),
+            to_np(bad).astype(bool), to_np(it).astype(int), to_np(done).astype(bool))
+
+
+def check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n):
+    ints, runs, bad, it, done = run_traverse(tree, rect, picks, beta, gmin, gmax)
+    f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
+    ref, ref_runs = brute_traverse(f32(B), None if W is None else f32(W), np.float32(rect.dgamma),
+                                   [(sl, f32(w)) for sl, w in picks], f32(beta), f32(gmin),
+                                   f32(gmax))
+    assert not bad.any(), "a breakpoint outside [gamma_min, gamma_max]"
+    np.testing.assert_allclose(ints, ref, atol=1e-4)
+    assert np.array_equal(runs, ref_runs)
+    assert done.all() and it.max() <= 2 * n
+    return ref, ref_runs, it
+
+
+def random_lanes(rng, S, n_lanes, gamma_range):
+    sl = rng.integers(0, S, n_lanes)
+    beta = rng.uniform(0, 1.7, n_lanes)
+    gmin = rng.uniform(0, 0.3, n_lanes) * gamma_range * (rng.uniform(size=n_lanes) < 0.7)
+    gmax = rng.uniform(0, 1.1, n_lanes) * gamma_range
+    gmax[:50] = gamma_range                                   # the whole row
+    return sl, beta, gmin, gmax
+
+
+# ------------------------------------------------------------------------------------------
+# build_tree
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n", [2, 32, 256])
+def test_build_tree_vs_numpy_reduction(rng, n):
+    S = 5
+    B = random_B(rng, S, n)
+    B.flat[rng.integers(0, B.size, 3)] = -np.inf
+    tree = build_tree(make_rect(B))
+    assert (tree.n_slices, tree.n_leaves, tree.levels) == (S, n, int(math.log2(n)))
+    tmin, tmax = brute_tree(B.astype(np.float32), B.astype(np.float32))
+    got_min = to_np(tree.tmin).reshape(S, 2 * n)
+    got_max = to_np(tree.tmax).reshape(S, 2 * n)
+    assert np.array_equal(got_min[:, 1:], tmin[:, 1:])
+    assert np.array_equal(got_max[:, 1:], tmax[:, 1:])
+
+
+def test_build_tree_spot_ramp_leaves_are_unbounded(rng):
+    S, n = 3, 64
+    B = random_B(rng, S, n)
+    W = rng.choice([0.0, 0.4, 1.0], size=(S, n), p=[0.2, 0.2, 0.6])
+    B = np.where(W == 0, -np.inf, B)
+    tree = build_tree(make_rect(B, W))
+    ramp = (W > 0) & (W < 1)
+    tmin, tmax = brute_tree(np.where(ramp, -np.inf, B).astype(np.float32),
+                            np.where(ramp, np.inf, B).astype(np.float32))
+    assert np.array_equal(to_np(tree.tmin).reshape(S, 2 * n)[:, 1:], tmin[:, 1:])
+    assert np.array_equal(to_np(tree.tmax).reshape(S, 2 * n)[:, 1:], tmax[:, 1:])
+
+
+def test_build_tree_rejects_non_power_of_two():
+    with pytest.raises(ValueError, match="power of two"):
+        build_tree(make_rect(np.zeros((2, 48))))
+
+
+# ------------------------------------------------------------------------------------------
+# traverse
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("n", [8, 64, 256])
+def test_traverse_one_slice_vs_brute_force_scan(rng, n):
+    S, lanes, gr = 6, 3000, 2.9
+    B = random_B(rng, S, n)
+    rect = make_rect(B, gamma_range=gr)
+    tree = build_tree(rect)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    ref, runs, it = check_against_brute_force(tree, rect, B, None, [(sl, np.ones(lanes))], beta,
+                                              gmin, gmax, n)
+    assert runs.max() >= 3 and (runs == 0).any()           # the data exercise both ends
+    if n >= 64:
+        assert it.mean() < n                                 # the tree prunes
+
+
+@pytest.mark.parametrize("n", [16, 128])
+def test_traverse_two_blended_slices_vs_brute_force_scan(rng, n):
+    S, lanes, gr = 6, 3000, 2.9
+    B = random_B(rng, S, n)
+    rect = make_rect(B, gamma_range=gr)
+    tree = build_tree(rect)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    f = rng.uniform(size=lanes)
+    f[:100] = 0.0                                            # exactly on a slice
+    picks = [(sl, 1.0 - f), ((sl + 1) % S, f)]
+    check_against_brute_force(tree, rect, B, None, picks, beta, gmin, gmax, n)
+
+
+@pytest.mark.parametrize("two", [False, True])
+def test_traverse_spot_weights_vs_brute_force(rng, two):
+    S, n, lanes, gr = 4, 128, 3000, 2.5
+    B = random_B(rng, S, n)
+    W = np.ones((S, n))
+    for s in range(S):                                        # 0 outside, ramps, 1 inside
+        a, b = sorted(rng.integers(0, n, 2))
+        W[s, :a] = 0.0
+        W[s, b:] = 0.0
+        k = min(int(rng.integers(1, 12)), b - a)
+        W[s, a:a + k] = np.linspace(0.1, 0.9, k)
+    B = np.where(W == 0, -np.inf, B)
+    rect = make_rect(B, W, gr)
+    tree = build_tree(rect)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    f = rng.uniform(size=lanes) if two else np.zeros(lanes)
+    picks = [(sl, 1.0 - f), ((sl + 1) % S, f)] if two else [(sl, np.ones(lanes))]
+    ref, runs, it = check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n)
+    assert np.any(ref[0] > 0)
+
+
+def test_traverse_all_lit_and_all_shadowed():
+    n, gr = 64, 3.0
+    for val in (np.inf, -np.inf, 0.5):
+        rect = make_rect(np.full((1, n), val), gamma_range=gr)
+        beta = np.array([0.2, 0.7])
+        ints, runs, bad, it, done = run_traverse(build_tree(rect), rect,
+                                                 [(np.zeros(2), np.ones(2))], beta,
+                                                 np.array([0.1, 0.0]), np.array([2.0, gr]))
+        lit = {np.inf: [1, 1], -np.inf: [0, 0], 0.5: [1, 0]}[val]   # 0.5: lit for beta 0.2
+        np.testing.assert_allclose(ints[0], np.array(lit) * [1.9, gr], rtol=1e-6)
+        assert list(runs) == lit
+        assert list(it) == [1, 1]                             # decided at the root
+
+
+def test_traverse_worst_case_visits_every_node():
+    """Alternating lit/shadowed leaves: every node is mixed, 2n - 1 iterations, finished."""
+    n = 32
+    B = np.where(np.arange(n) % 2 == 0, 1.0, 0.0)[None, :]
+    rect = make_rect(B)
+    ints, runs, bad, it, done = run_traverse(build_tree(rect), rect, [(np.zeros(1), np.ones(1))],
+                                             np.array([0.5]), np.array([0.0]),
+                                             np.array([math.pi]))
+    assert it[0] == 2 * n - 1 and done[0] and runs[0] == n // 2
+    np.testing.assert_allclose(ints[0], [math.pi / 2], rtol=1e-5)
+
+
+def _interleave(tmin, tmax):
+    return mi.Float(np.stack([tmin, tmax], -1).ravel().astype(np.float32))
+
+
+@pytest.mark.parametrize("corrupt", ["nan_nodes", "nan_data", "garbage"])
+def test_traverse_terminates_on_corrupt_tree(rng, corrupt):
+    S, n, lanes = 3, 64, 500
+    B = random_B(rng, S, n)
+    if corrupt == "nan_data":                                 # NaN in the rectified map itself
+        B[rng.uniform(size=B.shape) < 0.2] = np.nan
+    rect = make_rect(B)
+    tree = build_tree(rect)
+    tmin = to_np(tree.tmin).reshape(S, 2 * n)
+    tmax = to_np(tree.tmax).reshape(S, 2 * n)
+    if corrupt == "nan_nodes":
+        internal = np.zeros(tmin.shape, bool)
+        internal[:, 1:n] = rng.uniform(size=(S, n - 1)) < 0.3
+        tmin[internal], tmax[internal] = np.nan, np.nan
+    elif corrupt == "garbage":                                # inconsistent bounds everywhere
+        tmin, tmax = rng.uniform(-2, 2, tmin.shape), rng.uniform(-2, 2, tmax.shape)
+    bad_tree = MinMaxTree(_interleave(tmin, tmax), S, n)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, math.pi)
+    picks = [(sl, np.ones(lanes))]
+    ints, runs, bad, it, done = run_traverse(bad_tree, rect, picks, beta, gmin, gmax)
+    assert it.max() <= 2 * n and done.all()
+    assert np.all(np.isfinite(ints)) and not bad.any()
+    if corrupt == "nan_nodes":
+        # NaN inner nodes are descended (neither lit nor shadowed): still the exact answer
+        check_against_brute_force(bad_tree, rect, B, None, picks, beta, gmin, gmax, n)

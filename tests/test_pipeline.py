@@ -1,0 +1,258 @@
+"""epi_scatter.pipeline: render() end to end -- the in-scatter of unoccluded fog against a numpy
+quadrature along the view ray, every scene's result record, Settings validation, slice
+interpolation, sub-pixels, resampled shadow maps, and the accuracy against the oracle."""
+import dataclasses
+import math
+
+import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import numpy as np
+import pytest
+
+from conftest import SCENE_STEMS, camera_dict, floor_dict, point_light, scene_dict, setup_of
+from epi_scatter import Settings, render
+from epi_scatter.scene import load_scene
+
+XG, WG = np.polynomial.legendre.leggauss(16)
+
+
+def quad_along_ray(C, L, w, t0, t1, sigma_t, sigma_s, I, g=0.0, base=None):
+    """Brute force (numpy, one ray, RGB): Int_t0^t1 sigma_s I rho exp(-sigma_t (t - base + d_l))
+    / d_l^2 dt, x = C + t w, d_l = |L - x|; panels graded geometrically around the closest
+    approach to the light. ``base``: where the camera-side attenuation starts (default t0, the
+    ray origin, as volpath)."""
+    base = t0 if base is None else base
+    sigma_t = np.broadcast_to(sigma_t, 3)
+    tc = float(np.clip(np.dot(L - C, w), t0, t1))
+    b = max(float(np.linalg.norm(L - (C + tc * w))), 1e-9)
+    off = b * np.geomspace(1e-3, 1e6, 80)
+    pts = np.unique(np.clip(np.concatenate([[t0, t1, tc], tc + off, tc - off]), t0, t1))
+    lo, hi = pts[:-1], pts[1:]
+    t = (0.5 * (hi - lo)[:, None] * XG + 0.5 * (hi + lo)[:, None]).ravel()
+    wt = (0.5 * (hi - lo)[:, None] * WG).ravel()
+    x = C + t[:, None] * w
+    v = L - x
+    dl = np.linalg.norm(v, axis=1)
+    cos_th = (v @ w) / dl
+    rho = (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_th) ** 1.5)
+    f = wt * rho / dl ** 2
+    return np.asarray(sigma_s) * I * np.array([f @ np.exp(-s * (t - base + dl)) for s in sigma_t])
+
+
+def fog_setup(sigma_t=0.15, g=None, near_clip=None, res=16, chromatic=None):
+    cam = camera_dict((0.0, 0.0, 6.0), (0.0, 0.0, 0.0), fov=50, width=res, height=res,
+                      near_clip=near_clip, sigma_t=sigma_t, albedo=0.8, g=g)
+    if chromatic is not None:
+        cam["medium"]["sigma_t"] = {"type": "rgb", "value": list(chromatic)}
+    return setup_of(scene_dict(cam, point_light((0.8, 1.2, 0.0), 20.0)))
+
+
+def quadrature_image(setup, res, base_at_camera=False):
+    from conftest import camera_directions, camera_local_directions, film_grid
+    cam, med, light = setup.camera, setup.medium, setup.light
+    u, v = film_grid(res, res)
+    d = camera_directions(cam, u, v)
+    dz = camera_local_directions(cam, u, v)[:, 2]
+    near = float(setup.scene.sensors()[0].near_clip())
+    far = float(setup.scene.sensors()[0].far_clip())
+    out = np.array([quad_along_ray(cam.origin, light.position, d[i], near / dz[i], far / dz[i],
+                                   med.sigma_t, med.sigma_s, light.intensity[0], med.g,
+                                   0.0 if base_at_camera else None) for i in range(len(d))])
+    return out.reshape(res, res, 3)
+
+
+@pytest.mark.parametrize("kind", ["isotropic", "hg", "chromatic"])
+def test_unoccluded_fog_vs_quadrature(kind):
+    """No occluder, sigma_t > 0: render() against the quadrature in t from the near clip to the
+    far clip (near clip 1e-4 here, so that where the camera-side attenuation starts does not
+    matter, see the xfail test below). Measured relative error, max / median: isotropic
+    1.0e-3 / 7e-5, HG g = 0.5 6.4e-4 / 2e-4, chromatic 1.1e-3 / 9e-5; the max is the pixel
+    nearest the light (beta = 0.012), the rank-4 tables' error (rank 16: 1.7e-4)."""
+    res = 16
+    setup = fog_setup(near_clip=1e-4, res=res, **{"isotropic": {}, "hg": {"g": 0.5},
+                                                   "chromatic": {"chromatic": (0.5, 0.25, 0.1)}}[kind])
+    r = render(setup, Settings(slices=64, gamma_samples=256))
+    ref = quadrature_image(setup, res)
+    rel = np.abs(r.inscatter / ref - 1)
+    assert rel.max() <= 1.5e-3 and np.median(rel) <= 3e-4, (rel.max(), np.median(rel))
+    assert np.allclose(r.surface, 0) and np.array_equal(r.image, r.inscatter)
+
+
+def test_open_fog_default_near_clip_vs_quadrature(small_setup):
+    """open_fog as shipped (near clip 0.01): within 2.5e-3 (measured 1.9e-3, of which the
+    near-clip attenuation is 1.6e-3)."""
+    setup = small_setup("open_fog", 16)
+    r = render(setup, Settings(slices=64, gamma_samples=256))
+    rel = np.abs(r.inscatter / quadrature_image(setup, 16) - 1)
+    assert rel.max() <= 2.5e-3, rel.max()
+
+
+@pytest.mark.xfail(strict=True, reason="bug: the in-scatter attenuates the camera side from the "
+                   "camera position C (kernel exp(-sigma_t (t + d_l)), t from C) while the ray and "
+                   "volpath start at the near-clip origin o: too dark by exp(-sigma_t |o - C|) "
+                   "(7 % at near clip 0.5, sigma_t 0.15). Fix: multiply L_in by "
+                   "exp(sigma_t * rays.start) per channel (integrate/pipeline)")
+def test_camera_side_attenuation_starts_at_near_clip():
+    res = 8
+    setup = fog_setup(near_clip=0.5, res=res)
+    r = render(setup, Settings(slices=64, gamma_samples=256))
+    rel = np.abs(r.inscatter / quadrature_image(setup, res) - 1)
+    assert rel.max() <= 1e-3, rel.max()
+
+
+def _light_near_camera(offset, res=8):
+    cam = camera_dict((0.0, 0.0, 6.0), (0.0, 0.0, 0.0), fov=50, width=res, height=res,
+                      sigma_t=0.15, albedo=0.8)
+    return setup_of(scene_dict(cam, point_light((offset, 0.0, 6.0 - offset), 20.0)))
+
+
+@pytest.mark.parametrize("offset,tol", [(1e-3, 0.02), (0.05, 2.5e-3)])
+def test_light_close_to_the_camera(offset, tol):
+    """D -> 0 (DESIGN §2 singular places): measured worst ratio to the quadrature 0.983 at
+    D = 1.4e-3, 0.9983 at D = 0.07 (the near-clip attenuation)."""
+    setup = _light_near_camera(offset)
+    r = render(setup, Settings(slices=64, gamma_samples=256))
+    rel = np.abs(r.inscatter / quadrature_image(setup, 8) - 1)
+    assert rel.max() <= tol, rel.max()
+
+
+@pytest.mark.xfail(strict=True, reason="bug: camera at (or within 1e-4 of) the light: the in-scatter "
+                   "is 0 at D = 0 (gamma_min = gamma_max = pi - beta and the prefactor is set to 0) "
+                   "and 37 % too dark at D = 1.4e-5 (the whole segment lies in u > 0.998, the last 2 "
+                   "cells of the 1024-sample G tables, linearly interpolated across the kernel's "
+                   "steep fall; table_samples=16384 gives 2 %), where the quadrature gives "
+                   "~sigma_s I rho(pi) Int_near^far exp(-2 sigma_t t) / t^2 dt. Fix: for D below "
+                   "about the near clip, integrate along t directly (every view ray is then a light "
+                   "ray, visible up to its own hit: an exponential-integral closed form)")
+@pytest.mark.parametrize("offset", [0.0, 1e-5])
+def test_camera_at_the_light(offset):
+    setup = _light_near_camera(offset)
+    r = render(setup, Settings(slices=64, gamma_samples=256))
+    rel = np.abs(r.inscatter / quadrature_image(setup, 8) - 1)
+    assert rel.max() <= 0.02, rel.max()
+
+
+# ------------------------------------------------------------------------------------------
+# Every scene
+# ------------------------------------------------------------------------------------------
+PER_RAY = ("depth", "surface", "beta", "alpha", "gamma_min", "gamma_max", "slice", "intervals",
+           "iterations", "unfinished")
+STAGES = ("rectified", "minmax_min", "minmax_max", "alphas", "lowrank_A", "lowrank_G",
+          "singular_values") + PER_RAY
+TIMINGS = ("depth", "epipolar", "rectify", "minmax", "lowrank", "radiance", "total")
+
+
+@pytest.mark.parametrize("stem", SCENE_STEMS)
+def test_render_every_scene(small_setup, stem):
+    setup = small_setup(stem, 24)
+    r = render(setup, Settings(gamma_samples=256))
+    for img in (r.image, r.inscatter, r.surface):
+        assert img.shape == (24, 24, 3) and img.dtype == np.float32
+        assert np.all(np.isfinite(img)) and np.all(img >= 0)
+    np.testing.assert_allclose(r.image, r.surface + r.inscatter, rtol=1e-6)
+    assert r.inscatter.max() > 0
+    missing = [k for k in STAGES if k not in r.stages]
+    assert not missing, missing
+    for k in PER_RAY:
+        assert r.stages[k].shape[:2] == (24, 24), k
+    S = r.stages["alphas"].shape[0]
+    assert r.stages["rectified"].shape == (S, 256)
+    assert r.stages["minmax_min"].shape == (S, 512)
+    assert not np.any(r.stages["unfinished"])
+    assert (setup.light.kind == "spot") == ("spot_weight" in r.stages)
+    assert all(k in r.timings and r.timings[k] >= 0 for k in TIMINGS)
+    assert r.timings["total"] >= r.timings["radiance"]
+    assert r.settings["gamma_samples"] == 256
+
+
+def test_render_accepts_paths_dicts_and_scenes(scene_path):
+    a = render(scene_path("open_fog"), Settings(slices=32, gamma_samples=64))
+    assert a.image.shape == (256, 256, 3)
+    d = scene_dict(camera_dict((0, 1, 4), (0, 0.5, 0), width=12, height=10),
+                   point_light((0.5, 2.0, 0.0)), floor=floor_dict())
+    b = render(d, Settings(slices=32, gamma_samples=64))
+    c = render(setup_of(d).scene, Settings(slices=32, gamma_samples=64))
+    assert b.image.shape == (10, 12, 3)
+    np.testing.assert_allclose(b.image, c.image, rtol=1e-5, atol=1e-8)
+
+
+def test_no_medium_or_no_scattering_skips_inscatter():
+    d = scene_dict(camera_dict((0, 1, 4), (0, 0.5, 0), width=12, height=10, medium=False),
+                   point_light((0.5, 2.0, 0.0)), floor=floor_dict())
+    r = render(d)
+    assert "inscatter" in r.skipped and np.all(r.inscatter == 0) and r.surface.max() > 0
+    d["camera"]["medium"] = {"type": "homogeneous", "sigma_t": 0.3, "albedo": 0.0}
+    r = render(d)
+    assert "inscatter" in r.skipped and np.all(r.inscatter == 0)
+
+
+# ------------------------------------------------------------------------------------------
+# Settings
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("field,value", [("slices", 0), ("slices", -3), ("slices", 2.5),
+                                         ("gamma_samples", 1000), ("gamma_samples", 1),
+                                         ("rank", 0), ("rank", 65), ("rectification", "x"),
+                                         ("slice_interpolation", "cubic"), ("subpixels", 0),
+                                         ("shadow_map_size", 0), ("kernel_grid", (1, 64)),
+                                         ("table_samples", 1), ("slice_spacing", 0.0)])
+def test_settings_validation_names_the_field(field, value):
+    with pytest.raises(ValueError, match=rf"Settings\.{field}\b"):
+        Settings(**{field: value})
+
+
+def test_rank_bound_follows_the_kernel_grid():
+    Settings(rank=16, kernel_grid=(16, 32))
+    with pytest.raises(ValueError, match=r"Settings\.rank"):
+        Settings(rank=17, kernel_grid=(16, 32))
+
+
+# ------------------------------------------------------------------------------------------
+# Slice interpolation, sub-pixels, resampling
+# ------------------------------------------------------------------------------------------
+def test_nearest_and_linear_slices(small_setup):
+    fog = small_setup("open_fog", 16)
+    lin = render(fog, Settings(slice_interpolation="linear"))
+    near = render(fog, Settings(slice_interpolation="nearest"))
+    np.testing.assert_allclose(near.inscatter, lin.inscatter, rtol=1e-5)   # nothing to blend
+    shafts = small_setup("shafts_point", 16)
+    lin = render(shafts, Settings(slice_interpolation="linear", gamma_samples=256))
+    near = render(shafts, Settings(slice_interpolation="nearest", gamma_samples=256))
+    assert np.all(np.isfinite(near.image)) and np.all(near.image >= 0)
+    diff = np.abs(near.inscatter - lin.inscatter)
+    assert diff.max() > 0                                      # the setting is used
+    assert diff.mean() < 0.1 * lin.inscatter.mean()
+
+
+def test_subpixels_equal_box_filtered_double_resolution(scene_path):
+    """2 x 2 sub-pixel rays at 16 x 16 are exactly the pixel centres of 32 x 32, box filtered."""
+    s = Settings(slices=200, gamma_samples=256)
+    sub = render(load_scene(scene_path("shafts_point"), res=16), dataclasses.replace(s, subpixels=2))
+    full = render(load_scene(scene_path("shafts_point"), res=32), s)
+    assert sub.image.shape == (16, 16, 3) and sub.stages["depth"].shape == (16, 16, 4)
+    box = full.image.reshape(16, 2, 16, 2, 3).mean(axis=(1, 3))
+    np.testing.assert_allclose(sub.image, box, rtol=1e-4, atol=1e-6 * box.max())
+
+
+def test_resample_mode(small_setup):
+    setup = small_setup("shafts_point", 16)
+    tr = render(setup, Settings(gamma_samples=256))
+    rs = render(setup, Settings(gamma_samples=256, rectification="resample", shadow_map_size=512))
+    assert rs.stages["shadow_map"].shape == (6, 512, 512)
+    assert "shadow_map" in rs.timings and "shadow_map" not in tr.stages
+    assert np.all(np.isfinite(rs.image)) and np.all(rs.image >= 0)
+    from validation import metrics
+    assert metrics.compute("relmse", tr.inscatter, rs.inscatter) < 1e-3
+
+
+# ------------------------------------------------------------------------------------------
+# Accuracy against the validation oracle
+# ------------------------------------------------------------------------------------------
+def test_accuracy_vs_oracle_shafts_point(small_setup):
+    """shafts_point at 32 x 32, default settings: in-scatter relMSE vs the quadrature oracle
+    (1024 steps, pixel centres). Measured 1.08e-4 (full image 1.00e-4; 'nearest' slices 4.1e-4).
+    """
+    from validation import metrics
+    from validation.oracle import render_oracle
+    setup = small_setup("shafts_point", 32)
+    ref = render_oracle(setup, steps=1024, subpixels=1)
+    r = render(setup)
+    assert metrics.compute("relmse", ref.inscatter, r.inscatter) <= 2e-4

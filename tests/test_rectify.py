@@ -1,0 +1,132 @@
+"""epi_scatter.rectify: B[slice, gamma] against the numpy formula B = atan2(r sin g, D - r cos g)
+with r from independent ray casting, the lit-iff-beta<B property, resample vs trace, spots."""
+import math
+
+import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import numpy as np
+import pytest
+
+from conftest import to_np, trace_numpy_rays
+from epi_scatter.epipolar import make_frame, screen_slices
+from epi_scatter.rectify import light_rays, rectify
+from epi_scatter.shadow_map import render_shadow_map
+
+N_SLICES, N_GAMMA = 64, 128
+
+
+def _prepare(setup, n_slices=N_SLICES):
+    f = make_frame(setup.camera.origin, setup.light.position)
+    sl = screen_slices(f, setup.camera, setup.scene.sensors()[0], n_slices)
+    return f, sl, math.pi - sl.beta_range[0]
+
+
+def brute_force(setup, f, sl, n_gamma, gamma_range):
+    """numpy: alpha, gamma, directions, traced r and B of every rectified light ray."""
+    alpha = sl.alpha0 + (np.arange(sl.count) + 0.5) * sl.dalpha
+    gamma = (np.arange(n_gamma) + 0.5) * gamma_range / n_gamma
+    A, G = np.meshgrid(alpha, gamma, indexing="ij")
+    A, G = A.ravel(), G.ravel()
+    e = np.cos(A)[:, None] * f.e1 + np.sin(A)[:, None] * f.e2
+    d = -np.cos(G)[:, None] * f.a + np.sin(G)[:, None] * e
+    r = trace_numpy_rays(setup.scene, f.L, d)
+    rr = np.where(np.isfinite(r), r, 0.0)
+    B = np.where(np.isfinite(r), np.arctan2(rr * np.sin(G), f.D - rr * np.cos(G)), np.inf)
+    return A, G, d, r, B
+
+
+def _equal(a, b, tol):
+    with np.errstate(invalid="ignore"):
+        return (a == b) | (np.abs(a - b) <= tol)
+
+
+@pytest.mark.parametrize("stem", ["shafts_point", "light_behind", "colonnade"])
+def test_trace_matches_brute_force(small_setup, stem):
+    setup = small_setup(stem, 16)
+    f, sl, gr = _prepare(setup)
+    rect = rectify(f, sl, N_GAMMA, gr, setup.light, setup.scene)
+    assert (rect.n_slices, rect.n_gamma) == (N_SLICES, N_GAMMA)
+    assert rect.dgamma == pytest.approx(gr / N_GAMMA) and rect.weight is None
+    A, G, d, r, B = brute_force(setup, f, sl, N_GAMMA, gr)
+    np.testing.assert_allclose(to_np(light_rays(f, sl, N_GAMMA, gr)[0]), d, atol=2e-6)
+    got = to_np(rect.B)
+    same = _equal(got, B, 1e-4)
+    # float32 vs float64 directions differ only on silhouettes; measured >= 99.9 % equal
+    assert same.mean() >= 0.995, f"{(~same).sum()} of {same.size} entries differ"
+    assert np.isfinite(B).mean() > 0.2 and np.isinf(B).mean() > 0.05   # both kinds present
+    # geometry: the camera sees the occluder X = L + r d under the view angle B
+    fin = np.isfinite(r) & same
+    X = f.L + r[fin, None] * d[fin]
+    v = X - f.C
+    beta_x = np.arctan2(np.linalg.norm(np.cross(v, f.a), axis=1), v @ f.a)
+    np.testing.assert_allclose(got[fin], beta_x, atol=2e-4)
+
+
+def test_lit_iff_beta_below_B(small_setup, rng):
+    """A medium point at distance s along a light ray is lit (s < r) iff its view angle < B."""
+    setup = small_setup("shafts_point", 16)
+    f, sl, gr = _prepare(setup, 32)
+    A, G, d, r, B = brute_force(setup, f, sl, 64, gr)
+    s = rng.uniform(0, 1.5, (8, r.size)) * np.where(np.isfinite(r), r, 20.0)
+    X = f.L + s[..., None] * d
+    v = X - f.C
+    beta = np.arctan2(np.linalg.norm(np.cross(v, f.a), axis=-1), v @ f.a)
+    lit = s < r
+    away = np.abs(s - np.where(np.isfinite(r), r, np.inf)) > 1e-6 * (1 + s)
+    assert np.array_equal((beta < B)[away], lit[away])
+    assert 0.2 < lit.mean() < 0.9
+
+
+def test_resample_agrees_with_trace_except_near_discontinuities(small_setup):
+    """Nearest-texel resampling of a 1024^2 cube map vs exact tracing, shafts_point.
+
+    Measured (128 slices x 256 gamma samples): 94.5 % of all entries
+    within 1e-3 rad (the rest: grazing floors, where one texel spans a long range of r, and the
+    slats' edges), 99.98 % of the 'smooth' entries (B varies by < 0.01 rad over the 3x3
+    neighbourhood), 0.07 % hit/miss mismatches, median |dB| 1.3e-4 rad.
+    """
+    setup = small_setup("shafts_point", 16)
+    f, sl, gr = _prepare(setup, 128)
+    tr = to_np(rectify(f, sl, 256, gr, setup.light, setup.scene).B).reshape(128, 256)
+    sm = render_shadow_map(setup.scene, setup.light, 1024)
+    rs = to_np(rectify(f, sl, 256, gr, setup.light, sm).B).reshape(128, 256)
+    same = _equal(tr, rs, 1e-3)
+    code = np.where(np.isfinite(tr), tr, 10.0)                # inf: far from any finite B
+    P = np.pad(code, 1, mode="edge")
+    nb = np.stack([P[1 + i:129 + i, 1 + j:257 + j] for i in (-1, 0, 1) for j in (-1, 0, 1)])
+    smooth = nb.max(0) - nb.min(0) < 0.01
+    assert smooth.mean() > 0.5
+    assert same[smooth].mean() >= 0.999
+    assert same.mean() >= 0.94
+    assert (np.isinf(tr) != np.isinf(rs)).mean() <= 0.002
+    fin = np.isfinite(tr) & np.isfinite(rs)
+    assert np.median(np.abs(tr[fin] - rs[fin])) < 5e-4
+
+
+def test_resample_point_light_at_low_res_is_coarser(small_setup):
+    """Sanity of the comparison above: a 64^2 map agrees much less (it can fail)."""
+    setup = small_setup("shafts_point", 16)
+    f, sl, gr = _prepare(setup, 32)
+    tr = to_np(rectify(f, sl, 128, gr, setup.light, setup.scene).B)
+    coarse = to_np(rectify(f, sl, 128, gr, setup.light,
+                           render_shadow_map(setup.scene, setup.light, 64)).B)
+    fine = to_np(rectify(f, sl, 128, gr, setup.light,
+                         render_shadow_map(setup.scene, setup.light, 1024)).B)
+    assert _equal(tr, coarse, 1e-3).mean() < _equal(tr, fine, 1e-3).mean() - 0.1
+
+
+@pytest.mark.parametrize("mode", ["trace", "resample"])
+def test_spot_weight_and_minus_inf(small_setup, mode):
+    setup = small_setup("spot_window", 16)
+    f, sl, gr = _prepare(setup, 48)
+    src = setup.scene if mode == "trace" else render_shadow_map(setup.scene, setup.light, 512)
+    rect = rectify(f, sl, N_GAMMA, gr, setup.light, src)
+    assert rect.weight is not None
+    w, B = to_np(rect.weight), to_np(rect.B)
+    A, G, d, r, Bref = brute_force(setup, f, sl, N_GAMMA, gr)
+    ref_w = setup.light.falloff(d @ setup.light.axis)
+    np.testing.assert_allclose(w, ref_w, atol=5e-4)
+    assert np.all(np.isneginf(B) == (w <= 0))
+    assert np.any(w == 0) and np.any(w == 1) and np.any((w > 0) & (w < 1))
+    if mode == "trace":
+        ok = w > 0
+        assert _equal(B[ok], Bref[ok], 1e-4).mean() >= 0.995
