@@ -68,8 +68,20 @@ def build_tree(rect: Rectified) -> MinMaxTree:
     return MinMaxTree(nodes, S, n)
 
 
+@dataclass
+class Walk:
+    """Result of ``traverse``, per view ray."""
+    DRJIT_STRUCT = {"acc": tuple, "lit_runs": mi.UInt32, "iterations": mi.UInt32,
+                    "finished": mi.Bool, "mixed": mi.Bool}
+    acc: tuple               # what ``accumulate`` folded
+    lit_runs: mi.UInt32      # maximal runs with light weight > 0
+    iterations: mi.UInt32    # nodes visited
+    finished: mi.Bool        # False: stopped by the iteration bound (corrupt tree)
+    mixed: mi.Bool           # some taken node had slices that disagree
+
+
 def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
-             accumulate):
+             accumulate, resolve=None) -> Walk:
     """Walk the trees of one or two slices along view rays and fold the lit parts into ``acc``.
 
     ``slices`` is ``[(index, weight), ...]`` (one slice, or two blended linearly). Over
@@ -79,19 +91,21 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
     changes, F an antiderivative. ``accumulate(acc, gamma, coeff, active) -> acc`` must add
     ``coeff * F(gamma)``; it is called once per visited node (masked) and once at the end.
     A node is taken whole when it is uniform (``min > beta``: lit, ``max <= beta``: shadowed)
-    in every slice, else its children are visited. Each node is visited at most once, so
-    the loop stops within ``2 n`` iterations even for corrupt trees.
-    Returns ``(acc, lit_runs, iterations, finished)``.
+    in every slice, else its children are visited. With ``resolve(gamma, active) -> w``,
+    nodes where the slices disagree are descended to their leaves, and each such leaf takes
+    the weight ``resolve`` gives at its centre (e.g. the ray's own light ray, traced).
+    Each node is visited at most once: the loop stops within ``2 n`` iterations even for
+    corrupt trees.
     """
     n, dg = tree.n_leaves, rect.dgamma
     bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
     has_weight = rect.weight is not None
     bound = 2 * n
 
-    def cond(k, w_prev, end, runs, it, acc):
+    def cond(k, w_prev, end, runs, it, mixed, acc):
         return (k != 0) & (it < bound)
 
-    def body(k, w_prev, end, runs, it, acc):
+    def body(k, w_prev, end, runs, it, mixed, acc):
         level = 31 - mi.UInt32(dr.lzcnt(k))
         span = mi.UInt32(n) >> level
         lo = (k - (mi.UInt32(1) << level)) * span
@@ -100,34 +114,48 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
         beyond = glo >= gamma_max
         before = ghi <= gamma_min                # wholly in front of the near clip
         leaf = span == 1
-        uniform, w = mi.Bool(True), mi.Float(0.0)
+        uniform, all_lit, all_dark, w = mi.Bool(True), mi.Bool(True), mi.Bool(True), mi.Float(0.0)
         for base, row, weight in bases:
             bmin, bmax = dr.gather(mi.Array2f, tree.nodes, base + k)
             lit = bmin > beta
+            dark = bmax <= beta
             if has_weight:                       # spot ramp leaves are stored (-inf, inf)
                 ramp = leaf & (bmin == -dr.inf) & (bmax == dr.inf)
                 b = dr.gather(mi.Float, rect.B, row + lo, ramp)
                 lw = dr.gather(mi.Float, rect.weight, row + lo, ramp)
-                w += weight * dr.select(ramp, dr.select(b > beta, lw, 0.0), dr.select(lit, 1.0, 0.0))
-                uniform &= lit | (bmax <= beta) | ramp
+                lit = dr.select(ramp, b > beta, lit)
+                dark = dr.select(ramp, b <= beta, dark)
+                w += weight * dr.select(ramp, dr.select(lit, lw, 0.0), dr.select(lit, 1.0, 0.0))
             else:
                 w += dr.select(lit, weight, 0.0)
-                uniform &= lit | (bmax <= beta)
-        take = ~beyond & ~before & (uniform | leaf)
+            uniform &= lit | dark
+            all_lit &= lit
+            all_dark &= dark
+        agree = all_lit | all_dark
+        live = ~beyond & ~before
+        if resolve is None:
+            take = live & (uniform | leaf)
+        else:
+            take = live & ((uniform & agree) | leaf)
+            exact = take & ~agree
+            w = dr.select(exact, resolve((mi.Float(lo) + 0.5) * dg, exact), w)
+        mixed |= take & ~agree
         change = take & (w != w_prev)
         acc = accumulate(acc, glo, w_prev - w, change)
         runs += mi.UInt32(change & (w_prev == 0))
         w_prev = dr.select(take, w, w_prev)
         end = dr.select(take, ghi, end)
-        descend = ~beyond & ~before & ~take
+        descend = live & ~take
         up = k >> dr.tzcnt(~k)                   # climb while k is a right child
         skip = dr.select(up == 0, 0, up + 1)
         k = dr.select(beyond, 0, dr.select(descend, 2 * k, skip))
-        return k, w_prev, end, runs, it + 1, acc
+        return k, w_prev, end, runs, it + 1, mixed, acc
 
     width = dr.width(beta)
-    state = (dr.full(mi.UInt32, 1, width), dr.zeros(mi.Float, width), dr.zeros(mi.Float, width),
-             dr.zeros(mi.UInt32, width), dr.zeros(mi.UInt32, width), acc)
-    k, w_prev, end, runs, it, acc = dr.while_loop(state, cond, body, label="minmax_traverse")
+    zf, zu = dr.zeros(mi.Float, width), dr.zeros(mi.UInt32, width)
+    state = (dr.full(mi.UInt32, 1, width), zf, zf, zu, zu, dr.zeros(mi.Bool, width), acc)
+    k, w_prev, end, runs, it, mixed, acc = dr.while_loop(state, cond, body, label="minmax_traverse")
     acc = accumulate(acc, end, w_prev, w_prev != 0)
-    return acc, runs, it, k == 0
+    walk = Walk(acc, runs, it, k == 0, mixed)
+    dr.eval(walk)                # one launch: the loop would otherwise rerun for each output
+    return walk

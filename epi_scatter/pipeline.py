@@ -35,6 +35,7 @@ class Settings:
     rank: int = 4                      # kept singular values
     table_samples: int = 1024          # samples of the 1D tables A_m(beta), G_m(u)
     slice_interpolation: str = "linear"  # "linear" between the two nearest slices, or "nearest"
+    resolve_edges: bool = True         # linear: trace a ray's own light rays where slices disagree
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
 
     def __post_init__(self):
@@ -155,7 +156,8 @@ def render(scene, settings: Settings | None = None) -> Result:
                               settings.kernel_grid, settings.rank, settings.table_samples)
         clock.lap("lowrank")
         ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
-                        beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear")
+                        beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear",
+                        setup.scene if settings.resolve_edges else None, light)
         # Mitsuba's camera rays start at the near clip (``rays.start`` from the camera): the
         # medium in front of it neither scatters (gamma_min) nor attenuates, as in volpath.
         inscatter = ins.radiance * dr.exp(vec3(med.sigma_t, mi.Color3f) * rays.start)

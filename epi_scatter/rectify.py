@@ -39,6 +39,13 @@ def light_rays(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float):
     return light_direction(frame, alpha, gamma), gamma
 
 
+def occluder_angle(frame: Frame, r, gamma):
+    """B = atan2(r sin(gamma), D - r cos(gamma)) for a first hit at distance r (inf: none)."""
+    finite = dr.isfinite(r)
+    rr = dr.select(finite, r, 0.0)
+    return dr.select(finite, dr.atan2(rr * dr.sin(gamma), frame.D - rr * dr.cos(gamma)), dr.inf)
+
+
 def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, light,
             source: mi.Scene | ShadowMap) -> Rectified:
     """B (and the spot weight) for every slice and gamma sample, from ``source``.
@@ -50,9 +57,7 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
         r = source.lookup(d)
     else:
         r = trace_distance(source, frame.L, d)
-    finite = dr.isfinite(r)
-    rr = dr.select(finite, r, 0.0)
-    B = dr.select(finite, dr.atan2(rr * dr.sin(gamma), frame.D - rr * dr.cos(gamma)), dr.inf)
+    B = occluder_angle(frame, r, gamma)
     weight = None
     if light.kind == "spot":
         weight = spot_weight(light, d)

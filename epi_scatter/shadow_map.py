@@ -87,7 +87,7 @@ def render_shadow_map(scene: mi.Scene, light, res: int) -> ShadowMap:
                      np.asarray(light.position))
 
 
-def trace_distance(scene: mi.Scene, origin, d: mi.Vector3f) -> mi.Float:
+def trace_distance(scene: mi.Scene, origin, d: mi.Vector3f, active=True) -> mi.Float:
     """Distance from ``origin`` along unit ``d`` to the first surface (inf if none)."""
-    pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(origin, mi.Point3f), d))
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(origin, mi.Point3f), d), active=active)
     return dr.select(pi.is_valid(), pi.t, dr.inf)
