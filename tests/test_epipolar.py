@@ -218,6 +218,31 @@ def test_slices_index_wraps_and_clamps():
     assert list(to_np(arc.index(i)).astype(int)) == [0, 0, 0, 0, 0, 3, 9, 9, 9, 9]
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 10, 64, 134, 145])
+def test_slices_index_wraps_brute_force(n):
+    i = np.arange(-3 * n - 2, 3 * n + 3)
+    full = Slices(n, -math.pi, TWO_PI / n, True, (0.0, 1.0))
+    arc = Slices(n, 0.0, 0.1, False, (0.2, 1.0))
+    assert np.array_equal(to_np(full.index(mi.Int32(i))).astype(int), np.mod(i, n))
+    assert np.array_equal(to_np(arc.index(mi.Int32(i))).astype(int), np.clip(i, 0, n - 1))
+
+
+# float32: k n * (1 / n) < k for these n (41, 47, 55, 61, 82, ... 13 % of all counts, k = 1)
+@pytest.mark.xfail(strict=True, reason="bug: Slices.index (epipolar.py, full circle) computes "
+                   "floor(Float(i) / n) in float32, and Dr.Jit divides by multiplying with 1/n: "
+                   "for n = 41, 47, 55, 61, 82, ..., 194 (51 of the counts 1..400) index(n) returns n "
+                   "(out of range) instead of 0. Linear slice interpolation asks for index(s0 + 1) = "
+                   "index(n) at the seam alpha ~ +-pi, so the gather reads past the trees: the seam "
+                   "pixels lose the second slice's light (open_fog 32 x 32, 194 auto slices: 8 pixels "
+                   "35 % .. 5 % too dark). Fix: integer arithmetic, m = Int32(i) % n; "
+                   "UInt32(select(m < 0, m + n, m))")
+@pytest.mark.parametrize("n", [41, 194, 1000])               # 1000: index(-3000) == 1000
+def test_slices_index_wraps_float32_trap(n):
+    i = np.arange(-3 * n - 2, 3 * n + 3)
+    full = Slices(n, -math.pi, TWO_PI / n, True, (0.0, 1.0))
+    assert np.array_equal(to_np(full.index(mi.Int32(i))).astype(int), np.mod(i, n))
+
+
 def test_auto_slice_count_grows_with_resolution(scene_path):
     from epi_scatter.scene import load_scene
     counts = []

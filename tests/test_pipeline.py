@@ -64,7 +64,7 @@ def quadrature_image(setup, res, base_at_camera=False):
 def test_unoccluded_fog_vs_quadrature(kind):
     """No occluder, sigma_t > 0: render() against the quadrature in t from the near clip to the
     far clip (near clip 1e-4 here, so that where the camera-side attenuation starts does not
-    matter, see the xfail test below). Measured relative error, max / median: isotropic
+    matter, see the next tests). Measured relative error, max / median: isotropic
     1.0e-3 / 7e-5, HG g = 0.5 6.4e-4 / 2e-4, chromatic 1.1e-3 / 9e-5; the max is the pixel
     nearest the light (beta = 0.012), the rank-4 tables' error (rank 16: 1.7e-4)."""
     res = 16
@@ -78,25 +78,22 @@ def test_unoccluded_fog_vs_quadrature(kind):
 
 
 def test_open_fog_default_near_clip_vs_quadrature(small_setup):
-    """open_fog as shipped (near clip 0.01): within 2.5e-3 (measured 1.9e-3, of which the
-    near-clip attenuation is 1.6e-3)."""
+    """open_fog as shipped (near clip 0.01): measured max relative error 1.0e-3 (the pixel
+    nearest the light; 1.9e-3 before the near-clip fix 42d0f12)."""
     setup = small_setup("open_fog", 16)
     r = render(setup, Settings(slices=64, gamma_samples=256))
     rel = np.abs(r.inscatter / quadrature_image(setup, 16) - 1)
-    assert rel.max() <= 2.5e-3, rel.max()
+    assert rel.max() <= 1.5e-3, rel.max()
 
 
-@pytest.mark.xfail(strict=True, reason="bug: the in-scatter attenuates the camera side from the "
-                   "camera position C (kernel exp(-sigma_t (t + d_l)), t from C) while the ray and "
-                   "volpath start at the near-clip origin o: too dark by exp(-sigma_t |o - C|) "
-                   "(7 % at near clip 0.5, sigma_t 0.15). Fix: multiply L_in by "
-                   "exp(sigma_t * rays.start) per channel (integrate/pipeline)")
 def test_camera_side_attenuation_starts_at_near_clip():
+    """Near clip 0.5: the camera-side attenuation starts at the ray origin, as in volpath
+    (before 42d0f12 it started at the camera: 8 % too dark here). Measured 1.4e-4."""
     res = 8
     setup = fog_setup(near_clip=0.5, res=res)
     r = render(setup, Settings(slices=64, gamma_samples=256))
     rel = np.abs(r.inscatter / quadrature_image(setup, res) - 1)
-    assert rel.max() <= 1e-3, rel.max()
+    assert rel.max() <= 5e-4, rel.max()
 
 
 def _light_near_camera(offset, res=8):
@@ -105,10 +102,10 @@ def _light_near_camera(offset, res=8):
     return setup_of(scene_dict(cam, point_light((offset, 0.0, 6.0 - offset), 20.0)))
 
 
-@pytest.mark.parametrize("offset,tol", [(1e-3, 0.02), (0.05, 2.5e-3)])
+@pytest.mark.parametrize("offset,tol", [(1e-3, 0.025), (0.05, 1e-4)])
 def test_light_close_to_the_camera(offset, tol):
-    """D -> 0 (DESIGN §2 singular places): measured worst ratio to the quadrature 0.983 at
-    D = 1.4e-3, 0.9983 at D = 0.07 (the near-clip attenuation)."""
+    """D -> 0 (DESIGN §2 singular places): measured ratio to the quadrature 0.984 .. 0.997 at
+    D = 1.4e-3 (the segment starts at u ~ 0.99, the tables' last cells), 1 +- 7e-6 at D = 0.07."""
     setup = _light_near_camera(offset)
     r = render(setup, Settings(slices=64, gamma_samples=256))
     rel = np.abs(r.inscatter / quadrature_image(setup, 8) - 1)
@@ -220,6 +217,19 @@ def test_nearest_and_linear_slices(small_setup):
     diff = np.abs(near.inscatter - lin.inscatter)
     assert diff.max() > 0                                      # the setting is used
     assert diff.mean() < 0.1 * lin.inscatter.mean()
+
+
+@pytest.mark.parametrize("n", [64, 100])
+def test_linear_slices_across_the_seam(scene_path, n):
+    """No occluder: linear and nearest slices must agree, also for the pixels between the last
+    slice and slice 0 (alpha ~ +-pi) on the full circle. (For the slice counts that hit the
+    float32 trap of Slices.index see test_radiance.py::test_closed_form_across_the_seam.)"""
+    setup = load_scene(scene_path("open_fog"), res=32)
+    lin = render(setup, Settings(slices=n, gamma_samples=64))
+    near = render(setup, Settings(slices=n, gamma_samples=64, slice_interpolation="nearest"))
+    seam = lin.stages["slice"] > n - 1
+    assert seam.any()
+    np.testing.assert_allclose(lin.inscatter, near.inscatter, rtol=1e-5)
 
 
 def test_subpixels_equal_box_filtered_double_resolution(scene_path):
