@@ -232,8 +232,8 @@ def test_slices_index_wraps_brute_force(n):
                    "floor(Float(i) / n) in float32, and Dr.Jit divides by multiplying with 1/n: "
                    "for n = 41, 47, 55, 61, 82, ..., 194 (51 of the counts 1..400) index(n) returns n "
                    "(out of range) instead of 0. Linear slice interpolation asks for index(s0 + 1) = "
-                   "index(n) at the seam alpha ~ +-pi, so the gather reads past the trees: the seam "
-                   "pixels lose the second slice's light (open_fog 32 x 32, 194 auto slices: 8 pixels "
+                   "index(n) at the seam alpha ~ +-pi: the seam pixels read slice n's tree out "
+                   "of bounds (undefined; seen: open_fog 32 x 32, 194 auto slices, 8 seam pixels "
                    "35 % .. 5 % too dark). Fix: integer arithmetic, m = Int32(i) % n; "
                    "UInt32(select(m < 0, m + n, m))")
 @pytest.mark.parametrize("n", [41, 194, 1000])               # 1000: index(-3000) == 1000

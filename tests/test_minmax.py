@@ -1,5 +1,6 @@
 """epi_scatter.minmax: node min/max against a numpy per-node reduction, and the traversal's lit
 intervals against a brute-force numpy scan of the leaves (lit iff B > beta), on random trees."""
+import inspect
 import math
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
@@ -52,31 +53,40 @@ PROBES = [(lambda g: np.ones_like(g), lambda g: g, lambda g: g),
           (lambda g: 3 * np.cos(3 * g), lambda g: np.sin(3 * g), lambda g: dr.sin(3 * g))]
 
 
-def brute_traverse(B, W, dg, picks, beta, gmin, gmax):
+def brute_traverse(B, W, dg, picks, beta, gmin, gmax, resolve=None):
     """numpy scan of the leaves: per lane, Int w F' over [gmin, gmax] for each probe, and the
     number of lit runs (w turning non-zero), with the light weight of leaf j
-    ``w_j = sum over picked slices of weight * (B[s, j] > beta) * W[s, j]``.
+    ``w_j = sum over picked slices of weight * (B[s, j] > beta) * W[s, j]``; with ``resolve``
+    (numpy f(gamma)), a leaf where the picked slices disagree takes f(leaf centre) instead.
+    Also returns whether any leaf in the window had disagreeing slices.
     """
     n = B.shape[1]
     ints = np.zeros((len(PROBES), beta.size))
     runs = np.zeros(beta.size, int)
     w_prev = np.zeros(beta.size)
+    mixed = np.zeros(beta.size, bool)
     for j in range(n):
         lo, hi = np.maximum(j * dg, gmin), np.minimum((j + 1) * dg, gmax)
         inside = hi > lo
         w = np.zeros(beta.size)
+        lits = []
         for sl, weight in picks:
             lw = np.ones(beta.size) if W is None else W[sl, j]
-            w += weight * np.where(B[sl, j] > beta, lw, 0.0)
+            lits.append(B[sl, j] > beta)
+            w += weight * np.where(lits[-1], lw, 0.0)
+        disagree = inside & np.any([lt != lits[0] for lt in lits], axis=0)
+        mixed |= disagree
+        if resolve is not None:
+            w = np.where(disagree, resolve(np.full(beta.size, (j + 0.5) * dg)), w)
         w = np.where(inside, w, 0.0)
         for p, (_, F, _) in enumerate(PROBES):
             ints[p] += np.where(inside, w * (F(hi) - F(lo)), 0.0)
         runs += inside & (w != 0) & (w_prev == 0)
         w_prev = np.where(inside, w, w_prev)
-    return ints, runs
+    return ints, runs, mixed
 
 
-def run_traverse(tree, rect, picks, beta, gmin, gmax):
+def run_traverse(tree, rect, picks, beta, gmin, gmax, resolve=None):
     """traverse() with an accumulator of the probes' F, checking that every point it is given
     lies in [gamma_min, gamma_max]."""
     g0, g1 = mi.Float(gmin.astype(np.float32)), mi.Float(gmax.astype(np.float32))
@@ -91,27 +101,36 @@ def run_traverse(tree, rect, picks, beta, gmin, gmax):
     acc0 = tuple(dr.zeros(mi.Float, width) for _ in PROBES) + (dr.zeros(mi.Bool, width),)
     dpicks = [(mi.UInt32(np.asarray(sl).astype(np.uint32)), mi.Float(np.float32(1.0) * w))
               for sl, w in picks]
+    extra = {} if resolve is None else {"resolve": resolve}
     walk = traverse(tree, rect, dpicks, mi.Float(beta.astype(np.float32)), g0, g1, acc0,
-                    accumulate)
+                    accumulate, **extra)
     if hasattr(walk, "acc"):                                  # a Walk record
         acc, runs, it, done = walk.acc, walk.lit_runs, walk.iterations, walk.finished
+        run_traverse.mixed = to_np(walk.mixed).astype(bool) if hasattr(walk, "mixed") else None
     else:                                                     # (acc, lit_runs, iterations, finished)
         acc, runs, it, done = walk
+        run_traverse.mixed = None
     *vals, bad = acc
     return (np.stack([to_np(v) for v in vals]), to_np(runs).astype(int),
             to_np(bad).astype(bool), to_np(it).astype(int), to_np(done).astype(bool))
 
 
-def check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n):
-    ints, runs, bad, it, done = run_traverse(tree, rect, picks, beta, gmin, gmax)
+def check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n, resolve=None):
+    """``resolve``: (Dr.Jit, numpy) versions of a weight f(gamma), or None."""
+    ints, runs, bad, it, done = run_traverse(tree, rect, picks, beta, gmin, gmax,
+                                             None if resolve is None else resolve[0])
     f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
-    ref, ref_runs = brute_traverse(f32(B), None if W is None else f32(W), np.float32(rect.dgamma),
-                                   [(sl, f32(w)) for sl, w in picks], f32(beta), f32(gmin),
-                                   f32(gmax))
+    ref, ref_runs, mixed = brute_traverse(f32(B), None if W is None else f32(W),
+                                          np.float32(rect.dgamma),
+                                          [(sl, f32(w)) for sl, w in picks], f32(beta),
+                                          f32(gmin), f32(gmax),
+                                          None if resolve is None else resolve[1])
     assert not bad.any(), "a breakpoint outside [gamma_min, gamma_max]"
     np.testing.assert_allclose(ints, ref, atol=1e-4)
     assert np.array_equal(runs, ref_runs)
     assert done.all() and it.max() <= 2 * n
+    if run_traverse.mixed is not None:
+        assert np.array_equal(run_traverse.mixed, mixed)
     return ref, ref_runs, it
 
 
@@ -187,6 +206,30 @@ def test_traverse_two_blended_slices_vs_brute_force_scan(rng, n):
     f[:100] = 0.0                                            # exactly on a slice
     picks = [(sl, 1.0 - f), ((sl + 1) % S, f)]
     check_against_brute_force(tree, rect, B, None, picks, beta, gmin, gmax, n)
+
+
+@pytest.mark.skipif("resolve" not in inspect.signature(traverse).parameters,
+                    reason="traverse has no resolve callback")
+@pytest.mark.parametrize("n", [16, 128])
+def test_traverse_resolve_disagreeing_leaves_vs_brute_force(rng, n):
+    """With ``resolve``, every leaf where the two blended slices disagree takes resolve's
+    weight at the leaf centre; leaves where they agree keep the blend."""
+    S, lanes, gr = 6, 2000, 2.9
+    B = random_B(rng, S, n)
+    rect = make_rect(B, gamma_range=gr)
+    tree = build_tree(rect)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    f = rng.uniform(size=lanes)
+    picks = [(sl, 1.0 - f), ((sl + 1) % S, f)]
+    resolve = (lambda g, active: 0.5 + 0.4 * dr.sin(7.0 * g),
+               lambda g: 0.5 + 0.4 * np.sin(7.0 * np.float32(g)))
+    ref, runs, it = check_against_brute_force(tree, rect, B, None, picks, beta, gmin, gmax, n,
+                                              resolve)
+    # the resolved answer differs from the plain blend somewhere (the test can fail)
+    plain, _, _ = brute_traverse(B.astype(np.float32), None, np.float32(rect.dgamma), picks,
+                                 beta.astype(np.float32), gmin.astype(np.float32),
+                                 gmax.astype(np.float32))
+    assert np.abs(plain - ref).max() > 1e-2
 
 
 @pytest.mark.parametrize("two", [False, True])

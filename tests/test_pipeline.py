@@ -258,7 +258,8 @@ def test_resample_mode(small_setup):
 # ------------------------------------------------------------------------------------------
 def test_accuracy_vs_oracle_shafts_point(small_setup):
     """shafts_point at 32 x 32, default settings: in-scatter relMSE vs the quadrature oracle
-    (1024 steps, pixel centres). Measured 1.08e-4 (full image 1.00e-4; 'nearest' slices 4.1e-4).
+    (1024 steps, pixel centres). Measured 1.4e-5 at 826803e (exact edges; full image 1.4e-5,
+    'nearest' slices 4.1e-4); 1.1e-4 at 59c86ab, 2.1e-4 with an earlier pipeline and oracle.
     """
     from validation import metrics
     from validation.oracle import render_oracle
