@@ -67,4 +67,6 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1) -> CameraRays:
     atten = dr.exp(-sig * (dr.select(hit, si.t, 0.0) + dist))
     surface = dr.select(visible, f * vec3(light.intensity, mi.Color3f) * spot_weight(light, -wl)
                         * atten / dr.square(dist), 0.0)
-    return CameraRays(ray.d, start, depth, surface, cam.width, cam.height, subpixels)
+    rays = CameraRays(ray.d, start, depth, surface, cam.width, cam.height, subpixels)
+    dr.eval(rays.direction, rays.start, rays.depth, rays.surface)   # no reference to the scene
+    return rays

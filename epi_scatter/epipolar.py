@@ -97,19 +97,25 @@ class Slices:
         """Valid slice index for an integer coordinate (wraps on the full circle, else clamps)."""
         n = self.count
         if self.full_circle:
-            return mi.UInt32(mi.Int32(i) - n * mi.Int32(dr.floor(mi.Float(mi.Int32(i)) / n)))
+            m = mi.Int32(i) % n                       # integer arithmetic: no float32 rounding
+            return mi.UInt32(dr.select(m < 0, m + n, m))
         return mi.UInt32(dr.clip(mi.Int32(i), 0, n - 1))
+
+
+def _film_directions(sensor, u, v) -> np.ndarray:
+    """Unit world directions (N x 3) of camera rays through film points (u, v) in [0, 1]^2."""
+    p = mi.Point2f(mi.Float(np.asarray(u, np.float32)), mi.Float(np.asarray(v, np.float32)))
+    ray, _ = sensor.sample_ray(0.0, 0.0, p, mi.Point2f(0.5))
+    d = np.array(ray.d, dtype=np.float64).T
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 def _film_border_directions(sensor, samples_per_edge: int) -> np.ndarray:
     """Unit world directions of camera rays through points on the film's border."""
     s = np.linspace(0.0, 1.0, samples_per_edge)
     z, o = np.zeros_like(s), np.ones_like(s)
-    u = np.concatenate([s, o, s[::-1], z])
-    v = np.concatenate([z, s, o, s[::-1]])
-    ray, _ = sensor.sample_ray(0.0, 0.0, mi.Point2f(mi.Float(u), mi.Float(v)), mi.Point2f(0.5))
-    d = np.array(ray.d, dtype=np.float64).T
-    return d / np.linalg.norm(d, axis=1, keepdims=True)
+    return _film_directions(sensor, np.concatenate([s, o, s[::-1], z]),
+                            np.concatenate([z, s, o, s[::-1]]))
 
 
 def _film_position(camera, direction):
@@ -131,17 +137,26 @@ def _on_screen(camera, direction) -> bool:
 
 
 MAX_AUTO_SLICES = 8192
+GRADIENT_GRID = 9      # film points per axis where the auto slice count measures d alpha / d pixel
 
 
-def auto_slice_count(frame: Frame, camera, arc: float, spacing: float) -> int:
+def auto_slice_count(frame: Frame, camera, sensor, arc: float, spacing: float) -> int:
     """Slices such that neighbours are at most ``spacing`` pixels apart anywhere on screen:
-    ``arc * R_max / spacing``, R_max the largest epipole-to-corner distance in pixels."""
-    p = _film_position(camera, frame.a)
-    if p is None:
+    ``arc / (spacing * min |grad alpha|)``, the gradient (radians per pixel) measured by
+    central differences on a grid of film points that includes the corners (where it is
+    smallest when the epipole is at a finite place)."""
+    g = np.linspace(0.0, 1.0, GRADIENT_GRID)
+    u, v = (a.ravel() for a in np.meshgrid(g, g))
+    du, dv = 1.0 / camera.width, 1.0 / camera.height          # one pixel
+    pts = [(u + du, v), (u - du, v), (u, v + dv), (u, v - dv)]
+    a = [np.arctan2(d @ frame.e2, d @ frame.e1) for d in
+         (_film_directions(sensor, *p) for p in pts)]
+    wrap = lambda x: (x + math.pi) % TWO_PI - math.pi          # noqa: E731
+    grad = np.hypot(wrap(a[0] - a[1]), wrap(a[2] - a[3])) / 2.0
+    least = float(grad.min())
+    if least <= arc / (spacing * MAX_AUTO_SLICES):
         return MAX_AUTO_SLICES
-    r = max(math.hypot(p[0] - sx * camera.width / 2, p[1] - sy * camera.height / 2)
-            for sx in (-1, 1) for sy in (-1, 1))
-    return int(min(MAX_AUTO_SLICES, max(16, math.ceil(arc * r / spacing))))
+    return int(min(MAX_AUTO_SLICES, max(16, math.ceil(arc / (spacing * least)))))
 
 
 def screen_slices(frame: Frame, camera, sensor, count: int | None, spacing: float = 1.0) -> Slices:
@@ -162,5 +177,5 @@ def screen_slices(frame: Frame, camera, sensor, count: int | None, spacing: floa
         gaps = np.diff(np.concatenate([srt, srt[:1] + TWO_PI]))
         k = int(np.argmax(gaps))                     # the arc not covered follows srt[k]
         start, width = srt[(k + 1) % srt.size] - margin, TWO_PI - gaps[k] + 2 * margin
-    count = count or auto_slice_count(frame, camera, width, spacing)
+    count = count or auto_slice_count(frame, camera, sensor, width, spacing)
     return Slices(count, float(start), float(width / count), epi or anti, (beta_lo, beta_hi))

@@ -83,8 +83,9 @@ def render_shadow_map(scene: mi.Scene, light, res: int) -> ShadowMap:
     rows = [mi.Vector3f(*(dr.gather(mi.Float, mi.Float(faces[:, r, c].astype(np.float32)), face)
                           for c in range(3))) for r in range(3)]
     d = dr.normalize(rows[2] + x * rows[0] + y * rows[1])
-    return ShadowMap(trace_distance(scene, light.position, d), faces, tan_half, res,
-                     np.asarray(light.position))
+    distance = trace_distance(scene, light.position, d)
+    dr.eval(distance)            # the map must not keep a reference to the scene's BVH
+    return ShadowMap(distance, faces, tan_half, res, np.asarray(light.position))
 
 
 def trace_distance(scene: mi.Scene, origin, d: mi.Vector3f, active=True) -> mi.Float:

@@ -174,10 +174,6 @@ print(float(np.array(rays.surface).sum()), float(np.array(rays.depth).sum()))
 """
 
 
-@pytest.mark.xfail(strict=True, reason="bug: trace_camera returns unevaluated Dr.Jit arrays that "
-                   "reference the Mitsuba scene (BVH, BSDF pointers); evaluating them after the "
-                   "SceneSetup is freed segfaults. Fix: dr.eval(ray.d, start, depth, surface) "
-                   "before returning CameraRays")
 def test_camera_rays_outlive_the_scene():
     code = LIFETIME_SCRIPT.format(tests=str(Path(__file__).resolve().parent))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -228,14 +228,6 @@ def test_slices_index_wraps_brute_force(n):
 
 
 # float32: k n * (1 / n) < k for these n (41, 47, 55, 61, 82, ... 13 % of all counts, k = 1)
-@pytest.mark.xfail(strict=True, reason="bug: Slices.index (epipolar.py, full circle) computes "
-                   "floor(Float(i) / n) in float32, and Dr.Jit divides by multiplying with 1/n: "
-                   "for n = 41, 47, 55, 61, 82, ..., 194 (51 of the counts 1..400) index(n) returns n "
-                   "(out of range) instead of 0. Linear slice interpolation asks for index(s0 + 1) = "
-                   "index(n) at the seam alpha ~ +-pi: the seam pixels read slice n's tree out "
-                   "of bounds (undefined; seen: open_fog 32 x 32, 194 auto slices, 8 seam pixels "
-                   "35 % .. 5 % too dark). Fix: integer arithmetic, m = Int32(i) % n; "
-                   "UInt32(select(m < 0, m + n, m))")
 @pytest.mark.parametrize("n", [41, 194, 1000])               # 1000: index(-3000) == 1000
 def test_slices_index_wraps_float32_trap(n):
     i = np.arange(-3 * n - 2, 3 * n + 3)
@@ -293,13 +285,6 @@ def test_auto_slice_count_not_wasteful(uv):
     assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"
 
 
-@pytest.mark.xfail(strict=True, reason="bug (performance): auto_slice_count uses arc * R_max with R_max "
-                   "the epipole-to-corner distance on the film; when the light is (nearly) parallel to "
-                   "the film the epipole is far away and the count hits MAX_AUTO_SLICES = 8192 (light "
-                   "exactly to the side, 327x more slices than 1-pixel spacing needs) or 1197 (47x, a "
-                   "light 1.1 deg off the film plane) on a 40 x 24 image. Fix: size the count from the "
-                   "film-plane gradient of alpha, count = arc / (spacing * min over the film of "
-                   "|grad alpha|) (finite differences of alpha at the border samples)")
 @pytest.mark.parametrize("z", [4.0, 3.9])
 def test_auto_slice_count_light_beside_the_camera(z):
     setup = _setup_with_light([5.0, 1.0, z], origin=(0, 1, 4), target=(0, 1, 0))

@@ -178,9 +178,6 @@ print(float(np.array(sm.distance)[0]))
 """
 
 
-@pytest.mark.xfail(strict=True, reason="bug: render_shadow_map returns an unevaluated distance "
-                   "that references the scene's BVH; evaluating it after the scene is freed "
-                   "segfaults. Fix: dr.eval(distance) in trace_distance / render_shadow_map")
 def test_shadow_map_outlives_the_scene():
     code = LIFETIME_SCRIPT.format(tests=str(Path(__file__).resolve().parent))
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
