@@ -10,12 +10,18 @@ import OpenEXR
 CHANNELS = {1: ("Y",), 3: ("R", "G", "B")}
 
 
-def write_exr(path, image, **header) -> None:
+def write_exr(path, image, half: bool = False, **header) -> None:
     """Write an HxW or HxWx{1,3} float image; extra ``header`` items become string attributes.
 
-    The file appears only when complete (temporary file in the same folder, then rename).
+    ``half``: 16-bit floats (relative precision 2^-11 = 4.9e-4, largest 65504), half the
+    size; for references whose noise or tolerance is far above that. The file appears only
+    when complete (temporary file in the same folder, then rename).
     """
     img = np.asarray(image, dtype=np.float32)
+    if half and not np.all(np.abs(img[np.isfinite(img)]) <= 65504):
+        raise ValueError(f"write_exr({path}, half=True): values beyond the half-float range")
+    if half:
+        img = img.astype(np.float16)
     if img.ndim == 2:
         img = img[..., None]
     if img.ndim != 3 or img.shape[2] not in CHANNELS:

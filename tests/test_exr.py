@@ -29,3 +29,12 @@ def test_bad_shape_leaves_no_file(tmp_path):
 def test_missing_file_is_clear(tmp_path):
     with pytest.raises(FileNotFoundError, match="EXR file not found"):
         read_exr(tmp_path / "nope.exr")
+
+
+def test_half_round_trip_within_half_precision(tmp_path):
+    img = np.random.default_rng(2).uniform(1e-3, 100, (6, 5, 3)).astype(np.float32)
+    p = tmp_path / "h.exr"
+    write_exr(p, img, half=True)
+    np.testing.assert_allclose(read_exr(p), img, rtol=2.0 ** -11)
+    with pytest.raises(ValueError, match="half-float range"):
+        write_exr(tmp_path / "big.exr", img * 1e4, half=True)
