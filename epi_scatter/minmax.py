@@ -51,7 +51,7 @@ def build_tree(rect: Rectified) -> MinMaxTree:
     if rect.weight is not None:
         ramp = (rect.weight > 0) & (rect.weight < 1)
         lo, hi = dr.select(ramp, -dr.inf, lo), dr.select(ramp, dr.inf, hi)
-    nodes = dr.zeros(mi.Float, S * 2 * n * 2)
+    nodes = dr.empty(mi.Float, S * 2 * n * 2)     # every node but the unused node 0 is written
     count = n
     while count >= 1:                 # level of `count` nodes per slice, from the leaves up
         if count < n:                 # reduce the level below: a fresh array, no in-place update
@@ -72,12 +72,12 @@ def build_tree(rect: Rectified) -> MinMaxTree:
 class Walk:
     """Result of ``traverse``, per view ray."""
     DRJIT_STRUCT = {"acc": tuple, "lit_runs": mi.UInt32, "iterations": mi.UInt32,
-                    "finished": mi.Bool, "mixed": mi.Bool}
+                    "finished": mi.Bool, "mixed": mi.UInt32}
     acc: tuple               # what ``accumulate`` folded
     lit_runs: mi.UInt32      # maximal runs with light weight > 0
     iterations: mi.UInt32    # nodes visited
     finished: mi.Bool        # False: stopped by the iteration bound (corrupt tree)
-    mixed: mi.Bool           # some taken node had slices that disagree
+    mixed: mi.UInt32         # leaves in taken nodes where the slices disagree
 
 
 def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
@@ -139,7 +139,7 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
             take = live & ((uniform & agree) | leaf)
             exact = take & ~agree
             w = dr.select(exact, resolve((mi.Float(lo) + 0.5) * dg, exact), w)
-        mixed |= take & ~agree
+        mixed += dr.select(take & ~agree, span, 0)
         change = take & (w != w_prev)
         acc = accumulate(acc, glo, w_prev - w, change)
         runs += mi.UInt32(change & (w_prev == 0))
@@ -152,8 +152,9 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
         return k, w_prev, end, runs, it + 1, mixed, acc
 
     width = dr.width(beta)
-    zf, zu = dr.zeros(mi.Float, width), dr.zeros(mi.UInt32, width)
-    state = (dr.full(mi.UInt32, 1, width), zf, zf, zu, zu, dr.zeros(mi.Bool, width), acc)
+    zf = lambda: dr.zeros(mi.Float, width)     # noqa: E731  (distinct arrays: += is in place)
+    zu = lambda: dr.zeros(mi.UInt32, width)    # noqa: E731
+    state = (dr.full(mi.UInt32, 1, width), zf(), zf(), zu(), zu(), zu(), acc)
     k, w_prev, end, runs, it, mixed, acc = dr.while_loop(state, cond, body, label="minmax_traverse")
     acc = accumulate(acc, end, w_prev, w_prev != 0)
     walk = Walk(acc, runs, it, k == 0, mixed)

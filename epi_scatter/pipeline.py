@@ -164,7 +164,8 @@ def render(scene, settings: Settings | None = None) -> Result:
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,
                        slice=slices.coordinate(alpha), intervals=ins.intervals,
-                       iterations=ins.iterations, unfinished=ins.unfinished)
+                       iterations=ins.iterations, unfinished=ins.unfinished,
+                       mixed_leaves=ins.mixed)
         S, g = slices.count, settings.gamma_samples
         stages.update(rectified=np.asarray(rect.B).reshape(S, g),
                       minmax_min=np.asarray(tree.nodes)[0::2].reshape(S, 2 * g),

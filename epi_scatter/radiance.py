@@ -32,6 +32,7 @@ class Inscatter:
     intervals: mi.UInt32     # lit runs found along the ray
     iterations: mi.UInt32    # tree nodes visited
     unfinished: mi.Bool      # traversal stopped by its iteration bound (corrupt tree)
+    mixed: mi.UInt32         # leaves along the ray where the two blended slices disagree
     resolved: int            # rays walked again with their own light rays traced
 
 
@@ -63,9 +64,10 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians).
 
     With ``scene`` and ``light`` (and ``interpolate``), the rays along which the two blended
-    slices disagree are walked a second time, and each leaf where they disagree takes the
-    visibility of the ray's own light ray at the leaf centre (traced): an edge that runs
-    between two slices is then placed exactly instead of blended.
+    slices disagree (an edge that runs between two slices, as the edges of shafts do) are
+    walked a second time, and each leaf where the slices disagree takes the visibility of
+    the ray's own light ray at the leaf centre (traced): such an edge is then placed
+    exactly instead of blended.
     """
     C, r = tables.channels, tables.rank
     nu = tables.G.shape[2]
@@ -110,7 +112,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     acc, intervals, iterations, finished = first.acc, first.lit_runs, first.iterations, first.finished
     resolved = 0
     if interpolate and scene is not None:       # walk the rays with disagreement again, exactly
-        idx = dr.compress(first.mixed)
+        idx = dr.compress(first.mixed > 0)
         resolved = dr.width(idx)
         if resolved:
             again = walk(*(dr.gather(mi.Float, v, idx) for v in rays), True)
@@ -128,7 +130,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     pre = (dr.pi - beta) / (frame.D * dr.maximum(dr.sin(beta), 1e-12)) if frame.D > 0 else mi.Float(0.0)
     k = mi.Color3f(*total) * pre
     radiance = dr.maximum(k * vec3(sigma_s_I, mi.Color3f), 0.0)
-    return Inscatter(radiance, intervals, iterations, unfinished, resolved)
+    return Inscatter(radiance, intervals, iterations, unfinished, first.mixed, resolved)
 
 
 
