@@ -72,16 +72,21 @@ def build_tree(rect: Rectified) -> MinMaxTree:
 class Walk:
     """Result of ``traverse``, per view ray."""
     DRJIT_STRUCT = {"acc": tuple, "lit_runs": mi.UInt32, "iterations": mi.UInt32,
-                    "finished": mi.Bool, "mixed": mi.UInt32}
+                    "finished": mi.Bool, "mixed": mi.UInt32, "mixed_runs": mi.UInt32,
+                    "run_start": list, "run_length": list}
     acc: tuple               # what ``accumulate`` folded
     lit_runs: mi.UInt32      # maximal runs with light weight > 0
     iterations: mi.UInt32    # nodes visited
     finished: mi.Bool        # False: stopped by the iteration bound (corrupt tree)
-    mixed: mi.UInt32         # leaves in taken nodes where the slices disagree
+    mixed: mi.UInt32         # leaves in taken nodes where the slices disagree (node-granular:
+                             # a node straddling gamma_min or gamma_max counts whole)
+    mixed_runs: mi.UInt32    # maximal runs of such leaves
+    run_start: list          # first leaf of each of the first ``record_runs`` runs
+    run_length: list         # their lengths in leaves
 
 
 def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
-             accumulate, resolve=None) -> Walk:
+             accumulate, record_runs: int = 0) -> Walk:
     """Walk the trees of one or two slices along view rays and fold the lit parts into ``acc``.
 
     ``slices`` is ``[(index, weight), ...]`` (one slice, or two blended linearly). Over
@@ -91,21 +96,20 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
     changes, F an antiderivative. ``accumulate(acc, gamma, coeff, active) -> acc`` must add
     ``coeff * F(gamma)``; it is called once per visited node (masked) and once at the end.
     A node is taken whole when it is uniform (``min > beta``: lit, ``max <= beta``: shadowed)
-    in every slice, else its children are visited. With ``resolve(gamma, active) -> w``,
-    nodes where the slices disagree are descended to their leaves, and each such leaf takes
-    the weight ``resolve`` gives at its centre (e.g. the ray's own light ray, traced).
-    Each node is visited at most once: the loop stops within ``2 n`` iterations even for
-    corrupt trees.
+    in every slice, else its children are visited. Leaves of taken nodes where the slices
+    disagree are counted, and the first ``record_runs`` maximal runs of them (consecutive
+    leaves) are returned, so that a caller can correct them. Each node is visited at most
+    once: the loop stops within ``2 n`` iterations even for corrupt trees.
     """
-    n, dg = tree.n_leaves, rect.dgamma
+    n, dg, K = tree.n_leaves, rect.dgamma, record_runs
     bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
     has_weight = rect.weight is not None
     bound = 2 * n
 
-    def cond(k, w_prev, end, runs, it, mixed, acc):
+    def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, acc):
         return (k != 0) & (it < bound)
 
-    def body(k, w_prev, end, runs, it, mixed, acc):
+    def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, acc):
         level = 31 - mi.UInt32(dr.lzcnt(k))
         span = mi.UInt32(n) >> level
         lo = (k - (mi.UInt32(1) << level)) * span
@@ -131,15 +135,17 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
             uniform &= lit | dark
             all_lit &= lit
             all_dark &= dark
-        agree = all_lit | all_dark
         live = ~beyond & ~before
-        if resolve is None:
-            take = live & (uniform | leaf)
-        else:
-            take = live & ((uniform & agree) | leaf)
-            exact = take & ~agree
-            w = dr.select(exact, resolve((mi.Float(lo) + 0.5) * dg, exact), w)
-        mixed += dr.select(take & ~agree, span, 0)
+        take = live & (uniform | leaf)
+        mix = take & ~(all_lit | all_dark)
+        mixed += dr.select(mix, span, 0)
+        fresh = mix & (lo != last)               # not continuing the previous mixed node
+        for q in range(K):
+            starts[q] = dr.select(fresh & (n_mix == q), lo, starts[q])
+            lengths[q] = dr.select(mix & (n_mix - mi.UInt32(~fresh) == q), lengths[q] + span,
+                                   lengths[q])
+        n_mix += mi.UInt32(fresh)
+        last = dr.select(mix, lo + span, dr.select(take, mi.UInt32(0xFFFFFFFF), last))
         change = take & (w != w_prev)
         acc = accumulate(acc, glo, w_prev - w, change)
         runs += mi.UInt32(change & (w_prev == 0))
@@ -149,14 +155,17 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
         up = k >> dr.tzcnt(~k)                   # climb while k is a right child
         skip = dr.select(up == 0, 0, up + 1)
         k = dr.select(beyond, 0, dr.select(descend, 2 * k, skip))
-        return k, w_prev, end, runs, it + 1, mixed, acc
+        return k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, acc
 
     width = dr.width(beta)
     zf = lambda: dr.zeros(mi.Float, width)     # noqa: E731  (distinct arrays: += is in place)
     zu = lambda: dr.zeros(mi.UInt32, width)    # noqa: E731
-    state = (dr.full(mi.UInt32, 1, width), zf(), zf(), zu(), zu(), zu(), acc)
-    k, w_prev, end, runs, it, mixed, acc = dr.while_loop(state, cond, body, label="minmax_traverse")
+    state = (dr.full(mi.UInt32, 1, width), zf(), zf(), zu(), zu(), zu(), zu(),
+             dr.full(mi.UInt32, 0xFFFFFFFF, width), [zu() for _ in range(K)],
+             [zu() for _ in range(K)], acc)
+    k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, acc = dr.while_loop(
+        state, cond, body, label="minmax_traverse")
     acc = accumulate(acc, end, w_prev, w_prev != 0)
-    walk = Walk(acc, runs, it, k == 0, mixed)
+    walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths)
     dr.eval(walk)                # one launch: the loop would otherwise rerun for each output
     return walk

@@ -27,7 +27,7 @@ SLICE_INTERPOLATION = ("linear", "nearest")
 class Settings:
     """Algorithm settings. Defaults give the accuracy the project promises (README)."""
     slices: int | None = None          # epipolar slices over the screen's alpha range (None: auto)
-    slice_spacing: float = 2.0         # auto slices: largest distance between slices, pixels
+    slice_spacing: float = 1.0         # auto slices: largest distance between slices, pixels
     gamma_samples: int = 1024          # rectified samples per slice (power of two: tree leaves)
     rectification: str = "trace"       # "trace" the light rays, or "resample" a shadow map
     shadow_map_size: int = 1024        # texels per face edge (resample mode only)

@@ -6,7 +6,8 @@ The pixel's slice tree gives the lit gamma intervals of its view ray; each lit i
     L_in = sigma_s I (pi - beta) / (D sin beta) * sum_m A_m(beta) * sum_intervals dG_m
 
 and the pixel radiance is ``L_surf + L_in``. The in-scatter is taken from the nearest slice or
-blended linearly between the two nearest slices.
+blended linearly between the two nearest slices; where two blended slices disagree, the ray's
+own light rays decide (``correct_edges``).
 """
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ class Inscatter:
     iterations: mi.UInt32    # tree nodes visited
     unfinished: mi.Bool      # traversal stopped by its iteration bound (corrupt tree)
     mixed: mi.UInt32         # leaves along the ray where the two blended slices disagree
-    resolved: int            # rays walked again with their own light rays traced
+    resolved: int            # rays whose disagreeing leaves were traced (correct_edges)
 
 
 def _lerp_table(table: mi.Float, row: int, n: int, x):
@@ -58,70 +59,114 @@ def _packed(G: np.ndarray):
     return mi.Float(pairs.reshape(-1)), blocks
 
 
+RECORD_RUNS = 8   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
+
+
+def _accumulator(tables: LowRankTables, beta):
+    """``accumulate(acc, gamma, coeff, active)``: acc_m += coeff * G_m(gamma / (pi - beta))."""
+    C, r = tables.channels, tables.rank
+    nu = tables.G.shape[2]
+    G, blocks = _packed(tables.G)
+    inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
+
+    def accumulate(acc, gamma, coeff, active):
+        x = dr.clip(gamma * inv_span * (nu - 1), 0.0, nu - 1.0)
+        i = mi.UInt32(dr.minimum(dr.floor(x), nu - 2.0))
+        f = x - mi.Float(i)
+        out = list(acc)
+        for c in range(C):
+            for b in range(blocks):
+                g0 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2) * blocks + b, active)
+                g1 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2 + 1) * blocks + b, active)
+                for q in range(min(4, r - 4 * b)):
+                    m = c * r + 4 * b + q
+                    out[m] = dr.select(active, dr.fma(coeff, dr.fma(f, g1[q] - g0[q], g0[q]), out[m]),
+                                       out[m])
+        return tuple(out)
+    return accumulate
+
+
+def _picks(slices: Slices, alpha, interpolate: bool):
+    """[(slice index, weight), ...] of each ray: the nearest slice, or the two around it."""
+    s = slices.coordinate(alpha)
+    if not interpolate:
+        return [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0))]
+    s0 = dr.floor(s)
+    return [(slices.index(mi.Int32(s0)), 1.0 - (s - s0)), (slices.index(mi.Int32(s0) + 1), s - s0)]
+
+
+def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, run_start,
+                  run_length, beta, alpha, gamma_min, gamma_max, scene, light):
+    """Per ray, the change of the traversal's sums when every leaf of the runs
+    ``[run_start, run_start + run_length)`` (where the blended slices disagree) takes the
+    visibility of the ray's own light ray at the leaf centre (traced) instead of the blend:
+    ``(w_exact - w_blend) (G(u_hi) - G(u_lo))`` summed over those leaves."""
+    dg, n = rect.dgamma, rect.n_gamma
+    accumulate = _accumulator(tables, beta)
+    total = sum(run_length, mi.UInt32(0))
+
+    def cond(t, acc):
+        return t < total
+
+    def body(t, acc):
+        leaf, first = mi.UInt32(0), mi.UInt32(0)
+        for start, length in zip(run_start, run_length):
+            here = (t >= first) & (t < first + length)
+            leaf = dr.select(here, start + (t - first), leaf)
+            first += length
+        glo = dr.maximum(mi.Float(leaf) * dg, gamma_min)
+        ghi = dr.minimum(mi.Float(leaf + 1) * dg, gamma_max)
+        active = ghi > glo
+        blend = mi.Float(0.0)
+        for i, weight in picks:
+            b = dr.gather(mi.Float, rect.B, i * n + leaf, active)
+            lw = dr.gather(mi.Float, rect.weight, i * n + leaf, active) if rect.weight is not None else 1.0
+            blend += dr.select(b > beta, weight * lw, 0.0)
+        g = (mi.Float(leaf) + 0.5) * dg
+        d = light_direction(frame, alpha, g)
+        lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), g)
+        delta = dr.select(lit, spot_weight(light, d), 0.0) - blend
+        acc = accumulate(acc, ghi, delta, active)
+        acc = accumulate(acc, glo, -delta, active)
+        return t + 1, acc
+
+    acc = tuple(dr.zeros(mi.Float, dr.width(beta)) for _ in range(tables.channels * tables.rank))
+    _, acc = dr.while_loop((dr.zeros(mi.UInt32, dr.width(beta)), acc), cond, body,
+                           label="correct_edges")
+    return acc
+
+
 def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
               tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
               interpolate: bool = True, scene=None, light=None) -> Inscatter:
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians).
 
-    With ``scene`` and ``light`` (and ``interpolate``), the rays along which the two blended
-    slices disagree (an edge that runs between two slices, as the edges of shafts do) are
-    walked a second time, and each leaf where the slices disagree takes the visibility of
-    the ray's own light ray at the leaf centre (traced): such an edge is then placed
-    exactly instead of blended.
+    With ``scene`` and ``light`` (and ``interpolate``), the leaves where the two blended slices
+    disagree (an edge that runs between two slices, as the edges of shafts do) take the
+    visibility of the ray's own light ray (``correct_edges``, on the rays that have such
+    leaves only): the edge is then placed exactly instead of blended.
     """
     C, r = tables.channels, tables.rank
-    nu = tables.G.shape[2]
-    G, blocks = _packed(tables.G)
     A = mi.Float(tables.A.reshape(-1).astype(np.float32))
-
-    def walk(beta, alpha, gamma_min, gamma_max, exact: bool):
-        inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
-
-        def accumulate(acc, gamma, coeff, active):      # acc_m += coeff * G_m(u(gamma))
-            x = dr.clip(gamma * inv_span * (nu - 1), 0.0, nu - 1.0)
-            i = mi.UInt32(dr.minimum(dr.floor(x), nu - 2.0))
-            f = x - mi.Float(i)
-            out = list(acc)
-            for c in range(C):
-                for b in range(blocks):
-                    g0 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2) * blocks + b, active)
-                    g1 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2 + 1) * blocks + b, active)
-                    for q in range(min(4, r - 4 * b)):
-                        m = c * r + 4 * b + q
-                        out[m] = dr.select(active, dr.fma(coeff, dr.fma(f, g1[q] - g0[q], g0[q]), out[m]), out[m])
-            return tuple(out)
-
-        def resolve(gamma, active):              # weight of the view ray's own light ray
-            d = light_direction(frame, alpha, gamma)
-            lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), gamma)
-            return dr.select(lit, spot_weight(light, d), 0.0)
-
-        s = slices.coordinate(alpha)
-        if interpolate:
-            s0 = dr.floor(s)
-            picks = [(slices.index(mi.Int32(s0)), 1.0 - (s - s0)),
-                     (slices.index(mi.Int32(s0) + 1), s - s0)]
-        else:
-            picks = [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0))]
-        acc = tuple(dr.zeros(mi.Float, dr.width(beta)) for _ in range(C * r))
-        return traverse(tree, rect, picks, beta, gamma_min, gamma_max, acc, accumulate,
-                        resolve if exact else None)
-
-    rays = (beta, alpha, gamma_min, gamma_max)
-    first = walk(*rays, False)
-    acc, intervals, iterations, finished = first.acc, first.lit_runs, first.iterations, first.finished
+    K = RECORD_RUNS if interpolate and scene is not None else 0
+    first = traverse(tree, rect, _picks(slices, alpha, interpolate), beta, gamma_min, gamma_max,
+                     tuple(dr.zeros(mi.Float, dr.width(beta)) for _ in range(C * r)),
+                     _accumulator(tables, beta), K)
+    acc = first.acc
     resolved = 0
-    if interpolate and scene is not None:       # walk the rays with disagreement again, exactly
+    if K:
         idx = dr.compress(first.mixed > 0)
         resolved = dr.width(idx)
         if resolved:
-            again = walk(*(dr.gather(mi.Float, v, idx) for v in rays), True)
-            for a, a2 in zip(acc, again.acc):
-                dr.scatter(a, a2, idx)
-            dr.scatter(intervals, again.lit_runs, idx)
-            dr.scatter(iterations, dr.gather(mi.UInt32, iterations, idx) + again.iterations, idx)
-            dr.scatter(finished, again.finished, idx)
-    unfinished = ~finished
+            sub = [dr.gather(mi.Float, v, idx) for v in (beta, alpha, gamma_min, gamma_max)]
+            runs = [[dr.gather(mi.UInt32, v, idx) for v in vs]
+                    for vs in (first.run_start, first.run_length)]
+            delta = correct_edges(frame, rect, tables, _picks(slices, sub[1], True), *runs, *sub,
+                                  scene, light)
+            acc = tuple(mi.Float(a) for a in acc)
+            for a, da in zip(acc, delta):
+                dr.scatter_add(a, da, idx)
+    intervals, iterations, unfinished = first.lit_runs, first.iterations, ~first.finished
     fb = (beta - tables.beta0) / tables.dbeta
     nb = tables.A.shape[2]
     total = [sum(_lerp_table(A, c * r + m, nb, fb) * acc[c * r + m] for m in range(r)) for c in range(C)]

@@ -1,6 +1,5 @@
 """epi_scatter.minmax: node min/max against a numpy per-node reduction, and the traversal's lit
 intervals against a brute-force numpy scan of the leaves (lit iff B > beta), on random trees."""
-import inspect
 import math
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
@@ -208,28 +207,48 @@ def test_traverse_two_blended_slices_vs_brute_force_scan(rng, n):
     check_against_brute_force(tree, rect, B, None, picks, beta, gmin, gmax, n)
 
 
-@pytest.mark.skipif("resolve" not in inspect.signature(traverse).parameters,
-                    reason="traverse has no resolve callback")
 @pytest.mark.parametrize("n", [16, 128])
-def test_traverse_resolve_disagreeing_leaves_vs_brute_force(rng, n):
-    """With ``resolve``, every leaf where the two blended slices disagree takes resolve's
-    weight at the leaf centre; leaves where they agree keep the blend."""
-    S, lanes, gr = 6, 2000, 2.9
+def test_traverse_records_disagreeing_leaves_vs_brute_force(rng, n):
+    """With ``record_runs=K`` the walk lists, as runs of consecutive leaves, every leaf in
+    [gamma_min, gamma_max] where the two blended slices disagree (while at most K runs are
+    needed), and counts them; runs are node-granular, so a node that straddles gamma_min or
+    gamma_max may add leaves outside the segment (which correct_edges skips)."""
+    S, lanes, gr, K = 6, 2000, 2.9, 3
     B = random_B(rng, S, n)
     rect = make_rect(B, gamma_range=gr)
     tree = build_tree(rect)
     sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
     f = rng.uniform(size=lanes)
     picks = [(sl, 1.0 - f), ((sl + 1) % S, f)]
-    resolve = (lambda g, active: 0.5 + 0.4 * dr.sin(7.0 * g),
-               lambda g: 0.5 + 0.4 * np.sin(7.0 * np.float32(g)))
-    ref, runs, it = check_against_brute_force(tree, rect, B, None, picks, beta, gmin, gmax, n,
-                                              resolve)
-    # the resolved answer differs from the plain blend somewhere (the test can fail)
-    plain, _, _ = brute_traverse(B.astype(np.float32), None, np.float32(rect.dgamma), picks,
-                                 beta.astype(np.float32), gmin.astype(np.float32),
-                                 gmax.astype(np.float32))
-    assert np.abs(plain - ref).max() > 1e-2
+    dpicks = [(mi.UInt32(np.asarray(s).astype(np.uint32)), mi.Float(np.float32(1.0) * w))
+              for s, w in picks]
+    acc0 = (dr.zeros(mi.Float, lanes),)
+    walk = traverse(tree, rect, dpicks, mi.Float(beta.astype(np.float32)),
+                    mi.Float(gmin.astype(np.float32)), mi.Float(gmax.astype(np.float32)), acc0,
+                    lambda acc, g, c, active: (dr.select(active, acc[0] + c * g, acc[0]),), K)
+    B32, b32 = B.astype(np.float32), beta.astype(np.float32)
+    dg = np.float32(rect.dgamma)
+    j = np.arange(n)
+    inside = (np.minimum((j[None] + 1) * dg, gmax.astype(np.float32)[:, None])
+              > np.maximum(j[None] * dg, gmin.astype(np.float32)[:, None]))
+    lit0, lit1 = B32[sl] > b32[:, None], B32[(sl + 1) % S] > b32[:, None]
+    dis = inside & (lit0 != lit1)
+    mixed = to_np(walk.mixed).astype(int)
+    starts = [to_np(v).astype(int) for v in walk.run_start]
+    lengths = [to_np(v).astype(int) for v in walk.run_length]
+    checked = 0
+    for p in range(lanes):
+        got = np.zeros(n, bool)
+        for q in range(K):
+            got[starts[q][p]:starts[q][p] + lengths[q][p]] = True
+        assert sum(lengths[q][p] for q in range(K)) <= mixed[p]
+        n_runs = np.count_nonzero(np.diff(np.concatenate([[0], got.astype(int), [0]])) == 1)
+        if mixed[p] == sum(lengths[q][p] for q in range(K)):   # every run fitted in K
+            assert np.array_equal(got & inside[p], dis[p]), f"lane {p}"
+            checked += 1
+        assert n_runs <= K
+        assert mixed[p] >= dis[p].sum()
+    assert checked > lanes // 2 and dis.any(axis=1).sum() > lanes // 4   # the data exercise it
 
 
 @pytest.mark.parametrize("two", [False, True])

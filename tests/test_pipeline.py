@@ -256,10 +256,6 @@ def test_resample_mode(small_setup):
 # ------------------------------------------------------------------------------------------
 # Accuracy against the validation oracle
 # ------------------------------------------------------------------------------------------
-@pytest.mark.xfail(strict=True, reason="accuracy: at 8b81542 (slice count from the alpha gradient, "
-                   "default slice_spacing 2 px) shafts_point 32 x 32 gets 89 slices and in-scatter "
-                   "relMSE 2.19e-4 > 2e-4 (slice_spacing 1: 177 slices, 1.5e-5; 124 slices 7.9e-5; "
-                   "at c9f48dd 1.56e-4, at 826803e 1.4e-5)")
 def test_accuracy_vs_oracle_shafts_point(small_setup):
     """shafts_point at 32 x 32, default settings: in-scatter relMSE vs the quadrature oracle
     (1024 steps, pixel centres). Measured 2.19e-4 at 8b81542 (full image 2.07e-4); 1.56e-4 at
