@@ -1,0 +1,160 @@
+"""Volpath ground truth: chunked seeds, variance of the mean, resume, variants, CLI errors."""
+import json
+import os
+
+import epi_scatter  # noqa: F401  (LLVM + variant first)
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from epi_scatter.exr import read_exr, read_exr_header
+from epi_scatter.scene import load_scene
+from validation import ground_truth as gt
+from validation.agreement import simple_scene
+
+SCENE_XML = """<scene version="3.0.0">
+    <default name="res" value="8"/>
+    <medium type="homogeneous" id="fog">
+        <float name="sigma_t" value="0.3"/>
+        <float name="albedo" value="{albedo}"/>
+    </medium>
+    <sensor type="perspective">
+        <float name="fov" value="50"/>
+        <transform name="to_world"><lookat origin="0, 1, -6" target="0, 0.5, 0" up="0, 1, 0"/></transform>
+        <ref id="fog" name="medium"/>
+        <film type="hdrfilm">
+            <integer name="width" value="$res"/><integer name="height" value="$res"/>
+            <rfilter type="{rfilter}"/>
+        </film>
+    </sensor>
+    <emitter type="point">
+        <point name="position" value="0.4, 2.5, 1"/>
+        <rgb name="intensity" value="30, 30, 30"/>
+    </emitter>
+    <shape type="rectangle">
+        <transform name="to_world"><scale value="6"/><rotate x="1" angle="-90"/><translate y="-1"/></transform>
+        <bsdf type="diffuse"><rgb name="reflectance" value="0.5, 0.5, 0.5"/></bsdf>
+    </shape>
+</scene>
+"""
+
+
+@pytest.fixture
+def scene_file(tmp_path):
+    path = tmp_path / "tiny.xml"
+    path.write_text(SCENE_XML.format(albedo=0.8, rfilter="box"))
+    return str(path)
+
+
+def test_mean_and_variance_of_the_mean(scene_file, tmp_path):
+    out = tmp_path / "out"
+    meta = gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(out), progress=False)
+    mean = read_exr(out / "tiny_full_mean.exr")
+    var = read_exr(out / "tiny_full_variance.exr")
+    # independent recomputation: chunk k = 16 spp with seed k
+    setup = load_scene(scene_file, res=8)
+    chunks = np.array([np.array(mi.render(setup.scene, integrator=gt.volpath_integrator(),
+                                          spp=16, seed=k), dtype=np.float64) for k in range(4)])
+    np.testing.assert_allclose(mean, chunks.mean(0), rtol=1e-6, atol=1e-9)
+    np.testing.assert_allclose(var, chunks.var(0, ddof=1) / 4, rtol=1e-4, atol=1e-12)
+    assert meta["seeds"] == [0, 1, 2, 3]
+    s = meta["settings"]
+    assert (s["spp"], s["chunks"], s["spp_per_chunk"], s["variant"]) == (64, 4, 16, "full")
+    assert s["integrator"] == {"type": "volpath", "max_depth": 2}
+    assert s["mitsuba"] == mi.__version__ and len(s["scene_sha256"]) == 64
+    assert meta["noise"]["median_rel_std_error"] > 0
+    assert read_exr_header(out / "tiny_full_mean.exr")["spp"] == "64"
+    with open(out / "tiny_full.json") as f:
+        assert json.load(f) == meta
+    assert not os.path.exists(out / "tiny_full.partial.npz")
+
+
+def test_resume_gives_the_same_result(scene_file, tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(a), progress=False)
+    assert gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(b), progress=False,
+                                  max_chunks=3) is None
+    assert os.path.exists(b / "tiny_full.partial.npz")
+    assert not os.path.exists(b / "tiny_full_mean.exr")
+    meta = gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(b), progress=False)
+    assert meta["seeds"] == [0, 1, 2, 3]
+    for name in ("tiny_full_mean.exr", "tiny_full_variance.exr"):
+        np.testing.assert_array_equal(read_exr(a / name), read_exr(b / name))
+    # finished with the same settings: reused, not re-rendered
+    again = gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(b), progress=False)
+    assert again == meta
+
+
+def test_resume_with_other_settings_is_an_error(scene_file, tmp_path):
+    gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(tmp_path), progress=False,
+                           max_chunks=1)
+    with pytest.raises(gt.GroundTruthError, match="other settings.*spp"):
+        gt.render_ground_truth(scene_file, 128, 4, "full", 8, str(tmp_path), progress=False)
+    with open(scene_file, "a") as f:      # a changed scene file changes its hash
+        f.write("<!-- edited -->\n")
+    with pytest.raises(gt.GroundTruthError, match="scene_sha256"):
+        gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(tmp_path), progress=False)
+
+
+def test_inscatter_variant_blackens_surfaces(tmp_path):
+    path = tmp_path / "nofog.xml"
+    path.write_text(SCENE_XML.format(albedo=0.0, rfilter="box"))  # no in-scatter at all
+    full = gt.render_ground_truth(str(path), 32, 2, "full", 8, str(tmp_path), progress=False)
+    ins = gt.render_ground_truth(str(path), 32, 2, "inscatter", 8, str(tmp_path), progress=False)
+    assert read_exr(tmp_path / "nofog_full_mean.exr").max() > 0
+    assert np.all(read_exr(tmp_path / "nofog_inscatter_mean.exr") == 0)
+    assert full["settings"]["variant"] == "full" and ins["settings"]["variant"] == "inscatter"
+
+
+def test_blacken_surfaces_rejects_textures():
+    d = simple_scene(res=4)
+    scene = mi.load_dict(d, optimize=False)
+    assert gt.blacken_surfaces(scene) == 2
+    params = mi.traverse(scene)
+    assert all(np.all(np.array(params[k]) == 0) for k in params.keys()
+               if k.endswith("reflectance.value"))
+    d["box"]["bsdf"]["reflectance"] = {"type": "checkerboard"}
+    with pytest.raises(gt.GroundTruthError, match="constant reflectance"):
+        gt.blacken_surfaces(mi.load_dict(d, optimize=False))
+
+
+def test_scene_checks(tmp_path):
+    path = tmp_path / "gauss.xml"
+    path.write_text(SCENE_XML.format(albedo=0.8, rfilter="gaussian"))
+    with pytest.raises(gt.GroundTruthError, match="box"):
+        gt.render_ground_truth(str(path), 32, 2, "full", 8, str(tmp_path / "o"), progress=False)
+    assert not os.path.exists(tmp_path / "o")
+    path.write_text(SCENE_XML.format(albedo=0.8, rfilter="box").replace(
+        '<ref id="fog" name="medium"/>', ""))
+    with pytest.raises(gt.GroundTruthError, match="no medium"):
+        gt.render_ground_truth(str(path), 32, 2, "full", 8, str(tmp_path / "o"), progress=False)
+
+
+@pytest.mark.parametrize("args,message", [
+    (["missing.xml", "--spp", "32", "--chunks", "2"], "not found"),
+    (["{scene}", "--spp", "30", "--chunks", "4"], "multiple of chunks"),
+    (["{scene}", "--spp", "32", "--chunks", "1"], "chunks must be"),
+    (["{scene}", "--spp", "32", "--chunks", "2", "--res", "0"], "res must be"),
+])
+def test_cli_bad_input(scene_file, tmp_path, capsys, args, message):
+    out = tmp_path / "cli"
+    argv = [a.format(scene=scene_file) for a in args] + ["--out", str(out), "--quiet"]
+    assert gt.main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert not os.path.exists(out)
+
+
+def test_cli_argparse_errors(scene_file, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        gt.main([scene_file, "--spp", "32", "--chunks", "2", "--variant", "nope",
+                 "--out", str(tmp_path)])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        gt.main([scene_file, "--chunks", "2", "--out", str(tmp_path)])   # no --spp
+
+
+def test_cli_renders(scene_file, tmp_path, capsys):
+    assert gt.main([scene_file, "--spp", "32", "--chunks", "2", "--res", "4",
+                    "--out", str(tmp_path), "--quiet"]) == 0
+    assert "median relative std. error" in capsys.readouterr().out
+    assert read_exr(tmp_path / "tiny_full_mean.exr").shape == (4, 4, 3)

@@ -1,0 +1,260 @@
+"""Statistical agreement of the antialiased oracle with Mitsuba volpath (DESIGN §3).
+
+For every scene with committed references (``validation/references/<stem>/``, built by
+``python -m validation.ground_truth --all``) and both variants (``full``, ``inscatter``) this
+compares the antialiased oracle image (``aa``: box-filter pixel average, see
+``validation.oracle``) with volpath's mean, using volpath's per-pixel variance of the mean:
+
+* **Z-test pass rate** (``validation.metrics``, ``z = 3``, per channel element) over all
+  elements except two precisely defined sets, both counted in the report:
+
+  - the **light core**: pixels whose centre ray passes within ``CORE_RADIUS_PX`` pixel widths
+    of the light, i.e. ``beta < CORE_RADIUS_PX * fov_x / W`` (``beta`` = angle between the
+    pixel-centre ray and the direction to the light, ``fov_x / W`` the angular width of a pixel
+    at the image centre). There the in-scatter is singular (``1 / sin beta``), volpath's
+    free-flight distance sampling rarely lands near the light, so the estimator is heavy-tailed
+    and its sample variance is not a usable error bar;
+  - **zero-variance elements**: volpath's sample variance is exactly 0 (all chunks equal,
+    usually all 0: no sample found light, e.g. outside a spot cone or at a dense medium's
+    exp(-30) attenuation); a Z-test cannot judge them. The report gives the oracle's largest
+    value there, relative to the 99th percentile of the reference, so nothing hides there.
+
+* **mean-luminance bias** (``metrics.bias_percent``) of the oracle against volpath, over all
+  pixels and outside the light core, with the 1-sigma noise of volpath's mean luminance
+  (an upper bound: channels treated as fully correlated).
+
+``python -m validation.agreement`` writes ``reports/oracle_agreement.md`` and
+``reports/oracle_agreement.json`` from the committed references (no rendering).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+import epi_scatter  # noqa: F401  (LLVM + variant before mitsuba)
+import mitsuba as mi
+import numpy as np
+
+from epi_scatter.exr import read_exr
+from epi_scatter.scene import load_scene
+from validation import metrics
+from validation.ground_truth import (REFERENCE_ROOT, SCENE_DIR, VARIANTS, load_ground_truth,
+                                     oracle_path)
+from validation.oracle import camera_rays
+
+CORE_RADIUS_PX = 4.0
+Z = 3.0
+#: a scene passes when every variant's Z-test pass rate reaches this
+PASS_RATE_MIN = 0.99
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+REPORT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "reports")
+
+
+def pixel_beta(setup) -> np.ndarray:
+    """Angle (radians) between each pixel-centre camera ray and the direction to the light."""
+    W, H = setup.camera.width, setup.camera.height
+    n = W * H
+    ray = camera_rays(setup, np.arange(n), np.full(n, 0.5), np.full(n, 0.5))
+    o = np.array(ray.o, dtype=np.float64).reshape(3, -1).T
+    d = np.array(ray.d, dtype=np.float64).reshape(3, -1).T
+    to_l = setup.light.position[None, :] - o
+    cos_b = np.sum(d * to_l, 1) / (np.linalg.norm(d, axis=1) * np.linalg.norm(to_l, axis=1))
+    sin_b = np.linalg.norm(np.cross(d, to_l), axis=1) / (np.linalg.norm(d, axis=1)
+                                                        * np.linalg.norm(to_l, axis=1))
+    return np.arctan2(sin_b, cos_b).reshape(H, W)
+
+
+def light_core_mask(setup, radius_px: float = CORE_RADIUS_PX) -> np.ndarray:
+    """HxW bool, True for light-core pixels (see module docstring)."""
+    pixel_angle = math.radians(setup.camera.fov_x) / setup.camera.width
+    return pixel_beta(setup) < radius_px * pixel_angle
+
+
+def compare(ref_mean, ref_var, test, core) -> dict:
+    """Z-test and bias of ``test`` against a Monte Carlo reference (mean, variance of mean)."""
+    ref_mean = np.asarray(ref_mean, np.float64)
+    ref_var = np.asarray(ref_var, np.float64)
+    test = np.asarray(test, np.float64)
+    core3 = np.broadcast_to(core[..., None], ref_mean.shape)
+    zero_var = (ref_var == 0) & ~core3
+    excluded = core3 | zero_var
+    tested = int(np.count_nonzero(~excluded))
+    rate = metrics.compute("ztest_pass_rate", ref_mean, test, reference_variance=ref_var,
+                           mask=excluded, z=Z) if tested else float("nan")
+    diff = test - ref_mean
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(ref_var > 0, diff / np.sqrt(ref_var), 0.0)
+    zt = z[~excluded]
+    scale = metrics.reference_scale(ref_mean)
+    keep = ~core
+    lum_r, lum_t = ref_mean @ LUMINANCE, test @ LUMINANCE
+    se = np.sqrt(ref_var) @ LUMINANCE
+    out = {
+        "ztest_pass_rate": rate,
+        "elements_tested": tested,
+        "elements_failed": int(np.count_nonzero(np.abs(zt) > Z)),
+        "core_pixels": int(np.count_nonzero(core)),
+        "zero_variance_elements": int(np.count_nonzero(zero_var)),
+        "zero_variance_max_test_over_scale": (float(np.max(np.abs(test[zero_var])) / scale)
+                                             if np.any(zero_var) and scale > 0 else 0.0),
+        "mean_z": float(np.mean(zt)) if zt.size else float("nan"),
+        "std_z": float(np.std(zt)) if zt.size else float("nan"),
+        "max_abs_z": float(np.max(np.abs(zt))) if zt.size else float("nan"),
+        "bias_percent": metrics.compute("bias_percent", ref_mean, test),
+        "bias_percent_sigma": 100 * float(np.sqrt(np.sum(se ** 2))) / float(np.sum(lum_r)),
+        "bias_percent_outside_core": 100 * (float(np.sum(lum_t[keep]))
+                                            / float(np.sum(lum_r[keep])) - 1),
+        "bias_percent_outside_core_sigma": 100 * float(np.sqrt(np.sum(se[keep] ** 2)))
+                                           / float(np.sum(lum_r[keep])),
+    }
+    return out
+
+
+def scene_agreement(stem, root=REFERENCE_ROOT, scene_dir=SCENE_DIR,
+                    radius_px=CORE_RADIUS_PX, oracle_kind="aa") -> dict:
+    """Agreement of one scene's committed references, per variant."""
+    out_dir = os.path.join(root, stem)
+    with open(os.path.join(out_dir, stem + ".json")) as f:
+        index = json.load(f)
+    res = index["resolution"][0]
+    setup = load_scene(os.path.join(scene_dir, stem + ".xml"), res=res)
+    core = light_core_mask(setup, radius_px)
+    result = {"scene": stem, "resolution": index["resolution"],
+              "oracle": index["oracle"][oracle_kind]["settings"],
+              "core_radius_px": radius_px, "variants": {}}
+    for v in VARIANTS:
+        mean, var, meta = load_ground_truth(out_dir, stem, v)
+        test = read_exr(oracle_path(out_dir, stem, oracle_kind, v))
+        r = compare(mean, var, test, core)
+        r["volpath_spp"] = meta["settings"]["spp"]
+        r["volpath_chunks"] = meta["settings"]["chunks"]
+        r["volpath_median_rel_std_error"] = meta["noise"]["median_rel_std_error"]
+        result["variants"][v] = r
+    result["passed"] = all(r["ztest_pass_rate"] >= PASS_RATE_MIN
+                           for r in result["variants"].values())
+    return result
+
+
+def _markdown(results) -> str:
+    lines = [
+        "# Oracle vs Mitsuba volpath: statistical agreement",
+        "",
+        "Generated by `python -m validation.agreement` from the committed references in "
+        "`validation/references/` (rebuilt by `python -m validation.ground_truth --all`).",
+        "",
+        "Test image: the antialiased oracle (box-filter pixel average, settings below). "
+        "Reference: volpath `max_depth = 2`, mean of independent chunks; Z-test with volpath's "
+        f"variance of the mean, z = {Z:g}, per channel element. Excluded from the Z-test: the "
+        f"**light core** (pixels whose centre ray passes within {CORE_RADIUS_PX:g} pixel widths "
+        "of the light: `beta < r * fov_x / W`) and elements whose volpath variance is exactly "
+        "0 (a Z-test cannot judge them; `zero-var max` is the oracle's largest value there "
+        "relative to the reference's 99th percentile). Bias: mean-luminance bias of the oracle "
+        "against volpath in %, with volpath's 1-sigma noise. "
+        f"A scene passes when both variants reach a pass rate >= {PASS_RATE_MIN}.",
+        "",
+        "| scene | variant | spp | median rel. s.e. | pass rate | tested | failed | core px "
+        "| zero-var | zero-var max | mean z | std z | bias % (all) | bias % (outside core) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for res in results:
+        for v, r in res["variants"].items():
+            lines.append(
+                f"| {res['scene']} | {v} | {r['volpath_spp']} | "
+                f"{r['volpath_median_rel_std_error']:.4f} | **{r['ztest_pass_rate']:.4f}** | "
+                f"{r['elements_tested']} | {r['elements_failed']} | {r['core_pixels']} | "
+                f"{r['zero_variance_elements']} | {r['zero_variance_max_test_over_scale']:.1e} | "
+                f"{r['mean_z']:+.3f} | {r['std_z']:.3f} | "
+                f"{r['bias_percent']:+.2f} ± {r['bias_percent_sigma']:.2f} | "
+                f"{r['bias_percent_outside_core']:+.2f} ± "
+                f"{r['bias_percent_outside_core_sigma']:.2f} |")
+    lines += ["", "Oracle settings: " + ", ".join(
+        f"{res['scene']}: {json.dumps({k: v for k, v in res['oracle'].items() if k != 'scene_sha256'})}"
+        for res in results[:1]) + " (the same for every scene).", ""]
+    n_pass = sum(r["passed"] for r in results)
+    lines.append(f"**{n_pass} of {len(results)} scenes pass.**" + (
+        "" if n_pass == len(results) else " Failing: " + ", ".join(
+            r["scene"] for r in results if not r["passed"])))
+    lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m validation.agreement",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", nargs="*", help="stems (default: every committed reference)")
+    ap.add_argument("--references", default=REFERENCE_ROOT)
+    ap.add_argument("--out", default=REPORT_DIR, help="report folder (default reports/)")
+    args = ap.parse_args(argv)
+    if not os.path.isdir(args.references):
+        print(f"error: no references folder {args.references}", file=sys.stderr)
+        return 2
+    have = sorted(d for d in os.listdir(args.references)
+                  if os.path.isfile(os.path.join(args.references, d, d + ".json")))
+    stems = args.scenes or have
+    missing = sorted(set(stems) - set(have))
+    if missing or not stems:
+        print(f"error: no committed references for {', '.join(missing) or 'any scene'}; "
+              "build them with python -m validation.ground_truth --all", file=sys.stderr)
+        return 2
+    results = [scene_agreement(s, args.references) for s in stems]
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "oracle_agreement.json"), "w") as f:
+        json.dump({"z": Z, "core_radius_px": CORE_RADIUS_PX, "pass_rate_min": PASS_RATE_MIN,
+                   "scenes": results}, f, indent=2)
+        f.write("\n")
+    md = _markdown(results)
+    with open(os.path.join(args.out, "oracle_agreement.md"), "w") as f:
+        f.write(md)
+    print(md)
+    return 0 if all(r["passed"] for r in results) else 1
+
+
+def simple_scene(res=24, light="spot", sigma_t=0.3, albedo=0.8, g=0.3, reflectance=0.5,
+                 occluder=True, light_in_view=False, near_clip=0.01, far_clip=1e4) -> dict:
+    """A small ``load_dict`` test scene: fog, floor, optional occluder cube, point/spot light.
+
+    Camera at (0, 1, -6) looking at (0, 0.5, 0); the light is above the occluder, outside the
+    view unless ``light_in_view``.
+    """
+    T = mi.ScalarTransform4f
+    sig = np.broadcast_to(np.asarray(sigma_t, dtype=float), 3)
+    scale = float(sig.max()) or 1.0
+    s = {"type": "scene",
+         "fog": {"type": "homogeneous", "id": "fog", "scale": scale,
+                 "sigma_t": {"type": "rgb", "value": (sig / scale).tolist()},
+                 "albedo": {"type": "rgb", "value": np.broadcast_to(albedo, 3).tolist()},
+                 "phase": {"type": "hg", "g": g} if g else {"type": "isotropic"}},
+         "sensor": {"type": "perspective", "fov": 50, "near_clip": near_clip,
+                    "far_clip": far_clip,
+                    "to_world": T().look_at(origin=[0, 1, -6], target=[0, 0.5, 0], up=[0, 1, 0]),
+                    "medium": {"type": "ref", "id": "fog"},
+                    "film": {"type": "hdrfilm", "width": res, "height": res,
+                             "rfilter": {"type": "box"}},
+                    "sampler": {"type": "independent"}}}
+    if reflectance is not None:
+        s["floor"] = {"type": "rectangle",
+                      "to_world": T().translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(6),
+                      "bsdf": {"type": "diffuse",
+                               "reflectance": {"type": "rgb", "value": [reflectance] * 3}}}
+        if occluder:
+            s["box"] = {"type": "cube",
+                        "to_world": T().translate([0.3, 0.3, 0.5]).scale(0.4),
+                        "bsdf": {"type": "diffuse",
+                                 "reflectance": {"type": "rgb", "value": [0.7, 0.3, 0.2]}}}
+    y = 2.6 if light_in_view else 6.0
+    if light == "spot":
+        s["light"] = {"type": "spot", "cutoff_angle": 35, "beam_width": 20,
+                      "to_world": T().look_at(origin=[0.2, y, 1], target=[0.2, -1, 0.6],
+                                              up=[0, 0, 1]),
+                      "intensity": {"type": "rgb", "value": [30, 30, 30]}}
+    else:
+        s["light"] = {"type": "point", "position": [0.4, y, 1.0],
+                      "intensity": {"type": "rgb", "value": [30, 30, 30]}}
+    return s
+
+
+if __name__ == "__main__":
+    sys.exit(main())

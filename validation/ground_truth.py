@@ -1,0 +1,424 @@
+"""Mitsuba volpath ground truth with a per-pixel variance of the mean (DESIGN §3).
+
+The integrator is built here, whatever the scene file says: ``volpath`` with ``max_depth = 2``
+(attenuated direct surface light + single scattering, nothing else). The scene is loaded by
+``epi_scatter.scene.load_scene`` (``optimize=False``); its film must use the ``box`` filter and
+its sensor the fog medium (both checked).
+
+The ``spp`` samples per pixel are rendered in ``chunks`` independent renders of ``spp / chunks``
+samples, chunk ``k`` with ``seed = k``. Per pixel the float64 sum and sum of squares of the
+chunk means are accumulated; the outputs are
+
+* ``mean = sum / K``,
+* ``variance`` = the sample variance of the ``K`` chunk means divided by ``K``, i.e. the
+  variance **of the mean** (what a Z-test needs).
+
+Variants: ``full`` (the scene as it is) and ``inscatter`` (every BSDF's ``reflectance.value``
+set to 0: only the medium's single scattering remains; a textured or non-diffuse BSDF is an
+error).
+
+Outputs in ``--out DIR``: ``<stem>_<variant>_mean.exr``, ``<stem>_<variant>_variance.exr``
+(float32 RGB, ZIP) and ``<stem>_<variant>.json`` (settings, seeds, seconds, versions, scene
+file hash, noise summary). While rendering, the accumulated state is kept in
+``<stem>_<variant>.partial.npz`` (rewritten atomically after every chunk); rerunning with the
+same settings continues from it, with different settings it stops with an error. A finished
+render with the same settings is not redone.
+
+Command line::
+
+    python -m validation.ground_truth SCENE.xml --spp 2048 --chunks 32 --variant full \\
+        --res 256 --out out/gt
+    python -m validation.ground_truth --all [--scenes STEM ...]
+
+``--all`` (re)builds the committed references of every scene of ``mitsuba_scenes/`` into
+``validation/references/<stem>/``: volpath ``full`` and ``inscatter`` (``REFERENCE_SPP`` spp in
+``REFERENCE_CHUNKS`` chunks) and the four oracle images (``validation.oracle``: pixel centres,
+and the antialiased box-filter average, each ``full`` and ``inscatter``), plus one
+``<stem>.json`` per scene describing all of them; see ``build_references``. Finished pieces
+with the same settings are reused, so an interrupted ``--all`` continues where it stopped.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import os
+import sys
+import tempfile
+import time
+
+import epi_scatter  # noqa: F401  (selects LLVM and the Mitsuba variant first)
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from epi_scatter.exr import read_exr, write_exr
+from epi_scatter.scene import SceneError, load_scene
+
+VARIANTS = ("full", "inscatter")
+MAX_DEPTH = 2
+HERE = os.path.dirname(os.path.abspath(__file__))
+REFERENCE_ROOT = os.path.join(HERE, "references")
+SCENE_DIR = os.path.join(os.path.dirname(HERE), "mitsuba_scenes")
+REFERENCE_RES = 256
+REFERENCE_SPP = 2048
+REFERENCE_CHUNKS = 32
+#: oracle settings of the references: (name, render_oracle keyword arguments)
+REFERENCE_ORACLES = (
+    ("px", {"steps": 4096, "subpixels": 1}),
+    ("aa", {"steps": 512, "subpixels": 4, "surface_subpixels": 16, "refine": 4}),
+)
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
+
+class GroundTruthError(ValueError):
+    """Invalid ground-truth request (bad arguments, scene, or a mismatching partial state)."""
+
+
+# ------------------------------------------------------------------------------------------------
+# Scene preparation
+# ------------------------------------------------------------------------------------------------
+
+def volpath_integrator():
+    """``volpath`` with ``max_depth = 2`` (built here, independent of the scene file)."""
+    return mi.load_dict({"type": "volpath", "max_depth": MAX_DEPTH})
+
+
+def blacken_surfaces(scene: mi.Scene) -> int:
+    """Set every BSDF reflectance of ``scene`` to 0 (in place); return how many were set.
+
+    Raises ``GroundTruthError`` for a BSDF with a texture or without a constant reflectance.
+    """
+    params = mi.traverse(scene)
+    keys = [k for k in params.keys() if k.endswith("reflectance.value")]
+    textured = [k for k in params.keys() if ".bsdf." in f".{k}" and k.endswith(".data")]
+    if textured:
+        raise GroundTruthError(f"variant 'inscatter' needs constant reflectances; textured BSDF "
+                               f"parameters: {', '.join(textured)}")
+    for shape in scene.shapes():
+        bsdf = shape.bsdf()
+        if bsdf is None:
+            continue
+        bp = mi.traverse(bsdf)
+        if not any(k.endswith("reflectance.value") for k in bp.keys()):
+            raise GroundTruthError(
+                f"variant 'inscatter': BSDF '{bsdf.id()}' ({bsdf.class_name()}) of shape "
+                f"'{shape.id()}' has no constant reflectance to set to 0")
+    for k in keys:
+        params[k] = dr.zeros(type(params[k]), dr.width(params[k]))
+    params.update()
+    return len(keys)
+
+
+def check_setup(setup) -> None:
+    """The scene must have the box filter and a sensor medium (else volpath sees vacuum)."""
+    sensor = setup.scene.sensors()[0]
+    rf = sensor.film().rfilter().class_name()
+    if rf != "BoxFilter":
+        raise GroundTruthError(f"{setup.source}: the film's reconstruction filter is {rf}; "
+                               "pixel-to-pixel comparison needs <rfilter type=\"box\"/>")
+    if setup.medium is None:
+        raise GroundTruthError(f"{setup.source}: the sensor has no medium (camera rays would see "
+                               "vacuum); set <ref id=\"fog\" name=\"medium\"/> in the sensor")
+
+
+def file_sha256(path) -> str:
+    with open(path, "rb") as f:
+        return hashlib.sha256(f.read()).hexdigest()
+
+
+def stem_of(path) -> str:
+    return os.path.splitext(os.path.basename(os.fspath(path)))[0]
+
+
+def output_paths(out_dir, stem, variant) -> dict:
+    base = os.path.join(out_dir, f"{stem}_{variant}")
+    return {"mean": base + "_mean.exr", "variance": base + "_variance.exr",
+            "json": base + ".json", "partial": base + ".partial.npz"}
+
+
+# ------------------------------------------------------------------------------------------------
+# Rendering
+# ------------------------------------------------------------------------------------------------
+
+def _settings(scene_path, spp, chunks, variant, res) -> dict:
+    return {"scene": os.path.basename(scene_path), "scene_sha256": file_sha256(scene_path),
+            "variant": variant, "spp": int(spp), "chunks": int(chunks),
+            "spp_per_chunk": int(spp) // int(chunks), "resolution": [int(res), int(res)],
+            "integrator": {"type": "volpath", "max_depth": MAX_DEPTH}, "rfilter": "box",
+            "mitsuba": mi.__version__, "drjit": dr.__version__, "mitsuba_variant": mi.variant()}
+
+
+def validate_request(scene_path, spp, chunks, variant, res):
+    """Check the arguments and load the scene; return the prepared ``SceneSetup``."""
+    if variant not in VARIANTS:
+        raise GroundTruthError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    if not (isinstance(res, int) and res >= 1):
+        raise GroundTruthError(f"res must be a positive integer, got {res!r}")
+    if not (isinstance(chunks, int) and chunks >= 2):
+        raise GroundTruthError(f"chunks must be an integer >= 2 (the variance needs two "
+                               f"independent chunks), got {chunks!r}")
+    if not (isinstance(spp, int) and spp >= chunks and spp % chunks == 0):
+        raise GroundTruthError(f"spp must be a positive multiple of chunks ({chunks}), got {spp!r}")
+    try:
+        setup = load_scene(scene_path, res=res)
+    except SceneError as exc:
+        raise GroundTruthError(str(exc)) from exc
+    w, h = setup.camera.width, setup.camera.height
+    if (w, h) != (res, res):
+        raise GroundTruthError(f"{scene_path}: film is {w}x{h} with res={res}; the scene must "
+                               "take its size from <default name=\"res\">")
+    check_setup(setup)
+    if variant == "inscatter":
+        blacken_surfaces(setup.scene)
+    return setup
+
+
+def _atomic_savez(path, **arrays):
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=folder)
+    os.close(fd)
+    try:
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _atomic_json(path, obj):
+    folder = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(suffix=".json", dir=folder)
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(obj, f, indent=2)
+            f.write("\n")
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+
+
+def _load_partial(path, settings):
+    with np.load(path, allow_pickle=False) as z:
+        saved = json.loads(str(z["settings"]))
+        if saved != settings:
+            diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
+                    if saved.get(k) != settings.get(k)}
+            raise GroundTruthError(
+                f"{path} holds a render with other settings ({'; '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in sorted(diff.items()))}); "
+                "rerun with the saved settings to continue it, or delete the file to start over")
+        return {k: z[k] for k in ("sum", "sumsq", "chunk_mean_rgb", "seconds", "done")}
+
+
+def render_ground_truth(scene_path, spp: int, chunks: int, variant: str = "full",
+                        res: int = 256, out_dir: str = ".", progress: bool = True,
+                        force: bool = False, max_chunks: int | None = None) -> dict | None:
+    """Render (or continue, or reuse) one volpath ground truth; return its metadata dict.
+
+    ``max_chunks``: render at most that many chunks in this call; if the render is then not
+    finished, return ``None`` (the state stays in the ``.partial.npz``, a later call continues).
+    """
+    scene_path = os.fspath(scene_path)
+    setup = validate_request(scene_path, spp, chunks, variant, res)
+    settings = _settings(scene_path, spp, chunks, variant, res)
+    os.makedirs(out_dir, exist_ok=True)
+    paths = output_paths(out_dir, stem_of(scene_path), variant)
+    if not force and all(os.path.isfile(paths[k]) for k in ("mean", "variance", "json")):
+        with open(paths["json"]) as f:
+            meta = json.load(f)
+        if meta.get("settings") == settings:
+            return meta
+    if os.path.isfile(paths["partial"]):
+        state = _load_partial(paths["partial"], settings)
+    else:
+        state = {"sum": np.zeros((res, res, 3)), "sumsq": np.zeros((res, res, 3)),
+                 "chunk_mean_rgb": np.zeros((chunks, 3)), "seconds": np.float64(0.0),
+                 "done": np.int64(0)}
+    integrator = volpath_integrator()
+    spc = spp // chunks
+    done = int(state["done"])
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=chunks, initial=done, unit="chunk",
+                   desc=f"volpath {stem_of(scene_path)} {variant}")
+    stop = chunks if max_chunks is None else min(chunks, done + max_chunks)
+    for k in range(done, stop):
+        t0 = time.perf_counter()
+        img = mi.render(setup.scene, integrator=integrator, spp=spc, seed=k)
+        arr = np.array(img, dtype=np.float64)[..., :3]
+        dt = time.perf_counter() - t0
+        state["sum"] += arr
+        state["sumsq"] += arr * arr
+        state["chunk_mean_rgb"][k] = arr.reshape(-1, 3).mean(0)
+        state["seconds"] = np.float64(state["seconds"] + dt)
+        state["done"] = np.int64(k + 1)
+        _atomic_savez(paths["partial"], settings=np.array(json.dumps(settings)), **state)
+        if bar is not None:
+            bar.update()
+    if bar is not None:
+        bar.close()
+    if int(state["done"]) < chunks:
+        return None
+    mean, var = finish(state["sum"], state["sumsq"], chunks)
+    meta = {"settings": settings, "seeds": list(range(chunks)),
+            "seconds": round(float(state["seconds"]), 3),
+            "chunk_mean_rgb": np.round(state["chunk_mean_rgb"], 9).tolist(),
+            "noise": noise_summary(mean, var),
+            "files": {k: os.path.basename(paths[k]) for k in ("mean", "variance")}}
+    header = {"stem": stem_of(scene_path), "variant": variant, "spp": spp, "chunks": chunks}
+    write_exr(paths["mean"], mean, quantity="mean", **header)
+    write_exr(paths["variance"], var, quantity="variance of the mean", **header)
+    _atomic_json(paths["json"], meta)
+    os.remove(paths["partial"])
+    return meta
+
+
+def finish(s, sq, k):
+    """Mean and variance of the mean from the sums of ``k`` chunk means (float64)."""
+    mean = s / k
+    var = np.maximum(sq - k * mean * mean, 0.0) / (k - 1) / k
+    return mean, var
+
+
+def noise_summary(mean, var) -> dict:
+    """Median (and 90th percentile) relative standard error over pixels with mean > 0."""
+    lum = np.asarray(mean) @ LUMINANCE
+    se = np.sqrt(np.asarray(var)) @ LUMINANCE    # upper bound (channels fully correlated)
+    pos = lum > 0
+    rel = se[pos] / lum[pos]
+    return {"median_rel_std_error": float(np.median(rel)) if rel.size else None,
+            "p90_rel_std_error": float(np.percentile(rel, 90)) if rel.size else None,
+            "pixels_zero_variance": int(np.count_nonzero(np.all(np.asarray(var) == 0, -1))),
+            "what": "luminance standard error of the mean / mean luminance, per pixel; "
+                    "std error bounded by sum_c w_c sqrt(var_c)"}
+
+
+def load_ground_truth(out_dir, stem, variant):
+    """``(mean, variance, meta)`` of a finished render (float32 images as stored)."""
+    paths = output_paths(out_dir, stem, variant)
+    with open(paths["json"]) as f:
+        meta = json.load(f)
+    return read_exr(paths["mean"]), read_exr(paths["variance"]), meta
+
+
+# ------------------------------------------------------------------------------------------------
+# The committed references
+# ------------------------------------------------------------------------------------------------
+
+def reference_stems(scene_dir=SCENE_DIR) -> list[str]:
+    return sorted(stem_of(f) for f in os.listdir(scene_dir) if f.endswith(".xml"))
+
+
+def oracle_path(out_dir, stem, kind, term) -> str:
+    return os.path.join(out_dir, f"{stem}_oracle_{kind}_{term}.exr")
+
+
+def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res=REFERENCE_RES,
+                     progress=True, force=False, out_root=REFERENCE_ROOT,
+                     scene_dir=SCENE_DIR) -> None:
+    """Render volpath (full, inscatter) and the oracles of ``stems`` (default: all scenes).
+
+    Layout of ``out_root/<stem>/``: ``<stem>_{full,inscatter}_{mean,variance}.exr`` and
+    ``<stem>_{full,inscatter}.json`` (volpath), ``<stem>_oracle_{px,aa}_{full,inscatter}.exr``
+    (oracle, ``REFERENCE_ORACLES``) and ``<stem>.json`` (everything: scene hash, volpath
+    metadata, oracle settings and timings).
+    """
+    from validation.oracle import mitsuba_shadow_epsilon, render_oracle
+
+    all_stems = reference_stems(scene_dir)
+    stems = all_stems if not stems else list(stems)
+    unknown = sorted(set(stems) - set(all_stems))
+    if unknown:
+        raise GroundTruthError(f"unknown scene(s) {', '.join(unknown)}; known: "
+                               f"{', '.join(all_stems)}")
+    for stem in stems:
+        path = os.path.join(scene_dir, stem + ".xml")
+        out = os.path.join(out_root, stem)
+        index_path = os.path.join(out, stem + ".json")
+        index = {}
+        if os.path.isfile(index_path):
+            with open(index_path) as f:
+                index = json.load(f)
+        volpath = {v: render_ground_truth(path, spp, chunks, v, res, out, progress, force)
+                   for v in VARIANTS}
+        sha = file_sha256(path)
+        oracles = {}
+        for kind, kw in REFERENCE_ORACLES:
+            old = index.get("oracle", {}).get(kind)
+            settings = dict(kw, shadow_epsilon=mitsuba_shadow_epsilon(), resolution=[res, res],
+                            scene_sha256=sha)
+            files = [oracle_path(out, stem, kind, t) for t in VARIANTS]
+            if (not force and old and old.get("settings") == settings
+                    and all(os.path.isfile(f) for f in files)):
+                oracles[kind] = old
+                continue
+            setup = load_scene(path, res=res)
+            img = render_oracle(setup, progress=progress, **kw)
+            for term, f in zip(VARIANTS, files):
+                write_exr(f, img.full if term == "full" else img.inscatter, stem=stem,
+                          quantity=f"oracle {kind} {term}", **{k: str(v) for k, v in kw.items()})
+            oracles[kind] = {"settings": settings, "seconds": round(img.seconds, 3),
+                             "refined_pixels": img.refined_pixels,
+                             "files": {t: os.path.basename(f) for t, f in zip(VARIANTS, files)}}
+        index = {"scene": stem, "scene_file": f"mitsuba_scenes/{stem}.xml", "scene_sha256": sha,
+                 "resolution": [res, res],
+                 "volpath": volpath, "oracle": oracles,
+                 "reproduce": f"python -m validation.ground_truth --all --scenes {stem}"}
+        _atomic_json(index_path, index)
+
+
+# ------------------------------------------------------------------------------------------------
+# Command line
+# ------------------------------------------------------------------------------------------------
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m validation.ground_truth",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene", nargs="?", help="Mitsuba scene XML")
+    ap.add_argument("--all", action="store_true",
+                    help="build every committed reference (validation.references layout)")
+    ap.add_argument("--spp", type=int, help="samples per pixel in total (multiple of --chunks)")
+    ap.add_argument("--chunks", type=int, help="independent renders (seed = chunk index), >= 2")
+    ap.add_argument("--variant", choices=VARIANTS, default="full")
+    ap.add_argument("--res", type=int, default=256, help="film width = height (default 256)")
+    ap.add_argument("--out", help="output folder")
+    ap.add_argument("--force", action="store_true", help="re-render even if finished")
+    ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--max-chunks", type=int, help="render at most this many chunks now "
+                    "(the rest later: the state is kept in the .partial.npz)")
+    ap.add_argument("--scenes", nargs="*", help="with --all: only these stems")
+    args = ap.parse_args(argv)
+    try:
+        if args.all:
+            if args.scene:
+                ap.error("give either SCENE or --all, not both")
+            kw = {k: getattr(args, k) for k in ("spp", "chunks") if getattr(args, k) is not None}
+            build_references(stems=args.scenes, res=args.res, progress=not args.quiet,
+                             force=args.force, out_root=args.out or REFERENCE_ROOT, **kw)
+            return 0
+        if not args.scene:
+            ap.error("SCENE is required (or --all)")
+        for name in ("spp", "chunks", "out"):
+            if getattr(args, name) is None:
+                ap.error(f"--{name} is required")
+        meta = render_ground_truth(args.scene, args.spp, args.chunks, args.variant, args.res,
+                                   args.out, progress=not args.quiet, force=args.force,
+                                   max_chunks=args.max_chunks)
+    except GroundTruthError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if meta is None:
+        print(f"{args.scene} {args.variant}: partial, rerun the same command to continue")
+        return 0
+    n = meta["noise"]["median_rel_std_error"]
+    print(f"{meta['settings']['scene']} {args.variant}: {meta['settings']['spp']} spp in "
+          f"{meta['seconds']:.1f} s, median relative std. error "
+          f"{'n/a' if n is None else f'{n:.4f}'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,348 @@
+"""Deterministic single-scattering oracle: the noise-free per-pixel reference (DESIGN §3).
+
+For every camera ray (Mitsuba's own sensor rays, so the near/far clip and the pixel mapping are
+exactly those of volpath) the oracle computes
+
+* the **in-scatter** by quadrature in the angle ``gamma`` at the light (DESIGN §1-§2) -- the
+  change of variable ``t -> gamma`` *is* equiangular sampling, so the integrand is smooth and
+  bounded -- with ``steps`` midpoints over ``[0, gamma_max]``::
+
+      L_in = sigma_s I / (D sin beta) * sum_j rho(beta + gamma_j) exp(-sigma_t (t_j + d_j))
+                                        * V(x_j) * w_spot(x_j) * dgamma
+
+  ``t_j = D sin(gamma_j) / sin(beta + gamma_j)``, ``d_j = D sin(beta) / sin(beta + gamma_j)``,
+  ``x_j = o + t_j w``; ``V`` is exact (``scene.ray_test`` from ``x_j`` to the light) and
+  ``w_spot`` the spot light's angular falloff (``Light.falloff``, linear in the angle);
+* the **surface** term of the first hit: ``exp(-sigma_t t_s) * f_r cos * I w_spot / d^2 *
+  exp(-sigma_t d) * V`` with ``f_r cos`` from the Mitsuba BSDF itself.
+
+``D``, ``beta`` and ``t`` are measured from the camera ray's origin ``o`` (Mitsuba moves it by
+the near clip) and ``gamma_max = gamma(beta, min(t_surface, ray.maxt))`` (``ray.maxt`` is the far
+clip, where volpath stops too; ``pi - beta`` in the limit of an infinite far clip).
+
+HG convention (checked against Mitsuba's ``hg`` plugin in ``tests/test_oracle.py``): the
+scattering angle ``theta = beta + gamma`` is the angle between the view direction ``w`` and the
+direction from the medium point to the light, so ``theta = 0`` is light coming straight at the
+camera, i.e. forward scattering, the peak of ``rho`` for ``g > 0``.  In Mitsuba's terms
+``cos(theta) = -dot(mei.wi, wo)`` (``wi`` points back to the camera, ``wo`` to the light).
+
+``subpixels = n`` averages an ``n x n`` grid of stratified (cell-centre) positions per pixel,
+which integrates the same pixel footprint as volpath with the ``box`` filter; ``n = 1`` is the
+pixel-centre image. All the per-step work runs in one symbolic ``dr.while_loop`` per launch;
+sums are float64 (geometry, phase and transmittance in float64, ray tracing in float32).
+
+A ray whose centre passes exactly through the light (``sin beta = 0``) has an infinite
+in-scatter; ``sin beta`` is clamped to ``1e-12`` there (such pixels are "light core" pixels,
+excluded from statistical comparisons, see ``validation.agreement``).
+
+``inscatter_brute_force`` is an independent numpy quadrature in ``t`` (no visibility) next to
+the fast one, for the tests.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from epi_scatter.scene import SceneSetup
+
+DEFAULT_STEPS = 1024
+#: largest number of lanes (rays) of one launch; each lane holds a few dozen float64 values
+MAX_LANES = 1 << 20
+#: the shadow ray from a medium point stops this fraction short of the light
+SHADOW_SHORTEN = 1e-4
+SIN_BETA_MIN = 1e-12
+#: relative deviation of a pixel's sub-samples from a plane above which ``refine`` recomputes it
+REFINE_TOL = 0.02
+
+
+@dataclass(frozen=True)
+class OracleImages:
+    """Oracle radiance, HxWx3 float32 each: ``full = inscatter + surface``."""
+    full: np.ndarray
+    inscatter: np.ndarray
+    surface: np.ndarray
+    steps: int
+    subpixels: int            # in-scatter grid per pixel (n x n)
+    surface_subpixels: int    # surface-term grid per pixel
+    refine: int
+    refine_tol: float
+    shadow_epsilon: float     # light-path transmittance over (1 - eps) d, see module doc
+    refined_pixels: dict      # term -> number of pixels recomputed on the fine grid
+    seconds: float
+
+
+def mitsuba_shadow_epsilon() -> float:
+    """Mitsuba's ``math::ShadowEpsilon`` (8.94e-4 in single precision), see module docstring."""
+    return float(mi.math.ShadowEpsilon)
+
+
+def hg_phase(cos_theta, g: float):
+    """Henyey-Greenstein ``rho(theta)`` (1/sr); ``theta = 0`` forward. numpy or Dr.Jit input."""
+    if g == 0.0:
+        return cos_theta * 0.0 + 1.0 / (4.0 * math.pi)
+    denom = 1.0 + g * g - 2.0 * g * cos_theta
+    if isinstance(denom, np.ndarray) or np.isscalar(denom):
+        return (1.0 - g * g) / (4.0 * math.pi * denom * np.sqrt(denom))
+    return (1.0 - g * g) / (4.0 * math.pi * denom * dr.sqrt(denom))
+
+
+def subpixel_offsets(n: int) -> list[tuple[float, float]]:
+    """Cell centres of an ``n x n`` grid in the unit pixel, row-major."""
+    if n < 1:
+        raise ValueError(f"subpixels must be >= 1, got {n}")
+    c = [(i + 0.5) / n for i in range(n)]
+    return [(ox, oy) for oy in c for ox in c]
+
+
+def camera_rays(setup: SceneSetup, pixels, ox, oy):
+    """Sensor rays through the points ``(x + ox, y + oy)`` (pixel units) of pixels ``pixels``.
+
+    ``pixels``: flat indices ``i = y * W + x`` (``y = 0`` is the top row of ``mi.render``'s
+    image); ``ox``, ``oy``: offsets in ``[0, 1)``, arrays of the same length (numpy).
+    """
+    W, H = setup.camera.width, setup.camera.height
+    pixels = np.asarray(pixels, dtype=np.int64)
+    px = (pixels % W + np.asarray(ox, np.float64)) / W
+    py = (pixels // W + np.asarray(oy, np.float64)) / H
+    sensor = setup.scene.sensors()[0]
+    n = len(pixels)
+    ray, _ = sensor.sample_ray(dr.zeros(mi.Float, n), dr.full(mi.Float, 0.5, n),
+                               mi.Point2f(mi.Float(px.astype(np.float32)),
+                                          mi.Float(py.astype(np.float32))),
+                               mi.Point2f(0.5, 0.5))
+    return ray
+
+
+def _spot_weight(light, cos_axis):
+    """Dr.Jit version of ``Light.falloff`` (linear in the angle from the axis)."""
+    if light.kind == "point":
+        return cos_axis * 0.0 + 1.0
+    theta = dr.acos(dr.clip(cos_axis, -1.0, 1.0))
+    return dr.clip((light.cutoff - theta) / (light.cutoff - light.beam_width), 0.0, 1.0)
+
+
+def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True,
+           shadow_epsilon=0.0):
+    """In-scatter and surface radiance (lists of 3 Float64 arrays) of the rays ``ray``."""
+    scene, light, med = setup.scene, setup.light, setup.medium
+    F64, V3d = mi.Float64, mi.Vector3d
+    Lp = [float(v) for v in light.position]
+    L64 = V3d(*Lp)
+    Lf = mi.Point3f(*Lp)
+    I = [float(v) for v in light.intensity]
+    sig_t = [float(v) for v in med.sigma_t] if med is not None else [0.0, 0.0, 0.0]
+    sig_s = [float(v) for v in med.sigma_s] if med is not None else [0.0, 0.0, 0.0]
+    grey = sig_t[0] == sig_t[1] == sig_t[2]
+    axis = V3d(*[float(v) for v in light.axis]) if light.kind == "spot" else None
+
+    si = scene.ray_intersect(ray)
+    hit = si.is_valid()
+    t_max = F64(dr.select(hit, si.t, ray.maxt))
+
+    # --- surface term ------------------------------------------------------------------------
+    surface = [F64(0.0)] * 3
+    if want_surface and any(v > 0 for v in I):
+        to_l = V3d(L64 - V3d(si.p))
+        dist = dr.norm(to_l)
+        wo = to_l / dist
+        vis = hit & ~scene.ray_test(si.spawn_ray_to(Lf), hit)
+        bsdf = si.bsdf(ray)
+        f = bsdf.eval(mi.BSDFContext(), si, si.to_local(mi.Vector3f(wo)), vis)
+        w_spot = _spot_weight(light, dr.dot(-wo, axis)) if axis is not None else F64(1.0)
+        t_s = F64(si.t)
+        geo = dr.select(vis, w_spot / dr.square(dist), 0.0)
+        tau_s = t_s + dist * (1.0 - shadow_epsilon)
+        surface = [F64(f[c]) * I[c] * geo * dr.exp(-sig_t[c] * tau_s) for c in range(3)]
+
+    inscatter = [F64(0.0)] * 3
+    if (not want_inscatter or med is None or not any(s > 0 for s in sig_s)
+            or not any(v > 0 for v in I)):
+        return inscatter, surface
+
+    # --- in-scatter: midpoint quadrature in gamma ---------------------------------------------
+    o = V3d(ray.o)
+    w = dr.normalize(V3d(ray.d))
+    ol = L64 - o
+    D = dr.norm(ol)
+    a = ol / D
+    cos_b = dr.dot(w, a)
+    sin_b = dr.norm(dr.cross(w, a))
+    beta = dr.atan2(sin_b, cos_b)
+    sin_b = dr.maximum(sin_b, SIN_BETA_MIN)
+    gamma_max = dr.atan2(t_max * sin_b, D - t_max * cos_b)
+    n_steps = dr.opaque(mi.UInt32, steps)
+    dg = gamma_max / F64(n_steps)
+    g = med.g if med is not None else 0.0
+    ray_time, ray_wav = ray.time, ray.wavelengths
+
+    def body(j, a0, a1, a2):
+        gam = (F64(j) + 0.5) * dg
+        s_bg = dr.sin(beta + gam)
+        t = D * dr.sin(gam) / s_bg
+        x = o + w * t
+        d_l = D * sin_b / s_bg
+        xf = mi.Point3f(x)
+        to_l = Lf - xf
+        df = dr.norm(to_l)
+        vis = ~scene.ray_test(mi.Ray3f(xf, mi.Vector3f(to_l / df), df * (1.0 - SHADOW_SHORTEN),
+                                         ray_time, ray_wav))
+        k = hg_phase(dr.cos(beta + gam), g)
+        if axis is not None:
+            k *= _spot_weight(light, dr.dot(x - L64, axis) / d_l)
+        k = dr.select(vis, k, 0.0)
+        tau = t + d_l * (1.0 - shadow_epsilon)
+        if grey:
+            e = k * dr.exp(-sig_t[0] * tau)
+            return j + 1, a0 + e, a1 + e, a2 + e
+        return (j + 1, a0 + k * dr.exp(-sig_t[0] * tau), a1 + k * dr.exp(-sig_t[1] * tau),
+                a2 + k * dr.exp(-sig_t[2] * tau))
+
+    zero = dr.zeros(F64, dr.width(D))
+    state = (dr.zeros(mi.UInt32, dr.width(D)), zero, F64(zero), F64(zero))
+    _, a0, a1, a2 = dr.while_loop(state, lambda j, *_: j < n_steps, body,
+                                  label="oracle_inscatter")
+    scale = dg / (D * sin_b)
+    inscatter = [acc * (sig_s[c] * I[c]) * scale for c, acc in enumerate((a0, a1, a2))]
+    return inscatter, surface
+
+
+def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
+                  surface_subpixels: int | None = None, refine: int = 1,
+                  refine_tol: float = REFINE_TOL, shadow_epsilon: float | None = None,
+                  progress: bool = False, max_lanes: int = MAX_LANES) -> OracleImages:
+    """Oracle images of ``setup``.
+
+    ``subpixels = n``: the in-scatter of a pixel is the average over an ``n x n`` grid of
+    cell-centre rays (1: pixel centres); the surface term uses ``surface_subpixels`` (default
+    ``n``; it costs two rays per sample, so a finer grid is cheap). ``refine = r > 1``: a pixel
+    whose sub-sample values of one term deviate from their least-squares plane over the pixel
+    (which the grid average integrates exactly) by more than ``refine_tol`` times the pixel's
+    value -- or than ``refine_tol * 1e-3`` times the term's 99th percentile, for dark pixels;
+    any channel -- (an edge, a shadow boundary, the light's halo) is recomputed for that term on
+    a grid ``r`` times finer in each direction. Deterministic.
+    """
+    n_surf = subpixels if surface_subpixels is None else surface_subpixels
+    for name, val in (("steps", steps), ("subpixels", subpixels), ("refine", refine),
+                      ("surface_subpixels", n_surf)):
+        if int(val) != val or val < 1:
+            raise ValueError(f"{name} must be an integer >= 1, got {val}")
+    if refine > 1 and min(subpixels, n_surf) < 2:
+        raise ValueError("refine needs a sub-pixel grid of at least 2 x 2 to judge a pixel")
+    eps = mitsuba_shadow_epsilon() if shadow_epsilon is None else float(shadow_epsilon)
+    W, H = setup.camera.width, setup.camera.height
+    pixels = np.arange(W * H)
+    t0 = time.perf_counter()
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(desc="oracle rays", unit="ray", unit_scale=True, total=0)
+    images, refined = {}, {}
+    for term, n in (("surface", n_surf), ("inscatter", subpixels)):
+        img, resid = _average(setup, steps, eps, pixels, n, term, bar, max_lanes)
+        refined[term] = 0
+        if refine > 1:
+            floor = 1e-3 * float(np.percentile(img, 99))
+            flag = np.any(resid > refine_tol * np.maximum(img, floor), axis=1)
+            sel = pixels[flag]
+            refined[term] = int(sel.size)
+            if sel.size:
+                img[sel] = _average(setup, steps, eps, sel, n * refine, term, bar, max_lanes)[0]
+        images[term] = img.reshape(H, W, 3)
+    if bar is not None:
+        bar.close()
+    ins, srf = images["inscatter"], images["surface"]
+    return OracleImages(full=(ins + srf).astype(np.float32), inscatter=ins.astype(np.float32),
+                        surface=srf.astype(np.float32), steps=steps, subpixels=subpixels,
+                        surface_subpixels=n_surf, refine=refine, refine_tol=refine_tol,
+                        shadow_epsilon=eps,
+                        refined_pixels=refined, seconds=time.perf_counter() - t0)
+
+
+def _average(setup, steps, eps, pixels, n, term, bar, max_lanes):
+    """Mean over an ``n x n`` sub-pixel grid of one term ("surface" or "inscatter") for the
+    flat pixel indices ``pixels``, and the largest deviation of the sub-samples from their
+    least-squares plane (the midpoint rule's blind spot); each (len(pixels), 3) float64."""
+    offs = np.array(subpixel_offsets(n))
+    n_sub = len(offs)
+    X = np.column_stack([np.ones(n_sub), offs - 0.5])
+    proj = X @ np.linalg.pinv(X)                    # projection onto planes over the pixel
+    k = len(pixels)
+    mean, resid = np.zeros((k, 3)), np.zeros((k, 3))
+    per = max(1, max_lanes // n_sub)  # pixels per launch; lanes are (pixel, sub-sample) pairs
+    for p0 in range(0, k, per):
+        pix = pixels[p0:p0 + per]
+        m = len(pix)
+        lane_off = np.tile(offs, (m, 1))
+        ray = camera_rays(setup, np.repeat(pix, n_sub), lane_off[:, 0], lane_off[:, 1])
+        ins, srf = _trace(setup, ray, steps, term == "surface", term == "inscatter", eps)
+        res = srf if term == "surface" else ins
+        dr.eval(res)
+        vals = np.stack([_np(c, m * n_sub) for c in res], -1).reshape(m, n_sub, 3)
+        mean[p0:p0 + m] = vals.mean(1)
+        if n_sub > 3:
+            resid[p0:p0 + m] = np.abs(vals - np.einsum("ij,mjc->mic", proj, vals)).max(1)
+        if bar is not None:
+            bar.total += m * n_sub
+            bar.update(m * n_sub)
+    return mean, resid
+
+
+def _np(x, count):
+    a = np.asarray(x.numpy(), dtype=np.float64)
+    return np.broadcast_to(a, (count,)) if a.size == 1 else a
+
+
+# ------------------------------------------------------------------------------------------------
+# Brute force (numpy, no visibility) for the tests
+# ------------------------------------------------------------------------------------------------
+
+def inscatter_brute_force(origin, direction, t_max, light_pos, intensity, sigma_t, sigma_s,
+                          g=0.0, falloff=None, n=200_000):
+    """In-scatter of one ray by a fine composite Gauss-Legendre quadrature *in t* (numpy).
+
+    ``L = Integral_0^t_max sigma_s I w(x) rho / |x - L|^2 exp(-sigma_t (t + |x - L|)) dt`` with
+    ``x = o + t w``, no occlusion. The panels are graded geometrically around the point of
+    closest approach to the light (the peak of the integrand). ``falloff(cos_axis)`` is the spot
+    weight of the unit direction from the light to ``x`` given as a function of that direction
+    (``None`` for a point light). Returns RGB (3,) float64.
+    """
+    o = np.asarray(origin, np.float64)
+    w = np.asarray(direction, np.float64)
+    w = w / np.linalg.norm(w)
+    Lp = np.asarray(light_pos, np.float64)
+    sig_t = np.broadcast_to(np.asarray(sigma_t, np.float64), (3,))
+    sig_s = np.broadcast_to(np.asarray(sigma_s, np.float64), (3,))
+    I = np.broadcast_to(np.asarray(intensity, np.float64), (3,))
+    tc = float(np.clip(np.dot(Lp - o, w), 0.0, t_max))
+    b = max(float(np.linalg.norm(Lp - (o + tc * w))), 1e-12)
+    if not np.isfinite(t_max):
+        t_max = tc + b + 60.0 / max(float(sig_t.min()), 1e-300)
+    # breakpoints: tc +- b * 2^k, clipped to [0, t_max]
+    ks = b * 2.0 ** np.arange(-6, 60)
+    pts = np.concatenate([[0.0, t_max, tc], tc - ks, tc + ks])
+    pts = np.unique(np.clip(pts, 0.0, t_max))
+    per = max(8, n // max(len(pts) - 1, 1))
+    xg, wg = np.polynomial.legendre.leggauss(min(per, 200))
+    reps = max(1, per // len(xg))
+    total = np.zeros(3)
+    for lo, hi in zip(pts[:-1], pts[1:]):
+        if hi <= lo:
+            continue
+        sub = np.linspace(lo, hi, reps + 1)
+        for s0, s1 in zip(sub[:-1], sub[1:]):
+            t = 0.5 * (s1 - s0) * xg + 0.5 * (s1 + s0)
+            x = o + t[:, None] * w
+            v = Lp - x
+            d = np.linalg.norm(v, axis=1)
+            cos_th = (v @ w) / d
+            f = hg_phase(cos_th, g) / d ** 2
+            if falloff is not None:
+                f = f * falloff(-v / d[:, None])
+            att = np.exp(-np.outer(t + d, sig_t))
+            total += 0.5 * (s1 - s0) * ((wg * f) @ att)
+    return sig_s * I * total
