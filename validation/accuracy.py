@@ -2,12 +2,16 @@
 
 ``compare_scene`` renders one scene (warm: the first render compiles the kernels and is not
 timed; the reported stage times are medians of ``repeats`` warm renders), compares in-scatter
-and full image with the committed pixel-centre oracle (``validation/references/<stem>/``;
-computed on the fly when missing or of another resolution) and checks the scene's thresholds
-(metadata ``thresholds.relmse`` and ``thresholds.flip_mean``, on both terms).
+and full image with the committed oracle (``validation/references/<stem>/``; computed on the
+fly when missing or of another resolution) and checks the scene's thresholds (metadata
+``thresholds.relmse`` and ``thresholds.flip_mean``, on both terms). Pixel-centre renders
+(``subpixels = 1``) are compared with the pixel-centre oracle, so that antialiasing is not mixed
+into the algorithm's error; supersampled ones with the antialiased oracle and, by a per-pixel
+Z-test, with the volpath references.
 ``accuracy_table`` does it for every scene and writes ``<output>.md`` and ``<output>.json``:
 
     epi-scatter accuracy -o reports/accuracy
+    epi-scatter accuracy --subpixels 4 -o reports/accuracy_aa
 """
 from __future__ import annotations
 
@@ -48,16 +52,32 @@ def scene_metadata(path: str) -> dict:
         return json.load(f)
 
 
-def pixel_oracle(setup, stem: str):
-    """(full, inscatter, source) of the pixel-centre oracle for ``setup``'s resolution."""
-    base = os.path.join(REFERENCE_DIR, stem, f"{stem}_oracle_px_")
+def oracle_images(setup, stem: str, antialiased: bool = False):
+    """(full, inscatter, source) of the oracle for ``setup``'s resolution: pixel centres, or
+    (``antialiased``) the box-filtered pixel average that volpath also estimates. The committed
+    images are used when they exist at this resolution, else the oracle is rendered now."""
+    kind = "aa" if antialiased else "px"
+    base = os.path.join(REFERENCE_DIR, stem, f"{stem}_oracle_{kind}_")
     if os.path.isfile(base + "full.exr") and os.path.isfile(base + "inscatter.exr"):
         full, ins = read_exr(base + "full.exr"), read_exr(base + "inscatter.exr")
         if full.shape[:2] == (setup.camera.height, setup.camera.width):
             return full, ins, os.path.relpath(base + "*.exr", ROOT)
     from validation.oracle import render_oracle
-    o = render_oracle(setup, steps=ORACLE_STEPS, subpixels=1, progress=True)
-    return o.full, o.inscatter, f"oracle computed now ({ORACLE_STEPS} steps, pixel centres)"
+    n = 4 if antialiased else 1
+    o = render_oracle(setup, steps=ORACLE_STEPS, subpixels=n, progress=True)
+    return o.full, o.inscatter, f"oracle computed now ({ORACLE_STEPS} steps, {n}x{n} rays per pixel)"
+
+
+def volpath_images(setup, stem: str):
+    """{term: (mean, variance)} of the committed volpath references at this resolution."""
+    out = {}
+    for term in ("full", "inscatter"):
+        base = os.path.join(REFERENCE_DIR, stem, f"{stem}_{term}_")
+        if os.path.isfile(base + "mean.exr") and os.path.isfile(base + "variance.exr"):
+            mean = read_exr(base + "mean.exr")
+            if mean.shape[:2] == (setup.camera.height, setup.camera.width):
+                out[term] = (mean, read_exr(base + "variance.exr"))
+    return out
 
 
 def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | None = None,
@@ -69,7 +89,8 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
     setup = load_scene(path, **({"res": res} if res else {}))
     runs = [render(setup, settings) for _ in range(repeats + 1)]
     result = runs[-1]
-    full, ins, source = pixel_oracle(setup, stem)
+    full, ins, source = oracle_images(setup, stem, settings.subpixels > 1)
+    volpath = volpath_images(setup, stem) if settings.subpixels > 1 else {}
     th = scene_metadata(path).get("thresholds", {})
     limits = {"relmse": th.get("relmse", 2e-4), "flip": th.get("flip_mean", 0.02)}
     row = {"scene": stem, "resolution": f"{setup.camera.width}x{setup.camera.height}",
@@ -78,6 +99,11 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
     for term, ref, img in (("inscatter", ins, result.inscatter), ("full", full, result.image)):
         row[term] = {m: float(metrics.compute(m, ref, img)) for m in METRICS}
         ok &= all(row[term][m] <= limits[m] for m in limits)
+        if term in volpath:          # antialiased renders: also a Z-test against volpath
+            mean, var = volpath[term]
+            row[term]["volpath_ztest"] = float(metrics.compute(
+                "ztest_pass_rate", mean, img, reference_variance=var))
+            row[term]["volpath_bias_percent"] = float(metrics.compute("bias_percent", mean, img))
     row["pass"] = bool(ok)
     row["timings_ms"] = {k: 1e3 * float(np.median([r.timings[k] for r in runs[1:]]))
                          for k in result.timings}
@@ -125,15 +151,17 @@ def accuracy_table(stems=None, settings: Settings | None = None,
              "relMSE, SMAPE and MAPE after dividing both images by the reference's 99th "
              "percentile (validation/metrics.py); FLIP is HDR-FLIP mean; times are medians of "
              "3 warm renders in ms.", "",
-             "| scene | res | slices | term | relMSE | FLIP | SMAPE | ΔE ITP | bias % | pass |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "| scene | res | slices | term | relMSE | FLIP | SMAPE | ΔE ITP | bias % | "
+             "Z-test vs volpath | pass |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for term in ("inscatter", "full"):
             m = r[term]
             lines.append(f"| {r['scene']} | {r['resolution']} | {r['slices']} | {term} | "
                          f"{m['relmse']:.2e} | {m['flip']:.4f} | {m['smape']:.2e} | "
                          f"{m['delta_e_itp']:.3f} | {m['bias_percent']:+.3f} | "
-                         f"{'yes' if r['pass'] else '**no**'} |")
+                         + (f"{m['volpath_ztest']:.4f}" if "volpath_ztest" in m else "–")
+                         + f" | {'yes' if r['pass'] else '**no**'} |")
     lines += ["", "Time per stage (ms, warm median):", "",
               "| scene | " + " | ".join(stages) + " |", "|---" * (len(stages) + 1) + "|"]
     for r in rows:
