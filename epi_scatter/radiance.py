@@ -59,7 +59,7 @@ def _packed(G: np.ndarray):
     return mi.Float(pairs.reshape(-1)), blocks
 
 
-RECORD_RUNS = 8   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
+RECORD_RUNS = 4   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
 
 
 def _accumulator(tables: LowRankTables, beta):

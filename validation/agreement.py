@@ -47,6 +47,10 @@ from validation.oracle import camera_rays
 
 CORE_RADIUS_PX = 4.0
 Z = 3.0
+#: edge (pixels) of the blocks of the block-level Z-test
+BLOCK = 8
+#: rings of angular distance to the light, in pixel widths, for the failure-rate breakdown
+RINGS = ((0, 4), (4, 8), (8, 16), (16, 32), (32, 64), (64, math.inf))
 #: a scene passes when every variant's Z-test pass rate reaches this
 PASS_RATE_MIN = 0.99
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
@@ -67,14 +71,30 @@ def pixel_beta(setup) -> np.ndarray:
     return np.arctan2(sin_b, cos_b).reshape(H, W)
 
 
+def beta_in_pixels(setup) -> np.ndarray:
+    """``pixel_beta`` in units of the angular width of a pixel at the image centre."""
+    return pixel_beta(setup) / (math.radians(setup.camera.fov_x) / setup.camera.width)
+
+
 def light_core_mask(setup, radius_px: float = CORE_RADIUS_PX) -> np.ndarray:
     """HxW bool, True for light-core pixels (see module docstring)."""
-    pixel_angle = math.radians(setup.camera.fov_x) / setup.camera.width
-    return pixel_beta(setup) < radius_px * pixel_angle
+    return beta_in_pixels(setup) < radius_px
 
 
-def compare(ref_mean, ref_var, test, core) -> dict:
-    """Z-test and bias of ``test`` against a Monte Carlo reference (mean, variance of mean)."""
+def block_means(img, b: int, reduce="mean"):
+    """``b x b`` block means (or sums) of an HxWxC image, cropped to whole blocks."""
+    img = np.asarray(img, np.float64)
+    H, W = (img.shape[0] // b) * b, (img.shape[1] // b) * b
+    x = img[:H, :W].reshape(H // b, b, W // b, b, *img.shape[2:])
+    return x.sum((1, 3)) if reduce == "sum" else x.mean((1, 3))
+
+
+def compare(ref_mean, ref_var, test, core, beta_px=None, block=BLOCK) -> dict:
+    """Z-test and bias of ``test`` against a Monte Carlo reference (mean, variance of mean).
+
+    ``beta_px``: the pixels' angular distance to the light in pixel widths (for the failure
+    rates by distance in ``rings``); ``block``: edge of the blocks of the block-level Z-test.
+    """
     ref_mean = np.asarray(ref_mean, np.float64)
     ref_var = np.asarray(ref_var, np.float64)
     test = np.asarray(test, np.float64)
@@ -110,6 +130,32 @@ def compare(ref_mean, ref_var, test, core) -> dict:
         "bias_percent_outside_core_sigma": 100 * float(np.sqrt(np.sum(se[keep] ** 2)))
                                            / float(np.sum(lum_r[keep])),
     }
+    # block-level Z-test: b x b block means, variance of a block mean = sum of variances / b^4
+    # (pixels are independent); blocks touching the light core are left out
+    mb, tb = block_means(ref_mean, block), block_means(test, block)
+    vb = block_means(ref_var, block, "sum") / block ** 4
+    core_b = np.broadcast_to(block_means(core[..., None], block, "sum") > 0, mb.shape)
+    excl_b = core_b | (vb == 0)
+    zb = np.where(vb > 0, (tb - mb) / np.sqrt(np.where(vb > 0, vb, 1.0)), 0.0)[~excl_b]
+    out.update({
+        "block_size": block,
+        "block_elements_tested": int(zb.size),
+        "block_ztest_pass_rate": metrics.compute(
+            "ztest_pass_rate", mb, tb, reference_variance=vb, mask=excl_b, z=Z)
+        if zb.size else float("nan"),
+        "block_mean_z": float(np.mean(zb)) if zb.size else float("nan"),
+        "block_std_z": float(np.std(zb)) if zb.size else float("nan"),
+    })
+    if beta_px is not None:
+        rings = {}
+        b3 = np.broadcast_to(beta_px[..., None], ref_mean.shape)
+        for lo, hi in RINGS:
+            sel = (~excluded) & (b3 >= lo) & (b3 < hi)
+            n = int(np.count_nonzero(sel))
+            rings[f"{lo:g}-{hi:g}"] = {
+                "elements": n,
+                "fail_rate": float(np.mean(np.abs(z[sel]) > Z)) if n else None}
+        out["fail_rate_by_distance_px"] = rings
     return out
 
 
@@ -121,14 +167,15 @@ def scene_agreement(stem, root=REFERENCE_ROOT, scene_dir=SCENE_DIR,
         index = json.load(f)
     res = index["resolution"][0]
     setup = load_scene(os.path.join(scene_dir, stem + ".xml"), res=res)
-    core = light_core_mask(setup, radius_px)
+    beta_px = beta_in_pixels(setup)
+    core = beta_px < radius_px
     result = {"scene": stem, "resolution": index["resolution"],
               "oracle": index["oracle"][oracle_kind]["settings"],
               "core_radius_px": radius_px, "variants": {}}
     for v in VARIANTS:
         mean, var, meta = load_ground_truth(out_dir, stem, v)
         test = read_exr(oracle_path(out_dir, stem, oracle_kind, v))
-        r = compare(mean, var, test, core)
+        r = compare(mean, var, test, core, beta_px)
         r["volpath_spp"] = meta["settings"]["spp"]
         r["volpath_chunks"] = meta["settings"]["chunks"]
         r["volpath_median_rel_std_error"] = meta["noise"]["median_rel_std_error"]
@@ -138,47 +185,69 @@ def scene_agreement(stem, root=REFERENCE_ROOT, scene_dir=SCENE_DIR,
     return result
 
 
-def _markdown(results) -> str:
+def _markdown(results, notes=()) -> str:
     lines = [
         "# Oracle vs Mitsuba volpath: statistical agreement",
         "",
         "Generated by `python -m validation.agreement` from the committed references in "
         "`validation/references/` (rebuilt by `python -m validation.ground_truth --all`).",
         "",
-        "Test image: the antialiased oracle (box-filter pixel average, settings below). "
-        "Reference: volpath `max_depth = 2`, mean of independent chunks; Z-test with volpath's "
-        f"variance of the mean, z = {Z:g}, per channel element. Excluded from the Z-test: the "
-        f"**light core** (pixels whose centre ray passes within {CORE_RADIUS_PX:g} pixel widths "
-        "of the light: `beta < r * fov_x / W`) and elements whose volpath variance is exactly "
-        "0 (a Z-test cannot judge them; `zero-var max` is the oracle's largest value there "
-        "relative to the reference's 99th percentile). Bias: mean-luminance bias of the oracle "
-        "against volpath in %, with volpath's 1-sigma noise. "
-        f"A scene passes when both variants reach a pass rate >= {PASS_RATE_MIN}.",
+        "Test image: the antialiased oracle (`aa`: box-filter pixel average). Reference: volpath "
+        "`max_depth = 2`, mean of independent chunks (seed = chunk index); Z-test with volpath's "
+        f"variance of the mean, z = {Z:g}, per channel element. With K chunks the statistic is "
+        "Student-t with K - 1 degrees of freedom, so a correct oracle passes "
+        "P(|t_31| < 3) = 0.9946 of the elements for K = 32 (0.9973 for Gaussian noise). "
+        f"Excluded from the per-pixel test: the **light core** (pixels whose centre ray passes "
+        f"within {CORE_RADIUS_PX:g} pixel widths of the light, `beta < r * fov_x / W`; "
+        "`core px`) and elements whose volpath variance is exactly 0 (`zero-var`; a Z-test "
+        "cannot judge them; `zero-var max` is the oracle's largest value there relative to the "
+        "99th percentile of the reference). `block` is the same test on "
+        f"{BLOCK}x{BLOCK}-pixel block means (variance = sum of the pixel variances / {BLOCK}^4; "
+        "blocks touching the core left out, zero-variance pixels kept): it needs far fewer "
+        "volpath events per element, so it stays valid where volpath's per-pixel estimate is "
+        "too heavy-tailed for a Z-test, and it is more sensitive to a small bias. Bias: "
+        "mean-luminance bias of the oracle against volpath in %, with volpath's 1-sigma noise "
+        "(upper bound). "
+        f"A scene passes when both variants reach a per-pixel pass rate >= {PASS_RATE_MIN}.",
         "",
         "| scene | variant | spp | median rel. s.e. | pass rate | tested | failed | core px "
-        "| zero-var | zero-var max | mean z | std z | bias % (all) | bias % (outside core) |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| zero-var | zero-var max | mean z | std z | block pass | block mean z "
+        "| bias % (all) | bias % (outside core) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for res in results:
         for v, r in res["variants"].items():
             lines.append(
                 f"| {res['scene']} | {v} | {r['volpath_spp']} | "
-                f"{r['volpath_median_rel_std_error']:.4f} | **{r['ztest_pass_rate']:.4f}** | "
+                f"{r['volpath_median_rel_std_error']:.3f} | **{r['ztest_pass_rate']:.4f}** | "
                 f"{r['elements_tested']} | {r['elements_failed']} | {r['core_pixels']} | "
                 f"{r['zero_variance_elements']} | {r['zero_variance_max_test_over_scale']:.1e} | "
-                f"{r['mean_z']:+.3f} | {r['std_z']:.3f} | "
+                f"{r['mean_z']:+.3f} | {r['std_z']:.3f} | {r['block_ztest_pass_rate']:.4f} | "
+                f"{r['block_mean_z']:+.3f} | "
                 f"{r['bias_percent']:+.2f} ± {r['bias_percent_sigma']:.2f} | "
                 f"{r['bias_percent_outside_core']:+.2f} ± "
                 f"{r['bias_percent_outside_core_sigma']:.2f} |")
-    lines += ["", "Oracle settings: " + ", ".join(
-        f"{res['scene']}: {json.dumps({k: v for k, v in res['oracle'].items() if k != 'scene_sha256'})}"
-        for res in results[:1]) + " (the same for every scene).", ""]
+    rings = [k for k in results[0]["variants"]["full"].get("fail_rate_by_distance_px", {})]
+    if rings:
+        lines += ["", "Per-pixel failure rate by angular distance from the light (pixel widths; "
+                  "elements tested in each ring in parentheses; `full` variant):", "",
+                  "| scene | " + " | ".join(rings) + " |",
+                  "|---|" + "---|" * len(rings)]
+        for res in results:
+            rr = res["variants"]["full"]["fail_rate_by_distance_px"]
+            lines.append(f"| {res['scene']} | " + " | ".join(
+                "-" if rr[k]["fail_rate"] is None else
+                f"{rr[k]['fail_rate']:.4f} ({rr[k]['elements']})" for k in rings) + " |")
+    o = results[0]["oracle"]
+    lines += ["", "Oracle (`aa`) settings: " + ", ".join(
+        f"{k} = {v}" for k, v in o.items() if k not in ("scene_sha256", "resolution"))
+        + "; the same for every scene.", ""]
     n_pass = sum(r["passed"] for r in results)
-    lines.append(f"**{n_pass} of {len(results)} scenes pass.**" + (
-        "" if n_pass == len(results) else " Failing: " + ", ".join(
-            r["scene"] for r in results if not r["passed"])))
-    lines.append("")
-    return "\n".join(lines)
+    lines.append(f"**{n_pass} of {len(results)} scenes pass the per-pixel test.**" + (
+        "" if n_pass == len(results) else " Not passing: " + ", ".join(
+            r["scene"] for r in results if not r["passed"]) + "."))
+    lines += ["", *notes]
+    return "\n".join(lines) + "\n"
 
 
 def main(argv=None) -> int:

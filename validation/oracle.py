@@ -7,14 +7,15 @@ exactly those of volpath) the oracle computes
   change of variable ``t -> gamma`` *is* equiangular sampling, so the integrand is smooth and
   bounded -- with ``steps`` midpoints over ``[0, gamma_max]``::
 
-      L_in = sigma_s I / (D sin beta) * sum_j rho(beta + gamma_j) exp(-sigma_t (t_j + d_j))
+      L_in = sigma_s I / (D sin beta) * sum_j rho(beta + gamma_j) exp(-sigma_t (t_j + d_j'))
                                         * V(x_j) * w_spot(x_j) * dgamma
 
   ``t_j = D sin(gamma_j) / sin(beta + gamma_j)``, ``d_j = D sin(beta) / sin(beta + gamma_j)``,
-  ``x_j = o + t_j w``; ``V`` is exact (``scene.ray_test`` from ``x_j`` to the light) and
-  ``w_spot`` the spot light's angular falloff (``Light.falloff``, linear in the angle);
+  ``x_j = o + t_j w``, ``d_j' = d_j (1 - eps)`` (see below); ``V`` is exact
+  (``scene.ray_test`` from ``x_j`` to the light) and ``w_spot`` the spot light's angular
+  falloff (``Light.falloff``, linear in the angle);
 * the **surface** term of the first hit: ``exp(-sigma_t t_s) * f_r cos * I w_spot / d^2 *
-  exp(-sigma_t d) * V`` with ``f_r cos`` from the Mitsuba BSDF itself.
+  exp(-sigma_t d (1 - eps)) * V`` with ``f_r cos`` from the Mitsuba BSDF itself.
 
 ``D``, ``beta`` and ``t`` are measured from the camera ray's origin ``o`` (Mitsuba moves it by
 the near clip) and ``gamma_max = gamma(beta, min(t_surface, ray.maxt))`` (``ray.maxt`` is the far
@@ -26,9 +27,21 @@ direction from the medium point to the light, so ``theta = 0`` is light coming s
 camera, i.e. forward scattering, the peak of ``rho`` for ``g > 0``.  In Mitsuba's terms
 ``cos(theta) = -dot(mei.wi, wo)`` (``wi`` points back to the camera, ``wo`` to the light).
 
+**Mitsuba's shadow-ray epsilon.** Mitsuba's shadow rays (``Interaction.spawn_ray_to``) end
+``ShadowEpsilon = 8.94e-4`` (relative) short of the light, and volpath's transmittance estimate
+covers only that shortened segment: its light-path transmittance is ``exp(-sigma_t d (1 - eps))``,
+not ``exp(-sigma_t d)`` -- a relative excess of about ``sigma_t d * 8.9e-4`` (0.25 % in the
+red channel of ``chromatic_back``, where the physical oracle was found darker than volpath by
+that amount; on a single ray with sigma_t = 2 at distance 1 from a point light: -0.26 %,
+z = -7.5, with 67 M samples; +0.01 %, z = 0.5, with the epsilon and 268 M other samples). The
+oracle follows Mitsuba by default (``shadow_epsilon=None``); ``shadow_epsilon=0`` gives the
+physical integral of DESIGN §2. The camera segment ``exp(-sigma_t t)`` is not affected.
+
 ``subpixels = n`` averages an ``n x n`` grid of stratified (cell-centre) positions per pixel,
 which integrates the same pixel footprint as volpath with the ``box`` filter; ``n = 1`` is the
-pixel-centre image. All the per-step work runs in one symbolic ``dr.while_loop`` per launch;
+pixel-centre image. The surface term may use a finer grid (``surface_subpixels``, two rays per
+sample), and ``refine`` recomputes the pixels whose sub-samples are not close to a plane
+(edges, shadow boundaries) on a finer grid (see ``render_oracle``). All the per-step work runs in one symbolic ``dr.while_loop`` per launch;
 sums are float64 (geometry, phase and transmittance in float64, ray tracing in float32).
 
 A ray whose centre passes exactly through the light (``sin beta = 0``) has an infinite
@@ -44,6 +57,7 @@ import math
 import time
 from dataclasses import dataclass
 
+import epi_scatter  # noqa: F401  (selects LLVM and the Mitsuba variant before drjit)
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -346,3 +360,58 @@ def inscatter_brute_force(origin, direction, t_max, light_pos, intensity, sigma_
             att = np.exp(-np.outer(t + d, sig_t))
             total += 0.5 * (s1 - s0) * ((wg * f) @ att)
     return sig_s * I * total
+
+
+# ------------------------------------------------------------------------------------------------
+# Command line
+# ------------------------------------------------------------------------------------------------
+
+def main(argv=None) -> int:
+    """``python -m validation.oracle SCENE.xml --out DIR [...]``: oracle EXRs + JSON."""
+    import argparse
+    import json
+    import os
+    import sys
+
+    from epi_scatter.exr import write_exr
+    from epi_scatter.scene import SceneError, load_scene
+
+    ap = argparse.ArgumentParser(prog="python -m validation.oracle",
+                                 description="Deterministic single-scattering oracle images.")
+    ap.add_argument("scene", help="Mitsuba scene XML")
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--steps", type=int, default=DEFAULT_STEPS)
+    ap.add_argument("--subpixels", type=int, default=1, help="n: n x n rays per pixel")
+    ap.add_argument("--surface-subpixels", type=int, help="grid of the surface term")
+    ap.add_argument("--refine", type=int, default=1, help="finer grid factor at edges")
+    ap.add_argument("--physical", action="store_true",
+                    help="no Mitsuba shadow epsilon (exact exp(-sigma_t d))")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args(argv)
+    try:
+        setup = load_scene(args.scene, res=args.res)
+        img = render_oracle(setup, args.steps, args.subpixels, args.surface_subpixels,
+                            args.refine, shadow_epsilon=0.0 if args.physical else None,
+                            progress=not args.quiet)
+    except (SceneError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    stem = os.path.splitext(os.path.basename(args.scene))[0]
+    os.makedirs(args.out, exist_ok=True)
+    meta = {k: getattr(img, k) for k in ("steps", "subpixels", "surface_subpixels", "refine",
+                                         "refine_tol", "shadow_epsilon", "refined_pixels",
+                                         "seconds")}
+    for term in ("full", "inscatter"):
+        write_exr(os.path.join(args.out, f"{stem}_oracle_{term}.exr"), getattr(img, term),
+                  stem=stem, quantity=f"oracle {term}")
+    with open(os.path.join(args.out, f"{stem}_oracle.json"), "w") as f:
+        json.dump(dict(meta, scene=os.path.basename(args.scene), resolution=[args.res] * 2), f,
+                  indent=2)
+    print(f"{stem}: oracle in {img.seconds:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+    sys.exit(main())
