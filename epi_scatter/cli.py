@@ -75,6 +75,9 @@ def cmd_demo(args) -> int:
     print(f"scene {row['scene']} ({row['resolution']}), reference: {row['reference']}")
     for term in ("inscatter", "full"):
         print(f"  {term:9s} " + "  ".join(f"{k} {v:.3g}" for k, v in row[term].items()))
+    th = row["thresholds"]
+    print(f"  within the scene's thresholds (relmse <= {th['relmse']:g}, flip <= {th['flip']:g}): "
+          + ("yes" if row["pass"] else "NO"))
     print("warm time per stage (ms, median): "
           + ", ".join(f"{k} {v:.1f}" for k, v in row["timings_ms"].items()))
     print(f"wrote {args.out}")

@@ -158,3 +158,32 @@ def test_cli_renders(scene_file, tmp_path, capsys):
                     "--out", str(tmp_path), "--quiet"]) == 0
     assert "median relative std. error" in capsys.readouterr().out
     assert read_exr(tmp_path / "tiny_full_mean.exr").shape == (4, 4, 3)
+
+
+def test_build_references_and_agreement_report(tmp_path, capsys):
+    """End to end on a tiny scene: references (volpath + oracles + index), then the report."""
+    from validation import agreement
+
+    scenes, refs, reports = tmp_path / "scenes", tmp_path / "refs", tmp_path / "reports"
+    scenes.mkdir()
+    (scenes / "tiny.xml").write_text(SCENE_XML.format(albedo=0.8, rfilter="box"))
+    gt.build_references(spp=64, chunks=4, res=8, progress=False, out_root=str(refs),
+                        scene_dir=str(scenes))
+    with open(refs / "tiny" / "tiny.json") as f:
+        index = json.load(f)
+    assert set(index["volpath"]) == {"full", "inscatter"}
+    assert set(index["oracle"]) == {"px", "aa"}
+    assert index["oracle"]["aa"]["settings"]["shadow_epsilon"] > 0
+    for kind in ("px", "aa"):
+        for term in ("full", "inscatter"):
+            assert read_exr(gt.oracle_path(refs / "tiny", "tiny", kind, term)).shape == (8, 8, 3)
+    rc = agreement.main(["--references", str(refs), "--scene-dir", str(scenes),
+                         "--out", str(reports)])
+    assert rc in (0, 1)
+    with open(reports / "oracle_agreement.json") as f:
+        rep = json.load(f)
+    r = rep["scenes"][0]["variants"]["full"]
+    assert 0 <= r["ztest_pass_rate"] <= 1 and r["volpath_spp"] == 64
+    assert "| tiny | full |" in (reports / "oracle_agreement.md").read_text()
+    with pytest.raises(gt.GroundTruthError, match="unknown scene"):
+        gt.build_references(stems=["nope"], out_root=str(refs), scene_dir=str(scenes))

@@ -255,6 +255,7 @@ def main(argv=None) -> int:
                                  description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", nargs="*", help="stems (default: every committed reference)")
     ap.add_argument("--references", default=REFERENCE_ROOT)
+    ap.add_argument("--scene-dir", default=SCENE_DIR, help="folder of the scene XMLs")
     ap.add_argument("--out", default=REPORT_DIR, help="report folder (default reports/)")
     args = ap.parse_args(argv)
     if not os.path.isdir(args.references):
@@ -268,7 +269,7 @@ def main(argv=None) -> int:
         print(f"error: no committed references for {', '.join(missing) or 'any scene'}; "
               "build them with python -m validation.ground_truth --all", file=sys.stderr)
         return 2
-    results = [scene_agreement(s, args.references) for s in stems]
+    results = [scene_agreement(s, args.references, args.scene_dir) for s in stems]
     os.makedirs(args.out, exist_ok=True)
     with open(os.path.join(args.out, "oracle_agreement.json"), "w") as f:
         json.dump({"z": Z, "core_radius_px": CORE_RADIUS_PX, "pass_rate_min": PASS_RATE_MIN,
