@@ -14,12 +14,13 @@ from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .lowrank import build_tables
 from .minmax import build_tree
-from .radiance import integrate
+from .radiance import inscatter_at_light, integrate
 from .rectify import rectify
 from .scene import SceneSetup, load_scene, vec3
 from .shadow_map import render_shadow_map
 
 RECTIFICATION_MODES = ("trace", "resample")
+AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
 SLICE_INTERPOLATION = ("linear", "nearest")
 
 
@@ -128,11 +129,17 @@ def render(scene, settings: Settings | None = None) -> Result:
     per_ray = {"depth": rays.depth, "surface": rays.surface}
     stages, parts, skipped = {}, {"rays": rays}, {}
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
+    frame = make_frame(cam.origin, light.position)
+    near = float(mi.traverse(setup.scene.sensors()[0])["near_clip"])
     if med is None or not np.any(med.sigma_s > 0):
         skipped["inscatter"] = ("the scene has no medium" if med is None
                                 else "the medium does not scatter (sigma_s = 0)")
+    elif frame.D <= AT_LIGHT * near:
+        inscatter = inscatter_at_light(light, med, rays.direction, rays.start, rays.depth)
+        clock.lap("radiance", inscatter)
+        skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
+                                      f"{AT_LIGHT} x near clip): integrated along each view ray")
     else:
-        frame = make_frame(cam.origin, light.position)
         slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
                                settings.slice_spacing)
         beta, alpha = view_angles(frame, rays.direction)
@@ -158,9 +165,7 @@ def render(scene, settings: Settings | None = None) -> Result:
         ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
                         beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear",
                         setup.scene if settings.resolve_edges else None, light)
-        # Mitsuba's camera rays start at the near clip (``rays.start`` from the camera): the
-        # medium in front of it neither scatters (gamma_min) nor attenuates, as in volpath.
-        inscatter = ins.radiance * dr.exp(vec3(med.sigma_t, mi.Color3f) * rays.start)
+        inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,
                        slice=slices.coordinate(alpha), intervals=ins.intervals,
@@ -176,6 +181,10 @@ def render(scene, settings: Settings | None = None) -> Result:
             stages["spot_weight"] = np.asarray(rect.weight).reshape(S, g)
         parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree, lowrank=tables,
                      inscatter=ins)
+    if med is not None:
+        # Mitsuba's camera rays start at the near clip (``rays.start`` from the camera): the
+        # medium in front of it neither scatters (gamma_min) nor attenuates, as in volpath.
+        inscatter = inscatter * dr.exp(vec3(med.sigma_t, mi.Color3f) * rays.start)
     stages.update({k: _per_ray(v, cam, n) for k, v in per_ray.items()})
     surface = _pixels(rays.surface, cam, n)
     ins_img = _pixels(inscatter, cam, n)

@@ -59,6 +59,28 @@ def _packed(G: np.ndarray):
     return mi.Float(pairs.reshape(-1)), blocks
 
 
+AT_LIGHT_NODES = 128   # Gauss-Legendre nodes in log t for a camera at the light
+
+
+def inscatter_at_light(light, medium, direction, t_start, t_end):
+    """In-scatter when the camera sits at the light (D -> 0, where the epipolar frame has no
+    axis): every view ray is a light ray and lit up to its own hit, the light scatters back
+    (theta = pi), so ``L_in = sigma_s I w(dir) rho(pi) Int_t0^t1 exp(-2 sigma_t t) / t^2 dt``,
+    integrated by Gauss-Legendre in ``s = log t`` (a smooth integrand)."""
+    x, wts = np.polynomial.legendre.leggauss(AT_LIGHT_NODES)
+    s0, s1 = dr.log(t_start), dr.log(t_end)
+    half, mid = 0.5 * (s1 - s0), 0.5 * (s1 + s0)
+    sig = vec3(medium.sigma_t, mi.Color3f)
+    total = dr.zeros(mi.Color3f, dr.width(t_start))
+    for xi, wi in zip(x, wts):
+        t = dr.exp(mid + half * float(xi))
+        total += float(wi) * dr.exp(-2.0 * sig * t) / t          # e^{-2 sigma t} / t^2 * dt/ds
+    g = medium.g
+    rho_back = (1 - g * g) / (4 * np.pi * (1 + g) ** 3)
+    return total * half * rho_back * spot_weight(light, direction) * vec3(
+        medium.sigma_s * light.intensity, mi.Color3f)
+
+
 RECORD_RUNS = 4   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
 
 

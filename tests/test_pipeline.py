@@ -112,14 +112,6 @@ def test_light_close_to_the_camera(offset, tol):
     assert rel.max() <= tol, rel.max()
 
 
-@pytest.mark.xfail(strict=True, reason="bug: camera at (or within 1e-4 of) the light: the in-scatter "
-                   "is 0 at D = 0 (gamma_min = gamma_max = pi - beta and the prefactor is set to 0) "
-                   "and 37 % too dark at D = 1.4e-5 (the whole segment lies in u > 0.998, the last 2 "
-                   "cells of the 1024-sample G tables, linearly interpolated across the kernel's "
-                   "steep fall; table_samples=16384 gives 2 %), where the quadrature gives "
-                   "~sigma_s I rho(pi) Int_near^far exp(-2 sigma_t t) / t^2 dt. Fix: for D below "
-                   "about the near clip, integrate along t directly (every view ray is then a light "
-                   "ray, visible up to its own hit: an exponential-integral closed form)")
 @pytest.mark.parametrize("offset", [0.0, 1e-5])
 def test_camera_at_the_light(offset):
     setup = _light_near_camera(offset)
