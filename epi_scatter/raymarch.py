@@ -1,0 +1,104 @@
+"""The peer: shadow-map ray marching, what users would pick instead of the epipolar method.
+
+Per camera ray, ``steps`` stratified samples (cell midpoints) between the near clip and the
+surface (or far clip), each looking visibility up in the light's shadow map (nearest texel,
+``shadow_map.ShadowMap.lookup``) and evaluating the single-scattering integrand exactly:
+
+* ``"equiangular"``: uniform in the angle gamma at the light (equiangular sampling):
+  ``L_in = sigma_s I / (D sin beta) * sum_j k(beta, gamma_j) V_j w_j dgamma`` (DESIGN.md §2);
+* ``"uniform"``: uniform in t: ``L_in = sum_j sigma_s I rho exp(-sigma_t (t + d)) / d^2 V_j w_j dt``
+  (sky rays are marched to where the transmittance falls below 1e-4, or the far clip).
+
+Attenuation is counted from the ray origin (near clip), as volpath does; the surface term is
+the pipeline's (``depth.trace_camera``).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .depth import spot_weight, trace_camera
+from .epipolar import gamma_at, make_frame, view_angles
+from .scene import SceneSetup, load_scene, vec3
+from .shadow_map import render_shadow_map
+
+PLACEMENTS = ("equiangular", "uniform")
+SHADOW_BIAS = 1e-3   # relative: a sample is lit when the map's distance exceeds (1 - bias) d
+
+
+def _phase(cos_theta, g: float):
+    return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
+
+
+def march(setup: SceneSetup, rays, smap, steps: int, placement: str = "equiangular") -> mi.Color3f:
+    """In-scatter of ``rays`` (``depth.CameraRays``) by ray marching (module docstring)."""
+    if placement not in PLACEMENTS:
+        raise ValueError(f"placement={placement!r}: supported: {', '.join(PLACEMENTS)}")
+    light, med = setup.light, setup.medium
+    frame = make_frame(setup.camera.origin, light.position)
+    C, L = vec3(frame.C, mi.Point3f), vec3(frame.L, mi.Point3f)
+    sig = vec3(med.sigma_t, mi.Color3f)
+    w = rays.direction
+    t0 = rays.start
+    if placement == "equiangular":
+        beta, _ = view_angles(frame, w)
+        g0, g1 = gamma_at(beta, t0, frame.D), gamma_at(beta, rays.depth, frame.D)
+        dg = (g1 - g0) / steps
+    else:
+        t1 = dr.minimum(rays.depth, t0 + 9.2 / max(float(np.min(med.sigma_t)), 1e-6))
+        dt = (t1 - t0) / steps
+    total = dr.zeros(mi.Color3f, dr.width(t0))
+
+    def cond(j, total):
+        return j < steps
+
+    def body(j, total):
+        if placement == "equiangular":
+            g = g0 + (mi.Float(j) + 0.5) * dg
+            s = dr.maximum(dr.sin(beta + g), 1e-12)
+            t = frame.D * dr.sin(g) / s
+            weight = dg / (frame.D * dr.maximum(dr.sin(beta), 1e-12)) * mi.Float(1.0)
+        else:
+            t = t0 + (mi.Float(j) + 0.5) * dt
+            weight = dt
+        x = C + t * w
+        to_x = x - L
+        d = dr.norm(to_x)
+        dir_ = to_x / d
+        lit = smap.lookup(dir_) > d * (1 - SHADOW_BIAS)
+        cos_theta = dr.dot(dir_, w)                 # deviation angle of the scattered light
+        f = _phase(cos_theta, med.g) * spot_weight(light, dir_) * dr.exp(-sig * (t - t0 + d))
+        if placement == "uniform":
+            f = f / dr.square(d)
+        return j + 1, dr.select(lit & (d > 0), total + f * weight, total)
+
+    _, total = dr.while_loop((mi.UInt32(0), total), cond, body, label="raymarch")
+    return total * vec3(med.sigma_s * light.intensity, mi.Color3f)
+
+
+def render_raymarch(scene, steps: int = 64, shadow_map_size: int = 1024,
+                    placement: str = "equiangular"):
+    """(image, inscatter, timings) of the ray-marching peer; images numpy HxWx3."""
+    setup = scene if isinstance(scene, SceneSetup) else load_scene(scene)
+    cam = setup.camera
+    timings, t = {}, time.perf_counter()
+    rays = trace_camera(setup)
+    dr.sync_thread()
+    timings["depth"], t = time.perf_counter() - t, time.perf_counter()
+    smap = render_shadow_map(setup.scene, setup.light, shadow_map_size)
+    dr.sync_thread()
+    timings["shadow_map"], t = time.perf_counter() - t, time.perf_counter()
+    ins = march(setup, rays, smap, steps, placement) if setup.medium is not None else \
+        dr.zeros(mi.Color3f, dr.width(rays.depth))
+    dr.eval(ins)
+    dr.sync_thread()
+    timings["march"] = time.perf_counter() - t
+    timings["total"] = sum(timings.values())
+    shape = (cam.height, cam.width, 3)
+    inscatter = np.asarray(ins).T.reshape(shape).astype(np.float32)
+    surface = np.asarray(rays.surface).T.reshape(shape).astype(np.float32)
+    return surface + inscatter, inscatter, timings

@@ -1,0 +1,43 @@
+"""The ray-marching peer against the oracle: it converges with steps, equiangular beats uniform."""
+import numpy as np
+import pytest
+
+from epi_scatter import load_scene, render
+from epi_scatter.raymarch import render_raymarch
+from validation import metrics
+from validation.oracle import render_oracle
+
+from conftest import SCENE_DIR
+
+
+@pytest.fixture(scope="module")
+def shafts():
+    setup = load_scene(SCENE_DIR / "shafts_point.xml", res=32)
+    return setup, render_oracle(setup, steps=2048, subpixels=1)
+
+
+def test_converges_to_the_oracle(shafts):
+    setup, ref = shafts
+    err = [metrics.compute("relmse", ref.inscatter, render_raymarch(setup, n, 1024)[1])
+           for n in (8, 32, 128)]
+    assert err[0] > err[1] > err[2], err
+    assert err[2] < 1e-3, err
+
+
+def test_equiangular_beats_uniform(shafts):
+    setup, ref = shafts
+    eq = metrics.compute("relmse", ref.inscatter, render_raymarch(setup, 32, 1024)[1])
+    uni = metrics.compute("relmse", ref.inscatter, render_raymarch(setup, 32, 1024, "uniform")[1])
+    assert eq < uni / 4, (eq, uni)
+
+
+def test_surface_term_is_the_pipelines(shafts):
+    setup, ref = shafts
+    img, ins, _ = render_raymarch(setup, 4, 64)
+    np.testing.assert_allclose(img - ins, render(setup).surface, rtol=1e-6, atol=1e-7)
+    np.testing.assert_allclose(img - ins, ref.surface, rtol=1e-3, atol=1e-6)   # float32 vs 64
+
+
+def test_bad_placement(shafts):
+    with pytest.raises(ValueError, match="supported: equiangular, uniform"):
+        render_raymarch(shafts[0], 4, 64, "random")
