@@ -265,7 +265,8 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
             sel = pixels[flag]
             refined[term] = int(sel.size)
             if sel.size:
-                img[sel] = _average(setup, steps, eps, sel, n * refine, term, bar, max_lanes)[0]
+                img[sel] = _average(setup, steps, eps, sel, n * refine, term, bar, max_lanes,
+                                    want_residual=False)[0]
         images[term] = img.reshape(H, W, 3)
     if bar is not None:
         bar.close()
@@ -277,14 +278,14 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
                         refined_pixels=refined, seconds=time.perf_counter() - t0)
 
 
-def _average(setup, steps, eps, pixels, n, term, bar, max_lanes):
+def _average(setup, steps, eps, pixels, n, term, bar, max_lanes, want_residual=True):
     """Mean over an ``n x n`` sub-pixel grid of one term ("surface" or "inscatter") for the
     flat pixel indices ``pixels``, and the largest deviation of the sub-samples from their
     least-squares plane (the midpoint rule's blind spot); each (len(pixels), 3) float64."""
     offs = np.array(subpixel_offsets(n))
     n_sub = len(offs)
-    X = np.column_stack([np.ones(n_sub), offs - 0.5])
-    proj = X @ np.linalg.pinv(X)                    # projection onto planes over the pixel
+    X = np.column_stack([np.ones(n_sub), offs - 0.5])     # planes over the pixel
+    X_pinv = np.linalg.pinv(X)
     k = len(pixels)
     mean, resid = np.zeros((k, 3)), np.zeros((k, 3))
     per = max(1, max_lanes // n_sub)  # pixels per launch; lanes are (pixel, sub-sample) pairs
@@ -298,8 +299,9 @@ def _average(setup, steps, eps, pixels, n, term, bar, max_lanes):
         dr.eval(res)
         vals = np.stack([_np(c, m * n_sub) for c in res], -1).reshape(m, n_sub, 3)
         mean[p0:p0 + m] = vals.mean(1)
-        if n_sub > 3:
-            resid[p0:p0 + m] = np.abs(vals - np.einsum("ij,mjc->mic", proj, vals)).max(1)
+        if want_residual and n_sub > 3:
+            coef = np.matmul(X_pinv, vals)                  # (m, 3 coefficients, 3 channels)
+            resid[p0:p0 + m] = np.abs(vals - np.matmul(X, coef)).max(1)
         if bar is not None:
             bar.total += m * n_sub
             bar.update(m * n_sub)
