@@ -6,11 +6,6 @@ e.g. ``cuda_ad_rgb``).
 """
 import os
 
-# The low-rank stage's small SVDs gain nothing from BLAS threads, and OpenBLAS threads spinning
-# against Dr.Jit's thread pool made that stage 5-8x slower here (only effective when numpy is
-# not imported yet).
-os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
 from .llvm import LLVMNotFoundError, select_llvm
 
 select_llvm()

@@ -16,9 +16,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import drjit as dr
-import mitsuba as mi
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
 
@@ -67,6 +66,7 @@ class LowRankTables:
         return self.A.shape[0]
 
 
+@threadpool_limits.wrap(limits=1)   # BLAS threads on 64x64 only fight Dr.Jit's thread pool
 def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: int = 4,
                  fine=1024) -> LowRankTables:
     """SVD tables over ``beta_range`` for each distinct channel of ``sigma_t`` (see module)."""
