@@ -187,3 +187,21 @@ def test_build_references_and_agreement_report(tmp_path, capsys):
     assert "| tiny | full |" in (reports / "oracle_agreement.md").read_text()
     with pytest.raises(gt.GroundTruthError, match="unknown scene"):
         gt.build_references(stems=["nope"], out_root=str(refs), scene_dir=str(scenes))
+
+
+def test_crop_and_integrator(scene_file, tmp_path):
+    full = gt.render_ground_truth(scene_file, 512, 4, "full", 8, str(tmp_path), progress=False)
+    meta = gt.render_ground_truth(scene_file, 512, 4, "full", 8, str(tmp_path), progress=False,
+                                  integrator="volpathmis", crop=(2, 4, 4))
+    assert meta["settings"]["crop"] == [2, 4, 4] and "crop" not in full["settings"]
+    assert meta["settings"]["integrator"]["type"] == "volpathmis"
+    win = read_exr(tmp_path / "tiny_full_volpathmis_crop2_4_4_mean.exr")
+    assert win.shape == (4, 4, 3)
+    ref = read_exr(tmp_path / "tiny_full_mean.exr")[4:8, 2:6]     # rows y0.., columns x0..
+    assert abs(win.mean() / ref.mean() - 1) < 0.1
+    with pytest.raises(gt.GroundTruthError, match="inside"):
+        gt.render_ground_truth(scene_file, 32, 2, "full", 8, str(tmp_path), progress=False,
+                               crop=(6, 0, 4))
+    with pytest.raises(gt.GroundTruthError, match="integrator"):
+        gt.render_ground_truth(scene_file, 32, 2, "full", 8, str(tmp_path), progress=False,
+                               integrator="path")

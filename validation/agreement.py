@@ -53,6 +53,50 @@ BLOCK = 8
 RINGS = ((0, 4), (4, 8), (8, 16), (16, 32), (32, 64), (64, math.inf))
 #: a scene passes when every variant's Z-test pass rate reaches this
 PASS_RATE_MIN = 0.99
+#: explanations printed under the report (what was found while building it)
+NOTES = (
+    "## Notes",
+    "",
+    "- **Mitsuba convention found on the way: the shadow-ray epsilon.** Mitsuba's shadow rays "
+    "(`spawn_ray_to`) stop `ShadowEpsilon = 8.94e-4` (relative) short of the light and volpath "
+    "estimates the transmittance over that shortened segment only, i.e. "
+    "`exp(-sigma_t d (1 - 8.94e-4))`. The physical oracle was darker than volpath by "
+    "`sigma_t d * 8.9e-4` (0.25 % in the red channel of chromatic_back; on one ray with "
+    "sigma_t = 2 at distance 1 from a point light -0.26 %, z = -7.5). The oracle follows "
+    "Mitsuba by default (`render_oracle(shadow_epsilon=None)`, recorded in the reference "
+    "metadata); `shadow_epsilon=0` gives the physical integral of DESIGN §2. Everything else "
+    "(HG sign, spot falloff linear in the angle, near/far clip, pixel mapping, box filter) "
+    "agreed as implemented.",
+    "- **chromatic_back** (RGB sigma_t = 0.5, 0.25, 0.1): volpath samples free-flight "
+    "distances with the pdf of one randomly chosen channel and weights the others by "
+    "`tr_c / pdf_channel` (Mitsuba's documentation: volpath \"does not implement good sampling "
+    "strategies\" for spectrally varying extinction). For blue the weight of a red-sampled path "
+    "grows like `exp((sigma_r - sigma_b) t)`; its second moment `~ exp((sigma_r - 2 sigma_b) t)` "
+    "diverges along long rays, so the blue variance is infinite and its sample variance a "
+    "useless error bar: the per-pixel failures are in blue (R and G fail at the Student-t rate), "
+    "and 16x more volpath samples in a window did not change that (blue still 2.9 %). The "
+    "image-mean bias is zero within its noise. Follow-up: Mitsuba's `volpathmis` (spectral MIS, "
+    "bounded weights; same max_depth = 2 estimand) at the same 2048 spp.",
+    "- **dense** (sigma_t D = 6): volpath's transmittance estimate in a homogeneous medium is "
+    "binary (delta tracking: 1 or 0), so only ~exp(-sigma_t d) of the light samples carry any "
+    "light; with a median relative standard error of ~0.35 per pixel at 2048 spp a pixel sees "
+    "only ~10 contributing events and its chunk means are far from Gaussian (Poisson-like: the "
+    "t statistic is skewed, mean z > 0). Follow-up: 32x the samples (65536 spp) in the central "
+    "64x64 window.",
+    "- **thin_haze** (sigma_t D = 0.085, spot in view): only ~1-8 % of the camera samples "
+    "scatter in the medium at all, and the in-scatter comes from the short lit part of each ray "
+    "(near the light it is a tiny segment around the closest approach), so the in-scatter "
+    "is again estimated from a handful of events per pixel (many pixels next to the light have "
+    "no event at all, hence the zero-variance elements with large oracle values). Follow-up as "
+    "for dense.",
+    "- **light core**: the in-scatter is singular at the light (`1 / sin beta`) and volpath's "
+    "estimate there is the heaviest-tailed of all; the core radius is fixed "
+    f"({CORE_RADIUS_PX:g} pixel widths) for every scene, and the failure rate by distance shows "
+    "the scenes without the follow-up at the Student-t rate already just outside it.",
+    "- **zero-variance elements** in spot_window and thin_haze are mostly pixels outside the "
+    "spot cone, exactly black in volpath and in the oracle (`zero-var max` = 0 there); the "
+    "block test keeps them.",
+)
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 REPORT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "reports")
 
@@ -176,13 +220,37 @@ def scene_agreement(stem, root=REFERENCE_ROOT, scene_dir=SCENE_DIR,
         mean, var, meta = load_ground_truth(out_dir, stem, v)
         test = read_exr(oracle_path(out_dir, stem, oracle_kind, v))
         r = compare(mean, var, test, core, beta_px)
-        r["volpath_spp"] = meta["settings"]["spp"]
-        r["volpath_chunks"] = meta["settings"]["chunks"]
-        r["volpath_median_rel_std_error"] = meta["noise"]["median_rel_std_error"]
+        r.update(_reference_info(meta))
         result["variants"][v] = r
-    result["passed"] = all(r["ztest_pass_rate"] >= PASS_RATE_MIN
-                           for r in result["variants"].values())
+    result["passed_per_pixel"] = all(r["ztest_pass_rate"] >= PASS_RATE_MIN
+                                     for r in result["variants"].values())
+    result["diagnostics"] = {}
+    for name, per_variant in index.get("diagnostics", {}).items():
+        result["diagnostics"][name] = {}
+        for v, meta in per_variant.items():
+            integ = meta["settings"]["integrator"]["type"]
+            crop = meta["settings"].get("crop")
+            win = (slice(None), slice(None)) if crop is None else (
+                slice(crop[1], crop[1] + crop[2]), slice(crop[0], crop[0] + crop[2]))
+            mean, var, _ = load_ground_truth(out_dir, stem, v, integ, crop)
+            test = read_exr(oracle_path(out_dir, stem, oracle_kind, v))[win]
+            r = compare(mean, var, test, core[win], beta_px[win])
+            r.update(_reference_info(meta))
+            result["diagnostics"][name][v] = r
+    diag_ok = [all(r["ztest_pass_rate"] >= PASS_RATE_MIN for r in d.values())
+               for d in result["diagnostics"].values()]
+    result["passed_follow_up"] = all(diag_ok) if diag_ok else None
+    result["passed"] = result["passed_per_pixel"] or bool(diag_ok and all(diag_ok))
+    result["verdict"] = ("pass" if result["passed_per_pixel"] else
+                         "pass (follow-up)" if result["passed"] else "FAIL")
     return result
+
+
+def _reference_info(meta) -> dict:
+    s = meta["settings"]
+    return {"volpath_spp": s["spp"], "volpath_chunks": s["chunks"],
+            "integrator": s["integrator"]["type"], "crop": s.get("crop"),
+            "volpath_median_rel_std_error": meta["noise"]["median_rel_std_error"]}
 
 
 def _markdown(results, notes=()) -> str:
@@ -196,7 +264,7 @@ def _markdown(results, notes=()) -> str:
         "`max_depth = 2`, mean of independent chunks (seed = chunk index); Z-test with volpath's "
         f"variance of the mean, z = {Z:g}, per channel element. With K chunks the statistic is "
         "Student-t with K - 1 degrees of freedom, so a correct oracle passes "
-        "P(|t_31| < 3) = 0.9946 of the elements for K = 32 (0.9973 for Gaussian noise). "
+        "P(|t_31| < 3) = 0.9947 of the elements for K = 32 (0.9973 for Gaussian noise). "
         f"Excluded from the per-pixel test: the **light core** (pixels whose centre ray passes "
         f"within {CORE_RADIUS_PX:g} pixel widths of the light, `beta < r * fov_x / W`; "
         "`core px`) and elements whose volpath variance is exactly 0 (`zero-var`; a Z-test "
@@ -227,6 +295,30 @@ def _markdown(results, notes=()) -> str:
                 f"{r['bias_percent']:+.2f} ± {r['bias_percent_sigma']:.2f} | "
                 f"{r['bias_percent_outside_core']:+.2f} ± "
                 f"{r['bias_percent_outside_core_sigma']:.2f} |")
+    lines += ["", "Verdict per scene: " + ", ".join(
+        f"{r['scene']}: **{r['verdict']}**" for r in results) + ".", ""]
+    follow = [(res, name, v, r) for res in results
+              for name, d in res.get("diagnostics", {}).items() for v, r in d.items()]
+    if follow:
+        lines += ["Follow-up renders (for the scenes whose per-pixel test above is not valid at "
+                  "the reference spp; see the notes below): the same comparison against the same "
+                  "oracle image, restricted to the window rendered.", "",
+                  "| scene | follow-up | variant | integrator | spp | window | median rel. s.e. "
+                  "| pass rate | tested | failed | core px | mean z | std z | block pass "
+                  "| bias % (outside core) |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for res, name, v, r in follow:
+            win = "full frame" if r["crop"] is None else (
+                "x {0}..{3}, y {1}..{4}".format(*r["crop"], r["crop"][0] + r["crop"][2] - 1,
+                                                r["crop"][1] + r["crop"][2] - 1))
+            lines.append(
+                f"| {res['scene']} | {name} | {v} | {r['integrator']} | {r['volpath_spp']} | "
+                f"{win} | {r['volpath_median_rel_std_error']:.3f} | "
+                f"**{r['ztest_pass_rate']:.4f}** | {r['elements_tested']} | "
+                f"{r['elements_failed']} | {r['core_pixels']} | {r['mean_z']:+.3f} | "
+                f"{r['std_z']:.3f} | {r['block_ztest_pass_rate']:.4f} | "
+                f"{r['bias_percent_outside_core']:+.2f} ± "
+                f"{r['bias_percent_outside_core_sigma']:.2f} |")
     rings = [k for k in results[0]["variants"]["full"].get("fail_rate_by_distance_px", {})]
     if rings:
         lines += ["", "Per-pixel failure rate by angular distance from the light (pixel widths; "
@@ -242,10 +334,12 @@ def _markdown(results, notes=()) -> str:
     lines += ["", "Oracle (`aa`) settings: " + ", ".join(
         f"{k} = {v}" for k, v in o.items() if k not in ("scene_sha256", "resolution"))
         + "; the same for every scene.", ""]
+    n_pix = sum(r["passed_per_pixel"] for r in results)
     n_pass = sum(r["passed"] for r in results)
-    lines.append(f"**{n_pass} of {len(results)} scenes pass the per-pixel test.**" + (
-        "" if n_pass == len(results) else " Not passing: " + ", ".join(
-            r["scene"] for r in results if not r["passed"]) + "."))
+    lines.append(f"**{n_pix} of {len(results)} scenes pass the per-pixel test at the reference "
+                 f"spp; {n_pass} of {len(results)} pass it or its follow-up.**" + (
+                     "" if n_pass == len(results) else " Failing: " + ", ".join(
+                         r["scene"] for r in results if not r["passed"]) + "."))
     lines += ["", *notes]
     return "\n".join(lines) + "\n"
 
@@ -275,7 +369,7 @@ def main(argv=None) -> int:
         json.dump({"z": Z, "core_radius_px": CORE_RADIUS_PX, "pass_rate_min": PASS_RATE_MIN,
                    "scenes": results}, f, indent=2)
         f.write("\n")
-    md = _markdown(results)
+    md = _markdown(results, NOTES)
     with open(os.path.join(args.out, "oracle_agreement.md"), "w") as f:
         f.write(md)
     print(md)

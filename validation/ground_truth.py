@@ -32,9 +32,10 @@ Command line::
 
 ``--all`` (re)builds the committed references of every scene of ``mitsuba_scenes/`` into
 ``validation/references/<stem>/``: volpath ``full`` and ``inscatter`` (``REFERENCE_SPP`` spp in
-``REFERENCE_CHUNKS`` chunks) and the four oracle images (``validation.oracle``: pixel centres,
-and the antialiased box-filter average, each ``full`` and ``inscatter``), plus one
-``<stem>.json`` per scene describing all of them; see ``build_references``. Finished pieces
+``REFERENCE_CHUNKS`` chunks), the four oracle images (``validation.oracle``: pixel centres,
+and the antialiased box-filter average, each ``full`` and ``inscatter``), the follow-up renders
+of ``REFERENCE_DIAGNOSTICS`` for three scenes, plus one ``<stem>.json`` per scene describing all
+of them; see ``build_references``. Finished pieces
 with the same settings are reused, so an interrupted ``--all`` continues where it stopped.
 """
 from __future__ import annotations
@@ -56,6 +57,7 @@ from epi_scatter.exr import read_exr, write_exr
 from epi_scatter.scene import SceneError, load_scene
 
 VARIANTS = ("full", "inscatter")
+INTEGRATORS = ("volpath", "volpathmis")
 MAX_DEPTH = 2
 HERE = os.path.dirname(os.path.abspath(__file__))
 REFERENCE_ROOT = os.path.join(HERE, "references")
@@ -63,6 +65,19 @@ SCENE_DIR = os.path.join(os.path.dirname(HERE), "mitsuba_scenes")
 REFERENCE_RES = 256
 REFERENCE_SPP = 2048
 REFERENCE_CHUNKS = 32
+#: follow-up renders for the scenes whose per-pixel volpath Z-test is not valid at
+#: REFERENCE_SPP (see reports/oracle_agreement.md): name -> (integrator, spp, crop)
+#: chromatic_back: volpath samples distances with the pdf of one colour channel, so the blue
+#:   estimate has unbounded weights (infinite variance); volpathmis (spectral MIS) does not.
+#: dense, thin_haze: too few volpath events per pixel (binary transmittance at sigma_t d ~ 6;
+#:   ~1 % of the camera rays scatter at all): 32x the samples in the central 64x64 window
+#:   (thin_haze: and in the 64x64 window around the light, which is on screen).
+REFERENCE_DIAGNOSTICS = {
+    "chromatic_back": {"volpathmis": ("volpathmis", 2048, None)},
+    "dense": {"crop32x": ("volpath", 65536, (96, 96, 64))},
+    "thin_haze": {"crop32x": ("volpath", 65536, (96, 96, 64)),
+                  "light32x": ("volpath", 65536, (95, 0, 64))},   # the window around the light
+}
 #: oracle settings of the references: (name, render_oracle keyword arguments)
 REFERENCE_ORACLES = (
     ("px", {"steps": 4096, "subpixels": 1}),
@@ -79,9 +94,11 @@ class GroundTruthError(ValueError):
 # Scene preparation
 # ------------------------------------------------------------------------------------------------
 
-def volpath_integrator():
-    """``volpath`` with ``max_depth = 2`` (built here, independent of the scene file)."""
-    return mi.load_dict({"type": "volpath", "max_depth": MAX_DEPTH})
+def volpath_integrator(kind: str = "volpath"):
+    """``volpath`` (or ``volpathmis``) with ``max_depth = 2``, independent of the scene file."""
+    if kind not in INTEGRATORS:
+        raise GroundTruthError(f"integrator must be one of {', '.join(INTEGRATORS)}, got {kind!r}")
+    return mi.load_dict({"type": kind, "max_depth": MAX_DEPTH})
 
 
 def blacken_surfaces(scene: mi.Scene) -> int:
@@ -131,8 +148,18 @@ def stem_of(path) -> str:
     return os.path.splitext(os.path.basename(os.fspath(path)))[0]
 
 
-def output_paths(out_dir, stem, variant) -> dict:
-    base = os.path.join(out_dir, f"{stem}_{variant}")
+def render_tag(stem, variant, integrator="volpath", crop=None) -> str:
+    """File stem of one render: ``<stem>_<variant>[_<integrator>][_crop<x>_<y>_<size>]``."""
+    tag = f"{stem}_{variant}"
+    if integrator != "volpath":
+        tag += f"_{integrator}"
+    if crop is not None:
+        tag += "_crop{}_{}_{}".format(*crop)
+    return tag
+
+
+def output_paths(out_dir, stem, variant, integrator="volpath", crop=None) -> dict:
+    base = os.path.join(out_dir, render_tag(stem, variant, integrator, crop))
     return {"mean": base + "_mean.exr", "variance": base + "_variance.exr",
             "json": base + ".json", "partial": base + ".partial.npz"}
 
@@ -141,16 +168,29 @@ def output_paths(out_dir, stem, variant) -> dict:
 # Rendering
 # ------------------------------------------------------------------------------------------------
 
-def _settings(scene_path, spp, chunks, variant, res) -> dict:
-    return {"scene": os.path.basename(scene_path), "scene_sha256": file_sha256(scene_path),
-            "variant": variant, "spp": int(spp), "chunks": int(chunks),
-            "spp_per_chunk": int(spp) // int(chunks), "resolution": [int(res), int(res)],
-            "integrator": {"type": "volpath", "max_depth": MAX_DEPTH}, "rfilter": "box",
-            "mitsuba": mi.__version__, "drjit": dr.__version__, "mitsuba_variant": mi.variant()}
+def _settings(scene_path, spp, chunks, variant, res, integrator="volpath", crop=None) -> dict:
+    s = {"scene": os.path.basename(scene_path), "scene_sha256": file_sha256(scene_path),
+         "variant": variant, "spp": int(spp), "chunks": int(chunks),
+         "spp_per_chunk": int(spp) // int(chunks), "resolution": [int(res), int(res)],
+         "integrator": {"type": integrator, "max_depth": MAX_DEPTH}, "rfilter": "box",
+         "mitsuba": mi.__version__, "drjit": dr.__version__, "mitsuba_variant": mi.variant()}
+    if crop is not None:
+        s["crop"] = [int(v) for v in crop]     # x0, y0, size: pixels [y0, y0+size) x [x0, x0+size)
+    return s
 
 
-def validate_request(scene_path, spp, chunks, variant, res):
-    """Check the arguments and load the scene; return the prepared ``SceneSetup``."""
+def validate_request(scene_path, spp, chunks, variant, res, integrator="volpath", crop=None):
+    """Check the arguments and load the scene; return the prepared ``SceneSetup``.
+
+    ``crop = (x0, y0, size)`` renders only the film window ``[x0, x0+size) x [y0, y0+size)``.
+    """
+    if integrator not in INTEGRATORS:
+        raise GroundTruthError(f"integrator must be one of {', '.join(INTEGRATORS)}, "
+                               f"got {integrator!r}")
+    if crop is not None:
+        x0, y0, size = (int(v) for v in crop)
+        if not (x0 >= 0 and y0 >= 0 and size >= 1 and x0 + size <= res and y0 + size <= res):
+            raise GroundTruthError(f"crop {tuple(crop)} must lie inside the {res}x{res} film")
     if variant not in VARIANTS:
         raise GroundTruthError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
     if not (isinstance(res, int) and res >= 1):
@@ -171,6 +211,12 @@ def validate_request(scene_path, spp, chunks, variant, res):
     check_setup(setup)
     if variant == "inscatter":
         blacken_surfaces(setup.scene)
+    if crop is not None:
+        params = mi.traverse(setup.scene)     # through the scene, so that the sensor updates
+        key = next(k for k in params.keys() if k.endswith("film.crop_offset"))[:-len("offset")]
+        params[key + "offset"] = mi.ScalarPoint2u(x0, y0)
+        params[key + "size"] = mi.ScalarVector2u(size, size)
+        params.update()
     return setup
 
 
@@ -214,17 +260,19 @@ def _load_partial(path, settings):
 
 def render_ground_truth(scene_path, spp: int, chunks: int, variant: str = "full",
                         res: int = 256, out_dir: str = ".", progress: bool = True,
-                        force: bool = False, max_chunks: int | None = None) -> dict | None:
+                        force: bool = False, max_chunks: int | None = None,
+                        integrator: str = "volpath", crop=None) -> dict | None:
     """Render (or continue, or reuse) one volpath ground truth; return its metadata dict.
 
     ``max_chunks``: render at most that many chunks in this call; if the render is then not
     finished, return ``None`` (the state stays in the ``.partial.npz``, a later call continues).
     """
     scene_path = os.fspath(scene_path)
-    setup = validate_request(scene_path, spp, chunks, variant, res)
-    settings = _settings(scene_path, spp, chunks, variant, res)
+    setup = validate_request(scene_path, spp, chunks, variant, res, integrator, crop)
+    settings = _settings(scene_path, spp, chunks, variant, res, integrator, crop)
     os.makedirs(out_dir, exist_ok=True)
-    paths = output_paths(out_dir, stem_of(scene_path), variant)
+    paths = output_paths(out_dir, stem_of(scene_path), variant, integrator, crop)
+    h = w = res if crop is None else int(crop[2])
     if not force and all(os.path.isfile(paths[k]) for k in ("mean", "variance", "json")):
         with open(paths["json"]) as f:
             meta = json.load(f)
@@ -233,21 +281,21 @@ def render_ground_truth(scene_path, spp: int, chunks: int, variant: str = "full"
     if os.path.isfile(paths["partial"]):
         state = _load_partial(paths["partial"], settings)
     else:
-        state = {"sum": np.zeros((res, res, 3)), "sumsq": np.zeros((res, res, 3)),
+        state = {"sum": np.zeros((h, w, 3)), "sumsq": np.zeros((h, w, 3)),
                  "chunk_mean_rgb": np.zeros((chunks, 3)), "seconds": np.float64(0.0),
                  "done": np.int64(0)}
-    integrator = volpath_integrator()
+    integ = volpath_integrator(integrator)
     spc = spp // chunks
     done = int(state["done"])
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=chunks, initial=done, unit="chunk",
-                   desc=f"volpath {stem_of(scene_path)} {variant}")
+                   desc=f"{integrator} {stem_of(scene_path)} {variant}")
     stop = chunks if max_chunks is None else min(chunks, done + max_chunks)
     for k in range(done, stop):
         t0 = time.perf_counter()
-        img = mi.render(setup.scene, integrator=integrator, spp=spc, seed=k)
+        img = mi.render(setup.scene, integrator=integ, spp=spc, seed=k)
         arr = np.array(img, dtype=np.float64)[..., :3]
         dt = time.perf_counter() - t0
         state["sum"] += arr
@@ -268,7 +316,8 @@ def render_ground_truth(scene_path, spp: int, chunks: int, variant: str = "full"
             "chunk_mean_rgb": np.round(state["chunk_mean_rgb"], 9).tolist(),
             "noise": noise_summary(mean, var),
             "files": {k: os.path.basename(paths[k]) for k in ("mean", "variance")}}
-    header = {"stem": stem_of(scene_path), "variant": variant, "spp": spp, "chunks": chunks}
+    header = {"stem": stem_of(scene_path), "variant": variant, "spp": spp, "chunks": chunks,
+              "integrator": integrator, "crop": "none" if crop is None else str(list(crop))}
     write_exr(paths["mean"], mean, quantity="mean", **header)
     write_exr(paths["variance"], var, quantity="variance of the mean", **header)
     _atomic_json(paths["json"], meta)
@@ -296,9 +345,9 @@ def noise_summary(mean, var) -> dict:
                     "std error bounded by sum_c w_c sqrt(var_c)"}
 
 
-def load_ground_truth(out_dir, stem, variant):
+def load_ground_truth(out_dir, stem, variant, integrator="volpath", crop=None):
     """``(mean, variance, meta)`` of a finished render (float32 images as stored)."""
-    paths = output_paths(out_dir, stem, variant)
+    paths = output_paths(out_dir, stem, variant, integrator, crop)
     with open(paths["json"]) as f:
         meta = json.load(f)
     return read_exr(paths["mean"]), read_exr(paths["variance"]), meta
@@ -323,8 +372,9 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
 
     Layout of ``out_root/<stem>/``: ``<stem>_{full,inscatter}_{mean,variance}.exr`` and
     ``<stem>_{full,inscatter}.json`` (volpath), ``<stem>_oracle_{px,aa}_{full,inscatter}.exr``
-    (oracle, ``REFERENCE_ORACLES``) and ``<stem>.json`` (everything: scene hash, volpath
-    metadata, oracle settings and timings).
+    (oracle, ``REFERENCE_ORACLES``), the follow-up renders of ``REFERENCE_DIAGNOSTICS``
+    (``render_tag`` names, e.g. ``dense_full_crop96_96_64_mean.exr``) and ``<stem>.json``
+    (everything: scene hash, volpath metadata, diagnostics, oracle settings and timings).
     """
     from validation.oracle import mitsuba_shadow_epsilon, render_oracle
 
@@ -344,6 +394,11 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
                 index = json.load(f)
         volpath = {v: render_ground_truth(path, spp, chunks, v, res, out, progress, force)
                    for v in VARIANTS}
+        diagnostics = {}
+        for name, (integ, d_spp, crop) in REFERENCE_DIAGNOSTICS.get(stem, {}).items():
+            diagnostics[name] = {v: render_ground_truth(path, d_spp, chunks, v, res, out,
+                                                        progress, force, integrator=integ,
+                                                        crop=crop) for v in VARIANTS}
         sha = file_sha256(path)
         oracles = {}
         for kind, kw in REFERENCE_ORACLES:
@@ -365,7 +420,7 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
                              "files": {t: os.path.basename(f) for t, f in zip(VARIANTS, files)}}
         index = {"scene": stem, "scene_file": f"mitsuba_scenes/{stem}.xml", "scene_sha256": sha,
                  "resolution": [res, res],
-                 "volpath": volpath, "oracle": oracles,
+                 "volpath": volpath, "oracle": oracles, "diagnostics": diagnostics,
                  "reproduce": f"python -m validation.ground_truth --all --scenes {stem}"}
         _atomic_json(index_path, index)
 
@@ -387,6 +442,10 @@ def main(argv=None) -> int:
     ap.add_argument("--out", help="output folder")
     ap.add_argument("--force", action="store_true", help="re-render even if finished")
     ap.add_argument("--quiet", action="store_true", help="no progress bar")
+    ap.add_argument("--integrator", choices=INTEGRATORS, default="volpath",
+                    help="volpathmis: spectral MIS, for chromatic media (default volpath)")
+    ap.add_argument("--crop", type=int, nargs=3, metavar=("X0", "Y0", "SIZE"),
+                    help="render only the film window [X0, X0+SIZE) x [Y0, Y0+SIZE)")
     ap.add_argument("--max-chunks", type=int, help="render at most this many chunks now "
                     "(the rest later: the state is kept in the .partial.npz)")
     ap.add_argument("--scenes", nargs="*", help="with --all: only these stems")
@@ -406,7 +465,8 @@ def main(argv=None) -> int:
                 ap.error(f"--{name} is required")
         meta = render_ground_truth(args.scene, args.spp, args.chunks, args.variant, args.res,
                                    args.out, progress=not args.quiet, force=args.force,
-                                   max_chunks=args.max_chunks)
+                                   max_chunks=args.max_chunks, integrator=args.integrator,
+                                   crop=args.crop)
     except GroundTruthError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
