@@ -162,9 +162,12 @@ def render(scene, settings: Settings | None = None) -> Result:
         tables = build_tables(med.sigma_t, frame.D, med.g, slices.beta_range,
                               settings.kernel_grid, settings.rank, settings.table_samples)
         clock.lap("lowrank")
+        # a ray exactly through the light: 1/beta is averaged over its sub-pixel cell of angular
+        # radius p, (2/p) = 1/(p/2), so beta is clamped at half the cell radius
         ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
                         beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear",
-                        setup.scene if settings.resolve_edges else None, light)
+                        setup.scene if settings.resolve_edges else None, light,
+                        beta_min=0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels)
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,

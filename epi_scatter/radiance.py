@@ -160,8 +160,11 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
 
 def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
               tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
-              interpolate: bool = True, scene=None, light=None) -> Inscatter:
+              interpolate: bool = True, scene=None, light=None,
+              beta_min: float = 1e-6) -> Inscatter:
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians).
+
+    ``beta_min``: the halo factor ``1 / sin(beta)`` is evaluated at ``max(beta, beta_min)``.
 
     With ``scene`` and ``light`` (and ``interpolate``), the leaves where the two blended slices
     disagree (an edge that runs between two slices, as the edges of shafts do) take the
@@ -194,7 +197,9 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     total = [sum(_lerp_table(A, c * r + m, nb, fb) * acc[c * r + m] for m in range(r)) for c in range(C)]
     if C == 1:
         total = total * 3
-    pre = (dr.pi - beta) / (frame.D * dr.maximum(dr.sin(beta), 1e-12)) if frame.D > 0 else mi.Float(0.0)
+    # 1/sin(beta) is the physical halo of a point light; a ray through the light itself
+    # (beta < beta_min) gets the value at beta_min instead of infinity.
+    pre = (dr.pi - beta) / (frame.D * dr.sin(dr.maximum(beta, beta_min)))
     k = mi.Color3f(*total) * pre
     radiance = dr.maximum(k * vec3(sigma_s_I, mi.Color3f), 0.0)
     return Inscatter(radiance, intervals, iterations, unfinished, first.mixed, resolved)
