@@ -13,7 +13,8 @@ from epi_scatter.scene import load_scene
 from validation import metrics
 from validation.agreement import compare, light_core_mask, simple_scene
 from validation.ground_truth import volpath_integrator
-from validation.oracle import (_spot_weight, camera_rays, hg_phase, inscatter_brute_force,
+from validation.oracle import (_spot_weight, camera_rays, fibonacci_nearest, lattice_offsets,
+                               refine_flags, hg_phase, inscatter_brute_force,
                                mitsuba_shadow_epsilon, render_oracle, subpixel_offsets)
 
 
@@ -167,6 +168,33 @@ def test_subpixels_and_refine_are_averages():
         render_oracle(setup, steps=0)
     with pytest.raises(ValueError):
         subpixel_offsets(0)
+
+
+def test_lattice_offsets_resolve_rows_and_columns():
+    assert fibonacci_nearest(256) == 233 and fibonacci_nearest(4096) == 4181
+    pts = lattice_offsets(233)
+    for axis in (0, 1):
+        np.testing.assert_allclose(np.sort(pts[:, axis]), (np.arange(233) + 0.5) / 233)
+    with pytest.raises(ValueError):
+        lattice_offsets(100)
+
+
+def test_refine_flags_sees_edges_between_subsamples():
+    """A smooth ramp is not flagged; a step exactly on a pixel border (invisible to every
+    sub-sample) flags the two pixels that share the border; an in-pixel edge flags its pixel."""
+    H = W = 6
+    x = np.arange(W, dtype=float)
+    img = np.repeat((1.0 + 0.1 * x)[None, :, None], H, 0).repeat(3, 2)
+    slope = np.zeros((H, W, 2, 3))
+    slope[..., 0, :] = 0.1
+    resid = np.zeros((H, W, 3))
+    assert not refine_flags(img, resid, slope, 0.02).any()
+    step = img.copy()
+    step[3:] += 5.0                                   # between rows 2 and 3
+    flags = refine_flags(step, resid, slope, 0.02)
+    assert flags[2:4].all() and not flags[:2].any() and not flags[4:].any()
+    resid[0, 0] = 1.0
+    assert refine_flags(img, resid, slope, 0.02)[0, 0]
 
 
 def test_light_core_mask():

@@ -67,6 +67,15 @@ NOTES = (
     "metadata); `shadow_epsilon=0` gives the physical integral of DESIGN §2. Everything else "
     "(HG sign, spot falloff linear in the angle, near/far clip, pixel mapping, box filter) "
     "agreed as implemented.",
+    "- **Oracle bug found on the way: edges between the sub-samples.** In thin_haze's window "
+    "around the light a whole image row (the bottom faces of the lattice slats, seen from "
+    "below) had an in-scatter of 0 in the oracle and 0.035 +- 0.007 in volpath: the slat's "
+    "edge runs along the pixel row, 3 % of the pixel height from its border, so no sub-sample "
+    "of the regular 4x4 grid saw the lit part and the pixel's sub-samples gave no hint of an "
+    "edge; a regular 16x16 refinement would still have been off by half a sub-row. Fixed: "
+    "pixels whose neighbours their sub-sample planes do not predict are refined too, and the "
+    "refinement uses a Fibonacci lattice (233 points for the in-scatter, 4181 for the surface "
+    "term) whose rows and columns are all distinct.",
     "- **chromatic_back** (RGB sigma_t = 0.5, 0.25, 0.1): volpath samples free-flight "
     "distances with the pdf of one randomly chosen channel and weights the others by "
     "`tr_c / pdf_channel` (Mitsuba's documentation: volpath \"does not implement good sampling "

@@ -40,8 +40,10 @@ physical integral of DESIGN §2. The camera segment ``exp(-sigma_t t)`` is not a
 ``subpixels = n`` averages an ``n x n`` grid of stratified (cell-centre) positions per pixel,
 which integrates the same pixel footprint as volpath with the ``box`` filter; ``n = 1`` is the
 pixel-centre image. The surface term may use a finer grid (``surface_subpixels``, two rays per
-sample), and ``refine`` recomputes the pixels whose sub-samples are not close to a plane
-(edges, shadow boundaries) on a finer grid (see ``render_oracle``). All the per-step work runs in one symbolic ``dr.while_loop`` per launch;
+sample), and ``refine`` recomputes the pixels whose sub-samples are not close to a plane, or
+whose neighbours the planes do not predict (edges, shadow boundaries, also an edge that runs
+between the sub-samples along a pixel border), with a Fibonacci lattice of many more points
+(see ``render_oracle`` and ``refine_flags``). All the per-step work runs in one symbolic ``dr.while_loop`` per launch;
 sums are float64 (geometry, phase and transmittance in float64, ray tracing in float32).
 
 A ray whose centre passes exactly through the light (``sin beta = 0``) has an infinite
@@ -111,6 +113,31 @@ def subpixel_offsets(n: int) -> list[tuple[float, float]]:
         raise ValueError(f"subpixels must be >= 1, got {n}")
     c = [(i + 0.5) / n for i in range(n)]
     return [(ox, oy) for oy in c for ox in c]
+
+
+def fibonacci_nearest(n: int) -> int:
+    """The Fibonacci number (>= 2) nearest to ``n`` (the larger one on a tie)."""
+    a, b = 1, 2
+    while b < n:
+        a, b = b, a + b
+    return a if a >= 2 and n - a < b - n else b
+
+
+def lattice_offsets(n_points: int) -> np.ndarray:
+    """Fibonacci lattice of ``n_points`` (a Fibonacci number) points in the unit pixel.
+
+    ``x_i = (i + 1/2) / N``, ``y_i = ((i F' mod N) + 1/2) / N`` with ``F'`` the previous
+    Fibonacci number: a rank-1 lattice whose projections on both axes are the ``N`` midpoints,
+    so an edge along a pixel row or column is integrated to within ``1 / (2N)`` of its jump
+    (an ``n x n`` grid: ``1 / (2n)``) -- the refinement grid of ``render_oracle``.
+    """
+    a, b = 1, 1
+    while b < n_points:
+        a, b = b, a + b
+    if b != n_points:
+        raise ValueError(f"lattice_offsets: {n_points} is not a Fibonacci number")
+    i = np.arange(n_points)
+    return np.column_stack([(i + 0.5) / n_points, ((i * a) % n_points + 0.5) / n_points])
 
 
 def camera_rays(setup: SceneSetup, pixels, ox, oy):
@@ -235,10 +262,12 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
     cell-centre rays (1: pixel centres); the surface term uses ``surface_subpixels`` (default
     ``n``; it costs two rays per sample, so a finer grid is cheap). ``refine = r > 1``: a pixel
     whose sub-sample values of one term deviate from their least-squares plane over the pixel
-    (which the grid average integrates exactly) by more than ``refine_tol`` times the pixel's
-    value -- or than ``refine_tol * 1e-3`` times the term's 99th percentile, for dark pixels;
-    any channel -- (an edge, a shadow boundary, the light's halo) is recomputed for that term on
-    a grid ``r`` times finer in each direction. Deterministic.
+    (which the grid average integrates exactly), or whose neighbour the planes do not predict,
+    by more than ``refine_tol`` times the pixel's value (see ``refine_flags``) -- an edge, a
+    shadow boundary, the light's halo -- is recomputed for that term with the Fibonacci
+    lattice of about ``(n r)^2`` points (``lattice_offsets``, ``fibonacci_nearest``: rows and
+    columns resolved to ``1 / N`` instead of ``1 / (n r)``, so that an edge along a pixel row,
+    common in these scenes, is not missed between grid rows). Deterministic.
     """
     n_surf = subpixels if surface_subpixels is None else surface_subpixels
     for name, val in (("steps", steps), ("subpixels", subpixels), ("refine", refine),
@@ -257,15 +286,17 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
         bar = tqdm(desc="oracle rays", unit="ray", unit_scale=True, total=0)
     images, refined = {}, {}
     for term, n in (("surface", n_surf), ("inscatter", subpixels)):
-        img, resid = _average(setup, steps, eps, pixels, n, term, bar, max_lanes)
+        img, resid, slope = _average(setup, steps, eps, pixels, subpixel_offsets(n), term,
+                                     bar, max_lanes)
         refined[term] = 0
         if refine > 1:
-            floor = 1e-3 * float(np.percentile(img, 99))
-            flag = np.any(resid > refine_tol * np.maximum(img, floor), axis=1)
+            flag = refine_flags(img.reshape(H, W, 3), resid.reshape(H, W, 3),
+                                slope.reshape(H, W, 2, 3), refine_tol).ravel()
             sel = pixels[flag]
             refined[term] = int(sel.size)
             if sel.size:
-                img[sel] = _average(setup, steps, eps, sel, n * refine, term, bar, max_lanes,
+                offs = lattice_offsets(fibonacci_nearest((n * refine) ** 2))
+                img[sel] = _average(setup, steps, eps, sel, offs, term, bar, max_lanes,
                                     want_residual=False)[0]
         images[term] = img.reshape(H, W, 3)
     if bar is not None:
@@ -278,16 +309,45 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
                         refined_pixels=refined, seconds=time.perf_counter() - t0)
 
 
-def _average(setup, steps, eps, pixels, n, term, bar, max_lanes, want_residual=True):
-    """Mean over an ``n x n`` sub-pixel grid of one term ("surface" or "inscatter") for the
-    flat pixel indices ``pixels``, and the largest deviation of the sub-samples from their
-    least-squares plane (the midpoint rule's blind spot); each (len(pixels), 3) float64."""
-    offs = np.array(subpixel_offsets(n))
+def refine_flags(img, resid, slope, tol):
+    """HxW bool: pixels the sub-pixel grid may have integrated badly.
+
+    ``img`` HxWx3 pixel means, ``resid`` HxWx3 largest deviation of a pixel's sub-samples from
+    their least-squares plane, ``slope`` HxWx2x3 that plane's x and y gradients (per pixel).
+    A pixel is flagged when (a) ``resid > tol * max(value, floor)`` (an edge or a strong
+    curvature inside the pixel) or (b) the planes of two 4-neighbours, extrapolated by one
+    pixel, both miss the other pixel's value by more than that (an edge that passes between
+    the sub-samples near the common border, invisible inside either pixel: both are flagged).
+    ``floor = 1e-3`` times the 99th percentile of ``img``.
+    """
+    floor = 1e-3 * float(np.percentile(img, 99))
+    thr = tol * np.maximum(img, floor)
+    flag = np.any(resid > thr, axis=-1)
+    for axis in (1, 0):                                # x neighbours, then y neighbours
+        sl = slope[..., 0 if axis == 1 else 1, :]
+        lo = [slice(None)] * 2
+        hi = [slice(None)] * 2
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        lo, hi = tuple(lo), tuple(hi)
+        t = np.maximum(thr[lo], thr[hi])
+        bad = np.any((np.abs(img[hi] - img[lo] - sl[lo]) > t)
+                     & (np.abs(img[lo] - img[hi] + sl[hi]) > t), axis=-1)
+        flag[lo] |= bad
+        flag[hi] |= bad
+    return flag
+
+
+def _average(setup, steps, eps, pixels, offsets, term, bar, max_lanes, want_residual=True):
+    """Mean over the sub-pixel points ``offsets`` of one term ("surface" or "inscatter") for the
+    flat pixel indices ``pixels``, the largest deviation of the sub-samples from their
+    least-squares plane (the midpoint rule's blind spot), each (len(pixels), 3), and that
+    plane's x and y slopes per pixel, (len(pixels), 2, 3); float64."""
+    offs = np.asarray(offsets, dtype=np.float64)
     n_sub = len(offs)
     X = np.column_stack([np.ones(n_sub), offs - 0.5])     # planes over the pixel
     X_pinv = np.linalg.pinv(X)
     k = len(pixels)
-    mean, resid = np.zeros((k, 3)), np.zeros((k, 3))
+    mean, resid, slope = np.zeros((k, 3)), np.zeros((k, 3)), np.zeros((k, 2, 3))
     per = max(1, max_lanes // n_sub)  # pixels per launch; lanes are (pixel, sub-sample) pairs
     for p0 in range(0, k, per):
         pix = pixels[p0:p0 + per]
@@ -302,10 +362,11 @@ def _average(setup, steps, eps, pixels, n, term, bar, max_lanes, want_residual=T
         if want_residual and n_sub > 3:
             coef = np.matmul(X_pinv, vals)                  # (m, 3 coefficients, 3 channels)
             resid[p0:p0 + m] = np.abs(vals - np.matmul(X, coef)).max(1)
+            slope[p0:p0 + m] = coef[:, 1:]
         if bar is not None:
             bar.total += m * n_sub
             bar.update(m * n_sub)
-    return mean, resid
+    return mean, resid, slope
 
 
 def _np(x, count):
