@@ -92,19 +92,20 @@ NOTES = (
     "only ~10 contributing events and its chunk means are far from Gaussian (Poisson-like: the "
     "t statistic is skewed, mean z > 0). Follow-up: 32x the samples (65536 spp) in the central "
     "64x64 window.",
-    "- **thin_haze** (sigma_t D = 0.085, spot in view): only ~1-8 % of the camera samples "
-    "scatter in the medium at all, and the in-scatter comes from the short lit part of each ray "
-    "(near the light it is a tiny segment around the closest approach), so the in-scatter "
-    "is again estimated from a handful of events per pixel (many pixels next to the light have "
-    "no event at all, hence the zero-variance elements with large oracle values). Follow-up as "
-    "for dense.",
+    "- **thin_haze** (sigma_t D = 0.085, spot in view): a camera sample contributes in-scatter "
+    "only if its free-flight distance (mean 1 / sigma_t = 100 units) falls in the short lit "
+    "part of its ray (a few units; near the light a tiny segment around the closest approach), "
+    "so again a pixel sees only a handful of events (many pixels next to the light see none: "
+    "the zero-variance elements with large oracle values). Follow-up as for dense, plus the "
+    "64x64 window around the light.",
     "- **light core**: the in-scatter is singular at the light (`1 / sin beta`) and volpath's "
     "estimate there is the heaviest-tailed of all; the core radius is fixed "
     f"({CORE_RADIUS_PX:g} pixel widths) for every scene, and the failure rate by distance shows "
     "the scenes without the follow-up at the Student-t rate already just outside it.",
-    "- **zero-variance elements** in spot_window and thin_haze are mostly pixels outside the "
-    "spot cone, exactly black in volpath and in the oracle (`zero-var max` = 0 there); the "
-    "block test keeps them.",
+    "- **zero-variance elements** (spot_window, thin_haze, a few in dense) are mostly pixels "
+    "outside the spot cone, black in volpath and in the oracle; the large `zero-var max` "
+    "values of thin_haze are pixels next to the light with no volpath event at 2048 spp, "
+    "tested by its `light32x` follow-up. The block test keeps zero-variance pixels.",
 )
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 REPORT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), "reports")
