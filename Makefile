@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SCENE ?= mitsuba_scenes/shafts_point.xml
 
-.PHONY: setup demo test test-slow references oracles agreement
+.PHONY: setup demo test test-slow references agreement accuracy bench
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml scripts/install_llvm.sh
@@ -21,3 +21,16 @@ test: setup
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow
+
+references: setup   # volpath + oracle references of every scene (tens of minutes)
+	$(PY) -m validation.ground_truth --all
+
+agreement: setup    # oracle vs volpath table: reports/oracle_agreement.md
+	$(PY) -m validation.agreement
+
+accuracy: setup     # ours vs the oracle per scene: reports/accuracy.md
+	$(VENV)/bin/epi-scatter accuracy -o reports/accuracy
+
+bench: setup        # warm 512x512 frame; ours beside the ray marcher
+	$(PY) -m validation.bench frame -o reports/bench_frame_512.json
+	$(PY) -m validation.bench peers -o reports/peers_shafts_point.json
