@@ -162,12 +162,14 @@ def render(scene, settings: Settings | None = None) -> Result:
         tables = build_tables(med.sigma_t, frame.D, med.g, slices.beta_range,
                               settings.kernel_grid, settings.rank, settings.table_samples)
         clock.lap("lowrank")
-        # a ray exactly through the light: 1/beta is averaged over its sub-pixel cell of angular
-        # radius p, (2/p) = 1/(p/2), so beta is clamped at half the cell radius
+        # A ray exactly through the light has an infinite halo 1/sin(beta). Pixel-centre rays
+        # are point samples: exact down to 1e-6 rad. Supersampled rays estimate the pixel
+        # average: within half a cell radius p of the light, 1/beta takes its cell average 2/p.
         ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
                         beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear",
                         setup.scene if settings.resolve_edges else None, light,
-                        beta_min=0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels)
+                        beta_min=(0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels
+                                  if settings.subpixels > 1 else 1e-6))
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,

@@ -262,15 +262,19 @@ def test_accuracy_vs_oracle_shafts_point(small_setup):
     assert metrics.compute("relmse", ref.inscatter, r.inscatter) <= 2e-4
 
 
-def test_ray_exactly_through_the_light_is_finite():
-    """Epipole on a pixel centre (9x9 image, light on the optical axis): the centre ray has
-    beta = 0, where 1/sin(beta) is infinite; it is evaluated at a quarter of the pixel's
-    angular size instead, which keeps the centre within a few times its neighbours (the
-    1/beta halo averaged over the pixel is 2/p, p its angular radius)."""
+@pytest.mark.parametrize("subpixels", [1, 3])
+def test_ray_exactly_through_the_light_is_finite(subpixels):
+    """Epipole on a (sub)pixel centre (9x9 image, light on the optical axis, odd subpixel
+    grid): one ray has beta = 0, where the halo 1/sin(beta) is infinite. A pixel-centre ray
+    (point sample) is evaluated at beta = 1e-6 rad: finite. Supersampled, the ray's cell takes
+    the cell average of 1/beta (2/p, p the cell's angular radius), which keeps the pixel within
+    a few times its neighbours."""
     cam = camera_dict((0.0, 0.0, 6.0), (0.0, 0.0, 0.0), fov=40, width=9, height=9,
                       sigma_t=0.1, albedo=0.8)
-    r = render(setup_of(scene_dict(cam, point_light((0.0, 0.0, 2.0), 10.0))))
+    r = render(setup_of(scene_dict(cam, point_light((0.0, 0.0, 2.0), 10.0))),
+               Settings(subpixels=subpixels))
     ins = r.inscatter[..., 0]
     assert np.all(np.isfinite(ins)) and ins[4, 4] == ins.max()
     ring = max(ins[3, 4], ins[5, 4], ins[4, 3], ins[4, 5])
-    assert ring < ins[4, 4] < 10 * ring, (ins[4, 4], ring)
+    if subpixels > 1:
+        assert ring < ins[4, 4] < 10 * ring, (ins[4, 4], ring)
