@@ -278,3 +278,22 @@ def test_ray_exactly_through_the_light_is_finite(subpixels):
     ring = max(ins[3, 4], ins[5, 4], ins[4, 3], ins[4, 5])
     if subpixels > 1:
         assert ring < ins[4, 4] < 10 * ring, (ins[4, 4], ring)
+
+
+@pytest.mark.parametrize("inside", ["camera", "light"])
+def test_everything_shadowed_is_exactly_dark(inside):
+    """Named degenerate cases: the camera enclosed by a sphere with the light outside, or the
+    light inside a closed sphere (an occluder around the light): no medium point and no
+    surface the camera sees is lit. The surface term (exact shadow rays) is exactly 0; the
+    in-scatter leaks only through the discretisation at the sphere's silhouette: measured
+    2.3e-4 (camera inside) and 1.6e-4 (light inside) of the unshadowed in-scatter's maximum."""
+    from conftest import sphere_dict
+    cam = camera_dict((0.0, 0.0, 6.0), (0.0, 0.0, 0.0), fov=50, width=16, height=16,
+                      sigma_t=0.2, albedo=0.8)
+    light = (0.0, 0.0, 2.0) if inside == "light" else (0.0, 3.0, 0.0)
+    shell = sphere_dict(light if inside == "light" else (0.0, 0.0, 6.0), 0.5)
+    r = render(setup_of(scene_dict(cam, point_light(light, 10.0), shell=shell)))
+    free = render(setup_of(scene_dict(cam, point_light(light, 10.0))))
+    assert np.all(np.isfinite(r.image)) and r.surface.max() == 0.0
+    leak = r.inscatter.max() / free.inscatter.max()
+    assert leak <= 1e-3, leak
