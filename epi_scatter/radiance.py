@@ -18,7 +18,7 @@ import mitsuba as mi
 import numpy as np
 
 from .epipolar import Frame, Slices, light_direction
-from .lowrank import LowRankTables
+from .lowrank import LowRankTables, phase_hg
 from .minmax import MinMaxTree, traverse
 from .depth import spot_weight
 from .rectify import Rectified, occluder_angle
@@ -75,9 +75,7 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
     for xi, wi in zip(x, wts):
         t = dr.exp(mid + half * float(xi))
         total += float(wi) * dr.exp(-2.0 * sig * t) / t          # e^{-2 sigma t} / t^2 * dt/ds
-    g = medium.g
-    rho_back = (1 - g * g) / (4 * np.pi * (1 + g) ** 3)
-    return total * half * rho_back * spot_weight(light, direction) * vec3(
+    return total * half * phase_hg(-1.0, medium.g) * spot_weight(light, direction) * vec3(
         medium.sigma_s * light.intensity, mi.Color3f)
 
 

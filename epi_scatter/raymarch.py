@@ -14,7 +14,6 @@ the pipeline's (``depth.trace_camera``).
 """
 from __future__ import annotations
 
-import math
 import time
 
 import drjit as dr
@@ -23,15 +22,12 @@ import numpy as np
 
 from .depth import spot_weight, trace_camera
 from .epipolar import gamma_at, make_frame, view_angles
+from .lowrank import phase_hg
 from .scene import SceneSetup, load_scene, vec3
 from .shadow_map import render_shadow_map
 
 PLACEMENTS = ("equiangular", "uniform")
 SHADOW_BIAS = 1e-3   # relative: a sample is lit when the map's distance exceeds (1 - bias) d
-
-
-def _phase(cos_theta, g: float):
-    return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
 
 
 def march(setup: SceneSetup, rays, smap, steps: int, placement: str = "equiangular") -> mi.Color3f:
@@ -61,7 +57,7 @@ def march(setup: SceneSetup, rays, smap, steps: int, placement: str = "equiangul
             g = g0 + (mi.Float(j) + 0.5) * dg
             s = dr.maximum(dr.sin(beta + g), 1e-12)
             t = frame.D * dr.sin(g) / s
-            weight = dg / (frame.D * dr.maximum(dr.sin(beta), 1e-12)) * mi.Float(1.0)
+            weight = dg / (frame.D * dr.maximum(dr.sin(beta), 1e-12))
         else:
             t = t0 + (mi.Float(j) + 0.5) * dt
             weight = dt
@@ -71,7 +67,7 @@ def march(setup: SceneSetup, rays, smap, steps: int, placement: str = "equiangul
         dir_ = to_x / d
         lit = smap.lookup(dir_) > d * (1 - SHADOW_BIAS)
         cos_theta = dr.dot(dir_, w)                 # deviation angle of the scattered light
-        f = _phase(cos_theta, med.g) * spot_weight(light, dir_) * dr.exp(-sig * (t - t0 + d))
+        f = phase_hg(cos_theta, med.g) * spot_weight(light, dir_) * dr.exp(-sig * (t - t0 + d))
         if placement == "uniform":
             f = f / dr.square(d)
         return j + 1, dr.select(lit & (d > 0), total + f * weight, total)

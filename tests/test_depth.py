@@ -8,7 +8,6 @@ from pathlib import Path
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import drjit as dr
-import mitsuba as mi
 import numpy as np
 import pytest
 

@@ -3,7 +3,6 @@ checked against a numpy brute force (float64 vectors, every camera ray of the fi
 import math
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
-import drjit as dr
 import mitsuba as mi
 import numpy as np
 import pytest

@@ -1,6 +1,5 @@
 """The single-scattering oracle: closed forms, brute force, Mitsuba conventions, volpath."""
 import dataclasses
-import math
 import types
 
 import epi_scatter  # noqa: F401  (LLVM + variant first)
