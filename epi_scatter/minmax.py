@@ -42,8 +42,9 @@ class MinMaxTree:
         return dr.gather(mi.Float, self.nodes, 2 * dr.arange(mi.UInt32, dr.width(self.nodes) // 2) + 1)
 
 
-def build_tree(rect: Rectified) -> MinMaxTree:
-    """Build all slices' trees level by level by parallel min/max reduction."""
+def build_tree(rect: Rectified, leaves_only: bool = False) -> MinMaxTree:
+    """Build all slices' trees level by level by parallel min/max reduction; ``leaves_only``:
+    write the leaf level only (all that ``scan`` reads; the inner nodes stay unset)."""
     n, S = rect.n_gamma, rect.n_slices
     if n & (n - 1):
         raise ValueError(f"gamma samples must be a power of two, got {n}")
@@ -53,7 +54,7 @@ def build_tree(rect: Rectified) -> MinMaxTree:
         lo, hi = dr.select(ramp, -dr.inf, lo), dr.select(ramp, dr.inf, hi)
     nodes = dr.empty(mi.Float, S * 2 * n * 2)     # every node but the unused node 0 is written
     count = n
-    while count >= 1:                 # level of `count` nodes per slice, from the leaves up
+    while count >= (n if leaves_only else 1):   # level of `count` nodes per slice, leaves up
         if count < n:                 # reduce the level below: a fresh array, no in-place update
             idx = dr.arange(mi.UInt32, S * count)
             lo = dr.minimum(dr.gather(mi.Float, lo, 2 * idx), dr.gather(mi.Float, lo, 2 * idx + 1))
@@ -101,6 +102,33 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
     leaves) are returned, so that a caller can correct them. Each node is visited at most
     once: the loop stops within ``2 n`` iterations even for corrupt trees.
     """
+    def advance(k, beyond, descend):
+        up = k >> dr.tzcnt(~k)                   # climb while k is a right child
+        skip = dr.select(up == 0, 0, up + 1)
+        return dr.select(beyond, 0, dr.select(descend, 2 * k, skip))
+    return _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, record_runs,
+                 dr.full(mi.UInt32, 1, dr.width(beta)), advance, "minmax_traverse")
+
+
+def scan(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
+         accumulate, record_runs: int = 0) -> Walk:
+    """``traverse`` without the tree (the ablation): the leaves of the ray's slices (the
+    rectified map; only the tree's leaf level is read) are scanned one by one from the leaf of
+    ``gamma_min`` to that of ``gamma_max``. Same arguments, same ``Walk``; ``iterations`` is the
+    number of leaves visited."""
+    n = tree.n_leaves
+    first = mi.UInt32(dr.clip(gamma_min / rect.dgamma, 0.0, n - 1.0))
+
+    def advance(k, beyond, descend):
+        return dr.select(beyond | (k + 1 == 2 * n), 0, k + 1)
+    return _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, record_runs,
+                 mi.UInt32(n) + first, advance, "minmax_scan")
+
+
+def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, record_runs, k0,
+          advance, label) -> Walk:
+    """The loop shared by ``traverse`` and ``scan``: from node ``k0``, classify node k, fold it
+    when taken, go on to ``advance(k, beyond, descend)`` (0 ends the walk)."""
     n, dg, K = tree.n_leaves, rect.dgamma, record_runs
     bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
     has_weight = rect.weight is not None
@@ -151,20 +179,17 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
         runs += mi.UInt32(change & (w_prev == 0))
         w_prev = dr.select(take, w, w_prev)
         end = dr.select(take, ghi, end)
-        descend = live & ~take
-        up = k >> dr.tzcnt(~k)                   # climb while k is a right child
-        skip = dr.select(up == 0, 0, up + 1)
-        k = dr.select(beyond, 0, dr.select(descend, 2 * k, skip))
+        k = advance(k, beyond, live & ~take)
         return k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, acc
 
     width = dr.width(beta)
     zf = lambda: dr.zeros(mi.Float, width)     # noqa: E731  (distinct arrays: += is in place)
     zu = lambda: dr.zeros(mi.UInt32, width)    # noqa: E731
-    state = (dr.full(mi.UInt32, 1, width), zf(), zf(), zu(), zu(), zu(), zu(),
+    state = (mi.UInt32(k0), zf(), zf(), zu(), zu(), zu(), zu(),
              dr.full(mi.UInt32, 0xFFFFFFFF, width), [zu() for _ in range(K)],
              [zu() for _ in range(K)], acc)
     k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, acc = dr.while_loop(
-        state, cond, body, label="minmax_traverse")
+        state, cond, body, label=label)
     acc = accumulate(acc, end, w_prev, w_prev != 0)
     walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths)
     dr.eval(walk)                # one launch: the loop would otherwise rerun for each output

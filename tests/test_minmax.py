@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import to_np
-from epi_scatter.minmax import MinMaxTree, build_tree, traverse
+from epi_scatter.minmax import MinMaxTree, build_tree, scan, traverse
 from epi_scatter.rectify import Rectified
 
 
@@ -85,8 +85,8 @@ def brute_traverse(B, W, dg, picks, beta, gmin, gmax, resolve=None):
     return ints, runs, mixed
 
 
-def run_traverse(tree, rect, picks, beta, gmin, gmax, resolve=None):
-    """traverse() with an accumulator of the probes' F, checking that every point it is given
+def run_traverse(tree, rect, picks, beta, gmin, gmax, resolve=None, walker=traverse):
+    """traverse() (or ``walker``, e.g. scan()) with an accumulator of the probes' F, checking that every point it is given
     lies in [gamma_min, gamma_max]."""
     g0, g1 = mi.Float(gmin.astype(np.float32)), mi.Float(gmax.astype(np.float32))
     eps = 1e-6
@@ -101,8 +101,8 @@ def run_traverse(tree, rect, picks, beta, gmin, gmax, resolve=None):
     dpicks = [(mi.UInt32(np.asarray(sl).astype(np.uint32)), mi.Float(np.float32(1.0) * w))
               for sl, w in picks]
     extra = {} if resolve is None else {"resolve": resolve}
-    walk = traverse(tree, rect, dpicks, mi.Float(beta.astype(np.float32)), g0, g1, acc0,
-                    accumulate, **extra)
+    walk = walker(tree, rect, dpicks, mi.Float(beta.astype(np.float32)), g0, g1, acc0,
+                  accumulate, **extra)
     if hasattr(walk, "acc"):                                  # a Walk record
         acc, runs, it, done = walk.acc, walk.lit_runs, walk.iterations, walk.finished
         run_traverse.mixed = to_np(walk.mixed).astype(bool) if hasattr(walk, "mixed") else None
@@ -114,10 +114,11 @@ def run_traverse(tree, rect, picks, beta, gmin, gmax, resolve=None):
             to_np(bad).astype(bool), to_np(it).astype(int), to_np(done).astype(bool))
 
 
-def check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n, resolve=None):
+def check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n, resolve=None,
+                              walker=traverse):
     """``resolve``: (Dr.Jit, numpy) versions of a weight f(gamma), or None."""
     ints, runs, bad, it, done = run_traverse(tree, rect, picks, beta, gmin, gmax,
-                                             None if resolve is None else resolve[0])
+                                             None if resolve is None else resolve[0], walker)
     f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
     ref, ref_runs, mixed = brute_traverse(f32(B), None if W is None else f32(W),
                                           np.float32(rect.dgamma),
@@ -327,3 +328,69 @@ def test_traverse_terminates_on_corrupt_tree(rng, corrupt):
     if corrupt == "nan_nodes":
         # NaN inner nodes are descended (neither lit nor shadowed): still the exact answer
         check_against_brute_force(bad_tree, rect, B, None, picks, beta, gmin, gmax, n)
+
+
+# ------------------------------------------------------------------------------------------
+# scan (the ablation without trees)
+# ------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("case", ["one", "two", "spot"])
+def test_scan_vs_brute_force_and_traverse(rng, case):
+    """scan() on a leaves-only tree finds the same lit intervals, lit runs and disagreeing
+    leaves as the brute-force numpy scan and as traverse() on the full tree, visiting exactly
+    the leaves that overlap [gamma_min, gamma_max] (at least one)."""
+    S, n, lanes, gr = 5, 128, 3000, 2.7
+    B = random_B(rng, S, n)
+    W = None
+    if case == "spot":
+        W = np.ones((S, n))
+        W[:, : n // 5], W[:, n // 5: n // 5 + 6] = 0.0, np.linspace(0.1, 0.9, 6)
+        B = np.where(W == 0, -np.inf, B)
+    rect = make_rect(B, W, gr)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    f = rng.uniform(size=lanes)
+    picks = [(sl, 1.0 - f), ((sl + 1) % S, f)] if case == "two" else [(sl, np.ones(lanes))]
+    ref, ref_runs, it = check_against_brute_force(build_tree(rect, leaves_only=True), rect, B, W,
+                                                  picks, beta, gmin, gmax, n, walker=scan)
+    tree_ints, tree_runs, *_ = run_traverse(build_tree(rect), rect, picks, beta, gmin, gmax)
+    np.testing.assert_allclose(tree_ints, ref, atol=1e-4)
+    assert np.array_equal(tree_runs, ref_runs)
+    dg = np.float32(rect.dgamma)
+    j = np.arange(n)
+    g0, g1 = gmin.astype(np.float32)[:, None], gmax.astype(np.float32)[:, None]
+    overlap = (np.minimum((j + 1) * dg, g1) > np.maximum(j * dg, g0)).sum(axis=1)
+    assert np.all(it >= overlap) and np.all(it <= overlap + 2)   # + the leaf that ends the scan
+    assert ref_runs.max() >= 3
+
+
+def test_scan_walk_has_the_fields_of_traverse(rng):
+    """record_runs: scan lists the same disagreeing leaves inside the segment as traverse."""
+    S, n, lanes, gr, K = 4, 64, 1500, 2.9, 3
+    B = random_B(rng, S, n)
+    rect = make_rect(B, gamma_range=gr)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    f = rng.uniform(size=lanes)
+    dpicks = [(mi.UInt32(s.astype(np.uint32)), mi.Float(w.astype(np.float32)))
+              for s, w in ((sl, 1.0 - f), ((sl + 1) % S, f))]
+    args = (mi.Float(beta.astype(np.float32)), mi.Float(gmin.astype(np.float32)),
+            mi.Float(gmax.astype(np.float32)), (dr.zeros(mi.Float, lanes),),
+            lambda acc, g, c, active: (dr.select(active, acc[0] + c * g, acc[0]),), K)
+    a = traverse(build_tree(rect), rect, dpicks, *args)
+    b = scan(build_tree(rect, leaves_only=True), rect, dpicks, *args)
+    dg = np.float32(rect.dgamma)
+
+    def leaves(walk):
+        got = np.zeros((lanes, n), bool)
+        st = [to_np(v).astype(int) for v in walk.run_start]
+        ln = [to_np(v).astype(int) for v in walk.run_length]
+        for p in range(lanes):
+            for q in range(K):
+                got[p, st[q][p]:st[q][p] + ln[q][p]] = True
+        j = np.arange(n)
+        inside = (np.minimum((j + 1) * dg, gmax.astype(np.float32)[:, None])
+                  > np.maximum(j * dg, gmin.astype(np.float32)[:, None]))
+        return got & inside
+    fits = to_np(a.mixed_runs) <= K
+    assert np.array_equal(leaves(a)[fits], leaves(b)[fits]) and fits.sum() > lanes // 2
+    assert np.array_equal(to_np(a.mixed) > 0, to_np(b.mixed) > 0)
+    assert np.array_equal(to_np(a.lit_runs), to_np(b.lit_runs))
+    assert to_np(b.finished).all()
