@@ -14,7 +14,7 @@ from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .lowrank import build_tables
 from .minmax import build_tree
-from .radiance import inscatter_at_light, integrate
+from .radiance import WALKERS, inscatter_at_light, integrate
 from .rectify import rectify
 from .scene import SceneSetup, load_scene, vec3
 from .shadow_map import render_shadow_map
@@ -38,6 +38,7 @@ class Settings:
     slice_interpolation: str = "linear"  # "linear" between the two nearest slices, or "nearest"
     resolve_edges: bool = True         # linear: trace a ray's own light rays where slices disagree
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
+    traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -61,6 +62,7 @@ class Settings:
              f"supported: {', '.join(SLICE_INTERPOLATION)}")
         need(isinstance(self.subpixels, int) and self.subpixels >= 1, "subpixels",
              "must be an integer >= 1")
+        need(self.traversal in WALKERS, "traversal", f"supported: {', '.join(WALKERS)}")
 
 
 @dataclass
@@ -157,7 +159,7 @@ def render(scene, settings: Settings | None = None) -> Result:
             skipped["shadow_map"] = "rectification='trace' traces the rectified light rays"
         rect = rectify(frame, slices, settings.gamma_samples, gamma_range, light, source)
         clock.lap("rectify", rect.B)
-        tree = build_tree(rect)
+        tree = build_tree(rect, leaves_only=settings.traversal == "scan")
         clock.lap("minmax", tree.nodes)
         tables = build_tables(med.sigma_t, frame.D, med.g, slices.beta_range,
                               settings.kernel_grid, settings.rank, settings.table_samples)
@@ -169,7 +171,8 @@ def render(scene, settings: Settings | None = None) -> Result:
                         beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear",
                         setup.scene if settings.resolve_edges else None, light,
                         beta_min=(0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels
-                                  if settings.subpixels > 1 else 1e-6))
+                                  if settings.subpixels > 1 else 1e-6),
+                        traversal=settings.traversal)
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,

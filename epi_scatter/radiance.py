@@ -19,7 +19,7 @@ import numpy as np
 
 from .epipolar import Frame, Slices, light_direction
 from .lowrank import LowRankTables, phase_hg
-from .minmax import MinMaxTree, traverse
+from .minmax import MinMaxTree, scan, traverse
 from .depth import spot_weight
 from .rectify import Rectified, occluder_angle
 from .shadow_map import trace_distance
@@ -80,6 +80,7 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
 
 
 RECORD_RUNS = 4   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
+WALKERS = {"tree": traverse, "scan": scan}   # Settings.traversal: min-max trees, or leaf scan
 
 
 def _accumulator(tables: LowRankTables, beta):
@@ -159,10 +160,11 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
 def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
               tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
               interpolate: bool = True, scene=None, light=None,
-              beta_min: float = 1e-6) -> Inscatter:
+              beta_min: float = 1e-6, traversal: str = "tree") -> Inscatter:
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians).
 
     ``beta_min``: the halo factor ``1 / sin(beta)`` is evaluated at ``max(beta, beta_min)``.
+    ``traversal``: a key of ``WALKERS`` ("scan" reads only the tree's leaf level).
 
     With ``scene`` and ``light`` (and ``interpolate``), the leaves where the two blended slices
     disagree (an edge that runs between two slices, as the edges of shafts do) take the
@@ -172,9 +174,10 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     C, r = tables.channels, tables.rank
     A = mi.Float(tables.A.reshape(-1).astype(np.float32))
     K = RECORD_RUNS if interpolate and scene is not None else 0
-    first = traverse(tree, rect, _picks(slices, alpha, interpolate), beta, gamma_min, gamma_max,
-                     tuple(dr.zeros(mi.Float, dr.width(beta)) for _ in range(C * r)),
-                     _accumulator(tables, beta), K)
+    first = WALKERS[traversal](tree, rect, _picks(slices, alpha, interpolate), beta, gamma_min,
+                               gamma_max, tuple(dr.zeros(mi.Float, dr.width(beta))
+                                                for _ in range(C * r)),
+                               _accumulator(tables, beta), K)
     acc = first.acc
     resolved = 0
     if K:
