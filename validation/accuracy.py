@@ -52,16 +52,29 @@ def scene_metadata(path: str) -> dict:
         return json.load(f)
 
 
-def oracle_images(setup, stem: str, antialiased: bool = False):
+def thresholds(meta: dict) -> tuple[dict, str | None]:
+    """({metric: largest passing value}, reason) from a scene's metadata ``thresholds``
+    (``relmse``, ``flip_mean``; defaults 2e-4 and 0.02, the project's promise)."""
+    th = meta.get("thresholds", {})
+    return {"relmse": th.get("relmse", 2e-4), "flip": th.get("flip_mean", 0.02)}, th.get("reason")
+
+
+def oracle_images(setup, stem: str, antialiased: bool = False, compute: bool = True):
     """(full, inscatter, source) of the oracle for ``setup``'s resolution: pixel centres, or
     (``antialiased``) the box-filtered pixel average that volpath also estimates. The committed
-    images are used when they exist at this resolution, else the oracle is rendered now."""
+    images are used when they exist at this resolution, else the oracle is rendered now
+    (``compute``) or FileNotFoundError is raised."""
     kind = "aa" if antialiased else "px"
     base = os.path.join(REFERENCE_DIR, stem, f"{stem}_oracle_{kind}_")
+    shape = (setup.camera.height, setup.camera.width)
     if os.path.isfile(base + "full.exr") and os.path.isfile(base + "inscatter.exr"):
         full, ins = read_exr(base + "full.exr"), read_exr(base + "inscatter.exr")
-        if full.shape[:2] == (setup.camera.height, setup.camera.width):
+        if full.shape[:2] == shape:
             return full, ins, os.path.relpath(base + "*.exr", ROOT)
+    if not compute:
+        raise FileNotFoundError(f"no committed oracle reference {os.path.relpath(base, ROOT)}"
+                                f"{{full,inscatter}}.exr at {shape[1]}x{shape[0]} "
+                                "(make references, or compute it now)")
     from validation.oracle import render_oracle
     n = 4 if antialiased else 1
     o = render_oracle(setup, steps=ORACLE_STEPS, subpixels=n, progress=True)
@@ -91,10 +104,9 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
     result = runs[-1]
     full, ins, source = oracle_images(setup, stem, settings.subpixels > 1)
     volpath = volpath_images(setup, stem) if settings.subpixels > 1 else {}
-    th = scene_metadata(path).get("thresholds", {})
-    limits = {"relmse": th.get("relmse", 2e-4), "flip": th.get("flip_mean", 0.02)}
+    limits, reason = thresholds(scene_metadata(path))
     row = {"scene": stem, "resolution": f"{setup.camera.width}x{setup.camera.height}",
-           "reference": source, "thresholds": limits, "threshold_reason": th.get("reason")}
+           "reference": source, "thresholds": limits, "threshold_reason": reason}
     ok = True
     for term, ref, img in (("inscatter", ins, result.inscatter), ("full", full, result.image)):
         row[term] = {m: float(metrics.compute(m, ref, img)) for m in METRICS}
