@@ -18,6 +18,7 @@ from .scene import vec3
 
 TWO_PI = 2.0 * math.pi
 MIN_DISTANCE = 1e-4   # world units: a camera closer than this to the light is "at the light"
+BETA_GAP = 1e-6       # radians: view angles are kept this far below pi (the 0/0 limit)
 
 
 @dataclass(frozen=True)
@@ -47,17 +48,37 @@ def make_frame(camera_origin, light_position, forward=(0.0, 0.0, 1.0)) -> Frame:
 
 
 def view_angles(frame: Frame, w: mi.Vector3f):
-    """(beta, alpha) of unit view directions ``w`` (radians)."""
-    ca = dr.clip(dr.dot(w, vec3(frame.a)), -1.0, 1.0)
-    beta = dr.acos(ca)
-    alpha = dr.atan2(dr.dot(w, vec3(frame.e2)), dr.dot(w, vec3(frame.e1)))
+    """(beta, alpha) of unit view directions ``w`` (radians).
+
+    ``beta = 2 atan2(|w - a|, |w + a|)`` (Kahan's angle between unit vectors: float32-accurate
+    near 0 and pi, where ``acos(w.a)`` loses half its digits, 3e-4 rad at beta = 0), at most
+    ``pi - BETA_GAP`` (the 0/0 limit of DESIGN §2 is taken there). ``alpha`` comes from the
+    part of ``w`` across the axis, read from ``w -+ a`` (the shorter: no cancellation near the
+    axis).
+    """
+    a = vec3(frame.a)
+    minus, plus = w - a, w + a
+    n_minus, n_plus = dr.norm(minus), dr.norm(plus)
+    beta = dr.minimum(2.0 * dr.atan2(n_minus, n_plus), dr.pi - BETA_GAP)
+    across = dr.select(n_minus < n_plus, minus, plus)
+    alpha = dr.atan2(dr.dot(across, vec3(frame.e2)), dr.dot(across, vec3(frame.e1)))
     return beta, alpha
 
 
+def sin_beta(beta):
+    """``sin(beta)`` consistent with ``dr.pi - beta`` in float32: ``sin(pi - beta)`` for beta
+    > pi/2 (float32 pi is 8.7e-8 above pi: ``sin(beta)`` alone is negative at ``beta = dr.pi``
+    and has the relative error ``8.7e-8 / (pi - beta)`` against ``dr.pi - beta``)."""
+    return dr.sin(dr.minimum(beta, dr.pi - beta))
+
+
 def gamma_at(beta, t, D):
-    """Angle at the light under which a view-ray point at distance ``t`` is seen (t = inf ok)."""
+    """Angle at the light under which a view-ray point at distance ``t`` is seen (t = inf ok):
+    ``atan2(t sin beta, (D - t) + 2 t sin^2(beta / 2))`` (``D - t cos beta`` without its
+    cancellation for points near the light)."""
     finite = dr.isfinite(t)
-    g = dr.atan2(dr.select(finite, t, 1.0) * dr.sin(beta), dr.select(finite, D - t * dr.cos(beta), 0.0))
+    tt = dr.select(finite, t, 1.0)
+    g = dr.atan2(tt * sin_beta(beta), (D - tt) + 2.0 * tt * dr.square(dr.sin(0.5 * beta)))
     return dr.select(finite, g, dr.pi - beta)
 
 

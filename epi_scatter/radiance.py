@@ -17,7 +17,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .epipolar import Frame, Slices, light_direction
+from .epipolar import Frame, Slices, light_direction, sin_beta
 from .lowrank import LowRankTables, phase_hg
 from .minmax import MinMaxTree, scan, traverse
 from .depth import spot_weight
@@ -200,7 +200,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
         total = total * 3
     # 1/sin(beta) is the physical halo of a point light; a ray through the light itself
     # (beta < beta_min) gets the value at beta_min instead of infinity.
-    pre = (dr.pi - beta) / (frame.D * dr.sin(dr.maximum(beta, beta_min)))
+    pre = (dr.pi - beta) / (frame.D * sin_beta(dr.maximum(beta, beta_min)))
     k = mi.Color3f(*total) * pre
     radiance = dr.maximum(k * vec3(sigma_s_I, mi.Color3f), 0.0)
     return Inscatter(radiance, intervals, iterations, unfinished, first.mixed, resolved)
