@@ -10,6 +10,11 @@ exact projections of the kernel on the kept singular vectors, sampled finely:
 ``A_m(beta) = sum_j k(beta, u_j) V_jm`` and ``G_m(u) = (1/s_m) Int_0^u sum_i U_im k(beta_i, u') du'``,
 so that ``Int_ga^gb k dgamma ~ (pi - beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))``.
 Per colour channel when sigma_t is chromatic; one channel for a grey medium.
+
+Skips (``build_tables`` arguments): ``u_max < 1`` samples only the u range the visible points
+need; ``tolerance`` keeps, per channel, the smallest rank ``r_c <= rank`` that leaves every
+beta row of the kernel grid within that relative L2 error (``kept_rank``); an unattenuated isotropic kernel (sigma_t D = 0) is exactly rank 1,
+``A = 1 / (4 pi)``, ``G(u) = u``, and needs no SVD.
 """
 from __future__ import annotations
 
@@ -55,40 +60,75 @@ def kernel(beta, u, sigma_t_D: float, g: float):
 class LowRankTables:
     """Tables for ``C`` channels and rank ``r`` (numpy float64)."""
     A: np.ndarray              # (C, r, n_beta): A_m(beta) on beta0 + i * dbeta
-    G: np.ndarray              # (C, r, n_u): G_m(u) on u = j / (n_u - 1)
+    G: np.ndarray              # (C, r, n_u): G_m(u) on u = u_max * j / (n_u - 1)
     singular_values: np.ndarray  # (C, K) all singular values of the grid, descending
-    rank: int
+    ranks: tuple               # kept rank per channel (A, G are zero beyond it)
     beta0: float
     dbeta: float
+    u_max: float = 1.0         # the tables cover u in [0, u_max]
+    exact: str | None = None   # why the tables are exact without an SVD (closed form), if so
 
     @property
     def channels(self) -> int:
         return self.A.shape[0]
 
+    @property
+    def rank(self) -> int:
+        """Columns of A and G (the largest channel rank)."""
+        return self.A.shape[1]
+
+
+def kept_rank(M: np.ndarray, U: np.ndarray, s: np.ndarray, Vt: np.ndarray, rank: int,
+              tolerance: float) -> int:
+    """Smallest r <= rank whose rank-r factorisation leaves every beta row of the grid ``M``
+    within ``tolerance``: ``max_i |M_i - (U_r S_r V_r^T)_i| / |M_i| <= tolerance`` (else rank)."""
+    norms = np.maximum(np.linalg.norm(M, axis=1), 1e-300)
+    approx = np.zeros_like(M)
+    for r in range(1, rank):
+        approx += s[r - 1] * np.outer(U[:, r - 1], Vt[r - 1])
+        if np.max(np.linalg.norm(M - approx, axis=1) / norms) <= tolerance:
+            return r
+    return rank
+
 
 @threadpool_limits.wrap(limits=1)   # BLAS threads on 64x64 only fight Dr.Jit's thread pool
 def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: int = 4,
-                 fine=1024) -> LowRankTables:
-    """SVD tables over ``beta_range`` for each distinct channel of ``sigma_t`` (see module)."""
+                 fine=1024, tolerance: float = 0.0, u_max: float = 1.0) -> LowRankTables:
+    """SVD tables over ``beta_range`` x ``[0, u_max]`` for each distinct channel of ``sigma_t``
+    (see module; ``tolerance = 0`` keeps ``rank`` in every channel)."""
     kb, ku = grid
     if not 1 <= rank <= min(kb, ku):
         raise ValueError(f"rank must be in 1..{min(kb, ku)} (the kernel grid size), got {rank}")
+    if not 0.0 < u_max <= 1.0:
+        raise ValueError(f"u_max must be in (0, 1], got {u_max}")
     b_lo, b_hi = beta_range
-    beta = np.linspace(b_lo, b_hi, kb)
-    u = (np.arange(ku) + 0.5) / ku
-    beta_f = np.linspace(b_lo, b_hi, fine)
-    u_f = np.linspace(0.0, 1.0, fine)
+    dbeta = (b_hi - b_lo) / (fine - 1)
     sigma_t = np.asarray(sigma_t, np.float64)
     channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
+    u_f = np.linspace(0.0, u_max, fine)
+    if g == 0 and np.all(channels * D == 0):
+        A = np.full((1, 1, fine), 1.0 / (4.0 * math.pi))
+        s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
+        return LowRankTables(A, u_f[None, None, :].copy(), s, (1,), b_lo, dbeta, u_max,
+                             "sigma_t D = 0 and isotropic phase: k = 1 / (4 pi)")
+    beta = np.linspace(b_lo, b_hi, kb)
+    u = (np.arange(ku) + 0.5) / ku * u_max
+    beta_f = np.linspace(b_lo, b_hi, fine)
     grid, rows, cols = (kernel_parts(b[:, None], x[None, :], g)
                         for b, x in ((beta, u), (beta_f, u), (beta, u_f)))
-    A, G, S = [], [], []
+    A, G, S, ranks = [], [], [], []
     for s_t in channels:
-        Um, s, Vt = np.linalg.svd(attenuate(grid, s_t * D), full_matrices=False)
-        s_kept = np.where(s[:rank] > s[0] * 1e-12, s[:rank], np.inf)   # drop null directions
-        A.append((attenuate(rows, s_t * D) @ Vt[:rank].T).T)
-        b = attenuate(cols, s_t * D).T @ Um[:, :rank] / s_kept
+        M = attenuate(grid, s_t * D)
+        Um, s, Vt = np.linalg.svd(M, full_matrices=False)
+        r = kept_rank(M, Um, s, Vt, rank, tolerance)
+        s_kept = np.where(s[:r] > s[0] * 1e-12, s[:r], np.inf)   # drop null directions
+        a = np.zeros((rank, fine))
+        a[:r] = (attenuate(rows, s_t * D) @ Vt[:r].T).T
+        b = attenuate(cols, s_t * D).T @ Um[:, :r] / s_kept
         inc = 0.5 * (b[1:] + b[:-1]) * np.diff(u_f)[:, None]
-        G.append(np.vstack([np.zeros((1, rank)), np.cumsum(inc, axis=0)]).T)
-        S.append(s)
-    return LowRankTables(np.array(A), np.array(G), np.array(S), rank, b_lo, (b_hi - b_lo) / (fine - 1))
+        gm = np.zeros((rank, fine))
+        gm[:r] = np.vstack([np.zeros((1, r)), np.cumsum(inc, axis=0)]).T
+        A.append(a), G.append(gm), S.append(s), ranks.append(r)
+    top = max(ranks)
+    return LowRankTables(np.array(A)[:, :top], np.array(G)[:, :top], np.array(S), tuple(ranks),
+                         b_lo, dbeta, u_max)

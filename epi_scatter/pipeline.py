@@ -39,6 +39,8 @@ class Settings:
     resolve_edges: bool = True         # linear: trace a ray's own light rays where slices disagree
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
+    table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
+    skips: bool = True                 # skip what the scene does not need (False: run everything)
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -63,6 +65,7 @@ class Settings:
         need(isinstance(self.subpixels, int) and self.subpixels >= 1, "subpixels",
              "must be an integer >= 1")
         need(self.traversal in WALKERS, "traversal", f"supported: {', '.join(WALKERS)}")
+        need(0 <= self.table_tolerance < 1, "table_tolerance", "must be in [0, 1)")
 
 
 @dataclass
@@ -88,6 +91,33 @@ class Result:
     timings: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)
+
+
+class FrameCache:
+    """Stage results reused across frames (pass the same object to ``render``).
+
+    The light's shadow map (resample mode) does not depend on the camera: it is keyed by the
+    Mitsuba scene object, the light and the map size, so it stays valid while that scene's
+    geometry is not edited (call ``clear`` after editing it; moving the sensor is fine).
+    The low-rank tables are keyed by everything they are built from (medium, D, beta and u
+    ranges, table settings). ``hits`` counts the reuses per stage.
+    """
+
+    def __init__(self):
+        self._entries, self.hits = {}, {}
+
+    def get(self, stage: str, key, build):
+        """The cached value of ``stage`` for ``key``, built by ``build()`` when absent."""
+        if (stage, key) in self._entries:
+            self.hits[stage] = self.hits.get(stage, 0) + 1
+            return self._entries[stage, key][0], True
+        value = build()
+        self._entries = {k: v for k, v in self._entries.items() if k[0] != stage}  # one per stage
+        self._entries[stage, key] = (value, key)
+        return value, False
+
+    def clear(self):
+        self._entries.clear()
 
 
 class _Clock:
@@ -119,8 +149,24 @@ def _pixels(values, cam, n) -> np.ndarray:
     return a.reshape(cam.height, cam.width, n * n, *a.shape[1:]).mean(axis=2).astype(np.float32)
 
 
-def render(scene, settings: Settings | None = None) -> Result:
-    """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm."""
+def _light_key(light) -> tuple:
+    return (light.kind, *np.round(np.asarray(light.position, float), 9), *(
+        () if light.kind == "point" else (*np.round(light.axis, 9), light.cutoff, light.beam_width)))
+
+
+def _gamma_samples(settings: Settings, gamma_need: float, gamma_full: float, skips: bool):
+    """(samples, range): the default spacing ``gamma_full / gamma_samples``, over the smallest
+    power-of-two number of samples that reaches ``gamma_need`` (everything when not skipping)."""
+    n, dg = settings.gamma_samples, gamma_full / settings.gamma_samples
+    if skips and gamma_need < gamma_full:
+        n = min(n, max(2, 1 << max(0, math.ceil(math.log2(max(gamma_need / dg, 1.0))))))
+    return n, n * dg
+
+
+def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
+    """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm.
+
+    ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse)."""
     settings = settings or Settings()
     setup = scene if isinstance(scene, SceneSetup) else load_scene(scene)
     cam, light, med = setup.camera, setup.light, setup.medium
@@ -133,6 +179,8 @@ def render(scene, settings: Settings | None = None) -> Result:
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
     frame = make_frame(cam.origin, light.position)
     near = float(mi.traverse(setup.scene.sensors()[0])["near_clip"])
+    skips, tol = settings.skips, settings.table_tolerance if settings.skips else 0.0
+    cache = cache if skips else None
     if med is None or not np.any(med.sigma_s > 0):
         skipped["inscatter"] = ("the scene has no medium" if med is None
                                 else "the medium does not scatter (sigma_s = 0)")
@@ -147,52 +195,100 @@ def render(scene, settings: Settings | None = None) -> Result:
         beta, alpha = view_angles(frame, rays.direction)
         gamma_min = gamma_at(beta, rays.start, frame.D)
         gamma_max = gamma_at(beta, rays.depth, frame.D)
-        gamma_range = math.pi - slices.beta_range[0]
         clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
-        if settings.rectification == "resample":
-            smap = render_shadow_map(setup.scene, light, settings.shadow_map_size)
+        gamma_full = math.pi - slices.beta_range[0]
+        # Screen coverage: gamma and u only as far as the farthest visible point.
+        gamma_need = float(dr.max(gamma_max)[0])
+        u_need = float(dr.max(gamma_max / dr.maximum(dr.pi - beta, 1e-7))[0])
+        n_gamma, gamma_range = _gamma_samples(settings, gamma_need, gamma_full, skips)
+        u_max = min(1.0, u_need * (1 + 1e-4) + 1e-6) if skips else 1.0
+        if n_gamma < settings.gamma_samples:
+            skipped["gamma samples"] = (f"{n_gamma} of {settings.gamma_samples}: the farthest "
+                                        f"visible point is at gamma {gamma_need:.4f} rad")
+        if u_max < 1.0:
+            skipped["table range"] = f"u = gamma / (pi - beta) only up to {u_max:.4f}"
+        occluders = not (skips and len(setup.scene.shapes()) == 0)
+        point_free = not occluders and light.kind == "point" and settings.traversal == "tree"
+        if not occluders:
+            skipped["shadow_map"] = skipped["rectify"] = "the scene has no shape: nothing occludes"
+            source = None
+        elif settings.rectification == "resample":
+            build = lambda: render_shadow_map(setup.scene, light, settings.shadow_map_size)  # noqa: E731
+            if cache is None:
+                smap = build()
+            else:
+                smap, hit = cache.get("shadow_map", (id(setup.scene), _light_key(light),
+                                                     settings.shadow_map_size), build)
+                cache.keep = setup.scene         # the key's scene must outlive its entry
+                if hit:
+                    skipped["shadow_map"] = "reused from the frame cache (same light and geometry)"
             clock.lap("shadow_map", smap.distance)
             stages["shadow_map"] = np.asarray(smap.distance).reshape(-1, smap.res, smap.res)
             parts["shadow_map"] = source = smap
         else:
             source = setup.scene
             skipped["shadow_map"] = "rectification='trace' traces the rectified light rays"
-        rect = rectify(frame, slices, settings.gamma_samples, gamma_range, light, source)
-        clock.lap("rectify", rect.B)
-        tree = build_tree(rect, leaves_only=settings.traversal == "scan")
-        clock.lap("minmax", tree.nodes)
-        tables = build_tables(med.sigma_t, frame.D, med.g, slices.beta_range,
-                              settings.kernel_grid, settings.rank, settings.table_samples)
+        rect = tree = None
+        if point_free:
+            skipped["minmax"] = "no occluder and a point light: every ray is lit"
+        else:
+            rect = rectify(frame, slices, n_gamma, gamma_range, light, source)
+            clock.lap("rectify", rect.B)
+            tree = build_tree(rect, leaves_only=settings.traversal == "scan")
+            clock.lap("minmax", tree.nodes)
+        sigma_t = med.sigma_t
+        far = float(dr.max(rays.depth)[0])
+        if skips and med.g == 0 and 0 < np.max(sigma_t) * (2 * far + frame.D) <= tol:
+            sigma_t = np.zeros(3)      # exp(-sigma_t (t + r)) >= 1 - tol on every visible path
+            skipped["attenuation"] = (f"sigma_t (t + r) <= {np.max(med.sigma_t) * (2 * far + frame.D):.2g}"
+                                      f" <= table_tolerance {tol:g}: attenuation-free closed form")
+        args = (tuple(sigma_t), frame.D, med.g, slices.beta_range, settings.kernel_grid,
+                settings.rank, settings.table_samples, tol, u_max)
+        build = lambda: build_tables(*args)   # noqa: E731
+        tables, hit = (build(), False) if cache is None else cache.get("lowrank", args, build)
+        if hit:
+            skipped["lowrank"] = "reused from the frame cache (same medium, D and ranges)"
+        elif tables.exact:
+            skipped["lowrank"] = tables.exact
+        elif tables.ranks != (settings.rank,) * tables.channels:
+            skipped["rank"] = f"ranks {tables.ranks} of {settings.rank} (table_tolerance {tol:g})"
         clock.lap("lowrank")
         # A ray exactly through the light has an infinite halo 1/sin(beta). Pixel-centre rays
         # are point samples: exact down to 1e-6 rad. Supersampled rays estimate the pixel
         # average: within half a cell radius p of the light, 1/beta takes its cell average 2/p.
         ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
                         beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear",
-                        setup.scene if settings.resolve_edges else None, light,
+                        setup.scene if settings.resolve_edges and occluders else None, light,
                         beta_min=(0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels
                                   if settings.subpixels > 1 else 1e-6),
-                        traversal=settings.traversal)
+                        skip_uniform=skips and settings.traversal == "tree", traversal=settings.traversal)
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
+        if ins.closed_form:
+            skipped["tree walk"] = (f"{ins.closed_form} of {dr.width(beta)} rays: their slices are "
+                                    "uniformly lit or shadowed (closed form)")
         per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,
                        slice=slices.coordinate(alpha), intervals=ins.intervals,
                        iterations=ins.iterations, unfinished=ins.unfinished,
                        mixed_leaves=ins.mixed)
-        S, g = slices.count, settings.gamma_samples
-        stages.update(rectified=np.asarray(rect.B).reshape(S, g),
-                      minmax_min=np.asarray(tree.nodes)[0::2].reshape(S, 2 * g),
-                      minmax_max=np.asarray(tree.nodes)[1::2].reshape(S, 2 * g),
-                      alphas=slices.alphas, lowrank_A=tables.A, lowrank_G=tables.G,
+        stages.update(alphas=slices.alphas, lowrank_A=tables.A, lowrank_G=tables.G,
                       singular_values=tables.singular_values)
-        if rect.weight is not None:
-            stages["spot_weight"] = np.asarray(rect.weight).reshape(S, g)
+        if rect is not None:
+            S = slices.count
+            stages.update(rectified=np.asarray(rect.B).reshape(S, n_gamma),
+                          minmax_min=np.asarray(tree.nodes)[0::2].reshape(S, 2 * n_gamma),
+                          minmax_max=np.asarray(tree.nodes)[1::2].reshape(S, 2 * n_gamma))
+            if rect.weight is not None:
+                stages["spot_weight"] = np.asarray(rect.weight).reshape(S, n_gamma)
         parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree, lowrank=tables,
                      inscatter=ins)
     if med is not None:
         # Mitsuba's camera rays start at the near clip (``rays.start`` from the camera): the
         # medium in front of it neither scatters (gamma_min) nor attenuates, as in volpath.
-        inscatter = inscatter * dr.exp(vec3(med.sigma_t, mi.Color3f) * rays.start)
+        # In log space: exp(sigma_t start) overflows float32 beyond 88 optical depths, and
+        # 0 * inf would be NaN where the attenuated in-scatter underflowed to 0.
+        inscatter = dr.select(inscatter > 0, dr.exp(dr.log(inscatter) + vec3(
+            med.sigma_t, mi.Color3f) * rays.start), 0.0)
     stages.update({k: _per_ray(v, cam, n) for k, v in per_ray.items()})
     surface = _pixels(rays.surface, cam, n)
     ins_img = _pixels(inscatter, cam, n)

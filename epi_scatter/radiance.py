@@ -35,6 +35,7 @@ class Inscatter:
     unfinished: mi.Bool      # traversal stopped by its iteration bound (corrupt tree)
     mixed: mi.UInt32         # leaves along the ray where the two blended slices disagree
     resolved: int            # rays whose disagreeing leaves were traced (correct_edges)
+    closed_form: int = 0     # rays not traversed: their slices' roots are uniform
 
 
 def _lerp_table(table: mi.Float, row: int, n: int, x):
@@ -84,22 +85,23 @@ WALKERS = {"tree": traverse, "scan": scan}   # Settings.traversal: min-max trees
 
 
 def _accumulator(tables: LowRankTables, beta):
-    """``accumulate(acc, gamma, coeff, active)``: acc_m += coeff * G_m(gamma / (pi - beta))."""
+    """``accumulate(acc, gamma, coeff, active)``: acc_m += coeff * G_m(gamma / (pi - beta)),
+    for the kept ranks of each channel (``tables.ranks``)."""
     C, r = tables.channels, tables.rank
     nu = tables.G.shape[2]
     G, blocks = _packed(tables.G)
-    inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
+    scale = (nu - 1) / tables.u_max / dr.maximum(dr.pi - beta, 1e-7)
 
     def accumulate(acc, gamma, coeff, active):
-        x = dr.clip(gamma * inv_span * (nu - 1), 0.0, nu - 1.0)
+        x = dr.clip(gamma * scale, 0.0, nu - 1.0)
         i = mi.UInt32(dr.minimum(dr.floor(x), nu - 2.0))
         f = x - mi.Float(i)
         out = list(acc)
         for c in range(C):
-            for b in range(blocks):
+            for b in range(-(-tables.ranks[c] // 4)):
                 g0 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2) * blocks + b, active)
                 g1 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2 + 1) * blocks + b, active)
-                for q in range(min(4, r - 4 * b)):
+                for q in range(min(4, tables.ranks[c] - 4 * b)):
                     m = c * r + 4 * b + q
                     out[m] = dr.select(active, dr.fma(coeff, dr.fma(f, g1[q] - g0[q], g0[q]), out[m]),
                                        out[m])
@@ -157,45 +159,90 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
     return acc
 
 
-def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
+def uniform_rays(tree: MinMaxTree | None, picks, beta):
+    """Per ray, from the roots of its slices' trees: (lit, dark) = every slice is lit over the
+    whole tree (``min > beta``) / every slice is shadowed (``max <= beta``). ``tree=None``: no
+    occluder, every ray is lit."""
+    if tree is None:
+        return dr.full(mi.Bool, True, dr.width(beta)), dr.full(mi.Bool, False, dr.width(beta))
+    lit, dark = mi.Bool(True), mi.Bool(True)
+    for i, _ in picks:
+        bmin, bmax = dr.gather(mi.Array2f, tree.nodes, i * (2 * tree.n_leaves) + 1)
+        lit &= bmin > beta
+        dark &= bmax <= beta
+    return lit, dark
+
+
+def _zeros(count: int, width: int):
+    return tuple(dr.zeros(mi.Float, width) for _ in range(count))
+
+
+def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMaxTree | None,
               tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
               interpolate: bool = True, scene=None, light=None,
-              beta_min: float = 1e-6, traversal: str = "tree") -> Inscatter:
+              beta_min: float = 1e-6, skip_uniform: bool = True,
+              traversal: str = "tree") -> Inscatter:
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians).
 
     ``beta_min``: the halo factor ``1 / sin(beta)`` is evaluated at ``max(beta, beta_min)``.
-    ``traversal``: a key of ``WALKERS`` ("scan" reads only the tree's leaf level).
+    ``traversal``: a key of ``WALKERS``; "scan" reads only the tree's leaf level (so it needs
+    ``skip_uniform=False``: the roots are not built).
 
     With ``scene`` and ``light`` (and ``interpolate``), the leaves where the two blended slices
     disagree (an edge that runs between two slices, as the edges of shafts do) take the
     visibility of the ray's own light ray (``correct_edges``, on the rays that have such
     leaves only): the edge is then placed exactly instead of blended.
+
+    ``skip_uniform``: rays whose slices' roots are uniform (``uniform_rays``) take the closed
+    form, ``G(u_max) - G(u_min)`` when lit and nothing when shadowed, and are not traversed
+    (``iterations`` = 0); the same sums as the traversal, which takes the root whole.
+    ``rect = tree = None``: no occluder (requires ``skip_uniform``).
     """
     C, r = tables.channels, tables.rank
+    N = dr.width(beta)
     A = mi.Float(tables.A.reshape(-1).astype(np.float32))
     K = RECORD_RUNS if interpolate and scene is not None else 0
-    first = WALKERS[traversal](tree, rect, _picks(slices, alpha, interpolate), beta, gamma_min,
-                               gamma_max, tuple(dr.zeros(mi.Float, dr.width(beta))
-                                                for _ in range(C * r)),
-                               _accumulator(tables, beta), K)
-    acc = first.acc
+    if skip_uniform:
+        lit, dark = uniform_rays(tree, _picks(slices, alpha, interpolate), beta)
+        whole = lit & (gamma_max > gamma_min)
+        acc = _accumulator(tables, beta)(_zeros(C * r, N), gamma_max, 1.0, whole)
+        acc = _accumulator(tables, beta)(acc, gamma_min, -1.0, whole)
+        todo = dr.compress(~(lit | dark))
+        dr.eval(acc, todo)
+    elif tree is None:
+        raise ValueError("integrate: tree=None (no occluder) needs skip_uniform=True")
+    else:
+        whole, acc, todo = dr.full(mi.Bool, False, N), _zeros(C * r, N), None
+    intervals, iterations = mi.UInt32(whole), dr.zeros(mi.UInt32, N)
+    unfinished, mixed = dr.full(mi.Bool, False, N), dr.zeros(mi.UInt32, N)
     resolved = 0
-    if K:
-        idx = dr.compress(first.mixed > 0)
-        resolved = dr.width(idx)
-        if resolved:
-            sub = [dr.gather(mi.Float, v, idx) for v in (beta, alpha, gamma_min, gamma_max)]
-            runs = [[dr.gather(mi.UInt32, v, idx) for v in vs]
-                    for vs in (first.run_start, first.run_length)]
-            delta = correct_edges(frame, rect, tables, _picks(slices, sub[1], True), *runs, *sub,
-                                  scene, light)
-            acc = tuple(mi.Float(a) for a in acc)
-            for a, da in zip(acc, delta):
-                dr.scatter_add(a, da, idx)
-    intervals, iterations, unfinished = first.lit_runs, first.iterations, ~first.finished
+    if todo is None or dr.width(todo):
+        take = (lambda v: v) if todo is None else (lambda v: dr.gather(type(v), v, todo))
+        sb, sa, s0, s1 = (take(v) for v in (beta, alpha, gamma_min, gamma_max))
+        walk = WALKERS[traversal](tree, rect, _picks(slices, sa, interpolate), sb, s0, s1,
+                                  _zeros(C * r, dr.width(sb)), _accumulator(tables, sb), K)
+        part = [walk.acc, walk.lit_runs, walk.iterations, ~walk.finished, walk.mixed]
+        if K:
+            idx = dr.compress(walk.mixed > 0)
+            resolved = dr.width(idx)
+            if resolved:
+                sub = [dr.gather(mi.Float, v, idx) for v in (sb, sa, s0, s1)]
+                runs = [[dr.gather(mi.UInt32, v, idx) for v in vs]
+                        for vs in (walk.run_start, walk.run_length)]
+                delta = correct_edges(frame, rect, tables, _picks(slices, sub[1], True), *runs,
+                                      *sub, scene, light)
+                part[0] = tuple(mi.Float(a) for a in walk.acc)
+                for a, da in zip(part[0], delta):
+                    dr.scatter_add(a, da, idx)
+        if todo is None:
+            acc, intervals, iterations, unfinished, mixed = part
+        else:
+            for dst, src in zip((*acc, intervals, iterations, unfinished, mixed), (*part[0], *part[1:])):
+                dr.scatter(dst, src, todo)
     fb = (beta - tables.beta0) / tables.dbeta
     nb = tables.A.shape[2]
-    total = [sum(_lerp_table(A, c * r + m, nb, fb) * acc[c * r + m] for m in range(r)) for c in range(C)]
+    total = [sum(_lerp_table(A, c * r + m, nb, fb) * acc[c * r + m] for m in range(tables.ranks[c]))
+             for c in range(C)]
     if C == 1:
         total = total * 3
     # 1/sin(beta) is the physical halo of a point light; a ray through the light itself
@@ -203,7 +250,5 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified, tree: MinMaxTree,
     pre = (dr.pi - beta) / (frame.D * sin_beta(dr.maximum(beta, beta_min)))
     k = mi.Color3f(*total) * pre
     radiance = dr.maximum(k * vec3(sigma_s_I, mi.Color3f), 0.0)
-    return Inscatter(radiance, intervals, iterations, unfinished, first.mixed, resolved)
-
-
-
+    return Inscatter(radiance, intervals, iterations, unfinished, mixed, resolved,
+                     0 if todo is None else N - dr.width(todo))

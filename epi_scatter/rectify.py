@@ -6,7 +6,8 @@ camera sees that occluder (+inf: no hit). A medium point (alpha, beta, gamma) is
 ``beta < B``. Spot lights: ``weight[slice, gamma]`` is the falloff of the light ray; where it
 is 0 the ray carries no light and ``B = -inf``.
 Modes: ``"trace"`` traces each rectified light ray (exact), ``"resample"`` looks the distance
-up in a shadow map (nearest texel), as the report does.
+up in a shadow map (nearest texel), as the report does. With no source (a scene without
+shapes) nothing is hit: ``B = +inf``.
 """
 from __future__ import annotations
 
@@ -47,13 +48,15 @@ def occluder_angle(frame: Frame, r, gamma):
 
 
 def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, light,
-            source: mi.Scene | ShadowMap) -> Rectified:
+            source: mi.Scene | ShadowMap | None) -> Rectified:
     """B (and the spot weight) for every slice and gamma sample, from ``source``.
 
-    ``source`` is the scene (mode "trace") or a ShadowMap (mode "resample").
+    ``source`` is the scene (mode "trace"), a ShadowMap (mode "resample") or None (no occluder).
     """
     d, gamma = light_rays(frame, slices, n_gamma, gamma_range)
-    if isinstance(source, ShadowMap):
+    if source is None:
+        r = dr.full(mi.Float, dr.inf, dr.width(gamma))
+    elif isinstance(source, ShadowMap):
         r = source.lookup(d)
     else:
         r = trace_distance(source, frame.L, d)

@@ -139,16 +139,21 @@ def test_render_every_scene(small_setup, stem):
         assert np.all(np.isfinite(img)) and np.all(img >= 0)
     np.testing.assert_allclose(r.image, r.surface + r.inscatter, rtol=1e-6)
     assert r.inscatter.max() > 0
-    missing = [k for k in STAGES if k not in r.stages]
+    # open_fog has no shape: no occluder, so no rectified map and no trees (issue 7 skip)
+    tree_free = {"rectified", "minmax_min", "minmax_max"} if stem == "open_fog" else set()
+    assert ("minmax" in r.skipped) == bool(tree_free)
+    missing = [k for k in STAGES if k not in r.stages and k not in tree_free]
     assert not missing, missing
     for k in PER_RAY:
         assert r.stages[k].shape[:2] == (24, 24), k
     S = r.stages["alphas"].shape[0]
-    assert r.stages["rectified"].shape == (S, 256)
-    assert r.stages["minmax_min"].shape == (S, 512)
+    if not tree_free:
+        n = r.stages["rectified"].shape[1]       # fewer when no visible point needs them all
+        assert r.stages["rectified"].shape == (S, n) and n <= 256 and n & (n - 1) == 0
+        assert r.stages["minmax_min"].shape == (S, 2 * n)
     assert not np.any(r.stages["unfinished"])
     assert (setup.light.kind == "spot") == ("spot_weight" in r.stages)
-    assert all(k in r.timings and r.timings[k] >= 0 for k in TIMINGS)
+    assert all(k in r.timings and r.timings[k] >= 0 for k in TIMINGS if k not in r.skipped)
     assert r.timings["total"] >= r.timings["radiance"]
     assert r.settings["gamma_samples"] == 256
 
