@@ -3,11 +3,12 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SCENE ?= mitsuba_scenes/shafts_point.xml
 
-.PHONY: setup demo test test-slow references agreement accuracy bench
+.PHONY: setup demo test test-slow references agreement accuracy bench report
 setup: $(VENV)/.installed
 
-$(VENV)/.installed: pyproject.toml scripts/install_llvm.sh
+$(VENV)/.installed: pyproject.toml scripts/install_llvm.sh scripts/install_chromium.sh
 	bash scripts/install_llvm.sh
+	bash scripts/install_chromium.sh   # headless browser of the report test (skipped without)
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
@@ -34,3 +35,6 @@ accuracy: setup     # ours vs the oracle per scene: reports/accuracy.md
 bench: setup        # warm 512x512 frame; ours beside the ray marcher
 	$(PY) -m validation.bench frame -o reports/bench_frame_512.json
 	$(PY) -m validation.bench peers -o reports/peers_shafts_point.json
+
+report: setup       # HTML report of every scene at 256x256, PNGs only: reports/report/index.html
+	$(VENV)/bin/epi-scatter report --res 256 --no-exr -o reports/report

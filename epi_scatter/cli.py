@@ -1,4 +1,4 @@
-"""Command line: ``epi-scatter render | demo | accuracy | reference``."""
+"""Command line: ``epi-scatter render | demo | accuracy | report | reference``."""
 from __future__ import annotations
 
 import argparse
@@ -81,7 +81,12 @@ def cmd_demo(args) -> int:
     print("warm time per stage (ms, median): "
           + ", ".join(f"{k} {v:.1f}" for k, v in row["timings_ms"].items()))
     print(f"wrote {args.out}")
-    return 0
+    from validation.report import generate
+    folder = os.path.join(args.out, "report")
+    doc = generate([args.scene], folder, _settings(args), args.res, compute_missing=True,
+                   command="epi-scatter demo (report)")
+    print(f"report: {os.path.join(folder, 'index.html')}")
+    return 1 if doc["summary"]["failed"] else 0
 
 
 def cmd_accuracy(args) -> int:
@@ -116,6 +121,13 @@ def main(argv=None) -> int:
     p.add_argument("-o", "--output", default="reports/accuracy", help="path without extension")
     _add_settings(p)
     p.set_defaults(func=cmd_accuracy)
+    from validation import report
+    p = sub.add_parser("report", help="static HTML accuracy report of every scene",
+                       description=report.__doc__,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    report.add_arguments(p)
+    p.set_defaults(func=lambda a: report.run(
+        a, "epi-scatter " + " ".join(sys.argv[1:] if argv is None else argv)))
     p = sub.add_parser("reference", help="volpath ground truth (python -m validation.ground_truth)",
                        add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
