@@ -90,6 +90,7 @@ def load_scene(scene, **params) -> SceneSetup:
     if isinstance(scene, mi.Scene):
         return extract(scene, "<Scene>")
     if isinstance(scene, dict):
+        _check_dict(scene)
         try:
             return extract(mi.load_dict(scene, optimize=False), "<dict>")
         except SceneError:
@@ -104,6 +105,15 @@ def load_scene(scene, **params) -> SceneSetup:
     except Exception as exc:
         raise SceneError(f"{path}: Mitsuba could not load the scene: {exc}") from exc
     return extract(loaded, path)
+
+
+def _check_dict(d: dict, where: str = "scene dict") -> None:
+    """Refuse None entries (mitsuba.load_dict crashes the process on them)."""
+    for k, v in d.items():
+        if v is None:
+            raise SceneError(f"{where}: entry '{k}' is None; remove it or give a plugin dict")
+        if isinstance(v, dict):
+            _check_dict(v, f"{where}['{k}']")
 
 
 def vec3(x, cls=None):

@@ -6,10 +6,12 @@ import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import numpy as np
 import pytest
 
-from conftest import camera_dict, point_light, scene_dict, setup_of, to_np, to_vec3
+from conftest import (camera_dict, floor_dict, point_light, scene_dict, setup_of, sphere_dict, to_np,
+                      to_vec3)
 from epi_scatter import Settings, render
 from epi_scatter.epipolar import BETA_GAP, gamma_at, make_frame, view_angles
-from validation.oracle import inscatter_brute_force
+from validation import metrics
+from validation.oracle import inscatter_brute_force, render_oracle
 
 
 def brute_force_image(setup, rays_dir, start, depth):
@@ -43,6 +45,119 @@ def test_light_behind_camera_on_the_axis():
     ref = brute_force_image(setup, *rays_of(r)).reshape(9, 9, 3)
     rel = np.abs(r.inscatter / ref - 1)
     assert rel.max() <= 1e-4, rel.max()
+
+
+def _scene(sigma_t=0.1, albedo=0.8, g=None, light=(0.8, 1.2, 0.0), res=12, near_clip=None,
+           far_clip=None, shapes=True, **cam):
+    c = camera_dict(cam.pop("origin", (0.0, 0.0, 6.0)), cam.pop("target", (0.0, 0.0, 0.0)),
+                    fov=50, width=res, height=res, sigma_t=sigma_t, albedo=albedo, g=g,
+                    near_clip=near_clip, far_clip=far_clip)
+    extra = dict(floor=floor_dict(5.0, -1.0), ball=sphere_dict((0.3, 0.2, 0.5), 0.4)) if shapes else {}
+    extra.update(cam)
+    extra = {k: v for k, v in extra.items() if v is not None}
+    return setup_of(scene_dict(c, point_light(light, 10.0), **extra))
+
+
+def _finite_non_negative(r):
+    for img in (r.image, r.inscatter, r.surface):
+        assert np.all(np.isfinite(img)) and np.all(img >= 0)
+
+
+def test_kernel_underflow_in_float32():
+    """sigma_t D = 80 x 6.2 = 500 and 160 optical depths in front of the near clip (2): the
+    kernel exp(-sigma_t D ...) is below float32's range (the float64 tables round to 0) and
+    exp(sigma_t near) overflows float32. Expected: finite, non-negative, and 0 within 1e-30 of
+    the emitted intensity (measured: 0, as the oracle's float64 sums rounded to float32).
+    Before the log-space near-clip factor the whole image was NaN (0 * inf)."""
+    setup = _scene(sigma_t=80.0, near_clip=2.0)
+    r = render(setup)
+    _finite_non_negative(r)
+    ref = render_oracle(setup, steps=256, shadow_epsilon=0.0)
+    assert np.abs(r.image - ref.full).max() <= 1e-30 * setup.light.intensity[0]
+
+
+def test_sigma_t_zero_and_its_limit():
+    """sigma_t = 0: nothing scatters (sigma_s = albedo sigma_t = 0): the in-scatter is skipped
+    and says so, the image is the unattenuated surface term. sigma_t = 1e-7 (albedo 1,
+    sigma_t D = 6e-7, far clip 1e30): the closed form ``sigma_s I (pi - beta) / (4 pi D sin beta)``
+    on every (sky) pixel. Measured ratio to it 1 - 1.06e-3 .. 1 - 4e-4: the cumulative table
+    G(u) loses half of its last cell (1/1023), where the kernel is taken as its limit 0 at u = 1
+    although it stays ~1/(4 pi) up to 1 - u ~ sigma_t D (a trapezoid rule; reported)."""
+    r0 = render(_scene(sigma_t=0.0))
+    assert "inscatter" in r0.skipped and np.all(r0.inscatter == 0)
+    assert np.array_equal(r0.image, r0.surface) and r0.surface.max() > 0
+    setup = _scene(sigma_t=1e-7, albedo=1.0, shapes=False, far_clip=1e30)
+    r = render(setup)
+    beta = r.stages["beta"].astype(np.float64)
+    D = setup.camera_light_distance
+    want = 1e-7 * 10.0 * (math.pi - beta) / (4 * math.pi * D * np.sin(beta))
+    rel = np.abs(r.inscatter[..., 0] / want - 1)
+    assert rel.max() <= 1.5e-3, rel.max()
+
+
+@pytest.mark.parametrize("g, settings, bound", [
+    (0.99, Settings(), 0.05),
+    (0.99, Settings(rank=16, kernel_grid=(256, 256)), 1e-4),
+    (-0.99, Settings(rank=16, kernel_grid=(256, 256)), 0.03),
+])
+def test_peaked_phase_functions(g, settings, bound):
+    """g = +-0.99, the light in view, an occluder: finite and non-negative; in-scatter relMSE
+    against the oracle within ``bound``. The peak of rho (width ~1 - |g| = 0.01 rad in theta)
+    is narrower than the kernel grid's cells (64 in u), so the SVD tables need a finer grid
+    and a higher rank. Measured: g = 0.99 default 0.031, rank 16 / 256^2 4.8e-5; g = -0.99
+    rank 16 / 256^2 0.019. g = -0.99 with the default settings misses by far (relMSE 2.1: the
+    back-scatter peak at u -> 1, theta -> pi falls between the grid's last samples), reported
+    in reports/stress_summary.md, not asserted."""
+    setup = _scene(g=g)
+    r = render(setup, settings)
+    _finite_non_negative(r)
+    ref = render_oracle(setup, steps=4096, shadow_epsilon=0.0)
+    err = metrics.compute("relmse", ref.inscatter, r.inscatter)
+    assert err <= bound, err
+
+
+@pytest.mark.parametrize("light", [(0.8, 1.2, 0.0), (0.3, -0.2, 9.0), (40.0, 0.0, 6.0)])
+def test_every_pixel_sky(light):
+    """No shape at all (every camera ray leaves to the far clip): the surface term is exactly 0
+    and the in-scatter matches the t-quadrature; light in view, behind the camera, beside it.
+    Measured max relative error 1.8e-4 (the pixel nearest the light), 1.4e-5, 9.7e-5."""
+    setup = _scene(light=light, shapes=False, res=8)
+    r = render(setup)
+    _finite_non_negative(r)
+    assert np.all(r.surface == 0)
+    ref = brute_force_image(setup, *rays_of(r)).reshape(8, 8, 3)
+    rel = np.abs(r.inscatter / ref - 1)
+    assert rel.max() <= 5e-4, rel.max()
+
+
+def test_occluder_touching_the_camera():
+    """A sphere whose surface passes through the camera, beside the view axis: the rays on one
+    side start inside it (at the near clip) and see its unlit inside 0.06 .. 0.8 away, the
+    others the open fog. Expected: finite, non-negative, full-image relMSE against the oracle
+    <= 1e-4 (measured 4.8e-6; inside the sphere the in-scatter leaks at most 2.5e-4 of the
+    outside neighbour's value, through the gamma discretisation next to the camera)."""
+    setup = _scene(res=16, ball=None, touching=sphere_dict((1.0, 0.0, 6.0), 1.0))
+    r = render(setup)
+    _finite_non_negative(r)
+    assert r.stages["depth"].min() < 0.1
+    ref = render_oracle(setup, steps=1024, shadow_epsilon=0.0)
+    err = metrics.compute("relmse", ref.full, r.image)
+    assert err <= 1e-4, err
+
+
+def test_light_inside_an_occluder_resampled_shadow_map():
+    """The light inside a closed sphere, resample mode: every shadow-map texel is at the
+    sphere (r = 0.5), so every rectified light ray is blocked. Expected (as in trace mode,
+    tests/test_pipeline.py): the surface exactly 0, the in-scatter leak through the
+    discretisation bounded, <= 1e-3 of the unshadowed in-scatter's maximum (measured 1.6e-4)."""
+    light = (0.0, 0.0, 2.0)
+    r = render(_scene(light=light, shapes=False, shell=sphere_dict(light, 0.5), res=16),
+               Settings(rectification="resample", shadow_map_size=64))
+    free = render(_scene(light=light, shapes=False, res=16))
+    _finite_non_negative(r)
+    assert r.surface.max() == 0.0
+    leak = r.inscatter.max() / free.inscatter.max()
+    assert leak <= 1e-3, leak
 
 
 # ------------------------------------------------------------------------------------------
