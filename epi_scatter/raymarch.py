@@ -66,7 +66,7 @@ def march(setup: SceneSetup, rays, smap, steps: int, placement: str = "equiangul
         d = dr.norm(to_x)
         dir_ = to_x / d
         lit = smap.lookup(dir_) > d * (1 - SHADOW_BIAS)
-        cos_theta = dr.dot(dir_, w)                 # deviation angle of the scattered light
+        cos_theta = -dr.dot(dir_, w)   # deviation: light travels along dir_, then along -w
         f = phase_hg(cos_theta, med.g) * spot_weight(light, dir_) * dr.exp(-sig * (t - t0 + d))
         if placement == "uniform":
             f = f / dr.square(d)

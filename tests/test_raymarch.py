@@ -41,3 +41,13 @@ def test_surface_term_is_the_pipelines(shafts):
 def test_bad_placement(shafts):
     with pytest.raises(ValueError, match="supported: equiangular, uniform"):
         render_raymarch(shafts[0], 4, 64, "random")
+
+
+@pytest.mark.parametrize("stem", ["facing_light", "chromatic_back"])
+def test_anisotropic_phase_matches_the_oracle(stem):
+    """Forward (g = 0.6) and backward (g = -0.4) HG: the deviation angle is measured between
+    the light's travel direction and -w (a mirrored phase gave relMSE ~0.1 on facing_light)."""
+    setup = load_scene(SCENE_DIR / f"{stem}.xml", res=32)
+    ref = render_oracle(setup, steps=1024, subpixels=1)
+    err = metrics.compute("relmse", ref.inscatter, render_raymarch(setup, 128, 1024)[1])
+    assert err < 2e-3, err
