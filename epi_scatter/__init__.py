@@ -17,7 +17,7 @@ if mi.variant() is None:
 
 __all__ = ["LLVMNotFoundError", "mi"]
 
-from .pipeline import Result, Settings, render  # noqa: E402
+from .pipeline import FrameCache, Result, Settings, render  # noqa: E402
 from .scene import SceneError, load_scene  # noqa: E402
 
-__all__ += ["Result", "SceneError", "Settings", "load_scene", "render"]
+__all__ += ["FrameCache", "Result", "SceneError", "Settings", "load_scene", "render"]

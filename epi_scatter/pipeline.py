@@ -163,6 +163,17 @@ def _gamma_samples(settings: Settings, gamma_need: float, gamma_full: float, ski
     return n, n * dg
 
 
+def _slice_gamma_limit(slices, alpha, gamma_max, gamma_range: float):
+    """(per-slice largest gamma_max of the rays that read the slice, either of the two around a
+    ray; fraction of ``[0, gamma_range]`` beyond it)."""
+    c = dr.floor(slices.coordinate(alpha))
+    limit = dr.zeros(mi.Float, slices.count)
+    for i in (c, c + 1):
+        dr.scatter_reduce(dr.ReduceOp.Max, limit, gamma_max, slices.index(mi.Int32(i)))
+    dr.eval(limit)
+    return limit, 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1.0)))
+
+
 def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
     """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm.
 
@@ -228,11 +239,16 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         else:
             source = setup.scene
             skipped["shadow_map"] = "rectification='trace' traces the rectified light rays"
-        rect = tree = None
+        rect = tree = limit = None
+        if skips and source is setup.scene:
+            limit, untraced = _slice_gamma_limit(slices, alpha, gamma_max, gamma_range)
+            if untraced > 0:
+                skipped["rectified rays"] = (f"{untraced:.1%} not traced: beyond every visible "
+                                             "point of their slice")
         if point_free:
             skipped["minmax"] = "no occluder and a point light: every ray is lit"
         else:
-            rect = rectify(frame, slices, n_gamma, gamma_range, light, source)
+            rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit)
             clock.lap("rectify", rect.B)
             tree = build_tree(rect, leaves_only=settings.traversal == "scan")
             clock.lap("minmax", tree.nodes)

@@ -48,10 +48,12 @@ def occluder_angle(frame: Frame, r, gamma):
 
 
 def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, light,
-            source: mi.Scene | ShadowMap | None) -> Rectified:
+            source: mi.Scene | ShadowMap | None, gamma_limit: mi.Float | None = None) -> Rectified:
     """B (and the spot weight) for every slice and gamma sample, from ``source``.
 
     ``source`` is the scene (mode "trace"), a ShadowMap (mode "resample") or None (no occluder).
+    ``gamma_limit`` (per slice, radians): samples whose cell starts beyond it are not traced
+    (``B = +inf``); no view ray of the slice reaches them.
     """
     d, gamma = light_rays(frame, slices, n_gamma, gamma_range)
     if source is None:
@@ -59,7 +61,11 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
     elif isinstance(source, ShadowMap):
         r = source.lookup(d)
     else:
-        r = trace_distance(source, frame.L, d)
+        active = True
+        if gamma_limit is not None:
+            row = dr.arange(mi.UInt32, dr.width(gamma)) // n_gamma
+            active = gamma - 0.5 * (gamma_range / n_gamma) < dr.gather(mi.Float, gamma_limit, row)
+        r = trace_distance(source, frame.L, d, active)
     B = occluder_angle(frame, r, gamma)
     weight = None
     if light.kind == "spot":

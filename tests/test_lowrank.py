@@ -8,7 +8,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from epi_scatter.lowrank import build_tables, kernel, phase_hg
+from epi_scatter.lowrank import build_tables, kept_rank, kernel, phase_hg
 
 XG, WG = np.polynomial.legendre.leggauss(24)
 
@@ -28,7 +28,7 @@ def table_integral(T, c, beta, ua, ub):
     """Int_ua^ub k du from the tables, with the same linear interpolation as the radiance
     stage: sum_m A_m(beta) (G_m(ub) - G_m(ua))."""
     bgrid = T.beta0 + np.arange(T.A.shape[2]) * T.dbeta
-    ugrid = np.linspace(0, 1, T.G.shape[2])
+    ugrid = np.linspace(0, T.u_max, T.G.shape[2])
     return sum(np.interp(beta, bgrid, T.A[c, m])
                * (np.interp(ub, ugrid, T.G[c, m]) - np.interp(ua, ugrid, T.G[c, m]))
                for m in range(T.rank))
@@ -191,3 +191,67 @@ def test_singular_values_of_the_grid():
 def test_bad_rank_raises(rank, grid):
     with pytest.raises(ValueError, match="rank"):
         build_tables([0.1] * 3, 5.0, 0.0, (0.0, 1.0), grid=grid, rank=rank)
+
+
+# ------------------------------------------------------------------------------------------
+# Skips: adaptive rank, the u range of the visible points, the unattenuated closed form
+# ------------------------------------------------------------------------------------------
+def _row_error(M, r):
+    U, s, Vt = np.linalg.svd(M, full_matrices=False)
+    approx = (U[:, :r] * s[:r]) @ Vt[:r]
+    return np.max(np.linalg.norm(M - approx, axis=1) / np.linalg.norm(M, axis=1))
+
+
+def test_kept_rank_is_the_smallest_within_tolerance(rng):
+    M = rng.normal(size=(20, 2)) @ rng.normal(size=(2, 30)) + 1e-6 * rng.normal(size=(20, 30))
+    U, s, Vt = np.linalg.svd(M, full_matrices=False)
+    assert kept_rank(M, U, s, Vt, 8, 1e-3) == 2
+    assert kept_rank(M, U, s, Vt, 8, 0.0) == 8                  # nothing is within 0: the cap
+    assert kept_rank(M, U, s, Vt, 1, 1e-3) == 1
+
+
+@pytest.mark.parametrize("case", sorted(CASES))
+def test_adaptive_rank_per_channel(case):
+    """Each channel keeps the smallest rank whose every beta row of the grid is within the
+    tolerance; a channel is never given more than ``rank``."""
+    sigma_t, D, g, br = CASES[case]
+    sig = [sigma_t, 0.5 * sigma_t, 0.1 * sigma_t]
+    T = build_tables(sig, D, g, br, rank=8, tolerance=1e-3)
+    beta = np.linspace(*br, 64)[:, None]
+    u = ((np.arange(64) + 0.5) / 64)[None, :]
+    for c, s_t in enumerate(sig):
+        M = kernel(beta, u, s_t * D, g)
+        r = T.ranks[c]
+        assert 1 <= r <= 8 and (r == 8 or _row_error(M, r) <= 1e-3)
+        assert r == 1 or _row_error(M, r - 1) > 1e-3
+        np.testing.assert_array_equal(T.A[c, r:], 0.0)          # dropped ranks add nothing
+    assert T.rank == max(T.ranks)
+
+
+def test_u_range_of_the_visible_points(rng):
+    """Tables over u in [0, 0.6] are at least as accurate on intervals inside it as the full
+    range tables (measured median relative error 7.3e-8 against 1.1e-3, open_fog; with other
+    intervals dense 3.3e-4 against 1.0e-2): the kernel's steep end near u = 1 is left out."""
+    sigma_t, D, g, br = CASES["open_fog"]
+    beta, ua, ub = random_intervals(rng, br)
+    ua, ub = 0.6 * ua, 0.6 * ub
+    ref = quad_u(beta, ua, ub, sigma_t * D, g)
+    part = median_rel(table_integral(build_tables([sigma_t] * 3, D, g, br, u_max=0.6), 0,
+                                     beta, ua, ub), ref)
+    full = median_rel(table_integral(build_tables([sigma_t] * 3, D, g, br), 0, beta, ua, ub), ref)
+    assert part <= 1e-2 * full and part <= 1e-6, (part, full)
+    with pytest.raises(ValueError, match="u_max"):
+        build_tables([0.1] * 3, 5.0, 0.0, br, u_max=0.0)
+
+
+def test_unattenuated_isotropic_closed_form(rng):
+    """sigma_t = 0, g = 0: k = 1 / (4 pi) everywhere, so Int_ua^ub k du = (ub - ua) / (4 pi)
+    exactly, with rank 1 and no SVD."""
+    T = build_tables([0.0] * 3, 5.0, 0.0, (0.0, 1.0), u_max=0.8)
+    assert T.exact and T.ranks == (1,)
+    beta, ua, ub = random_intervals(rng, (0.0, 1.0))
+    ua, ub = 0.8 * ua, 0.8 * ub
+    np.testing.assert_allclose(table_integral(T, 0, beta, ua, ub), (ub - ua) / (4 * math.pi),
+                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(quad_u(beta, ua, ub, 0.0, 0.0), (ub - ua) / (4 * math.pi), rtol=1e-12)
+    assert build_tables([0.0] * 3, 5.0, 0.3, (0.0, 1.0)).exact is None     # HG: the SVD

@@ -5,11 +5,13 @@ import dataclasses
 import math
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import mitsuba as mi
 import numpy as np
 import pytest
 
-from conftest import SCENE_STEMS, camera_dict, floor_dict, point_light, scene_dict, setup_of
-from epi_scatter import Settings, render
+from conftest import (SCENE_DIR, SCENE_STEMS, camera_dict, floor_dict, point_light, scene_dict,
+                      setup_of, sphere_dict)
+from epi_scatter import FrameCache, Settings, render
 from epi_scatter.scene import load_scene
 
 XG, WG = np.polynomial.legendre.leggauss(16)
@@ -302,3 +304,122 @@ def test_everything_shadowed_is_exactly_dark(inside):
     assert np.all(np.isfinite(r.image)) and r.surface.max() == 0.0
     leak = r.inscatter.max() / free.inscatter.max()
     assert leak <= 1e-3, leak
+
+
+# ------------------------------------------------------------------------------------------
+# Skips (issue 7): each is taken where the scene allows it, not taken where it would change
+# the result, and the image matches the render with every skip disabled (Settings.skips).
+# ------------------------------------------------------------------------------------------
+def _room(sigma_t=0.1, g=None, width=32):
+    """Inside a closed spherical room (radius 4), the camera faces the near wall with the point
+    light behind it and a ball in between: every camera ray hits the wall within 1.6."""
+    room = dict(sphere_dict((0, 0, 0), 4.0), flip_normals=True)
+    return setup_of(scene_dict(camera_dict((0, 0, 2.5), (0, 0, 4), width=width, height=width,
+                                           sigma_t=sigma_t, g=g),
+                               point_light((0, 1.5, 0)), room=room,
+                               ball=sphere_dict((0.3, 0.6, 3.2), 0.2)))
+
+
+def _both(setup, **kw):
+    return render(setup, Settings(**kw)), render(setup, Settings(skips=False, **kw))
+
+
+def _rel(a, b):
+    return float(np.abs(a.inscatter - b.inscatter).max() / b.inscatter.max())
+
+
+def test_skip_gamma_samples_beyond_the_farthest_visible_point():
+    """The room's farthest wall point is at gamma 0.34 of 0.98: the rectified map keeps the
+    default spacing over the 64 samples that reach it, and the light rays of each slice
+    beyond its own farthest point are not traced (B = +inf, never reached). Same samples, so
+    the maps agree where traced; the tables' u range shrinks too (bound 1e-4 of the maximum,
+    rank fixed here to compare the ranges alone)."""
+    on, off = _both(_room(), gamma_samples=128, table_tolerance=0.0)
+    assert {"gamma samples", "rectified rays", "table range"} <= set(on.skipped)
+    n = on.stages["rectified"].shape[1]
+    assert n == 64 and off.stages["rectified"].shape[1] == 128
+    B_on, B_off = on.stages["rectified"], off.stages["rectified"][:, :n]
+    traced = np.isfinite(B_on)
+    assert 0.3 < 1 - traced.mean() < 0.7
+    np.testing.assert_array_equal(B_on[traced], B_off[traced])
+    assert _rel(on, off) <= 1e-4
+    shafts = render(load_scene(_scene("shafts_point"), res=16)).skipped
+    assert "gamma samples" not in shafts and "table range" not in shafts   # sky: u reaches 1
+
+
+def _scene(stem):
+    return str(SCENE_DIR / f"{stem}.xml")
+
+
+def test_skip_tree_walk_where_the_roots_are_uniform():
+    """Rays whose slices' roots are all lit or all shadowed are not traversed; the traversal
+    takes such roots whole (one iteration), so the sums are the same (float32 reordering)."""
+    setup = load_scene(_scene("shafts_point"), res=32)
+    on, off = _both(setup, gamma_samples=256)
+    skipped = on.stages["iterations"] == 0
+    assert 0 < skipped.sum() < skipped.size
+    assert str(int(skipped.sum())) in on.skipped["tree walk"]
+    assert np.all(off.stages["iterations"][skipped] == 1)            # root taken whole
+    assert np.all(on.stages["iterations"][~skipped] == off.stages["iterations"][~skipped])
+    np.testing.assert_array_equal(on.stages["intervals"], off.stages["intervals"])
+    assert _rel(on, off) <= 1e-6
+
+
+def test_skip_rectified_map_and_trees_without_occluders():
+    setup = load_scene(_scene("open_fog"), res=24)
+    on, off = _both(setup)
+    assert {"rectify", "minmax"} <= set(on.skipped) and "rectified" not in on.stages
+    assert "rectify" not in off.skipped and "rectified" in off.stages
+    assert np.all(on.stages["iterations"] == 0)
+    assert _rel(on, off) <= 1e-6
+    assert "rectify" not in render(_room(), Settings(gamma_samples=64)).skipped
+
+
+def test_skip_rank_where_the_kernel_allows_it():
+    """light_behind's kernel is nearly rank 2 (row error <= 1e-3 at rank 2): measured image
+    difference 8e-5 of the maximum; bound: the tolerance."""
+    on, off = _both(load_scene(_scene("light_behind"), res=24))
+    assert on.parts["lowrank"].ranks == (2,) and off.parts["lowrank"].ranks == (4,)
+    assert _rel(on, off) <= 1e-3
+    assert render(load_scene(_scene("shafts_point"), res=16)).parts["lowrank"].ranks == (4,)
+
+
+def test_skip_attenuation_in_a_nearly_clear_room():
+    """sigma_t (2 t_max + D) = 6e-5 bounds sigma_t (t + r) on every visible path, so the
+    isotropic attenuation-free closed form is within 6e-5 of the attenuated render (relative;
+    the u ranges of both renders are the same)."""
+    on = render(_room(sigma_t=1e-5), Settings(gamma_samples=128))
+    off = render(_room(sigma_t=1e-5), Settings(gamma_samples=128, table_tolerance=0.0))
+    assert "attenuation" in on.skipped and on.parts["lowrank"].exact
+    assert off.parts["lowrank"].exact is None
+    assert float(np.abs(on.inscatter / off.inscatter - 1).max()) <= 6e-5
+    assert "attenuation" not in render(_room(sigma_t=1e-2), Settings(gamma_samples=64)).skipped
+    assert "attenuation" not in render(_room(sigma_t=1e-5, g=0.5), Settings(gamma_samples=64)).skipped
+
+
+def test_frame_cache_reuses_the_shadow_map_for_a_moving_camera():
+    """Resample mode: the shadow map of a light does not depend on the camera; moving the
+    sensor keeps the cached map, and each frame equals an uncached render of that camera."""
+    setup = _room()
+    settings = Settings(rectification="resample", shadow_map_size=128, gamma_samples=128)
+    cache = FrameCache()
+    first = render(setup, settings, cache)
+    assert "shadow_map" not in first.skipped and not cache.hits
+    params = mi.traverse(setup.scene)
+    key = next(k for k in params.keys() if k.endswith("to_world") and "camera" in k)
+    params[key] = mi.ScalarTransform4f().look_at(origin=[0.4, 0.2, 2.4], target=[0, 0, 4], up=[0, 1, 0])
+    params.update()
+    moved = load_scene(setup.scene)
+    second = render(moved, settings, cache)
+    assert "reused" in second.skipped["shadow_map"] and cache.hits == {"shadow_map": 1}
+    np.testing.assert_array_equal(second.image, render(moved, settings).image)
+    assert not np.array_equal(second.image, first.image)
+    third = render(moved, settings, cache)                # same camera: the tables too
+    assert cache.hits == {"shadow_map": 2, "lowrank": 1}
+    np.testing.assert_array_equal(third.image, second.image)
+
+
+def test_skips_disabled_runs_every_stage():
+    r = render(load_scene(_scene("open_fog"), res=16), Settings(skips=False))
+    assert set(r.skipped) == {"shadow_map"}                 # trace mode has no shadow map
+    assert r.parts["lowrank"].ranks == (4,) and np.all(r.stages["iterations"] >= 1)
