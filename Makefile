@@ -32,9 +32,9 @@ agreement: setup    # oracle vs volpath table: reports/oracle_agreement.md
 accuracy: setup     # ours vs the oracle per scene: reports/accuracy.md
 	$(VENV)/bin/epi-scatter accuracy -o reports/accuracy
 
-bench: setup        # warm 512x512 frame; ours beside the ray marcher
+bench: setup        # warm 512x512 frame; time against error of ours and the peers: reports/bench/
 	$(PY) -m validation.bench frame -o reports/bench_frame_512.json
-	$(PY) -m validation.bench peers -o reports/peers_shafts_point.json
+	$(PY) -m validation.bench sweep --mode full -o reports/bench
 
 report: setup       # HTML report of every scene at 256x256, PNGs only: reports/report/index.html
 	$(VENV)/bin/epi-scatter report --res 256 --no-exr -o reports/report

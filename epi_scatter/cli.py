@@ -132,6 +132,10 @@ def main(argv=None) -> int:
                        add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=lambda a: __import__("validation.ground_truth", fromlist=["main"]).main(a.rest))
+    p = sub.add_parser("bench", help="time against error of ours and the peers "
+                       "(python -m validation.bench)", add_help=False)
+    p.add_argument("rest", nargs=argparse.REMAINDER)
+    p.set_defaults(func=lambda a: __import__("validation.bench", fromlist=["main"]).main(a.rest))
     args = ap.parse_args(argv)
     try:
         import epi_scatter  # noqa: F401  (LLVM selection; its error is reported below)

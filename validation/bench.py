@@ -1,30 +1,542 @@
-"""Benchmarks. ``python -m validation.bench frame`` times warm renders of one frame;
-``python -m validation.bench peers`` puts ours beside the shadow-map ray marcher (time and
-in-scatter error against the pixel-centre oracle, measured in the same run).
+"""Benchmarks: run time against error, peers side by side, and how the cost grows.
 
-Every render's stages are synchronised (``dr.eval`` + ``dr.sync_thread``) before their clock
-stops (``epi_scatter.pipeline``); the first render compiles the kernels and is not counted;
-the figures are medians (and min/max) over ``--repeats`` warm renders, in milliseconds.
-"epipolar stages" = everything the algorithm does after scene loading (all stages).
+``python -m validation.bench sweep --mode full -o reports/bench`` (``make bench``; ``epi-scatter
+bench ...`` forwards here) sweeps each method's quality knob on several scenes and writes
+``bench.json``, ``bench.md`` and one ``<scene>.png`` (log-log time against relMSE) into the
+output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a few points).
+``python -m validation.bench frame`` times warm renders of one frame (per stage).
+
+Methods (``METHODS``): ``epipolar`` (ours, ``Settings`` knobs), ``epipolar scan`` (ours with
+``traversal="scan"``: the rectified map scanned leaf by leaf, no min-max tree), ``raymarch
+equiangular`` / ``raymarch uniform`` (shadow-map ray marching, ``epi_scatter.raymarch``: steps
+and shadow-map size), ``volpath`` (Mitsuba, ``max_depth = 2``, spp) and ``oracle``
+(``validation.oracle``, quadrature steps).
+
+Per point (one fresh child process each, ``python -m validation.bench point SPEC``):
+
+* **time**: one warm-up render (compiles the kernels), then up to ``repeats`` timed renders
+  (fewer when they exceed ``REPEAT_BUDGET_S`` together, at least one); the median, in ms.
+  Ours: the sum of ``Result.timings`` (each stage is synchronised with ``dr.eval`` +
+  ``dr.sync_thread`` before its clock stops); the marcher: depth + shadow map + march (same
+  synchronisation); volpath: ``mi.render`` + ``dr.eval`` + ``dr.sync_thread`` of the full scene
+  and, separately, of the in-scatter-only scene (every reflectance 0), each with its own time;
+  oracle: ``render_oracle``. Every method builds everything it needs per frame (shadow maps
+  included) and reports its stages.
+* **memory**: ``peak_rss_mb`` = ``ru_maxrss`` of the child after its renders, before the
+  metrics (the whole process: Python, Mitsuba, the scene's BVH, numpy copies of the images;
+  ``baseline_rss_mb`` of a child that only loads the scene is reported per scene), and
+  ``drjit_peak_mb`` = ``dr.detail.malloc_watermark(LLVM)``, the peak of Dr.Jit's own array
+  memory in that process.
+* **error** against the noise-free oracle: relMSE (scale-free, ``validation.metrics``) and
+  HDR-FLIP of the in-scatter and of the full image. Ours, the marcher and the oracle (which
+  all sample pixel centres) against the pixel-centre oracle; volpath, which estimates the
+  box-filtered pixel average, against the antialiased oracle. Committed references at 256x256
+  (``validation/references``); at other resolutions the oracle is rendered once per scene
+  (``validation.accuracy.oracle_images``). The oracle's own points are its convergence towards
+  that reference (the 4096-step reference at 256x256).
+
+Equal-error ratios: per method and term, the Pareto front of (time, relMSE) (the points no
+other point of the method beats in both); ``peer time / our time`` at relMSE ``LEVELS`` is read
+off both fronts by linear interpolation in (log error, log time), only inside the error range
+that each front spans. Otherwise the ratio is "out of range"; where the measured points still
+bound it (ours already below the level at its cheapest point, or the peer never reaching it)
+the bound is given from measured points only (cheapest point at or below the level).
+
+Scaling: ours at default settings, time per stage at several resolutions and slice spacings,
+with the fitted exponent ``p`` of ``time ~ work^p`` (least squares in log-log) per stage.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
+import resource
+import subprocess
 import sys
+import tempfile
+import time
 
 import numpy as np
 
-from epi_scatter import Settings, load_scene, render
-from epi_scatter.raymarch import render_raymarch
-from validation import metrics
-from validation.accuracy import oracle_images, provenance, scene_path
+from validation.accuracy import ROOT, provenance, scene_path
+
+METHODS = ("epipolar", "epipolar scan", "raymarch equiangular", "raymarch uniform", "volpath",
+           "oracle")
+OURS = "epipolar"
+LEVELS = (1e-4, 1e-3)
+TERMS = ("inscatter", "full")
+REPEAT_BUDGET_S = 8.0
+MARK = "BENCH_ROW "
+
+
+def _points(ours, scan, equi, uni, spp, oracle):
+    """(method, params) of a sweep."""
+    pts = [("epipolar", p) for p in ours]
+    pts += [("epipolar scan", dict(p, traversal="scan")) for p in scan]
+    pts += [("raymarch equiangular", {"steps": s, "shadow_map_size": m}) for s, m in equi]
+    pts += [("raymarch uniform", {"steps": s, "shadow_map_size": m}) for s, m in uni]
+    pts += [("volpath", {"spp": s}) for s in spp]
+    pts += [("oracle", {"steps": s}) for s in oracle]
+    return pts
+
+
+LADDER = [{"slice_spacing": s, "gamma_samples": g}
+          for s, g in ((8.0, 64), (4.0, 128), (2.0, 256), (1.0, 512), (1.0, 1024), (0.5, 2048))]
+MODES = {
+    "full": {
+        "scenes": ["shafts_point", "facing_light", "spot_window", "colonnade"],
+        "res": 256, "repeats": 3,
+        "points": _points(
+            LADDER + [{"gamma_samples": 2048},
+                      {"rank": 1}, {"rank": 2}, {"rank": 8},
+                      {"rectification": "resample", "shadow_map_size": 512},
+                      {"rectification": "resample", "shadow_map_size": 1024},
+                      {"rectification": "resample", "shadow_map_size": 2048},
+                      {"slice_interpolation": "nearest"}],
+            LADDER[1:5],
+            [(8, 256), (16, 256), (16, 512), (32, 512), (64, 512), (64, 1024), (128, 1024),
+             (256, 1024), (512, 1024), (256, 2048), (512, 2048)],
+            [(16, 512), (64, 512), (64, 1024), (256, 1024), (1024, 1024)],
+            [1, 4, 16, 64, 256], [64, 256, 1024]),
+        "scaling": {"scene": "shafts_point", "res": [256, 512, 1024], "repeats": 5,
+                    "slice_res": 512, "slice_spacing": [2.0, 1.0, 0.5]},
+    },
+    "quick": {
+        "scenes": ["shafts_point", "facing_light"],
+        "res": 64, "repeats": 3,
+        "points": _points([LADDER[1], LADDER[3], {}], [LADDER[3]],
+                          [(8, 256), (32, 512), (128, 512)], [(32, 512)], [1, 4], [64]),
+        "scaling": {"scene": "shafts_point", "res": [64, 128], "repeats": 3,
+                    "slice_res": 128, "slice_spacing": [2.0, 1.0]},
+    },
+}
+
+
+def knob(method: str, params: dict) -> str:
+    """A short label of a point's settings."""
+    if method in ("epipolar", "epipolar scan"):
+        p = {k: v for k, v in params.items() if k != "traversal"}
+        return ", ".join(f"{k}={v}" for k, v in p.items()) or "default"
+    if method.startswith("raymarch"):
+        return f"{params['steps']} steps, map {params['shadow_map_size']}"
+    if method == "volpath":
+        return f"{params['spp']} spp"
+    return f"{params['steps']} steps" if method == "oracle" else "scene only"
+
+
+# ------------------------------------------------------------------------------------------
+# One point, measured in its own process
+# ------------------------------------------------------------------------------------------
+def _timed(run, warm, repeats: int):
+    """``warm()`` (compiles), then up to ``repeats`` runs (within REPEAT_BUDGET_S, at least
+    one): the median of each timing key (ms), the last run's images, the number of runs."""
+    warm()
+    runs, spent = [], 0.0
+    while len(runs) < repeats and (not runs or spent < REPEAT_BUDGET_S):
+        t0 = time.perf_counter()
+        runs.append(run())
+        spent += time.perf_counter() - t0
+    ms = {k: 1e3 * float(np.median([r[0][k] for r in runs])) for k in runs[-1][0]}
+    return ms, runs[-1][1], runs[-1][2], len(runs)
+
+
+def _runner(setup, method: str, params: dict):
+    """``run() -> (timings in s, inscatter, full)`` of one method, its warm-up (``run`` itself
+    but for volpath above 16 spp: a 16-spp render, the same kernels) and what it adds to its
+    row."""
+    import drjit as dr
+    import mitsuba as mi
+    extra = {}
+    if method in ("epipolar", "epipolar scan"):
+        from epi_scatter import Settings, render
+        settings = Settings(**params)
+
+        def run():
+            r = render(setup, settings)
+            extra.update(slices=int(r.stages["rectified"].shape[0]) if "rectified" in r.stages
+                         else 0, mean_iterations=float(np.mean(r.stages.get("iterations", 0))))
+            return r.timings, r.inscatter, r.image
+        return run, run, extra
+    if method.startswith("raymarch"):
+        from epi_scatter.raymarch import render_raymarch
+
+        def run():
+            img, ins, t = render_raymarch(setup, params["steps"], params["shadow_map_size"],
+                                          method.split()[1])
+            return t, ins, img
+        return run, run, extra
+    if method == "volpath":
+        from epi_scatter.scene import load_scene
+        from validation.ground_truth import blacken_surfaces, volpath_integrator
+        dark = load_scene(setup.source, res=setup.camera.width)
+        blacken_surfaces(dark.scene)
+        integ = volpath_integrator()
+        seed = [0]
+
+        def one(scene, spp=params["spp"]):
+            t0 = time.perf_counter()
+            img = mi.render(scene, integrator=integ, spp=spp, seed=seed[0])
+            dr.eval(img)
+            dr.sync_thread()
+            return time.perf_counter() - t0, np.asarray(img, np.float32)[..., :3]
+
+        def run():
+            seed[0] += 1
+            tf, full = one(setup.scene)
+            ti, ins = one(dark.scene)
+            return {"full": tf, "inscatter": ti}, ins, full
+        return run, (run if params["spp"] <= 16 else
+                     lambda: (one(setup.scene, 16), one(dark.scene, 16))), extra
+    if method == "oracle":
+        from validation.oracle import render_oracle
+
+        def run():
+            t0 = time.perf_counter()
+            o = render_oracle(setup, steps=params["steps"])
+            return {"total": time.perf_counter() - t0}, o.inscatter, o.full
+        return run, run, extra
+    raise ValueError(f"method {method!r}: supported: {', '.join(METHODS)}")
+
+
+def measure(spec: dict) -> dict:
+    """One point: ``spec`` = {scene, res, method, params, repeats, references} (see module);
+    ``references`` maps "px"/"aa" to {term: EXR path}; empty or None: no error (scaling)."""
+    import drjit as dr
+    from epi_scatter import load_scene
+    from epi_scatter.exr import read_exr
+    from validation import metrics
+    method, params = spec["method"], spec["params"]
+    setup = load_scene(scene_path(spec["scene"]), res=spec["res"])
+    row = {"scene": spec["scene"], "res": spec["res"], "method": method,
+           "knob": knob(method, params), "params": params}
+    if method == "baseline":                   # only the scene: the process's own memory
+        row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        return row
+    run, warm, extra = _runner(setup, method, params)
+    ms, ins, full, n = _timed(run, warm, spec["repeats"])
+    row.update(extra, repeats=n, stages_ms=ms,
+               peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+               drjit_peak_mb=dr.detail.malloc_watermark(dr.JitBackend.LLVM) / 2 ** 20)
+    total = ms.get("total", ms.get("full"))
+    row["time_ms"] = {"inscatter": ms.get("inscatter", total), "full": total}
+    refs = spec.get("references")
+    if refs:
+        kind = "aa" if method == "volpath" else "px"
+        row["reference"] = refs[kind]["source"]
+        row["errors"] = {}
+        for term, img in (("inscatter", ins), ("full", full)):
+            ref = read_exr(refs[kind][term])
+            row["errors"][term] = {m: float(metrics.compute(m, ref, img))
+                                   for m in ("relmse", "flip")}
+    return row
+
+
+def run_point(spec: dict) -> dict:
+    """``measure(spec)`` in a fresh Python process (own memory peak, no state from others)."""
+    proc = subprocess.run([sys.executable, "-m", "validation.bench", "point", json.dumps(spec)],
+                          cwd=ROOT, capture_output=True, text=True)
+    rows = [ln[len(MARK):] for ln in proc.stdout.splitlines() if ln.startswith(MARK)]
+    if proc.returncode or not rows:
+        raise RuntimeError(f"bench point {spec['scene']} {spec['method']} {spec['params']} "
+                           f"failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    return json.loads(rows[-1])
+
+
+def references(stem: str, res: int, cache: str) -> dict:
+    """{"px"|"aa": {"full", "inscatter": EXR path, "source"}} for ``stem`` at ``res``: the
+    committed oracle images, or (another resolution) the oracle rendered now into ``cache``."""
+    from epi_scatter import load_scene
+    from epi_scatter.exr import write_exr
+    from validation.accuracy import REFERENCE_DIR, oracle_images
+    out = {}
+    for kind, aa in (("px", False), ("aa", True)):
+        base = os.path.join(REFERENCE_DIR, stem, f"{stem}_oracle_{kind}_")
+        paths = {t: base + f"{t}.exr" for t in TERMS}
+        setup = load_scene(scene_path(stem), res=res)
+        full, ins, source = oracle_images(setup, stem, aa)
+        if not source.startswith("oracle computed now"):
+            out[kind] = dict(paths, source=source)
+            continue
+        paths = {t: os.path.join(cache, f"{stem}_{res}_oracle_{kind}_{t}.exr") for t in TERMS}
+        write_exr(paths["full"], full)
+        write_exr(paths["inscatter"], ins)
+        out[kind] = dict(paths, source=source)
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Curves: Pareto fronts, time at equal error, ratios, growth
+# ------------------------------------------------------------------------------------------
+def pareto_front(points):
+    """Indices of the (time, error) points that no other point beats in both (strictly in
+    one), sorted by time: along the front time rises and error falls."""
+    order = sorted(range(len(points)), key=lambda i: (points[i][0], points[i][1]))
+    front, best = [], math.inf
+    for i in order:
+        if points[i][1] < best:
+            front.append(i)
+            best = points[i][1]
+    return front
+
+
+def time_at_error(front, level: float):
+    """Time at error ``level`` on a front ``[(time, error), ...]`` (time rising, error falling),
+    by linear interpolation of log time in log error; None outside the errors the front spans."""
+    for (t0, e0), (t1, e1) in zip(front, front[1:]):
+        if e1 <= level <= e0:
+            if e0 == e1:
+                return t0
+            f = math.log(level / e0) / math.log(e1 / e0)
+            return math.exp(math.log(t0) + f * math.log(t1 / t0))
+    if len(front) == 1 and front[0][1] == level:
+        return front[0][0]
+    return None
+
+
+def cheapest_at(points, level: float):
+    """Smallest time among the points with error <= level (None: no such point)."""
+    ts = [t for t, e in points if e <= level]
+    return min(ts) if ts else None
+
+
+def ratio_at(ours, peer, level: float) -> dict:
+    """Peer time / our time at equal ``level`` from two point lists [(time, error), ...]."""
+    f_ours = [ours[i] for i in pareto_front(ours)]
+    f_peer = [peer[i] for i in pareto_front(peer)]
+    t_o, t_p = time_at_error(f_ours, level), time_at_error(f_peer, level)
+    if t_o is not None and t_p is not None:
+        return {"ratio": t_p / t_o, "ours_ms": t_o, "peer_ms": t_p, "status": "interpolated"}
+    out = {"ratio": None, "ours_ms": t_o, "peer_ms": t_p, "status": "out of range", "bound": None}
+    c_o, c_p = cheapest_at(ours, level), cheapest_at(peer, level)
+    ours_t = t_o if t_o is not None else c_o        # c_o: an upper bound of our time
+    if t_o is None and c_o is not None and t_p is not None:      # ours below it everywhere
+        out["bound"] = {"ratio_at_least": t_p / c_o, "why": "ours is below the level at its "
+                        f"cheapest point ({c_o:.1f} ms)"}
+    elif c_p is None and ours_t is not None:                     # the peer never reaches it
+        best_t, best_e = f_peer[-1]
+        out["bound"] = {"ratio_at_least": best_t / ours_t, "why": "the peer's most accurate "
+                        f"point ({best_e:.2g} at {best_t:.0f} ms) is still above the level"}
+    elif c_o is None and (t_p if t_p is not None else c_p) is not None:  # we never reach it
+        best_t, best_e = f_ours[-1]
+        out["bound"] = {"ratio_at_most": (t_p if t_p is not None else c_p) / best_t,
+                        "why": f"our most accurate point ({best_e:.2g} at {best_t:.0f} ms) is "
+                        "still above the level"}
+    return out
+
+
+def growth_exponent(work, times) -> float:
+    """p of times ~ work^p, least squares in log-log."""
+    return float(np.polyfit(np.log(work), np.log(times), 1)[0])
+
+
+def _curves(rows, scene, term):
+    """{method: [(time ms, relMSE), ...]} of a scene (points with error > 0 only)."""
+    out = {}
+    for r in rows:
+        if r["scene"] == scene and "errors" in r and r["errors"][term]["relmse"] > 0:
+            out.setdefault(r["method"], []).append((r["time_ms"][term],
+                                                    r["errors"][term]["relmse"]))
+    return out
+
+
+def ratios(rows, scenes) -> dict:
+    """{scene: {term: {peer: {level: ratio_at(...)}}}} against ``OURS``."""
+    out = {}
+    for s in scenes:
+        for term in TERMS:
+            c = _curves(rows, s, term)
+            if OURS not in c:
+                continue
+            out.setdefault(s, {})[term] = {
+                m: {f"{lv:g}": ratio_at(c[OURS], pts, lv) for lv in LEVELS}
+                for m, pts in c.items() if m != OURS}
+    return out
+
+
+def scaling_summary(rows) -> dict:
+    """Exponents per stage against pixels (resolution rows) and slices (spacing rows)."""
+    out = {}
+    for key, work in (("resolution", lambda r: r["res"] ** 2), ("slices", lambda r: r["slices"])):
+        sel = sorted((r for r in rows if r["sweep"] == key), key=work)
+        if len(sel) < 2:
+            continue
+        stages = [k for k in sel[0]["stages_ms"]]
+        out[key] = {k: growth_exponent([work(r) for r in sel],
+                                       [max(r["stages_ms"][k], 1e-3) for r in sel])
+                    for k in stages}
+        if key == "resolution":
+            res = {r["res"]: r["stages_ms"]["total"] for r in sel}
+            if 512 in res and 1024 in res:
+                out["ratio_1024_512"] = res[1024] / res[512]
+            if 512 in res:
+                out["frame_512_ms"] = res[512]
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# Outputs
+# ------------------------------------------------------------------------------------------
+def _atomic(path, write):
+    folder = os.path.dirname(os.path.abspath(path))
+    os.makedirs(folder, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=os.path.splitext(path)[1], dir=folder)
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        os.remove(tmp)
+        raise
+
+
+def plot(rows, scene, path):
+    """Log-log time against relMSE (in-scatter, full): every point faint, each method's front
+    as a line, the front over all methods ringed, the two ratio levels dotted."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    colours = dict(zip(METHODS, plt.rcParams["axes.prop_cycle"].by_key()["color"]))
+    for ax, term in zip(axes, TERMS):
+        c = _curves(rows, scene, term)
+        allpts = []
+        for m, pts in c.items():
+            f = [pts[i] for i in pareto_front(pts)]
+            ax.scatter(*zip(*pts), s=14, alpha=0.35, color=colours[m])
+            ax.plot(*zip(*f), "o-", ms=4, color=colours[m], label=m)
+            allpts += pts
+        g = [allpts[i] for i in pareto_front(allpts)]
+        if g:
+            ax.plot(*zip(*g), "o", ms=11, mfc="none", mec="k", label="Pareto front (all)")
+        for lv in LEVELS:
+            ax.axhline(lv, ls=":", color="grey", lw=1)
+        ax.set(xscale="log", yscale="log", xlabel="median warm time per frame (ms)",
+               ylabel=f"{term} relMSE vs oracle", title=f"{scene}: {term}")
+        ax.grid(True, which="both", alpha=0.2)
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    _atomic(path, lambda p: fig.savefig(p, dpi=110, format="png"))
+    plt.close(fig)
+
+
+def _fmt_ratio(r) -> str:
+    if r["status"] == "interpolated":
+        return f"{r['ratio']:.3g}x"
+    b = r.get("bound")
+    if not b:
+        return "out of range"
+    op, v = (">=", b["ratio_at_least"]) if "ratio_at_least" in b else ("<=", b["ratio_at_most"])
+    return f"out of range ({op} {v:.3g}x: {b['why']})"
+
+
+def _write(path, text):
+    with open(path, "w") as f:
+        f.write(text)
+
+
+def markdown(doc) -> str:
+    rows, cfg = doc["rows"], doc["config"]
+    prov = doc["provenance"]
+    ls = ["# Run time against error: ours beside the peers", "",
+          f"Produced by `{doc['command']}` (mode {doc['mode']}, {cfg['res']}x{cfg['res']}, commit "
+          f"{prov['commit']}, {prov['cores']} cores; the machine was shared with other jobs, so "
+          "times are medians of warm runs and ratios come from the same run). Method, timing, "
+          "memory and reference: `validation/bench.py`'s docstring. Time = whole frame "
+          "(every stage the method needs, shadow maps included).", "",
+          "## Peer time / our time at equal in-scatter relMSE", "",
+          "| scene | peer | at 1e-4 | at 1e-3 |", "|---|---|---|---|"]
+    for s, terms in doc["ratios"].items():
+        for m, lv in terms["inscatter"].items():
+            ls.append(f"| {s} | {m} | {_fmt_ratio(lv['0.0001'])} | {_fmt_ratio(lv['0.001'])} |")
+    ls += ["", "Same for the full image:", "", "| scene | peer | at 1e-4 | at 1e-3 |",
+           "|---|---|---|---|"]
+    for s, terms in doc["ratios"].items():
+        for m, lv in terms["full"].items():
+            ls.append(f"| {s} | {m} | {_fmt_ratio(lv['0.0001'])} | {_fmt_ratio(lv['0.001'])} |")
+    ls += ["", "## Every point", "",
+           "| scene | method | knob | ms (in-scatter / full) | in-scatter relMSE | FLIP | "
+           "full relMSE | FLIP | peak RSS MB | Dr.Jit peak MB | stages ms |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if "errors" not in r:
+            continue
+        e = r["errors"]
+        st = ", ".join(f"{k} {v:.1f}" for k, v in r["stages_ms"].items() if k != "total")
+        ls.append(f"| {r['scene']} | {r['method']} | {r['knob']} | {r['time_ms']['inscatter']:.1f}"
+                  f" / {r['time_ms']['full']:.1f} | {e['inscatter']['relmse']:.2e} | "
+                  f"{e['inscatter']['flip']:.4f} | {e['full']['relmse']:.2e} | "
+                  f"{e['full']['flip']:.4f} | {r['peak_rss_mb']:.0f} | {r['drjit_peak_mb']:.0f} | "
+                  f"{st} |")
+    ls += ["", "Baseline RSS of a process that only loads the scene: " + ", ".join(
+        f"{r['scene']} {r['peak_rss_mb']:.0f} MB" for r in doc["baselines"]) + ".", "",
+           "## Scaling (ours, default settings)", "",
+           f"Scene {cfg['scaling']['scene']}; median ms per stage.", "",
+           "| res | slices | " + " | ".join(doc["scaling"][0]["stages_ms"]) + " |",
+           "|---|---|" + "---|" * len(doc["scaling"][0]["stages_ms"])]
+    for r in doc["scaling"]:
+        ls.append(f"| {r['res']}x{r['res']} | {r['slices']} | "
+                  + " | ".join(f"{v:.1f}" for v in r["stages_ms"].values()) + " |")
+    sm = doc["scaling_summary"]
+    for key, what in (("resolution", "pixels"), ("slices", "slices")):
+        if key in sm:
+            ls += ["", f"Fitted exponent p of time ~ {what}^p: " + ", ".join(
+                f"{k} {v:.2f}" for k, v in sm[key].items()) + "."]
+    if "ratio_1024_512" in sm:
+        ls += ["", f"512x512 frame {sm['frame_512_ms']:.1f} ms (target <= 80 ms); 1024x1024 / "
+               f"512x512 = {sm['ratio_1024_512']:.2f} (target <= 4.5)."]
+    return "\n".join(ls) + "\n"
+
+
+def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench"),
+          config: dict | None = None, progress: bool = True) -> dict:
+    """Run the sweep of ``MODES[mode]`` (or ``config``) and write bench.json/.md and PNGs."""
+    if config is None and mode not in MODES:
+        raise ValueError(f"mode {mode!r}: supported: {', '.join(MODES)}")
+    cfg = config or MODES[mode]
+    for s in cfg["scenes"] + [cfg["scaling"]["scene"]]:
+        scene_path(s)                                       # unknown scenes fail before work
+    for m, _ in cfg["points"]:
+        if m not in METHODS:
+            raise ValueError(f"method {m!r}: supported: {', '.join(METHODS)}")
+    from tqdm import tqdm
+    t_start = time.perf_counter()
+    rows, baselines, scaling = [], [], []
+    with tempfile.TemporaryDirectory() as cache:
+        jobs = [(s, m, p) for s in cfg["scenes"] for m, p in cfg["points"]]
+        refs = {s: references(s, cfg["res"], cache) for s in cfg["scenes"]}
+        for s in cfg["scenes"]:
+            baselines.append(run_point({"scene": s, "res": cfg["res"], "method": "baseline",
+                                        "params": {}}))
+        for s, m, p in tqdm(jobs, desc="bench points", disable=not progress):
+            rows.append(run_point({"scene": s, "res": cfg["res"], "method": m, "params": p,
+                                   "repeats": cfg["repeats"], "references": refs[s]}))
+    sc = cfg["scaling"]
+    specs = [("resolution", r, {}) for r in sc["res"]]
+    specs += [("slices", sc["slice_res"], {"slice_spacing": v}) for v in sc["slice_spacing"]]
+    for key, res, p in tqdm(specs, desc="scaling", disable=not progress):
+        r = run_point({"scene": sc["scene"], "res": res, "method": OURS, "params": p,
+                       "repeats": sc["repeats"]})
+        scaling.append(dict(r, sweep=key))
+    doc = {"mode": mode if config is None else "custom",
+           "command": f"python -m validation.bench sweep --mode {mode} -o "
+                      f"{os.path.relpath(output, ROOT)}",
+           "config": cfg, "levels": list(LEVELS), "repeat_budget_s": REPEAT_BUDGET_S,
+           "provenance": provenance(), "rows": rows, "baselines": baselines,
+           "ratios": ratios(rows, cfg["scenes"]), "scaling": scaling,
+           "scaling_summary": scaling_summary(scaling),
+           "seconds": round(time.perf_counter() - t_start, 1)}
+    _atomic(os.path.join(output, "bench.json"), lambda p: _write(p, json.dumps(doc, indent=1)))
+    _atomic(os.path.join(output, "bench.md"), lambda p: _write(p, markdown(doc)))
+    for s in cfg["scenes"]:
+        plot(rows, s, os.path.join(output, f"{s}.png"))
+    return doc
 
 
 def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
-          settings: Settings | None = None) -> dict:
+          settings=None) -> dict:
     """Median/min/max ms per stage of ``repeats`` warm renders of ``scene`` at ``res``^2."""
+    from epi_scatter import Settings, load_scene, render
     setup = load_scene(scene_path(scene), res=res)
     settings = settings or Settings()
     render(setup, settings)                                  # compile
@@ -36,66 +548,47 @@ def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
             "settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance()}
 
 
-def _median_ms(run, repeats):
-    run()                                                    # compile
-    times = [run() for _ in range(repeats)]
-    return {k: 1e3 * float(np.median([t[k] for t in times])) for k in times[0]}
-
-
-def peers(scene: str = "shafts_point", res: int = 256, repeats: int = 3,
-          steps=(16, 64, 256), shadow_map_size: int = 1024) -> dict:
-    """Ours (default settings) and the ray marcher (``steps``, equiangular and uniform): median
-    warm ms per stage and in-scatter relMSE / FLIP against the pixel-centre oracle."""
-    stem = os.path.splitext(os.path.basename(scene_path(scene)))[0]
-    setup = load_scene(scene_path(scene), res=res)
-    _, ref, source = oracle_images(setup, stem)
-    rows = []
-
-    def row(method, knob, ms, ins):
-        rows.append({"method": method, "knob": knob, "ms": ms,
-                     "relmse": float(metrics.compute("relmse", ref, ins)),
-                     "flip": float(metrics.compute("flip", ref, ins))})
-
-    row("epipolar", "default", _median_ms(lambda: render(setup).timings, repeats),
-        render(setup).inscatter)
-    for placement in ("equiangular", "uniform"):
-        for n in steps:
-            run = lambda: render_raymarch(setup, n, shadow_map_size, placement)  # noqa: E731
-            row(f"raymarch {placement}", f"{n} steps", _median_ms(lambda: run()[2], repeats),
-                run()[1])
-    return {"scene": stem, "resolution": res, "reference": source, "repeats": repeats,
-            "shadow_map_size": shadow_map_size, "rows": rows, "provenance": provenance()}
+def _print_ratios(doc):
+    for s, terms in doc["ratios"].items():
+        for m, lv in terms["inscatter"].items():
+            print(f"{s:14s} {m:22s} in-scatter: at 1e-4 {_fmt_ratio(lv['0.0001'])}; "
+                  f"at 1e-3 {_fmt_ratio(lv['0.001'])}")
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m validation.bench", description=__doc__)
+    ap = argparse.ArgumentParser(prog="python -m validation.bench",
+                                 description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("sweep", help="time against error of every method, ratios, scaling")
+    p.add_argument("--mode", default="full", choices=sorted(MODES))
+    p.add_argument("-o", "--output", default=os.path.join(ROOT, "reports", "bench"),
+                   help="output folder (bench.json, bench.md, <scene>.png)")
     p = sub.add_parser("frame", help="warm stage times of one frame")
     p.add_argument("--scene", default="shafts_point")
     p.add_argument("--res", type=int, default=512)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("-o", "--output", help="also write the result as JSON here")
-    p = sub.add_parser("peers", help="ours beside the ray marcher: time and error")
-    p.add_argument("--scene", default="shafts_point")
-    p.add_argument("--res", type=int, default=256)
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("-o", "--output", help="also write the result as JSON here")
+    p = sub.add_parser("point", help="(internal) measure one point, print it as JSON")
+    p.add_argument("spec")
     args = ap.parse_args(argv)
-    if args.command == "frame":
-        out = frame(args.scene, args.res, args.repeats)
-        for k, v in out["stages_ms"].items():
-            print(f"{k:12s} median {v['median']:8.1f} ms   (min {v['min']:.1f}, max {v['max']:.1f})")
-    else:
-        out = peers(args.scene, args.res, args.repeats)
-        print(f"{out['scene']} {args.res}^2, in-scatter vs {out['reference']}")
-        for r in out["rows"]:
-            stages = ", ".join(f"{k} {v:.1f}" for k, v in r["ms"].items() if k != "total")
-            print(f"{r['method']:22s} {r['knob']:10s} total {r['ms']['total']:7.1f} ms  "
-                  f"relMSE {r['relmse']:.2e}  FLIP {r['flip']:.4f}   ({stages})")
-    if args.output:
-        os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
-        with open(args.output, "w") as f:
-            json.dump(out, f, indent=2)
+    import epi_scatter  # noqa: F401  (selects LLVM and the variant)
+    try:
+        if args.command == "point":
+            print(MARK + json.dumps(measure(json.loads(args.spec))), flush=True)
+        elif args.command == "sweep":
+            doc = sweep(args.mode, os.path.abspath(args.output))
+            _print_ratios(doc)
+            print(f"wrote {args.output}/bench.json, bench.md, *.png ({doc['seconds']:.0f} s)")
+        else:
+            out = frame(args.scene, args.res, args.repeats)
+            for k, v in out["stages_ms"].items():
+                print(f"{k:12s} median {v['median']:8.1f} ms   (min {v['min']:.1f}, "
+                      f"max {v['max']:.1f})")
+            if args.output:
+                _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"bench {args.command}: error: {exc}", file=sys.stderr)
+        return 2
     return 0
 
 
