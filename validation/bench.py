@@ -488,6 +488,13 @@ def markdown(doc) -> str:
     return "\n".join(ls) + "\n"
 
 
+def _uncommitted() -> list[str]:
+    """Tracked files that differ from the commit (the measured code is the working tree)."""
+    out = subprocess.run(["git", "status", "--porcelain", "-uno"], cwd=ROOT, text=True,
+                         capture_output=True).stdout
+    return [ln[3:] for ln in out.splitlines()]
+
+
 def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench"),
           config: dict | None = None, progress: bool = True) -> dict:
     """Run the sweep of ``MODES[mode]`` (or ``config``) and write bench.json/.md and PNGs."""
@@ -522,7 +529,8 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
            "command": f"python -m validation.bench sweep --mode {mode} -o "
                       f"{os.path.relpath(output, ROOT)}",
            "config": cfg, "levels": list(LEVELS), "repeat_budget_s": REPEAT_BUDGET_S,
-           "provenance": provenance(), "rows": rows, "baselines": baselines,
+           "provenance": dict(provenance(), uncommitted=_uncommitted()), "rows": rows,
+           "baselines": baselines,
            "ratios": ratios(rows, cfg["scenes"]), "scaling": scaling,
            "scaling_summary": scaling_summary(scaling),
            "seconds": round(time.perf_counter() - t_start, 1)}
