@@ -98,6 +98,18 @@ def cmd_accuracy(args) -> int:
     return 0
 
 
+def cmd_stress(args) -> int:
+    from .stress import run, write_summary
+    if args.cases < 1:
+        raise ValueError(f"--cases {args.cases}: must be >= 1")
+    summary = run(args.cases, args.seed, progress=True, steps=args.steps)
+    cmd = f"epi-scatter stress --cases {args.cases} --seed {args.seed} --steps {args.steps} -o {args.output}"
+    files = write_summary(summary, args.output, cmd)
+    print(f"wrote {', '.join(files)}; {summary['failed']}/{summary['cases']} cases failed "
+          f"({summary['known_failures']} known)")
+    return 0
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="epi-scatter", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -128,6 +140,12 @@ def main(argv=None) -> int:
     report.add_arguments(p)
     p.set_defaults(func=lambda a: report.run(
         a, "epi-scatter " + " ".join(sys.argv[1:] if argv is None else argv)))
+    p = sub.add_parser("stress", help="random stress cases, checked; summary JSON + MD")
+    p.add_argument("--cases", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=int, default=1024, help="oracle quadrature steps")
+    p.add_argument("-o", "--output", default="reports/stress_summary", help="path without extension")
+    p.set_defaults(func=cmd_stress)
     p = sub.add_parser("reference", help="volpath ground truth (python -m validation.ground_truth)",
                        add_help=False)
     p.add_argument("rest", nargs=argparse.REMAINDER)
