@@ -1,0 +1,145 @@
+"""What the skips save (issue 7): per scene, the warm frame time with every skip (the default)
+and with ``Settings(skips=False)``, and the in-scatter error of both against the pixel-centre
+oracle; plus a 10-frame sequence (camera moving, light and geometry static, ``resample`` mode)
+rendered with a shared ``FrameCache`` against the same frames without skips.
+
+    python -m validation.skips -o reports/skips        # writes skips.json and skips.md
+
+Times are medians over ``repeats`` warm renders (the first render compiles the kernels and is
+not counted; every stage is synchronised before its clock stops), in milliseconds; "saving" is
+the ratio of the medians, measured in the same run.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+
+import numpy as np
+from tqdm import tqdm
+
+from epi_scatter import FrameCache, Settings, load_scene, mi, render
+from validation import metrics
+from validation.accuracy import SCENE_DIR, oracle_images, provenance, scene_path
+
+SEQUENCE_FRAMES = 10
+
+
+def _median_total(run, repeats: int) -> float:
+    run()                                                   # compile
+    return 1e3 * float(np.median([sum(v for k, v in run().timings.items() if k != "total")
+                                  for _ in range(repeats)]))
+
+
+def scene_row(stem: str, res: int, repeats: int) -> dict:
+    """Median ms with and without skips, their in-scatter relMSE / FLIP, and what was skipped."""
+    setup = load_scene(scene_path(stem), res=res)
+    _, ref, source = oracle_images(setup, stem)
+    row = {"scene": stem, "reference": source}
+    for name, settings in (("skips", Settings()), ("no_skips", Settings(skips=False))):
+        result = render(setup, settings)
+        row[name] = {"ms": _median_total(lambda: render(setup, settings), repeats),
+                     "relmse": float(metrics.compute("relmse", ref, result.inscatter)),
+                     "flip": float(metrics.compute("flip", ref, result.inscatter))}
+        if name == "skips":
+            row["skipped"] = {k: v for k, v in result.skipped.items() if k != "shadow_map"
+                              or "reused" in v}
+    row["saving"] = row["no_skips"]["ms"] / row["skips"]["ms"]
+    return row
+
+
+def _orbit(scene: mi.Scene, key: str, frame: int, origin, target, up):
+    """Move the sensor to ``frame`` of a 10-degree orbit of ``origin`` around ``target``."""
+    angle = math.radians(10.0 * frame / (SEQUENCE_FRAMES - 1) - 5.0)
+    o = np.asarray(origin, float) - target
+    c, s = math.cos(angle), math.sin(angle)
+    o = np.array([c * o[0] + s * o[2], o[1], -s * o[0] + c * o[2]]) + target
+    params = mi.traverse(scene)
+    params[key] = mi.ScalarTransform4f().look_at(origin=o.tolist(), target=list(target), up=up)
+    params.update()
+    return load_scene(scene)
+
+
+def sequence(stem: str, res: int, repeats: int, shadow_map_size: int = 1024) -> dict:
+    """Median per-frame ms of a camera orbit with a shared FrameCache (resample mode) and of the
+    same frames without skips; the largest per-frame image difference between the two."""
+    settings = Settings(rectification="resample", shadow_map_size=shadow_map_size)
+    setup = load_scene(scene_path(stem), res=res)
+    key = next(k for k in mi.traverse(setup.scene).keys() if k.endswith(".to_world")
+               and k.split(".")[0] == setup.scene.sensors()[0].id())
+    T = np.array(setup.camera.to_world)
+    origin, target = T[:3, 3], T[:3, 3] + T[:3, 2]
+    up = T[:3, 1].tolist()
+    timing, images = {}, {}
+    for name, s, use_cache in (("cached", settings, True),
+                               ("no_skips", Settings(rectification="resample", skips=False,
+                                                    shadow_map_size=shadow_map_size), False)):
+        runs = []
+        for rep in range(repeats + 1):                      # rep 0 compiles
+            cache = FrameCache() if use_cache else None
+            totals, images[name] = [], []
+            for f in range(SEQUENCE_FRAMES):               # one Mitsuba scene, its sensor moved
+                r = render(_orbit(setup.scene, key, f, origin, target, up), s, cache)
+                totals.append(sum(v for k, v in r.timings.items() if k != "total"))
+                images[name].append(r.image)
+            if rep:
+                runs.append(1e3 * float(np.mean(totals)))
+        timing[name] = float(np.median(runs))
+    diff = max(float(np.abs(a - b).max() / max(b.max(), 1e-30))
+               for a, b in zip(images["cached"], images["no_skips"]))
+    return {"scene": stem, "frames": SEQUENCE_FRAMES, "rectification": "resample",
+            "shadow_map_size": shadow_map_size,
+            "ms_per_frame": timing, "saving": timing["no_skips"] / timing["cached"],
+            "max_image_difference_of_max": diff}
+
+
+def markdown(out: dict) -> str:
+    lines = [f"# What the skips save ({out['resolution']}x{out['resolution']}, median of "
+             f"{out['repeats']} warm renders, one run)", "",
+             "| scene | ms, skips | ms, no skips | saving | relMSE skips | relMSE no skips | "
+             "FLIP skips | FLIP no skips | skipped |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in out["scenes"]:
+        a, b = r["skips"], r["no_skips"]
+        lines.append(f"| {r['scene']} | {a['ms']:.1f} | {b['ms']:.1f} | {r['saving']:.2f}x | "
+                     f"{a['relmse']:.2e} | {b['relmse']:.2e} | {a['flip']:.4f} | {b['flip']:.4f} | "
+                     + "; ".join(f"{k}: {v}" for k, v in r["skipped"].items()) + " |")
+    q = out["sequence"]
+    lines += ["", f"## Camera moving, light static: {q['frames']} frames of {q['scene']}, "
+              f"rectification={q['rectification']}, {q['shadow_map_size']}² shadow map", "",
+              f"- per frame, shared FrameCache: {q['ms_per_frame']['cached']:.1f} ms; without "
+              f"skips: {q['ms_per_frame']['no_skips']:.1f} ms; saving {q['saving']:.2f}x",
+              f"- largest image difference between the two, per frame, relative to the frame's "
+              f"maximum: {q['max_image_difference_of_max']:.2e}", "",
+              f"Command: `python -m validation.skips -o reports/skips --res {out['resolution']} "
+              f"--repeats {out['repeats']}`; commit {out['provenance'].get('commit')}.", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m validation.skips", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="*", help="scene stems (default: all)")
+    ap.add_argument("--res", type=int, default=256)
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--sequence-scene", default="shafts_point")
+    ap.add_argument("-o", "--output", default="reports/skips", help="path without extension")
+    args = ap.parse_args(argv)
+    stems = args.scenes or sorted(f[:-4] for f in os.listdir(SCENE_DIR) if f.endswith(".xml"))
+    rows = [scene_row(s, args.res, args.repeats) for s in tqdm(stems, unit="scene")]
+    out = {"resolution": args.res, "repeats": args.repeats, "scenes": rows,
+           "sequence": sequence(args.sequence_scene, args.res, args.repeats),
+           "provenance": provenance()}
+    os.makedirs(os.path.dirname(os.path.abspath(args.output)), exist_ok=True)
+    for ext, text in ((".json", json.dumps(out, indent=2)), (".md", markdown(out))):
+        tmp = args.output + ext + ".tmp"
+        with open(tmp, "w") as f:
+            f.write(text)
+        os.replace(tmp, args.output + ext)
+    print(markdown(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
