@@ -188,6 +188,29 @@ def test_missing_reference_marks_scene_failed(tmp_path):
     assert "not run" in (tmp_path / "r" / "index.html").read_text()   # no bench files there
 
 
+def test_bench_files_are_copied_and_shown(tmp_path):
+    reports = tmp_path / "reports"
+    (reports / "bench").mkdir(parents=True)
+    ratios = {"open_fog": {"inscatter": {"raymarch 64": {
+        "0.0001": {"status": "interpolated", "ratio": 2.5},
+        "0.001": {"status": "out", "bound": {"ratio_at_least": 3.0, "why": "<b>edge</b>"}}}}}}
+    (reports / "bench" / "bench.json").write_text(json.dumps({"ratios": ratios}))
+    (reports / "bench" / "bench.md").write_text("# Run time <i>x</i>\n")
+    (reports / "bench_frame_512.json").write_text(json.dumps(
+        {"stages_ms": {"total": {"median": 266.6, "min": 265.0, "max": 270.7}}}))
+    report._plt().imsave(reports / "bench" / "open_fog.png", np.zeros((4, 4, 3)))
+    folder = tmp_path / "r"
+    folder.mkdir()
+    items = report.collect_bench(str(reports), str(folder))
+    assert [i["file"] for i in items] == ["bench/bench_bench.json", "bench/bench_bench.md",
+                                          "bench/bench_open_fog.png", "bench/bench_frame_512.json"]
+    assert all((folder / i["file"]).is_file() for i in items)
+    page = report._bench_html(items)
+    assert "<td>2.5x</td>" in page and "out of range (&gt;= 3x: &lt;b&gt;edge&lt;/b&gt;)" in page
+    assert "# Run time &lt;i&gt;x&lt;/i&gt;" in page and 'src="bench/bench_open_fog.png"' in page
+    assert "<td>266.6</td>" in page and "not run" not in page
+
+
 def test_refuses_to_replace_a_folder_that_is_not_a_report(tmp_path, capsys):
     (tmp_path / "keep.txt").write_text("x")
     assert report.main(["--scenes", "spot_window", "-o", str(tmp_path)]) == 2

@@ -40,12 +40,12 @@ import numpy as np
 from validation.accuracy import (ROOT, oracle_images, provenance, scene_metadata, scene_path,
                                  thresholds, volpath_images)
 
-EXPOSURES = (-3, -2, -1, 0, 1, 2, 3)   # stops of the flip-book's pre-rendered PNGs
+EXPOSURES = (-2, -1, 0, 1, 2)   # stops of the flip-book's pre-rendered PNGs
 ERROR_EPS = 0.01          # relative error denominator: |ref| + ERROR_EPS * reference scale
 REGRESSION_FACTOR = 1.1   # a thresholded metric this many times its previous value regresses
 TERMS = ("inscatter", "full")
-BENCH_PATTERNS = ("bench/**/*.json", "bench/**/*.png", "bench_*.json", "bench_*.png",
-                  "peers_*.json", "peers_*.png")
+BENCH_PATTERNS = ("bench/**/*.json", "bench/**/*.png", "bench/**/*.md", "bench_*.json",
+                  "bench_*.png", "peers_*.json", "peers_*.png")
 
 
 def esc(value) -> str:
@@ -89,8 +89,13 @@ def _plt():
 
 
 def _save(fig, path: str) -> None:
-    fig.savefig(path, dpi=72)
+    """Save a figure as a 256-colour PNG (plots need no more; a third of the size)."""
+    import io
+    from PIL import Image
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=72)
     _plt().close(fig)
+    Image.open(buf).convert("RGB").quantize(256).save(path, optimize=True)
 
 
 def _heatmap(path, data, title, label, cmap="magma", **imshow):
@@ -231,7 +236,10 @@ def scene_metrics(ref, img, volpath=None) -> dict:
 
 
 def _write_png(path, rgb8):
-    _plt().imsave(path, rgb8, pil_kwargs={"optimize": True})
+    """8-bit RGB as PNG; grey images (R = G = B) as one channel."""
+    from PIL import Image
+    grey = bool(np.all(rgb8 == rgb8[..., :1]))
+    Image.fromarray(rgb8[..., 0] if grey else rgb8, "L" if grey else "RGB").save(path, optimize=True)
 
 
 def scene_report(scene: str, folder: str, settings, res: int | None = None,
@@ -359,8 +367,11 @@ def collect_bench(reports_dir: str, folder: str) -> list[dict]:
         os.makedirs(os.path.join(folder, "bench"), exist_ok=True)
         shutil.copyfile(p, os.path.join(folder, dest))
         item = {"source": os.path.join("reports", rel), "file": dest,
-                "kind": "png" if p.endswith(".png") else "json", "data": None}
-        if item["kind"] == "json":
+                "kind": os.path.splitext(p)[1][1:], "data": None}
+        if item["kind"] == "md":
+            with open(p, encoding="utf-8") as f:
+                item["data"] = f.read()
+        elif item["kind"] == "json":
             try:
                 with open(p) as f:
                     item["data"] = json.load(f)
@@ -395,6 +406,15 @@ def _table(rows: list[dict], cls="data") -> str:
     return f'<table class="{cls}"><tr>{head}</tr>{body}</table>'
 
 
+def _ratios_table(ratios: dict) -> str:
+    """``{scene: {term: {peer: {error level: ratio}}}}`` of a bench sweep (validation.bench)
+    as one table of peer time / our time at equal error."""
+    from validation.bench import _fmt_ratio
+    rows = [dict(scene=s, term=t, peer=m, **{f"at relMSE {k}": _fmt_ratio(r) for k, r in lv.items()})
+            for s, terms in ratios.items() for t, peers in terms.items() for m, lv in peers.items()]
+    return "<p>peer time / our time at equal error:</p>" + _table(rows)
+
+
 def _bench_html(items: list[dict]) -> str:
     if not items:
         return ("<p>Benchmark: <b>not run</b> (no bench JSON or PNG under reports/ when this "
@@ -406,8 +426,13 @@ def _bench_html(items: list[dict]) -> str:
             parts.append(f'<img class="plot" src="{esc(it["file"])}" alt="{esc(it["source"])}">')
             continue
         d = it["data"]
+        if it["kind"] == "md":
+            parts.append(f"<details open><summary>text</summary><pre>{esc(d)}</pre></details>")
+            continue
         rows = d.get("rows") if isinstance(d, dict) else None
-        if isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows):
+        if isinstance(d, dict) and isinstance(d.get("ratios"), dict):
+            parts.append(_ratios_table(d["ratios"]))
+        elif isinstance(rows, list) and rows and all(isinstance(r, dict) for r in rows):
             flat = [_flat(r) for r in rows]
             base = next((r for r in flat if r.get("method") == "epipolar"), None)
             for r in flat:   # ratios against our own row, where the file has one
