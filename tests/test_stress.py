@@ -194,3 +194,63 @@ def test_view_angles_float32_near_the_axis(rng):
             assert np.max(np.abs(beta / ref - 1)) <= 2e-6
         d_alpha = np.abs((alf - ref_alpha + math.pi) % (2 * math.pi) - math.pi)
         assert np.max(d_alpha * np.sin(ref)) <= 5e-7
+
+
+# ------------------------------------------------------------------------------------------
+# Property-based: random cases of epi_scatter.stress (fast slice; the long mode runs 1000)
+# ------------------------------------------------------------------------------------------
+from hypothesis import HealthCheck, assume, given, settings as hsettings, strategies as st  # noqa: E402
+
+from epi_scatter import stress  # noqa: E402
+
+FAST_SAMPLES = 1 << 12        # slices x gamma samples (cost of the fast slice)
+
+
+def _unit(size_limit):
+    """Unit-cube coordinates; the image coordinates (9, 10) up to ``size_limit``."""
+    u = st.floats(0.0, 1.0)
+    small = st.floats(0.0, size_limit)
+    return st.tuples(*([u] * 9 + [small, small] + [u] * (stress.N_UNIT - 11)))
+
+
+def _check(placement, u, steps=128, max_samples=FAST_SAMPLES):
+    case = stress.case_from_unit(placement, u, max_samples)
+    # Outside the method (reported by the long mode, not asserted): see stress.known_failure.
+    assume(stress.known_failure(case) is None)
+    rec = stress.check_case(case, steps=steps)
+    assert rec["finite"] and rec["non_negative"], rec
+    assert rec["max_iterations"] <= rec["iteration_bound"] and rec["unfinished"] == 0, rec
+    assert rec["relmse"] <= rec["bound"], rec
+
+
+@hsettings(max_examples=200, deadline=None, derandomize=True, database=None,
+           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(st.sampled_from(stress.PLACEMENTS), _unit(4 / 16))
+def test_random_cases_fast(placement, u):
+    """Images 1x1 .. 4x4, slices x gamma samples <= 4096, oracle with 128 steps: finite,
+    >= 0, walks within 2n, in-scatter relMSE within stress.error_bound."""
+    _check(placement, u)
+
+
+@pytest.mark.slow
+@hsettings(max_examples=1000, deadline=None, derandomize=True, database=None,
+           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
+@given(st.sampled_from(stress.PLACEMENTS), _unit(1.0))
+def test_random_cases_slow(placement, u):
+    """Images up to 16x16, slices x gamma samples up to stress.MAX_SAMPLES, oracle 512 steps."""
+    _check(placement, u, steps=512, max_samples=stress.MAX_SAMPLES)
+
+
+@pytest.mark.parametrize("corner", [0.0, 1.0])
+def test_unit_cube_corners(corner):
+    """The cube's corners are the extremes of the issue: sigma_t = 0 or sigma_t D = 50,
+    albedo 0 or 1, g = -+0.99, 1 or 4096 slices (reduced by the cost cap), 2 or 8192 gamma
+    samples, rank 1 or 16, 1x1 or 16x16 images."""
+    c = stress.case_from_unit("frustum", [corner] * stress.N_UNIT, max_samples=1 << 30)
+    if corner == 0.0:
+        assert (c.sigma_t, c.albedo, c.g, c.slices, c.gamma_samples, c.rank, c.width, c.height) \
+            == (0.0, 0.0, -0.99, 1, 2, 1, 1, 1)
+    else:
+        assert c.sigma_t * c.distance == pytest.approx(50.0) and c.albedo == 1.0
+        assert (c.g, c.slices, c.gamma_samples, c.rank, c.width, c.height) == \
+            (0.99, 4096, 8192, 16, 16, 16)
