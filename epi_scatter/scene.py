@@ -158,8 +158,11 @@ def _light(scene, source) -> Light:
     intensity = _vec(p["intensity.value"])
     if not np.all(np.isfinite(intensity)) or np.any(intensity < 0):
         raise SceneError(f"{source}: emitter intensity must be finite and >= 0, got {intensity}")
+    position = _vec(p["position"]) if kind == "point" else _matrix(p["to_world"])[:3, 3].copy()
+    if not np.all(np.isfinite(position)):
+        raise SceneError(f"{source}: emitter '{e.id()}' position must be finite, got {position}")
     if kind == "point":
-        return Light("point", _vec(p["position"]), intensity)
+        return Light("point", position, intensity)
     m = _matrix(p["to_world"])
     axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
     cutoff = math.radians(float(p["cutoff_angle"][0]))
