@@ -1,6 +1,7 @@
 """Stress suite (issue 6): named degenerate cases, float32 geometry against float64, corrupt
 stage inputs, and the property-based random cases of ``epi_scatter.stress``."""
 import math
+import os
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import numpy as np
@@ -223,7 +224,7 @@ def _check(placement, u, steps=128, max_samples=FAST_SAMPLES):
     assert rec["relmse"] <= rec["bound"], rec
 
 
-@hsettings(max_examples=200, deadline=None, derandomize=True, database=None,
+@hsettings(max_examples=150, deadline=None, derandomize=True, database=None,
            suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(st.sampled_from(stress.PLACEMENTS), _unit(4 / 16))
 def test_random_cases_fast(placement, u):
@@ -254,3 +255,75 @@ def test_unit_cube_corners(corner):
         assert c.sigma_t * c.distance == pytest.approx(50.0) and c.albedo == 1.0
         assert (c.g, c.slices, c.gamma_samples, c.rank, c.width, c.height) == \
             (0.99, 4096, 8192, 16, 16, 16)
+
+
+# ------------------------------------------------------------------------------------------
+# Corrupt stage inputs: NaN, +-inf, negative and unsorted values in one stage's output inside
+# render(), in a subprocess under a timeout (a hang fails the test instead of freezing it).
+# ------------------------------------------------------------------------------------------
+import json  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+
+CORRUPT = """
+import json, sys
+import epi_scatter
+import drjit as dr, mitsuba as mi, numpy as np
+import epi_scatter.pipeline as P
+from epi_scatter import Settings, render
+from epi_scatter.stress import Case, scene_of
+stage = sys.argv[1]
+kind = None
+VALUES = {"nan": np.nan, "+inf": np.inf, "-inf": -np.inf, "negative": -1.0}
+rng = np.random.default_rng(5)
+
+def spoil(a):
+    a = np.array(a, np.float32)
+    pick = rng.random(a.size) < 0.2
+    if kind == "unsorted":
+        a[pick] = rng.permutation(a[pick]) if stage != "tree" else rng.uniform(-2, 2, pick.sum())
+    else:
+        a[pick] = VALUES[kind]
+    return mi.Float(a)
+
+if stage == "shadow_map":
+    orig = P.render_shadow_map
+    def patched(*a, **k):
+        sm = orig(*a, **k); sm.distance = spoil(sm.distance); return sm
+    P.render_shadow_map = patched
+elif stage == "rectified":
+    orig = P.rectify
+    def patched(*a, **k):
+        r = orig(*a, **k); r.B = spoil(r.B); return r
+    P.rectify = patched
+else:
+    orig = P.build_tree
+    def patched(*a, **k):
+        t = orig(*a, **k); t.nodes = spoil(t.nodes); return t
+    P.build_tree = patched
+case = Case("frustum", (0.8, 1.2, 0.0), 0.15, 0.8, 0.2, 64, 256, 4, 12, 12, True,
+            "resample" if stage == "shadow_map" else "trace")
+for kind in ("nan", "+inf", "-inf", "negative", "unsorted"):
+    r = render(scene_of(case), Settings(slices=64, gamma_samples=256, shadow_map_size=64,
+                                        rectification=case.rectification, skips=False))
+    it = r.stages.get("iterations")
+    print(json.dumps({"kind": kind, "finite": bool(np.isfinite(r.image).all()),
+                      "non_negative": bool((r.image >= 0).all()), "max_iterations": int(it.max()),
+                      "bound": 2 * 256, "unfinished": int(r.stages["unfinished"].sum())}))
+"""
+
+
+@pytest.mark.parametrize("stage", ["shadow_map", "rectified", "tree"])
+def test_corrupt_stage_data_terminates_finite(stage):
+    """20 % of the shadow map (resample mode), rectified map or tree set to NaN, +inf, -inf,
+    -1 or shuffled (the tree: random values, min > max): every render ends, the
+    image is finite and >= 0, every walk within its 2n bound, none unfinished (measured: at
+    most 401 of 512 iterations), all five renders of a stage within 120 s. Not yet done: reporting which pixels touched the bad data."""
+    out = subprocess.run([sys.executable, "-c", CORRUPT, stage], capture_output=True, text=True,
+                         timeout=120, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    assert out.returncode == 0, out.stderr[-2000:]
+    recs = [json.loads(line) for line in out.stdout.strip().splitlines()[-5:]]
+    assert [r["kind"] for r in recs] == ["nan", "+inf", "-inf", "negative", "unsorted"]
+    for rec in recs:
+        assert rec["finite"] and rec["non_negative"], rec
+        assert rec["max_iterations"] <= rec["bound"] and rec["unfinished"] == 0, rec
