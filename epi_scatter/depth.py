@@ -27,6 +27,7 @@ class CameraRays:
     width: int
     height: int
     subpixels: int
+    refined: int = 0          # pixels whose surface term was refined (``refine_surface``)
 
 
 def pixel_samples(width: int, height: int, subpixels: int = 1) -> mi.Point2f:
@@ -48,16 +49,11 @@ def spot_weight(light, direction: mi.Vector3f):
     return dr.clip((light.cutoff - theta) / (light.cutoff - light.beam_width), 0.0, 1.0)
 
 
-def trace_camera(setup: SceneSetup, subpixels: int = 1) -> CameraRays:
-    """Camera rays, their depth and the surface term (see module docstring)."""
-    cam, light, med = setup.camera, setup.light, setup.medium
-    sensor = setup.scene.sensors()[0]
-    ray, _ = sensor.sample_ray(0.0, 0.0, pixel_samples(cam.width, cam.height, subpixels),
-                               mi.Point2f(0.5))
+def _shade(setup: SceneSetup, ray):
+    """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface term."""
+    light, med = setup.light, setup.medium
     si = setup.scene.ray_intersect(ray)
     hit = si.is_valid()
-    start = dr.norm(ray.o - vec3(cam.origin, mi.Point3f))
-    depth = start + dr.select(hit, si.t, ray.maxt)
     to_light = vec3(light.position, mi.Point3f) - si.p
     dist = dr.norm(to_light)
     wl = to_light / dist
@@ -67,6 +63,62 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1) -> CameraRays:
     atten = dr.exp(-sig * (dr.select(hit, si.t, 0.0) + dist))
     surface = dr.select(visible, f * vec3(light.intensity, mi.Color3f) * spot_weight(light, -wl)
                         * atten / dr.square(dist), 0.0)
-    rays = CameraRays(ray.d, start, depth, surface, cam.width, cam.height, subpixels)
+    return hit, si.t, surface
+
+
+SURFACE_REFINE_TOL = 0.02   # sub-sample range, relative to the pixel, above which it is refined
+
+
+def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int):
+    """Surface term of n x n sub-pixel rays, with the pixels whose sub-samples differ by more
+    than ``SURFACE_REFINE_TOL`` times their mean (floor: 1e-3 of the image's 99th percentile),
+    and their 8 neighbours, recomputed as the mean of a ``refine x refine`` grid inside each
+    sub-pixel cell (an edge through the pixel). Returns (surface, number of refined pixels)."""
+    cam, n, m = setup.camera, subpixels, refine
+    W, H = cam.width, cam.height
+    s = np.asarray(surface, np.float64).T.reshape(H, W, n * n, 3)
+    lum = s.mean(axis=3)
+    mean = lum.mean(axis=2)
+    floor = 1e-3 * float(np.percentile(mean, 99))
+    flag = (lum.max(axis=2) - lum.min(axis=2)) > SURFACE_REFINE_TOL * np.maximum(mean, floor)
+    grown = flag.copy()
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            grown[max(dy, 0):H + min(dy, 0), max(dx, 0):W + min(dx, 0)] |= \
+                flag[max(-dy, 0):H + min(-dy, 0), max(-dx, 0):W + min(-dx, 0)]
+    py, px = np.nonzero(grown)
+    if py.size == 0:
+        return surface, 0
+    k = np.arange(n * n * m * m)
+    sub, fine = k // (m * m), k % (m * m)
+    ox = ((sub % n) + ((fine % m) + 0.5) / m) / n
+    oy = ((sub // n) + ((fine // m) + 0.5) / m) / n
+    x = (px[:, None] + ox[None, :]).ravel() / W
+    y = (py[:, None] + oy[None, :]).ravel() / H
+    ray, _ = setup.scene.sensors()[0].sample_ray(
+        0.0, 0.0, mi.Point2f(mi.Float(x.astype(np.float32)), mi.Float(y.astype(np.float32))),
+        mi.Point2f(0.5))
+    fine_surface = np.asarray(_shade(setup, ray)[2], np.float64).T.reshape(py.size, n * n, m * m, 3)
+    s[py, px] = fine_surface.mean(axis=2)
+    flat = s.reshape(-1, 3).astype(np.float32)
+    return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
+
+
+def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1) -> CameraRays:
+    """Camera rays, their depth and the surface term (see module docstring); with
+    ``subpixels > 1`` and ``surface_refine > 1`` the surface term of edge pixels is refined
+    (``refine_surface``)."""
+    cam = setup.camera
+    sensor = setup.scene.sensors()[0]
+    ray, _ = sensor.sample_ray(0.0, 0.0, pixel_samples(cam.width, cam.height, subpixels),
+                               mi.Point2f(0.5))
+    hit, t, surface = _shade(setup, ray)
+    start = dr.norm(ray.o - vec3(cam.origin, mi.Point3f))
+    depth = start + dr.select(hit, t, ray.maxt)
+    refined = 0
+    if subpixels > 1 and surface_refine > 1:
+        dr.eval(surface)
+        surface, refined = refine_surface(setup, surface, subpixels, surface_refine)
+    rays = CameraRays(ray.d, start, depth, surface, cam.width, cam.height, subpixels, refined)
     dr.eval(rays.direction, rays.start, rays.depth, rays.surface)   # no reference to the scene
     return rays

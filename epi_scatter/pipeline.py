@@ -38,6 +38,7 @@ class Settings:
     slice_interpolation: str = "linear"  # "linear" between the two nearest slices, or "nearest"
     resolve_edges: bool = True         # linear: trace a ray's own light rays where slices disagree
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
+    surface_refine: int = 4            # subpixels > 1: m x m surface samples per cell at edges
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
     table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
     skips: bool = True                 # skip what the scene does not need (False: run everything)
@@ -63,6 +64,8 @@ class Settings:
         need(self.slice_interpolation in SLICE_INTERPOLATION, "slice_interpolation",
              f"supported: {', '.join(SLICE_INTERPOLATION)}")
         need(isinstance(self.subpixels, int) and self.subpixels >= 1, "subpixels",
+             "must be an integer >= 1")
+        need(isinstance(self.surface_refine, int) and self.surface_refine >= 1, "surface_refine",
              "must be an integer >= 1")
         need(self.traversal in WALKERS, "traversal", f"supported: {', '.join(WALKERS)}")
         need(0 <= self.table_tolerance < 1, "table_tolerance", "must be in [0, 1)")
@@ -182,7 +185,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     setup = scene if isinstance(scene, SceneSetup) else load_scene(scene)
     cam, light, med = setup.camera, setup.light, setup.medium
     clock = _Clock()
-    rays = trace_camera(setup, settings.subpixels)
+    rays = trace_camera(setup, settings.subpixels, settings.surface_refine)
     clock.lap("depth", rays.depth, rays.surface)
     n = settings.subpixels
     per_ray = {"depth": rays.depth, "surface": rays.surface}

@@ -178,3 +178,25 @@ def test_camera_rays_outlive_the_scene():
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 0, f"exit {proc.returncode}: {proc.stderr[-500:]}"
+
+
+def test_surface_refinement_at_edges():
+    """2 x 2 sub-pixels refined 4 x 4: the refined pixels hold exactly the mean of the 8 x 8 grid
+    of cell centres (the brute force: every pixel on that grid); the others stay within the
+    refinement tolerance of it (measured here: 2.5e-4 of the pixel; the summed error against
+    the 8 x 8 grid falls to 1.5e-3 of the unrefined one's)."""
+    setup = _scene()
+    n, m = 2, 4
+    coarse = trace_camera(setup, n)
+    rays = trace_camera(setup, n, surface_refine=m)
+    fine = to_np(trace_camera(setup, n * m).surface).reshape(HEIGHT, WIDTH, -1, 3).mean(axis=2)
+    got = to_np(rays.surface).reshape(HEIGHT, WIDTH, -1, 3).mean(axis=2)
+    before = to_np(coarse.surface).reshape(HEIGHT, WIDTH, -1, 3).mean(axis=2)
+    changed = np.any(got != before, axis=-1)
+    assert 0 < rays.refined < WIDTH * HEIGHT and changed.sum() <= rays.refined
+    np.testing.assert_allclose(got[changed], fine[changed], rtol=1e-5, atol=1e-7)
+    floor = 1e-3 * np.percentile(fine.mean(-1), 99)
+    err = np.abs(got - fine).max(-1) / np.maximum(fine.mean(-1), floor)
+    assert err[~changed].max() <= 0.02, err[~changed].max()        # the refinement tolerance
+    assert np.abs(got - fine).sum() < 0.01 * np.abs(before - fine).sum()
+    assert trace_camera(setup, 1, surface_refine=m).refined == 0       # pixel centres: no grid

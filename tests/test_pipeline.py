@@ -232,9 +232,11 @@ def test_linear_slices_across_the_seam(scene_path, n):
 
 
 def test_subpixels_equal_box_filtered_double_resolution(scene_path):
-    """2 x 2 sub-pixel rays at 16 x 16 are exactly the pixel centres of 32 x 32, box filtered."""
+    """2 x 2 sub-pixel rays at 16 x 16 are exactly the pixel centres of 32 x 32, box filtered
+    (without the surface refinement at edges, which samples finer than 32 x 32)."""
     s = Settings(slices=200, gamma_samples=256)
-    sub = render(load_scene(scene_path("shafts_point"), res=16), dataclasses.replace(s, subpixels=2))
+    sub = render(load_scene(scene_path("shafts_point"), res=16),
+                 dataclasses.replace(s, subpixels=2, surface_refine=1))
     full = render(load_scene(scene_path("shafts_point"), res=32), s)
     assert sub.image.shape == (16, 16, 3) and sub.stages["depth"].shape == (16, 16, 4)
     box = full.image.reshape(16, 2, 16, 2, 3).mean(axis=(1, 3))
