@@ -15,6 +15,7 @@ Z-test, with the volpath references.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -157,8 +158,12 @@ def accuracy_table(stems=None, settings: Settings | None = None,
     with open(output + ".json", "w") as f:
         json.dump(doc, f, indent=2)
     stages = [k for k in rows[0]["timings_ms"] if k != "total"] + ["total"]
-    lines = ["# Accuracy against the pixel-centre oracle", "",
-             "Produced by `epi-scatter accuracy` (default settings; "
+    changed = {f.name: getattr(settings, f.name) for f in dataclasses.fields(settings)
+               if getattr(settings, f.name) != f.default}
+    lines = [f"# Accuracy against the {'antialiased' if settings.subpixels > 1 else 'pixel-centre'}"
+             " oracle", "",
+             "Produced by `epi-scatter accuracy` ("
+             + (", ".join(f"{k}={v}" for k, v in changed.items()) or "default settings") + "; "
              f"commit {doc['provenance']['commit']}, {doc['provenance']['cores']} cores). "
              "relMSE, SMAPE and MAPE after dividing both images by the reference's 99th "
              "percentile (validation/metrics.py); FLIP is HDR-FLIP mean; times are medians of "
