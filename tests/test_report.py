@@ -209,6 +209,8 @@ def test_bench_files_are_copied_and_shown(tmp_path):
     assert "<td>2.5x</td>" in page and "out of range (&gt;= 3x: &lt;b&gt;edge&lt;/b&gt;)" in page
     assert "# Run time &lt;i&gt;x&lt;/i&gt;" in page and 'src="bench/bench_open_fog.png"' in page
     assert "<td>266.6</td>" in page and "not run" not in page
+    page = report._bench_html([i for i in items if "frame" in i["file"]])
+    assert "sweep (reports/bench/" in page and "not run" in page
 
 
 def test_refuses_to_replace_a_folder_that_is_not_a_report(tmp_path, capsys):

@@ -420,6 +420,9 @@ def _bench_html(items: list[dict]) -> str:
         return ("<p>Benchmark: <b>not run</b> (no bench JSON or PNG under reports/ when this "
                 "report was generated; <code>make bench</code> writes them).</p>")
     parts = []
+    if not any(it["source"].startswith(os.path.join("reports", "bench", "")) for it in items):
+        parts.append("<p>Benchmark sweep (reports/bench/, time against error of ours and the "
+                     "peers): <b>not run</b> when this report was generated.</p>")
     for it in items:
         parts.append(f"<h3>{esc(it['source'])}</h3>")
         if it["kind"] == "png":
