@@ -368,3 +368,16 @@ def test_chromium_hostile_strings_are_text_and_do_not_run(browser):
     assert browser.js("typeof window.__pwned") == "undefined"
     text = browser.js("document.body.innerText")
     assert EVIL in text and "desc " + EVIL in text and 'evil"<b>x' in text
+
+
+def test_cli_report_and_demo(tmp_path, capsys):
+    from epi_scatter import cli
+    out = tmp_path / "r"
+    assert cli.main(["report", "--scenes", "no_such_scene", "-o", str(out)]) == 1
+    doc = json.loads((out / "results.json").read_text())
+    assert doc["command"] == f"epi-scatter report --scenes no_such_scene -o {out}"
+    assert "FAILED: no_such_scene" in capsys.readouterr().out
+    assert cli.main(["demo", "spot_window", "--res", "16", "--out", str(tmp_path / "demo")]) == 0
+    assert f"report: {tmp_path / 'demo' / 'report' / 'index.html'}" in capsys.readouterr().out
+    doc = json.loads((tmp_path / "demo" / "report" / "results.json").read_text())
+    assert [e["status"] for e in doc["scenes"]] == ["ok"]
