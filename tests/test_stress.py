@@ -200,11 +200,14 @@ def test_view_angles_float32_near_the_axis(rng):
 # ------------------------------------------------------------------------------------------
 # Property-based: random cases of epi_scatter.stress (fast slice; the long mode runs 1000)
 # ------------------------------------------------------------------------------------------
-from hypothesis import HealthCheck, assume, given, settings as hsettings, strategies as st  # noqa: E402
+from hypothesis import HealthCheck, Phase, assume, given, settings as hsettings, strategies as st  # noqa: E402
 
 from epi_scatter import stress  # noqa: E402
 
 FAST_SAMPLES = 1 << 12        # slices x gamma samples (cost of the fast slice)
+# No shrinking: each example renders and runs the oracle (seconds); hypothesis spent > 5 min
+# shrinking one failure. The failing case is printed whole instead.
+NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
 
 
 def _unit(size_limit):
@@ -225,6 +228,7 @@ def _check(placement, u, steps=128, max_samples=FAST_SAMPLES):
 
 
 @hsettings(max_examples=150, deadline=None, derandomize=True, database=None,
+           phases=NO_SHRINK,
            suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(st.sampled_from(stress.PLACEMENTS), _unit(4 / 16))
 def test_random_cases_fast(placement, u):
@@ -235,6 +239,7 @@ def test_random_cases_fast(placement, u):
 
 @pytest.mark.slow
 @hsettings(max_examples=1000, deadline=None, derandomize=True, database=None,
+           phases=NO_SHRINK,
            suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
 @given(st.sampled_from(stress.PLACEMENTS), _unit(1.0))
 def test_random_cases_slow(placement, u):
