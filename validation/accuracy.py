@@ -120,7 +120,7 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
     row["pass"] = bool(ok)
     row["timings_ms"] = {k: 1e3 * float(np.median([r.timings[k] for r in runs[1:]]))
                          for k in result.timings}
-    row["slices"] = int(result.stages["rectified"].shape[0]) if "rectified" in result.stages else 0
+    row["slices"] = int(result.stages["alphas"].shape[0]) if "alphas" in result.stages else 0
     row["mean_iterations"] = float(result.stages["iterations"].mean()) if "iterations" in result.stages else 0.0
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
