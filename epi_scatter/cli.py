@@ -1,4 +1,4 @@
-"""Command line: ``epi-scatter render | demo | accuracy | report | reference``."""
+"""Command line: ``epi-scatter render | demo | accuracy | report | stress | reference | bench | skips``."""
 from __future__ import annotations
 
 import argparse
@@ -110,7 +110,17 @@ def cmd_stress(args) -> int:
     return 0
 
 
+FORWARD = {"reference": ("validation.ground_truth", "volpath ground truth"),
+           "bench": ("validation.bench", "time against error of ours and the peers"),
+           "skips": ("validation.skips", "what the skips save, per scene and for a camera sequence")}
+
+
 def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv and argv[0] in FORWARD:                  # its own parser, --help included
+        import importlib
+        import epi_scatter  # noqa: F401  (LLVM selection)
+        return importlib.import_module(FORWARD[argv[0]][0]).main(argv[1:])
     ap = argparse.ArgumentParser(prog="epi-scatter", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("render", help="render a scene with the epipolar algorithm")
@@ -139,21 +149,15 @@ def main(argv=None) -> int:
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     report.add_arguments(p)
     p.set_defaults(func=lambda a: report.run(
-        a, "epi-scatter " + " ".join(sys.argv[1:] if argv is None else argv)))
+        a, "epi-scatter " + " ".join(argv)))
     p = sub.add_parser("stress", help="random stress cases, checked; summary JSON + MD")
     p.add_argument("--cases", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=1024, help="oracle quadrature steps")
     p.add_argument("-o", "--output", default="reports/stress_summary", help="path without extension")
     p.set_defaults(func=cmd_stress)
-    p = sub.add_parser("reference", help="volpath ground truth (python -m validation.ground_truth)",
-                       add_help=False)
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(func=lambda a: __import__("validation.ground_truth", fromlist=["main"]).main(a.rest))
-    p = sub.add_parser("bench", help="time against error of ours and the peers "
-                       "(python -m validation.bench)", add_help=False)
-    p.add_argument("rest", nargs=argparse.REMAINDER)
-    p.set_defaults(func=lambda a: __import__("validation.bench", fromlist=["main"]).main(a.rest))
+    for name, (module, what) in FORWARD.items():       # listed here, run by main directly
+        sub.add_parser(name, help=f"{what} (python -m {module})", add_help=False)
     args = ap.parse_args(argv)
     try:
         import epi_scatter  # noqa: F401  (LLVM selection; its error is reported below)

@@ -34,3 +34,11 @@ def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     assert main([a.replace("{out}", out) for a in args] + ["--res", "8"]) == 2
     assert message in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
+
+
+@pytest.mark.parametrize("command", ["reference", "bench", "skips"])
+def test_forwarded_commands_have_their_own_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    assert "usage: python -m validation." in capsys.readouterr().out
