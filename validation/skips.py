@@ -27,20 +27,32 @@ from validation.accuracy import SCENE_DIR, oracle_images, provenance, scene_path
 SEQUENCE_FRAMES = 10
 
 
-def _median_total(run, repeats: int) -> float:
-    run()                                                   # compile
-    return 1e3 * float(np.median([sum(v for k, v in run().timings.items() if k != "total")
-                                  for _ in range(repeats)]))
+def _frame_ms(result) -> float:
+    return 1e3 * sum(v for k, v in result.timings.items() if k != "total")
+
+
+def _interleaved(runs: dict, repeats: int) -> dict:
+    """Median ms of each ``runs[name]()`` (a list of Results: one frame or a sequence), run in
+    turns so that the machine's load falls on every variant alike; the first turn compiles."""
+    times = {name: [] for name in runs}
+    for rep in range(repeats + 1):
+        for name, run in runs.items():
+            frames = run()
+            if rep:
+                times[name].append(float(np.mean([_frame_ms(r) for r in frames])))
+    return {name: float(np.median(t)) for name, t in times.items()}
 
 
 def scene_row(stem: str, res: int, repeats: int) -> dict:
     """Median ms with and without skips, their in-scatter relMSE / FLIP, and what was skipped."""
     setup = load_scene(scene_path(stem), res=res)
     _, ref, source = oracle_images(setup, stem)
+    variants = {"skips": Settings(), "no_skips": Settings(skips=False)}
+    ms = _interleaved({k: (lambda s=s: [render(setup, s)]) for k, s in variants.items()}, repeats)
     row = {"scene": stem, "reference": source}
-    for name, settings in (("skips", Settings()), ("no_skips", Settings(skips=False))):
+    for name, settings in variants.items():
         result = render(setup, settings)
-        row[name] = {"ms": _median_total(lambda: render(setup, settings), repeats),
+        row[name] = {"ms": ms[name],
                      "relmse": float(metrics.compute("relmse", ref, result.inscatter)),
                      "flip": float(metrics.compute("flip", ref, result.inscatter))}
         if name == "skips":
@@ -72,21 +84,18 @@ def sequence(stem: str, res: int, repeats: int, shadow_map_size: int = 1024) -> 
     T = np.array(setup.camera.to_world)
     origin, target = T[:3, 3], T[:3, 3] + T[:3, 2]
     up = T[:3, 1].tolist()
-    timing, images = {}, {}
-    for name, s, use_cache in (("cached", settings, True),
-                               ("no_skips", Settings(rectification="resample", skips=False,
-                                                    shadow_map_size=shadow_map_size), False)):
-        runs = []
-        for rep in range(repeats + 1):                      # rep 0 compiles
-            cache = FrameCache() if use_cache else None
-            totals, images[name] = [], []
-            for f in range(SEQUENCE_FRAMES):               # one Mitsuba scene, its sensor moved
-                r = render(_orbit(setup.scene, key, f, origin, target, up), s, cache)
-                totals.append(sum(v for k, v in r.timings.items() if k != "total"))
-                images[name].append(r.image)
-            if rep:
-                runs.append(1e3 * float(np.mean(totals)))
-        timing[name] = float(np.median(runs))
+    images = {}
+
+    def run(name, settings, use_cache):
+        cache = FrameCache() if use_cache else None
+        frames = [render(_orbit(setup.scene, key, f, origin, target, up), settings, cache)
+                  for f in range(SEQUENCE_FRAMES)]        # one Mitsuba scene, its sensor moved
+        images[name] = [r.image for r in frames]
+        return frames
+
+    plain = Settings(rectification="resample", skips=False, shadow_map_size=shadow_map_size)
+    timing = _interleaved({"cached": lambda: run("cached", settings, True),
+                           "no_skips": lambda: run("no_skips", plain, False)}, repeats)
     diff = max(float(np.abs(a - b).max() / max(b.max(), 1e-30))
                for a, b in zip(images["cached"], images["no_skips"]))
     return {"scene": stem, "frames": SEQUENCE_FRAMES, "rectification": "resample",
