@@ -8,11 +8,12 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
+from conftest import SCENE_DIR
 from epi_scatter.scene import load_scene
 from validation import metrics
 from validation.agreement import compare, light_core_mask, simple_scene
 from validation.ground_truth import volpath_integrator
-from validation.oracle import (_spot_weight, camera_rays, fibonacci_nearest, lattice_offsets,
+from validation.oracle import (_average, _spot_weight, camera_rays, fibonacci_nearest, lattice_offsets,
                                refine_flags, hg_phase, inscatter_brute_force,
                                mitsuba_shadow_epsilon, render_oracle, subpixel_offsets)
 
@@ -249,3 +250,24 @@ def test_agrees_with_volpath_high_spp():
     r = compare(mean, var, img.full, light_core_mask(setup))
     assert r["ztest_pass_rate"] >= 0.99, r
     assert abs(r["bias_percent_outside_core"]) < 4 * r["bias_percent_outside_core_sigma"] + 0.2, r
+
+
+def test_halo_cell_average_at_the_light_pixel():
+    """dense, the pixel the light projects into (110, 141 at 256^2): point samples of the
+    unbounded 1/beta halo depend on how close a sample falls to the light (measured: 35.5,
+    40.8, 152, 39.8, 38.8 for 16, 64, 256, 1024, 4096 lattice points); with the cell average
+    for the sample whose cell holds the light they are 39.1, 38.5, 38.8, 38.9, 39.0."""
+    setup = load_scene(str(SCENE_DIR / "dense.xml"), res=256)
+    pix = np.array([110 * 256 + 141])
+    eps = mitsuba_shadow_epsilon()
+
+    def pixel(n, cells):
+        offs = lattice_offsets(fibonacci_nearest(n))
+        return _average(setup, 512, eps, pix, offs, "inscatter", None, 1 << 20,
+                               want_residual=False, halo_cells=cells)[0][0].mean()
+    fine = pixel(4096, True)
+    for n in (64, 256, 1024):
+        assert abs(pixel(n, True) / fine - 1) < 0.02
+    assert pixel(256, False) > 2 * fine          # a lattice point almost on the light
+    with pytest.raises(ValueError, match="halo"):
+        render_oracle(setup, halo="disk")

@@ -168,8 +168,12 @@ def _spot_weight(light, cos_axis):
 
 
 def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True,
-           shadow_epsilon=0.0):
-    """In-scatter and surface radiance (lists of 3 Float64 arrays) of the rays ``ray``."""
+           shadow_epsilon=0.0, halo_radius=None):
+    """In-scatter and surface radiance (lists of 3 Float64 arrays) of the rays ``ray``.
+
+    ``halo_radius`` (per ray, radians; None: point samples): a ray that passes within it of
+    the light stands for its whole sample cell, approximated by a disk of that radius, so its
+    halo factor ``1 / sin(beta)`` takes the disk average ``2 / radius``."""
     scene, light, med = setup.scene, setup.light, setup.medium
     F64, V3d = mi.Float64, mi.Vector3d
     Lp = [float(v) for v in light.position]
@@ -247,7 +251,10 @@ def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True
     state = (dr.zeros(mi.UInt32, dr.width(D)), zero, F64(zero), F64(zero))
     _, a0, a1, a2 = dr.while_loop(state, lambda j, *_: j < n_steps, body,
                                   label="oracle_inscatter")
-    scale = dg / (D * sin_b)
+    halo = 1.0 / sin_b
+    if halo_radius is not None:
+        halo = dr.select(beta < halo_radius, 2.0 / halo_radius, halo)
+    scale = dg * halo / D
     inscatter = [acc * (sig_s[c] * I[c]) * scale for c, acc in enumerate((a0, a1, a2))]
     return inscatter, surface
 
@@ -255,7 +262,8 @@ def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True
 def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
                   surface_subpixels: int | None = None, refine: int = 1,
                   refine_tol: float = REFINE_TOL, shadow_epsilon: float | None = None,
-                  progress: bool = False, max_lanes: int = MAX_LANES) -> OracleImages:
+                  progress: bool = False, max_lanes: int = MAX_LANES,
+                  halo: str = "point") -> OracleImages:
     """Oracle images of ``setup``.
 
     ``subpixels = n``: the in-scatter of a pixel is the average over an ``n x n`` grid of
@@ -268,7 +276,12 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
     lattice of about ``(n r)^2`` points (``lattice_offsets``, ``fibonacci_nearest``: rows and
     columns resolved to ``1 / N`` instead of ``1 / (n r)``, so that an edge along a pixel row,
     common in these scenes, is not missed between grid rows). Deterministic.
+    ``halo = "cell"`` (sub-pixel renders): the sample whose ray passes within its cell's radius
+    of the light carries the cell average of the light's ``1 / beta`` halo instead of its point
+    value, which is unbounded (``_trace``); "point": every sample is a point value.
     """
+    if halo not in ("point", "cell"):
+        raise ValueError(f"halo must be 'point' or 'cell', got {halo!r}")
     n_surf = subpixels if surface_subpixels is None else surface_subpixels
     for name, val in (("steps", steps), ("subpixels", subpixels), ("refine", refine),
                       ("surface_subpixels", n_surf)):
@@ -287,7 +300,7 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
     images, refined = {}, {}
     for term, n in (("surface", n_surf), ("inscatter", subpixels)):
         img, resid, slope = _average(setup, steps, eps, pixels, subpixel_offsets(n), term,
-                                     bar, max_lanes)
+                                     bar, max_lanes, halo_cells=halo == "cell")
         refined[term] = 0
         if refine > 1:
             flag = refine_flags(img.reshape(H, W, 3), resid.reshape(H, W, 3),
@@ -297,7 +310,7 @@ def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int 
             if sel.size:
                 offs = lattice_offsets(fibonacci_nearest((n * refine) ** 2))
                 img[sel] = _average(setup, steps, eps, sel, offs, term, bar, max_lanes,
-                                    want_residual=False)[0]
+                                    want_residual=False, halo_cells=halo == "cell")[0]
         images[term] = img.reshape(H, W, 3)
     if bar is not None:
         bar.close()
@@ -337,7 +350,8 @@ def refine_flags(img, resid, slope, tol):
     return flag
 
 
-def _average(setup, steps, eps, pixels, offsets, term, bar, max_lanes, want_residual=True):
+def _average(setup, steps, eps, pixels, offsets, term, bar, max_lanes, want_residual=True,
+             halo_cells=False):
     """Mean over the sub-pixel points ``offsets`` of one term ("surface" or "inscatter") for the
     flat pixel indices ``pixels``, the largest deviation of the sub-samples from their
     least-squares plane (the midpoint rule's blind spot), each (len(pixels), 3), and that
@@ -354,7 +368,14 @@ def _average(setup, steps, eps, pixels, offsets, term, bar, max_lanes, want_resi
         m = len(pix)
         lane_off = np.tile(offs, (m, 1))
         ray = camera_rays(setup, np.repeat(pix, n_sub), lane_off[:, 0], lane_off[:, 1])
-        ins, srf = _trace(setup, ray, steps, term == "surface", term == "inscatter", eps)
+        radius = None
+        if halo_cells and n_sub > 1:             # cell of n_sub samples in a pixel, as a disk
+            cam = setup.camera
+            side = 2 * math.tan(math.radians(cam.fov_x) / 2) / cam.width   # at the film centre
+            fwd = mi.Vector3f(*(float(v) for v in cam.to_world[:3, 2]))
+            cz = dr.dot(dr.normalize(ray.d), fwd)
+            radius = mi.Float64(side * dr.square(cz) / math.sqrt(math.pi * n_sub))
+        ins, srf = _trace(setup, ray, steps, term == "surface", term == "inscatter", eps, radius)
         res = srf if term == "surface" else ins
         dr.eval(res)
         vals = np.stack([_np(c, m * n_sub) for c in res], -1).reshape(m, n_sub, 3)
