@@ -112,6 +112,9 @@ def test_tiny_sweep_end_to_end(tmp_path):
     assert "depth" in doc["scaling_summary"]["resolution"]
     md = (tmp_path / "bench.md").read_text()
     assert "Peer time / our time" in md and "Scaling" in md
+    (tmp_path / "bench.md").unlink()                       # the report again from the JSON
+    assert bench.main(["report", str(tmp_path / "bench.json")]) == 0
+    assert (tmp_path / "bench.md").read_text() == md
 
 
 def test_bad_input_fails_before_writing(tmp_path, capsys):

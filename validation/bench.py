@@ -67,6 +67,9 @@ OURS = "epipolar"
 LEVELS = (1e-4, 1e-3)
 TERMS = ("inscatter", "full")
 REPEAT_BUDGET_S = 8.0
+THIN_SHAFTS = ("shafts_point", "colonnade")   # the scenes with many thin shafts
+#: the issue's targets: peer -> least ratio (thin-shaft scenes: the second value)
+TARGETS = {"raymarch equiangular": (1.0, 3.0), "volpath": (1000.0, 1000.0)}
 MARK = "BENCH_ROW "
 
 
@@ -83,22 +86,22 @@ def _points(ours, scan, equi, uni, spp, oracle):
 
 LADDER = [{"slice_spacing": s, "gamma_samples": g}
           for s, g in ((8.0, 64), (4.0, 128), (2.0, 256), (1.0, 512), (1.0, 1024), (0.5, 2048))]
+COARSE = [{"slice_spacing": 16.0, "gamma_samples": 32}, {"slice_spacing": 16.0, "gamma_samples": 32,
+          "rank": 1}, {"slice_spacing": 8.0, "gamma_samples": 64, "rank": 1}]   # towards 1e-3
 MODES = {
     "full": {
         "scenes": ["shafts_point", "facing_light", "spot_window", "colonnade"],
         "res": 256, "repeats": 3,
         "points": _points(
-            LADDER + [{"gamma_samples": 2048},
-                      {"rank": 1}, {"rank": 2}, {"rank": 8},
-                      {"rectification": "resample", "shadow_map_size": 512},
-                      {"rectification": "resample", "shadow_map_size": 1024},
-                      {"rectification": "resample", "shadow_map_size": 2048},
-                      {"slice_interpolation": "nearest"}],
+            COARSE + LADDER + [{"gamma_samples": 2048}, {"rank": 1}, {"rank": 2}, {"rank": 8},
+                               {"rectification": "resample", "shadow_map_size": 512},
+                               {"rectification": "resample", "shadow_map_size": 1024},
+                               {"slice_interpolation": "nearest"}],
             LADDER[1:5],
             [(8, 256), (16, 256), (16, 512), (32, 512), (64, 512), (64, 1024), (128, 1024),
-             (256, 1024), (512, 1024), (256, 2048), (512, 2048)],
+             (256, 1024), (512, 1024), (512, 2048)],
             [(16, 512), (64, 512), (64, 1024), (256, 1024), (1024, 1024)],
-            [1, 4, 16, 64, 256], [64, 256, 1024]),
+            [1, 4, 16, 64, 256], [64, 256]),
         "scaling": {"scene": "shafts_point", "res": [256, 512, 1024], "repeats": 5,
                     "slice_res": 512, "slice_spacing": [2.0, 1.0, 0.5]},
     },
@@ -361,7 +364,7 @@ def scaling_summary(rows) -> dict:
         sel = sorted((r for r in rows if r["sweep"] == key), key=work)
         if len(sel) < 2:
             continue
-        stages = [k for k in sel[0]["stages_ms"]]
+        stages = [k for k in sel[0]["stages_ms"] if all(k in r["stages_ms"] for r in sel)]
         out[key] = {k: growth_exponent([work(r) for r in sel],
                                        [max(r["stages_ms"][k], 1e-3) for r in sel])
                     for k in stages}
@@ -384,6 +387,7 @@ def _atomic(path, write):
     os.close(fd)
     try:
         write(tmp)
+        os.chmod(tmp, 0o644)                                # mkstemp's 0600 is for secrets
         os.replace(tmp, path)
     except BaseException:
         os.remove(tmp)
@@ -430,6 +434,29 @@ def _fmt_ratio(r) -> str:
     return f"out of range ({op} {v:.3g}x: {b['why']})"
 
 
+def target_lines(doc) -> list[str]:
+    """Each target of ``TARGETS`` (in-scatter, both levels) and of the frame time: met, missed
+    (by how much), or undecided (out of range and no bound that decides it)."""
+    out = []
+    for s, terms in doc["ratios"].items():
+        for peer, (need, thin) in TARGETS.items():
+            goal = thin if s in THIN_SHAFTS else need
+            for lv, r in terms["inscatter"].get(peer, {}).items():
+                b = r.get("bound") or {}
+                if r["ratio"] is not None:
+                    verdict = ("met" if r["ratio"] >= goal else
+                               f"missed (ours {goal / r['ratio']:.2g}x too slow)")
+                    got = f"{r['ratio']:.3g}x"
+                elif "ratio_at_least" in b and b["ratio_at_least"] >= goal:
+                    verdict, got = "met (bound)", f">= {b['ratio_at_least']:.3g}x"
+                elif "ratio_at_most" in b and b["ratio_at_most"] < goal:
+                    verdict, got = "missed (bound)", f"<= {b['ratio_at_most']:.3g}x"
+                else:
+                    verdict, got = "undecided (out of range)", _fmt_ratio(r)
+                out.append(f"| {s} | {peer} | {lv} | >= {goal:g}x | {got} | {verdict} |")
+    return out
+
+
 def _write(path, text):
     with open(path, "w") as f:
         f.write(text)
@@ -437,6 +464,7 @@ def _write(path, text):
 
 def markdown(doc) -> str:
     rows, cfg = doc["rows"], doc["config"]
+    stages = list(dict.fromkeys(k for r in doc["scaling"] for k in r["stages_ms"]))
     prov = doc["provenance"]
     ls = ["# Run time against error: ours beside the peers", "",
           f"Produced by `{doc['command']}` (mode {doc['mode']}, {cfg['res']}x{cfg['res']}, commit "
@@ -454,6 +482,16 @@ def markdown(doc) -> str:
     for s, terms in doc["ratios"].items():
         for m, lv in terms["full"].items():
             ls.append(f"| {s} | {m} | {_fmt_ratio(lv['0.0001'])} | {_fmt_ratio(lv['0.001'])} |")
+    ls += ["", "## Targets (in-scatter relMSE; not enforced by tests)", "",
+           "| scene | peer | level | target | measured | verdict |", "|---|---|---|---|---|---|"]
+    ls += target_lines(doc)
+    ls += ["", "## Where our time goes (default settings, median ms per stage)", "",
+           "| scene | " + " | ".join(stages) + " |", "|---|" + "---|" * len(stages)]
+    from epi_scatter import Settings
+    for r in rows:
+        if r["method"] == OURS and Settings(**r["params"]) == Settings():
+            ls.append(f"| {r['scene']} | " + " | ".join(
+                f"{r['stages_ms'][k]:.1f}" if k in r["stages_ms"] else "-" for k in stages) + " |")
     ls += ["", "## Every point", "",
            "| scene | method | knob | ms (in-scatter / full) | in-scatter relMSE | FLIP | "
            "full relMSE | FLIP | peak RSS MB | Dr.Jit peak MB | stages ms |",
@@ -471,12 +509,14 @@ def markdown(doc) -> str:
     ls += ["", "Baseline RSS of a process that only loads the scene: " + ", ".join(
         f"{r['scene']} {r['peak_rss_mb']:.0f} MB" for r in doc["baselines"]) + ".", "",
            "## Scaling (ours, default settings)", "",
-           f"Scene {cfg['scaling']['scene']}; median ms per stage.", "",
-           "| res | slices | " + " | ".join(doc["scaling"][0]["stages_ms"]) + " |",
-           "|---|---|" + "---|" * len(doc["scaling"][0]["stages_ms"])]
+           f"Scene {cfg['scaling']['scene']}; median ms per stage (-: stage not run).", "",
+           "| sweep | res | slice spacing | slices | " + " | ".join(stages) + " |",
+           "|---|---|---|---|" + "---|" * len(stages)]
     for r in doc["scaling"]:
-        ls.append(f"| {r['res']}x{r['res']} | {r['slices']} | "
-                  + " | ".join(f"{v:.1f}" for v in r["stages_ms"].values()) + " |")
+        ls.append(f"| {r['sweep']} | {r['res']}x{r['res']} | "
+                  f"{r['params'].get('slice_spacing', 'default')} | {r['slices']} | "
+                  + " | ".join(f"{r['stages_ms'][k]:.1f}" if k in r["stages_ms"] else "-"
+                               for k in stages) + " |")
     sm = doc["scaling_summary"]
     for key, what in (("resolution", "pixels"), ("slices", "slices")):
         if key in sm:
@@ -511,6 +551,8 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
     rows, baselines, scaling = [], [], []
     with tempfile.TemporaryDirectory() as cache:
         jobs = [(s, m, p) for s in cfg["scenes"] for m, p in cfg["points"]]
+        # interleaved (fixed seed): a stretch of load from other jobs hits every method alike
+        jobs = [jobs[i] for i in np.random.default_rng(1).permutation(len(jobs))]
         refs = {s: references(s, cfg["res"], cache) for s in cfg["scenes"]}
         for s in cfg["scenes"]:
             baselines.append(run_point({"scene": s, "res": cfg["res"], "method": "baseline",
@@ -518,6 +560,9 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
         for s, m, p in tqdm(jobs, desc="bench points", disable=not progress):
             rows.append(run_point({"scene": s, "res": cfg["res"], "method": m, "params": p,
                                    "repeats": cfg["repeats"], "references": refs[s]}))
+    order = {(s, m, json.dumps(p)): i for i, (s, (m, p)) in enumerate(
+        (s, pt) for s in cfg["scenes"] for pt in cfg["points"])}
+    rows.sort(key=lambda r: order[(r["scene"], r["method"], json.dumps(r["params"]))])
     sc = cfg["scaling"]
     specs = [("resolution", r, {}) for r in sc["res"]]
     specs += [("slices", sc["slice_res"], {"slice_spacing": v}) for v in sc["slice_spacing"]]
@@ -535,9 +580,7 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
            "scaling_summary": scaling_summary(scaling),
            "seconds": round(time.perf_counter() - t_start, 1)}
     _atomic(os.path.join(output, "bench.json"), lambda p: _write(p, json.dumps(doc, indent=1)))
-    _atomic(os.path.join(output, "bench.md"), lambda p: _write(p, markdown(doc)))
-    for s in cfg["scenes"]:
-        plot(rows, s, os.path.join(output, f"{s}.png"))
+    write_report(doc, output)
     return doc
 
 
@@ -556,6 +599,13 @@ def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
             "settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance()}
 
 
+def write_report(doc, output):
+    """bench.md and the PNGs of a sweep's ``doc`` into ``output`` (also from a saved JSON)."""
+    _atomic(os.path.join(output, "bench.md"), lambda p: _write(p, markdown(doc)))
+    for s in doc["config"]["scenes"]:
+        plot(doc["rows"], s, os.path.join(output, f"{s}.png"))
+
+
 def _print_ratios(doc):
     for s, terms in doc["ratios"].items():
         for m, lv in terms["inscatter"].items():
@@ -571,6 +621,8 @@ def main(argv=None) -> int:
     p.add_argument("--mode", default="full", choices=sorted(MODES))
     p.add_argument("-o", "--output", default=os.path.join(ROOT, "reports", "bench"),
                    help="output folder (bench.json, bench.md, <scene>.png)")
+    p = sub.add_parser("report", help="rewrite bench.md and the PNGs from a sweep's bench.json")
+    p.add_argument("json", help="bench.json of a sweep (outputs go next to it)")
     p = sub.add_parser("frame", help="warm stage times of one frame")
     p.add_argument("--scene", default="shafts_point")
     p.add_argument("--res", type=int, default=512)
@@ -583,6 +635,9 @@ def main(argv=None) -> int:
     try:
         if args.command == "point":
             print(MARK + json.dumps(measure(json.loads(args.spec))), flush=True)
+        elif args.command == "report":
+            with open(args.json) as f:
+                write_report(json.load(f), os.path.dirname(os.path.abspath(args.json)))
         elif args.command == "sweep":
             doc = sweep(args.mode, os.path.abspath(args.output))
             _print_ratios(doc)
