@@ -11,8 +11,8 @@ exact projections of the kernel on the kept singular vectors, sampled finely:
 so that ``Int_ga^gb k dgamma ~ (pi - beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))``.
 Per colour channel when sigma_t is chromatic; one channel for a grey medium.
 
-Skips (``build_tables`` arguments): ``u_max < 1`` samples only the u range the visible points
-need; ``tolerance`` keeps, per channel, the smallest rank ``r_c <= rank`` that leaves every
+Skips (``build_tables`` arguments): ``u_range`` samples only the u range the visible points
+need (``G`` then starts at ``u_min``); ``tolerance`` keeps, per channel, the smallest rank ``r_c <= rank`` that leaves every
 beta row of the kernel grid within that relative L2 error (``kept_rank``); an unattenuated isotropic kernel (sigma_t D = 0) is exactly rank 1,
 ``A = 1 / (4 pi)``, ``G(u) = u``, and needs no SVD.
 """
@@ -60,12 +60,13 @@ def kernel(beta, u, sigma_t_D: float, g: float):
 class LowRankTables:
     """Tables for ``C`` channels and rank ``r`` (numpy float64)."""
     A: np.ndarray              # (C, r, n_beta): A_m(beta) on beta0 + i * dbeta
-    G: np.ndarray              # (C, r, n_u): G_m(u) on u = u_max * j / (n_u - 1)
+    G: np.ndarray              # (C, r, n_u): G_m(u) on u = u_min + (u_max - u_min) j / (n_u - 1)
     singular_values: np.ndarray  # (C, K) all singular values of the grid, descending
     ranks: tuple               # kept rank per channel (A, G are zero beyond it)
     beta0: float
     dbeta: float
-    u_max: float = 1.0         # the tables cover u in [0, u_max]
+    u_min: float = 0.0         # the tables cover u in [u_min, u_max]
+    u_max: float = 1.0
     exact: str | None = None   # why the tables are exact without an SVD (closed form), if so
 
     @property
@@ -93,26 +94,27 @@ def kept_rank(M: np.ndarray, U: np.ndarray, s: np.ndarray, Vt: np.ndarray, rank:
 
 @threadpool_limits.wrap(limits=1)   # BLAS threads on 64x64 only fight Dr.Jit's thread pool
 def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: int = 4,
-                 fine=1024, tolerance: float = 0.0, u_max: float = 1.0) -> LowRankTables:
-    """SVD tables over ``beta_range`` x ``[0, u_max]`` for each distinct channel of ``sigma_t``
+                 fine=1024, tolerance: float = 0.0, u_range=(0.0, 1.0)) -> LowRankTables:
+    """SVD tables over ``beta_range`` x ``u_range`` for each distinct channel of ``sigma_t``
     (see module; ``tolerance = 0`` keeps ``rank`` in every channel)."""
     kb, ku = grid
     if not 1 <= rank <= min(kb, ku):
         raise ValueError(f"rank must be in 1..{min(kb, ku)} (the kernel grid size), got {rank}")
-    if not 0.0 < u_max <= 1.0:
-        raise ValueError(f"u_max must be in (0, 1], got {u_max}")
+    u_min, u_max = (float(v) for v in u_range)
+    if not 0.0 <= u_min < u_max <= 1.0:
+        raise ValueError(f"u_range must satisfy 0 <= u_min < u_max <= 1, got {tuple(u_range)}")
     b_lo, b_hi = beta_range
     dbeta = (b_hi - b_lo) / (fine - 1)
     sigma_t = np.asarray(sigma_t, np.float64)
     channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
-    u_f = np.linspace(0.0, u_max, fine)
+    u_f = np.linspace(u_min, u_max, fine)
     if g == 0 and np.all(channels * D == 0):
         A = np.full((1, 1, fine), 1.0 / (4.0 * math.pi))
         s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
-        return LowRankTables(A, u_f[None, None, :].copy(), s, (1,), b_lo, dbeta, u_max,
+        return LowRankTables(A, u_f[None, None, :].copy(), s, (1,), b_lo, dbeta, u_min, u_max,
                              "sigma_t D = 0 and isotropic phase: k = 1 / (4 pi)")
     beta = np.linspace(b_lo, b_hi, kb)
-    u = (np.arange(ku) + 0.5) / ku * u_max
+    u = u_min + (np.arange(ku) + 0.5) / ku * (u_max - u_min)
     beta_f = np.linspace(b_lo, b_hi, fine)
     grid, rows, cols = (kernel_parts(b[:, None], x[None, :], g)
                         for b, x in ((beta, u), (beta_f, u), (beta, u_f)))
@@ -131,4 +133,4 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
         A.append(a), G.append(gm), S.append(s), ranks.append(r)
     top = max(ranks)
     return LowRankTables(np.array(A)[:, :top], np.array(G)[:, :top], np.array(S), tuple(ranks),
-                         b_lo, dbeta, u_max)
+                         b_lo, dbeta, u_min, u_max)

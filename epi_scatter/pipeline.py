@@ -20,6 +20,7 @@ from .scene import SceneSetup, load_scene, vec3
 from .shadow_map import render_shadow_map
 
 RECTIFICATION_MODES = ("trace", "resample")
+U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
 AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
 SLICE_INTERPOLATION = ("linear", "nearest")
 
@@ -213,14 +214,19 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         gamma_full = math.pi - slices.beta_range[0]
         # Screen coverage: gamma and u only as far as the farthest visible point.
         gamma_need = float(dr.max(gamma_max)[0])
-        u_need = float(dr.max(gamma_max / dr.maximum(dr.pi - beta, 1e-7))[0])
+        span = dr.maximum(dr.pi - beta, 1e-7)
         n_gamma, gamma_range = _gamma_samples(settings, gamma_need, gamma_full, skips)
-        u_max = min(1.0, u_need * (1 + 1e-4) + 1e-6) if skips else 1.0
+        u_range = (0.0, 1.0)
+        if skips:   # u = gamma / (pi - beta) of the visible segments, 1e-4 margin
+            lo = float(dr.min(gamma_min / span)[0]) * (1 - 1e-4) - 1e-6
+            hi = float(dr.max(gamma_max / span)[0]) * (1 + 1e-4) + 1e-6
+            u_range = (lo if lo >= U_TRIM else 0.0, hi if hi <= 1 - U_TRIM else 1.0)
         if n_gamma < settings.gamma_samples:
             skipped["gamma samples"] = (f"{n_gamma} of {settings.gamma_samples}: the farthest "
                                         f"visible point is at gamma {gamma_need:.4f} rad")
-        if u_max < 1.0:
-            skipped["table range"] = f"u = gamma / (pi - beta) only up to {u_max:.4f}"
+        if u_range != (0.0, 1.0):
+            skipped["table range"] = ("u = gamma / (pi - beta) only over the visible "
+                                      f"[{u_range[0]:.4g}, {u_range[1]:.4g}]")
         occluders = not (skips and len(setup.scene.shapes()) == 0)
         point_free = not occluders and light.kind == "point" and settings.traversal == "tree"
         if not occluders:
@@ -262,7 +268,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             skipped["attenuation"] = (f"sigma_t (t + r) <= {np.max(med.sigma_t) * (2 * far + frame.D):.2g}"
                                       f" <= table_tolerance {tol:g}: attenuation-free closed form")
         args = (tuple(sigma_t), frame.D, med.g, slices.beta_range, settings.kernel_grid,
-                settings.rank, settings.table_samples, tol, u_max)
+                settings.rank, settings.table_samples, tol, u_range)
         build = lambda: build_tables(*args)   # noqa: E731
         tables, hit = (build(), False) if cache is None else cache.get("lowrank", args, build)
         if hit:

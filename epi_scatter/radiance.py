@@ -90,10 +90,11 @@ def _accumulator(tables: LowRankTables, beta):
     C, r = tables.channels, tables.rank
     nu = tables.G.shape[2]
     G, blocks = _packed(tables.G)
-    scale = (nu - 1) / tables.u_max / dr.maximum(dr.pi - beta, 1e-7)
+    cells = (nu - 1) / (tables.u_max - tables.u_min)
+    inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
 
     def accumulate(acc, gamma, coeff, active):
-        x = dr.clip(gamma * scale, 0.0, nu - 1.0)
+        x = dr.clip((gamma * inv_span - tables.u_min) * cells, 0.0, nu - 1.0)
         i = mi.UInt32(dr.minimum(dr.floor(x), nu - 2.0))
         f = x - mi.Float(i)
         out = list(acc)

@@ -28,7 +28,7 @@ def table_integral(T, c, beta, ua, ub):
     """Int_ua^ub k du from the tables, with the same linear interpolation as the radiance
     stage: sum_m A_m(beta) (G_m(ub) - G_m(ua))."""
     bgrid = T.beta0 + np.arange(T.A.shape[2]) * T.dbeta
-    ugrid = np.linspace(0, T.u_max, T.G.shape[2])
+    ugrid = np.linspace(T.u_min, T.u_max, T.G.shape[2])
     return sum(np.interp(beta, bgrid, T.A[c, m])
                * (np.interp(ub, ugrid, T.G[c, m]) - np.interp(ua, ugrid, T.G[c, m]))
                for m in range(T.rank))
@@ -236,21 +236,22 @@ def test_u_range_of_the_visible_points(rng):
     beta, ua, ub = random_intervals(rng, br)
     ua, ub = 0.6 * ua, 0.6 * ub
     ref = quad_u(beta, ua, ub, sigma_t * D, g)
-    part = median_rel(table_integral(build_tables([sigma_t] * 3, D, g, br, u_max=0.6), 0,
+    part = median_rel(table_integral(build_tables([sigma_t] * 3, D, g, br, u_range=(0.0, 0.6)), 0,
                                      beta, ua, ub), ref)
     full = median_rel(table_integral(build_tables([sigma_t] * 3, D, g, br), 0, beta, ua, ub), ref)
     assert part <= 1e-2 * full and part <= 1e-6, (part, full)
-    with pytest.raises(ValueError, match="u_max"):
-        build_tables([0.1] * 3, 5.0, 0.0, br, u_max=0.0)
+    for bad in ((0.0, 0.0), (0.5, 0.4), (-0.1, 0.5), (0.0, 1.5)):
+        with pytest.raises(ValueError, match="u_range"):
+            build_tables([0.1] * 3, 5.0, 0.0, br, u_range=bad)
 
 
 def test_unattenuated_isotropic_closed_form(rng):
     """sigma_t = 0, g = 0: k = 1 / (4 pi) everywhere, so Int_ua^ub k du = (ub - ua) / (4 pi)
     exactly, with rank 1 and no SVD."""
-    T = build_tables([0.0] * 3, 5.0, 0.0, (0.0, 1.0), u_max=0.8)
+    T = build_tables([0.0] * 3, 5.0, 0.0, (0.0, 1.0), u_range=(0.1, 0.8))
     assert T.exact and T.ranks == (1,)
     beta, ua, ub = random_intervals(rng, (0.0, 1.0))
-    ua, ub = 0.8 * ua, 0.8 * ub
+    ua, ub = 0.1 + 0.7 * ua, 0.1 + 0.7 * ub
     np.testing.assert_allclose(table_integral(T, 0, beta, ua, ub), (ub - ua) / (4 * math.pi),
                                rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(quad_u(beta, ua, ub, 0.0, 0.0), (ub - ua) / (4 * math.pi), rtol=1e-12)
