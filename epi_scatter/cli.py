@@ -67,6 +67,8 @@ def _print_timings(result) -> None:
     print("time per stage (ms): " + ", ".join(f"{k} {v * 1e3:.1f}" for k, v in result.timings.items()))
     for k, why in result.skipped.items():
         print(f"skipped {k}: {why}")
+    for k, what in result.warnings.items():
+        print(f"warning, {k}: {what}", file=sys.stderr)
 
 
 def cmd_demo(args) -> int:

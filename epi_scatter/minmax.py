@@ -194,3 +194,38 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
     walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths)
     dr.eval(walk)                # one launch: the loop would otherwise rerun for each output
     return walk
+
+
+def corrupt_slices(rect: Rectified, tree: MinMaxTree | None) -> mi.Bool:
+    """Per slice: True where the rectified map or the tree holds what no valid input gives.
+
+    Rectified: ``B`` NaN, finite outside ``[0, pi]``, or ``-inf`` where no spot weight is 0.
+    Tree (``build_tree``'s invariants): a node that is not the (min, max) of its two children,
+    or a leaf that is not its sample (``(-inf, inf)`` for a spot ramp) -- NaN, ``min > max``
+    and values changed after the build all break one of these.
+    """
+    S, n = rect.n_slices, rect.n_gamma
+    B = rect.B
+    bad = dr.isnan(B) | (dr.isfinite(B) & ((B < 0) | (B > dr.pi)))
+    bad |= (B == -dr.inf) & (True if rect.weight is None else rect.weight > 0)
+    flag = dr.zeros(mi.UInt32, S)
+    row = dr.arange(mi.UInt32, S * n) // n
+    dr.scatter_reduce(dr.ReduceOp.Add, flag, mi.UInt32(bad), row)
+    if tree is not None:
+        idx = dr.arange(mi.UInt32, S * 2 * n)
+        s, k = idx // (2 * n), idx % (2 * n)
+        leaf = k >= n
+        lo, hi = dr.gather(mi.Array2f, tree.nodes, idx)
+        c0 = dr.gather(mi.Array2f, tree.nodes, s * (2 * n) + 2 * k, ~leaf & (k > 0))
+        c1 = dr.gather(mi.Array2f, tree.nodes, s * (2 * n) + 2 * k + 1, ~leaf & (k > 0))
+        b = dr.gather(mi.Float, B, s * n + k - n, leaf)
+        want_lo, want_hi = b, b
+        if rect.weight is not None:
+            w = dr.gather(mi.Float, rect.weight, s * n + k - n, leaf)
+            ramp = (w > 0) & (w < 1)
+            want_lo, want_hi = dr.select(ramp, -dr.inf, b), dr.select(ramp, dr.inf, b)
+        want_lo = dr.select(leaf, want_lo, dr.minimum(c0[0], c1[0]))
+        want_hi = dr.select(leaf, want_hi, dr.maximum(c0[1], c1[1]))
+        wrong = (k > 0) & ~((lo == want_lo) & (hi == want_hi))
+        dr.scatter_reduce(dr.ReduceOp.Add, flag, mi.UInt32(wrong), s)
+    return flag > 0

@@ -13,7 +13,7 @@ import numpy as np
 from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .lowrank import build_tables
-from .minmax import build_tree
+from .minmax import build_tree, corrupt_slices
 from .radiance import WALKERS, inscatter_at_light, integrate
 from .rectify import rectify
 from .scene import SceneSetup, load_scene, vec3
@@ -42,6 +42,7 @@ class Settings:
     surface_refine: int = 4            # subpixels > 1: m x m surface samples per cell at edges
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
     table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
+    validate: bool = True              # check the rectified map and trees; report rays on bad data
     skips: bool = True                 # skip what the scene does not need (False: run everything)
 
     def __post_init__(self):
@@ -79,13 +80,14 @@ class Result:
     ``image``, ``inscatter``, ``surface``: numpy HxWx3 float32 linear radiance.
     ``stages``: numpy tensors of every stage. Per camera ray (HxW, or HxWxN for N subpixel
     rays; x3 for colours): depth, surface, beta, alpha, gamma_min, gamma_max, slice,
-    intervals (lit runs), iterations (tree nodes visited), unfinished. Per slice:
+    intervals (lit runs), iterations (tree nodes visited), unfinished, corrupt (read a slice
+    with invalid data, ``minmax.corrupt_slices``; with ``Settings.validate``). Per slice:
     rectified (S x n, radians), minmax_min / minmax_max (S x 2n heap), alphas (S), and
     shadow_map (F x res x res) in resample mode. Tables: lowrank_A (C x r x n_beta),
     lowrank_G (C x r x n_u), singular_values (C x K).
     ``parts``: the stages' own result objects (Slices, Rectified, MinMaxTree, LowRankTables,
     ...), to call single stages again. ``timings``: seconds per stage (Dr.Jit synchronised).
-    ``skipped``: stages not run, with the reason.
+    ``skipped``: stages not run, with the reason. ``warnings``: what went wrong and where.
     """
     image: np.ndarray
     inscatter: np.ndarray
@@ -95,6 +97,7 @@ class Result:
     timings: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)
+    warnings: dict = field(default_factory=dict)
 
 
 class FrameCache:
@@ -167,13 +170,18 @@ def _gamma_samples(settings: Settings, gamma_need: float, gamma_full: float, ski
     return n, n * dg
 
 
+def _ray_slices(slices, alpha):
+    """The two slices around each ray (the nearest one is either)."""
+    c = mi.Int32(dr.floor(slices.coordinate(alpha)))
+    return slices.index(c), slices.index(c + 1)
+
+
 def _slice_gamma_limit(slices, alpha, gamma_max, gamma_range: float):
     """(per-slice largest gamma_max of the rays that read the slice, either of the two around a
     ray; fraction of ``[0, gamma_range]`` beyond it)."""
-    c = dr.floor(slices.coordinate(alpha))
     limit = dr.zeros(mi.Float, slices.count)
-    for i in (c, c + 1):
-        dr.scatter_reduce(dr.ReduceOp.Max, limit, gamma_max, slices.index(mi.Int32(i)))
+    for i in _ray_slices(slices, alpha):
+        dr.scatter_reduce(dr.ReduceOp.Max, limit, gamma_max, i)
     dr.eval(limit)
     return limit, 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1.0)))
 
@@ -190,7 +198,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     clock.lap("depth", rays.depth, rays.surface)
     n = settings.subpixels
     per_ray = {"depth": rays.depth, "surface": rays.surface}
-    stages, parts, skipped = {}, {"rays": rays}, {}
+    stages, parts, skipped, warnings = {}, {"rays": rays}, {}, {}
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
     frame = make_frame(cam.origin, light.position)
     near = float(mi.traverse(setup.scene.sensors()[0])["near_clip"])
@@ -261,6 +269,18 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             clock.lap("rectify", rect.B)
             tree = build_tree(rect, leaves_only=settings.traversal == "scan")
             clock.lap("minmax", tree.nodes)
+            if settings.validate:
+                bad = corrupt_slices(rect, tree if settings.traversal == "tree" else None)
+                i0, i1 = _ray_slices(slices, alpha)
+                corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
+                clock.lap("validate", corrupt)
+                per_ray["corrupt"] = corrupt
+                if dr.width(corrupt) and dr.any(corrupt)[0]:
+                    warnings["corrupt stage data"] = (
+                        f"{int(dr.count(corrupt)[0])} rays read one of {int(dr.count(bad)[0])} "
+                        "slices whose rectified map or tree holds invalid values (NaN, out of "
+                        "[0, pi], or a node that is not the min/max below it): their in-scatter "
+                        "is unreliable (stages['corrupt'])")
         sigma_t = med.sigma_t
         far = float(dr.max(rays.depth)[0])
         if skips and med.g == 0 and 0 < np.max(sigma_t) * (2 * far + frame.D) <= tol:
@@ -319,4 +339,4 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     ins_img = _pixels(inscatter, cam, n)
     clock.timings["total"] = sum(clock.timings.values())
     return Result(surface + ins_img, ins_img, surface, stages, parts, clock.timings,
-                  asdict(settings), skipped)
+                  asdict(settings), skipped, warnings)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import to_np
-from epi_scatter.minmax import MinMaxTree, build_tree, scan, traverse
+from epi_scatter.minmax import MinMaxTree, build_tree, corrupt_slices, scan, traverse
 from epi_scatter.rectify import Rectified
 
 
@@ -394,3 +394,48 @@ def test_scan_walk_has_the_fields_of_traverse(rng):
     assert np.array_equal(to_np(a.mixed) > 0, to_np(b.mixed) > 0)
     assert np.array_equal(to_np(a.lit_runs), to_np(b.lit_runs))
     assert to_np(b.finished).all()
+
+
+def _valid_B(rng, S, n):
+    B = random_B(rng, S, n)
+    return np.where(B == -np.inf, np.inf, B)            # point light: no -inf
+
+
+@pytest.mark.parametrize("where,value", [("B", np.nan), ("B", -0.5), ("B", 4.0), ("B", -np.inf),
+                                         ("node", np.nan), ("node", -1.0), ("node", np.inf),
+                                         ("leaf", 0.3), ("swap", None)])
+def test_corrupt_slices_flag_exactly_the_spoilt_slice(rng, where, value):
+    """Valid maps and trees are never flagged; one spoilt entry flags its slice and no other."""
+    S, n, bad = 6, 64, 4
+    B = _valid_B(rng, S, n)
+    rect = make_rect(B)
+    tree = build_tree(rect)
+    assert not np.any(to_np(corrupt_slices(rect, tree)))
+    if where == "B":
+        B2 = B.copy()
+        B2[bad, 17] = value
+        rect = make_rect(B2)                              # the tree stays the valid one
+    else:
+        nodes = to_np(tree.nodes).reshape(S, 2 * n, 2).copy()
+        if where == "node":
+            nodes[bad, 5, 0] = value                      # an internal node's min
+        elif where == "leaf":
+            nodes[bad, n + 9] = B[bad, 9] + value         # a leaf that is not its sample
+        else:
+            nodes[bad, 3] = nodes[bad, 3, ::-1]           # min and max exchanged
+        tree = MinMaxTree(mi.Float(nodes.ravel().astype(np.float32)), S, n)
+    flags = to_np(corrupt_slices(rect, tree))
+    assert list(np.nonzero(flags)[0]) == [bad], flags
+
+
+def test_corrupt_slices_accepts_spot_weights(rng):
+    """-inf where the spot weight is 0, and ramp leaves stored (-inf, inf), are valid."""
+    S, n = 3, 32
+    B = _valid_B(rng, S, n)
+    W = np.clip(rng.uniform(-0.5, 1.5, (S, n)), 0, 1)
+    B = np.where(W == 0, -np.inf, B)
+    rect = make_rect(B, W)
+    assert not np.any(to_np(corrupt_slices(rect, build_tree(rect))))
+    B[1, 4] = -np.inf
+    W[1, 4] = 0.5                                          # -inf with light: invalid
+    assert list(np.nonzero(to_np(corrupt_slices(make_rect(B, W), None)))[0]) == [1]

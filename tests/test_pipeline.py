@@ -425,3 +425,37 @@ def test_skips_disabled_runs_every_stage():
     r = render(load_scene(_scene("open_fog"), res=16), Settings(skips=False))
     assert set(r.skipped) == {"shadow_map"}                 # trace mode has no shadow map
     assert r.parts["lowrank"].ranks == (4,) and np.all(r.stages["iterations"] >= 1)
+
+
+# ------------------------------------------------------------------------------------------
+# Invalid stage data is reported (Settings.validate)
+# ------------------------------------------------------------------------------------------
+def test_rays_on_a_corrupt_slice_are_reported(monkeypatch):
+    """A NaN in one slice's tree: the image stays finite, the rays that read that slice (one of
+    the two around them) are flagged in stages['corrupt'] and counted in the warning."""
+    import epi_scatter.pipeline as P
+    from epi_scatter.minmax import MinMaxTree
+    setup = load_scene(_scene("shafts_point"), res=24)
+    bad = 40
+    build = P.build_tree
+
+    def spoilt(rect, **kw):
+        t = build(rect, **kw)
+        nodes = np.array(t.nodes)
+        nodes[2 * (bad * 2 * t.n_leaves + 3)] = np.nan
+        return MinMaxTree(mi.Float(nodes), t.n_slices, t.n_leaves)
+    monkeypatch.setattr(P, "build_tree", spoilt)
+    r = render(setup, Settings(gamma_samples=256))
+    assert np.all(np.isfinite(r.image)) and np.all(r.image >= 0)
+    c = np.floor(r.stages["slice"]).astype(int) % r.stages["alphas"].size
+    expect = (c == bad) | ((c + 1) % r.stages["alphas"].size == bad)
+    assert expect.any()
+    np.testing.assert_array_equal(r.stages["corrupt"], expect)
+    assert f"{int(expect.sum())} rays" in r.warnings["corrupt stage data"]
+    off = render(setup, Settings(gamma_samples=256, validate=False))
+    assert "corrupt" not in off.stages and not off.warnings
+
+
+def test_valid_renders_have_no_warnings():
+    r = render(load_scene(_scene("spot_window"), res=16), Settings(gamma_samples=256))
+    assert not r.warnings and not r.stages["corrupt"].any()
