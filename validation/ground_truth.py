@@ -81,7 +81,7 @@ REFERENCE_DIAGNOSTICS = {
 #: oracle settings of the references: (name, render_oracle keyword arguments)
 REFERENCE_ORACLES = (
     ("px", {"steps": 4096, "subpixels": 1}),
-    ("aa", {"steps": 512, "subpixels": 4, "surface_subpixels": 16, "refine": 4}),
+    ("aa", {"steps": 512, "subpixels": 4, "surface_subpixels": 16, "refine": 4, "halo": "cell"}),
 )
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
