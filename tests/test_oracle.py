@@ -271,3 +271,22 @@ def test_halo_cell_average_at_the_light_pixel():
     assert pixel(256, False) > 2 * fine          # a lattice point almost on the light
     with pytest.raises(ValueError, match="halo"):
         render_oracle(setup, halo="disk")
+
+
+def test_ray_pointing_exactly_away_from_the_light():
+    """beta = pi (light straight behind the camera, on the ray's axis): sin(beta + gamma) is
+    taken from the clamped sin(beta), so the quadrature stays finite and equals the numpy
+    quadrature in t (before, sin(pi + gamma) rounded to <= 0 and the pixel was inf)."""
+    from conftest import camera_dict, point_light, scene_dict, setup_of
+    from validation.oracle import _trace
+    setup = setup_of(scene_dict(camera_dict((0, 0, 0), (0, 0, 1), width=3, height=3,
+                                            sigma_t=0.2, far_clip=20.0),
+                                point_light((0, 0, -2), 10.0)))
+    ray = mi.Ray3f(mi.Point3f(0, 0, 0.01), mi.Vector3f(0, 0, 1), 20.0 - 0.01, 0.0, [])
+    ins, _ = _trace(setup, ray, 4096, want_surface=False)
+    got = np.array([np.asarray(c)[0] for c in ins])
+    med, lt = setup.medium, setup.light
+    ref = inscatter_brute_force((0, 0, 0.01), (0, 0, 1), 20.0 - 0.01, lt.position, lt.intensity,
+                                med.sigma_t, med.sigma_s)
+    assert np.all(np.isfinite(got))
+    np.testing.assert_allclose(got, ref, rtol=1e-5)

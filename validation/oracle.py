@@ -227,8 +227,9 @@ def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True
 
     def body(j, a0, a1, a2):
         gam = (F64(j) + 0.5) * dg
-        s_bg = dr.sin(beta + gam)
-        t = D * dr.sin(gam) / s_bg
+        s_g, c_g = dr.sin(gam), dr.cos(gam)
+        s_bg = sin_b * c_g + cos_b * s_g        # sin(beta + gamma) from the clamped sin(beta):
+        t = D * s_g / s_bg                      # stays > 0 at beta = pi (ray away from L)
         x = o + w * t
         d_l = D * sin_b / s_bg
         xf = mi.Point3f(x)
@@ -236,7 +237,7 @@ def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True
         df = dr.norm(to_l)
         vis = ~scene.ray_test(mi.Ray3f(xf, mi.Vector3f(to_l / df), df * (1.0 - SHADOW_SHORTEN),
                                          ray_time, ray_wav))
-        k = hg_phase(dr.cos(beta + gam), g)
+        k = hg_phase(cos_b * c_g - sin_b * s_g, g)
         if axis is not None:
             k *= _spot_weight(light, dr.dot(x - L64, axis) / d_l)
         k = dr.select(vis, k, 0.0)
