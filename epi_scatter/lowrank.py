@@ -29,6 +29,8 @@ BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
 
 def phase_hg(cos_theta, g: float):
     """Henyey-Greenstein phase function of the deviation angle (1/sr); g = 0 is isotropic."""
+    if g == 0:
+        return cos_theta * 0.0 + 1.0 / (4 * math.pi)        # no power to take
     return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
 
 
