@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 SCENE ?= mitsuba_scenes/shafts_point.xml
 
-.PHONY: setup demo test test-slow references agreement accuracy bench report
+.PHONY: setup demo test test-slow references agreement accuracy bench report skips
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml scripts/install_llvm.sh scripts/install_chromium.sh
@@ -38,3 +38,6 @@ bench: setup        # warm 512x512 frame; time against error of ours and the pee
 
 report: setup       # HTML report of every scene at 256x256, PNGs only: reports/report/index.html
 	$(VENV)/bin/epi-scatter report --res 256 --no-exr -o reports/report
+
+skips: setup        # time with and without the skips, per scene and for a camera sequence: reports/skips.md
+	$(PY) -m validation.skips -o reports/skips
