@@ -205,6 +205,8 @@ from hypothesis import HealthCheck, Phase, assume, given, settings as hsettings,
 from epi_scatter import stress  # noqa: E402
 
 FAST_SAMPLES = 1 << 12        # slices x gamma samples (cost of the fast slice)
+FAST_CASES = 36               # fixed cases of the default run (deterministic: seed FAST_SEED)
+FAST_SEED = 6
 # No shrinking: each example renders and runs the oracle (seconds); hypothesis spent > 5 min
 # shrinking one failure. The failing case is printed whole instead.
 NO_SHRINK = (Phase.explicit, Phase.reuse, Phase.generate)
@@ -217,24 +219,80 @@ def _unit(size_limit):
     return st.tuples(*([u] * 9 + [small, small] + [u] * (stress.N_UNIT - 11)))
 
 
+def _check_case(case, steps):
+    rec = stress.check_case(case, steps=steps)
+    rerun = f"rerun: stress.check_case(stress.{case!r}, steps={steps}) -> {rec}"
+    assert rec["finite"] and rec["non_negative"], rerun
+    assert rec["max_iterations"] <= rec["iteration_bound"] and rec["unfinished"] == 0, rerun
+    assert rec["relmse"] <= rec["bound"], rerun
+
+
 def _check(placement, u, steps=128, max_samples=FAST_SAMPLES):
     case = stress.case_from_unit(placement, u, max_samples)
-    # Outside the method (reported by the long mode, not asserted): see stress.known_failure.
+    # Labelled outside the method (reported by the long mode, not asserted): stress.known_failure.
     assume(stress.known_failure(case) is None)
-    rec = stress.check_case(case, steps=steps)
-    assert rec["finite"] and rec["non_negative"], rec
-    assert rec["max_iterations"] <= rec["iteration_bound"] and rec["unfinished"] == 0, rec
-    assert rec["relmse"] <= rec["bound"], rec
+    _check_case(case, steps)
 
 
-@hsettings(max_examples=150, deadline=None, derandomize=True, database=None,
-           phases=NO_SHRINK,
-           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much])
-@given(st.sampled_from(stress.PLACEMENTS), _unit(4 / 16))
-def test_random_cases_fast(placement, u):
-    """Images 1x1 .. 4x4, slices x gamma samples <= 4096, oracle with 128 steps: finite,
-    >= 0, walks within 2n, in-scatter relMSE within stress.error_bound."""
-    _check(placement, u)
+def _fast_cases():
+    """FAST_CASES cases of a fixed seed, every placement in turn, images 1x1 .. 4x4,
+    slices x gamma samples <= FAST_SAMPLES, none labelled by stress.known_failure."""
+    rng, cases = np.random.default_rng(FAST_SEED), []
+    while len(cases) < FAST_CASES:
+        u = rng.random(stress.N_UNIT)
+        u[9:11] *= 4 / 16
+        c = stress.case_from_unit(stress.PLACEMENTS[len(cases) % len(stress.PLACEMENTS)], u,
+                                  FAST_SAMPLES)
+        if stress.known_failure(c) is None:
+            cases.append(c)
+    return cases
+
+
+@pytest.mark.parametrize("case", _fast_cases(), ids=lambda c: c.placement)
+def test_random_cases_fast(case):
+    """Default run: fixed random cases (``_fast_cases``), oracle with 128 steps: finite,
+    >= 0, walks within 2n, in-scatter floored relMSE within stress.error_bound. A failure
+    prints the whole case and the line that reruns it."""
+    _check_case(case, steps=128)
+
+
+def test_floored_relmse():
+    """Where the reference is bright the floored relMSE is metrics.relmse; over a nearly black
+    reference (1e-36, unshadowed scale 1e-15) a 1e-18 leak counts as 1e-3 of the unshadowed
+    level (per pixel (1e-3)^2 / eps = 1e-4), a 10 % error of that level on every pixel as 1."""
+    rng = np.random.default_rng(0)
+    ref = rng.uniform(0.5, 1.5, (4, 4, 3))
+    test = ref * rng.uniform(0.9, 1.1, ref.shape)
+    assert stress.floored_relmse(ref, test, 0.1) == pytest.approx(metrics.relmse(ref, test), 1e-12)
+    dark = np.full((4, 4, 3), 1e-36)
+    assert metrics.relmse(dark, dark + 1e-18) > 1e30
+    assert stress.floored_relmse(dark, dark + 1e-18, 1e-15) == pytest.approx(1e-4, 1e-6)
+    assert stress.floored_relmse(dark, dark + 1e-16, 1e-15) == pytest.approx(1.0, 1e-6)
+
+
+def test_range_bound():
+    """Coarse visibility guarantees 0 <= ours <= 1.1 U only: every image in that range is
+    within range_bound, 1.2 U on the pixels the reference has in shadow is not."""
+    U = np.full((3, 3, 3), 2.0)
+    ref = U.copy()
+    ref[0] = 0.0                                 # one row in shadow
+    bound = stress.range_bound(ref, U, stress._scale(U))
+    for test in (np.zeros_like(U), 1.1 * U, ref):
+        assert stress.floored_relmse(ref, test, stress._scale(U)) <= bound
+    assert stress.floored_relmse(ref, np.where(ref == 0, 1.2 * U, ref), stress._scale(U)) > bound
+
+
+def test_nearly_black_reference_case():
+    """The case of reports/stress_summary (seed 0) whose raw relMSE was 1.1e37: the sphere
+    shadows nearly all in-scatter (oracle ~1e-36), ours leaks ~1e-18 at its silhouette with
+    52 slices, ~1e-3 of the unshadowed level. The checker calls it coarse (a visible segment
+    spans 2.5 gamma cells); the floored relMSE is within even the resolved bound 0.01
+    (measured 4.8e-4)."""
+    case = stress.Case("frustum", (0.5076, -1.523, -1.161), 4.634, 0.1592, 0.05433, 52, 256, 4,
+                       6, 6, True, "trace")
+    rec = stress.check_case(case, steps=256)
+    assert rec["relmse_raw"] > 1e20, rec
+    assert rec["ok"] and rec["relmse"] <= 0.01, rec
 
 
 @pytest.mark.slow
