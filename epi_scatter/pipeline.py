@@ -23,6 +23,7 @@ RECTIFICATION_MODES = ("trace", "resample")
 U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
 AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
 SLICE_INTERPOLATION = ("linear", "nearest")
+VALIDATE = ("map", "trees", "off")   # rectified map only (cheap), also the trees, nothing
 
 
 @dataclass(frozen=True)
@@ -42,7 +43,7 @@ class Settings:
     surface_refine: int = 4            # subpixels > 1: m x m surface samples per cell at edges
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
     table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
-    validate: bool = True              # check the rectified map and trees; report rays on bad data
+    validate: str = "map"              # report rays on invalid data: "map", "trees" (also), "off"
     skips: bool = True                 # skip what the scene does not need (False: run everything)
 
     def __post_init__(self):
@@ -71,6 +72,7 @@ class Settings:
              "must be an integer >= 1")
         need(self.traversal in WALKERS, "traversal", f"supported: {', '.join(WALKERS)}")
         need(0 <= self.table_tolerance < 1, "table_tolerance", "must be in [0, 1)")
+        need(self.validate in VALIDATE, "validate", f"supported: {', '.join(VALIDATE)}")
 
 
 @dataclass
@@ -81,7 +83,7 @@ class Result:
     ``stages``: numpy tensors of every stage. Per camera ray (HxW, or HxWxN for N subpixel
     rays; x3 for colours): depth, surface, beta, alpha, gamma_min, gamma_max, slice,
     intervals (lit runs), iterations (tree nodes visited), unfinished, corrupt (read a slice
-    with invalid data, ``minmax.corrupt_slices``; with ``Settings.validate``). Per slice:
+    with invalid data, ``minmax.corrupt_slices``; unless ``Settings.validate="off"``). Per slice:
     rectified (S x n, radians), minmax_min / minmax_max (S x 2n heap), alphas (S), and
     shadow_map (F x res x res) in resample mode. Tables: lowrank_A (C x r x n_beta),
     lowrank_G (C x r x n_u), singular_values (C x K).
@@ -269,8 +271,9 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             clock.lap("rectify", rect.B)
             tree = build_tree(rect, leaves_only=settings.traversal == "scan")
             clock.lap("minmax", tree.nodes)
-            if settings.validate:
-                bad = corrupt_slices(rect, tree if settings.traversal == "tree" else None)
+            if settings.validate != "off":    # the trees are built here: checked on request
+                check = settings.validate == "trees" and settings.traversal == "tree"
+                bad = corrupt_slices(rect, tree if check else None)
                 i0, i1 = _ray_slices(slices, alpha)
                 corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
                 clock.lap("validate", corrupt)

@@ -41,10 +41,12 @@ def light_rays(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float):
 
 
 def occluder_angle(frame: Frame, r, gamma):
-    """B = atan2(r sin(gamma), D - r cos(gamma)) for a first hit at distance r (inf: none)."""
+    """B = atan2(r sin(gamma), D - r cos(gamma)) for a first hit at distance r (inf: none; a
+    NaN distance stays NaN, for ``minmax.corrupt_slices`` to report)."""
     finite = dr.isfinite(r)
     rr = dr.select(finite, r, 0.0)
-    return dr.select(finite, dr.atan2(rr * dr.sin(gamma), frame.D - rr * dr.cos(gamma)), dr.inf)
+    B = dr.select(finite, dr.atan2(rr * dr.sin(gamma), frame.D - rr * dr.cos(gamma)), dr.inf)
+    return dr.select(dr.isnan(r), dr.nan, B)
 
 
 def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, light,

@@ -189,7 +189,9 @@ def test_no_medium_or_no_scattering_skips_inscatter():
                                          ("rank", 0), ("rank", 65), ("rectification", "x"),
                                          ("slice_interpolation", "cubic"), ("subpixels", 0),
                                          ("shadow_map_size", 0), ("kernel_grid", (1, 64)),
-                                         ("table_samples", 1), ("slice_spacing", 0.0)])
+                                         ("table_samples", 1), ("slice_spacing", 0.0),
+                                         ("validate", True), ("surface_refine", 0),
+                                         ("table_tolerance", 1.0), ("traversal", "bfs")])
 def test_settings_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=rf"Settings\.{field}\b"):
         Settings(**{field: value})
@@ -431,8 +433,10 @@ def test_skips_disabled_runs_every_stage():
 # Invalid stage data is reported (Settings.validate)
 # ------------------------------------------------------------------------------------------
 def test_rays_on_a_corrupt_slice_are_reported(monkeypatch):
-    """A NaN in one slice's tree: the image stays finite, the rays that read that slice (one of
-    the two around them) are flagged in stages['corrupt'] and counted in the warning."""
+    """A NaN in one slice's tree (checked with validate="trees"; the default "map" checks the
+    rectified map only, the trees being built from it): the image stays finite, the rays that
+    read that slice (one of the two around them) are flagged in stages['corrupt'] and counted
+    in the warning."""
     import epi_scatter.pipeline as P
     from epi_scatter.minmax import MinMaxTree
     setup = load_scene(_scene("shafts_point"), res=24)
@@ -445,17 +449,39 @@ def test_rays_on_a_corrupt_slice_are_reported(monkeypatch):
         nodes[2 * (bad * 2 * t.n_leaves + 3)] = np.nan
         return MinMaxTree(mi.Float(nodes), t.n_slices, t.n_leaves)
     monkeypatch.setattr(P, "build_tree", spoilt)
-    r = render(setup, Settings(gamma_samples=256))
+    r = render(setup, Settings(gamma_samples=256, validate="trees"))
     assert np.all(np.isfinite(r.image)) and np.all(r.image >= 0)
+    assert "corrupt stage data" not in render(setup, Settings(gamma_samples=256)).warnings
     c = np.floor(r.stages["slice"]).astype(int) % r.stages["alphas"].size
     expect = (c == bad) | ((c + 1) % r.stages["alphas"].size == bad)
     assert expect.any()
     np.testing.assert_array_equal(r.stages["corrupt"], expect)
     assert f"{int(expect.sum())} rays" in r.warnings["corrupt stage data"]
-    off = render(setup, Settings(gamma_samples=256, validate=False))
+    off = render(setup, Settings(gamma_samples=256, validate="off"))
     assert "corrupt" not in off.stages and not off.warnings
 
 
 def test_valid_renders_have_no_warnings():
     r = render(load_scene(_scene("spot_window"), res=16), Settings(gamma_samples=256))
     assert not r.warnings and not r.stages["corrupt"].any()
+
+
+def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):
+    """NaN and negative angles in one slice's rectified map (as a broken shadow map gives) are
+    found by the default check; the image stays finite and >= 0."""
+    import epi_scatter.pipeline as P
+    setup = load_scene(_scene("spot_window"), res=24)
+    rectify = P.rectify
+
+    def spoilt(*a, **kw):
+        rect = rectify(*a, **kw)
+        B = np.array(rect.B)
+        B[12 * rect.n_gamma + 5: 12 * rect.n_gamma + 9] = [np.nan, -1.0, np.nan, -0.5]
+        return dataclasses.replace(rect, B=mi.Float(B))
+    monkeypatch.setattr(P, "rectify", spoilt)
+    r = render(setup, Settings(gamma_samples=256))
+    assert np.all(np.isfinite(r.image)) and np.all(r.image >= 0)
+    c = np.clip(np.floor(r.stages["slice"]).astype(int), 0, r.stages["alphas"].size - 1)
+    c1 = np.clip(np.floor(r.stages["slice"]).astype(int) + 1, 0, r.stages["alphas"].size - 1)
+    np.testing.assert_array_equal(r.stages["corrupt"], (c == 12) | (c1 == 12))
+    assert r.stages["corrupt"].any() and "corrupt stage data" in r.warnings

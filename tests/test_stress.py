@@ -368,9 +368,11 @@ case = Case("frustum", (0.8, 1.2, 0.0), 0.15, 0.8, 0.2, 64, 256, 4, 12, 12, True
             "resample" if stage == "shadow_map" else "trace")
 for kind in ("nan", "+inf", "-inf", "negative", "unsorted"):
     r = render(scene_of(case), Settings(slices=64, gamma_samples=256, shadow_map_size=64,
-                                        rectification=case.rectification, skips=False))
+                                        rectification=case.rectification, skips=False,
+                                        validate="trees"))
     it = r.stages.get("iterations")
     print(json.dumps({"kind": kind, "finite": bool(np.isfinite(r.image).all()),
+                      "corrupt": int(r.stages["corrupt"].sum()),
                       "non_negative": bool((r.image >= 0).all()), "max_iterations": int(it.max()),
                       "bound": 2 * 256, "unfinished": int(r.stages["unfinished"].sum())}))
 """
@@ -381,12 +383,19 @@ def test_corrupt_stage_data_terminates_finite(stage):
     """20 % of the shadow map (resample mode), rectified map or tree set to NaN, +inf, -inf,
     -1 or shuffled (the tree: random values, min > max): every render ends, the
     image is finite and >= 0, every walk within its 2n bound, none unfinished (measured: at
-    most 401 of 512 iterations), all five renders of a stage within 120 s. Not yet done: reporting which pixels touched the bad data."""
+    most 401 of 512 iterations), all five renders of a stage within 120 s. The rays that read
+    spoilt slices are reported (stages['corrupt'], Settings.validate="trees") wherever the
+    values are invalid: NaN and negatives everywhere, -inf in the map of a point light, any
+    change of a tree. +inf distances or angles mean "no occluder" and -inf distances "no hit",
+    and shuffled map values are valid values: those cannot be told from real data."""
     out = subprocess.run([sys.executable, "-c", CORRUPT, stage], capture_output=True, text=True,
                          timeout=120, cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     assert out.returncode == 0, out.stderr[-2000:]
     recs = [json.loads(line) for line in out.stdout.strip().splitlines()[-5:]]
     assert [r["kind"] for r in recs] == ["nan", "+inf", "-inf", "negative", "unsorted"]
+    detectable = {"shadow_map": {"nan", "negative"}, "rectified": {"nan", "negative", "-inf"},
+                  "tree": {"nan", "+inf", "-inf", "negative", "unsorted"}}[stage]
     for rec in recs:
         assert rec["finite"] and rec["non_negative"], rec
         assert rec["max_iterations"] <= rec["bound"] and rec["unfinished"] == 0, rec
+        assert (rec["corrupt"] > 0) == (rec["kind"] in detectable), rec
