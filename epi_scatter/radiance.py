@@ -80,6 +80,7 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
         medium.sigma_s * light.intensity, mi.Color3f)
 
 
+UNIFORM_SHARE = 0.125   # skip_uniform: smallest share of uniform rays for the closed-form path
 RECORD_RUNS = 4   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
 WALKERS = {"tree": traverse, "scan": scan}   # Settings.traversal: min-max trees, or leaf scan
 
@@ -196,19 +197,26 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
 
     ``skip_uniform``: rays whose slices' roots are uniform (``uniform_rays``) take the closed
     form, ``G(u_max) - G(u_min)`` when lit and nothing when shadowed, and are not traversed
-    (``iterations`` = 0); the same sums as the traversal, which takes the root whole.
+    (``iterations`` = 0); the same sums as the traversal, which takes the root whole. Taken
+    when at least ``UNIFORM_SHARE`` of the rays are uniform (the walk would spend one
+    iteration on each; compacting the others costs gathers and scatters of every ray).
     ``rect = tree = None``: no occluder (requires ``skip_uniform``).
     """
     C, r = tables.channels, tables.rank
     N = dr.width(beta)
     A = mi.Float(tables.A.reshape(-1).astype(np.float32))
     K = RECORD_RUNS if interpolate and scene is not None else 0
+    uniform = None
     if skip_uniform:
         lit, dark = uniform_rays(tree, _picks(slices, alpha, interpolate), beta)
+        uniform = lit | dark
+        if tree is not None and dr.count(uniform)[0] < UNIFORM_SHARE * N:
+            uniform = None                       # too few: the compaction would cost more
+    if uniform is not None:
         whole = lit & (gamma_max > gamma_min)
         acc = _accumulator(tables, beta)(_zeros(C * r, N), gamma_max, 1.0, whole)
         acc = _accumulator(tables, beta)(acc, gamma_min, -1.0, whole)
-        todo = dr.compress(~(lit | dark))
+        todo = dr.compress(~uniform)
         dr.eval(acc, todo)
     elif tree is None:
         raise ValueError("integrate: tree=None (no occluder) needs skip_uniform=True")
@@ -220,6 +228,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
     if todo is None or dr.width(todo):
         take = (lambda v: v) if todo is None else (lambda v: dr.gather(type(v), v, todo))
         sb, sa, s0, s1 = (take(v) for v in (beta, alpha, gamma_min, gamma_max))
+        dr.eval(sb, sa, s0, s1)
         walk = WALKERS[traversal](tree, rect, _picks(slices, sa, interpolate), sb, s0, s1,
                                   _zeros(C * r, dr.width(sb)), _accumulator(tables, sb), K)
         part = [walk.acc, walk.lit_runs, walk.iterations, ~walk.finished, walk.mixed]

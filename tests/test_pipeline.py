@@ -367,6 +367,9 @@ def test_skip_tree_walk_where_the_roots_are_uniform():
     assert np.all(on.stages["iterations"][~skipped] == off.stages["iterations"][~skipped])
     np.testing.assert_array_equal(on.stages["intervals"], off.stages["intervals"])
     assert _rel(on, off) <= 1e-6
+    few = render(load_scene(_scene("colonnade"), res=32), Settings(gamma_samples=256))
+    assert "tree walk" not in few.skipped             # < 1/8 of its rays are uniform: the
+    assert np.all(few.stages["iterations"] >= 1)      # compaction would not pay, all walk
 
 
 def test_skip_rectified_map_and_trees_without_occluders():
