@@ -10,6 +10,15 @@ DEFAULT_SCENE = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__f
                              "mitsuba_scenes", "shafts_point.xml")
 
 
+def _boolean(text: str) -> bool:
+    """true/false, yes/no, on/off or 1/0 (argparse's bool() would take "false" as True)."""
+    value = {"true": True, "yes": True, "on": True, "1": True,
+             "false": False, "no": False, "off": False, "0": False}.get(text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return value
+
+
 def _add_settings(p: argparse.ArgumentParser) -> None:
     from .pipeline import Settings
     g = p.add_argument_group("algorithm settings (defaults: epi_scatter.Settings)")
@@ -17,6 +26,8 @@ def _add_settings(p: argparse.ArgumentParser) -> None:
         flag = "--" + f.name.replace("_", "-")
         if isinstance(f.default, tuple):
             g.add_argument(flag, metavar="KxK", help=f"default {'x'.join(map(str, f.default))}")
+        elif isinstance(f.default, bool):
+            g.add_argument(flag, type=_boolean, metavar="BOOL", help=f"default {f.default}")
         else:
             kind = int if f.default is None else type(f.default)
             g.add_argument(flag, type=kind, metavar=kind.__name__.upper(),

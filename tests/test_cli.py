@@ -42,3 +42,13 @@ def test_forwarded_commands_have_their_own_help(command, capsys):
         main([command, "--help"])
     assert exc.value.code == 0
     assert "usage: python -m validation." in capsys.readouterr().out
+
+
+def test_boolean_settings_parse_false(tmp_path):
+    """--resolve-edges false must give False (bool("false") is True)."""
+    from epi_scatter.cli import _boolean
+    assert _boolean("false") is False and _boolean("True") is True and _boolean("0") is False
+    out = tmp_path / "o.exr"
+    with pytest.raises(SystemExit):
+        main(["render", SCENE, "--res", "8", "-o", str(out), "--resolve-edges", "maybe"])
+    assert not out.exists()

@@ -88,12 +88,13 @@ LADDER = [{"slice_spacing": s, "gamma_samples": g}
           for s, g in ((8.0, 64), (4.0, 128), (2.0, 256), (1.0, 512), (1.0, 1024), (0.5, 2048))]
 COARSE = [{"slice_spacing": 16.0, "gamma_samples": 32}, {"slice_spacing": 16.0, "gamma_samples": 32,
           "rank": 1}, {"slice_spacing": 8.0, "gamma_samples": 64, "rank": 1}]   # towards 1e-3
+BLEND = [dict(p, resolve_edges=False) for p in LADDER[:3]]   # edges blended, not traced
 MODES = {
     "full": {
         "scenes": ["shafts_point", "facing_light", "spot_window", "colonnade"],
         "res": 256, "repeats": 3,
         "points": _points(
-            COARSE + LADDER + [{"gamma_samples": 2048}, {"rank": 1}, {"rank": 2}, {"rank": 8},
+            COARSE + LADDER + BLEND + [{"gamma_samples": 2048}, {"rank": 1}, {"rank": 2}, {"rank": 8},
                                {"rectification": "resample", "shadow_map_size": 512},
                                {"rectification": "resample", "shadow_map_size": 1024},
                                {"slice_interpolation": "nearest"}],
