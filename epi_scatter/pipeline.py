@@ -115,14 +115,15 @@ class FrameCache:
     def __init__(self):
         self._entries, self.hits = {}, {}
 
-    def get(self, stage: str, key, build):
-        """The cached value of ``stage`` for ``key``, built by ``build()`` when absent."""
+    def get(self, stage: str, key, build, keep=None):
+        """(value, reused) of ``stage`` for ``key``, built by ``build()`` when absent. ``keep``
+        is held with the entry (an object whose ``id`` is part of ``key`` must outlive it)."""
         if (stage, key) in self._entries:
             self.hits[stage] = self.hits.get(stage, 0) + 1
             return self._entries[stage, key][0], True
         value = build()
         self._entries = {k: v for k, v in self._entries.items() if k[0] != stage}  # one per stage
-        self._entries[stage, key] = (value, key)
+        self._entries[stage, key] = (value, keep)
         return value, False
 
     def clear(self):
@@ -248,8 +249,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                 smap = build()
             else:
                 smap, hit = cache.get("shadow_map", (id(setup.scene), _light_key(light),
-                                                     settings.shadow_map_size), build)
-                cache.keep = setup.scene         # the key's scene must outlive its entry
+                                                     settings.shadow_map_size), build,
+                                      keep=setup.scene)
                 if hit:
                     skipped["shadow_map"] = "reused from the frame cache (same light and geometry)"
             clock.lap("shadow_map", smap.distance)
@@ -285,11 +286,11 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                         "[0, pi], or a node that is not the min/max below it): their in-scatter "
                         "is unreliable (stages['corrupt'])")
         sigma_t = med.sigma_t
-        far = float(dr.max(rays.depth)[0])
-        if skips and med.g == 0 and 0 < np.max(sigma_t) * (2 * far + frame.D) <= tol:
+        depth = np.max(sigma_t) * (2 * float(dr.max(rays.depth)[0]) + frame.D)  # >= sigma_t (t + r)
+        if skips and med.g == 0 and 0 < depth <= tol:
             sigma_t = np.zeros(3)      # exp(-sigma_t (t + r)) >= 1 - tol on every visible path
-            skipped["attenuation"] = (f"sigma_t (t + r) <= {np.max(med.sigma_t) * (2 * far + frame.D):.2g}"
-                                      f" <= table_tolerance {tol:g}: attenuation-free closed form")
+            skipped["attenuation"] = (f"sigma_t (t + r) <= {depth:.2g} <= table_tolerance "
+                                      f"{tol:g}: attenuation-free closed form")
         args = (tuple(sigma_t), frame.D, med.g, slices.beta_range, settings.kernel_grid,
                 settings.rank, settings.table_samples, tol, u_range)
         build = lambda: build_tables(*args)   # noqa: E731

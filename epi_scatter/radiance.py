@@ -214,8 +214,8 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
             uniform = None                       # too few: the compaction would cost more
     if uniform is not None:
         whole = lit & (gamma_max > gamma_min)
-        acc = _accumulator(tables, beta)(_zeros(C * r, N), gamma_max, 1.0, whole)
-        acc = _accumulator(tables, beta)(acc, gamma_min, -1.0, whole)
+        accumulate = _accumulator(tables, beta)
+        acc = accumulate(accumulate(_zeros(C * r, N), gamma_max, 1.0, whole), gamma_min, -1.0, whole)
         todo = dr.compress(~uniform)
         dr.eval(acc, todo)
     elif tree is None:

@@ -86,16 +86,16 @@ def sequence(stem: str, res: int, repeats: int, shadow_map_size: int = 1024) -> 
     up = T[:3, 1].tolist()
     images = {}
 
-    def run(name, settings, use_cache):
-        cache = FrameCache() if use_cache else None
+    def run(name, settings):        # render() ignores the cache when settings.skips is False
+        cache = FrameCache()
         frames = [render(_orbit(setup.scene, key, f, origin, target, up), settings, cache)
                   for f in range(SEQUENCE_FRAMES)]        # one Mitsuba scene, its sensor moved
         images[name] = [r.image for r in frames]
         return frames
 
     plain = Settings(rectification="resample", skips=False, shadow_map_size=shadow_map_size)
-    timing = _interleaved({"cached": lambda: run("cached", settings, True),
-                           "no_skips": lambda: run("no_skips", plain, False)}, repeats)
+    timing = _interleaved({"cached": lambda: run("cached", settings),
+                           "no_skips": lambda: run("no_skips", plain)}, repeats)
     diff = max(float(np.abs(a - b).max() / max(b.max(), 1e-30))
                for a, b in zip(images["cached"], images["no_skips"]))
     return {"scene": stem, "frames": SEQUENCE_FRAMES, "rectification": "resample",
