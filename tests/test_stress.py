@@ -10,7 +10,7 @@ import pytest
 from conftest import (camera_dict, floor_dict, point_light, scene_dict, setup_of, sphere_dict, to_np,
                       to_vec3)
 from epi_scatter import Settings, render
-from epi_scatter.epipolar import BETA_GAP, gamma_at, make_frame, view_angles
+from epi_scatter.epipolar import BETA_GAP, make_frame, view_angles
 from validation import metrics
 from validation.oracle import inscatter_brute_force, render_oracle
 

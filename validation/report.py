@@ -519,7 +519,7 @@ def _scene_html(e) -> str:
         links = " ".join(f'<a href="{esc(img[k])}">{k.split("_")[1]} EXR</a>'
                          for k in (f"{t}_ref_exr", f"{t}_ours_exr", f"{t}_error_exr") if k in img)
         out.append(f"<h3>{label}</h3><div class=\"row\">"
-                   + _figure(base + "ref_ev0.png", f"reference, EV 0 (white = its 99th percentile)")
+                   + _figure(base + "ref_ev0.png", "reference, EV 0 (white = its 99th percentile)")
                    + _figure(base + "ours_ev0.png", "ours, same exposure")
                    + _figure(img[f"{t}_error"], f"signed relative error of the luminance, colour "
                              f"bar to +-{e['error_limit'][t]:g}", "plot")
