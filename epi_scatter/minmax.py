@@ -74,7 +74,8 @@ class Walk:
     """Result of ``traverse``, per view ray."""
     DRJIT_STRUCT = {"acc": tuple, "lit_runs": mi.UInt32, "iterations": mi.UInt32,
                     "finished": mi.Bool, "mixed": mi.UInt32, "mixed_runs": mi.UInt32,
-                    "run_start": list, "run_length": list}
+                    "run_start": list, "run_length": list, "lit_length": mi.Float,
+                    "mixed_length": mi.Float}
     acc: tuple               # what ``accumulate`` folded
     lit_runs: mi.UInt32      # maximal runs with light weight > 0
     iterations: mi.UInt32    # nodes visited
@@ -84,6 +85,8 @@ class Walk:
     mixed_runs: mi.UInt32    # maximal runs of such leaves
     run_start: list          # first leaf of each of the first ``record_runs`` runs
     run_length: list         # their lengths in leaves
+    lit_length: mi.Float     # Int w dgamma over [gamma_min, gamma_max] (radians)
+    mixed_length: mi.Float   # gamma length of [gamma_min, gamma_max] where the slices disagree
 
 
 def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
@@ -134,10 +137,10 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
     has_weight = rect.weight is not None
     bound = 2 * n
 
-    def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, acc):
+    def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, mix_len, acc):
         return (k != 0) & (it < bound)
 
-    def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, acc):
+    def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, mix_len, acc):
         level = 31 - mi.UInt32(dr.lzcnt(k))
         span = mi.UInt32(n) >> level
         lo = (k - (mi.UInt32(1) << level)) * span
@@ -167,6 +170,8 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
         take = live & (uniform | leaf)
         mix = take & ~(all_lit | all_dark)
         mixed += dr.select(mix, span, 0)
+        lit_len += dr.select(take, w * (ghi - glo), 0.0)
+        mix_len += dr.select(mix, ghi - glo, 0.0)
         fresh = mix & (lo != last)               # not continuing the previous mixed node
         for q in range(K):
             starts[q] = dr.select(fresh & (n_mix == q), lo, starts[q])
@@ -180,18 +185,18 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
         w_prev = dr.select(take, w, w_prev)
         end = dr.select(take, ghi, end)
         k = advance(k, beyond, live & ~take)
-        return k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, acc
+        return k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, lit_len, mix_len, acc
 
     width = dr.width(beta)
     zf = lambda: dr.zeros(mi.Float, width)     # noqa: E731  (distinct arrays: += is in place)
     zu = lambda: dr.zeros(mi.UInt32, width)    # noqa: E731
     state = (mi.UInt32(k0), zf(), zf(), zu(), zu(), zu(), zu(),
              dr.full(mi.UInt32, 0xFFFFFFFF, width), [zu() for _ in range(K)],
-             [zu() for _ in range(K)], acc)
-    k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, acc = dr.while_loop(
-        state, cond, body, label=label)
+             [zu() for _ in range(K)], zf(), zf(), acc)
+    k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, lit_len, mix_len, acc = \
+        dr.while_loop(state, cond, body, label=label)
     acc = accumulate(acc, end, w_prev, w_prev != 0)
-    walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths)
+    walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths, lit_len, mix_len)
     dr.eval(walk)                # one launch: the loop would otherwise rerun for each output
     return walk
 

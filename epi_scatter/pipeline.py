@@ -1,5 +1,6 @@
 """The pipeline: compose the stages (scene -> depth/surface -> shadow map -> rectified map ->
-min-max trees -> low-rank tables -> radiance). Each stage lives in its own module."""
+min-max trees -> low-rank tables -> epipolar samples -> radiance). Each stage lives in its own
+module."""
 from __future__ import annotations
 
 import math
@@ -12,6 +13,7 @@ import numpy as np
 
 from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
+from .epipolar_sampling import needed_samples, sample_grid, sampled_inscatter, trace_samples
 from .lowrank import build_tables
 from .minmax import build_tree, corrupt_slices
 from .radiance import WALKERS, inscatter_at_light, integrate
@@ -42,9 +44,12 @@ class Settings:
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
     surface_refine: int = 4            # subpixels > 1: m x m surface samples per cell at edges
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
+    sample_spacing: float = 4.0        # pixels between epipolar samples along a slice (0: off)
+    sample_tolerance: float = 0.1      # interpolate where misplaced gamma <= this x lit length
     table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
     validate: str = "map"              # report rays on invalid data: "map", "trees" (also), "off"
-    skips: bool = True                 # skip what the scene does not need (False: run everything)
+    skips: bool = True                 # skip what the scene does not need (False: run everything,
+                                       # every ray integrated itself: no epipolar sampling)
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -71,6 +76,8 @@ class Settings:
         need(isinstance(self.surface_refine, int) and self.surface_refine >= 1, "surface_refine",
              "must be an integer >= 1")
         need(self.traversal in WALKERS, "traversal", f"supported: {', '.join(WALKERS)}")
+        need(self.sample_spacing >= 0, "sample_spacing", "must be >= 0 pixels (0: off)")
+        need(self.sample_tolerance >= 0, "sample_tolerance", "must be >= 0")
         need(0 <= self.table_tolerance < 1, "table_tolerance", "must be in [0, 1)")
         need(self.validate in VALIDATE, "validate", f"supported: {', '.join(VALIDATE)}")
 
@@ -305,12 +312,30 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         # A ray exactly through the light has an infinite halo 1/sin(beta). Pixel-centre rays
         # are point samples: exact down to 1e-6 rad. Supersampled rays estimate the pixel
         # average: within half a cell radius p of the light, 1/beta takes its cell average 2/p.
-        ins = integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
-                        beta, alpha, gamma_min, gamma_max, settings.slice_interpolation == "linear",
-                        setup.scene if settings.resolve_edges and occluders else None, light,
-                        beta_min=(0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels
-                                  if settings.subpixels > 1 else 1e-6),
-                        skip_uniform=skips and settings.traversal == "tree", traversal=settings.traversal)
+        beta_min = (0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels
+                    if settings.subpixels > 1 else 1e-6)
+
+        def integrate_rays(b, a, g0, g1, partner=None):
+            return integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
+                             b, a, g0, g1, settings.slice_interpolation == "linear",
+                             setup.scene if settings.resolve_edges and occluders else None, light,
+                             beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
+                             traversal=settings.traversal, partner=partner)
+        if skips and settings.sample_spacing > 0 and tree is not None:
+            grid = sample_grid(slices, cam, settings.sample_spacing, settings.slice_spacing)
+            sensor = mi.traverse(setup.scene.sensors()[0])
+            samples = trace_samples(setup.scene, frame, cam, near, float(sensor["far_clip"]), grid,
+                                    slices, needed_samples(grid, slices, beta, alpha))
+            clock.lap("sampling", samples.gamma_max)
+            ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, grid, slices,
+                                    samples, integrate_rays, beta, alpha, gamma_min, gamma_max,
+                                    settings.sample_tolerance, beta_min)
+            per_ray["sampled"] = ins.sampled
+            skipped["per-ray integration"] = (
+                f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
+                f"{ins.samples} epipolar samples ({settings.sample_spacing:g} pixels apart)")
+        else:
+            ins = integrate_rays(beta, alpha, gamma_min, gamma_max)
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
         if ins.closed_form:

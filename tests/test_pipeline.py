@@ -236,7 +236,7 @@ def test_linear_slices_across_the_seam(scene_path, n):
 def test_subpixels_equal_box_filtered_double_resolution(scene_path):
     """2 x 2 sub-pixel rays at 16 x 16 are exactly the pixel centres of 32 x 32, box filtered
     (without the surface refinement at edges, which samples finer than 32 x 32)."""
-    s = Settings(slices=200, gamma_samples=256)
+    s = Settings(slices=200, gamma_samples=256, sample_spacing=0)   # the same rays: per ray
     sub = render(load_scene(scene_path("shafts_point"), res=16),
                  dataclasses.replace(s, subpixels=2, surface_refine=1))
     full = render(load_scene(scene_path("shafts_point"), res=32), s)
@@ -325,6 +325,9 @@ def _room(sigma_t=0.1, g=None, width=32):
 
 
 def _both(setup, **kw):
+    """Renders with and without skips; each ray integrated itself in both (the epipolar
+    sampling skip has its own tests, in test_epipolar_sampling.py)."""
+    kw.setdefault("sample_spacing", 0)
     return render(setup, Settings(**kw)), render(setup, Settings(skips=False, **kw))
 
 
@@ -367,7 +370,8 @@ def test_skip_tree_walk_where_the_roots_are_uniform():
     assert np.all(on.stages["iterations"][~skipped] == off.stages["iterations"][~skipped])
     np.testing.assert_array_equal(on.stages["intervals"], off.stages["intervals"])
     assert _rel(on, off) <= 1e-6
-    few = render(load_scene(_scene("colonnade"), res=32), Settings(gamma_samples=256))
+    few = render(load_scene(_scene("colonnade"), res=32), Settings(gamma_samples=256,
+                                                                   sample_spacing=0))
     assert "tree walk" not in few.skipped             # < 1/8 of its rays are uniform: the
     assert np.all(few.stages["iterations"] >= 1)      # compaction would not pay, all walk
 

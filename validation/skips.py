@@ -12,6 +12,7 @@ the ratio of the medians, measured in the same run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import os
@@ -76,8 +77,10 @@ def _orbit(scene: mi.Scene, key: str, frame: int, origin, target, up):
 
 def sequence(stem: str, res: int, repeats: int, shadow_map_size: int = 1024) -> dict:
     """Median per-frame ms of a camera orbit with a shared FrameCache (resample mode) and of the
-    same frames without skips; the largest per-frame image difference between the two."""
-    settings = Settings(rectification="resample", shadow_map_size=shadow_map_size)
+    same frames without skips; the largest per-frame image difference between the two. Both
+    integrate every ray (``sample_spacing=0``): the sequence measures the cache."""
+    settings = Settings(rectification="resample", shadow_map_size=shadow_map_size,
+                        sample_spacing=0)
     setup = load_scene(scene_path(stem), res=res)
     key = next(k for k in mi.traverse(setup.scene).keys() if k.endswith(".to_world")
                and k.split(".")[0] == setup.scene.sensors()[0].id())
@@ -93,7 +96,7 @@ def sequence(stem: str, res: int, repeats: int, shadow_map_size: int = 1024) -> 
         images[name] = [r.image for r in frames]
         return frames
 
-    plain = Settings(rectification="resample", skips=False, shadow_map_size=shadow_map_size)
+    plain = dataclasses.replace(settings, skips=False)
     timing = _interleaved({"cached": lambda: run("cached", settings),
                            "no_skips": lambda: run("no_skips", plain)}, repeats)
     diff = max(float(np.abs(a - b).max() / max(b.max(), 1e-30))

@@ -1,0 +1,239 @@
+"""Step 5a: in-scatter at epipolar samples, interpolated to the camera rays (Chen et al. 2011).
+
+Light shafts run along the epipolar lines (they radiate from the light's image), so along a
+slice the in-scatter changes slowly except where the depth jumps. Samples sit on the slices
+themselves (no blending between slices) at view angles ``betas[j]``, on every slice or, near
+the light where slices crowd, every ``stride``-th; only the samples that some ray needs (the 4
+around it) are traced (their depth) and integrated. A ray takes the bilinear blend of its 4
+samples' interval sums ``sum dG_m`` and applies its own ``A_m(beta)`` and halo factor
+(``radiance.combine``), where the samples stand for it (``interpolate``: away from the light,
+no depth edge and no shadow edge between them that would move more than ``tolerance`` of its
+lit length); every other ray is integrated itself (``radiance.integrate``).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .epipolar import BETA_GAP, Frame, Slices, gamma_at
+from .lowrank import LowRankTables
+from .radiance import Inscatter, combine
+from .scene import vec3
+
+
+HALO_ROWS = 4.0   # rows are finer within about this many row steps of the light (``sample_grid``)
+HALO_GUARD = 2.0  # rays closer to the light (or its opposite) than this many row spacings are
+                  # integrated themselves (``interpolate``): there the value changes on the
+                  # scale of beta (pi - beta)
+MAX_STRIDE = 1024
+
+
+@dataclass(frozen=True)
+class SampleGrid:
+    """Samples ``[slice i, row j]`` at (slice angle of i, ``betas[j]``), flattened
+    ``i * rows + j``. Row coordinate of a view angle: ``x = (f(beta) - f(betas[0])) / h``,
+    ``f(beta) = beta + b ln((1 + beta / eps) / (1 + (pi - beta) / eps))``: row spacing
+    ``h / f'(beta)``, ``h`` far from the light and from the opposite direction, down to about
+    ``h eps / b`` at them (where the in-scatter changes on the scale of beta, or pi - beta).
+    Between rows j and j + 1 (cell j) the samples sit on every ``strides[j]``-th slice (a
+    power of two): near the light the slices are closer than the screen needs."""
+    betas: np.ndarray    # (rows,) radians
+    strides: np.ndarray  # (rows - 1,) slices between the samples of each cell
+    h: float
+    b: float
+    eps: float
+
+    @property
+    def rows(self) -> int:
+        return self.betas.size
+
+    def f(self, beta):
+        """``f(beta)`` of the class docstring (Dr.Jit or numpy)."""
+        log = dr.log if isinstance(beta, mi.Float) else np.log
+        return beta + self.b * log((1.0 + beta / self.eps) / (1.0 + (dr.pi - beta) / self.eps))
+
+    def row(self, beta):
+        """Continuous row coordinate of ``beta`` (Dr.Jit or numpy)."""
+        return (self.f(beta) - self.f(self.betas[:1])[0]) / self.h
+
+
+def sample_grid(slices: Slices, camera, spacing: float, slice_spacing: float) -> SampleGrid:
+    """Rows over the slices' beta range (at least 2; up to ``pi - BETA_GAP``, as view angles), ``spacing`` pixels apart (``spacing *
+    fov_x / width`` radians) far from the light, ``spacing / (1 + 4 HALO_ROWS)`` at it; the
+    stride of a cell: the largest power of two of slices that stay ``slice_spacing`` pixels
+    apart on both its rows (``sin(beta) dalpha`` radians per slice, ``f = (width / 2) /
+    tan(fov_x / 2)`` pixels per radian at the film centre)."""
+    lo, hi = float(slices.beta_range[0]), min(float(slices.beta_range[1]), math.pi - BETA_GAP)
+    step = spacing * math.radians(camera.fov_x) / camera.width
+    b, eps = HALO_ROWS * step, step / 4.0
+    f = SampleGrid(np.zeros(1), np.zeros(0), step, b, eps).f
+    rows = max(2, math.ceil((f(hi) - f(lo)) / step) + 1)
+    h = (f(hi) - f(lo)) / (rows - 1)
+    target = f(lo) + h * np.arange(rows)
+    a, c = np.full(rows, lo), np.full(rows, hi)
+    for _ in range(60):                              # bisection: f is increasing
+        m = 0.5 * (a + c)
+        low = f(m) < target
+        a, c = np.where(low, m, a), np.where(low, c, m)
+    betas = 0.5 * (a + c)
+    betas[0], betas[-1] = lo, hi
+    focal = 0.5 * camera.width / math.tan(0.5 * math.radians(camera.fov_x))
+    apart = np.sin(np.minimum(betas, math.pi - betas)) * slices.dalpha * focal   # pixels
+    with np.errstate(divide="ignore"):
+        ratio = np.where(apart > 0, slice_spacing / np.maximum(apart, 1e-30), np.inf)
+    limit = min(MAX_STRIDE, 1 << max(0, (slices.count - 1).bit_length() - 1))
+    strides = (2 ** np.floor(np.log2(np.clip(ratio, 1.0, limit)))).astype(np.int64)
+    return SampleGrid(betas, np.minimum(strides[1:], strides[:-1]), float(h), b, eps)
+
+
+def _strides(grid: SampleGrid) -> mi.UInt32:
+    return mi.UInt32(grid.strides.astype(np.uint32))
+
+
+def _partner(slices: Slices, i, stride):
+    """Slice coordinate ``stride`` after ``i`` (clamped to the last slice unless they wrap)."""
+    return i + stride if slices.full_circle else dr.minimum(i + stride, slices.count - 1.0)
+
+
+def _corners(grid: SampleGrid, slices: Slices, beta, alpha):
+    """The 4 samples around each ray and their bilinear weights: [(sample index, weight)],
+    those on the ray's first slice first; and the row spacing there (radians)."""
+    x = dr.clip(grid.row(beta), 0.0, grid.rows - 1.0)
+    j0 = mi.UInt32(dr.minimum(dr.floor(x), grid.rows - 2.0))
+    fb = x - mi.Float(j0)
+    betas = mi.Float(grid.betas.astype(np.float32))
+    spacing = dr.gather(mi.Float, betas, j0 + 1) - dr.gather(mi.Float, betas, j0)
+    stride = mi.Float(dr.gather(mi.UInt32, _strides(grid), j0))
+    s = slices.coordinate(alpha)
+    i0 = dr.floor(s / stride) * stride
+    i1 = _partner(slices, i0, stride)
+    fs = dr.clip((s - i0) / dr.maximum(i1 - i0, 1.0), 0.0, 1.0)
+    out = []
+    for i, wi in ((i0, 1.0 - fs), (i1, fs)):
+        row = slices.index(mi.Int32(i)) * grid.rows + j0
+        out += [(row, wi * (1.0 - fb)), (row + 1, wi * fb)]
+    return out, spacing
+
+
+def needed_samples(grid: SampleGrid, slices: Slices, beta, alpha) -> mi.UInt32:
+    """Indices of the samples that some ray reads (the 4 around each ray)."""
+    flag = dr.zeros(mi.UInt32, slices.count * grid.rows)
+    for idx, _ in _corners(grid, slices, beta, alpha)[0]:
+        dr.scatter(flag, 1, idx)
+    return dr.compress(flag > 0)
+
+
+@dataclass
+class SampleRays:
+    """View rays of the samples ``index`` (flattened grid indices)."""
+    index: mi.UInt32
+    beta: mi.Float
+    alpha: mi.Float
+    gamma_min: mi.Float
+    gamma_max: mi.Float      # NaN: the direction is not in front of the camera
+    partner: mi.UInt32       # the slice its own is compared with: the other slice of the
+                             # widest cell that reads the sample (``_corners``)
+
+
+def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float,
+                  grid: SampleGrid, slices: Slices, index: mi.UInt32) -> SampleRays:
+    """Trace the view rays of the samples ``index`` as the perspective camera would: from the
+    near clip ``near / z`` to the first hit or the far clip ``far / z`` (z: the direction's
+    component along the camera's forward axis); gamma at both ends (``epipolar.gamma_at``)."""
+    i, j = index // grid.rows, index % grid.rows
+    strides = _strides(grid)
+    stride = mi.UInt32(0)
+    for cell in (j, j - 1):                         # the cells on either side of row j
+        k = dr.gather(mi.UInt32, strides, cell, cell < grid.rows - 1)   # j - 1 wraps at 0
+        stride = dr.select((k > 0) & (i % dr.maximum(k, 1) == 0), dr.maximum(stride, k), stride)
+    partner = slices.index(mi.Int32(_partner(slices, mi.Float(i), mi.Float(stride))))
+    alpha = slices.alpha0 + (mi.Float(i) + 0.5) * slices.dalpha
+    beta = dr.gather(mi.Float, mi.Float(grid.betas.astype(np.float32)), j)
+    across = dr.cos(alpha) * vec3(frame.e1) + dr.sin(alpha) * vec3(frame.e2)
+    w = dr.cos(beta) * vec3(frame.a) + dr.sin(beta) * across
+    fwd = camera.to_world[:3, 2] / np.linalg.norm(camera.to_world[:3, 2])
+    z = dr.dot(w, vec3(fwd))
+    ahead = z > 1e-3
+    zz = dr.select(ahead, z, 1.0)
+    start, end = near / zz, far / zz
+    ray = mi.Ray3f(vec3(frame.C, mi.Point3f) + w * start, w, end - start, 0.0, [])
+    pi = scene.ray_intersect_preliminary(ray, active=ahead)
+    depth = start + dr.select(pi.is_valid(), pi.t, end - start)
+    gmin, gmax = gamma_at(beta, start, frame.D), gamma_at(beta, depth, frame.D)
+    gmax = dr.select(ahead, gmax, dr.nan)
+    gmin = dr.select(ahead, gmin, gmax)
+    dr.eval(beta, alpha, gmin, gmax, partner)
+    return SampleRays(index, beta, alpha, gmin, gmax, partner)
+
+
+def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter, beta,
+                alpha, gamma_max, tolerance: float):
+    """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
+    ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
+    whether the samples stand for the ray. They do at least ``HALO_GUARD`` row spacings from
+    beta = 0 and pi, and where the gamma that blending may misplace is at most ``tolerance``
+    times the blended lit length ``Int w dgamma``: the ray's ``gamma_max`` against the blend
+    of the samples' (a depth edge between them; a NaN sample never passes), and on the ray's
+    first slice, where it disagrees with the second (``at.mixed_length``: a shadow edge
+    between the slices)."""
+    size = slices.count * grid.rows
+    agree = at.mixed_length <= tolerance * at.lit_length
+    blended = [*at.sums, rays.gamma_max, at.lit_length]
+    grids = [dr.zeros(mi.Float, size) for _ in blended]
+    grids[-2] = dr.full(mi.Float, dr.nan, size)
+    flags = [dr.zeros(mi.Bool, size), dr.zeros(mi.Bool, size)]
+    counts = dr.zeros(mi.UInt32, size)
+    for src, dst in (*zip(blended, grids), *zip((at.unfinished, agree), flags),
+                     (at.intervals, counts)):
+        dr.scatter(dst, src, rays.index)
+    N = dr.width(beta)
+    out = [dr.zeros(mi.Float, N) for _ in blended]
+    unfinished, most = mi.Bool(False), mi.UInt32(0)
+    corners, spacing = _corners(grid, slices, beta, alpha)
+    valid = dr.minimum(beta, dr.pi - beta) >= HALO_GUARD * spacing
+    for q, (idx, weight) in enumerate(corners):
+        if q < 2:                                       # on the ray's first slice
+            valid &= dr.gather(mi.Bool, flags[1], idx)
+        for o, g in zip(out, grids):
+            o += weight * dr.gather(mi.Float, g, idx)
+        unfinished |= dr.gather(mi.Bool, flags[0], idx)
+        most = dr.maximum(most, dr.gather(mi.UInt32, counts, idx))
+    *sums, blend_gmax, blend_lit = out
+    valid &= dr.abs(blend_gmax - gamma_max) <= tolerance * blend_lit   # False for NaN
+    return tuple(sums), unfinished, most, valid
+
+
+def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, grid: SampleGrid,
+                      slices: Slices, samples: SampleRays, integrate_rays, beta, alpha,
+                      gamma_min, gamma_max, tolerance: float, beta_min: float) -> Inscatter:
+    """In-scatter of the rays (beta, alpha, gamma_min, gamma_max): from the blend of their
+    samples' sums (``interpolate``) and their own ``A_m(beta)`` (``radiance.combine``) where
+    valid, integrated per ray elsewhere.
+
+    ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
+    integrates rays (``partner``: see ``radiance.integrate``).
+    Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
+    and whether one of their samples' walks was ``unfinished``.
+    """
+    at = integrate_rays(samples.beta, samples.alpha, samples.gamma_min, samples.gamma_max,
+                        samples.partner)
+    sums, unfinished, intervals, valid = interpolate(grid, slices, samples, at, beta, alpha,
+                                                     gamma_max, tolerance)
+    N = dr.width(beta)
+    fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
+              dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]
+    rest = dr.compress(~valid)
+    resolved = closed = 0
+    if dr.width(rest):
+        sub = integrate_rays(*(dr.gather(mi.Float, v, rest) for v in
+                               (beta, alpha, gamma_min, gamma_max)))
+        for dst, src in zip(fields, (sub.radiance, sub.intervals, sub.iterations,
+                                     sub.unfinished, sub.mixed)):
+            dr.scatter(dst, src, rest)
+        resolved, closed = sub.resolved, sub.closed_form
+    dr.eval(fields)
+    return Inscatter(*fields, resolved, closed, sampled=valid, samples=dr.width(samples.index))

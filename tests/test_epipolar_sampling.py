@@ -1,0 +1,171 @@
+"""epi_scatter.epipolar_sampling: the sample grid, the samples the rays need, the blend
+against a numpy re-derivation from samples integrated one by one, and the fall-back to
+per-ray integration (tolerance 0, depth edges, the light)."""
+import math
+
+import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import mitsuba as mi
+import numpy as np
+import pytest
+
+from epi_scatter import Settings, load_scene, render
+from epi_scatter.epipolar_sampling import (HALO_GUARD, needed_samples, sample_grid,
+                                           trace_samples)
+from epi_scatter.radiance import combine, integrate
+from validation.accuracy import scene_path
+
+RES = 48
+
+
+@pytest.fixture(scope="module")
+def shafts():
+    setup = load_scene(scene_path("shafts_point"), res=RES)
+    return setup, render(setup, Settings())
+
+
+def _grid(setup, r, settings=Settings()):
+    return sample_grid(r.parts["slices"], setup.camera, settings.sample_spacing,
+                       settings.slice_spacing)
+
+
+def test_grid_rows_cover_the_range_and_invert(shafts):
+    setup, r = shafts
+    sl = r.parts["slices"]
+    grid = _grid(setup, r)
+    b = grid.betas
+    assert b[0] == sl.beta_range[0] and b[-1] <= sl.beta_range[1] and np.all(np.diff(b) > 0)
+    np.testing.assert_allclose(grid.row(b), np.arange(grid.rows), atol=1e-9)
+    step = 4.0 * math.radians(setup.camera.fov_x) / RES
+    gaps = np.diff(b)
+    assert np.all(gaps <= step * 1.001)
+    far = gaps[(b[:-1] > 8 * step) & (b[1:] < math.pi - 8 * step)]
+    assert far.size and np.all(far >= 0.6 * step)      # h / f' = h / (1 + b / (8.25 step))
+    near = gaps[b[:-1] < step]                         # the light is on screen: beta from 0
+    assert near.size and np.all(near < 0.25 * step)
+    st = grid.strides
+    assert st.size == grid.rows - 1 and np.all(st >= 1) and np.all(st & (st - 1) == 0)
+    assert st[0] > 1 and st[-1] == 1                   # slices converge at the light only
+
+
+def test_needed_samples_hold_every_corner(shafts):
+    """Every ray's 4 samples (numpy: slice pair at the row's stride, row pair) are needed."""
+    setup, r = shafts
+    sl, grid = r.parts["slices"], _grid(setup, r)
+    beta, alpha = (r.stages[k].ravel() for k in ("beta", "alpha"))
+    have = set(np.asarray(needed_samples(grid, sl, mi.Float(beta), mi.Float(alpha))).tolist())
+    for (i0, i1), (j0, j1), _ in _numpy_corners(grid, sl, beta, alpha):
+        for i in (i0, i1):
+            assert {int(i) * grid.rows + int(j0), int(i) * grid.rows + int(j1)} <= have
+
+
+def _numpy_corners(grid, slices, beta, alpha):
+    """Per ray: ((slice, partner), (row, row + 1), (weights of the 4 samples))."""
+    s = np.asarray(slices.coordinate(mi.Float(alpha)), np.float64)
+    x = np.clip(grid.row(beta.astype(np.float64)), 0, grid.rows - 1)
+    out = []
+    for sk, xk in zip(s, x):
+        j0 = min(int(np.floor(xk)), grid.rows - 2)
+        k = int(grid.strides[j0])
+        i0 = math.floor(sk / k) * k
+        i1 = i0 + k if slices.full_circle else min(i0 + k, slices.count - 1)
+        fs = min(max((sk - i0) / max(i1 - i0, 1), 0.0), 1.0)
+        fb = xk - j0
+        wrap = (lambda i: i % slices.count) if slices.full_circle else (
+            lambda i: min(max(i, 0), slices.count - 1))
+        out.append(((wrap(i0), wrap(i1)), (j0, j0 + 1),
+                    ((1 - fs) * (1 - fb), (1 - fs) * fb, fs * (1 - fb), fs * fb)))
+    return out
+
+
+def test_blend_matches_samples_integrated_one_by_one(shafts):
+    """The in-scatter of interpolated rays is ``combine`` of the bilinear blend (numpy) of its
+    4 samples' sums, each sample traced and integrated alone (on its slice, with its
+    partner): float32 agreement."""
+    setup, r = shafts
+    p = r.parts
+    sl, grid, ins = p["slices"], _grid(setup, r), p["inscatter"]
+    sampled = np.asarray(ins.sampled)
+    assert 0.3 < sampled.mean() < 1.0
+    pick = np.flatnonzero(sampled)[::17]
+    beta, alpha = (r.stages[k].ravel()[pick] for k in ("beta", "alpha"))
+    sensor = mi.traverse(setup.scene.sensors()[0])
+    sigma_s_I = setup.medium.sigma_s * setup.light.intensity
+    got = np.asarray(ins.radiance).T[pick]
+    for n, ((i0, i1), (j0, j1), w) in enumerate(_numpy_corners(grid, sl, beta, alpha)):
+        idx = [i0 * grid.rows + j0, i0 * grid.rows + j1, i1 * grid.rows + j0, i1 * grid.rows + j1]
+        rays = trace_samples(setup.scene, p["frame"], setup.camera, float(sensor["near_clip"]),
+                             float(sensor["far_clip"]), grid, sl, mi.UInt32(idx))
+        sums = 0.0
+        for q in range(4):
+            one = integrate(p["frame"], sl, p["rectified"], p["minmax"], p["lowrank"], sigma_s_I,
+                            *(mi.Float(np.asarray(v)[q:q + 1]) for v in
+                              (rays.beta, rays.alpha, rays.gamma_min, rays.gamma_max)),
+                            partner=mi.UInt32(np.asarray(rays.partner)[q:q + 1]))
+            sums = sums + w[q] * np.array([np.asarray(v)[0] for v in one.sums])
+        want = np.asarray(combine(p["frame"], p["lowrank"], sigma_s_I, mi.Float([beta[n]]),
+                                  tuple(mi.Float([v]) for v in sums), 1e-6)).ravel()
+        np.testing.assert_allclose(got[n], want, rtol=2e-5, atol=1e-7 * got.max())
+
+
+def test_tolerance_zero_integrates_every_ray(shafts):
+    """At tolerance 0 no blend stands for a ray with any lit length to misplace: the image is
+    the per-ray render (``sample_spacing=0``) within float32 reordering."""
+    setup, r = shafts
+    zero = render(setup, Settings(sample_tolerance=0.0))
+    per_ray = render(setup, Settings(sample_spacing=0))
+    assert "sampled" not in per_ray.stages
+    np.testing.assert_allclose(zero.inscatter, per_ray.inscatter, rtol=1e-5,
+                               atol=1e-6 * per_ray.inscatter.max())
+
+
+def test_sampled_close_to_per_ray(shafts):
+    """Default settings: in-scatter within 1 % of the per-ray render (max over pixels,
+    relative to the maximum; measured 0.70 %), relMSE (99th percentile scale) below 1e-5."""
+    setup, r = shafts
+    per_ray = render(setup, Settings(sample_spacing=0))
+    a, b = r.inscatter, per_ray.inscatter
+    assert np.abs(a - b).max() <= 0.01 * b.max()
+    scale = np.percentile(b, 99)
+    assert np.mean(((a - b) / scale) ** 2) <= 1e-5
+    assert "per-ray integration" in r.skipped
+
+
+def test_rays_at_the_light_are_integrated(shafts):
+    """Rays within HALO_GUARD row spacings of the light (beta = 0: 16-pixel rows make that
+    region a few pixels wide) are integrated themselves."""
+    setup, _ = shafts
+    s = Settings(sample_spacing=16.0)
+    r = render(setup, s)
+    grid = _grid(setup, r, s)
+    beta, sampled = r.stages["beta"], r.stages["sampled"]
+    j0 = np.minimum(np.floor(grid.row(beta.astype(np.float64))).astype(int), grid.rows - 2)
+    near = beta < HALO_GUARD * (grid.betas[j0 + 1] - grid.betas[j0])
+    assert near.sum() >= 2 and not sampled[near].any() and sampled.mean() > 0.3
+
+
+def test_depth_edges_stay_close_to_per_ray():
+    """colonnade (columns against the far wall): where a ray's depth and a 4-neighbour's
+    differ by 20 %, the rendered in-scatter is within 1 % of the per-ray render (max relative
+    to the maximum; measured 0.62 %), and fewer of those rays are interpolated than elsewhere
+    (measured 37 % against 63 %)."""
+    setup = load_scene(scene_path("colonnade"), res=RES)
+    r, per_ray = render(setup), render(setup, Settings(sample_spacing=0))
+    depth, sampled = r.stages["depth"], r.stages["sampled"]
+    d = np.pad(depth, 1, mode="edge")
+    ratio = np.max([d[1:-1, 1:-1] / d[1:-1, :-2], d[1:-1, 1:-1] / d[1:-1, 2:],
+                    d[:-2, 1:-1] / d[1:-1, 1:-1], d[2:, 1:-1] / d[1:-1, 1:-1]], axis=0)
+    edge = (ratio > 1.2) | (1 / ratio > 1.2)
+    assert edge.sum() >= 10 and sampled[edge].mean() < sampled[~edge].mean()
+    err = np.abs(r.inscatter - per_ray.inscatter).max(axis=2) / per_ray.inscatter.max()
+    assert err[edge].max() <= 0.01
+
+
+def test_skips_off_and_spacing_zero_integrate_every_ray(shafts):
+    setup, _ = shafts
+    for s in (Settings(skips=False), Settings(sample_spacing=0)):
+        r = render(setup, s)
+        assert "sampled" not in r.stages and "per-ray integration" not in r.skipped
+    with pytest.raises(ValueError, match="sample_spacing"):
+        Settings(sample_spacing=-1)
+    with pytest.raises(ValueError, match="sample_tolerance"):
+        Settings(sample_tolerance=-0.1)
