@@ -25,11 +25,11 @@ from .radiance import Inscatter, combine
 from .scene import vec3
 
 
-HALO_ROWS = 4.0   # rows are finer within about this many row steps of the light (``sample_grid``)
+HALO_ROWS = 4.0   # b / step of ``SampleGrid``: rows are finer within a few steps of the light
 HALO_GUARD = 2.0  # rays closer to the light (or its opposite) than this many row spacings are
                   # integrated themselves (``interpolate``): there the value changes on the
                   # scale of beta (pi - beta)
-MAX_STRIDE = 1024
+MAX_STRIDE = 1024  # slices between samples at most
 
 
 @dataclass(frozen=True)
@@ -51,26 +51,29 @@ class SampleGrid:
     def rows(self) -> int:
         return self.betas.size
 
-    def f(self, beta):
-        """``f(beta)`` of the class docstring (Dr.Jit or numpy)."""
-        log = dr.log if isinstance(beta, mi.Float) else np.log
-        return beta + self.b * log((1.0 + beta / self.eps) / (1.0 + (dr.pi - beta) / self.eps))
-
     def row(self, beta):
         """Continuous row coordinate of ``beta`` (Dr.Jit or numpy)."""
-        return (self.f(beta) - self.f(self.betas[:1])[0]) / self.h
+        f0 = _row_map(self.betas[:1], self.b, self.eps)[0]
+        return (_row_map(beta, self.b, self.eps) - f0) / self.h
+
+
+def _row_map(beta, b: float, eps: float):
+    """``f(beta)`` of ``SampleGrid`` (Dr.Jit or numpy)."""
+    log = dr.log if isinstance(beta, mi.Float) else np.log
+    return beta + b * log((1.0 + beta / eps) / (1.0 + (dr.pi - beta) / eps))
 
 
 def sample_grid(slices: Slices, camera, spacing: float, slice_spacing: float) -> SampleGrid:
-    """Rows over the slices' beta range (at least 2; up to ``pi - BETA_GAP``, as view angles), ``spacing`` pixels apart (``spacing *
-    fov_x / width`` radians) far from the light, ``spacing / (1 + 4 HALO_ROWS)`` at it; the
+    """Rows over the slices' beta range (at least 2; up to ``pi - BETA_GAP``, as view angles),
+    ``spacing`` pixels apart (``spacing * fov_x / width`` radians) far from the light,
+    ``spacing / (1 + 4 HALO_ROWS)`` at it; the
     stride of a cell: the largest power of two of slices that stay ``slice_spacing`` pixels
     apart on both its rows (``sin(beta) dalpha`` radians per slice, ``f = (width / 2) /
     tan(fov_x / 2)`` pixels per radian at the film centre)."""
     lo, hi = float(slices.beta_range[0]), min(float(slices.beta_range[1]), math.pi - BETA_GAP)
     step = spacing * math.radians(camera.fov_x) / camera.width
     b, eps = HALO_ROWS * step, step / 4.0
-    f = SampleGrid(np.zeros(1), np.zeros(0), step, b, eps).f
+    f = lambda x: _row_map(x, b, eps)               # noqa: E731
     rows = max(2, math.ceil((f(hi) - f(lo)) / step) + 1)
     h = (f(hi) - f(lo)) / (rows - 1)
     target = f(lo) + h * np.arange(rows)
