@@ -125,7 +125,9 @@ def _corners(grid: SampleGrid, slices: Slices, beta, alpha):
 def needed_samples(grid: SampleGrid, slices: Slices, beta, alpha) -> mi.UInt32:
     """Indices of the samples that some ray reads (the 4 around each ray)."""
     flag = dr.zeros(mi.UInt32, slices.count * grid.rows)
-    for idx, _ in _corners(grid, slices, beta, alpha)[0]:
+    corners = [idx for idx, _ in _corners(grid, slices, beta, alpha)[0]]
+    dr.eval(corners)                        # one kernel (each scatter would redo the corners)
+    for idx in corners:
         dr.scatter(flag, 1, idx)
     return dr.compress(flag > 0)
 
@@ -229,6 +231,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, grid: Samp
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]
+    dr.eval(fields, valid)                  # one kernel: the blends share their gathers
     rest = dr.compress(~valid)
     resolved = closed = 0
     if dr.width(rest):

@@ -55,15 +55,12 @@ def build_tree(rect: Rectified, leaves_only: bool = False) -> MinMaxTree:
     nodes = dr.empty(mi.Float, S * 2 * n * 2)     # every node but the unused node 0 is written
     count = n
     while count >= (n if leaves_only else 1):   # level of `count` nodes per slice, leaves up
+        idx = dr.arange(mi.UInt32, S * count)
         if count < n:                 # reduce the level below: a fresh array, no in-place update
-            idx = dr.arange(mi.UInt32, S * count)
             lo = dr.minimum(dr.gather(mi.Float, lo, 2 * idx), dr.gather(mi.Float, lo, 2 * idx + 1))
             hi = dr.maximum(dr.gather(mi.Float, hi, 2 * idx), dr.gather(mi.Float, hi, 2 * idx + 1))
-            dr.eval(lo, hi)
-        idx = dr.arange(mi.UInt32, S * count)
-        dst = (idx // count) * (2 * n) + count + idx % count
-        dr.scatter(nodes, lo, 2 * dst)
-        dr.scatter(nodes, hi, 2 * dst + 1)
+        dr.scatter(nodes, mi.Array2f(lo, hi), (idx // count) * (2 * n) + count + idx % count)
+        dr.eval(lo, hi)               # with the scatter: one kernel per level
         count //= 2
     dr.eval(nodes)
     return MinMaxTree(nodes, S, n)
