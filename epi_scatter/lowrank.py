@@ -42,9 +42,10 @@ def kernel_parts(beta, u, g: float):
     theta = beta + gamma
     s = np.sin(theta)
     with np.errstate(divide="ignore", invalid="ignore"):
-        geo = np.where(s > 0, (np.sin(beta) + np.sin(gamma)) / np.where(s > 0, s, 1.0),
-                       np.where(theta < 1.0, 1.0, np.inf))
-    return phase_hg(np.cos(theta), g), geo
+        geo = (np.sin(beta) + np.sin(gamma)) / s
+    geo = np.where(s > 0, geo, np.where(theta < 1.0, 1.0, np.inf))
+    rho = np.full(theta.shape, 1.0 / (4 * math.pi)) if g == 0 else phase_hg(np.cos(theta), g)
+    return rho, geo
 
 
 def attenuate(parts, sigma_t_D: float):
