@@ -21,7 +21,7 @@ import numpy as np
 
 from .epipolar import BETA_GAP, Frame, Slices, gamma_at
 from .lowrank import LowRankTables
-from .radiance import Inscatter, combine
+from .radiance import Inscatter, combine, halo
 from .scene import vec3
 
 
@@ -30,6 +30,7 @@ HALO_GUARD = 2.0  # rays closer to the light (or its opposite) than this many ro
                   # integrated themselves (``interpolate``): there the value changes on the
                   # scale of beta (pi - beta)
 MAX_STRIDE = 1024  # slices between samples at most
+VALUE_FLOOR = 1e-3  # of the largest sample value: differences below it are resolved
 
 
 @dataclass(frozen=True)
@@ -175,21 +176,28 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     return SampleRays(index, beta, alpha, gmin, gmax, partner)
 
 
-def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter, beta,
-                alpha, gamma_max, tolerance: float):
+def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter,
+                value: mi.Float, beta, alpha, gamma_min, gamma_max, tolerance: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
     ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
     whether the samples stand for the ray. They do at least ``HALO_GUARD`` row spacings from
-    beta = 0 and pi, and where the gamma that blending may misplace is at most ``tolerance``
-    times the blended lit length ``Int w dgamma``: the ray's ``gamma_max`` against the blend
-    of the samples' (a depth edge between them; a NaN sample never passes), and on the ray's
+    beta = 0 and pi; where the two rows of each slice differ in ``value`` (the samples'
+    halo-free in-scatter) by at most ``tolerance`` of the larger (floor: ``VALUE_FLOOR`` of
+    the largest sample), so that the change along the slice is resolved (a dense medium, a
+    coarse grid); and where the gamma that blending may misplace is at most ``tolerance``
+    times the blended lit length ``Int w dgamma``: the ray's ``gamma_max`` (and
+    ``gamma_min``) against the blend of the samples' (a depth edge between them; a NaN sample
+    never passes), and on the ray's
     first slice, where it disagrees with the second (``at.mixed_length``: a shadow edge
     between the slices)."""
     size = slices.count * grid.rows
     agree = at.mixed_length <= tolerance * at.lit_length
-    blended = [*at.sums, rays.gamma_max, at.lit_length]
+    blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length]
     grids = [dr.zeros(mi.Float, size) for _ in blended]
     grids[-2] = dr.full(mi.Float, dr.nan, size)
+    g_value = dr.zeros(mi.Float, size)
+    dr.scatter(g_value, value, rays.index)
+    floor = VALUE_FLOOR * float(dr.max(value)[0]) if dr.width(value) else 0.0
     flags = [dr.zeros(mi.Bool, size), dr.zeros(mi.Bool, size)]
     counts = dr.zeros(mi.UInt32, size)
     for src, dst in (*zip(blended, grids), *zip((at.unfinished, agree), flags),
@@ -203,12 +211,16 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
     for q, (idx, weight) in enumerate(corners):
         if q < 2:                                       # on the ray's first slice
             valid &= dr.gather(mi.Bool, flags[1], idx)
+        if q % 2:                                       # rows j0 (q - 1) and j0 + 1 (q)
+            a, b = (dr.gather(mi.Float, g_value, corners[p][0]) for p in (q - 1, q))
+            valid &= dr.abs(a - b) <= tolerance * dr.maximum(a, b) + floor
         for o, g in zip(out, grids):
             o += weight * dr.gather(mi.Float, g, idx)
         unfinished |= dr.gather(mi.Bool, flags[0], idx)
         most = dr.maximum(most, dr.gather(mi.UInt32, counts, idx))
-    *sums, blend_gmax, blend_lit = out
+    *sums, blend_gmin, blend_gmax, blend_lit = out
     valid &= dr.abs(blend_gmax - gamma_max) <= tolerance * blend_lit   # False for NaN
+    valid &= dr.abs(blend_gmin - gamma_min) <= tolerance * blend_lit
     return tuple(sums), unfinished, most, valid
 
 
@@ -226,8 +238,10 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, grid: Samp
     """
     at = integrate_rays(samples.beta, samples.alpha, samples.gamma_min, samples.gamma_max,
                         samples.partner)
-    sums, unfinished, intervals, valid = interpolate(grid, slices, samples, at, beta, alpha,
-                                                     gamma_max, tolerance)
+    value = (at.radiance[0] + at.radiance[1] + at.radiance[2]) / halo(frame, samples.beta,
+                                                                        beta_min)
+    sums, unfinished, intervals, valid = interpolate(grid, slices, samples, at, value, beta,
+                                                     alpha, gamma_min, gamma_max, tolerance)
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]

@@ -23,6 +23,7 @@ from .shadow_map import render_shadow_map
 
 RECTIFICATION_MODES = ("trace", "resample")
 U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
+SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
 AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
 SLICE_INTERPOLATION = ("linear", "nearest")
 VALIDATE = ("map", "trees", "off")   # rectified map only (cheap), also the trees, nothing
@@ -321,20 +322,23 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                              setup.scene if settings.resolve_edges and occluders else None, light,
                              beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
                              traversal=settings.traversal, partner=partner)
+        ins = None
         if skips and settings.sample_spacing > 0 and tree is not None:
             grid = sample_grid(slices, cam, settings.sample_spacing, settings.slice_spacing)
-            sensor = mi.traverse(setup.scene.sensors()[0])
-            samples = trace_samples(setup.scene, frame, cam, near, float(sensor["far_clip"]), grid,
-                                    slices, needed_samples(grid, slices, beta, alpha))
-            clock.lap("sampling", samples.gamma_max)
-            ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, grid, slices,
-                                    samples, integrate_rays, beta, alpha, gamma_min, gamma_max,
-                                    settings.sample_tolerance, beta_min)
-            per_ray["sampled"] = ins.sampled
-            skipped["per-ray integration"] = (
-                f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
-                f"{ins.samples} epipolar samples ({settings.sample_spacing:g} pixels apart)")
-        else:
+            needed = needed_samples(grid, slices, beta, alpha)
+            if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):
+                sensor = mi.traverse(setup.scene.sensors()[0])
+                samples = trace_samples(setup.scene, frame, cam, near, float(sensor["far_clip"]),
+                                        grid, slices, needed)
+                clock.lap("sampling", samples.gamma_max)
+                ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, grid,
+                                        slices, samples, integrate_rays, beta, alpha, gamma_min,
+                                        gamma_max, settings.sample_tolerance, beta_min)
+                per_ray["sampled"] = ins.sampled
+                skipped["per-ray integration"] = (
+                    f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
+                    f"{ins.samples} epipolar samples ({settings.sample_spacing:g} pixels apart)")
+        if ins is None:
             ins = integrate_rays(beta, alpha, gamma_min, gamma_max)
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)

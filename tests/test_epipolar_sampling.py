@@ -14,7 +14,7 @@ from epi_scatter.epipolar_sampling import (HALO_GUARD, needed_samples, sample_gr
 from epi_scatter.radiance import combine, integrate
 from validation.accuracy import scene_path
 
-RES = 48
+RES = 160
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_blend_matches_samples_integrated_one_by_one(shafts):
     sl, grid, ins = p["slices"], _grid(setup, r), p["inscatter"]
     sampled = np.asarray(ins.sampled)
     assert 0.3 < sampled.mean() < 1.0
-    pick = np.flatnonzero(sampled)[::17]
+    pick = np.flatnonzero(sampled)[::211]
     beta, alpha = (r.stages[k].ravel()[pick] for k in ("beta", "alpha"))
     sensor = mi.traverse(setup.scene.sensors()[0])
     sigma_s_I = setup.medium.sigma_s * setup.light.intensity
@@ -119,14 +119,15 @@ def test_tolerance_zero_integrates_every_ray(shafts):
 
 
 def test_sampled_close_to_per_ray(shafts):
-    """Default settings: in-scatter within 1 % of the per-ray render (max over pixels,
-    relative to the maximum; measured 0.70 %), relMSE (99th percentile scale) below 1e-5."""
+    """Default settings: in-scatter within 0.1 % of the per-ray render (max over pixels,
+    relative to the maximum; measured 0.021 %), relMSE (99th percentile scale) below 1e-7
+    (measured 1.6e-8)."""
     setup, r = shafts
     per_ray = render(setup, Settings(sample_spacing=0))
     a, b = r.inscatter, per_ray.inscatter
-    assert np.abs(a - b).max() <= 0.01 * b.max()
+    assert np.abs(a - b).max() <= 1e-3 * b.max()
     scale = np.percentile(b, 99)
-    assert np.mean(((a - b) / scale) ** 2) <= 1e-5
+    assert np.mean(((a - b) / scale) ** 2) <= 1e-7
     assert "per-ray integration" in r.skipped
 
 
@@ -145,9 +146,9 @@ def test_rays_at_the_light_are_integrated(shafts):
 
 def test_depth_edges_stay_close_to_per_ray():
     """colonnade (columns against the far wall): where a ray's depth and a 4-neighbour's
-    differ by 20 %, the rendered in-scatter is within 1 % of the per-ray render (max relative
-    to the maximum; measured 0.62 %), and fewer of those rays are interpolated than elsewhere
-    (measured 37 % against 63 %)."""
+    differ by 20 %, the rendered in-scatter is within 0.2 % of the per-ray render (max relative
+    to the maximum; measured 0.034 %), and fewer of those rays are interpolated than elsewhere
+    (measured 33 % against 83 %)."""
     setup = load_scene(scene_path("colonnade"), res=RES)
     r, per_ray = render(setup), render(setup, Settings(sample_spacing=0))
     depth, sampled = r.stages["depth"], r.stages["sampled"]
@@ -157,13 +158,16 @@ def test_depth_edges_stay_close_to_per_ray():
     edge = (ratio > 1.2) | (1 / ratio > 1.2)
     assert edge.sum() >= 10 and sampled[edge].mean() < sampled[~edge].mean()
     err = np.abs(r.inscatter - per_ray.inscatter).max(axis=2) / per_ray.inscatter.max()
-    assert err[edge].max() <= 0.01
+    assert err[edge].max() <= 2e-3
 
 
-def test_skips_off_and_spacing_zero_integrate_every_ray(shafts):
+def test_skips_off_spacing_zero_and_small_images_integrate_every_ray(shafts):
+    """Also where the samples would be more than SAMPLE_SHARE of the rays (48 x 48: 86 %)."""
     setup, _ = shafts
-    for s in (Settings(skips=False), Settings(sample_spacing=0)):
-        r = render(setup, s)
+    small = load_scene(scene_path("shafts_point"), res=48)
+    for st, s in ((setup, Settings(skips=False)), (setup, Settings(sample_spacing=0)),
+                  (small, Settings())):
+        r = render(st, s)
         assert "sampled" not in r.stages and "per-ray integration" not in r.skipped
     with pytest.raises(ValueError, match="sample_spacing"):
         Settings(sample_spacing=-1)
