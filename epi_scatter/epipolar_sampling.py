@@ -19,8 +19,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .epipolar import BETA_GAP, Frame, Slices, gamma_at
-from .lowrank import LowRankTables
+from .epipolar import BETA_GAP, Frame, Slices, gamma_at, sin_beta
+from .lowrank import LowRankTables, phase_hg
 from .radiance import Inscatter, combine, halo
 from .scene import vec3
 
@@ -176,8 +176,20 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     return SampleRays(index, beta, alpha, gmin, gmax, partner)
 
 
+def kernel_at(beta, gamma, sigma_t_D, g: float):
+    """Per channel, the kernel of ``lowrank`` at view angle ``beta`` and light angle ``gamma``
+    (Dr.Jit): ``rho(beta + gamma) exp(-sigma_t D (sin beta + sin gamma) / sin(beta + gamma))``,
+    ``exp(...) = 0`` for points at infinity (``beta + gamma >= pi``) unless ``sigma_t = 0``."""
+    theta = beta + gamma
+    s = dr.sin(theta)
+    geo = (sin_beta(beta) + dr.sin(gamma)) / dr.maximum(s, 1e-30)
+    rho = phase_hg(dr.cos(theta), g)
+    return [rho * (1.0 if st == 0 else dr.select(s > 0, dr.exp(-st * geo), 0.0))
+            for st in sigma_t_D]
+
+
 def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter,
-                value: mi.Float, beta, alpha, gamma_min, gamma_max, tolerance: float):
+                value: mi.Float, rates, beta, alpha, gamma_min, gamma_max, tolerance: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
     ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
     whether the samples stand for the ray. They do at least ``HALO_GUARD`` row spacings from
@@ -192,9 +204,9 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
     between the slices)."""
     size = slices.count * grid.rows
     agree = at.mixed_length <= tolerance * at.lit_length
-    blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length]
+    blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
     grids = [dr.zeros(mi.Float, size) for _ in blended]
-    grids[-2] = dr.full(mi.Float, dr.nan, size)
+    grids[-5] = dr.full(mi.Float, dr.nan, size)         # gamma_max
     g_value = dr.zeros(mi.Float, size)
     dr.scatter(g_value, value, rays.index)
     floor = VALUE_FLOOR * float(dr.max(value)[0]) if dr.width(value) else 0.0
@@ -218,21 +230,24 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
             o += weight * dr.gather(mi.Float, g, idx)
         unfinished |= dr.gather(mi.Bool, flags[0], idx)
         most = dr.maximum(most, dr.gather(mi.UInt32, counts, idx))
-    *sums, blend_gmin, blend_gmax, blend_lit = out
-    valid &= dr.abs(blend_gmax - gamma_max) <= tolerance * blend_lit   # False for NaN
-    valid &= dr.abs(blend_gmin - gamma_min) <= tolerance * blend_lit
+    *sums, blend_gmin, blend_gmax, blend_lit, rate_min, rate_max, blend_value = out
+    for miss, rate in ((dr.abs(blend_gmin - gamma_min), rate_min),
+                       (dr.abs(blend_gmax - gamma_max), rate_max)):  # False for NaN
+        valid &= (miss <= tolerance * blend_lit) & (miss * rate <= tolerance * blend_value)
     return tuple(sums), unfinished, most, valid
 
 
-def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, grid: SampleGrid,
-                      slices: Slices, samples: SampleRays, integrate_rays, beta, alpha,
-                      gamma_min, gamma_max, tolerance: float, beta_min: float) -> Inscatter:
+def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g: float,
+                      grid: SampleGrid, slices: Slices, samples: SampleRays, integrate_rays,
+                      beta, alpha, gamma_min, gamma_max, tolerance: float,
+                      beta_min: float) -> Inscatter:
     """In-scatter of the rays (beta, alpha, gamma_min, gamma_max): from the blend of their
     samples' sums (``interpolate``) and their own ``A_m(beta)`` (``radiance.combine``) where
     valid, integrated per ray elsewhere.
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
-    integrates rays (``partner``: see ``radiance.integrate``).
+    integrates rays (``partner``: see ``radiance.integrate``); ``sigma_t`` (RGB) and ``g``:
+    the medium the tables were built for (the kernel at the samples' ends, ``kernel_at``).
     Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
     and whether one of their samples' walks was ``unfinished``.
     """
@@ -240,8 +255,11 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, grid: Samp
                         samples.partner)
     value = (at.radiance[0] + at.radiance[1] + at.radiance[2]) / halo(frame, samples.beta,
                                                                         beta_min)
-    sums, unfinished, intervals, valid = interpolate(grid, slices, samples, at, value, beta,
-                                                     alpha, gamma_min, gamma_max, tolerance)
+    sigma_t_D = [float(v) * frame.D for v in sigma_t]
+    rates = [sum(float(w) * k for w, k in zip(sigma_s_I, kernel_at(samples.beta, end, sigma_t_D, g)))
+             for end in (samples.gamma_min, samples.gamma_max)]
+    sums, unfinished, intervals, valid = interpolate(grid, slices, samples, at, value, rates,
+                                                     beta, alpha, gamma_min, gamma_max, tolerance)
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]

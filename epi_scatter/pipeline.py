@@ -331,9 +331,10 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                 samples = trace_samples(setup.scene, frame, cam, near, float(sensor["far_clip"]),
                                         grid, slices, needed)
                 clock.lap("sampling", samples.gamma_max)
-                ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, grid,
-                                        slices, samples, integrate_rays, beta, alpha, gamma_min,
-                                        gamma_max, settings.sample_tolerance, beta_min)
+                ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, sigma_t,
+                                        med.g, grid, slices, samples, integrate_rays, beta,
+                                        alpha, gamma_min, gamma_max, settings.sample_tolerance,
+                                        beta_min)
                 per_ray["sampled"] = ins.sampled
                 skipped["per-ray integration"] = (
                     f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "

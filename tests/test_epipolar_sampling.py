@@ -1,6 +1,7 @@
 """epi_scatter.epipolar_sampling: the sample grid, the samples the rays need, the blend
 against a numpy re-derivation from samples integrated one by one, and the fall-back to
 per-ray integration (tolerance 0, depth edges, the light)."""
+import dataclasses
 import math
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
@@ -8,7 +9,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from epi_scatter import Settings, load_scene, render
+from epi_scatter import Settings, load_scene, render, stress
 from epi_scatter.epipolar_sampling import (HALO_GUARD, needed_samples, sample_grid,
                                            trace_samples)
 from epi_scatter.radiance import combine, integrate
@@ -173,3 +174,39 @@ def test_skips_off_spacing_zero_and_small_images_integrate_every_ray(shafts):
         Settings(sample_spacing=-1)
     with pytest.raises(ValueError, match="sample_tolerance"):
         Settings(sample_tolerance=-0.1)
+
+
+def _random_cases_against_per_ray(seed: int, count: int):
+    """relMSE (per-ray 99th percentile scale) of the sampled render against the per-ray one,
+    for ``count`` random stress cases (``stress.random_case``, seed ``seed``) at 160 x 120,
+    where sampling is used (cases of the known sigma_t near > 1 class are left out)."""
+    rng = np.random.default_rng(seed)
+    errors = []
+    for _ in range(count):
+        case = dataclasses.replace(stress.random_case(rng), width=160, height=120)
+        if stress.known_failure(case):
+            continue
+        setup, s = load_scene(stress.scene_of(case)), stress.settings_of(case)
+        a = render(setup, s)
+        if "sampled" not in a.stages:
+            continue
+        b = render(setup, dataclasses.replace(s, sample_spacing=0)).inscatter
+        assert np.all(np.isfinite(a.inscatter)) and np.all(a.inscatter >= 0)
+        scale = max(float(np.percentile(b, 99)), 1e-30)
+        errors.append(float(np.mean(((a.inscatter - b) / scale) ** 2)))
+    return errors
+
+
+def test_random_cases_close_to_per_ray():
+    """8 random cases: within relMSE 1e-4 of the per-ray render (the slow test runs 60)."""
+    errors = _random_cases_against_per_ray(1, 8)
+    assert len(errors) >= 4 and max(errors) <= 1e-4, errors
+
+
+@pytest.mark.slow
+def test_random_cases_close_to_per_ray_slow():
+    """40 random cases of seed 1 and 60 of seed 2 (measured: 31 and 38 of them sampled, max
+    relMSE 1.7e-5 and 1.5e-5; 1.2e-4 before the value and kernel-rate checks: a dense medium
+    near the light)."""
+    errors = _random_cases_against_per_ray(1, 40) + _random_cases_against_per_ray(2, 60)
+    assert len(errors) >= 50 and max(errors) <= 1e-4, max(errors)
