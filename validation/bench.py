@@ -592,11 +592,15 @@ def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
     setup = load_scene(scene_path(scene), res=res)
     settings = settings or Settings()
     render(setup, settings)                                  # compile
-    runs = [render(setup, settings).timings for _ in range(repeats)]
+    runs = []
+    for _ in range(repeats):                  # keep the timings only: a Result holds ~100 MB
+        result = render(setup, settings)
+        runs.append(result.timings)
     stats = {k: {"median": 1e3 * float(np.median([t[k] for t in runs])),
                  "min": 1e3 * float(min(t[k] for t in runs)),
                  "max": 1e3 * float(max(t[k] for t in runs))} for k in runs[0]}
     return {"scene": scene, "resolution": res, "repeats": repeats, "stages_ms": stats,
+            "skipped": result.skipped,
             "settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance()}
 
 
@@ -648,6 +652,8 @@ def main(argv=None) -> int:
             for k, v in out["stages_ms"].items():
                 print(f"{k:12s} median {v['median']:8.1f} ms   (min {v['min']:.1f}, "
                       f"max {v['max']:.1f})")
+            for k, why in out["skipped"].items():
+                print(f"skipped {k}: {why}")
             if args.output:
                 _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
