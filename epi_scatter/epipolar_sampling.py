@@ -31,6 +31,7 @@ HALO_GUARD = 2.0  # rays closer to the light (or its opposite) than this many ro
                   # scale of beta (pi - beta)
 MAX_STRIDE = 1024  # slices between samples at most
 VALUE_FLOOR = 1e-3  # of the largest sample value: differences below it are resolved
+MISS_LEAVES = 0.25  # leaf widths of gamma that a blend may miss at a ray's ends, lit or not
 
 
 @dataclass(frozen=True)
@@ -189,26 +190,29 @@ def kernel_at(beta, gamma, sigma_t_D, g: float):
 
 
 def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter,
-                value: mi.Float, rates, beta, alpha, gamma_min, gamma_max, tolerance: float):
+                value: mi.Float, rates, beta, alpha, gamma_min, gamma_max, tolerance: float,
+                dgamma: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
     ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
-    whether the samples stand for the ray. They do at least ``HALO_GUARD`` row spacings from
-    beta = 0 and pi; where the two rows of each slice differ in ``value`` (the samples'
-    halo-free in-scatter) by at most ``tolerance`` of the larger (floor: ``VALUE_FLOOR`` of
-    the largest sample), so that the change along the slice is resolved (a dense medium, a
-    coarse grid); and where the gamma that blending may misplace is at most ``tolerance``
-    times the blended lit length ``Int w dgamma``: the ray's ``gamma_max`` (and
-    ``gamma_min``) against the blend of the samples' (a depth edge between them; a NaN sample
-    never passes), and on the ray's
-    first slice, where it disagrees with the second (``at.mixed_length``: a shadow edge
-    between the slices)."""
+    whether the samples stand for the ray. They do
+    - at least ``HALO_GUARD`` row spacings from beta = 0 and pi;
+    - where the two rows of each slice differ in ``value`` (the samples' halo-free
+      in-scatter) by at most ``tolerance`` of the larger (floor: ``VALUE_FLOOR`` of the
+      largest sample): the change along the slice is resolved (a dense medium, a coarse grid);
+    - where the ray's ``gamma_min`` and ``gamma_max`` differ from the blend of the samples'
+      (a depth edge between them; a NaN sample never passes) by at most ``tolerance`` of the
+      blended lit length ``Int w dgamma`` (or ``MISS_LEAVES`` of the leaf width ``dgamma``),
+      and by at most what changes the value by ``tolerance`` of it (``|dgamma| rate <=
+      tolerance value``, or the floor; ``rates``: the samples' value per radian of gamma at
+      their two ends, from the unshadowed kernel);
+    - where, on the ray's first slice, the samples disagree with the second slice over at
+      most ``tolerance`` of their lit length (``at.mixed_length``: a shadow edge between).
+    """
     size = slices.count * grid.rows
     agree = at.mixed_length <= tolerance * at.lit_length
     blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
     grids = [dr.zeros(mi.Float, size) for _ in blended]
     grids[-5] = dr.full(mi.Float, dr.nan, size)         # gamma_max
-    g_value = dr.zeros(mi.Float, size)
-    dr.scatter(g_value, value, rays.index)
     floor = VALUE_FLOOR * float(dr.max(value)[0]) if dr.width(value) else 0.0
     flags = [dr.zeros(mi.Bool, size), dr.zeros(mi.Bool, size)]
     counts = dr.zeros(mi.UInt32, size)
@@ -224,7 +228,7 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
         if q < 2:                                       # on the ray's first slice
             valid &= dr.gather(mi.Bool, flags[1], idx)
         if q % 2:                                       # rows j0 (q - 1) and j0 + 1 (q)
-            a, b = (dr.gather(mi.Float, g_value, corners[p][0]) for p in (q - 1, q))
+            a, b = (dr.gather(mi.Float, grids[-1], corners[p][0]) for p in (q - 1, q))
             valid &= dr.abs(a - b) <= tolerance * dr.maximum(a, b) + floor
         for o, g in zip(out, grids):
             o += weight * dr.gather(mi.Float, g, idx)
@@ -233,21 +237,23 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
     *sums, blend_gmin, blend_gmax, blend_lit, rate_min, rate_max, blend_value = out
     for miss, rate in ((dr.abs(blend_gmin - gamma_min), rate_min),
                        (dr.abs(blend_gmax - gamma_max), rate_max)):  # False for NaN
-        valid &= (miss <= tolerance * blend_lit) & (miss * rate <= tolerance * blend_value)
+        valid &= ((miss <= tolerance * blend_lit + MISS_LEAVES * dgamma)
+                  & (miss * rate <= tolerance * blend_value + floor))
     return tuple(sums), unfinished, most, valid
 
 
 def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g: float,
                       grid: SampleGrid, slices: Slices, samples: SampleRays, integrate_rays,
                       beta, alpha, gamma_min, gamma_max, tolerance: float,
-                      beta_min: float) -> Inscatter:
+                      beta_min: float, dgamma: float) -> Inscatter:
     """In-scatter of the rays (beta, alpha, gamma_min, gamma_max): from the blend of their
     samples' sums (``interpolate``) and their own ``A_m(beta)`` (``radiance.combine``) where
     valid, integrated per ray elsewhere.
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
     integrates rays (``partner``: see ``radiance.integrate``); ``sigma_t`` (RGB) and ``g``:
-    the medium the tables were built for (the kernel at the samples' ends, ``kernel_at``).
+    the medium the tables were built for (the kernel at the samples' ends, ``kernel_at``);
+    ``dgamma``: the rectified map's leaf width.
     Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
     and whether one of their samples' walks was ``unfinished``.
     """
@@ -256,10 +262,12 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
     value = (at.radiance[0] + at.radiance[1] + at.radiance[2]) / halo(frame, samples.beta,
                                                                         beta_min)
     sigma_t_D = [float(v) * frame.D for v in sigma_t]
-    rates = [sum(float(w) * k for w, k in zip(sigma_s_I, kernel_at(samples.beta, end, sigma_t_D, g)))
+    rates = [sum(float(w) * k for w, k in
+                 zip(sigma_s_I, kernel_at(samples.beta, end, sigma_t_D, g)))
              for end in (samples.gamma_min, samples.gamma_max)]
-    sums, unfinished, intervals, valid = interpolate(grid, slices, samples, at, value, rates,
-                                                     beta, alpha, gamma_min, gamma_max, tolerance)
+    sums, unfinished, intervals, valid = interpolate(
+        grid, slices, samples, at, value, rates, beta, alpha, gamma_min, gamma_max, tolerance,
+        dgamma)
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]

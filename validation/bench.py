@@ -89,15 +89,17 @@ LADDER = [{"slice_spacing": s, "gamma_samples": g}
 COARSE = [{"slice_spacing": 16.0, "gamma_samples": 32}, {"slice_spacing": 16.0, "gamma_samples": 32,
           "rank": 1}, {"slice_spacing": 8.0, "gamma_samples": 64, "rank": 1}]   # towards 1e-3
 BLEND = [dict(p, resolve_edges=False) for p in LADDER[:3]]   # edges blended, not traced
+PER_RAY = [dict(p, sample_spacing=0) for p in LADDER[:3] + BLEND]   # no epipolar sampling
 MODES = {
     "full": {
         "scenes": ["shafts_point", "facing_light", "spot_window", "colonnade"],
         "res": 256, "repeats": 3,
         "points": _points(
-            COARSE + LADDER + BLEND + [{"gamma_samples": 2048}, {"rank": 1}, {"rank": 2}, {"rank": 8},
-                               {"rectification": "resample", "shadow_map_size": 512},
-                               {"rectification": "resample", "shadow_map_size": 1024},
-                               {"slice_interpolation": "nearest"}],
+            COARSE + LADDER + BLEND + PER_RAY + [
+                {"gamma_samples": 2048}, {"rank": 1}, {"rank": 2}, {"rank": 8},
+                {"rectification": "resample", "shadow_map_size": 512},
+                {"rectification": "resample", "shadow_map_size": 1024},
+                {"slice_interpolation": "nearest"}],
             LADDER[1:5],
             [(8, 256), (16, 256), (16, 512), (32, 512), (64, 512), (64, 1024), (128, 1024),
              (256, 1024), (512, 1024), (512, 2048)],
