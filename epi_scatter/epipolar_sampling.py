@@ -31,7 +31,6 @@ HALO_GUARD = 2.0  # rays closer to the light (or its opposite) than this many ro
                   # scale of beta (pi - beta)
 MAX_STRIDE = 1024  # slices between samples at most
 VALUE_FLOOR = 1e-3  # of the largest sample value: differences below it are resolved
-MISS_LEAVES = 0.25  # leaf widths of gamma that a blend may miss at a ray's ends, lit or not
 
 
 @dataclass(frozen=True)
@@ -190,8 +189,7 @@ def kernel_at(beta, gamma, sigma_t_D, g: float):
 
 
 def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter,
-                value: mi.Float, rates, beta, alpha, gamma_min, gamma_max, tolerance: float,
-                dgamma: float):
+                value: mi.Float, rates, beta, alpha, gamma_min, gamma_max, tolerance: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
     ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
     whether the samples stand for the ray. They do
@@ -201,10 +199,9 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
       largest sample): the change along the slice is resolved (a dense medium, a coarse grid);
     - where the ray's ``gamma_min`` and ``gamma_max`` differ from the blend of the samples'
       (a depth edge between them; a NaN sample never passes) by at most ``tolerance`` of the
-      blended lit length ``Int w dgamma`` (or ``MISS_LEAVES`` of the leaf width ``dgamma``),
-      and by at most what changes the value by ``tolerance`` of it (``|dgamma| rate <=
-      tolerance value``, or the floor; ``rates``: the samples' value per radian of gamma at
-      their two ends, from the unshadowed kernel);
+      blended lit length ``Int w dgamma``, and by at most what changes the value by
+      ``tolerance`` of it (``|dgamma| rate <= tolerance value``; ``rates``: the samples' value
+      per radian of gamma at their two ends, from the unshadowed kernel);
     - where, on the ray's first slice, the samples disagree with the second slice over at
       most ``tolerance`` of their lit length (``at.mixed_length``: a shadow edge between).
     """
@@ -237,23 +234,21 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
     *sums, blend_gmin, blend_gmax, blend_lit, rate_min, rate_max, blend_value = out
     for miss, rate in ((dr.abs(blend_gmin - gamma_min), rate_min),
                        (dr.abs(blend_gmax - gamma_max), rate_max)):  # False for NaN
-        valid &= ((miss <= tolerance * blend_lit + MISS_LEAVES * dgamma)
-                  & (miss * rate <= tolerance * blend_value + floor))
+        valid &= (miss <= tolerance * blend_lit) & (miss * rate <= tolerance * blend_value)
     return tuple(sums), unfinished, most, valid
 
 
 def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g: float,
                       grid: SampleGrid, slices: Slices, samples: SampleRays, integrate_rays,
                       beta, alpha, gamma_min, gamma_max, tolerance: float,
-                      beta_min: float, dgamma: float) -> Inscatter:
+                      beta_min: float) -> Inscatter:
     """In-scatter of the rays (beta, alpha, gamma_min, gamma_max): from the blend of their
     samples' sums (``interpolate``) and their own ``A_m(beta)`` (``radiance.combine``) where
     valid, integrated per ray elsewhere.
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
     integrates rays (``partner``: see ``radiance.integrate``); ``sigma_t`` (RGB) and ``g``:
-    the medium the tables were built for (the kernel at the samples' ends, ``kernel_at``);
-    ``dgamma``: the rectified map's leaf width.
+    the medium the tables were built for (the kernel at the samples' ends, ``kernel_at``).
     Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
     and whether one of their samples' walks was ``unfinished``.
     """
@@ -266,8 +261,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
                  zip(sigma_s_I, kernel_at(samples.beta, end, sigma_t_D, g)))
              for end in (samples.gamma_min, samples.gamma_max)]
     sums, unfinished, intervals, valid = interpolate(
-        grid, slices, samples, at, value, rates, beta, alpha, gamma_min, gamma_max, tolerance,
-        dgamma)
+        grid, slices, samples, at, value, rates, beta, alpha, gamma_min, gamma_max, tolerance)
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]

@@ -334,7 +334,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                 ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, sigma_t,
                                         med.g, grid, slices, samples, integrate_rays, beta,
                                         alpha, gamma_min, gamma_max, settings.sample_tolerance,
-                                        beta_min, rect.dgamma)
+                                        beta_min)
                 per_ray["sampled"] = ins.sampled
                 skipped["per-ray integration"] = (
                     f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
