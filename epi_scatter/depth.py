@@ -52,12 +52,13 @@ def spot_weight(light, direction: mi.Vector3f):
 def _shade(setup: SceneSetup, ray):
     """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface term."""
     light, med = setup.light, setup.medium
-    si = setup.scene.ray_intersect(ray)
+    si = setup.scene.ray_intersect(ray, +mi.RayFlags.All, True)   # coherent: pixel order
     hit = si.is_valid()
     to_light = vec3(light.position, mi.Point3f) - si.p
     dist = dr.norm(to_light)
     wl = to_light / dist
-    visible = hit & ~setup.scene.ray_test(si.spawn_ray_to(vec3(light.position, mi.Point3f)), hit)
+    visible = hit & ~setup.scene.ray_test(si.spawn_ray_to(vec3(light.position, mi.Point3f)),
+                                          True, hit)   # coherent: towards one point
     f = si.bsdf().eval(mi.BSDFContext(), si, si.to_local(wl), hit)
     sig = vec3(med.sigma_t if med is not None else np.zeros(3), mi.Color3f)
     atten = dr.exp(-sig * (dr.select(hit, si.t, 0.0) + dist))

@@ -167,7 +167,7 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     zz = dr.select(ahead, z, 1.0)
     start, end = near / zz, far / zz
     ray = mi.Ray3f(vec3(frame.C, mi.Point3f) + w * start, w, end - start, 0.0, [])
-    pi = scene.ray_intersect_preliminary(ray, active=ahead)
+    pi = scene.ray_intersect_preliminary(ray, coherent=True, active=ahead)   # slice order
     depth = start + dr.select(pi.is_valid(), pi.t, end - start)
     gmin, gmax = gamma_at(beta, start, frame.D), gamma_at(beta, depth, frame.D)
     gmax = dr.select(ahead, gmax, dr.nan)

@@ -67,7 +67,7 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
         if gamma_limit is not None:
             row = dr.arange(mi.UInt32, dr.width(gamma)) // n_gamma
             active = gamma - 0.5 * (gamma_range / n_gamma) < dr.gather(mi.Float, gamma_limit, row)
-        r = trace_distance(source, frame.L, d, active)
+        r = trace_distance(source, frame.L, d, active, coherent=True)   # a gamma fan per slice
     B = occluder_angle(frame, r, gamma)
     weight = None
     if light.kind == "spot":

@@ -83,12 +83,15 @@ def render_shadow_map(scene: mi.Scene, light, res: int) -> ShadowMap:
     rows = [mi.Vector3f(*(dr.gather(mi.Float, mi.Float(faces[:, r, c].astype(np.float32)), face)
                           for c in range(3))) for r in range(3)]
     d = dr.normalize(rows[2] + x * rows[0] + y * rows[1])
-    distance = trace_distance(scene, light.position, d)
+    distance = trace_distance(scene, light.position, d, coherent=True)
     dr.eval(distance)            # the map must not keep a reference to the scene's BVH
     return ShadowMap(distance, faces, tan_half, res, np.asarray(light.position))
 
 
-def trace_distance(scene: mi.Scene, origin, d: mi.Vector3f, active=True) -> mi.Float:
-    """Distance from ``origin`` along unit ``d`` to the first surface (inf if none)."""
-    pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(origin, mi.Point3f), d), active=active)
+def trace_distance(scene: mi.Scene, origin, d: mi.Vector3f, active=True,
+                   coherent: bool = False) -> mi.Float:
+    """Distance from ``origin`` along unit ``d`` to the first surface (inf if none);
+    ``coherent``: neighbouring lanes hold neighbouring rays (Embree's coherent mode)."""
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(origin, mi.Point3f), d),
+                                         coherent=coherent, active=active)
     return dr.select(pi.is_valid(), pi.t, dr.inf)
