@@ -19,7 +19,8 @@ def _boolean(text: str) -> bool:
     return value
 
 
-def _add_settings(p: argparse.ArgumentParser) -> None:
+def add_settings_arguments(p: argparse.ArgumentParser) -> None:
+    """One ``--flag`` per field of ``Settings`` (read back by ``settings_from_args``)."""
     from .pipeline import Settings
     g = p.add_argument_group("algorithm settings (defaults: epi_scatter.Settings)")
     for f in dataclasses.fields(Settings):
@@ -34,7 +35,7 @@ def _add_settings(p: argparse.ArgumentParser) -> None:
                            help=f"default {f.default}")
 
 
-def _settings(args):
+def settings_from_args(args):
     from .pipeline import Settings
     kw = {}
     for f in dataclasses.fields(Settings):
@@ -59,7 +60,7 @@ def cmd_render(args) -> int:
     from .dump import dump_stages
     from .exr import write_exr
     from .pipeline import render
-    settings = _settings(args)
+    settings = settings_from_args(args)
     if not args.output.lower().endswith(".exr"):
         raise ValueError(f"-o {args.output}: the output must be an .exr file")
     result = render(_load(args), settings)
@@ -84,7 +85,7 @@ def _print_timings(result) -> None:
 
 def cmd_demo(args) -> int:
     from validation.accuracy import compare_scene
-    row = compare_scene(args.scene, _settings(args), out_dir=args.out, res=args.res)
+    row = compare_scene(args.scene, settings_from_args(args), out_dir=args.out, res=args.res)
     print(f"scene {row['scene']} ({row['resolution']}), reference: {row['reference']}")
     for term in ("inscatter", "full"):
         print(f"  {term:9s} " + "  ".join(f"{k} {v:.3g}" for k, v in row[term].items()))
@@ -96,7 +97,7 @@ def cmd_demo(args) -> int:
     print(f"wrote {args.out}")
     from validation.report import generate
     folder = os.path.join(args.out, "report")
-    doc = generate([args.scene], folder, _settings(args), args.res, compute_missing=True,
+    doc = generate([args.scene], folder, settings_from_args(args), args.res, compute_missing=True,
                    command="epi-scatter demo (report)")
     print(f"report: {os.path.join(folder, 'index.html')}")
     return 1 if doc["summary"]["failed"] else 0
@@ -104,7 +105,7 @@ def cmd_demo(args) -> int:
 
 def cmd_accuracy(args) -> int:
     from validation.accuracy import accuracy_table
-    rows = accuracy_table(args.scenes, _settings(args), args.output)
+    rows = accuracy_table(args.scenes, settings_from_args(args), args.output)
     failed = [r["scene"] for r in rows if not r["pass"]]
     print(f"wrote {args.output}.md and .json; {len(rows) - len(failed)}/{len(rows)} scenes within "
           "their thresholds" + (f"; over: {', '.join(failed)}" if failed else ""))
@@ -143,18 +144,18 @@ def main(argv=None) -> int:
     p.add_argument("--res", type=int, help="override the scene's $res default")
     p.add_argument("--dump-stages", metavar="DIR", help="write every stage into DIR")
     p.add_argument("--dot-slice", type=int, help="slice whose min-max tree goes to .dot")
-    _add_settings(p)
+    add_settings_arguments(p)
     p.set_defaults(func=cmd_render)
     p = sub.add_parser("demo", help="render a scene and print its error against the oracle")
     p.add_argument("scene", nargs="?", default=DEFAULT_SCENE)
     p.add_argument("--res", type=int)
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
-    _add_settings(p)
+    add_settings_arguments(p)
     p.set_defaults(func=cmd_demo)
     p = sub.add_parser("accuracy", help="metrics and stage times of every scene vs the oracle")
     p.add_argument("--scenes", nargs="*", help="scene stems (default: all)")
     p.add_argument("-o", "--output", default="reports/accuracy", help="path without extension")
-    _add_settings(p)
+    add_settings_arguments(p)
     p.set_defaults(func=cmd_accuracy)
     from validation import report
     p = sub.add_parser("report", help="static HTML accuracy report of every scene",

@@ -59,6 +59,7 @@ import time
 
 import numpy as np
 
+from epi_scatter.cli import add_settings_arguments, settings_from_args
 from validation.accuracy import ROOT, provenance, scene_path
 
 METHODS = ("epipolar", "epipolar scan", "raymarch equiangular", "raymarch uniform", "volpath",
@@ -635,6 +636,7 @@ def main(argv=None) -> int:
     p.add_argument("--res", type=int, default=512)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("-o", "--output", help="also write the result as JSON here")
+    add_settings_arguments(p)
     p = sub.add_parser("point", help="(internal) measure one point, print it as JSON")
     p.add_argument("spec")
     args = ap.parse_args(argv)
@@ -650,7 +652,7 @@ def main(argv=None) -> int:
             _print_ratios(doc)
             print(f"wrote {args.output}/bench.json, bench.md, *.png ({doc['seconds']:.0f} s)")
         else:
-            out = frame(args.scene, args.res, args.repeats)
+            out = frame(args.scene, args.res, args.repeats, settings_from_args(args))
             for k, v in out["stages_ms"].items():
                 print(f"{k:12s} median {v['median']:8.1f} ms   (min {v['min']:.1f}, "
                       f"max {v['max']:.1f})")

@@ -660,7 +660,7 @@ def generate(scenes, out: str, settings=None, res: int | None = None,
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
     """The options of ``epi-scatter report`` (also used by epi_scatter.cli)."""
-    from epi_scatter.cli import _add_settings
+    from epi_scatter.cli import add_settings_arguments
     ap.add_argument("--scenes", nargs="*", help="scene stems or files (default: all)")
     ap.add_argument("-o", "--output", default=os.path.join("reports", "report"),
                     help="report folder (replaced whole; default reports/report)")
@@ -670,14 +670,14 @@ def add_arguments(ap: argparse.ArgumentParser) -> None:
                          "resolution (default: such a scene is marked failed)")
     ap.add_argument("--no-exr", dest="exr", action="store_false",
                     help="write PNGs only (the committed report: EXRs are large)")
-    _add_settings(ap)
+    add_settings_arguments(ap)
 
 
 def run(args, command: str) -> int:
     """Generate the report of parsed ``args``; exit status (module docstring)."""
-    from epi_scatter.cli import _settings
+    from epi_scatter.cli import settings_from_args
     try:
-        doc = generate(args.scenes, args.output, _settings(args), args.res, args.compute_missing,
+        doc = generate(args.scenes, args.output, settings_from_args(args), args.res, args.compute_missing,
                        args.exr, command=command)
     except (ValueError, OSError) as exc:
         print(f"epi-scatter report: error: {exc}", file=sys.stderr)
