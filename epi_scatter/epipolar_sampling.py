@@ -103,9 +103,10 @@ def _partner(slices: Slices, i, stride):
     return i + stride if slices.full_circle else dr.minimum(i + stride, slices.count - 1.0)
 
 
-def _corners(grid: SampleGrid, slices: Slices, beta, alpha):
+def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     """The 4 samples around each ray and their bilinear weights: [(sample index, weight)],
-    those on the ray's first slice first; and the row spacing there (radians)."""
+    those on the ray's first slice first; and the row spacing there (radians). Evaluated:
+    ``needed_samples`` and ``interpolate`` both read them."""
     x = dr.clip(grid.row(beta), 0.0, grid.rows - 1.0)
     j0 = mi.UInt32(dr.minimum(dr.floor(x), grid.rows - 2.0))
     fb = x - mi.Float(j0)
@@ -120,15 +121,14 @@ def _corners(grid: SampleGrid, slices: Slices, beta, alpha):
     for i, wi in ((i0, 1.0 - fs), (i1, fs)):
         row = slices.index(mi.Int32(i)) * grid.rows + j0
         out += [(row, wi * (1.0 - fb)), (row + 1, wi * fb)]
+    dr.eval(out, spacing)                   # one kernel (each later use would redo them)
     return out, spacing
 
 
-def needed_samples(grid: SampleGrid, slices: Slices, beta, alpha) -> mi.UInt32:
-    """Indices of the samples that some ray reads (the 4 around each ray)."""
+def needed_samples(grid: SampleGrid, slices: Slices, corners) -> mi.UInt32:
+    """Indices of the samples that some ray reads (its ``ray_corners``)."""
     flag = dr.zeros(mi.UInt32, slices.count * grid.rows)
-    corners = [idx for idx, _ in _corners(grid, slices, beta, alpha)[0]]
-    dr.eval(corners)                        # one kernel (each scatter would redo the corners)
-    for idx in corners:
+    for idx, _ in corners[0]:
         dr.scatter(flag, 1, idx)
     return dr.compress(flag > 0)
 
@@ -142,7 +142,7 @@ class SampleRays:
     gamma_min: mi.Float
     gamma_max: mi.Float      # NaN: the direction is not in front of the camera
     partner: mi.UInt32       # the slice its own is compared with: the other slice of the
-                             # widest cell that reads the sample (``_corners``)
+                             # widest cell that reads the sample (``ray_corners``)
 
 
 def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float,
@@ -189,7 +189,8 @@ def kernel_at(beta, gamma, sigma_t_D, g: float):
 
 
 def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter,
-                value: mi.Float, rates, beta, alpha, gamma_min, gamma_max, tolerance: float):
+                value: mi.Float, rates, ray_corners, beta, gamma_min, gamma_max,
+                tolerance: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
     ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
     whether the samples stand for the ray. They do
@@ -219,7 +220,7 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
     N = dr.width(beta)
     out = [dr.zeros(mi.Float, N) for _ in blended]
     unfinished, most = mi.Bool(False), mi.UInt32(0)
-    corners, spacing = _corners(grid, slices, beta, alpha)
+    corners, spacing = ray_corners
     valid = dr.minimum(beta, dr.pi - beta) >= HALO_GUARD * spacing
     for q, (idx, weight) in enumerate(corners):
         if q < 2:                                       # on the ray's first slice
@@ -239,12 +240,12 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
 
 
 def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g: float,
-                      grid: SampleGrid, slices: Slices, samples: SampleRays, integrate_rays,
-                      beta, alpha, gamma_min, gamma_max, tolerance: float,
+                      grid: SampleGrid, slices: Slices, samples: SampleRays, corners,
+                      integrate_rays, beta, alpha, gamma_min, gamma_max, tolerance: float,
                       beta_min: float) -> Inscatter:
     """In-scatter of the rays (beta, alpha, gamma_min, gamma_max): from the blend of their
-    samples' sums (``interpolate``) and their own ``A_m(beta)`` (``radiance.combine``) where
-    valid, integrated per ray elsewhere.
+    samples' sums (``interpolate``; ``corners``: their ``ray_corners``) and their own
+    ``A_m(beta)`` (``radiance.combine``) where valid, integrated per ray elsewhere.
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
     integrates rays (``partner``: see ``radiance.integrate``); ``sigma_t`` (RGB) and ``g``:
@@ -261,7 +262,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
                  zip(sigma_s_I, kernel_at(samples.beta, end, sigma_t_D, g)))
              for end in (samples.gamma_min, samples.gamma_max)]
     sums, unfinished, intervals, valid = interpolate(
-        grid, slices, samples, at, value, rates, beta, alpha, gamma_min, gamma_max, tolerance)
+        grid, slices, samples, at, value, rates, corners, beta, gamma_min, gamma_max, tolerance)
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]

@@ -13,7 +13,8 @@ import numpy as np
 
 from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
-from .epipolar_sampling import needed_samples, sample_grid, sampled_inscatter, trace_samples
+from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
+                                trace_samples)
 from .lowrank import build_tables
 from .minmax import build_tree, corrupt_slices
 from .radiance import WALKERS, inscatter_at_light, integrate
@@ -212,7 +213,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     stages, parts, skipped, warnings = {}, {"rays": rays}, {}, {}
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
     frame = make_frame(cam.origin, light.position)
-    near = float(mi.traverse(setup.scene.sensors()[0])["near_clip"])
+    sensor = mi.traverse(setup.scene.sensors()[0])
+    near, far = float(sensor["near_clip"]), float(sensor["far_clip"])
     skips, tol = settings.skips, settings.table_tolerance if settings.skips else 0.0
     cache = cache if skips else None
     if med is None or not np.any(med.sigma_s > 0):
@@ -325,16 +327,15 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         ins = None
         if skips and settings.sample_spacing > 0 and tree is not None:
             grid = sample_grid(slices, cam, settings.sample_spacing, settings.slice_spacing)
-            needed = needed_samples(grid, slices, beta, alpha)
+            corners = ray_corners(grid, slices, beta, alpha)
+            needed = needed_samples(grid, slices, corners)
             if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):
-                sensor = mi.traverse(setup.scene.sensors()[0])
-                samples = trace_samples(setup.scene, frame, cam, near, float(sensor["far_clip"]),
-                                        grid, slices, needed)
+                samples = trace_samples(setup.scene, frame, cam, near, far, grid, slices, needed)
                 clock.lap("sampling", samples.gamma_max)
                 ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, sigma_t,
-                                        med.g, grid, slices, samples, integrate_rays, beta,
-                                        alpha, gamma_min, gamma_max, settings.sample_tolerance,
-                                        beta_min)
+                                        med.g, grid, slices, samples, corners, integrate_rays,
+                                        beta, alpha, gamma_min, gamma_max,
+                                        settings.sample_tolerance, beta_min)
                 per_ray["sampled"] = ins.sampled
                 skipped["per-ray integration"] = (
                     f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "

@@ -120,10 +120,9 @@ def _picks(slices: Slices, alpha, interpolate: bool, partner=None):
     """[(slice index, weight), ...] of each ray: the nearest slice, or the two around it;
     with ``partner`` (slice indices): the nearest slice, and ``partner`` with weight 0."""
     s = slices.coordinate(alpha)
-    if partner is not None:
-        return [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0)), (partner, mi.Float(0.0))]
-    if not interpolate:
-        return [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0))]
+    if partner is not None or not interpolate:
+        nearest = [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0))]
+        return nearest if partner is None else nearest + [(partner, mi.Float(0.0))]
     s0 = dr.floor(s)
     return [(slices.index(mi.Int32(s0)), 1.0 - (s - s0)), (slices.index(mi.Int32(s0) + 1), s - s0)]
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from epi_scatter import Settings, load_scene, render, stress
-from epi_scatter.epipolar_sampling import (HALO_GUARD, needed_samples, sample_grid,
-                                           trace_samples)
+from epi_scatter.epipolar_sampling import (HALO_GUARD, needed_samples, ray_corners,
+                                           sample_grid, trace_samples)
 from epi_scatter.radiance import combine, integrate
 from validation.accuracy import scene_path
 
@@ -53,7 +53,8 @@ def test_needed_samples_hold_every_corner(shafts):
     setup, r = shafts
     sl, grid = r.parts["slices"], _grid(setup, r)
     beta, alpha = (r.stages[k].ravel() for k in ("beta", "alpha"))
-    have = set(np.asarray(needed_samples(grid, sl, mi.Float(beta), mi.Float(alpha))).tolist())
+    corners = ray_corners(grid, sl, mi.Float(beta), mi.Float(alpha))
+    have = set(np.asarray(needed_samples(grid, sl, corners)).tolist())
     for (i0, i1), (j0, j1), _ in _numpy_corners(grid, sl, beta, alpha):
         for i in (i0, i1):
             assert {int(i) * grid.rows + int(j0), int(i) * grid.rows + int(j1)} <= have
