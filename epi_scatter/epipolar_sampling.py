@@ -125,12 +125,18 @@ def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     return out, spacing
 
 
-def needed_samples(grid: SampleGrid, slices: Slices, corners) -> mi.UInt32:
-    """Indices of the samples that some ray reads (its ``ray_corners``)."""
+def needed_samples(grid: SampleGrid, slices: Slices, corners):
+    """(index, local): the grid indices of the samples that some ray reads (its
+    ``ray_corners``), ascending, and those corners with each grid index replaced by the
+    sample's position in ``index`` (what ``interpolate`` reads)."""
     flag = dr.zeros(mi.UInt32, slices.count * grid.rows)
-    for idx, _ in corners[0]:
+    quads, spacing = corners
+    for idx, _ in quads:
         dr.scatter(flag, 1, idx)
-    return dr.compress(flag > 0)
+    index, rank = dr.compress(flag > 0), dr.prefix_sum(flag)     # rank: exclusive sum
+    local = [(dr.gather(mi.UInt32, rank, idx), w) for idx, w in quads]
+    dr.eval(index, local)
+    return index, (local, spacing)
 
 
 @dataclass
@@ -188,12 +194,12 @@ def kernel_at(beta, gamma, sigma_t_D, g: float):
             for st in sigma_t_D]
 
 
-def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatter,
-                value: mi.Float, rates, ray_corners, beta, gamma_min, gamma_max,
-                tolerance: float):
+def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, beta,
+                gamma_min, gamma_max, tolerance: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
     ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
-    whether the samples stand for the ray. They do
+    whether the samples stand for the ray (``local``: the rays' corners from
+    ``needed_samples``). They do
     - at least ``HALO_GUARD`` row spacings from beta = 0 and pi;
     - where the two rows of each slice differ in ``value`` (the samples' halo-free
       in-scatter) by at most ``tolerance`` of the larger (floor: ``VALUE_FLOOR`` of the
@@ -205,46 +211,50 @@ def interpolate(grid: SampleGrid, slices: Slices, rays: SampleRays, at: Inscatte
       per radian of gamma at their two ends, from the unshadowed kernel);
     - where, on the ray's first slice, the samples disagree with the second slice over at
       most ``tolerance`` of their lit length (``at.mixed_length``: a shadow edge between).
+    The samples' fields are packed side by side (``4 * blocks`` floats per sample), so that a
+    corner reads them with ``blocks`` packet gathers.
     """
-    size = slices.count * grid.rows
     agree = at.mixed_length <= tolerance * at.lit_length
-    blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
-    grids = [dr.zeros(mi.Float, size) for _ in blended]
-    grids[-5] = dr.full(mi.Float, dr.nan, size)         # gamma_max
-    floor = VALUE_FLOOR * float(dr.max(value)[0]) if dr.width(value) else 0.0
-    flags = [dr.zeros(mi.Bool, size), dr.zeros(mi.Bool, size)]
-    counts = dr.zeros(mi.UInt32, size)
-    for src, dst in (*zip(blended, grids), *zip((at.unfinished, agree), flags),
-                     (at.intervals, counts)):
-        dr.scatter(dst, src, rays.index)
-    N = dr.width(beta)
-    out = [dr.zeros(mi.Float, N) for _ in blended]
-    unfinished, most = mi.Bool(False), mi.UInt32(0)
-    corners, spacing = ray_corners
+    fields = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value,
+              mi.Float(at.unfinished), mi.Float(agree), mi.Float(at.intervals)]
+    S = len(at.sums)
+    blocks = -(-len(fields) // 4)
+    fields += [mi.Float(0.0)] * (4 * blocks - len(fields))
+    n = dr.width(rays.index)
+    packed = dr.empty(mi.Float, 4 * blocks * n)          # every entry is written below
+    base = dr.arange(mi.UInt32, n) * blocks
+    for b in range(blocks):
+        dr.scatter(packed, mi.Array4f(*fields[4 * b:4 * b + 4]), base + b)
+    floor = VALUE_FLOOR * float(dr.max(value)[0]) if n else 0.0
+    out = [dr.zeros(mi.Float, dr.width(beta)) for _ in range(S + 6)]
+    unfinished, most = mi.Bool(False), mi.Float(0.0)
+    corners, spacing = local
     valid = dr.minimum(beta, dr.pi - beta) >= HALO_GUARD * spacing
-    for q, (idx, weight) in enumerate(corners):
+    prev = None
+    for q, (pos, weight) in enumerate(corners):
+        got = [v for b in range(blocks) for v in dr.gather(mi.Array4f, packed, pos * blocks + b)]
         if q < 2:                                       # on the ray's first slice
-            valid &= dr.gather(mi.Bool, flags[1], idx)
+            valid &= got[S + 7] > 0
         if q % 2:                                       # rows j0 (q - 1) and j0 + 1 (q)
-            a, b = (dr.gather(mi.Float, grids[-1], corners[p][0]) for p in (q - 1, q))
-            valid &= dr.abs(a - b) <= tolerance * dr.maximum(a, b) + floor
-        for o, g in zip(out, grids):
-            o += weight * dr.gather(mi.Float, g, idx)
-        unfinished |= dr.gather(mi.Bool, flags[0], idx)
-        most = dr.maximum(most, dr.gather(mi.UInt32, counts, idx))
+            a, c = prev[S + 5], got[S + 5]
+            valid &= dr.abs(a - c) <= tolerance * dr.maximum(a, c) + floor
+        for k in range(S + 6):
+            out[k] += weight * got[k]
+        unfinished |= got[S + 6] > 0
+        most = dr.maximum(most, got[S + 8])
+        prev = got
     *sums, blend_gmin, blend_gmax, blend_lit, rate_min, rate_max, blend_value = out
     for miss, rate in ((dr.abs(blend_gmin - gamma_min), rate_min),
                        (dr.abs(blend_gmax - gamma_max), rate_max)):  # False for NaN
         valid &= (miss <= tolerance * blend_lit) & (miss * rate <= tolerance * blend_value)
-    return tuple(sums), unfinished, most, valid
+    return tuple(sums), unfinished, mi.UInt32(most), valid
 
 
 def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g: float,
-                      grid: SampleGrid, slices: Slices, samples: SampleRays, corners,
-                      integrate_rays, beta, alpha, gamma_min, gamma_max, tolerance: float,
-                      beta_min: float) -> Inscatter:
+                      samples: SampleRays, local, integrate_rays, beta, alpha, gamma_min,
+                      gamma_max, tolerance: float, beta_min: float) -> Inscatter:
     """In-scatter of the rays (beta, alpha, gamma_min, gamma_max): from the blend of their
-    samples' sums (``interpolate``; ``corners``: their ``ray_corners``) and their own
+    samples' sums (``interpolate``; ``local``: their corners from ``needed_samples``) and their own
     ``A_m(beta)`` (``radiance.combine``) where valid, integrated per ray elsewhere.
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
@@ -262,7 +272,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
                  zip(sigma_s_I, kernel_at(samples.beta, end, sigma_t_D, g)))
              for end in (samples.gamma_min, samples.gamma_max)]
     sums, unfinished, intervals, valid = interpolate(
-        grid, slices, samples, at, value, rates, corners, beta, gamma_min, gamma_max, tolerance)
+        samples, at, value, rates, local, beta, gamma_min, gamma_max, tolerance)
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]

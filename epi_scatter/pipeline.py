@@ -328,12 +328,12 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         if skips and settings.sample_spacing > 0 and tree is not None:
             grid = sample_grid(slices, cam, settings.sample_spacing, settings.slice_spacing)
             corners = ray_corners(grid, slices, beta, alpha)
-            needed = needed_samples(grid, slices, corners)
+            needed, local = needed_samples(grid, slices, corners)
             if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):
                 samples = trace_samples(setup.scene, frame, cam, near, far, grid, slices, needed)
                 clock.lap("sampling", samples.gamma_max)
                 ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, sigma_t,
-                                        med.g, grid, slices, samples, corners, integrate_rays,
+                                        med.g, samples, local, integrate_rays,
                                         beta, alpha, gamma_min, gamma_max,
                                         settings.sample_tolerance, beta_min)
                 per_ray["sampled"] = ins.sampled
