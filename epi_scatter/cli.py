@@ -105,7 +105,9 @@ def cmd_demo(args) -> int:
 
 def cmd_accuracy(args) -> int:
     from validation.accuracy import accuracy_table
-    rows = accuracy_table(args.scenes, settings_from_args(args), args.output)
+    if args.res is not None and args.res < 1:
+        raise ValueError(f"--res {args.res}: must be >= 1 pixel")
+    rows = accuracy_table(args.scenes, settings_from_args(args), args.output, args.res)
     failed = [r["scene"] for r in rows if not r["pass"]]
     print(f"wrote {args.output}.md and .json; {len(rows) - len(failed)}/{len(rows)} scenes within "
           "their thresholds" + (f"; over: {', '.join(failed)}" if failed else ""))
@@ -154,6 +156,8 @@ def main(argv=None) -> int:
     p.set_defaults(func=cmd_demo)
     p = sub.add_parser("accuracy", help="metrics and stage times of every scene vs the oracle")
     p.add_argument("--scenes", nargs="*", help="scene stems (default: all)")
+    p.add_argument("--res", type=int, help="render at RES x RES (default: each scene's own; "
+                   "the oracle is rendered where no committed reference has that size)")
     p.add_argument("-o", "--output", default="reports/accuracy", help="path without extension")
     add_settings_arguments(p)
     p.set_defaults(func=cmd_accuracy)

@@ -146,14 +146,18 @@ def provenance() -> dict:
 
 
 def accuracy_table(stems=None, settings: Settings | None = None,
-                   output: str = os.path.join(ROOT, "reports", "accuracy")) -> list[dict]:
-    """Rows of ``compare_scene`` for ``stems`` (default: all scenes), written as .md and .json."""
+                   output: str = os.path.join(ROOT, "reports", "accuracy"),
+                   res: int | None = None) -> list[dict]:
+    """Rows of ``compare_scene`` for ``stems`` (default: all scenes) at ``res`` x ``res``
+    (default: each scene's own; the oracle is rendered where no committed reference has that
+    size), written as .md and .json."""
     from tqdm import tqdm
     settings = settings or Settings()
     stems = stems or sorted(f[:-4] for f in os.listdir(SCENE_DIR) if f.endswith(".xml"))
-    rows = [compare_scene(s, settings) for s in tqdm(stems, desc="scenes", unit="scene")]
+    rows = [compare_scene(s, settings, res=res) for s in tqdm(stems, desc="scenes", unit="scene")]
+    command = "epi-scatter accuracy" + (f" --res {res}" if res else "")
     doc = {"settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance(),
-           "command": "epi-scatter accuracy", "rows": rows}
+           "command": command, "rows": rows}
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
     with open(output + ".json", "w") as f:
         json.dump(doc, f, indent=2)
@@ -162,7 +166,7 @@ def accuracy_table(stems=None, settings: Settings | None = None,
                if getattr(settings, f.name) != f.default}
     lines = [f"# Accuracy against the {'antialiased' if settings.subpixels > 1 else 'pixel-centre'}"
              " oracle", "",
-             "Produced by `epi-scatter accuracy` ("
+             f"Produced by `{command}` ("
              + (", ".join(f"{k}={v}" for k, v in changed.items()) or "default settings") + "; "
              f"commit {doc['provenance']['commit']}, {doc['provenance']['cores']} cores). "
              "relMSE, SMAPE and MAPE after dividing both images by the reference's 99th "
