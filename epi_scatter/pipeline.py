@@ -37,6 +37,8 @@ class Settings:
     slice_spacing: float = 1.0         # auto slices: largest distance between slices, pixels
     gamma_samples: int = 1024          # rectified samples per slice (power of two: tree leaves)
     rectification: str = "trace"       # "trace" the light rays, or "resample" a shadow map
+    rectify_step: int = 4              # trace: every k-th light ray traced, the others from chords
+                                       # of one planar primitive where they may (1: all traced)
     shadow_map_size: int = 1024        # texels per face edge (resample mode only)
     kernel_grid: tuple[int, int] = (64, 64)   # (K_beta, K_u) samples for the SVD
     rank: int = 4                      # kept singular values
@@ -46,7 +48,7 @@ class Settings:
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
     surface_refine: int = 4            # subpixels > 1: m x m surface samples per cell at edges
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
-    sample_spacing: float = 4.0        # pixels between epipolar samples along a slice (0: off)
+    sample_spacing: float = 8.0        # pixels between epipolar samples along a slice (0: off)
     sample_tolerance: float = 0.1      # interpolate where misplaced gamma <= this x lit length
     table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
     validate: str = "map"              # report rays on invalid data: "map", "trees" (also), "off"
@@ -65,6 +67,9 @@ class Settings:
              "must be a power of two >= 2")
         need(self.rectification in RECTIFICATION_MODES, "rectification",
              f"supported: {', '.join(RECTIFICATION_MODES)}")
+        k = self.rectify_step
+        need(isinstance(k, int) and k >= 1 and k & (k - 1) == 0, "rectify_step",
+             "must be a power of two >= 1 (1: every light ray traced)")
         need(isinstance(self.shadow_map_size, int) and self.shadow_map_size >= 1,
              "shadow_map_size", "must be an integer >= 1")
         kb, ku = self.kernel_grid
@@ -278,8 +283,13 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         if point_free:
             skipped["minmax"] = "no occluder and a point light: every ray is lit"
         else:
-            rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit)
+            step = settings.rectify_step if skips else 1
+            rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit, step)
             clock.lap("rectify", rect.B)
+            if step > 1 and source is setup.scene:
+                skipped["light rays"] = (
+                    f"{rect.traced} of {rect.n_slices * rect.n_gamma} traced: one in {step}, and "
+                    "those between that may not take the chord of one planar primitive")
             tree = build_tree(rect, leaves_only=settings.traversal == "scan")
             clock.lap("minmax", tree.nodes)
             if settings.validate != "off":    # the trees are built here: checked on request

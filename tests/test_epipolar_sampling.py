@@ -36,7 +36,7 @@ def test_grid_rows_cover_the_range_and_invert(shafts):
     b = grid.betas
     assert b[0] == sl.beta_range[0] and b[-1] <= sl.beta_range[1] and np.all(np.diff(b) > 0)
     np.testing.assert_allclose(grid.row(b), np.arange(grid.rows), atol=1e-9)
-    step = 4.0 * math.radians(setup.camera.fov_x) / RES
+    step = Settings().sample_spacing * math.radians(setup.camera.fov_x) / RES
     gaps = np.diff(b)
     assert np.all(gaps <= step * 1.001)
     far = gaps[(b[:-1] > 8 * step) & (b[1:] < math.pi - 8 * step)]
@@ -129,7 +129,7 @@ def test_tolerance_zero_integrates_every_ray(shafts):
 def test_sampled_close_to_per_ray(shafts):
     """Default settings: in-scatter within 0.1 % of the per-ray render (max over pixels,
     relative to the maximum; measured 0.021 %), relMSE (99th percentile scale) below 1e-7
-    (measured 1.6e-8)."""
+    (measured 1.8e-8)."""
     setup, r = shafts
     per_ray = render(setup, Settings(sample_spacing=0))
     a, b = r.inscatter, per_ray.inscatter
@@ -155,8 +155,8 @@ def test_rays_at_the_light_are_integrated(shafts):
 def test_depth_edges_stay_close_to_per_ray():
     """colonnade (columns against the far wall): where a ray's depth and a 4-neighbour's
     differ by 20 %, the rendered in-scatter is within 0.2 % of the per-ray render (max relative
-    to the maximum; measured 0.034 %), and fewer of those rays are interpolated than elsewhere
-    (measured 33 % against 83 %)."""
+    to the maximum; measured 0.029 %), and fewer of those rays are interpolated than elsewhere
+    (measured 24 % against 70 %)."""
     setup = load_scene(scene_path("colonnade"), res=RES)
     r, per_ray = render(setup), render(setup, Settings(sample_spacing=0))
     depth, sampled = r.stages["depth"], r.stages["sampled"]

@@ -325,9 +325,11 @@ def _room(sigma_t=0.1, g=None, width=32):
 
 
 def _both(setup, **kw):
-    """Renders with and without skips; each ray integrated itself in both (the epipolar
-    sampling skip has its own tests, in test_epipolar_sampling.py)."""
+    """Renders with and without skips; each ray integrated itself and every light ray traced
+    in both (the epipolar sampling and the chords have their own tests, in
+    test_epipolar_sampling.py and test_rectify.py)."""
     kw.setdefault("sample_spacing", 0)
+    kw.setdefault("rectify_step", 1)
     return render(setup, Settings(**kw)), render(setup, Settings(skips=False, **kw))
 
 

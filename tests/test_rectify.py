@@ -3,10 +3,12 @@ with r from independent ray casting, the lit-iff-beta<B property, resample vs tr
 import math
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import mitsuba as mi
 import numpy as np
 import pytest
 
-from conftest import to_np, trace_numpy_rays
+from conftest import (camera_dict, diffuse, floor_dict, point_light, scene_dict, setup_of,
+                      to_np, trace_numpy_rays)
 from epi_scatter.epipolar import make_frame, screen_slices
 from epi_scatter.rectify import light_rays, rectify
 from epi_scatter.shadow_map import render_shadow_map
@@ -59,6 +61,61 @@ def test_trace_matches_brute_force(small_setup, stem):
     v = X - f.C
     beta_x = np.arctan2(np.linalg.norm(np.cross(v, f.a), axis=1), v @ f.a)
     np.testing.assert_allclose(got[fin], beta_x, atol=2e-4)
+
+
+@pytest.mark.parametrize("step", [4, 8])
+@pytest.mark.parametrize("stem", ["shafts_point", "light_behind", "colonnade", "spot_window"])
+def test_adaptive_trace_matches_brute_force(small_setup, stem, step):
+    """Every ``step``-th light ray traced, chords of one triangle between (``trace_adaptive``):
+    the same B as the brute force (as many entries as the full trace), with fewer rays; the
+    cells beyond a slice's gamma limit stay +inf."""
+    setup = small_setup(stem, 16)
+    f, sl, gr = _prepare(setup)
+    n = 4 * N_GAMMA
+    full = rectify(f, sl, n, gr, setup.light, setup.scene)
+    rect = rectify(f, sl, n, gr, setup.light, setup.scene, step=step)
+    B = brute_force(setup, f, sl, n, gr)[4]
+    got, want = to_np(rect.B), to_np(full.B)
+    same, same_full = _equal(got, B, 1e-4), _equal(want, B, 1e-4)
+    assert same.mean() >= same_full.mean() - 2e-3, (same.mean(), same_full.mean())
+    assert rect.traced < full.traced == sl.count * n
+    limit = mi.Float(np.linspace(0.2, 1.0, sl.count) * gr)
+    cut = to_np(rectify(f, sl, n, gr, setup.light, setup.scene, limit, step).B).reshape(sl.count, n)
+    ref = to_np(rectify(f, sl, n, gr, setup.light, setup.scene, limit).B).reshape(sl.count, n)
+    start = np.arange(n) * gr / n
+    beyond = start[None, :] >= to_np(limit)[:, None]
+    assert np.all(np.isinf(cut[beyond])) and beyond.mean() > 0.2
+    assert _equal(cut[~beyond], ref[~beyond], 1e-4).mean() >= 0.99
+
+
+def _bar_room(width=None):
+    """A floor lit by a point light 2 above it, and (``width``) a bar 1 below the light across
+    the slices, ``width`` wide (a cube mesh, another shape than the floor)."""
+    shapes = {"floor": floor_dict()}
+    if width:
+        T = mi.ScalarTransform4f()
+        shapes["bar"] = {"type": "cube", "bsdf": diffuse(),
+                         "to_world": T.translate([0.0, 1.0, 0.2]).scale([3.0, 0.02, width / 2])}
+    return setup_of(scene_dict(camera_dict((0, 1.5, 4), (0, 0.5, 0)), point_light((0, 2, 0)),
+                               **shapes))
+
+
+@pytest.mark.parametrize("width, found", [(0.3, 1.0), (0.02, 0.5)])
+def test_adaptive_trace_finds_what_a_traced_ray_hits(width, found):
+    """``trace_adaptive`` at step 8 (256 samples over ~2.6 rad, 8 are ~0.08 rad): a bar 0.3
+    wide (0.3 rad from the light) is hit by traced rays, so every light ray that hits it gets
+    its exact B; a bar 0.02 wide (~2 samples) can lie wholly between two traced rays that hit
+    the floor, and is missed there (the documented limit: measured, 4 of its 20 rays found)."""
+    setup, bare = _bar_room(width), _bar_room()
+    f, sl, gr = _prepare(setup, 32)
+    exact = to_np(rectify(f, sl, 256, gr, setup.light, setup.scene).B)
+    chords = to_np(rectify(f, sl, 256, gr, setup.light, setup.scene, step=8).B)
+    floor = to_np(rectify(f, sl, 256, gr, bare.light, bare.scene, step=8).B)
+    bar = ~_equal(exact, floor, 1e-4)                  # the light rays that hit the bar
+    assert bar.sum() >= 16
+    assert _equal(chords[~bar], exact[~bar], 1e-4).all()
+    share = _equal(chords[bar], exact[bar], 1e-4).mean()
+    assert share == 1.0 if found == 1.0 else share < found
 
 
 def test_lit_iff_beta_below_B(small_setup, rng):
