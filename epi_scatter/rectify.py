@@ -10,14 +10,15 @@ shadow map (nearest texel), as the report does. With no source (a scene without 
 nothing is hit: ``B = +inf``.
 
 Trace mode with ``step`` > 1 (``trace_adaptive``): every ``step``-th light ray of a slice is
-traced (and the last); between two traced rays that hit the same planar primitive (a triangle
-of a mesh, a rectangle, a disk; not a sphere or cylinder) at distances within
-``CHORD_TOLERANCE`` of each other (or both miss), the others take the distance to the chord of
-the two hits in the slice plane, ``1/r(g) = (sin(g1 - g) / r0 + sin(g - g0) / r1) /
-sin(g1 - g0)`` (exact for a planar triangle: in polar coordinates about L a line has
-``1/r = A cos g + B sin g``); elsewhere (an edge, two shapes, a hit and a miss) they are traced
-too. An occluder that lies wholly between two traced rays which both hit one triangle behind it
-(narrower than ``step`` samples, seen from the light) is missed; ``step`` = 1 traces them all.
+traced (and one past the last). An interval between two traced rays that hit the same planar
+primitive (a triangle of a mesh, a rectangle, a disk; not a sphere or cylinder) at distances
+within ``CHORD_TOLERANCE`` of each other (or that both miss) gives the rays inside it the
+distance to the chord of the two hits in the slice plane, ``1/r(g) = (sin(g1 - g) / r0 +
+sin(g - g0) / r1) / sin(g1 - g0)`` (exact for a planar primitive: in polar coordinates about L
+a line has ``1/r = A cos g + B sin g``); any other interval (an edge, two shapes, a hit and a
+miss) has its middle ray traced and is split in two, down to single samples. An occluder that
+lies wholly between two traced rays which both hit one primitive behind it (narrower than
+``step`` samples, seen from the light) is missed; ``step`` = 1 traces them all.
 """
 from __future__ import annotations
 
@@ -26,6 +27,7 @@ from dataclasses import dataclass
 
 import drjit as dr
 import mitsuba as mi
+import numpy as np
 
 from .depth import spot_weight
 from .epipolar import Frame, Slices, light_direction
@@ -65,70 +67,86 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                    gamma_range: float, step: int, gamma_limit: mi.Float | None = None):
     """(B, traced): ``occluder_angle`` of every rectified light ray (flattened ``[slice,
     gamma]``; +inf: no hit, or beyond ``gamma_limit``) with the rays ``j = 0, step, ...,
-    n_gamma`` of each slice traced (``j = n_gamma`` lies one sample past the end) and the others
-    from chords where they may be (module docstring); the number of rays traced.
+    n_gamma`` of each slice traced (``j = n_gamma`` lies one past the end), the intervals
+    between them split where no chord may stand (module docstring); the number of rays traced.
 
-    On a chord, with ``x = (j - j0) dgamma`` and ``h = step dgamma``: ``1/r = (cos x - sin x
-    cot h) / r0 + sin x / (r1 sin h)``, and ``B = atan2(sin g, D / r - cos g)`` (the arguments of
-    ``occluder_angle`` times 1/r > 0), ``g = g0 + x`` by the angle-sum formulas."""
+    The traced rays' hits are kept per ``[slice, j]``, ``j <= n_gamma``. On a chord of length
+    ``h = L dgamma``, the ray at ``x = (j - j0) dgamma`` has ``1/r = w0(x) / r0 + w1(x) / r1``,
+    ``w0 = cos x - sin x cot h``, ``w1 = sin x / sin h``, and ``B = atan2(sin g, D / r - cos g)``
+    (the arguments of ``occluder_angle`` times 1/r > 0)."""
     n, S, dg = n_gamma, slices.count, gamma_range / n_gamma
-    step = min(step, n)
-    m = n // step + 1                              # traced per slice
-
-    def within(row, gamma):                        # the cell starts before the slice's limit
-        if gamma_limit is None:
-            return mi.Bool(True)
-        return gamma - 0.5 * dg < dr.gather(mi.Float, gamma_limit, row)
-
+    step, w = min(step, n), n + 1
     flat = mi.Bool([int(x.shape_type()) in PLANAR for x in scene.shapes()])
+    jg = (np.arange(n + 1) + 0.5) * dg
+    sin_g, cos_g = (mi.Float(f(jg).astype(np.float32)) for f in (np.sin, np.cos))
+    B = dr.empty(mi.Float, S * n)                  # every entry is traced or on a chord
+    r, shape, prim = dr.empty(mi.Float, S * w), dr.empty(mi.UInt32, S * w), dr.empty(mi.UInt32, S * w)
+    planar = dr.empty(mi.Bool, S * w)
 
-    def trace(row, j):
+    def trace(cell, coherent):
+        """Trace the light rays of ``cell`` (positions in ``[slice, j]``) into the arrays."""
+        row, j = cell // w, cell % w
         d, gamma = _ray(frame, slices, dg, row, j)
-        active = within(row, gamma)
+        active = mi.Bool(True) if gamma_limit is None else (
+            gamma - 0.5 * dg < dr.gather(mi.Float, gamma_limit, row))   # before the limit
         pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(frame.L, mi.Point3f), d),
-                                             coherent=True, active=active)
+                                             coherent=coherent, active=active)
         hit = pi.is_valid()
-        planar = ~hit | dr.gather(mi.Bool, flat, pi.shape_index, hit)
-        return (dr.select(hit, pi.t, dr.inf), dr.select(hit, pi.shape_index, 0xFFFFFFFF),
-                dr.select(hit, pi.prim_index, 0), planar, active)
+        t = dr.select(hit, pi.t, dr.inf)
+        dr.scatter(r, t, cell)
+        dr.scatter(shape, dr.select(hit, pi.shape_index, 0xFFFFFFFF), cell)
+        dr.scatter(prim, dr.select(hit, pi.prim_index, 0), cell)
+        dr.scatter(planar, ~hit | dr.gather(mi.Bool, flat, pi.shape_index, hit), cell)
+        dr.scatter(B, _angle(frame, t, dr.gather(mi.Float, sin_g, j),
+                             dr.gather(mi.Float, cos_g, j)), row * n + j, j < n)
+        dr.eval(r, shape, prim, planar, B)
+        return int(dr.count(active)[0])
 
-    cidx = dr.arange(mi.UInt32, S * m)
-    cr, cshape, cprim, cflat, cactive = trace(cidx // m, (cidx % m) * step)
-    dr.eval(cr, cshape, cprim, cflat, cactive)
-    # Per interval [c, c + 1]: (1/r0, 1/r1, or -1 where no chord may stand, sin g0, cos g0).
-    c = dr.arange(mi.UInt32, S * m - 1)
-    r0, r1 = dr.gather(mi.Float, cr, c), dr.gather(mi.Float, cr, c + 1)
-    chord = (dr.gather(mi.Bool, cflat, c)
-             & (dr.gather(mi.UInt32, cshape, c) == dr.gather(mi.UInt32, cshape, c + 1))
-             & (dr.gather(mi.UInt32, cprim, c) == dr.gather(mi.UInt32, cprim, c + 1))
-             & ((dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)) | (r0 == r1)))
-    g0 = (mi.Float((c % m) * step) + 0.5) * dg
-    interval = dr.empty(mi.Float, 4 * (S * m - 1))
-    dr.scatter(interval, mi.Array4f(dr.rcp(r0), dr.select(chord, dr.rcp(r1), -1.0),
-                                    dr.sin(g0), dr.cos(g0)), c)
-    dr.eval(interval)
-    idx = dr.arange(mi.UInt32, S * n)
-    row, j = idx // n, idx % n
-    off = j % step
-    inv0, inv1, s0, c0 = dr.gather(mi.Array4f, interval, row * m + j // step)
-    x = mi.Float(off) * dg
-    x2 = x * x
-    sin_x = x * (1.0 - x2 * (1.0 / 6.0 - x2 / 120.0))       # |x| < 0.8: error < 1e-7
-    cos_x = 1.0 - x2 * (0.5 - x2 * (1.0 / 24.0 - x2 / 720.0))
-    h = step * dg
-    inv = inv0 * (cos_x - sin_x / math.tan(h)) + dr.maximum(inv1, 0.0) * sin_x / math.sin(h)
-    inv = dr.select(off == 0, inv0, inv)
-    sin_g, cos_g = s0 * cos_x + c0 * sin_x, c0 * cos_x - s0 * sin_x
-    inside = within(row, (mi.Float(j) + 0.5) * dg)
-    B = dr.select(inside & (inv > 0), dr.atan2(sin_g, frame.D * inv - cos_g), dr.inf)
-    need = (off != 0) & (inv1 < 0) & inside
-    dr.eval(B, need)                               # one kernel
-    todo = dr.compress(need)
-    if dr.width(todo):
-        jt = todo % n
-        _, gt = _ray(frame, slices, dg, todo // n, jt)
-        dr.scatter(B, occluder_angle(frame, trace(todo // n, jt)[0], gt), todo)
-    return B, int(dr.count(cactive)[0]) + dr.width(todo)
+    k = n // step
+    c = dr.arange(mi.UInt32, S * (k + 1))
+    traced = trace((c // (k + 1)) * w + (c % (k + 1)) * step, True)   # a gamma fan per slice
+    start = dr.arange(mi.UInt32, S * k)
+    start = (start // k) * w + (start % k) * step  # intervals [start, start + L]
+    L = step
+    while L > 1:
+        r0, r1 = dr.gather(mi.Float, r, start), dr.gather(mi.Float, r, start + L)
+        chord = (dr.gather(mi.Bool, planar, start)
+                 & (dr.gather(mi.UInt32, shape, start) == dr.gather(mi.UInt32, shape, start + L))
+                 & (dr.gather(mi.UInt32, prim, start) == dr.gather(mi.UInt32, prim, start + L))
+                 & ((dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)) | (r0 == r1)))
+        dr.eval(r0, r1, chord)
+        on, split = dr.compress(chord), dr.gather(mi.UInt32, start, dr.compress(~chord))
+        if dr.width(on):                           # the L - 1 rays inside each chord
+            x, h = np.arange(1, L) * dg, L * dg
+            per_ray = mi.Float(np.stack([np.cos(x) - np.sin(x) / np.tan(h), np.sin(x) / np.sin(h),
+                                         np.sin(x), np.cos(x)], 1).ravel().astype(np.float32))
+            s0 = dr.gather(mi.UInt32, start, on)
+            per_chord = dr.empty(mi.Float, 4 * dr.width(on))
+            j0 = s0 % w
+            dr.scatter(per_chord, mi.Array4f(dr.rcp(dr.gather(mi.Float, r0, on)),
+                                             dr.rcp(dr.gather(mi.Float, r1, on)),
+                                             dr.gather(mi.Float, sin_g, j0),
+                                             dr.gather(mi.Float, cos_g, j0)),
+                       dr.arange(mi.UInt32, dr.width(on)))
+            dr.eval(per_chord, s0)
+            q = dr.arange(mi.UInt32, dr.width(on) * (L - 1))
+            i, o = q // (L - 1), q % (L - 1)
+            inv0, inv1, sin0, cos0 = dr.gather(mi.Array4f, per_chord, i)
+            w0, w1, sin_x, cos_x = dr.gather(mi.Array4f, per_ray, o)
+            inv = w0 * inv0 + w1 * inv1
+            angle = dr.atan2(sin0 * cos_x + cos0 * sin_x,            # g = g0 + x
+                             frame.D * inv - (cos0 * cos_x - sin0 * sin_x))
+            cell = dr.gather(mi.UInt32, s0, i) + o + 1
+            j = cell % w
+            dr.scatter(B, dr.select(inv > 0, angle, dr.inf), (cell // w) * n + j, j < n)
+            dr.eval(B)
+        if not dr.width(split):
+            break
+        L //= 2
+        traced += trace(split + L, False)          # scattered rays: incoherent
+        half = dr.arange(mi.UInt32, 2 * dr.width(split))
+        start = dr.gather(mi.UInt32, split, half // 2) + (half % 2) * L   # the two halves
+    return B, traced
 
 
 def _angle(frame: Frame, r, sin_g, cos_g):
