@@ -27,6 +27,7 @@ def test_render_writes_exr_and_stages(tmp_path, capsys):
     (["render", SCENE, "-o", "{out}", "--rank", "65"], "Settings.rank=65: must be in 1..64"),
     (["render", SCENE, "-o", "{out}", "--rectification", "magic"], "supported: trace, resample"),
     (["render", SCENE, "-o", "{out}", "--kernel-grid", "big"], "expected e.g. 64x64"),
+    (["render", SCENE, "-o", "{out}", "--rectify-step", "3"], "Settings.rectify_step=3"),
     (["render", SCENE, "-o", "{out}.png"], "must be an .exr file"),
 ])
 def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
@@ -34,6 +35,20 @@ def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     assert main([a.replace("{out}", out) for a in args] + ["--res", "8"]) == 2
     assert message in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
+
+
+def test_accuracy_at_another_resolution(tmp_path, capsys):
+    """``accuracy --res``: the table at that size (the oracle rendered for it); --res 0 fails."""
+    import json
+    out = tmp_path / "acc"
+    assert main(["accuracy", "--res", "16", "--scenes", "shafts_point", "-o", str(out)]) == 0
+    doc = json.loads((tmp_path / "acc.json").read_text())
+    assert doc["command"] == "epi-scatter accuracy --res 16"
+    assert [r["resolution"] for r in doc["rows"]] == ["16x16"]
+    assert "--res 16" in (tmp_path / "acc.md").read_text()
+    assert main(["accuracy", "--res", "0", "-o", str(tmp_path / "bad")]) == 2
+    assert "--res 0: must be >= 1" in capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == ["acc.json", "acc.md"]
 
 
 @pytest.mark.parametrize("command", ["reference", "bench", "skips"])
