@@ -29,8 +29,10 @@ references: setup   # volpath + oracle references of every scene (tens of minute
 agreement: setup    # oracle vs volpath table: reports/oracle_agreement.md
 	$(PY) -m validation.agreement
 
-accuracy: setup     # ours vs the oracle per scene: reports/accuracy.md
+accuracy: setup     # ours vs the oracle per scene: reports/accuracy.md, _aa.md (supersampled), _512.md
 	$(VENV)/bin/epi-scatter accuracy -o reports/accuracy
+	$(VENV)/bin/epi-scatter accuracy --subpixels 4 -o reports/accuracy_aa
+	$(VENV)/bin/epi-scatter accuracy --res 512 --scenes shafts_point spot_window -o reports/accuracy_512
 
 bench: setup        # warm 512x512 frame; time against error of ours and the peers: reports/bench/
 	$(PY) -m validation.bench frame -o reports/bench_frame_512.json

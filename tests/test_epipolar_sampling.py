@@ -212,8 +212,8 @@ def test_random_cases_close_to_per_ray():
 
 @pytest.mark.slow
 def test_random_cases_close_to_per_ray_slow():
-    """40 random cases of seed 1 and 60 of seed 2 (measured: 31 and 38 of them sampled, max
-    relMSE 1.7e-5 and 1.5e-5; 1.2e-4 before the value and kernel-rate checks: a dense medium
-    near the light)."""
+    """40 random cases of seed 1 and 60 of seed 2 (measured: 33 and 48 of them sampled, max
+    relMSE 3.5e-5 and 1.4e-5 with samples 8 pixels apart, 1.7e-5 and 1.5e-5 at 4; 1.2e-4
+    before the value and kernel-rate checks: a dense medium near the light)."""
     errors = _random_cases_against_per_ray(1, 40) + _random_cases_against_per_ray(2, 60)
     assert len(errors) >= 50 and max(errors) <= 1e-4, max(errors)
