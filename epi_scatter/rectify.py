@@ -80,8 +80,8 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
     jg = (np.arange(n + 1) + 0.5) * dg
     sin_g, cos_g = (mi.Float(f(jg).astype(np.float32)) for f in (np.sin, np.cos))
     B = dr.empty(mi.Float, S * n)                  # every entry is traced or on a chord
-    r, shape, prim = dr.empty(mi.Float, S * w), dr.empty(mi.UInt32, S * w), dr.empty(mi.UInt32, S * w)
-    planar = dr.empty(mi.Bool, S * w)
+    r, planar = dr.empty(mi.Float, S * w), dr.empty(mi.Bool, S * w)
+    shape, prim = dr.empty(mi.UInt32, S * w), dr.empty(mi.UInt32, S * w)
 
     def trace(cell, coherent):
         """Trace the light rays of ``cell`` (positions in ``[slice, j]``) into the arrays."""
@@ -96,7 +96,8 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         dr.scatter(r, t, cell)
         dr.scatter(shape, dr.select(hit, pi.shape_index, 0xFFFFFFFF), cell)
         dr.scatter(prim, dr.select(hit, pi.prim_index, 0), cell)
-        dr.scatter(planar, ~hit | dr.gather(mi.Bool, flat, pi.shape_index, hit), cell)
+        known = hit & (pi.shape_index < len(scene.shapes()))     # an instance: no chord
+        dr.scatter(planar, ~hit | dr.gather(mi.Bool, flat, pi.shape_index, known), cell)
         dr.scatter(B, _angle(frame, t, dr.gather(mi.Float, sin_g, j),
                              dr.gather(mi.Float, cos_g, j)), row * n + j, j < n)
         dr.eval(r, shape, prim, planar, B)
