@@ -63,6 +63,13 @@ def light_rays(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float):
     return _ray(frame, slices, gamma_range / n_gamma, idx // n_gamma, idx % n_gamma)
 
 
+def _before_limit(gamma_limit: mi.Float | None, row, gamma, dgamma: float):
+    """The light rays whose cell starts before their slice's ``gamma_limit`` (all: None)."""
+    if gamma_limit is None:
+        return mi.Bool(True)
+    return gamma - 0.5 * dgamma < dr.gather(mi.Float, gamma_limit, row)
+
+
 def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                    gamma_range: float, step: int, gamma_limit: mi.Float | None = None):
     """(B, traced): ``occluder_angle`` of every rectified light ray (flattened ``[slice,
@@ -87,8 +94,7 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         """Trace the light rays of ``cell`` (positions in ``[slice, j]``) into the arrays."""
         row, j = cell // w, cell % w
         d, gamma = _ray(frame, slices, dg, row, j)
-        active = mi.Bool(True) if gamma_limit is None else (
-            gamma - 0.5 * dg < dr.gather(mi.Float, gamma_limit, row))   # before the limit
+        active = _before_limit(gamma_limit, row, gamma, dg)
         pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(frame.L, mi.Point3f), d),
                                              coherent=coherent, active=active)
         hit = pi.is_valid()
@@ -183,13 +189,11 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
     elif step > 1:
         B, traced = trace_adaptive(source, frame, slices, n_gamma, gamma_range, step, gamma_limit)
     else:
-        active = True
-        if gamma_limit is not None:
-            row = dr.arange(mi.UInt32, dr.width(gamma)) // n_gamma
-            active = gamma - 0.5 * (gamma_range / n_gamma) < dr.gather(mi.Float, gamma_limit, row)
+        active = _before_limit(gamma_limit, dr.arange(mi.UInt32, dr.width(gamma)) // n_gamma,
+                               gamma, gamma_range / n_gamma)
         r = trace_distance(source, frame.L, d, active, coherent=True)   # a gamma fan per slice
         B = occluder_angle(frame, r, gamma)
-        traced = dr.width(gamma) if active is True else int(dr.count(active)[0])
+        traced = int(dr.count(active)[0]) if gamma_limit is not None else dr.width(gamma)
     weight = None
     if light.kind == "spot":
         weight = spot_weight(light, d)
