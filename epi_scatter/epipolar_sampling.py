@@ -215,9 +215,10 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     corner reads them with ``blocks`` packet gathers.
     """
     agree = at.mixed_length <= tolerance * at.lit_length
-    fields = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value,
-              mi.Float(at.unfinished), mi.Float(agree), mi.Float(at.intervals)]
-    S = len(at.sums)
+    blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
+    nb = len(blended)                 # then, per sample: unfinished, agree, intervals
+    VALUE, UNFINISHED, AGREE, INTERVALS = nb - 1, nb, nb + 1, nb + 2
+    fields = blended + [mi.Float(at.unfinished), mi.Float(agree), mi.Float(at.intervals)]
     blocks = -(-len(fields) // 4)
     fields += [mi.Float(0.0)] * (4 * blocks - len(fields))
     n = dr.width(rays.index)
@@ -226,7 +227,7 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     for b in range(blocks):
         dr.scatter(packed, mi.Array4f(*fields[4 * b:4 * b + 4]), base + b)
     floor = VALUE_FLOOR * float(dr.max(value)[0]) if n else 0.0
-    out = [dr.zeros(mi.Float, dr.width(beta)) for _ in range(S + 6)]
+    out = [dr.zeros(mi.Float, dr.width(beta)) for _ in range(nb)]
     unfinished, most = mi.Bool(False), mi.Float(0.0)
     corners, spacing = local
     valid = dr.minimum(beta, dr.pi - beta) >= HALO_GUARD * spacing
@@ -234,14 +235,14 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     for q, (pos, weight) in enumerate(corners):
         got = [v for b in range(blocks) for v in dr.gather(mi.Array4f, packed, pos * blocks + b)]
         if q < 2:                                       # on the ray's first slice
-            valid &= got[S + 7] > 0
+            valid &= got[AGREE] > 0
         if q % 2:                                       # rows j0 (q - 1) and j0 + 1 (q)
-            a, c = prev[S + 5], got[S + 5]
+            a, c = prev[VALUE], got[VALUE]
             valid &= dr.abs(a - c) <= tolerance * dr.maximum(a, c) + floor
-        for k in range(S + 6):
+        for k in range(nb):
             out[k] += weight * got[k]
-        unfinished |= got[S + 6] > 0
-        most = dr.maximum(most, got[S + 8])
+        unfinished |= got[UNFINISHED] > 0
+        most = dr.maximum(most, got[INTERVALS])
         prev = got
     *sums, blend_gmin, blend_gmax, blend_lit, rate_min, rate_max, blend_value = out
     for miss, rate in ((dr.abs(blend_gmin - gamma_min), rate_min),
