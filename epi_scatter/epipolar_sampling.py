@@ -19,8 +19,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .epipolar import BETA_GAP, Frame, Slices, gamma_at, sin_beta
-from .lowrank import LowRankTables, phase_hg
+from .epipolar import BETA_GAP, Frame, Slices, gamma_at
+from .lowrank import LowRankTables, kernel_terms
 from .radiance import Inscatter, combine, halo
 from .scene import vec3
 
@@ -182,18 +182,6 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     return SampleRays(index, beta, alpha, gmin, gmax, partner)
 
 
-def kernel_at(beta, gamma, sigma_t_D, g: float):
-    """Per channel, the kernel of ``lowrank`` at view angle ``beta`` and light angle ``gamma``
-    (Dr.Jit): ``rho(beta + gamma) exp(-sigma_t D (sin beta + sin gamma) / sin(beta + gamma))``,
-    ``exp(...) = 0`` for points at infinity (``beta + gamma >= pi``) unless ``sigma_t = 0``."""
-    theta = beta + gamma
-    s = dr.sin(theta)
-    geo = (sin_beta(beta) + dr.sin(gamma)) / dr.maximum(s, 1e-30)
-    rho = phase_hg(dr.cos(theta), g)
-    return [rho * (1.0 if st == 0 else dr.select(s > 0, dr.exp(-st * geo), 0.0))
-            for st in sigma_t_D]
-
-
 def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, beta,
                 gamma_min, gamma_max, tolerance: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
@@ -260,7 +248,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
     integrates rays (``partner``: see ``radiance.integrate``); ``sigma_t`` (RGB) and ``g``:
-    the medium the tables were built for (the kernel at the samples' ends, ``kernel_at``).
+    the medium the tables were built for (the kernel at the samples' ends, ``lowrank.kernel_terms``).
     Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
     and whether one of their samples' walks was ``unfinished``.
     """
@@ -270,7 +258,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
                                                                         beta_min)
     sigma_t_D = [float(v) * frame.D for v in sigma_t]
     rates = [sum(float(w) * k for w, k in
-                 zip(sigma_s_I, kernel_at(samples.beta, end, sigma_t_D, g)))
+                 zip(sigma_s_I, kernel_terms(samples.beta, end, sigma_t_D, g)))
              for end in (samples.gamma_min, samples.gamma_max)]
     sums, unfinished, intervals, valid = interpolate(
         samples, at, value, rates, local, beta, gamma_min, gamma_max, tolerance)

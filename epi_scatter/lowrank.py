@@ -21,8 +21,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import drjit as dr
+import mitsuba as mi
 import numpy as np
 from threadpoolctl import threadpool_limits
+
+from .epipolar import sin_beta
 
 BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
 
@@ -34,29 +38,30 @@ def phase_hg(cos_theta, g: float):
     return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
 
 
-def kernel_parts(beta, u, g: float):
-    """(rho(beta + gamma), (sin beta + sin gamma) / sin(beta + gamma)) with gamma = u (pi - beta);
-    the geometric factor is +inf at u = 1 (points at infinity) and 1 at beta = gamma = 0."""
-    beta = np.minimum(np.asarray(beta, np.float64), math.pi - BETA_EPS)
-    gamma = np.asarray(u, np.float64) * (math.pi - beta)
+def kernel_terms(beta, gamma, sigma_t_D, g: float) -> list:
+    """Per channel ``sigma_t D`` (Dr.Jit, any float type): ``rho(theta) exp(-sigma_t D geo)``,
+    ``theta = beta + gamma``, ``geo = (sin beta + sin gamma) / sin theta``; ``geo`` is +inf for
+    points at infinity (``sin theta <= 0``, ``exp(...) = 0``: the limit 1 when ``sigma_t = 0``)
+    and 1 at beta = gamma = 0; ``sin beta`` is ``epipolar.sin_beta``."""
     theta = beta + gamma
-    s = np.sin(theta)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        geo = (np.sin(beta) + np.sin(gamma)) / s
-    geo = np.where(s > 0, geo, np.where(theta < 1.0, 1.0, np.inf))
-    rho = np.full(theta.shape, 1.0 / (4 * math.pi)) if g == 0 else phase_hg(np.cos(theta), g)
-    return rho, geo
+    s = dr.sin(theta)
+    geo = dr.select(s > 0, (sin_beta(beta) + dr.sin(gamma)) / s,
+                    dr.select(theta < 1.0, 1.0, dr.inf))
+    rho = phase_hg(dr.cos(theta), g)
+    return [rho if st == 0 else rho * dr.exp(-float(st) * geo) for st in sigma_t_D]
 
 
-def attenuate(parts, sigma_t_D: float):
-    """k = rho * exp(-sigma_t D geo) from ``kernel_parts`` (the limit 1 at infinity if sigma_t = 0)."""
-    rho, geo = parts
-    return rho if sigma_t_D == 0 else rho * np.exp(-sigma_t_D * geo)
-
-
-def kernel(beta, u, sigma_t_D: float, g: float):
-    """k(beta, u) of the module docstring (numpy, float64, broadcasting)."""
-    return attenuate(kernel_parts(beta, u, g), sigma_t_D)
+def kernel(beta, u, sigma_t_D, g: float):
+    """k(beta, u) of the module docstring (numpy in and out, float64, broadcasting;
+    ``kernel_terms`` in Dr.Jit's Float64): one array per ``sigma_t_D`` when that is a sequence."""
+    beta, u = np.broadcast_arrays(np.minimum(np.asarray(beta, np.float64), math.pi - BETA_EPS),
+                                  np.asarray(u, np.float64))
+    b = mi.Float64(beta.ravel())
+    many = np.ndim(sigma_t_D) > 0
+    k = kernel_terms(b, mi.Float64(u.ravel()) * (dr.pi - b), np.atleast_1d(sigma_t_D), g)
+    dr.eval(k)
+    out = [np.asarray(v).reshape(beta.shape) for v in k]
+    return out if many else out[0]
 
 
 @dataclass
@@ -119,17 +124,17 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
     beta = np.linspace(b_lo, b_hi, kb)
     u = u_min + (np.arange(ku) + 0.5) / ku * (u_max - u_min)
     beta_f = np.linspace(b_lo, b_hi, fine)
-    grid, rows, cols = (kernel_parts(b[:, None], x[None, :], g)
+    grid, rows, cols = (kernel(b[:, None], x[None, :], channels * D, g)
                         for b, x in ((beta, u), (beta_f, u), (beta, u_f)))
     A, G, S, ranks = [], [], [], []
-    for s_t in channels:
-        M = attenuate(grid, s_t * D)
+    for c in range(len(channels)):
+        M = grid[c]
         Um, s, Vt = np.linalg.svd(M, full_matrices=False)
         r = kept_rank(M, Um, s, Vt, rank, tolerance)
         s_kept = np.where(s[:r] > s[0] * 1e-12, s[:r], np.inf)   # drop null directions
         a = np.zeros((rank, fine))
-        a[:r] = (attenuate(rows, s_t * D) @ Vt[:r].T).T
-        b = attenuate(cols, s_t * D).T @ Um[:, :r] / s_kept
+        a[:r] = (rows[c] @ Vt[:r].T).T
+        b = cols[c].T @ Um[:, :r] / s_kept
         inc = 0.5 * (b[1:] + b[:-1]) * np.diff(u_f)[:, None]
         gm = np.zeros((rank, fine))
         gm[:r] = np.vstack([np.zeros((1, r)), np.cumsum(inc, axis=0)]).T
