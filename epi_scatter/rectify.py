@@ -123,29 +123,24 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                  & ((dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)) | (r0 == r1)))
         dr.eval(r0, r1, chord)
         on, split = dr.compress(chord), dr.gather(mi.UInt32, start, dr.compress(~chord))
-        if dr.width(on):                           # the L - 1 rays inside each chord
-            x, h = np.arange(1, L) * dg, L * dg
-            per_ray = mi.Float(np.stack([np.cos(x) - np.sin(x) / np.tan(h), np.sin(x) / np.sin(h),
-                                         np.sin(x), np.cos(x)], 1).ravel().astype(np.float32))
+        if dr.width(on):                           # the rays [j0, j0 + L) of each chord
             s0 = dr.gather(mi.UInt32, start, on)
-            per_chord = dr.empty(mi.Float, 4 * dr.width(on))
+            inv0, inv1 = (dr.rcp(dr.gather(mi.Float, v, on)) for v in (r0, r1))
             j0 = s0 % w
-            dr.scatter(per_chord, mi.Array4f(dr.rcp(dr.gather(mi.Float, r0, on)),
-                                             dr.rcp(dr.gather(mi.Float, r1, on)),
-                                             dr.gather(mi.Float, sin_g, j0),
-                                             dr.gather(mi.Float, cos_g, j0)),
-                       dr.arange(mi.UInt32, dr.width(on)))
-            dr.eval(per_chord, s0)
-            q = dr.arange(mi.UInt32, dr.width(on) * (L - 1))
-            i, o = q // (L - 1), q % (L - 1)
-            inv0, inv1, sin0, cos0 = dr.gather(mi.Array4f, per_chord, i)
-            w0, w1, sin_x, cos_x = dr.gather(mi.Array4f, per_ray, o)
-            inv = w0 * inv0 + w1 * inv1
-            angle = dr.atan2(sin0 * cos_x + cos0 * sin_x,            # g = g0 + x
-                             frame.D * inv - (cos0 * cos_x - sin0 * sin_x))
-            cell = dr.gather(mi.UInt32, s0, i) + o + 1
-            j = cell % w
-            dr.scatter(B, dr.select(inv > 0, angle, dr.inf), (cell // w) * n + j, j < n)
+            sin0, cos0 = dr.gather(mi.Float, sin_g, j0), dr.gather(mi.Float, cos_g, j0)
+            first = (s0 // w) * n + j0             # a multiple of L: L / 4 (or one) packets
+            h, angles = L * dg, []
+            for o in range(L):                     # o = 0 repeats the traced ray's B
+                x = o * dg
+                inv = (math.cos(x) - math.sin(x) / math.tan(h)) * inv0 + (
+                    math.sin(x) / math.sin(h)) * inv1
+                angles.append(dr.select(inv > 0, dr.atan2(
+                    sin0 * math.cos(x) + cos0 * math.sin(x),              # g = g0 + x
+                    frame.D * inv - (cos0 * math.cos(x) - sin0 * math.sin(x))), dr.inf))
+            size = min(L, 4)
+            packet = mi.Array4f if size == 4 else mi.Array2f
+            for p in range(0, L, size):
+                dr.scatter(B, packet(*angles[p:p + size]), (first + p) // size)
             dr.eval(B)
         if not dr.width(split):
             break
