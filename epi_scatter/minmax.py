@@ -57,8 +57,9 @@ def build_tree(rect: Rectified, leaves_only: bool = False) -> MinMaxTree:
     while count >= (n if leaves_only else 1):   # level of `count` nodes per slice, leaves up
         idx = dr.arange(mi.UInt32, S * count)
         if count < n:                 # reduce the level below: a fresh array, no in-place update
-            lo = dr.minimum(dr.gather(mi.Float, lo, 2 * idx), dr.gather(mi.Float, lo, 2 * idx + 1))
-            hi = dr.maximum(dr.gather(mi.Float, hi, 2 * idx), dr.gather(mi.Float, hi, 2 * idx + 1))
+            pl = dr.gather(mi.Array2f, lo, idx)    # the two children: one packet
+            ph = pl if hi is lo else dr.gather(mi.Array2f, hi, idx)
+            lo, hi = dr.minimum(pl[0], pl[1]), dr.maximum(ph[0], ph[1])
         dr.scatter(nodes, mi.Array2f(lo, hi), (idx // count) * (2 * n) + count + idx % count)
         dr.eval(lo, hi)               # with the scatter: one kernel per level
         count //= 2
