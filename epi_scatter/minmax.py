@@ -96,7 +96,8 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
     ``weight * V``, times the spot falloff) is piecewise constant on tree nodes, so
     ``Int w f dgamma = sum_b (w_before(b) - w_after(b)) F(b)`` over the points b where w
     changes, F an antiderivative. ``accumulate(acc, gamma, coeff, active) -> acc`` must add
-    ``coeff * F(gamma)``; it is called once per visited node (masked) and once at the end.
+    ``coeff * F(gamma)``; it is called once per change of w (after the loop, or per visited
+    node, masked: see ``_walk``) and once at the end.
     A node is taken whole when it is uniform (``min > beta``: lit, ``max <= beta``: shadowed)
     in every slice, else its children are visited. Leaves of taken nodes where the slices
     disagree are counted, and the first ``record_runs`` maximal runs of them (consecutive
@@ -126,74 +127,114 @@ def scan(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, 
                  mi.UInt32(n) + first, advance, "minmax_scan")
 
 
+CHANGE_SLOTS = 32          # changes of w recorded per ray during a walk, folded after it
+CHANGE_RECORDS = 1 << 25   # records (8 bytes each) per walk at most: fewer slots for more rays
+
+
 def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, record_runs, k0,
           advance, label) -> Walk:
     """The loop shared by ``traverse`` and ``scan``: from node ``k0``, classify node k, fold it
-    when taken, go on to ``advance(k, beyond, descend)`` (0 ends the walk)."""
+    when taken, go on to ``advance(k, beyond, descend)`` (0 ends the walk).
+
+    The loop records each change of w (its gamma and ``w_before - w_after``) in a ray's slots,
+    and ``accumulate`` folds them after it: the table reads then cost one lookup per change,
+    not a masked one per visited node. Spot lights (whose ramp leaves change w at every leaf)
+    and rays with more changes than slots (walked again) fold them in the loop."""
     n, dg, K = tree.n_leaves, rect.dgamma, record_runs
     bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
     has_weight = rect.weight is not None
     bound = 2 * n
-
-    def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, mix_len, acc):
-        return (k != 0) & (it < bound)
-
-    def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, mix_len, acc):
-        level = 31 - mi.UInt32(dr.lzcnt(k))
-        span = mi.UInt32(n) >> level
-        lo = (k - (mi.UInt32(1) << level)) * span
-        glo = dr.maximum(mi.Float(lo) * dg, gamma_min)
-        ghi = dr.minimum(mi.Float(lo + span) * dg, gamma_max)
-        beyond = glo >= gamma_max
-        before = ghi <= gamma_min                # wholly in front of the near clip
-        leaf = span == 1
-        uniform, all_lit, all_dark, w = mi.Bool(True), mi.Bool(True), mi.Bool(True), mi.Float(0.0)
-        for base, row, weight in bases:
-            bmin, bmax = dr.gather(mi.Array2f, tree.nodes, base + k)
-            lit = bmin > beta
-            dark = bmax <= beta
-            if has_weight:                       # spot ramp leaves are stored (-inf, inf)
-                ramp = leaf & (bmin == -dr.inf) & (bmax == dr.inf)
-                b = dr.gather(mi.Float, rect.B, row + lo, ramp)
-                lw = dr.gather(mi.Float, rect.weight, row + lo, ramp)
-                lit = dr.select(ramp, b > beta, lit)
-                dark = dr.select(ramp, b <= beta, dark)
-                w += weight * dr.select(ramp, dr.select(lit, lw, 0.0), dr.select(lit, 1.0, 0.0))
-            else:
-                w += dr.select(lit, weight, 0.0)
-            uniform &= lit | dark
-            all_lit &= lit
-            all_dark &= dark
-        live = ~beyond & ~before
-        take = live & (uniform | leaf)
-        mix = take & ~(all_lit | all_dark)
-        mixed += dr.select(mix, span, 0)
-        lit_len += dr.select(take, w * (ghi - glo), 0.0)
-        mix_len += dr.select(mix, ghi - glo, 0.0)
-        fresh = mix & (lo != last)               # not continuing the previous mixed node
-        for q in range(K):
-            starts[q] = dr.select(fresh & (n_mix == q), lo, starts[q])
-            lengths[q] = dr.select(mix & (n_mix - mi.UInt32(~fresh) == q), lengths[q] + span,
-                                   lengths[q])
-        n_mix += mi.UInt32(fresh)
-        last = dr.select(mix, lo + span, dr.select(take, mi.UInt32(0xFFFFFFFF), last))
-        change = take & (w != w_prev)
-        acc = accumulate(acc, glo, w_prev - w, change)
-        runs += mi.UInt32(change & (w_prev == 0))
-        w_prev = dr.select(take, w, w_prev)
-        end = dr.select(take, ghi, end)
-        k = advance(k, beyond, live & ~take)
-        return k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, lit_len, mix_len, acc
-
     width = dr.width(beta)
+    ray = dr.arange(mi.UInt32, width)
     zf = lambda: dr.zeros(mi.Float, width)     # noqa: E731  (distinct arrays: += is in place)
     zu = lambda: dr.zeros(mi.UInt32, width)    # noqa: E731
-    state = (mi.UInt32(k0), zf(), zf(), zu(), zu(), zu(), zu(),
-             dr.full(mi.UInt32, 0xFFFFFFFF, width), [zu() for _ in range(K)],
-             [zu() for _ in range(K)], zf(), zf(), acc)
-    k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, lit_len, mix_len, acc = \
-        dr.while_loop(state, cond, body, label=label)
-    acc = accumulate(acc, end, w_prev, w_prev != 0)
+
+    def run(slots, g_max, acc):
+        """The walk over ``[gamma_min, g_max]`` (its state), changes recorded in ``slots``
+        per ray (0: folded into ``acc`` in the loop)."""
+        at = [dr.empty(mi.Float, width * slots) for _ in range(2)] if slots else None
+
+        def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len,
+                 mix_len, acc, changes):
+            return (k != 0) & (it < bound)
+
+        def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len,
+                 mix_len, acc, changes):
+            level = 31 - mi.UInt32(dr.lzcnt(k))
+            span = mi.UInt32(n) >> level
+            lo = (k - (mi.UInt32(1) << level)) * span
+            glo = dr.maximum(mi.Float(lo) * dg, gamma_min)
+            ghi = dr.minimum(mi.Float(lo + span) * dg, g_max)
+            beyond = glo >= g_max
+            before = ghi <= gamma_min                # wholly in front of the near clip
+            leaf = span == 1
+            uniform, all_lit, all_dark, w = mi.Bool(True), mi.Bool(True), mi.Bool(True), mi.Float(0.0)
+            for base, row, weight in bases:
+                bmin, bmax = dr.gather(mi.Array2f, tree.nodes, base + k)
+                lit = bmin > beta
+                dark = bmax <= beta
+                if has_weight:                       # spot ramp leaves are stored (-inf, inf)
+                    ramp = leaf & (bmin == -dr.inf) & (bmax == dr.inf)
+                    b = dr.gather(mi.Float, rect.B, row + lo, ramp)
+                    lw = dr.gather(mi.Float, rect.weight, row + lo, ramp)
+                    lit = dr.select(ramp, b > beta, lit)
+                    dark = dr.select(ramp, b <= beta, dark)
+                    w += weight * dr.select(ramp, dr.select(lit, lw, 0.0), dr.select(lit, 1.0, 0.0))
+                else:
+                    w += dr.select(lit, weight, 0.0)
+                uniform &= lit | dark
+                all_lit &= lit
+                all_dark &= dark
+            live = ~beyond & ~before
+            take = live & (uniform | leaf)
+            mix = take & ~(all_lit | all_dark)
+            mixed += dr.select(mix, span, 0)
+            lit_len += dr.select(take, w * (ghi - glo), 0.0)
+            mix_len += dr.select(mix, ghi - glo, 0.0)
+            fresh = mix & (lo != last)               # not continuing the previous mixed node
+            for q in range(K):
+                starts[q] = dr.select(fresh & (n_mix == q), lo, starts[q])
+                lengths[q] = dr.select(mix & (n_mix - mi.UInt32(~fresh) == q), lengths[q] + span,
+                                       lengths[q])
+            n_mix += mi.UInt32(fresh)
+            last = dr.select(mix, lo + span, dr.select(take, mi.UInt32(0xFFFFFFFF), last))
+            change = take & (w != w_prev)
+            if slots:
+                keep, slot = change & (changes < slots), ray * slots + changes
+                dr.scatter(at[0], glo, slot, keep)
+                dr.scatter(at[1], w_prev - w, slot, keep)
+            else:
+                acc = accumulate(acc, glo, w_prev - w, change)
+            changes += mi.UInt32(change)
+            runs += mi.UInt32(change & (w_prev == 0))
+            w_prev = dr.select(take, w, w_prev)
+            end = dr.select(take, ghi, end)
+            k = advance(k, beyond, live & ~take)
+            return (k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, lit_len,
+                    mix_len, acc, changes)
+
+        state = (mi.UInt32(k0), zf(), zf(), zu(), zu(), zu(), zu(),
+                 dr.full(mi.UInt32, 0xFFFFFFFF, width), [zu() for _ in range(K)],
+                 [zu() for _ in range(K)], zf(), zf(), acc, zu())
+        out = dr.while_loop(state, cond, body, label=label)
+        dr.eval(out, at)
+        return out, at
+
+    slots = 0 if has_weight else min(CHANGE_SLOTS, CHANGE_RECORDS // max(width, 1))
+    (k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, lit_len, mix_len, folded,
+     changes), at = run(slots, gamma_max, acc)
+    if slots:
+        count = dr.minimum(changes, slots)
+
+        def fold(t, acc):
+            g, c = (dr.gather(mi.Float, v, ray * slots + t) for v in at)
+            return t + 1, accumulate(acc, g, c, mi.Bool(True))
+        _, folded = dr.while_loop((zu(), acc), lambda t, acc: t < count, fold, label=label + "_fold")
+        over = changes > slots
+        if dr.any(over)[0]:                      # again, folding in the loop (the others: empty)
+            again = run(0, dr.select(over, gamma_max, gamma_min), acc)[0][12]
+            folded = tuple(dr.select(over, a, f) for a, f in zip(again, folded))
+    acc = accumulate(folded, end, w_prev, w_prev != 0)
     walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths, lit_len, mix_len)
     dr.eval(walk)                # one launch: the loop would otherwise rerun for each output
     return walk

@@ -215,6 +215,26 @@ def test_traverse_two_blended_slices_vs_brute_force_scan(rng, n):
     check_against_brute_force(tree, rect, B, None, picks, beta, gmin, gmax, n)
 
 
+def test_traverse_recorded_changes_fold_as_in_the_loop(rng, monkeypatch):
+    """The changes of w recorded per ray and folded after the walk (``CHANGE_SLOTS``), with
+    the rays that overflow their slots walked again: the sums of folding in the loop (0
+    slots), bitwise, and the brute force."""
+    from epi_scatter import minmax
+    S, lanes, gr, n = 6, 3000, 2.9, 128
+    B = random_B(rng, S, n)
+    rect = make_rect(B, gamma_range=gr)
+    tree = build_tree(rect)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    got = {}
+    for slots in (0, 2, 32):
+        monkeypatch.setattr(minmax, "CHANGE_SLOTS", slots)
+        check_against_brute_force(tree, rect, B, None, [(sl, np.ones(lanes))], beta, gmin, gmax, n)
+        got[slots] = run_traverse(tree, rect, [(sl, np.ones(lanes))], beta, gmin, gmax)[0]
+    runs = run_traverse(tree, rect, [(sl, np.ones(lanes))], beta, gmin, gmax)[1]
+    assert (runs > 1).mean() > 0.2 and (runs <= 1).mean() > 0.2   # both sides of 2 slots
+    assert np.array_equal(got[0], got[2]) and np.array_equal(got[0], got[32])
+
+
 @pytest.mark.parametrize("n", [16, 128])
 def test_traverse_records_disagreeing_leaves_vs_brute_force(rng, n):
     """With ``record_runs=K`` the walk lists, as runs of consecutive leaves, every leaf in
