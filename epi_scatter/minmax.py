@@ -127,6 +127,23 @@ def scan(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, 
                  mi.UInt32(n) + first, advance, "minmax_scan")
 
 
+def record(records, slot, gamma, coeff, active):
+    """Store ``(gamma, coeff)`` at ``slot`` of ``records`` (two Float arrays) where active:
+    a change for ``fold_records`` (a scatter, no table read inside a loop)."""
+    dr.scatter(records[0], gamma, slot, active)
+    dr.scatter(records[1], coeff, slot, active)
+
+
+def fold_records(acc, accumulate, records, base, count, label: str):
+    """``accumulate(acc, gamma, coeff, True)`` over the ``count`` records of each ray, stored
+    at ``base, base + 1, ...`` of ``records``, in order."""
+    def body(t, acc):
+        gamma, coeff = (dr.gather(mi.Float, v, base + t) for v in records)
+        return t + 1, accumulate(acc, gamma, coeff, mi.Bool(True))
+    start = dr.zeros(mi.UInt32, dr.width(count))
+    return dr.while_loop((start, acc), lambda t, acc: t < count, body, label=label)[1]
+
+
 CHANGE_SLOTS = 32          # changes of w recorded per ray during a walk, folded after it
 CHANGE_RECORDS = 1 << 25   # records (8 bytes each) per walk at most: fewer slots for more rays
 
@@ -200,9 +217,7 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             last = dr.select(mix, lo + span, dr.select(take, mi.UInt32(0xFFFFFFFF), last))
             change = take & (w != w_prev)
             if slots:
-                keep, slot = change & (changes < slots), ray * slots + changes
-                dr.scatter(at[0], glo, slot, keep)
-                dr.scatter(at[1], w_prev - w, slot, keep)
+                record(at, ray * slots + changes, glo, w_prev - w, change & (changes < slots))
             else:
                 acc = accumulate(acc, glo, w_prev - w, change)
             changes += mi.UInt32(change)
@@ -226,10 +241,7 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
     if slots:
         count = dr.minimum(changes, slots)
 
-        def fold(t, acc):
-            g, c = (dr.gather(mi.Float, v, ray * slots + t) for v in at)
-            return t + 1, accumulate(acc, g, c, mi.Bool(True))
-        _, folded = dr.while_loop((zu(), acc), lambda t, acc: t < count, fold, label=label + "_fold")
+        folded = fold_records(acc, accumulate, at, ray * slots, count, label + "_fold")
         over = changes > slots
         if dr.any(over)[0]:                      # again, folding in the loop (the others: empty)
             again = run(0, dr.select(over, gamma_max, gamma_min), acc)[0][12]

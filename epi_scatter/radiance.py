@@ -19,7 +19,7 @@ import numpy as np
 
 from .epipolar import Frame, Slices, light_direction, sin_beta
 from .lowrank import LowRankTables, phase_hg
-from .minmax import MinMaxTree, scan, traverse
+from .minmax import MinMaxTree, fold_records, record, scan, traverse
 from .depth import spot_weight
 from .rectify import Rectified, occluder_angle
 from .shadow_map import trace_distance
@@ -132,15 +132,20 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
     """Per ray, the change of the traversal's sums when every leaf of the runs
     ``[run_start, run_start + run_length)`` (where the blended slices disagree) takes the
     visibility of the ray's own light ray at the leaf centre (traced) instead of the blend:
-    ``(w_exact - w_blend) (G(u_hi) - G(u_lo))`` summed over those leaves."""
-    dg, n = rect.dgamma, rect.n_gamma
-    accumulate = _accumulator(tables, beta)
+    ``sum_leaves delta (G(u_hi) - G(u_lo))``, ``delta = w_exact - w_blend``. Along leaves that
+    touch, the terms telescope: the loop records ``(gamma, coeff)`` only where delta changes
+    or a chain of touching leaves starts or ends (at most 2 per leaf), ``fold_records`` sums
+    them."""
+    dg, n, N = rect.dgamma, rect.n_gamma, dr.width(beta)
     total = sum(run_length, mi.UInt32(0))
+    base = dr.prefix_sum(2 * total)
+    size = int(dr.sum(2 * total)[0]) if N else 0
+    records = [dr.empty(mi.Float, max(size, 1)) for _ in range(2)]
 
-    def cond(t, acc):
+    def cond(t, count, d_prev, hi_prev):
         return t < total
 
-    def body(t, acc):
+    def body(t, count, d_prev, hi_prev):
         leaf, first = mi.UInt32(0), mi.UInt32(0)
         for start, length in zip(run_start, run_length):
             here = (t >= first) & (t < first + length)
@@ -158,14 +163,24 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
         d = light_direction(frame, alpha, g)
         lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), g)
         delta = dr.select(lit, spot_weight(light, d), 0.0) - blend
-        acc = accumulate(acc, ghi, delta, active)
-        acc = accumulate(acc, glo, -delta, active)
-        return t + 1, acc
+        touch = glo == hi_prev
+        close = active & ~touch & (d_prev != 0)          # the previous chain ends at hi_prev
+        record(records, base + count, hi_prev, d_prev, close)
+        count += mi.UInt32(close)
+        coeff = dr.select(touch, d_prev, 0.0) - delta    # -delta G(lo) (+ d_prev G(lo))
+        opened = active & (coeff != 0)
+        record(records, base + count, glo, coeff, opened)
+        count += mi.UInt32(opened)
+        return (t + 1, count, dr.select(active, delta, d_prev), dr.select(active, ghi, hi_prev))
 
-    acc = tuple(dr.zeros(mi.Float, dr.width(beta)) for _ in range(tables.channels * tables.rank))
-    _, acc = dr.while_loop((dr.zeros(mi.UInt32, dr.width(beta)), acc), cond, body,
-                           label="correct_edges")
-    return acc
+    zero = dr.zeros(mi.Float, N)
+    state = (dr.zeros(mi.UInt32, N), dr.zeros(mi.UInt32, N), zero, mi.Float(zero))
+    _, count, d_prev, hi_prev = dr.while_loop(state, cond, body, label="correct_edges")
+    dr.eval(count, d_prev, hi_prev, records)
+    accumulate = _accumulator(tables, beta)
+    acc = fold_records(_zeros(tables.channels * tables.rank, N), accumulate, records, base, count,
+                       "correct_edges_fold")
+    return accumulate(acc, hi_prev, d_prev, d_prev != 0)
 
 
 def uniform_rays(tree: MinMaxTree | None, picks, beta):
