@@ -131,8 +131,10 @@ def needed_samples(grid: SampleGrid, slices: Slices, corners):
     sample's position in ``index`` (what ``interpolate`` reads)."""
     flag = dr.zeros(mi.UInt32, slices.count * grid.rows)
     quads, spacing = corners
-    for idx, _ in quads:
+    for idx, _ in quads[0::2]:        # rows j0 of both slices (j0 <= rows - 2)
         dr.scatter(flag, 1, idx)
+    at = dr.arange(mi.UInt32, dr.width(flag))
+    flag |= dr.gather(mi.UInt32, flag, at - 1, at > 0)   # and the rows j0 + 1 after them
     index, rank = dr.compress(flag > 0), dr.prefix_sum(flag)     # rank: exclusive sum
     local = [(dr.gather(mi.UInt32, rank, idx), w) for idx, w in quads]
     dr.eval(index, local)
