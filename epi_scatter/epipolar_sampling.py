@@ -206,9 +206,9 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     """
     agree = at.mixed_length <= tolerance * at.lit_length
     blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
-    nb = len(blended)                 # then, per sample: unfinished, agree, intervals
-    VALUE, UNFINISHED, AGREE, INTERVALS = nb - 1, nb, nb + 1, nb + 2
-    fields = blended + [mi.Float(at.unfinished), mi.Float(agree), mi.Float(at.intervals)]
+    nb = len(blended)                 # then FLAGS = 4 intervals + 2 agree + unfinished
+    VALUE, FLAGS = nb - 1, nb
+    fields = blended + [mi.Float(4 * at.intervals + 2 * mi.UInt32(agree) + mi.UInt32(at.unfinished))]
     blocks = -(-len(fields) // 4)
     fields += [mi.Float(0.0)] * (4 * blocks - len(fields))
     n = dr.width(rays.index)
@@ -218,27 +218,28 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
         dr.scatter(packed, mi.Array4f(*fields[4 * b:4 * b + 4]), base + b)
     floor = VALUE_FLOOR * float(dr.max(value)[0]) if n else 0.0
     out = [dr.zeros(mi.Float, dr.width(beta)) for _ in range(nb)]
-    unfinished, most = mi.Bool(False), mi.Float(0.0)
+    unfinished, most = mi.Bool(False), mi.UInt32(0)
     corners, spacing = local
     valid = dr.minimum(beta, dr.pi - beta) >= HALO_GUARD * spacing
     prev = None
     for q, (pos, weight) in enumerate(corners):
         got = [v for b in range(blocks) for v in dr.gather(mi.Array4f, packed, pos * blocks + b)]
+        flags = mi.UInt32(got[FLAGS])
         if q < 2:                                       # on the ray's first slice
-            valid &= got[AGREE] > 0
+            valid &= (flags & 2) != 0
         if q % 2:                                       # rows j0 (q - 1) and j0 + 1 (q)
             a, c = prev[VALUE], got[VALUE]
             valid &= dr.abs(a - c) <= tolerance * dr.maximum(a, c) + floor
         for k in range(nb):
             out[k] += weight * got[k]
-        unfinished |= got[UNFINISHED] > 0
-        most = dr.maximum(most, got[INTERVALS])
+        unfinished |= (flags & 1) != 0
+        most = dr.maximum(most, flags >> 2)
         prev = got
     *sums, blend_gmin, blend_gmax, blend_lit, rate_min, rate_max, blend_value = out
     for miss, rate in ((dr.abs(blend_gmin - gamma_min), rate_min),
                        (dr.abs(blend_gmax - gamma_max), rate_max)):  # False for NaN
         valid &= (miss <= tolerance * blend_lit) & (miss * rate <= tolerance * blend_value)
-    return tuple(sums), unfinished, mi.UInt32(most), valid
+    return tuple(sums), unfinished, most, valid
 
 
 def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g: float,
