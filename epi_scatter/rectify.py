@@ -9,9 +9,12 @@ Modes: ``"trace"`` traces the rectified light rays, ``"resample"`` looks the dis
 shadow map (nearest texel), as the report does. With no source (a scene without shapes)
 nothing is hit: ``B = +inf``.
 
-Trace mode with ``step`` > 1 (``trace_adaptive``): every ``step``-th light ray of a slice is
-traced (and one past the last). An interval between two traced rays that hit the same planar
-primitive (a triangle of a mesh, a rectangle, a disk; not a sphere or cylinder) at distances
+Trace mode with ``step`` > 1 (``trace_adaptive``): a first fan traces every ``COARSE``-th
+light ray of a slice (and one past the last). An interval between two of them is a chord when
+both rays hit one rectangle or disk and the interval's wedge meets no other shape's bounding
+box, or both miss and it meets none (``free_intervals``; exact: nothing else can be hit in it).
+In the other intervals every ``step``-th light ray is traced. An interval between two traced
+rays that hit the same planar primitive (a triangle of a mesh, a rectangle, a disk; not a sphere or cylinder) at distances
 within ``CHORD_TOLERANCE`` of each other (or that both miss) gives the rays inside it the
 distance to the chord of the two hits in the slice plane, ``1/r(g) = (sin(g1 - g) / r0 +
 sin(g - g0) / r1) / sin(g1 - g0)`` (exact for a planar primitive: in polar coordinates about L
@@ -37,6 +40,9 @@ from .shadow_map import ShadowMap, trace_distance
 
 CHORD_TOLERANCE = 0.05   # trace_adaptive: |r0 - r1| <= this x min(r0, r1) for a chord
 PLANAR = {int(mi.ShapeType.Mesh), int(mi.ShapeType.Rectangle), int(mi.ShapeType.Disk)}
+SINGLE_PLANE = {int(mi.ShapeType.Rectangle), int(mi.ShapeType.Disk)}   # one convex plane each
+COARSE = 64              # trace_adaptive: samples between the rays of the first fan
+NO_SHAPE = 0xFFFFFFFF    # shape index of a miss
 
 
 @dataclass
@@ -70,12 +76,95 @@ def _before_limit(gamma_limit: mi.Float | None, row, gamma, dgamma: float):
     return gamma - 0.5 * dgamma < dr.gather(mi.Float, gamma_limit, row)
 
 
+def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
+    """``(lo, hi)`` per shape m and slice i (flattened ``m * S + i``, radians): the range of
+    gamma where the slice's half-plane meets the shape's bounding box (grown by 1e-5 of its
+    diagonal, so that a flat one has an inside); ``lo > hi``: it does not. The box's section
+    is the convex hull of the points where the plane cuts its 12 edges; gamma of a point p of
+    the plane is ``atan2((p - L).e, -(p - L).a)`` over the half ``(p - L).e >= 0``, and where
+    the section crosses the axis line (found on the segments between cut points on either
+    side) the range reaches gamma = 0 (the crossing lies towards the camera) or pi."""
+    shapes = scene.shapes()
+    lo, hi = (np.array([np.ravel(np.asarray(getattr(x.bbox(), k), np.float64)) for x in shapes])
+              for k in ("min", "max"))
+    grow = 1e-5 * np.linalg.norm(hi - lo, axis=1, keepdims=True) + 1e-6
+    lo, hi = lo - grow - frame.L, hi + grow - frame.L
+    S = slices.count
+    idx = dr.arange(mi.UInt32, len(shapes) * S)
+    m, i = idx // S, idx % S
+    alpha = slices.alpha0 + (mi.Float(i) + 0.5) * slices.dalpha
+    ca, sa = dr.cos(alpha), dr.sin(alpha)
+    e = ca * vec3(frame.e1) + sa * vec3(frame.e2)
+    normal = ca * vec3(np.cross(frame.a, frame.e1)) + sa * vec3(np.cross(frame.a, frame.e2))
+    box = [[dr.gather(mi.Float, mi.Float(v[:, c].astype(np.float32)), m) for c in range(3)]
+           for v in (lo, hi)]
+    corner = [mi.Vector3f(*(box[(q >> c) & 1][c] for c in range(3))) for q in range(8)]
+    side = [dr.dot(c, normal) for c in corner]
+    cuts = []                                      # (cut, x, y, gamma) on the 12 edges
+    for q in range(8):
+        for bit in (1, 2, 4):
+            if q & bit:
+                continue
+            s0, s1 = side[q], side[q | bit]
+            cut = (s0 * s1 <= 0) & (s0 != s1)
+            t = s0 / dr.select(cut, s0 - s1, 1.0)
+            p = corner[q] + t * (corner[q | bit] - corner[q])
+            x, y = -dr.dot(p, vec3(frame.a)), dr.dot(p, e)
+            cuts.append((cut, x, y, dr.atan2(y, x)))
+    g_lo, g_hi = mi.Float(dr.inf), mi.Float(-dr.inf)
+    for cut, x, y, g in cuts:
+        on = cut & (y >= 0)
+        g_lo = dr.select(on, dr.minimum(g_lo, g), g_lo)
+        g_hi = dr.select(on, dr.maximum(g_hi, g), g_hi)
+    # Every slice plane holds the axis line L + t a: where it crosses the box (t in [t0, t1],
+    # the slab test), each section reaches gamma = 0 (t <= 0: towards the camera) or pi.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ta, tb = lo / frame.a, hi / frame.a           # lo, hi are relative to L
+    inside = (lo <= 0) & (hi >= 0)                    # the slabs of axes with a = 0
+    t0 = np.max(np.where(frame.a != 0, np.minimum(ta, tb), -np.inf), axis=1)
+    t1 = np.min(np.where(frame.a != 0, np.maximum(ta, tb), np.inf), axis=1)
+    meets = (t0 <= t1) & np.all(inside | (frame.a != 0), axis=1)
+    near = dr.gather(mi.Bool, mi.Bool(meets & (t0 <= 0)), m)
+    far = dr.gather(mi.Bool, mi.Bool(meets & (t1 >= 0)), m)
+    return dr.select(near, 0.0, g_lo), dr.select(far, dr.pi, g_hi)
+
+
+def free_intervals(scene: mi.Scene, frame: Frame, slices: Slices, dgamma: float, length: int,
+                   count: int):
+    """Per slice i and interval c of ``length`` samples (flattened ``i * count + c``; light
+    rays ``j = c length ... (c + 1) length``): (one, none) = no bounding box but of at most one
+    rectangle or disk meets the interval's wedge / none at all (``shape_gammas``, with a 1e-4
+    rad margin). Where one is true, a light ray inside hits nothing else than that one shape."""
+    S, margin = slices.count, 1e-4
+    lo, hi = shape_gammas(scene, frame, slices)
+    single = mi.Bool([int(x.shape_type()) in SINGLE_PLANE for x in scene.shapes()])
+    weight = dr.select(dr.gather(mi.Bool, single, dr.arange(mi.UInt32, dr.width(lo)) // S),
+                       1, 1 << 16)                  # counts: one-plane shapes + 2^16 others
+    span = length * dgamma
+    c_lo = dr.maximum(dr.ceil(((lo - margin) / dgamma - 0.5) / length - 1.0), 0.0)
+    c_hi = dr.minimum(dr.floor(((hi + margin) / dgamma - 0.5) / length), count - 1.0)
+    meets = (c_lo <= c_hi) & (lo <= hi) & (span > 0)
+    row = (dr.arange(mi.UInt32, dr.width(lo)) % S) * (count + 1)
+    diff = dr.zeros(mi.Int32, S * (count + 1))
+    dr.scatter_add(diff, mi.Int32(weight), row + mi.UInt32(dr.select(meets, c_lo, 0.0)), meets)
+    dr.scatter_add(diff, -mi.Int32(weight), row + mi.UInt32(dr.select(meets, c_hi, 0.0)) + 1,
+                   meets)
+    total = dr.prefix_sum(diff) + diff               # inclusive: the boxes over each interval
+    c = dr.arange(mi.UInt32, S * count)
+    occupied = dr.gather(mi.Int32, total, (c // count) * (count + 1) + c % count)
+    dr.eval(occupied)
+    return occupied <= 1, occupied == 0
+
+
 def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                    gamma_range: float, step: int, gamma_limit: mi.Float | None = None):
     """(B, traced): ``occluder_angle`` of every rectified light ray (flattened ``[slice,
-    gamma]``; +inf: no hit, or beyond ``gamma_limit``) with the rays ``j = 0, step, ...,
-    n_gamma`` of each slice traced (``j = n_gamma`` lies one past the end), the intervals
-    between them split where no chord may stand (module docstring); the number of rays traced.
+    gamma]``; +inf: no hit, or beyond ``gamma_limit``) with the rays ``j = 0, C, ...,
+    n_gamma`` of each slice traced (``C = COARSE``; ``j = n_gamma`` lies one past the end);
+    an interval of C that is free of other shapes (``free_intervals``) and whose two rays hit
+    one rectangle or disk, or miss, or lie beyond the limit, is a chord; in the others every
+    ``step``-th ray is traced, and the intervals of ``step`` split where no chord may stand
+    (module docstring); the number of rays traced.
 
     The traced rays' hits are kept per ``[slice, j]``, ``j <= n_gamma``. On a chord of length
     ``h = L dgamma``, the ray at ``x = (j - j0) dgamma`` has ``1/r = w0(x) / r0 + w1(x) / r1``,
@@ -83,7 +172,9 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
     (the arguments of ``occluder_angle`` times 1/r > 0)."""
     n, S, dg = n_gamma, slices.count, gamma_range / n_gamma
     step, w = min(step, n), n + 1
-    flat = mi.Bool([int(x.shape_type()) in PLANAR for x in scene.shapes()])
+    shapes = scene.shapes()
+    flat = mi.Bool([int(x.shape_type()) in PLANAR for x in shapes])
+    single = mi.Bool([int(x.shape_type()) in SINGLE_PLANE for x in shapes])
     jg = (np.arange(n + 1) + 0.5) * dg
     sin_g, cos_g = (mi.Float(f(jg).astype(np.float32)) for f in (np.sin, np.cos))
     B = dr.empty(mi.Float, S * n)                  # every entry is traced or on a chord
@@ -100,20 +191,69 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         hit = pi.is_valid()
         t = dr.select(hit, pi.t, dr.inf)
         dr.scatter(r, t, cell)
-        dr.scatter(shape, dr.select(hit, pi.shape_index, 0xFFFFFFFF), cell)
+        dr.scatter(shape, dr.select(hit, pi.shape_index, NO_SHAPE), cell)
         dr.scatter(prim, dr.select(hit, pi.prim_index, 0), cell)
-        known = hit & (pi.shape_index < len(scene.shapes()))     # an instance: no chord
+        known = hit & (pi.shape_index < len(shapes))     # an instance: no chord
         dr.scatter(planar, ~hit | dr.gather(mi.Bool, flat, pi.shape_index, known), cell)
         dr.scatter(B, _angle(frame, t, dr.gather(mi.Float, sin_g, j),
                              dr.gather(mi.Float, cos_g, j)), row * n + j, j < n)
         dr.eval(r, shape, prim, planar, B)
-        return int(dr.count(active)[0])
+        return int(dr.count(active)[0]) if gamma_limit is not None else dr.width(cell)
 
-    k = n // step
+    def fill(first, L):
+        """B of the rays ``[j0, j0 + L)`` on the chords that start at the cells ``first``
+        (``j0`` a multiple of L; the traced j0 recomputed): a thread per chord and packet of
+        4 (2 for L = 2) rays, ``x`` from sin/cos of the packet's first offset rotated by o
+        dgamma."""
+        size = min(L, 4)
+        P = L // size
+        q = dr.arange(mi.UInt32, dr.width(first) * P)
+        c0, p = dr.gather(mi.UInt32, first, q // P), q % P
+        inv0, inv1 = (dr.rcp(dr.gather(mi.Float, r, c)) for c in (c0, c0 + L))
+        j0 = c0 % w
+        sin0, cos0 = dr.gather(mi.Float, sin_g, j0), dr.gather(mi.Float, cos_g, j0)
+        xp = np.arange(P) * size * dg               # the packets' first offsets
+        sin_p, cos_p = dr.gather(mi.Array2f, mi.Float(np.stack([np.sin(xp), np.cos(xp)], 1)
+                                                      .ravel().astype(np.float32)), p)
+        cot_h, csc_h = 1.0 / math.tan(L * dg), 1.0 / math.sin(L * dg)
+        angles = []
+        for o in range(size):
+            so, co = math.sin(o * dg), math.cos(o * dg)
+            sx, cx = sin_p * co + cos_p * so, cos_p * co - sin_p * so      # x = p size dg + o dg
+            inv = (cx - sx * cot_h) * inv0 + (sx * csc_h) * inv1
+            angles.append(dr.select(inv > 0, dr.atan2(
+                sin0 * cx + cos0 * sx, frame.D * inv - (cos0 * cx - sin0 * sx)), dr.inf))  # g0 + x
+        packet = mi.Array4f if size == 4 else mi.Array2f
+        dr.scatter(B, packet(*angles), ((c0 // w) * n + j0) // size + p)
+        dr.eval(B)
+
+    C = max(step, min(COARSE, n))
+    k = n // C
     c = dr.arange(mi.UInt32, S * (k + 1))
-    traced = trace((c // (k + 1)) * w + (c % (k + 1)) * step, True)   # a gamma fan per slice
+    traced = trace((c // (k + 1)) * w + (c % (k + 1)) * C, False)   # a gamma fan per slice
     start = dr.arange(mi.UInt32, S * k)
-    start = (start // k) * w + (start % k) * step  # intervals [start, start + L]
+    start = (start // k) * w + (start % k) * C     # intervals [start, start + C]
+    if C > step:
+        one, none = free_intervals(scene, frame, slices, dg, C, k)
+        s0, s1 = dr.gather(mi.UInt32, shape, start), dr.gather(mi.UInt32, shape, start + C)
+        hit = s0 != NO_SHAPE
+        long = ((hit & (s0 == s1) & dr.gather(mi.Bool, single, s0, hit) & one)
+                | (~hit & (s1 == NO_SHAPE) & none))
+        if gamma_limit is not None:                # beyond the limit: +inf, whatever is there
+            row = start // w
+            long |= ~_before_limit(gamma_limit, row, (mi.Float(start % w) + 0.5) * dg, dg)
+        dr.eval(long, s0, s1)     # evaluated: a lazy gather of an array that is scattered
+        on = dr.compress(long)
+        if dr.width(on):
+            fill(dr.gather(mi.UInt32, start, on), C)
+        fine = dr.gather(mi.UInt32, start, dr.compress(~long))
+        m = C // step                              # the step intervals of the others
+        if not dr.width(fine):
+            return B, traced
+        q = dr.arange(mi.UInt32, dr.width(fine) * (m - 1))
+        traced += trace(dr.gather(mi.UInt32, fine, q // (m - 1)) + (q % (m - 1) + 1) * step, False)
+        q = dr.arange(mi.UInt32, dr.width(fine) * m)
+        start = dr.gather(mi.UInt32, fine, q // m) + (q % m) * step
     L = step
     while L > 1:
         r0, r1 = dr.gather(mi.Float, r, start), dr.gather(mi.Float, r, start + L)
@@ -121,27 +261,10 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                  & (dr.gather(mi.UInt32, shape, start) == dr.gather(mi.UInt32, shape, start + L))
                  & (dr.gather(mi.UInt32, prim, start) == dr.gather(mi.UInt32, prim, start + L))
                  & ((dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)) | (r0 == r1)))
-        dr.eval(r0, r1, chord)
+        dr.eval(chord, r0, r1)    # into later would make Dr.Jit copy it whole
         on, split = dr.compress(chord), dr.gather(mi.UInt32, start, dr.compress(~chord))
-        if dr.width(on):                           # the rays [j0, j0 + L) of each chord
-            s0 = dr.gather(mi.UInt32, start, on)
-            inv0, inv1 = (dr.rcp(dr.gather(mi.Float, v, on)) for v in (r0, r1))
-            j0 = s0 % w
-            sin0, cos0 = dr.gather(mi.Float, sin_g, j0), dr.gather(mi.Float, cos_g, j0)
-            first = (s0 // w) * n + j0             # a multiple of L: L / 4 (or one) packets
-            h, angles = L * dg, []
-            for o in range(L):                     # o = 0 repeats the traced ray's B
-                x = o * dg
-                inv = (math.cos(x) - math.sin(x) / math.tan(h)) * inv0 + (
-                    math.sin(x) / math.sin(h)) * inv1
-                angles.append(dr.select(inv > 0, dr.atan2(
-                    sin0 * math.cos(x) + cos0 * math.sin(x),              # g = g0 + x
-                    frame.D * inv - (cos0 * math.cos(x) - sin0 * math.sin(x))), dr.inf))
-            size = min(L, 4)
-            packet = mi.Array4f if size == 4 else mi.Array2f
-            for p in range(0, L, size):
-                dr.scatter(B, packet(*angles[p:p + size]), (first + p) // size)
-            dr.eval(B)
+        if dr.width(on):
+            fill(dr.gather(mi.UInt32, start, on), L)
         if not dr.width(split):
             break
         L //= 2

@@ -10,7 +10,7 @@ import pytest
 from conftest import (camera_dict, diffuse, floor_dict, point_light, scene_dict, setup_of,
                       to_np, trace_numpy_rays)
 from epi_scatter.epipolar import make_frame, screen_slices
-from epi_scatter.rectify import light_rays, rectify
+from epi_scatter.rectify import light_rays, rectify, shape_gammas
 from epi_scatter.shadow_map import render_shadow_map
 
 N_SLICES, N_GAMMA = 64, 128
@@ -86,6 +86,71 @@ def test_adaptive_trace_matches_brute_force(small_setup, stem, step):
     beyond = start[None, :] >= to_np(limit)[:, None]
     assert np.all(np.isinf(cut[beyond])) and beyond.mean() > 0.2
     assert _equal(cut[~beyond], ref[~beyond], 1e-4).mean() >= 0.99
+
+
+def _boxes_room(rng, count=6, size=(0.05, 0.6), around=False):
+    """A floor, ``count`` random rotated cubes around the light (half sizes in ``size``) and
+    (``around``) a box around the light."""
+    T = mi.ScalarTransform4f()
+    shapes = {"floor": floor_dict()}
+    if around:
+        shapes["around"] = {"type": "cube", "bsdf": diffuse(),
+                            "to_world": T.translate([0.1, 2.0, -0.1]).scale(0.3)}
+    for i in range(count):
+        shapes[f"box{i}"] = {"type": "cube", "bsdf": diffuse(), "to_world": T.translate(
+            list(rng.uniform([-2, 0.2, -2], [2, 3, 2]))).rotate(list(rng.normal(size=3)),
+            float(rng.uniform(0, 90))).scale(list(rng.uniform(*size, 3)))}
+    return setup_of(scene_dict(camera_dict((0, 1.5, 4), (0, 0.5, 0)), point_light((0, 2, 0)),
+                               **shapes))
+
+
+def test_shape_gammas_bound_the_light_rays_that_meet_each_box(rng):
+    """Brute force: 4096 light rays per slice against each bounding box (numpy slab test):
+    every gamma whose ray meets the box lies in [lo, hi], and [lo, hi] is not much wider than
+    those gammas: by at most two ray spacings in the median and 0.01 rad in all (the box is
+    grown by 1e-5 of its diagonal, which a slice plane at a grazing angle to a face widens)."""
+    setup = _boxes_room(rng, around=True)
+    f, sl, _ = _prepare(setup, 48)
+    lo, hi = (to_np(v).reshape(-1, sl.count) for v in shape_gammas(setup.scene, f, sl))
+    gamma = (np.arange(4096) + 0.5) * math.pi / 4096
+    e = np.cos(sl.alphas)[:, None] * f.e1 + np.sin(sl.alphas)[:, None] * f.e2
+    d = -np.cos(gamma)[None, :, None] * f.a + np.sin(gamma)[None, :, None] * e[:, None, :]
+    excess = []
+    for m, shape in enumerate(setup.scene.shapes()):
+        bb = shape.bbox()
+        b0, b1 = (np.ravel(np.asarray(v, np.float64)) - f.L for v in (bb.min, bb.max))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t0, t1 = b0 / d, b1 / d
+        near = np.max(np.where(d != 0, np.minimum(t0, t1), -np.inf), axis=2)
+        far = np.min(np.where(d != 0, np.maximum(t0, t1), np.inf), axis=2)
+        slab = np.all((d != 0) | ((b0 <= 0) & (b1 >= 0)), axis=2)
+        hit = slab & (near <= far) & (far >= 0)           # (slice, gamma): the ray meets it
+        for i in range(sl.count):
+            g = gamma[hit[i]]
+            if g.size:
+                assert lo[m, i] - 1e-5 <= g.min() and g.max() <= hi[m, i] + 1e-5
+                excess += [g.min() - lo[m, i], hi[m, i] - g.max()]
+            else:
+                assert lo[m, i] > hi[m, i] or hi[m, i] - lo[m, i] <= 0.01
+    assert np.all(lo[1] == 0) and np.all(hi[1] == np.float32(math.pi))   # the box around L
+    assert len(excess) > 4 * sl.count
+    assert np.median(excess) <= 4 * gamma[0] and np.max(excess) <= 0.01
+
+
+def test_adaptive_trace_takes_long_chords_only_where_free(rng):
+    """Among random boxes, ``trace_adaptive`` (coarse intervals of ``COARSE`` samples free of
+    other boxes take one chord over the floor, or over nothing) gives the B of tracing every
+    light ray, and traces fewer rays than one in ``step``. The boxes are small: many lie
+    wholly between two rays of the first fan (one chord over the floor would miss them)."""
+    from epi_scatter.rectify import COARSE
+    setup = _boxes_room(rng, 40, (0.02, 0.08))
+    f, sl, gr = _prepare(setup, 48)
+    n, step = 1024, 4
+    assert COARSE < n
+    full = to_np(rectify(f, sl, n, gr, setup.light, setup.scene).B)
+    rect = rectify(f, sl, n, gr, setup.light, setup.scene, step=step)
+    assert _equal(to_np(rect.B), full, 1e-4).mean() >= 0.999
+    assert rect.traced < 0.7 * sl.count * n / step
 
 
 def _bar_room(width=None):
