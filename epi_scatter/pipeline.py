@@ -18,7 +18,7 @@ from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sample
 from .lowrank import build_tables
 from .minmax import build_tree, corrupt_slices
 from .radiance import WALKERS, inscatter_at_light, integrate
-from .rectify import rectify
+from .rectify import COARSE, rectify
 from .scene import SceneSetup, load_scene, vec3
 from .shadow_map import render_shadow_map
 
@@ -288,8 +288,10 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             clock.lap("rectify", rect.B)
             if step > 1 and source is setup.scene:
                 skipped["light rays"] = (
-                    f"{rect.traced} of {rect.n_slices * rect.n_gamma} traced: one in {step}, and "
-                    "those between that may not take the chord of one planar primitive")
+                    f"{rect.traced} of {rect.n_slices * rect.n_gamma} traced: one in "
+                    f"{max(step, min(COARSE, rect.n_gamma))}, one in {step} where bounding boxes "
+                    "of other shapes are near, and those between that may not take the chord of "
+                    "one planar primitive")
             tree = build_tree(rect, leaves_only=settings.traversal == "scan")
             clock.lap("minmax", tree.nodes)
             if settings.validate != "off":    # the trees are built here: checked on request
