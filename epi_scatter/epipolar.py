@@ -14,7 +14,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .scene import vec3
+from .scene import opaque, vec3
 
 TWO_PI = 2.0 * math.pi
 MIN_DISTANCE = 1e-4   # world units: a camera closer than this to the light is "at the light"
@@ -78,7 +78,7 @@ def gamma_at(beta, t, D):
     cancellation for points near the light)."""
     finite = dr.isfinite(t)
     tt = dr.select(finite, t, 1.0)
-    g = dr.atan2(tt * sin_beta(beta), (D - tt) + 2.0 * tt * dr.square(dr.sin(0.5 * beta)))
+    g = dr.atan2(tt * sin_beta(beta), (opaque(D) - tt) + 2.0 * tt * dr.square(dr.sin(0.5 * beta)))
     return dr.select(finite, g, dr.pi - beta)
 
 
@@ -106,21 +106,29 @@ class Slices:
     def alphas(self) -> np.ndarray:
         return self.alpha0 + (np.arange(self.count) + 0.5) * self.dalpha
 
+    def alpha(self, i):
+        """Angle of slice (coordinate) ``i`` (Dr.Jit)."""
+        return opaque(self.alpha0) + (mi.Float(i) + 0.5) * opaque(self.dalpha)
+
     def coordinate(self, alpha):
         """Continuous slice coordinate of ``alpha`` (slice i has coordinate i)."""
-        rel = alpha - self.alpha0
+        rel = alpha - opaque(self.alpha0)
         rel = rel - TWO_PI * dr.floor(rel / TWO_PI)          # [0, 2 pi)
         if not self.full_circle:                               # pixels just before alpha0
-            rel = dr.select(rel > 0.5 * (TWO_PI + self.count * self.dalpha), rel - TWO_PI, rel)
-        return rel / self.dalpha - 0.5
+            rel = dr.select(rel > opaque(0.5 * (TWO_PI + self.count * self.dalpha)),
+                            rel - TWO_PI, rel)
+        return rel * opaque(1.0 / self.dalpha) - 0.5
 
     def index(self, i):
-        """Valid slice index for an integer coordinate (wraps on the full circle, else clamps)."""
-        n = self.count
+        """Valid slice index for an integer coordinate (wraps on the full circle, else clamps).
+        The wrap divides in float32 and corrects the remainder in integers (exact; a vector
+        integer division by the opaque count would be scalar code)."""
+        n, m = opaque(self.count, mi.Int32), mi.Int32(i)
         if self.full_circle:
-            m = mi.Int32(i) % n                       # integer arithmetic: no float32 rounding
-            return mi.UInt32(dr.select(m < 0, m + n, m))
-        return mi.UInt32(dr.clip(mi.Int32(i), 0, n - 1))
+            q = mi.Int32(dr.floor((mi.Float(m) + 0.5) * opaque(1.0 / self.count)))
+            r = m - q * n
+            return mi.UInt32(dr.select(r < 0, r + n, dr.select(r >= n, r - n, r)))
+        return mi.UInt32(dr.clip(m, 0, n - 1))
 
 
 def _film_directions(sensor, u, v) -> np.ndarray:

@@ -22,7 +22,7 @@ import numpy as np
 from .epipolar import BETA_GAP, Frame, Slices, gamma_at
 from .lowrank import LowRankTables, kernel_terms
 from .radiance import Inscatter, combine, halo
-from .scene import vec3
+from .scene import opaque, vec3
 
 
 HALO_ROWS = 4.0   # b / step of ``SampleGrid``: rows are finer within a few steps of the light
@@ -55,6 +55,9 @@ class SampleGrid:
     def row(self, beta):
         """Continuous row coordinate of ``beta`` (Dr.Jit or numpy)."""
         f0 = _row_map(self.betas[:1], self.b, self.eps)[0]
+        if isinstance(beta, mi.Float):         # the grid's scalars as opaque values
+            b, eps, f0, h = (opaque(v) for v in (self.b, self.eps, f0, self.h))
+            return (_row_map(beta, b, eps) - f0) / h
         return (_row_map(beta, self.b, self.eps) - f0) / self.h
 
 
@@ -165,7 +168,7 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
         k = dr.gather(mi.UInt32, strides, cell, cell < grid.rows - 1)   # j - 1 wraps at 0
         stride = dr.select((k > 0) & (i % dr.maximum(k, 1) == 0), dr.maximum(stride, k), stride)
     partner = slices.index(mi.Int32(_partner(slices, mi.Float(i), mi.Float(stride))))
-    alpha = slices.alpha0 + (mi.Float(i) + 0.5) * slices.dalpha
+    alpha = slices.alpha(i)
     beta = dr.gather(mi.Float, mi.Float(grid.betas.astype(np.float32)), j)
     across = dr.cos(alpha) * vec3(frame.e1) + dr.sin(alpha) * vec3(frame.e2)
     w = dr.cos(beta) * vec3(frame.a) + dr.sin(beta) * across
@@ -216,7 +219,7 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     base = dr.arange(mi.UInt32, n) * blocks
     for b in range(blocks):
         dr.scatter(packed, mi.Array4f(*fields[4 * b:4 * b + 4]), base + b)
-    floor = VALUE_FLOOR * float(dr.max(value)[0]) if n else 0.0
+    floor = opaque(VALUE_FLOOR * float(dr.max(value)[0]) if n else 0.0)
     out = [dr.zeros(mi.Float, dr.width(beta)) for _ in range(nb)]
     unfinished, most = mi.Bool(False), mi.UInt32(0)
     corners, spacing = local

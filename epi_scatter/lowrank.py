@@ -27,6 +27,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from .epipolar import sin_beta
+from .scene import opaque
 
 BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
 
@@ -48,7 +49,7 @@ def kernel_terms(beta, gamma, sigma_t_D, g: float) -> list:
     geo = dr.select(s > 0, (sin_beta(beta) + dr.sin(gamma)) / s,
                     dr.select(theta < 1.0, 1.0, dr.inf))
     rho = phase_hg(dr.cos(theta), g)
-    return [rho if st == 0 else rho * dr.exp(-float(st) * geo) for st in sigma_t_D]
+    return [rho if st == 0 else rho * dr.exp(opaque(-st, type(geo)) * geo) for st in sigma_t_D]
 
 
 def kernel(beta, u, sigma_t_D, g: float):

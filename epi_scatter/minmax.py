@@ -15,6 +15,7 @@ import drjit as dr
 import mitsuba as mi
 
 from .rectify import Rectified
+from .scene import opaque
 
 
 @dataclass
@@ -119,7 +120,7 @@ def scan(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, 
     ``gamma_min`` to that of ``gamma_max``. Same arguments, same ``Walk``; ``iterations`` is the
     number of leaves visited."""
     n = tree.n_leaves
-    first = mi.UInt32(dr.clip(gamma_min / rect.dgamma, 0.0, n - 1.0))
+    first = mi.UInt32(dr.clip(gamma_min / opaque(rect.dgamma), 0.0, n - 1.0))
 
     def advance(k, beyond, descend):
         return dr.select(beyond | (k + 1 == 2 * n), 0, k + 1)
@@ -157,7 +158,7 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
     and ``accumulate`` folds them after it: the table reads then cost one lookup per change,
     not a masked one per visited node. Spot lights (whose ramp leaves change w at every leaf)
     and rays with more changes than slots (walked again) fold them in the loop."""
-    n, dg, K = tree.n_leaves, rect.dgamma, record_runs
+    n, dg, K = tree.n_leaves, opaque(rect.dgamma), record_runs
     bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
     has_weight = rect.weight is not None
     bound = 2 * n

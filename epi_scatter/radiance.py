@@ -23,7 +23,7 @@ from .minmax import MinMaxTree, fold_records, record, scan, traverse
 from .depth import spot_weight
 from .rectify import Rectified, occluder_angle
 from .shadow_map import trace_distance
-from .scene import vec3
+from .scene import opaque, vec3
 
 
 @dataclass
@@ -96,11 +96,11 @@ def _accumulator(tables: LowRankTables, beta):
     C, r = tables.channels, tables.rank
     nu = tables.G.shape[2]
     G, blocks = _packed(tables.G)
-    cells = (nu - 1) / (tables.u_max - tables.u_min)
+    cells, u_min = opaque((nu - 1) / (tables.u_max - tables.u_min)), opaque(tables.u_min)
     inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
 
     def accumulate(acc, gamma, coeff, active):
-        x = dr.clip((gamma * inv_span - tables.u_min) * cells, 0.0, nu - 1.0)
+        x = dr.clip((gamma * inv_span - u_min) * cells, 0.0, nu - 1.0)
         i = mi.UInt32(dr.minimum(dr.floor(x), nu - 2.0))
         f = x - mi.Float(i)
         out = list(acc)
@@ -136,7 +136,7 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
     touch, the terms telescope: the loop records ``(gamma, coeff)`` only where delta changes
     or a chain of touching leaves starts or ends (at most 2 per leaf), ``fold_records`` sums
     them."""
-    dg, n, N = rect.dgamma, rect.n_gamma, dr.width(beta)
+    dg, n, N = opaque(rect.dgamma), rect.n_gamma, dr.width(beta)
     total = sum(run_length, mi.UInt32(0))
     base = dr.prefix_sum(2 * total)
     size = int(dr.sum(2 * total)[0]) if N else 0
@@ -201,7 +201,7 @@ def halo(frame: Frame, beta, beta_min: float):
     """``(pi - beta) / (D sin beta)`` (1 / world units): 1/sin(beta) is the physical halo of a
     point light; a ray through the light itself (beta < beta_min) gets the value at beta_min
     instead of infinity."""
-    return (dr.pi - beta) / (frame.D * sin_beta(dr.maximum(beta, beta_min)))
+    return (dr.pi - beta) * opaque(1.0 / frame.D) / sin_beta(dr.maximum(beta, beta_min))
 
 
 def _zeros(count: int, width: int):
@@ -296,7 +296,7 @@ def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, su
     traversal's ``sum_intervals dG_m`` (flattened ``[channel, rank]``)."""
     C, r = tables.channels, tables.rank
     A = mi.Float(tables.A.reshape(-1).astype(np.float32))
-    fb = (beta - tables.beta0) / tables.dbeta
+    fb = (beta - opaque(tables.beta0)) / opaque(tables.dbeta)
     nb = tables.A.shape[2]
     total = [sum(_lerp_table(A, c * r + m, nb, fb) * sums[c * r + m] for m in range(tables.ranks[c]))
              for c in range(C)]

@@ -34,7 +34,7 @@ import numpy as np
 
 from .depth import spot_weight
 from .epipolar import Frame, Slices, light_direction
-from .scene import vec3
+from .scene import opaque, vec3
 from .shadow_map import ShadowMap, trace_distance
 
 
@@ -58,8 +58,8 @@ class Rectified:
 
 def _ray(frame: Frame, slices: Slices, dgamma: float, row, j):
     """(direction, gamma) of the light ray of slice ``row``, gamma sample ``j``."""
-    alpha = slices.alpha0 + (mi.Float(row) + 0.5) * slices.dalpha
-    gamma = (mi.Float(j) + 0.5) * dgamma
+    alpha = slices.alpha(row)
+    gamma = (mi.Float(j) + 0.5) * opaque(dgamma)
     return light_direction(frame, alpha, gamma), gamma
 
 
@@ -73,7 +73,7 @@ def _before_limit(gamma_limit: mi.Float | None, row, gamma, dgamma: float):
     """The light rays whose cell starts before their slice's ``gamma_limit`` (all: None)."""
     if gamma_limit is None:
         return mi.Bool(True)
-    return gamma - 0.5 * dgamma < dr.gather(mi.Float, gamma_limit, row)
+    return gamma - opaque(0.5 * dgamma) < dr.gather(mi.Float, gamma_limit, row)
 
 
 def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
@@ -89,10 +89,10 @@ def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
               for k in ("min", "max"))
     grow = 1e-5 * np.linalg.norm(hi - lo, axis=1, keepdims=True) + 1e-6
     lo, hi = lo - grow - frame.L, hi + grow - frame.L
-    S = slices.count
-    idx = dr.arange(mi.UInt32, len(shapes) * S)
-    m, i = idx // S, idx % S
-    alpha = slices.alpha0 + (mi.Float(i) + 0.5) * slices.dalpha
+    idx = dr.arange(mi.UInt32, len(shapes) * slices.count)    # m, i without a vector division
+    m = mi.UInt32(dr.floor((mi.Float(idx) + 0.5) * opaque(1.0 / slices.count)))   # by the
+    i = idx - m * opaque(slices.count, mi.UInt32)           # opaque count (exact < 2^22)
+    alpha = slices.alpha(i)
     ca, sa = dr.cos(alpha), dr.sin(alpha)
     e = ca * vec3(frame.e1) + sa * vec3(frame.e2)
     normal = ca * vec3(np.cross(frame.a, frame.e1)) + sa * vec3(np.cross(frame.a, frame.e2))
@@ -140,10 +140,10 @@ def free_intervals(scene: mi.Scene, frame: Frame, slices: Slices, dgamma: float,
     single = mi.Bool([int(x.shape_type()) in SINGLE_PLANE for x in scene.shapes()])
     weight = dr.select(dr.gather(mi.Bool, single, dr.arange(mi.UInt32, dr.width(lo)) // S),
                        1, 1 << 16)                  # counts: one-plane shapes + 2^16 others
-    span = length * dgamma
-    c_lo = dr.maximum(dr.ceil(((lo - margin) / dgamma - 0.5) / length - 1.0), 0.0)
-    c_hi = dr.minimum(dr.floor(((hi + margin) / dgamma - 0.5) / length), count - 1.0)
-    meets = (c_lo <= c_hi) & (lo <= hi) & (span > 0)
+    dg = opaque(dgamma)
+    c_lo = dr.maximum(dr.ceil(((lo - margin) / dg - 0.5) / length - 1.0), 0.0)
+    c_hi = dr.minimum(dr.floor(((hi + margin) / dg - 0.5) / length), count - 1.0)
+    meets = (c_lo <= c_hi) & (lo <= hi)
     row = (dr.arange(mi.UInt32, dr.width(lo)) % S) * (count + 1)
     diff = dr.zeros(mi.Int32, S * (count + 1))
     dr.scatter_add(diff, mi.Int32(weight), row + mi.UInt32(dr.select(meets, c_lo, 0.0)), meets)
@@ -215,14 +215,16 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         xp = np.arange(P) * size * dg               # the packets' first offsets
         sin_p, cos_p = dr.gather(mi.Array2f, mi.Float(np.stack([np.sin(xp), np.cos(xp)], 1)
                                                       .ravel().astype(np.float32)), p)
-        cot_h, csc_h = 1.0 / math.tan(L * dg), 1.0 / math.sin(L * dg)
+        cot_h, csc_h = opaque(1.0 / math.tan(L * dg)), opaque(1.0 / math.sin(L * dg))
         angles = []
         for o in range(size):
-            so, co = math.sin(o * dg), math.cos(o * dg)
-            sx, cx = sin_p * co + cos_p * so, cos_p * co - sin_p * so      # x = p size dg + o dg
+            sx, cx = sin_p, cos_p                                        # x = p size dg + o dg
+            if o:
+                so, co = opaque(math.sin(o * dg)), opaque(math.cos(o * dg))
+                sx, cx = sin_p * co + cos_p * so, cos_p * co - sin_p * so
             inv = (cx - sx * cot_h) * inv0 + (sx * csc_h) * inv1
             angles.append(dr.select(inv > 0, dr.atan2(
-                sin0 * cx + cos0 * sx, frame.D * inv - (cos0 * cx - sin0 * sx)), dr.inf))  # g0 + x
+                sin0 * cx + cos0 * sx, opaque(frame.D) * inv - (cos0 * cx - sin0 * sx)), dr.inf))
         packet = mi.Array4f if size == 4 else mi.Array2f
         dr.scatter(B, packet(*angles), ((c0 // w) * n + j0) // size + p)
         dr.eval(B)
@@ -278,7 +280,7 @@ def _angle(frame: Frame, r, sin_g, cos_g):
     """``occluder_angle`` from sin and cos of gamma."""
     finite = dr.isfinite(r)
     rr = dr.select(finite, r, 0.0)
-    B = dr.select(finite, dr.atan2(rr * sin_g, frame.D - rr * cos_g), dr.inf)
+    B = dr.select(finite, dr.atan2(rr * sin_g, opaque(frame.D) - rr * cos_g), dr.inf)
     return dr.select(dr.isnan(r), dr.nan, B)
 
 

@@ -11,6 +11,7 @@ import math
 import os
 from dataclasses import dataclass
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 
@@ -116,9 +117,31 @@ def _check_dict(d: dict, where: str = "scene dict") -> None:
             _check_dict(v, f"{where}['{k}']")
 
 
+_OPAQUE: dict = {}   # (type, value) -> opaque array; a new frame brings new values
+OPAQUE_KEPT = 4096
+
+
+def opaque(x, cls=None):
+    """A per-frame scalar as an opaque Dr.Jit value of type ``cls`` (default mi.Float): a
+    kernel reads it instead of holding it as a literal, so that the next frame (another camera,
+    light or slice layout) reuses the compiled kernel instead of compiling it again (about
+    50 ms each here). The same value is made opaque once (each is a copy to the device) and
+    handed out as a new reference."""
+    cls = cls or mi.Float
+    x = int(x) if dr.is_integral_v(cls) else float(x)
+    key = (cls, x.hex() if isinstance(x, float) else x)
+    v = _OPAQUE.get(key)
+    if v is None:
+        if len(_OPAQUE) >= OPAQUE_KEPT:
+            _OPAQUE.clear()
+        v = _OPAQUE[key] = dr.opaque(cls, x)
+    return cls(v)
+
+
 def vec3(x, cls=None):
-    """A numpy 3-vector as a Dr.Jit array of type ``cls`` (default mi.Vector3f)."""
-    return (cls or mi.Vector3f)(*(float(c) for c in np.asarray(x).ravel()[:3]))
+    """A numpy 3-vector as an opaque (``opaque``) Dr.Jit array of type ``cls`` (default
+    mi.Vector3f)."""
+    return (cls or mi.Vector3f)(*(opaque(c) for c in np.asarray(x).ravel()[:3]))
 
 
 def _vec(x) -> np.ndarray:

@@ -508,3 +508,35 @@ def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):
     c1 = np.clip(np.floor(r.stages["slice"]).astype(int) + 1, 0, r.stages["alphas"].size - 1)
     np.testing.assert_array_equal(r.stages["corrupt"], (c == 12) | (c1 == 12))
     assert r.stages["corrupt"].any() and "corrupt stage data" in r.warnings
+
+
+def test_a_new_camera_compiles_few_kernels():
+    """Per-frame scalars (camera, light, slices, tables) reach the kernels as opaque values
+    (``scene.opaque``): a frame from a camera position no earlier run has seen reuses the
+    kernels (measured: 0 of 79 compiled; 24 before). Where the slice count changes, scatters
+    into arrays of that size compile again (Dr.Jit checks a scatter against its target's size,
+    a literal). The position is random, so that Dr.Jit's kernel cache on disk has not seen it
+    either, and close, so that the frame has the same structure (slices, gamma samples)."""
+    import os
+    import drjit as dr
+    jitter = 0.01 * int.from_bytes(os.urandom(4), "little") / 2**32   # the same structure
+    setup = load_scene(scene_dict(camera_dict((0.3, 1.2, 4.0), (0, 0.5, 0), width=48, height=48),
+                                  point_light((0, 2, 0)), floor=floor_dict(),
+                                  bar={"type": "cube", "to_world": mi.ScalarTransform4f()
+                                       .translate([0.0, 1.0, 0.2]).scale([1.0, 0.05, 0.1])}))
+    render(setup)
+    moved = load_scene(scene_dict(camera_dict((0.3 + jitter, 1.2, 4.0 - jitter), (0, 0.5, 0),
+                                              width=48, height=48),
+                                  point_light((0, 2, 0)), floor=floor_dict(),
+                                  bar={"type": "cube", "to_world": mi.ScalarTransform4f()
+                                       .translate([0.0, 1.0, 0.2]).scale([1.0, 0.05, 0.1])}))
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    dr.kernel_history()
+    try:
+        render(moved)
+        history = dr.kernel_history()
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, False)
+    jit = [k for k in history if str(k["type"]).endswith("JIT")]
+    compiled = [k for k in jit if not k.get("cache_hit")]
+    assert len(jit) > 30 and len(compiled) <= 4, (jitter, len(compiled), len(jit))
