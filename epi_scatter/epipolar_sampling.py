@@ -22,7 +22,7 @@ import numpy as np
 from .epipolar import BETA_GAP, Frame, Slices, gamma_at
 from .lowrank import LowRankTables, kernel_terms
 from .radiance import Inscatter, combine, halo
-from .scene import opaque, vec3
+from .scene import divide, opaque, vec3
 
 
 HALO_ROWS = 4.0   # b / step of ``SampleGrid``: rows are finer within a few steps of the light
@@ -110,8 +110,9 @@ def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     """The 4 samples around each ray and their bilinear weights: [(sample index, weight)],
     those on the ray's first slice first; and the row spacing there (radians). Evaluated:
     ``needed_samples`` and ``interpolate`` both read them."""
-    x = dr.clip(grid.row(beta), 0.0, grid.rows - 1.0)
-    j0 = mi.UInt32(dr.minimum(dr.floor(x), grid.rows - 2.0))
+    rows = opaque(grid.rows, mi.UInt32)             # the frame's row count (not a literal)
+    x = dr.clip(grid.row(beta), 0.0, mi.Float(rows) - 1.0)
+    j0 = mi.UInt32(dr.minimum(dr.floor(x), mi.Float(rows) - 2.0))
     fb = x - mi.Float(j0)
     betas = mi.Float(grid.betas.astype(np.float32))
     spacing = dr.gather(mi.Float, betas, j0 + 1) - dr.gather(mi.Float, betas, j0)
@@ -122,7 +123,7 @@ def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     fs = dr.clip((s - i0) / dr.maximum(i1 - i0, 1.0), 0.0, 1.0)
     out = []
     for i, wi in ((i0, 1.0 - fs), (i1, fs)):
-        row = slices.index(mi.Int32(i)) * grid.rows + j0
+        row = slices.index(mi.Int32(i)) * rows + j0
         out += [(row, wi * (1.0 - fb)), (row + 1, wi * fb)]
     dr.eval(out, spacing)                   # one kernel (each later use would redo them)
     return out, spacing
@@ -161,11 +162,12 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     """Trace the view rays of the samples ``index`` as the perspective camera would: from the
     near clip ``near / z`` to the first hit or the far clip ``far / z`` (z: the direction's
     component along the camera's forward axis); gamma at both ends (``epipolar.gamma_at``)."""
-    i, j = index // grid.rows, index % grid.rows
+    rows = opaque(grid.rows, mi.UInt32)
+    i, j = divide(index, grid.rows, slices.count * grid.rows)
     strides = _strides(grid)
     stride = mi.UInt32(0)
     for cell in (j, j - 1):                         # the cells on either side of row j
-        k = dr.gather(mi.UInt32, strides, cell, cell < grid.rows - 1)   # j - 1 wraps at 0
+        k = dr.gather(mi.UInt32, strides, cell, cell < rows - 1)   # j - 1 wraps at 0
         stride = dr.select((k > 0) & (i % dr.maximum(k, 1) == 0), dr.maximum(stride, k), stride)
     partner = slices.index(mi.Int32(_partner(slices, mi.Float(i), mi.Float(stride))))
     alpha = slices.alpha(i)

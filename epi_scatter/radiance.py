@@ -276,6 +276,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                 delta = correct_edges(frame, rect, tables, _picks(slices, sub[1], True), *runs,
                                       *sub, scene, light)
                 part[0] = tuple(mi.Float(a) for a in walk.acc)
+                dr.eval(delta)     # apart from the scatter (its target's size is a literal)
                 for a, da in zip(part[0], delta):
                     dr.scatter_add(a, da, idx)
         if todo is None:

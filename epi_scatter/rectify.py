@@ -34,7 +34,7 @@ import numpy as np
 
 from .depth import spot_weight
 from .epipolar import Frame, Slices, light_direction
-from .scene import opaque, vec3
+from .scene import divide, opaque, vec3
 from .shadow_map import ShadowMap, trace_distance
 
 
@@ -76,6 +76,11 @@ def _before_limit(gamma_limit: mi.Float | None, row, gamma, dgamma: float):
     return gamma - opaque(0.5 * dgamma) < dr.gather(mi.Float, gamma_limit, row)
 
 
+def _shape_slice(shapes: int, count: int):
+    """(shape m, slice i) of the pairs ``m * count + i`` (``scene.divide``)."""
+    return divide(dr.arange(mi.UInt32, shapes * count), count, shapes * count)
+
+
 def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
     """``(lo, hi)`` per shape m and slice i (flattened ``m * S + i``, radians): the range of
     gamma where the slice's half-plane meets the shape's bounding box (grown by 1e-5 of its
@@ -89,9 +94,7 @@ def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
               for k in ("min", "max"))
     grow = 1e-5 * np.linalg.norm(hi - lo, axis=1, keepdims=True) + 1e-6
     lo, hi = lo - grow - frame.L, hi + grow - frame.L
-    idx = dr.arange(mi.UInt32, len(shapes) * slices.count)    # m, i without a vector division
-    m = mi.UInt32(dr.floor((mi.Float(idx) + 0.5) * opaque(1.0 / slices.count)))   # by the
-    i = idx - m * opaque(slices.count, mi.UInt32)           # opaque count (exact < 2^22)
+    m, i = _shape_slice(len(shapes), slices.count)
     alpha = slices.alpha(i)
     ca, sa = dr.cos(alpha), dr.sin(alpha)
     e = ca * vec3(frame.e1) + sa * vec3(frame.e2)
@@ -137,14 +140,15 @@ def free_intervals(scene: mi.Scene, frame: Frame, slices: Slices, dgamma: float,
     rad margin). Where one is true, a light ray inside hits nothing else than that one shape."""
     S, margin = slices.count, 1e-4
     lo, hi = shape_gammas(scene, frame, slices)
+    dr.eval(lo, hi)     # its own kernel: the scatters below hold the frame's sizes as literals
     single = mi.Bool([int(x.shape_type()) in SINGLE_PLANE for x in scene.shapes()])
-    weight = dr.select(dr.gather(mi.Bool, single, dr.arange(mi.UInt32, dr.width(lo)) // S),
-                       1, 1 << 16)                  # counts: one-plane shapes + 2^16 others
+    m, i = _shape_slice(len(scene.shapes()), S)
+    weight = dr.select(dr.gather(mi.Bool, single, m), 1, 1 << 16)   # one-plane shapes + 2^16 others
     dg = opaque(dgamma)
     c_lo = dr.maximum(dr.ceil(((lo - margin) / dg - 0.5) / length - 1.0), 0.0)
     c_hi = dr.minimum(dr.floor(((hi + margin) / dg - 0.5) / length), count - 1.0)
     meets = (c_lo <= c_hi) & (lo <= hi)
-    row = (dr.arange(mi.UInt32, dr.width(lo)) % S) * (count + 1)
+    row = i * (count + 1)
     diff = dr.zeros(mi.Int32, S * (count + 1))
     dr.scatter_add(diff, mi.Int32(weight), row + mi.UInt32(dr.select(meets, c_lo, 0.0)), meets)
     dr.scatter_add(diff, -mi.Int32(weight), row + mi.UInt32(dr.select(meets, c_hi, 0.0)) + 1,

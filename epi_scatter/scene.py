@@ -138,6 +138,17 @@ def opaque(x, cls=None):
     return cls(v)
 
 
+def divide(index: mi.UInt32, d: int, end: int):
+    """``(index // d, index % d)`` for indices below ``end``, with ``d`` opaque: divided in
+    float32 and corrected in integers (exact below 2^21; beyond it the integer division by
+    the literal ``d``, compiled per value). A vector integer division by an opaque value would
+    be scalar code."""
+    if end >= 1 << 21:
+        return index // d, index % d
+    q = mi.UInt32(dr.floor((mi.Float(index) + 0.5) * opaque(1.0 / d)))
+    return q, index - q * opaque(d, mi.UInt32)
+
+
 def vec3(x, cls=None):
     """A numpy 3-vector as an opaque (``opaque``) Dr.Jit array of type ``cls`` (default
     mi.Vector3f)."""

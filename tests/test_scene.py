@@ -88,3 +88,23 @@ def test_missing_and_malformed_files(tmp_path):
 def test_invalid_medium_parameters(fog, message):
     with pytest.raises(SceneError, match=message):
         load_scene(scene_dict(fog=fog))
+
+
+@pytest.mark.parametrize("d", [1, 3, 79, 1414, 2827, 5654])
+def test_divide_matches_integer_division(d):
+    """scene.divide (float32 with an integer correction, opaque divisor) against numpy's
+    divmod over every index near the multiples of d and random ones below 2^21; at and above
+    2^21 the integer division itself."""
+    from conftest import to_np
+    from epi_scatter.scene import divide, opaque
+    rng = np.random.default_rng(d)
+    end = 1 << 21
+    near = (np.arange(0, end, d)[:, None] + np.array([-1, 0, 1])).ravel()
+    idx = np.unique(np.concatenate([near[(near >= 0) & (near < end)],
+                                    rng.integers(0, end, 20000)])).astype(np.uint32)
+    q, r = divide(mi.UInt32(idx), d, end - 1)
+    assert np.array_equal(to_np(q), idx // d) and np.array_equal(to_np(r), idx % d)
+    big = np.array([end, end + 7, 3 * end + 5], np.uint32)
+    q, r = divide(mi.UInt32(big), d, int(big.max()) + 1)
+    assert np.array_equal(to_np(q), big // d) and np.array_equal(to_np(r), big % d)
+    assert float(to_np(opaque(0.25))[0]) == 0.25

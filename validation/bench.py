@@ -589,20 +589,28 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
 
 
 def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
-          settings=None) -> dict:
-    """Median/min/max ms per stage of ``repeats`` warm renders of ``scene`` at ``res``^2."""
+          settings=None, moving: bool = False) -> dict:
+    """Median/min/max ms per stage of ``repeats`` warm renders of ``scene`` at ``res``^2.
+
+    ``moving``: each render sees the scene from a new camera position on the 10-degree orbit
+    of ``validation.skips`` (random, so that no kernel cache has seen its constants): the
+    times include compiling what the new frame does not reuse."""
     from epi_scatter import Settings, load_scene, render
+    from validation.skips import SEQUENCE_FRAMES, orbiter
     setup = load_scene(scene_path(scene), res=res)
     settings = settings or Settings()
+    move, rng = orbiter(setup), np.random.default_rng()
     render(setup, settings)                                  # compile
     runs = []
     for _ in range(repeats):                  # keep the timings only: a Result holds ~100 MB
-        result = render(setup, settings)
+        view = move(rng.uniform(0, SEQUENCE_FRAMES - 1)) if moving else setup
+        result = render(view, settings)
         runs.append(result.timings)
     stats = {k: {"median": 1e3 * float(np.median([t[k] for t in runs])),
                  "min": 1e3 * float(min(t[k] for t in runs)),
                  "max": 1e3 * float(max(t[k] for t in runs))} for k in runs[0]}
-    return {"scene": scene, "resolution": res, "repeats": repeats, "stages_ms": stats,
+    return {"scene": scene, "resolution": res, "repeats": repeats, "moving": moving,
+            "stages_ms": stats,
             "skipped": result.skipped,
             "settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance()}
 
@@ -635,6 +643,8 @@ def main(argv=None) -> int:
     p.add_argument("--scene", default="shafts_point")
     p.add_argument("--res", type=int, default=512)
     p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("--moving", action="store_true",
+                   help="a new camera position per render (times include compiling)")
     p.add_argument("-o", "--output", help="also write the result as JSON here")
     add_settings_arguments(p)
     p = sub.add_parser("point", help="(internal) measure one point, print it as JSON")
@@ -652,7 +662,8 @@ def main(argv=None) -> int:
             _print_ratios(doc)
             print(f"wrote {args.output}/bench.json, bench.md, *.png ({doc['seconds']:.0f} s)")
         else:
-            out = frame(args.scene, args.res, args.repeats, settings_from_args(args))
+            out = frame(args.scene, args.res, args.repeats, settings_from_args(args),
+                        args.moving)
             for k, v in out["stages_ms"].items():
                 print(f"{k:12s} median {v['median']:8.1f} ms   (min {v['min']:.1f}, "
                       f"max {v['max']:.1f})")

@@ -75,23 +75,29 @@ def _orbit(scene: mi.Scene, key: str, frame: int, origin, target, up):
     return load_scene(scene)
 
 
+def orbiter(setup):
+    """``move(frame)``: ``setup``'s scene with its sensor at ``frame`` (a float is fine) of the
+    orbit of ``_orbit``, as a fresh SceneSetup."""
+    key = next(k for k in mi.traverse(setup.scene).keys() if k.endswith(".to_world")
+               and k.split(".")[0] == setup.scene.sensors()[0].id())
+    T = np.array(setup.camera.to_world)
+    origin, target = T[:3, 3], T[:3, 3] + T[:3, 2]
+    up = T[:3, 1].tolist()
+    return lambda frame: _orbit(setup.scene, key, frame, origin, target, up)
+
+
 def sequence(stem: str, res: int, repeats: int, shadow_map_size: int = 1024) -> dict:
     """Median per-frame ms of a camera orbit with a shared FrameCache (resample mode) and of the
     same frames without skips; the largest per-frame image difference between the two. Both
     integrate every ray (``sample_spacing=0``): the sequence measures the cache."""
     settings = Settings(rectification="resample", shadow_map_size=shadow_map_size,
                         sample_spacing=0)
-    setup = load_scene(scene_path(stem), res=res)
-    key = next(k for k in mi.traverse(setup.scene).keys() if k.endswith(".to_world")
-               and k.split(".")[0] == setup.scene.sensors()[0].id())
-    T = np.array(setup.camera.to_world)
-    origin, target = T[:3, 3], T[:3, 3] + T[:3, 2]
-    up = T[:3, 1].tolist()
+    move = orbiter(load_scene(scene_path(stem), res=res))
     images = {}
 
     def run(name, settings):        # render() ignores the cache when settings.skips is False
         cache = FrameCache()
-        frames = [render(_orbit(setup.scene, key, f, origin, target, up), settings, cache)
+        frames = [render(move(f), settings, cache)
                   for f in range(SEQUENCE_FRAMES)]        # one Mitsuba scene, its sensor moved
         images[name] = [r.image for r in frames]
         return frames
