@@ -34,8 +34,9 @@ accuracy: setup     # ours vs the oracle per scene: reports/accuracy.md, _aa.md 
 	$(VENV)/bin/epi-scatter accuracy --subpixels 4 -o reports/accuracy_aa
 	$(VENV)/bin/epi-scatter accuracy --res 512 --scenes shafts_point spot_window -o reports/accuracy_512
 
-bench: setup        # warm 512x512 frame; time against error of ours and the peers: reports/bench/
+bench: setup        # warm 512x512 frame (and from new cameras); time against error: reports/bench/
 	$(PY) -m validation.bench frame -o reports/bench_frame_512.json
+	$(PY) -m validation.bench frame --moving -o reports/bench_frame_512_moving.json
 	$(PY) -m validation.bench sweep --mode full -o reports/bench
 
 report: setup       # HTML report of every scene at 256x256, PNGs only: reports/report/index.html
