@@ -76,6 +76,11 @@ def _before_limit(gamma_limit: mi.Float | None, row, gamma, dgamma: float):
     return gamma - opaque(0.5 * dgamma) < dr.gather(mi.Float, gamma_limit, row)
 
 
+def _of_kind(scene: mi.Scene, kinds) -> mi.Bool:
+    """Per shape of ``scene``: whether its ``shape_type`` is one of ``kinds``."""
+    return mi.Bool([int(x.shape_type()) in kinds for x in scene.shapes()])
+
+
 def _shape_slice(shapes: int, count: int):
     """(shape m, slice i) of the pairs ``m * count + i`` (``scene.divide``)."""
     return divide(dr.arange(mi.UInt32, shapes * count), count, shapes * count)
@@ -141,7 +146,7 @@ def free_intervals(scene: mi.Scene, frame: Frame, slices: Slices, dgamma: float,
     S, margin = slices.count, 1e-4
     lo, hi = shape_gammas(scene, frame, slices)
     dr.eval(lo, hi)     # its own kernel: the scatters below hold the frame's sizes as literals
-    single = mi.Bool([int(x.shape_type()) in SINGLE_PLANE for x in scene.shapes()])
+    single = _of_kind(scene, SINGLE_PLANE)
     m, i = _shape_slice(len(scene.shapes()), S)
     weight = dr.select(dr.gather(mi.Bool, single, m), 1, 1 << 16)   # one-plane shapes + 2^16 others
     dg = opaque(dgamma)
@@ -177,8 +182,7 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
     n, S, dg = n_gamma, slices.count, gamma_range / n_gamma
     step, w = min(step, n), n + 1
     shapes = scene.shapes()
-    flat = mi.Bool([int(x.shape_type()) in PLANAR for x in shapes])
-    single = mi.Bool([int(x.shape_type()) in SINGLE_PLANE for x in shapes])
+    flat, single = _of_kind(scene, PLANAR), _of_kind(scene, SINGLE_PLANE)
     jg = (np.arange(n + 1) + 0.5) * dg
     sin_g, cos_g = (mi.Float(f(jg).astype(np.float32)) for f in (np.sin, np.cos))
     B = dr.empty(mi.Float, S * n)                  # every entry is traced or on a chord
