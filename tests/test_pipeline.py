@@ -515,8 +515,8 @@ def test_a_new_camera_compiles_few_kernels():
     (``scene.opaque``): a frame from a camera position no earlier run has seen reuses the
     kernels (measured: 0 of 79 compiled; 24 before). Where the slice count changes, scatters
     into arrays of that size compile again (Dr.Jit checks a scatter against its target's size,
-    a literal). The position is random, so that Dr.Jit's kernel cache on disk has not seen it
-    either, and close, so that the frame has the same structure (slices, gamma samples)."""
+    a literal): the test fixes it. The position is random, so that Dr.Jit's kernel cache on
+    disk has not seen it either, and close, so that the frame has the same structure."""
     import os
     import drjit as dr
     jitter = 0.01 * int.from_bytes(os.urandom(4), "little") / 2**32   # the same structure
@@ -524,7 +524,8 @@ def test_a_new_camera_compiles_few_kernels():
                                   point_light((0, 2, 0)), floor=floor_dict(),
                                   bar={"type": "cube", "to_world": mi.ScalarTransform4f()
                                        .translate([0.0, 1.0, 0.2]).scale([1.0, 0.05, 0.1])}))
-    render(setup)
+    settings = Settings(slices=256)      # the same slice count (array sizes) in both frames
+    render(setup, settings)
     moved = load_scene(scene_dict(camera_dict((0.3 + jitter, 1.2, 4.0 - jitter), (0, 0.5, 0),
                                               width=48, height=48),
                                   point_light((0, 2, 0)), floor=floor_dict(),
@@ -533,7 +534,7 @@ def test_a_new_camera_compiles_few_kernels():
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     dr.kernel_history()
     try:
-        render(moved)
+        render(moved, settings)
         history = dr.kernel_history()
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, False)
