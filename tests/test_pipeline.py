@@ -513,9 +513,9 @@ def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):
 def test_a_new_camera_compiles_few_kernels():
     """Per-frame scalars (camera, light, slices, tables) reach the kernels as opaque values
     (``scene.opaque``): a frame from a camera position no earlier run has seen reuses the
-    kernels (measured: 0 of 77 compiled; 16 of 75 before). Where the slice count changes, scatters
-    into arrays of that size compile again (Dr.Jit checks a scatter against its target's size,
-    a literal): the test fixes it. The position is random, so that Dr.Jit's kernel cache on
+    kernels (measured: 0 of 77 compiled; 16 of 75 before). Where the slice count changes,
+    scatters into arrays of that size compile again (Dr.Jit checks a scatter against its
+    target's size, a literal): the test fixes it. The position is random, so that Dr.Jit's kernel cache on
     disk has not seen it either, and close, so that the frame has the same structure."""
     import os
     import drjit as dr
