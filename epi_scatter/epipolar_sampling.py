@@ -213,7 +213,8 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
     nb = len(blended)                 # then FLAGS = 4 intervals + 2 agree + unfinished
     VALUE, FLAGS = nb - 1, nb
-    fields = blended + [mi.Float(4 * at.intervals + 2 * mi.UInt32(agree) + mi.UInt32(at.unfinished))]
+    flags = 4 * at.intervals + 2 * mi.UInt32(agree) + mi.UInt32(at.unfinished)
+    fields = blended + [mi.Float(flags)]
     blocks = -(-len(fields) // 4)
     fields += [mi.Float(0.0)] * (4 * blocks - len(fields))
     n = dr.width(rays.index)
@@ -256,7 +257,8 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
     integrates rays (``partner``: see ``radiance.integrate``); ``sigma_t`` (RGB) and ``g``:
-    the medium the tables were built for (the kernel at the samples' ends, ``lowrank.kernel_terms``).
+    the medium the tables were built for (the kernel at the samples' ends,
+    ``lowrank.kernel_terms``).
     Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
     and whether one of their samples' walks was ``unfinished``.
     """

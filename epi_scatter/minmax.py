@@ -186,7 +186,8 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             beyond = glo >= g_max
             before = ghi <= gamma_min                # wholly in front of the near clip
             leaf = span == 1
-            uniform, all_lit, all_dark, w = mi.Bool(True), mi.Bool(True), mi.Bool(True), mi.Float(0.0)
+            uniform, all_lit, all_dark = mi.Bool(True), mi.Bool(True), mi.Bool(True)
+            w = mi.Float(0.0)
             for base, row, weight in bases:
                 bmin, bmax = dr.gather(mi.Array2f, tree.nodes, base + k)
                 lit = bmin > beta

@@ -14,8 +14,9 @@ light ray of a slice (and one past the last). An interval between two of them is
 both rays hit one rectangle or disk and the interval's wedge meets no other shape's bounding
 box, or both miss and it meets none (``free_intervals``; exact: nothing else can be hit in it).
 In the other intervals every ``step``-th light ray is traced. An interval between two traced
-rays that hit the same planar primitive (a triangle of a mesh, a rectangle, a disk; not a sphere or cylinder) at distances
-within ``CHORD_TOLERANCE`` of each other (or that both miss) gives the rays inside it the
+rays that hit the same planar primitive (a triangle of a mesh, a rectangle, a disk; not a
+sphere or cylinder) at distances within ``CHORD_TOLERANCE`` of each other (or that both miss)
+gives the rays inside it the
 distance to the chord of the two hits in the slice plane, ``1/r(g) = (sin(g1 - g) / r0 +
 sin(g - g0) / r1) / sin(g1 - g0)`` (exact for a planar primitive: in polar coordinates about L
 a line has ``1/r = A cos g + B sin g``); any other interval (an edge, two shapes, a hit and a
