@@ -242,7 +242,6 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
      changes), at = run(slots, gamma_max, acc)
     if slots:
         count = dr.minimum(changes, slots)
-
         folded = fold_records(acc, accumulate, at, ray * slots, count, label + "_fold")
         over = changes > slots
         if dr.any(over)[0]:                      # again, folding in the loop (the others: empty)

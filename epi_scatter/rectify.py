@@ -93,8 +93,8 @@ def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
     diagonal, so that a flat one has an inside); ``lo > hi``: it does not. The box's section
     is the convex hull of the points where the plane cuts its 12 edges; gamma of a point p of
     the plane is ``atan2((p - L).e, -(p - L).a)`` over the half ``(p - L).e >= 0``, and where
-    the section crosses the axis line (found on the segments between cut points on either
-    side) the range reaches gamma = 0 (the crossing lies towards the camera) or pi."""
+    the box meets the axis line, which every slice plane holds (a slab test), the range
+    reaches gamma = 0 (the crossing lies towards the camera) or pi."""
     shapes = scene.shapes()
     lo, hi = (np.array([np.ravel(np.asarray(getattr(x.bbox(), k), np.float64)) for x in shapes])
               for k in ("min", "max"))
@@ -109,7 +109,7 @@ def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
            for v in (lo, hi)]
     corner = [mi.Vector3f(*(box[(q >> c) & 1][c] for c in range(3))) for q in range(8)]
     side = [dr.dot(c, normal) for c in corner]
-    cuts = []                                      # (cut, x, y, gamma) on the 12 edges
+    g_lo, g_hi = mi.Float(dr.inf), mi.Float(-dr.inf)   # over the cuts of the 12 edges
     for q in range(8):
         for bit in (1, 2, 4):
             if q & bit:
@@ -118,15 +118,13 @@ def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
             cut = (s0 * s1 <= 0) & (s0 != s1)
             t = s0 / dr.select(cut, s0 - s1, 1.0)
             p = corner[q] + t * (corner[q | bit] - corner[q])
-            x, y = -dr.dot(p, vec3(frame.a)), dr.dot(p, e)
-            cuts.append((cut, x, y, dr.atan2(y, x)))
-    g_lo, g_hi = mi.Float(dr.inf), mi.Float(-dr.inf)
-    for cut, x, y, g in cuts:
-        on = cut & (y >= 0)
-        g_lo = dr.select(on, dr.minimum(g_lo, g), g_lo)
-        g_hi = dr.select(on, dr.maximum(g_hi, g), g_hi)
-    # Every slice plane holds the axis line L + t a: where it crosses the box (t in [t0, t1],
-    # the slab test), each section reaches gamma = 0 (t <= 0: towards the camera) or pi.
+            y = dr.dot(p, e)
+            g = dr.atan2(y, -dr.dot(p, vec3(frame.a)))
+            on = cut & (y >= 0)
+            g_lo = dr.select(on, dr.minimum(g_lo, g), g_lo)
+            g_hi = dr.select(on, dr.maximum(g_hi, g), g_hi)
+    # The axis line L + t a crosses the box for t in [t0, t1] (the slab test): each section
+    # then reaches gamma = 0 (t <= 0: towards the camera) or pi.
     with np.errstate(divide="ignore", invalid="ignore"):
         ta, tb = lo / frame.a, hi / frame.a           # lo, hi are relative to L
     inside = (lo <= 0) & (hi >= 0)                    # the slabs of axes with a = 0
@@ -252,7 +250,8 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                 | (~hit & (s1 == NO_SHAPE) & none))
         if gamma_limit is not None:                # beyond the limit: +inf, whatever is there
             row = start // w
-            long |= ~_before_limit(gamma_limit, row, (mi.Float(start % w) + 0.5) * dg, dg)
+            long |= ~_before_limit(gamma_limit, row, (mi.Float(start % w) + 0.5) * opaque(dg),
+                                   dg)
         dr.eval(long, s0, s1)     # evaluated: a lazy gather of an array that is scattered
         on = dr.compress(long)
         if dr.width(on):
@@ -262,7 +261,8 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         if not dr.width(fine):
             return B, traced
         q = dr.arange(mi.UInt32, dr.width(fine) * (m - 1))
-        traced += trace(dr.gather(mi.UInt32, fine, q // (m - 1)) + (q % (m - 1) + 1) * step, False)
+        inside = dr.gather(mi.UInt32, fine, q // (m - 1)) + (q % (m - 1) + 1) * step
+        traced += trace(inside, False)
         q = dr.arange(mi.UInt32, dr.width(fine) * m)
         start = dr.gather(mi.UInt32, fine, q // m) + (q % m) * step
     L = step
@@ -272,7 +272,7 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                  & (dr.gather(mi.UInt32, shape, start) == dr.gather(mi.UInt32, shape, start + L))
                  & (dr.gather(mi.UInt32, prim, start) == dr.gather(mi.UInt32, prim, start + L))
                  & ((dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)) | (r0 == r1)))
-        dr.eval(chord, r0, r1)    # into later would make Dr.Jit copy it whole
+        dr.eval(chord, r0, r1)    # evaluated, as s0 and s1 above
         on, split = dr.compress(chord), dr.gather(mi.UInt32, start, dr.compress(~chord))
         if dr.width(on):
             fill(dr.gather(mi.UInt32, start, on), L)
