@@ -7,8 +7,9 @@ the light where slices crowd, every ``stride``-th; only the samples that some ra
 around it) are traced (their depth) and integrated. A ray takes the bilinear blend of its 4
 samples' interval sums ``sum dG_m`` and applies its own ``A_m(beta)`` and halo factor
 (``radiance.combine``), where the samples stand for it (``interpolate``: away from the light,
-no depth edge and no shadow edge between them that would move more than ``tolerance`` of its
-lit length); every other ray is integrated itself (``radiance.integrate``).
+no depth edge between them that would move more than ``tolerance`` of its lit length, and
+values that differ by at most ``tolerance`` along and across the slices); every other ray is
+integrated itself (``radiance.integrate``).
 """
 from __future__ import annotations
 
@@ -97,15 +98,6 @@ def sample_grid(slices: Slices, camera, spacing: float, slice_spacing: float) ->
     return SampleGrid(betas, np.minimum(strides[1:], strides[:-1]), float(h), b, eps)
 
 
-def _strides(grid: SampleGrid) -> mi.UInt32:
-    return mi.UInt32(grid.strides.astype(np.uint32))
-
-
-def _partner(slices: Slices, i, stride):
-    """Slice coordinate ``stride`` after ``i`` (clamped to the last slice unless they wrap)."""
-    return i + stride if slices.full_circle else dr.minimum(i + stride, slices.count - 1.0)
-
-
 def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     """The 4 samples around each ray and their bilinear weights: [(sample index, weight)],
     those on the ray's first slice first; and the row spacing there (radians). Evaluated:
@@ -116,10 +108,11 @@ def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     fb = x - mi.Float(j0)
     betas = mi.Float(grid.betas.astype(np.float32))
     spacing = dr.gather(mi.Float, betas, j0 + 1) - dr.gather(mi.Float, betas, j0)
-    stride = mi.Float(dr.gather(mi.UInt32, _strides(grid), j0))
+    stride = mi.Float(dr.gather(mi.UInt32, mi.UInt32(grid.strides.astype(np.uint32)), j0))
     s = slices.coordinate(alpha)
     i0 = dr.floor(s / stride) * stride
-    i1 = _partner(slices, i0, stride)
+    i1 = i0 + stride                       # clamped to the last slice unless they wrap
+    i1 = i1 if slices.full_circle else dr.minimum(i1, slices.count - 1.0)
     fs = dr.clip((s - i0) / dr.maximum(i1 - i0, 1.0), 0.0, 1.0)
     out = []
     for i, wi in ((i0, 1.0 - fs), (i1, fs)):
@@ -153,8 +146,6 @@ class SampleRays:
     alpha: mi.Float
     gamma_min: mi.Float
     gamma_max: mi.Float      # NaN: the direction is not in front of the camera
-    partner: mi.UInt32       # the slice its own is compared with: the other slice of the
-                             # widest cell that reads the sample (``ray_corners``)
 
 
 def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float,
@@ -162,14 +153,7 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     """Trace the view rays of the samples ``index`` as the perspective camera would: from the
     near clip ``near / z`` to the first hit or the far clip ``far / z`` (z: the direction's
     component along the camera's forward axis); gamma at both ends (``epipolar.gamma_at``)."""
-    rows = opaque(grid.rows, mi.UInt32)
     i, j = divide(index, grid.rows, slices.count * grid.rows)
-    strides = _strides(grid)
-    stride = mi.UInt32(0)
-    for cell in (j, j - 1):                         # the cells on either side of row j
-        k = dr.gather(mi.UInt32, strides, cell, cell < rows - 1)   # j - 1 wraps at 0
-        stride = dr.select((k > 0) & (i % dr.maximum(k, 1) == 0), dr.maximum(stride, k), stride)
-    partner = slices.index(mi.Int32(_partner(slices, mi.Float(i), mi.Float(stride))))
     alpha = slices.alpha(i)
     beta = dr.gather(mi.Float, mi.Float(grid.betas.astype(np.float32)), j)
     across = dr.cos(alpha) * vec3(frame.e1) + dr.sin(alpha) * vec3(frame.e2)
@@ -185,8 +169,8 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     gmin, gmax = gamma_at(beta, start, frame.D), gamma_at(beta, depth, frame.D)
     gmax = dr.select(ahead, gmax, dr.nan)
     gmin = dr.select(ahead, gmin, gmax)
-    dr.eval(beta, alpha, gmin, gmax, partner)
-    return SampleRays(index, beta, alpha, gmin, gmax, partner)
+    dr.eval(beta, alpha, gmin, gmax)
+    return SampleRays(index, beta, alpha, gmin, gmax)
 
 
 def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, beta,
@@ -196,24 +180,22 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     whether the samples stand for the ray (``local``: the rays' corners from
     ``needed_samples``). They do
     - at least ``HALO_GUARD`` row spacings from beta = 0 and pi;
-    - where the two rows of each slice differ in ``value`` (the samples' halo-free
-      in-scatter) by at most ``tolerance`` of the larger (floor: ``VALUE_FLOOR`` of the
-      largest sample): the change along the slice is resolved (a dense medium, a coarse grid);
+    - where the two rows of each slice, and the two slices of each row, differ in ``value``
+      (the samples' halo-free in-scatter) by at most ``tolerance`` of the larger (floor:
+      ``VALUE_FLOOR`` of the largest sample): the change along the slice is resolved (a dense
+      medium, a coarse grid), and so is the change across (a shadow edge between the slices);
     - where the ray's ``gamma_min`` and ``gamma_max`` differ from the blend of the samples'
       (a depth edge between them; a NaN sample never passes) by at most ``tolerance`` of the
       blended lit length ``Int w dgamma``, and by at most what changes the value by
       ``tolerance`` of it (``|dgamma| rate <= tolerance value``; ``rates``: the samples' value
-      per radian of gamma at their two ends, from the unshadowed kernel);
-    - where, on the ray's first slice, the samples disagree with the second slice over at
-      most ``tolerance`` of their lit length (``at.mixed_length``: a shadow edge between).
+      per radian of gamma at their two ends, from the unshadowed kernel).
     The samples' fields are packed side by side (``4 * blocks`` floats per sample), so that a
     corner reads them with ``blocks`` packet gathers.
     """
-    agree = at.mixed_length <= tolerance * at.lit_length
     blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
-    nb = len(blended)                 # then FLAGS = 4 intervals + 2 agree + unfinished
+    nb = len(blended)                 # then FLAGS = 2 intervals + unfinished
     VALUE, FLAGS = nb - 1, nb
-    flags = 4 * at.intervals + 2 * mi.UInt32(agree) + mi.UInt32(at.unfinished)
+    flags = 2 * at.intervals + mi.UInt32(at.unfinished)
     fields = blended + [mi.Float(flags)]
     blocks = -(-len(fields) // 4)
     fields += [mi.Float(0.0)] * (4 * blocks - len(fields))
@@ -227,20 +209,19 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     unfinished, most = mi.Bool(False), mi.UInt32(0)
     corners, spacing = local
     valid = dr.minimum(beta, dr.pi - beta) >= HALO_GUARD * spacing
-    prev = None
+    values = []
     for q, (pos, weight) in enumerate(corners):
         got = [v for b in range(blocks) for v in dr.gather(mi.Array4f, packed, pos * blocks + b)]
         flags = mi.UInt32(got[FLAGS])
-        if q < 2:                                       # on the ray's first slice
-            valid &= (flags & 2) != 0
-        if q % 2:                                       # rows j0 (q - 1) and j0 + 1 (q)
-            a, c = prev[VALUE], got[VALUE]
+        # corners: (first slice, row j0), (first, j0 + 1), (second, j0), (second, j0 + 1)
+        for other in ([q - 1] if q % 2 else []) + ([q - 2] if q >= 2 else []):
+            a, c = values[other], got[VALUE]
             valid &= dr.abs(a - c) <= tolerance * dr.maximum(a, c) + floor
         for k in range(nb):
             out[k] += weight * got[k]
         unfinished |= (flags & 1) != 0
-        most = dr.maximum(most, flags >> 2)
-        prev = got
+        most = dr.maximum(most, flags >> 1)
+        values.append(got[VALUE])
     *sums, blend_gmin, blend_gmax, blend_lit, rate_min, rate_max, blend_value = out
     for miss, rate in ((dr.abs(blend_gmin - gamma_min), rate_min),
                        (dr.abs(blend_gmax - gamma_max), rate_max)):  # False for NaN
@@ -255,15 +236,16 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
     samples' sums (``interpolate``; ``local``: their corners from ``needed_samples``) and their own
     ``A_m(beta)`` (``radiance.combine``) where valid, integrated per ray elsewhere.
 
-    ``integrate_rays(beta, alpha, gamma_min, gamma_max, partner=None) -> Inscatter``
-    integrates rays (``partner``: see ``radiance.integrate``); ``sigma_t`` (RGB) and ``g``:
+    ``integrate_rays(beta, alpha, gamma_min, gamma_max, interpolate=<setting>) -> Inscatter``
+    integrates rays (the samples, on their slices: ``interpolate=False``); ``sigma_t`` (RGB)
+    and ``g``:
     the medium the tables were built for (the kernel at the samples' ends,
     ``lowrank.kernel_terms``).
     Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
     and whether one of their samples' walks was ``unfinished``.
     """
     at = integrate_rays(samples.beta, samples.alpha, samples.gamma_min, samples.gamma_max,
-                        samples.partner)
+                        interpolate=False)
     value = (at.radiance[0] + at.radiance[1] + at.radiance[2]) / halo(frame, samples.beta,
                                                                         beta_min)
     sigma_t_D = [float(v) * frame.D for v in sigma_t]

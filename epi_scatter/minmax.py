@@ -73,8 +73,7 @@ class Walk:
     """Result of ``traverse``, per view ray."""
     DRJIT_STRUCT = {"acc": tuple, "lit_runs": mi.UInt32, "iterations": mi.UInt32,
                     "finished": mi.Bool, "mixed": mi.UInt32, "mixed_runs": mi.UInt32,
-                    "run_start": list, "run_length": list, "lit_length": mi.Float,
-                    "mixed_length": mi.Float}
+                    "run_start": list, "run_length": list, "lit_length": mi.Float}
     acc: tuple               # what ``accumulate`` folded
     lit_runs: mi.UInt32      # maximal runs with light weight > 0
     iterations: mi.UInt32    # nodes visited
@@ -85,7 +84,6 @@ class Walk:
     run_start: list          # first leaf of each of the first ``record_runs`` runs
     run_length: list         # their lengths in leaves
     lit_length: mi.Float     # Int w dgamma over [gamma_min, gamma_max] (radians)
-    mixed_length: mi.Float   # gamma length of [gamma_min, gamma_max] where the slices disagree
 
 
 def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_max, acc,
@@ -172,12 +170,12 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
         per ray (0: folded into ``acc`` in the loop)."""
         at = [dr.empty(mi.Float, width * slots) for _ in range(2)] if slots else None
 
-        def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len,
-                 mix_len, acc, changes):
+        def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, acc,
+                 changes):
             return (k != 0) & (it < bound)
 
-        def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len,
-                 mix_len, acc, changes):
+        def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, acc,
+                 changes):
             level = 31 - mi.UInt32(dr.lzcnt(k))
             span = mi.UInt32(n) >> level
             lo = (k - (mi.UInt32(1) << level)) * span
@@ -209,7 +207,6 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             mix = take & ~(all_lit | all_dark)
             mixed += dr.select(mix, span, 0)
             lit_len += dr.select(take, w * (ghi - glo), 0.0)
-            mix_len += dr.select(mix, ghi - glo, 0.0)
             fresh = mix & (lo != last)               # not continuing the previous mixed node
             for q in range(K):
                 starts[q] = dr.select(fresh & (n_mix == q), lo, starts[q])
@@ -228,27 +225,27 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             end = dr.select(take, ghi, end)
             k = advance(k, beyond, live & ~take)
             return (k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, lit_len,
-                    mix_len, acc, changes)
+                    acc, changes)
 
         state = (mi.UInt32(k0), zf(), zf(), zu(), zu(), zu(), zu(),
                  dr.full(mi.UInt32, 0xFFFFFFFF, width), [zu() for _ in range(K)],
-                 [zu() for _ in range(K)], zf(), zf(), acc, zu())
+                 [zu() for _ in range(K)], zf(), acc, zu())
         out = dr.while_loop(state, cond, body, label=label)
         dr.eval(out, at)
         return out, at
 
     slots = 0 if has_weight else min(CHANGE_SLOTS, CHANGE_RECORDS // max(width, 1))
-    (k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, lit_len, mix_len, folded,
+    (k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, lit_len, folded,
      changes), at = run(slots, gamma_max, acc)
     if slots:
         count = dr.minimum(changes, slots)
         folded = fold_records(acc, accumulate, at, ray * slots, count, label + "_fold")
         over = changes > slots
         if dr.any(over)[0]:                      # again, folding in the loop (the others: empty)
-            again = run(0, dr.select(over, gamma_max, gamma_min), acc)[0][12]
+            again = run(0, dr.select(over, gamma_max, gamma_min), acc)[0][11]
             folded = tuple(dr.select(over, a, f) for a, f in zip(again, folded))
     acc = accumulate(folded, end, w_prev, w_prev != 0)
-    walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths, lit_len, mix_len)
+    walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths, lit_len)
     dr.eval(walk)                # one launch: the loop would otherwise rerun for each output
     return walk
 

@@ -330,12 +330,12 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         beta_min = (0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels
                     if settings.subpixels > 1 else 1e-6)
 
-        def integrate_rays(b, a, g0, g1, partner=None):
+        def integrate_rays(b, a, g0, g1, interpolate=settings.slice_interpolation == "linear"):
             return integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
-                             b, a, g0, g1, settings.slice_interpolation == "linear",
+                             b, a, g0, g1, interpolate,
                              setup.scene if settings.resolve_edges and occluders else None, light,
                              beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
-                             traversal=settings.traversal, partner=partner)
+                             traversal=settings.traversal)
         ins = None
         if skips and settings.sample_spacing > 0 and tree is not None:
             grid = sample_grid(slices, cam, settings.sample_spacing, settings.slice_spacing)

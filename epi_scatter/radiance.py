@@ -39,7 +39,6 @@ class Inscatter:
     sampled: mi.Bool | None = None   # taken from epipolar samples (``epipolar_sampling``)
     samples: int = 0         # epipolar samples integrated for them
     lit_length: mi.Float | None = None     # Int w dgamma over the segment (radians)
-    mixed_length: mi.Float | None = None   # gamma length where the blended slices disagree
     sums: tuple | None = None   # sum_intervals dG_m per [channel, rank] (``combine``)
 
 
@@ -116,13 +115,11 @@ def _accumulator(tables: LowRankTables, beta):
     return accumulate
 
 
-def _picks(slices: Slices, alpha, interpolate: bool, partner=None):
-    """[(slice index, weight), ...] of each ray: the nearest slice, or the two around it;
-    with ``partner`` (slice indices): the nearest slice, and ``partner`` with weight 0."""
+def _picks(slices: Slices, alpha, interpolate: bool):
+    """[(slice index, weight), ...] of each ray: the nearest slice, or the two around it."""
     s = slices.coordinate(alpha)
-    if partner is not None or not interpolate:
-        nearest = [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0))]
-        return nearest if partner is None else nearest + [(partner, mi.Float(0.0))]
+    if not interpolate:
+        return [(slices.index(mi.Int32(dr.floor(s + 0.5))), mi.Float(1.0))]
     s0 = dr.floor(s)
     return [(slices.index(mi.Int32(s0)), 1.0 - (s - s0)), (slices.index(mi.Int32(s0) + 1), s - s0)]
 
@@ -212,7 +209,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
               tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
               interpolate: bool = True, scene=None, light=None,
               beta_min: float = 1e-6, skip_uniform: bool = True,
-              traversal: str = "tree", partner: mi.UInt32 | None = None) -> Inscatter:
+              traversal: str = "tree") -> Inscatter:
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians).
 
     ``beta_min``: the halo factor ``1 / sin(beta)`` is evaluated at ``max(beta, beta_min)``.
@@ -230,15 +227,13 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
     when at least ``UNIFORM_SHARE`` of the rays are uniform (the walk would spend one
     iteration on each; compacting the others costs gathers and scatters of every ray).
     ``rect = tree = None``: no occluder (requires ``skip_uniform``).
-    ``partner`` (slice index per ray): the rays lie on slices (epipolar samples); each reads
-    its slice alone, and ``mixed`` counts the leaves where it disagrees with ``partner``.
     """
     C, r = tables.channels, tables.rank
     N = dr.width(beta)
-    K = RECORD_RUNS if interpolate and scene is not None and partner is None else 0
+    K = RECORD_RUNS if interpolate and scene is not None else 0
     uniform = None
     if skip_uniform:
-        lit, dark = uniform_rays(tree, _picks(slices, alpha, interpolate, partner), beta)
+        lit, dark = uniform_rays(tree, _picks(slices, alpha, interpolate), beta)
         uniform = lit | dark
         if tree is not None and dr.count(uniform)[0] < UNIFORM_SHARE * N:
             uniform = None                       # too few: the compaction would cost more
@@ -255,17 +250,15 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
     intervals, iterations = mi.UInt32(whole), dr.zeros(mi.UInt32, N)
     unfinished, mixed = dr.full(mi.Bool, False, N), dr.zeros(mi.UInt32, N)
     lit_length = dr.select(whole, gamma_max - gamma_min, 0.0)
-    mixed_length = dr.zeros(mi.Float, N)
     resolved = 0
     if todo is None or dr.width(todo):
         take = (lambda v: v) if todo is None else (lambda v: dr.gather(type(v), v, todo))
         sb, sa, s0, s1 = (take(v) for v in (beta, alpha, gamma_min, gamma_max))
-        sp = None if partner is None else take(partner)
-        dr.eval(sb, sa, s0, s1, sp)
-        walk = WALKERS[traversal](tree, rect, _picks(slices, sa, interpolate, sp), sb, s0, s1,
+        dr.eval(sb, sa, s0, s1)
+        walk = WALKERS[traversal](tree, rect, _picks(slices, sa, interpolate), sb, s0, s1,
                                   _zeros(C * r, dr.width(sb)), _accumulator(tables, sb), K)
         part = [walk.acc, walk.lit_runs, walk.iterations, ~walk.finished, walk.mixed,
-                walk.lit_length, walk.mixed_length]
+                walk.lit_length]
         if K:
             idx = dr.compress(walk.mixed > 0)
             resolved = dr.width(idx)
@@ -280,15 +273,15 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                 for a, da in zip(part[0], delta):
                     dr.scatter_add(a, da, idx)
         if todo is None:
-            acc, intervals, iterations, unfinished, mixed, lit_length, mixed_length = part
+            acc, intervals, iterations, unfinished, mixed, lit_length = part
         else:
-            for dst, src in zip((*acc, intervals, iterations, unfinished, mixed, lit_length,
-                                 mixed_length), (*part[0], *part[1:])):
+            for dst, src in zip((*acc, intervals, iterations, unfinished, mixed, lit_length),
+                                (*part[0], *part[1:])):
                 dr.scatter(dst, src, todo)
+            dr.eval(acc, intervals, iterations, unfinished, mixed, lit_length)   # not dirty
     return Inscatter(combine(frame, tables, sigma_s_I, beta, acc, beta_min), intervals,
                      iterations, unfinished, mixed, resolved,
-                     0 if todo is None else N - dr.width(todo), lit_length=lit_length,
-                     mixed_length=mixed_length, sums=acc)
+                     0 if todo is None else N - dr.width(todo), lit_length=lit_length, sums=acc)
 
 
 def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, sums,

@@ -67,7 +67,7 @@ def test_needed_samples_hold_every_corner(shafts):
 
 
 def _numpy_corners(grid, slices, beta, alpha):
-    """Per ray: ((slice, partner), (row, row + 1), (weights of the 4 samples))."""
+    """Per ray: ((slice, second slice), (row, row + 1), (weights of the 4 samples))."""
     s = np.asarray(slices.coordinate(mi.Float(alpha)), np.float64)
     x = np.clip(grid.row(beta.astype(np.float64)), 0, grid.rows - 1)
     out = []
@@ -87,8 +87,8 @@ def _numpy_corners(grid, slices, beta, alpha):
 
 def test_blend_matches_samples_integrated_one_by_one(shafts):
     """The in-scatter of interpolated rays is ``combine`` of the bilinear blend (numpy) of its
-    4 samples' sums, each sample traced and integrated alone (on its slice, with its
-    partner): float32 agreement."""
+    4 samples' sums, each sample traced and integrated alone (on its slice): float32
+    agreement."""
     setup, r = shafts
     p = r.parts
     sl, grid, ins = p["slices"], _grid(setup, r), p["inscatter"]
@@ -108,7 +108,7 @@ def test_blend_matches_samples_integrated_one_by_one(shafts):
             one = integrate(p["frame"], sl, p["rectified"], p["minmax"], p["lowrank"], sigma_s_I,
                             *(mi.Float(np.asarray(v)[q:q + 1]) for v in
                               (rays.beta, rays.alpha, rays.gamma_min, rays.gamma_max)),
-                            partner=mi.UInt32(np.asarray(rays.partner)[q:q + 1]))
+                            interpolate=False)
             sums = sums + w[q] * np.array([np.asarray(v)[0] for v in one.sums])
         want = np.asarray(combine(p["frame"], p["lowrank"], sigma_s_I, mi.Float([beta[n]]),
                                   tuple(mi.Float([v]) for v in sums), 1e-6)).ravel()

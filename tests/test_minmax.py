@@ -57,15 +57,13 @@ def brute_traverse(B, W, dg, picks, beta, gmin, gmax, resolve=None):
     number of lit runs (w turning non-zero), with the light weight of leaf j
     ``w_j = sum over picked slices of weight * (B[s, j] > beta) * W[s, j]``; with ``resolve``
     (numpy f(gamma)), a leaf where the picked slices disagree takes f(leaf centre) instead.
-    Also returns whether any leaf in the window had disagreeing slices, and the gamma length
-    of those leaves (clipped to the window).
+    Also returns whether any leaf in the window had disagreeing slices.
     """
     n = B.shape[1]
     ints = np.zeros((len(PROBES), beta.size))
     runs = np.zeros(beta.size, int)
     w_prev = np.zeros(beta.size)
     mixed = np.zeros(beta.size, bool)
-    mixed_length = np.zeros(beta.size)
     for j in range(n):
         lo, hi = np.maximum(j * dg, gmin), np.minimum((j + 1) * dg, gmax)
         inside = hi > lo
@@ -77,7 +75,6 @@ def brute_traverse(B, W, dg, picks, beta, gmin, gmax, resolve=None):
             w += weight * np.where(lits[-1], lw, 0.0)
         disagree = inside & np.any([lt != lits[0] for lt in lits], axis=0)
         mixed |= disagree
-        mixed_length += np.where(disagree, hi - lo, 0.0)
         if resolve is not None:
             w = np.where(disagree, resolve(np.full(beta.size, (j + 0.5) * dg)), w)
         w = np.where(inside, w, 0.0)
@@ -85,7 +82,7 @@ def brute_traverse(B, W, dg, picks, beta, gmin, gmax, resolve=None):
             ints[p] += np.where(inside, w * (F(hi) - F(lo)), 0.0)
         runs += inside & (w != 0) & (w_prev == 0)
         w_prev = np.where(inside, w, w_prev)
-    return ints, runs, mixed, mixed_length
+    return ints, runs, mixed
 
 
 def run_traverse(tree, rect, picks, beta, gmin, gmax, resolve=None, walker=traverse):
@@ -109,10 +106,10 @@ def run_traverse(tree, rect, picks, beta, gmin, gmax, resolve=None, walker=trave
     if hasattr(walk, "acc"):                                  # a Walk record
         acc, runs, it, done = walk.acc, walk.lit_runs, walk.iterations, walk.finished
         run_traverse.mixed = to_np(walk.mixed).astype(bool) if hasattr(walk, "mixed") else None
-        run_traverse.lengths = (to_np(walk.lit_length), to_np(walk.mixed_length))
+        run_traverse.lit_length = to_np(walk.lit_length)
     else:                                                     # (acc, lit_runs, iterations, finished)
         acc, runs, it, done = walk
-        run_traverse.mixed = run_traverse.lengths = None
+        run_traverse.mixed = run_traverse.lit_length = None
     *vals, bad = acc
     return (np.stack([to_np(v) for v in vals]), to_np(runs).astype(int),
             to_np(bad).astype(bool), to_np(it).astype(int), to_np(done).astype(bool))
@@ -124,7 +121,7 @@ def check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n, reso
     ints, runs, bad, it, done = run_traverse(tree, rect, picks, beta, gmin, gmax,
                                              None if resolve is None else resolve[0], walker)
     f32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
-    ref, ref_runs, mixed, mixed_length = brute_traverse(
+    ref, ref_runs, mixed = brute_traverse(
         f32(B), None if W is None else f32(W), np.float32(rect.dgamma),
         [(sl, f32(w)) for sl, w in picks], f32(beta), f32(gmin), f32(gmax),
         None if resolve is None else resolve[1])
@@ -134,10 +131,8 @@ def check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n, reso
     assert done.all() and it.max() <= 2 * n
     if run_traverse.mixed is not None:
         assert np.array_equal(run_traverse.mixed, mixed)
-    if run_traverse.lengths is not None and resolve is None:
-        lit, mix = run_traverse.lengths          # probe 0 (f = 1) is the lit length Int w
-        np.testing.assert_allclose(lit, ref[0], atol=1e-4)
-        np.testing.assert_allclose(mix, mixed_length, atol=1e-4)
+    if run_traverse.lit_length is not None and resolve is None:   # probe 0 (f = 1): Int w
+        np.testing.assert_allclose(run_traverse.lit_length, ref[0], atol=1e-4)
     return ref, ref_runs, it
 
 
