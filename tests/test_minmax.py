@@ -148,7 +148,7 @@ def random_lanes(rng, S, n_lanes, gamma_range):
 # ------------------------------------------------------------------------------------------
 # build_tree
 # ------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("n", [2, 32, 256])
+@pytest.mark.parametrize("n", [2, 32, 256, 1024])
 def test_build_tree_vs_numpy_reduction(rng, n):
     S = 5
     B = random_B(rng, S, n)
