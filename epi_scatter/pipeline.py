@@ -195,10 +195,13 @@ def _ray_slices(slices, alpha):
 
 def _slice_gamma_limit(slices, alpha, gamma_max, gamma_range: float):
     """(per-slice largest gamma_max of the rays that read the slice, either of the two around a
-    ray; fraction of ``[0, gamma_range]`` beyond it)."""
-    limit = dr.zeros(mi.Float, slices.count)
-    for i in _ray_slices(slices, alpha):
-        dr.scatter_reduce(dr.ReduceOp.Max, limit, gamma_max, i)
+    ray; fraction of ``[0, gamma_range]`` beyond it). One scatter: the maximum over the rays
+    whose first slice it is, or the slice before (a ray's second slice is the next one, or its
+    first at the clamped ends)."""
+    first = dr.zeros(mi.Float, slices.count)
+    dr.scatter_reduce(dr.ReduceOp.Max, first, gamma_max, _ray_slices(slices, alpha)[0])
+    i = dr.arange(mi.Int32, slices.count)
+    limit = dr.maximum(first, dr.gather(mi.Float, first, slices.index(i - 1)))
     dr.eval(limit)
     return limit, 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1.0)))
 
