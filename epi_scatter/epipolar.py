@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import drjit as dr
 import mitsuba as mi
@@ -90,34 +91,57 @@ def light_direction(frame: Frame, alpha, gamma) -> mi.Vector3f:
 
 @dataclass(frozen=True)
 class Slices:
-    """Epipolar slices covering the screen: slice i has angle ``alpha0 + (i + 0.5) * dalpha``.
+    """Epipolar slices covering the arc ``[alpha0, alpha0 + width]`` of slice angles.
 
+    The slice coordinate of an angle is ``F(alpha - alpha0) - 0.5``, slice i at coordinate i,
+    with ``F`` increasing and piecewise linear from 0 to ``count``: ``knots[k]`` at
+    ``width * k / K`` (``K = knots.size - 1``); ``knots = [0, count]`` (``even``) spaces the
+    slices evenly, ``width / count`` apart; ``auto_slices`` as densely as the screen needs.
     ``full_circle``: the epipole (or the anti-epipole, light behind the camera) is on screen,
     every alpha occurs and slice indices wrap; otherwise they clamp.
     ``beta_range``: the view angles the screen needs (radians).
     """
     count: int
     alpha0: float
-    dalpha: float
+    width: float
     full_circle: bool
     beta_range: tuple[float, float]
+    knots: np.ndarray        # (K + 1,) float64
+
+    @classmethod
+    def even(cls, count: int, alpha0: float, width: float, full_circle: bool, beta_range):
+        """``count`` slices ``width / count`` apart."""
+        return cls(count, alpha0, width, full_circle, beta_range, np.array([0.0, count]))
 
     @property
     def alphas(self) -> np.ndarray:
-        return self.alpha0 + (np.arange(self.count) + 0.5) * self.dalpha
+        """Slice angles (radians, float64): F(alpha - alpha0) = i + 0.5."""
+        kn = self.knots
+        return self.alpha0 + np.interp(np.arange(self.count) + 0.5, kn,
+                                       self.width * np.arange(kn.size) / (kn.size - 1))
+
+    @cached_property
+    def _tables(self):
+        """Dr.Jit copies: the slice angles, and the knots as pairs (F(k), F(k + 1))."""
+        kn = self.knots
+        return (mi.Float(self.alphas.astype(np.float32)),
+                mi.Float(np.stack([kn[:-1], kn[1:]], 1).ravel().astype(np.float32)))
 
     def alpha(self, i):
-        """Angle of slice (coordinate) ``i`` (Dr.Jit)."""
-        return opaque(self.alpha0) + (mi.Float(i) + 0.5) * opaque(self.dalpha)
+        """Angle of slice ``i`` (Dr.Jit integers)."""
+        return dr.gather(mi.Float, self._tables[0], mi.UInt32(i))
 
     def coordinate(self, alpha):
         """Continuous slice coordinate of ``alpha`` (slice i has coordinate i)."""
         rel = alpha - opaque(self.alpha0)
         rel = rel - TWO_PI * dr.floor(rel / TWO_PI)          # [0, 2 pi)
         if not self.full_circle:                               # pixels just before alpha0
-            rel = dr.select(rel > opaque(0.5 * (TWO_PI + self.count * self.dalpha)),
-                            rel - TWO_PI, rel)
-        return rel * opaque(1.0 / self.dalpha) - 0.5
+            rel = dr.select(rel > opaque(0.5 * (TWO_PI + self.width)), rel - TWO_PI, rel)
+        K = self.knots.size - 1
+        t = rel * opaque(K / self.width)
+        k = dr.clip(dr.floor(t), 0.0, K - 1.0)
+        f0, f1 = dr.gather(mi.Array2f, self._tables[1], mi.UInt32(k))
+        return dr.fma(t - k, f1 - f0, f0) - 0.5
 
     def index(self, i):
         """Valid slice index for an integer coordinate (wraps on the full circle, else clamps).
@@ -166,32 +190,53 @@ def _on_screen(camera, direction) -> bool:
 
 
 MAX_AUTO_SLICES = 8192
-GRADIENT_GRID = 9      # film points per axis where the auto slice count measures d alpha / d pixel
+GRADIENT_GRID = 9      # film points per axis (with the border) where |grad alpha| is measured
+DENSITY_BINS = 256     # auto slices: bins of the arc, each with its own slice spacing, and
+BIN_SLICES = 8         # at least this many slices per bin (as many as evenly spaced ones)
 
 
-def auto_slice_count(frame: Frame, camera, sensor, arc: float, spacing: float) -> int:
-    """Slices such that neighbours are at most ``spacing`` pixels apart anywhere on screen:
-    ``arc / (spacing * min |grad alpha|)``, the gradient (radians per pixel) measured by
-    central differences on a grid of film points that includes the corners (where it is
-    smallest when the epipole is at a finite place)."""
+def auto_slices(frame: Frame, camera, sensor, alpha0: float, width: float, full_circle: bool,
+                spacing: float):
+    """(count, knots) of ``Slices`` such that neighbours are at most ``spacing`` pixels apart
+    anywhere on screen: in bin k of ``DENSITY_BINS`` over the arc, ``F' = 1 / (spacing min
+    |grad alpha|)`` slices per radian, the gradient (radians per pixel) measured by central
+    differences at film points of the bin (one per pixel along the border, where it is
+    smallest along an epipolar line, and a grid inside); the largest of the bin and its neighbours
+    (an empty bin: of the nearest measured ones), scaled up to a whole count. Bins hold at
+    least ``BIN_SLICES`` evenly spaced slices, so that one slice never spans many bins."""
+    n = max(camera.width, camera.height) + 1
+    edge = np.linspace(0.0, 1.0, n)
     g = np.linspace(0.0, 1.0, GRADIENT_GRID)
-    u, v = (a.ravel() for a in np.meshgrid(g, g))
+    gu, gv = (a.ravel() for a in np.meshgrid(g, g))
+    u = np.concatenate([edge, np.ones(n), edge, np.zeros(n), gu])
+    v = np.concatenate([np.zeros(n), edge, np.ones(n), edge, gv])
     du, dv = 1.0 / camera.width, 1.0 / camera.height          # one pixel
-    pts = [(u + du, v), (u - du, v), (u, v + dv), (u, v - dv)]
-    a = [np.arctan2(d @ frame.e2, d @ frame.e1) for d in
-         (_film_directions(sensor, *p) for p in pts)]
+    pts = [(u, v), (u + du, v), (u - du, v), (u, v + dv), (u, v - dv)]
+    d = _film_directions(sensor, *(np.concatenate(c) for c in zip(*pts)))
+    a = np.arctan2(d @ frame.e2, d @ frame.e1).reshape(5, -1)
     wrap = lambda x: (x + math.pi) % TWO_PI - math.pi          # noqa: E731
-    grad = np.hypot(wrap(a[0] - a[1]), wrap(a[2] - a[3])) / 2.0
-    least = float(grad.min())
-    if least <= arc / (spacing * MAX_AUTO_SLICES):
-        return MAX_AUTO_SLICES
-    return int(min(MAX_AUTO_SLICES, max(16, math.ceil(arc / (spacing * least)))))
+    grad = np.hypot(wrap(a[1] - a[2]), wrap(a[3] - a[4])) / 2.0
+    rel = np.mod(a[0] - alpha0, TWO_PI)
+    if not full_circle:
+        rel = np.where(rel > 0.5 * (TWO_PI + width), rel - TWO_PI, rel)
+    dens = 1.0 / (spacing * np.maximum(grad, 1e-12))
+    K = int(np.clip(width * dens.max() // BIN_SLICES, 1, DENSITY_BINS))
+    b = np.clip((rel / width * K).astype(np.int64), 0, K - 1)
+    need = np.zeros(K)
+    np.maximum.at(need, b, dens)
+    have = np.flatnonzero(need > 0)
+    need = np.interp(np.arange(K), have, need[have], period=K if full_circle else None)
+    pad = np.concatenate([need[-1:], need, need[:1]]) if full_circle else np.pad(need, 1, "edge")
+    need = np.maximum(np.maximum(pad[:-2], pad[2:]), need)
+    knots = np.concatenate([[0.0], np.cumsum(need) * (width / K)])
+    count = int(min(MAX_AUTO_SLICES, max(16, math.ceil(knots[-1]))))
+    return count, knots * (count / knots[-1])
 
 
 def screen_slices(frame: Frame, camera, sensor, count: int | None, spacing: float = 1.0) -> Slices:
     """Slices that cover exactly the screen's range of alpha, and its beta range.
 
-    ``count=None`` chooses it with ``auto_slice_count`` for ``spacing`` pixels."""
+    ``count=None`` places them with ``auto_slices`` for ``spacing`` pixels, else evenly."""
     d = _film_border_directions(sensor, max(64, 2 * max(camera.width, camera.height)))
     beta = np.arccos(np.clip(d @ frame.a, -1, 1))
     alpha = np.arctan2(d @ frame.e2, d @ frame.e1)
@@ -206,5 +251,8 @@ def screen_slices(frame: Frame, camera, sensor, count: int | None, spacing: floa
         gaps = np.diff(np.concatenate([srt, srt[:1] + TWO_PI]))
         k = int(np.argmax(gaps))                     # the arc not covered follows srt[k]
         start, width = srt[(k + 1) % srt.size] - margin, TWO_PI - gaps[k] + 2 * margin
-    count = count or auto_slice_count(frame, camera, sensor, width, spacing)
-    return Slices(count, float(start), float(width / count), epi or anti, (beta_lo, beta_hi))
+    full = epi or anti
+    if count:
+        return Slices.even(count, float(start), float(width), full, (beta_lo, beta_hi))
+    count, knots = auto_slices(frame, camera, sensor, start, width, full, spacing)
+    return Slices(count, float(start), float(width), full, (beta_lo, beta_hi), knots)

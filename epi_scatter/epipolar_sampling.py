@@ -2,9 +2,8 @@
 
 Light shafts run along the epipolar lines (they radiate from the light's image), so along a
 slice the in-scatter changes slowly except where the depth jumps. Samples sit on the slices
-themselves (no blending between slices) at view angles ``betas[j]``, on every slice or, near
-the light where slices crowd, every ``stride``-th; only the samples that some ray needs (the 4
-around it) are traced (their depth) and integrated. A ray takes the bilinear blend of its 4
+themselves (no blending between slices) at view angles ``betas[j]``, on every slice; only the
+samples that some ray needs (the 4 around it) are traced (their depth) and integrated. A ray takes the bilinear blend of its 4
 samples' interval sums ``sum dG_m`` and applies its own ``A_m(beta)`` and halo factor
 (``radiance.combine``), where the samples stand for it (``interpolate``: away from the light,
 no depth edge between them that would move more than ``tolerance`` of its lit length, and
@@ -30,7 +29,6 @@ HALO_ROWS = 4.0   # b / step of ``SampleGrid``: rows are finer within a few step
 HALO_GUARD = 2.0  # rays closer to the light (or its opposite) than this many row spacings are
                   # integrated themselves (``interpolate``): there the value changes on the
                   # scale of beta (pi - beta)
-MAX_STRIDE = 1024  # slices between samples at most
 VALUE_FLOOR = 1e-3  # of the largest sample value: differences below it are resolved
 
 
@@ -40,11 +38,8 @@ class SampleGrid:
     ``i * rows + j``. Row coordinate of a view angle: ``x = (f(beta) - f(betas[0])) / h``,
     ``f(beta) = beta + b ln((1 + beta / eps) / (1 + (pi - beta) / eps))``: row spacing
     ``h / f'(beta)``, ``h`` far from the light and from the opposite direction, down to about
-    ``h eps / b`` at them (where the in-scatter changes on the scale of beta, or pi - beta).
-    Between rows j and j + 1 (cell j) the samples sit on every ``strides[j]``-th slice (a
-    power of two): near the light the slices are closer than the screen needs."""
+    ``h eps / b`` at them (where the in-scatter changes on the scale of beta, or pi - beta)."""
     betas: np.ndarray    # (rows,) radians
-    strides: np.ndarray  # (rows - 1,) slices between the samples of each cell
     h: float
     b: float
     eps: float
@@ -68,13 +63,10 @@ def _row_map(beta, b: float, eps: float):
     return beta + b * log((1.0 + beta / eps) / (1.0 + (dr.pi - beta) / eps))
 
 
-def sample_grid(slices: Slices, camera, spacing: float, slice_spacing: float) -> SampleGrid:
+def sample_grid(slices: Slices, camera, spacing: float) -> SampleGrid:
     """Rows over the slices' beta range (at least 2; up to ``pi - BETA_GAP``, as view angles),
     ``spacing`` pixels apart (``spacing * fov_x / width`` radians) far from the light,
-    ``spacing / (1 + 4 HALO_ROWS)`` at it; the
-    stride of a cell: the largest power of two of slices that stay ``slice_spacing`` pixels
-    apart on both its rows (``sin(beta) dalpha`` radians per slice, ``f = (width / 2) /
-    tan(fov_x / 2)`` pixels per radian at the film centre)."""
+    ``spacing / (1 + 4 HALO_ROWS)`` at it."""
     lo, hi = float(slices.beta_range[0]), min(float(slices.beta_range[1]), math.pi - BETA_GAP)
     step = spacing * math.radians(camera.fov_x) / camera.width
     b, eps = HALO_ROWS * step, step / 4.0
@@ -89,13 +81,7 @@ def sample_grid(slices: Slices, camera, spacing: float, slice_spacing: float) ->
         a, c = np.where(low, m, a), np.where(low, c, m)
     betas = 0.5 * (a + c)
     betas[0], betas[-1] = lo, hi
-    focal = 0.5 * camera.width / math.tan(0.5 * math.radians(camera.fov_x))
-    apart = np.sin(np.minimum(betas, math.pi - betas)) * slices.dalpha * focal   # pixels
-    with np.errstate(divide="ignore"):
-        ratio = np.where(apart > 0, slice_spacing / np.maximum(apart, 1e-30), np.inf)
-    limit = min(MAX_STRIDE, 1 << max(0, (slices.count - 1).bit_length() - 1))
-    strides = (2 ** np.floor(np.log2(np.clip(ratio, 1.0, limit)))).astype(np.int64)
-    return SampleGrid(betas, np.minimum(strides[1:], strides[:-1]), float(h), b, eps)
+    return SampleGrid(betas, float(h), b, eps)
 
 
 def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
@@ -108,14 +94,11 @@ def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     fb = x - mi.Float(j0)
     betas = mi.Float(grid.betas.astype(np.float32))
     spacing = dr.gather(mi.Float, betas, j0 + 1) - dr.gather(mi.Float, betas, j0)
-    stride = mi.Float(dr.gather(mi.UInt32, mi.UInt32(grid.strides.astype(np.uint32)), j0))
     s = slices.coordinate(alpha)
-    i0 = dr.floor(s / stride) * stride
-    i1 = i0 + stride                       # clamped to the last slice unless they wrap
-    i1 = i1 if slices.full_circle else dr.minimum(i1, slices.count - 1.0)
-    fs = dr.clip((s - i0) / dr.maximum(i1 - i0, 1.0), 0.0, 1.0)
+    i0 = dr.floor(s)
+    fs = s - i0
     out = []
-    for i, wi in ((i0, 1.0 - fs), (i1, fs)):
+    for i, wi in ((i0, 1.0 - fs), (i0 + 1, fs)):      # the index clamps or wraps
         row = slices.index(mi.Int32(i)) * rows + j0
         out += [(row, wi * (1.0 - fb)), (row + 1, wi * fb)]
     dr.eval(out, spacing)                   # one kernel (each later use would redo them)

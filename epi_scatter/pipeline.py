@@ -341,7 +341,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                              traversal=settings.traversal)
         ins = None
         if skips and settings.sample_spacing > 0 and tree is not None:
-            grid = sample_grid(slices, cam, settings.sample_spacing, settings.slice_spacing)
+            grid = sample_grid(slices, cam, settings.sample_spacing)
             corners = ray_corners(grid, slices, beta, alpha)
             needed, local = needed_samples(grid, slices, corners)
             if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):

@@ -132,6 +132,19 @@ def to_np(x):
     return a.T if a.ndim == 2 else a
 
 
+def slice_coordinate(sl, alpha):
+    """numpy brute force of ``Slices.coordinate``: the position of alpha in the arc
+    ``[alpha0, alpha0 + width]`` (just before it for an arc: negative), then the piecewise
+    linear F of the knots, minus 0.5."""
+    rel = np.mod(np.asarray(alpha, np.float64) - sl.alpha0, 2 * math.pi)
+    if not sl.full_circle:
+        rel = np.where(rel > 0.5 * (2 * math.pi + sl.width), rel - 2 * math.pi, rel)
+    K = sl.knots.size - 1
+    t = rel / sl.width * K
+    k = np.clip(np.floor(t), 0, K - 1).astype(int)
+    return sl.knots[k] + (t - k) * (sl.knots[k + 1] - sl.knots[k]) - 0.5
+
+
 def trace_numpy_rays(scene, origins, dirs):
     """Distance to the first hit of each ray (inf: none), one Embree batch."""
     o = np.broadcast_to(np.asarray(origins, np.float64), np.shape(dirs))

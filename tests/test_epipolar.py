@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from conftest import (camera_dict, camera_directions, film_grid, film_point_direction,
-                      point_light, scene_dict, setup_of, to_np, to_vec3)
+                      point_light, scene_dict, setup_of, slice_coordinate, to_np, to_vec3)
 from epi_scatter.epipolar import (MIN_DISTANCE, TWO_PI, Slices, gamma_at, light_direction,
                                   make_frame, screen_slices, view_angles)
 
@@ -128,8 +128,8 @@ def _check_cover(setup, expect_full):
     frame = make_frame(cam.origin, setup.light.position)
     sl = screen_slices(frame, cam, setup.scene.sensors()[0], count=None)
     assert bool(sl.full_circle) is expect_full
-    assert sl.count >= 16 and sl.dalpha > 0
-    width = sl.count * sl.dalpha
+    assert sl.count >= 16 and np.all(np.diff(sl.knots) > 0)
+    width = sl.width
     for u, v in (film_grid(cam.width, cam.height), _film_dense(cam)):
         d = camera_directions(cam, u, v)
         beta = np.arccos(np.clip(d @ frame.a, -1, 1))
@@ -141,7 +141,7 @@ def _check_cover(setup, expect_full):
             assert rel.min() >= 0 and rel.max() <= width, "pixel outside the covered arc"
         s = to_np(sl.coordinate(mi.Float(alpha)))
         assert s.min() >= -0.5 - 1e-4 and s.max() <= sl.count - 0.5 + 1e-4
-        np.testing.assert_allclose(s, rel / sl.dalpha - 0.5, atol=2e-3)
+        np.testing.assert_allclose(s, slice_coordinate(sl, alpha), atol=2e-3)
         lo, hi = sl.beta_range
         assert lo <= beta.min() + 1e-6 and beta.max() <= hi + 1e-6
     if expect_full:
@@ -178,7 +178,7 @@ def test_light_off_screen_is_an_arc(uv, behind):
     cam = _base_camera()
     L = cam.origin + (-3.0 if behind else 6.0) * film_point_direction(cam, *uv)
     frame, sl, _ = _check_cover(_setup_with_light(L), expect_full=False)
-    assert sl.count * sl.dalpha < math.pi + 0.01     # a convex screen seen from outside
+    assert sl.width < math.pi + 0.01     # a convex screen seen from outside
 
 
 def test_light_perpendicular_to_view_is_an_arc():
@@ -197,22 +197,39 @@ def test_arc_wrapping_across_pi():
     setup = _setup_with_light(L, fov=30.0, origin=C, target=C + w0, up=up)
     _, sl, alpha = _check_cover(setup, expect_full=False)
     assert alpha.min() < -3.0 and alpha.max() > 3.0          # the screen straddles +-pi
-    assert sl.alpha0 < math.pi < sl.alpha0 + sl.count * sl.dalpha
+    assert sl.alpha0 < math.pi < sl.alpha0 + sl.width
 
 
 def test_slices_alphas_and_coordinate():
-    sl = Slices(8, -1.0, 0.25, False, (0.1, 0.5))
+    sl = Slices.even(8, -1.0, 2.0, False, (0.1, 0.5))
     np.testing.assert_allclose(sl.alphas, -1.0 + (np.arange(8) + 0.5) * 0.25)
     np.testing.assert_allclose(to_np(sl.coordinate(mi.Float(sl.alphas))), np.arange(8), atol=1e-5)
     np.testing.assert_allclose(to_np(sl.coordinate(mi.Float(sl.alphas + TWO_PI))), np.arange(8),
                                atol=1e-4)
+    np.testing.assert_allclose(to_np(sl.alpha(mi.UInt32([0, 7]))), sl.alphas[[0, 7]], atol=1e-6)
+
+
+@pytest.mark.parametrize("full", [False, True])
+def test_uneven_slices_alphas_and_coordinate(rng, full):
+    """Knots of random density: the slice angles invert F, ``coordinate`` is the numpy
+    piecewise-linear F (also just outside an arc)."""
+    K, count = 16, 50
+    dens = rng.uniform(0.2, 1.0, K)
+    knots = np.concatenate([[0.0], np.cumsum(dens)]) * (count / dens.sum())
+    width = TWO_PI if full else 2.5
+    sl = Slices(count, -1.0, width, full, (0.1, 0.5), knots)
+    got = to_np(sl.coordinate(mi.Float(sl.alphas)))
+    np.testing.assert_allclose(got, np.arange(count), atol=2e-4)
+    alpha = -1.0 + rng.uniform(-0.05, 1.05, 2000) * width
+    np.testing.assert_allclose(to_np(sl.coordinate(mi.Float(alpha))), slice_coordinate(sl, alpha),
+                               atol=2e-4)
 
 
 def test_slices_index_wraps_and_clamps():
     n = 10
     i = mi.Int32([-21, -11, -10, -1, 0, 3, 9, 10, 11, 25])
-    full = Slices(n, -math.pi, TWO_PI / n, True, (0.0, 1.0))
-    arc = Slices(n, 0.0, 0.1, False, (0.2, 1.0))
+    full = Slices.even(n, -math.pi, TWO_PI, True, (0.0, 1.0))
+    arc = Slices.even(n, 0.0, 0.1 * n, False, (0.2, 1.0))
     assert list(to_np(full.index(i)).astype(int)) == [9, 9, 0, 9, 0, 3, 9, 0, 1, 5]
     assert list(to_np(arc.index(i)).astype(int)) == [0, 0, 0, 0, 0, 3, 9, 9, 9, 9]
 
@@ -220,8 +237,8 @@ def test_slices_index_wraps_and_clamps():
 @pytest.mark.parametrize("n", [1, 2, 3, 10, 64, 134, 145])
 def test_slices_index_wraps_brute_force(n):
     i = np.arange(-3 * n - 2, 3 * n + 3)
-    full = Slices(n, -math.pi, TWO_PI / n, True, (0.0, 1.0))
-    arc = Slices(n, 0.0, 0.1, False, (0.2, 1.0))
+    full = Slices.even(n, -math.pi, TWO_PI, True, (0.0, 1.0))
+    arc = Slices.even(n, 0.0, 0.1 * n, False, (0.2, 1.0))
     assert np.array_equal(to_np(full.index(mi.Int32(i))).astype(int), np.mod(i, n))
     assert np.array_equal(to_np(arc.index(mi.Int32(i))).astype(int), np.clip(i, 0, n - 1))
 
@@ -230,11 +247,13 @@ def test_slices_index_wraps_brute_force(n):
 @pytest.mark.parametrize("n", [41, 194, 1000])               # 1000: index(-3000) == 1000
 def test_slices_index_wraps_float32_trap(n):
     i = np.arange(-3 * n - 2, 3 * n + 3)
-    full = Slices(n, -math.pi, TWO_PI / n, True, (0.0, 1.0))
+    full = Slices.even(n, -math.pi, TWO_PI, True, (0.0, 1.0))
     assert np.array_equal(to_np(full.index(mi.Int32(i))).astype(int), np.mod(i, n))
 
 
-def test_auto_slice_count_grows_with_resolution(scene_path):
+def test_auto_slices_grow_with_resolution(scene_path):
+    """Halving the spacing or doubling the resolution at most doubles the count (plus rounding);
+    at least 1.6x (measured 1.76-1.83x: finer bins follow the screen's needs more closely)."""
     from epi_scatter.scene import load_scene
     counts = []
     for res in (16, 32, 64):
@@ -243,31 +262,39 @@ def test_auto_slice_count_grows_with_resolution(scene_path):
         counts.append(screen_slices(f, s.camera, s.scene.sensors()[0], None).count)
         if res == 32:
             fine = screen_slices(f, s.camera, s.scene.sensors()[0], None, spacing=0.5).count
-            assert fine == pytest.approx(2 * counts[-1], abs=2)
+            assert 1.6 * counts[-1] <= fine <= 2 * counts[-1] + 2
     assert counts[0] < counts[1] < counts[2]
-    assert counts[2] / counts[1] == pytest.approx(2.0, rel=0.05)
+    assert 1.6 * counts[1] <= counts[2] <= 2 * counts[1] + 2
 
 
-def _min_slice_density(setup, spacing):
-    """Brute force: the least |grad s| (slices per pixel) over the film, s the slice coordinate
-    of every pixel centre; neighbouring slices are ``1 / density`` pixels apart there."""
+def _slice_density(setup, spacing):
+    """Brute force: |grad s| (slices per pixel) at every pixel centre (H-1 x W-1), s the
+    numpy slice coordinate (``slice_coordinate``); neighbouring slices are ``1 / density``
+    pixels apart there."""
     cam = setup.camera
     frame = make_frame(cam.origin, setup.light.position)
     sl = screen_slices(frame, cam, setup.scene.sensors()[0], None, spacing=spacing)
     u, v = film_grid(cam.width, cam.height)
     d = camera_directions(cam, u, v)
-    alpha = np.arctan2(d @ frame.e2, d @ frame.e1).reshape(cam.height, cam.width)
-    wrap = lambda x: (x + math.pi) % TWO_PI - math.pi   # noqa: E731
-    gx = wrap(np.diff(alpha, axis=1))[:-1, :]
-    gy = wrap(np.diff(alpha, axis=0))[:, :-1]
-    return float(np.hypot(gx, gy).min() / sl.dalpha), sl
+    s = slice_coordinate(sl, np.arctan2(d @ frame.e2, d @ frame.e1)).reshape(cam.height,
+                                                                             cam.width)
+    n = sl.count
+    wrap = (lambda x: (x + n / 2) % n - n / 2) if sl.full_circle else (lambda x: x)  # noqa: E731
+    gx = wrap(np.diff(s, axis=1))[:-1, :]
+    gy = wrap(np.diff(s, axis=0))[:, :-1]
+    return np.hypot(gx, gy), sl
+
+
+def _min_slice_density(setup, spacing):
+    density, sl = _slice_density(setup, spacing)
+    return float(density.min()), sl
 
 
 @pytest.mark.parametrize("uv,fov", [((0.5, 0.5), 50), ((0.9, 0.2), 50), ((1.4, 0.5), 50),
                                     ((0.95, 0.1), 120), ((0.5, 1.5), 120)])
-def test_auto_slice_count_spacing_guarantee(uv, fov):
-    """``auto_slice_count``: neighbouring slices at most ``spacing`` pixels apart everywhere
-    (measured: least density 1.05 slices/pixel at the centre, more elsewhere)."""
+def test_auto_slices_spacing_guarantee(uv, fov):
+    """``auto_slices``: neighbouring slices at most ``spacing`` pixels apart everywhere
+    (measured: least density 1.03-1.08 slices per pixel)."""
     cam = _setup_with_light([0.0, 3.0, 0.0], fov=fov).camera
     L = cam.origin + 6.0 * film_point_direction(cam, *uv)
     density, sl = _min_slice_density(_setup_with_light(L, fov=fov), spacing=1.0)
@@ -275,17 +302,21 @@ def test_auto_slice_count_spacing_guarantee(uv, fov):
 
 
 @pytest.mark.parametrize("uv", [(0.5, 0.5), (0.9, 0.2), (1.4, 0.5), (3.0, 3.0)])
-def test_auto_slice_count_not_wasteful(uv):
-    """Measured least density (slices per pixel where they are sparsest): 1.05, 1.11, 1.29,
-    2.71; i.e. the auto count is at most ~3x what the spacing needs."""
+def test_auto_slices_not_wasteful(uv):
+    """Measured least density (slices per pixel where they are sparsest): 1.03-1.05 at 40x24;
+    along the border, where each slice needs its spacing, the median density at 64x64 is
+    1.09-1.18 (even slices with the same least density: 1.19-1.47)."""
     cam = _base_camera()
     L = cam.origin + 6.0 * film_point_direction(cam, *uv)
     density, sl = _min_slice_density(_setup_with_light(L), spacing=1.0)
     assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"
+    d, sl = _slice_density(_setup_with_light(L, width=64, height=64), spacing=1.0)
+    ring = np.concatenate([d[0], d[-1], d[:, 0], d[:, -1]])
+    assert np.median(ring) <= 1.25, f"median {np.median(ring):.2f} slices per pixel on the border"
 
 
 @pytest.mark.parametrize("z", [4.0, 3.9])
-def test_auto_slice_count_light_beside_the_camera(z):
+def test_auto_slices_light_beside_the_camera(z):
     setup = _setup_with_light([5.0, 1.0, z], origin=(0, 1, 4), target=(0, 1, 0))
     density, sl = _min_slice_density(setup, spacing=1.0)
     assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"

@@ -25,8 +25,7 @@ def shafts():
 
 
 def _grid(setup, r, settings=Settings()):
-    return sample_grid(r.parts["slices"], setup.camera, settings.sample_spacing,
-                       settings.slice_spacing)
+    return sample_grid(r.parts["slices"], setup.camera, settings.sample_spacing)
 
 
 def test_grid_rows_cover_the_range_and_invert(shafts):
@@ -43,13 +42,10 @@ def test_grid_rows_cover_the_range_and_invert(shafts):
     assert far.size and np.all(far >= 0.6 * step)      # h / f' = h / (1 + b / (8.25 step))
     near = gaps[b[:-1] < step]                         # the light is on screen: beta from 0
     assert near.size and np.all(near < 0.25 * step)
-    st = grid.strides
-    assert st.size == grid.rows - 1 and np.all(st >= 1) and np.all(st & (st - 1) == 0)
-    assert st[0] > 1 and st[-1] == 1                   # slices converge at the light only
 
 
 def test_needed_samples_hold_every_corner(shafts):
-    """Every ray's 4 samples (numpy: slice pair at the row's stride, row pair) are needed, and
+    """Every ray's 4 samples (numpy: the slice pair and row pair around it) are needed, and
     the local corners point at them in the needed list."""
     setup, r = shafts
     sl, grid = r.parts["slices"], _grid(setup, r)
@@ -73,10 +69,8 @@ def _numpy_corners(grid, slices, beta, alpha):
     out = []
     for sk, xk in zip(s, x):
         j0 = min(int(np.floor(xk)), grid.rows - 2)
-        k = int(grid.strides[j0])
-        i0 = math.floor(sk / k) * k
-        i1 = i0 + k if slices.full_circle else min(i0 + k, slices.count - 1)
-        fs = min(max((sk - i0) / max(i1 - i0, 1), 0.0), 1.0)
+        i0 = math.floor(sk)
+        i1, fs = i0 + 1, sk - i0
         fb = xk - j0
         wrap = (lambda i: i % slices.count) if slices.full_circle else (
             lambda i: min(max(i, 0), slices.count - 1))

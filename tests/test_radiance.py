@@ -7,9 +7,9 @@ import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import numpy as np
 import pytest
 
-from conftest import (camera_dict, point_light, scene_dict, setup_of, to_np)
+from conftest import camera_dict, point_light, scene_dict, setup_of, slice_coordinate, to_np
 from epi_scatter.depth import trace_camera
-from epi_scatter.epipolar import TWO_PI, gamma_at, make_frame, screen_slices, view_angles
+from epi_scatter.epipolar import gamma_at, make_frame, screen_slices, view_angles
 from epi_scatter.lowrank import build_tables
 from epi_scatter.minmax import build_tree
 from epi_scatter.radiance import integrate
@@ -109,11 +109,7 @@ def k_numpy(beta, gamma, sigma_t_D, g):
 
 def numpy_picks(sl, alpha, interpolate):
     """Brute force slice choice: [(index, weight)] per lane (wrap on the full circle, else clamp)."""
-    width = sl.count * sl.dalpha
-    rel = np.mod(alpha - sl.alpha0, TWO_PI)
-    if not sl.full_circle:
-        rel = np.where(rel > 0.5 * (TWO_PI + width), rel - TWO_PI, rel)
-    s = rel / sl.dalpha - 0.5
+    s = slice_coordinate(sl, alpha)
     fix = ((lambda i: np.mod(i, sl.count)) if sl.full_circle
            else (lambda i: np.clip(i, 0, sl.count - 1)))
     if not interpolate:

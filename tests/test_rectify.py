@@ -24,7 +24,7 @@ def _prepare(setup, n_slices=N_SLICES):
 
 def brute_force(setup, f, sl, n_gamma, gamma_range):
     """numpy: alpha, gamma, directions, traced r and B of every rectified light ray."""
-    alpha = sl.alpha0 + (np.arange(sl.count) + 0.5) * sl.dalpha
+    alpha = sl.alphas
     gamma = (np.arange(n_gamma) + 0.5) * gamma_range / n_gamma
     A, G = np.meshgrid(alpha, gamma, indexing="ij")
     A, G = A.ravel(), G.ravel()
