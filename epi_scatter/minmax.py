@@ -204,16 +204,17 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
                 all_dark &= dark
             live = ~beyond & ~before
             take = live & (uniform | leaf)
-            mix = take & ~(all_lit | all_dark)
-            mixed += dr.select(mix, span, 0)
             lit_len += dr.select(take, w * (ghi - glo), 0.0)
-            fresh = mix & (lo != last)               # not continuing the previous mixed node
-            for q in range(K):
-                starts[q] = dr.select(fresh & (n_mix == q), lo, starts[q])
-                lengths[q] = dr.select(mix & (n_mix - mi.UInt32(~fresh) == q), lengths[q] + span,
-                                       lengths[q])
-            n_mix += mi.UInt32(fresh)
-            last = dr.select(mix, lo + span, dr.select(take, mi.UInt32(0xFFFFFFFF), last))
+            if len(bases) > 1:                       # one slice never disagrees with itself
+                mix = take & ~(all_lit | all_dark)
+                mixed += dr.select(mix, span, 0)
+                fresh = mix & (lo != last)           # not continuing the previous mixed node
+                for q in range(K):
+                    starts[q] = dr.select(fresh & (n_mix == q), lo, starts[q])
+                    lengths[q] = dr.select(mix & (n_mix - mi.UInt32(~fresh) == q),
+                                           lengths[q] + span, lengths[q])
+                n_mix += mi.UInt32(fresh)
+                last = dr.select(mix, lo + span, dr.select(take, mi.UInt32(0xFFFFFFFF), last))
             change = take & (w != w_prev)
             if slots:
                 record(at, ray * slots + changes, glo, w_prev - w, change & (changes < slots))

@@ -242,13 +242,15 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
         gamma_full = math.pi - slices.beta_range[0]
         # Screen coverage: gamma and u only as far as the farthest visible point.
-        gamma_need = float(dr.max(gamma_max)[0])
         span = dr.maximum(dr.pi - beta, 1e-7)
+        ends = (dr.max(gamma_max), dr.min(gamma_min / span), dr.max(gamma_max / span),
+                dr.max(rays.depth))
+        gamma_need, u_lo, u_hi, depth_max = (float(v[0]) for v in ends)   # one wait
         n_gamma, gamma_range = _gamma_samples(settings, gamma_need, gamma_full, skips)
         u_range = (0.0, 1.0)
         if skips:   # u = gamma / (pi - beta) of the visible segments, 1e-4 margin
-            lo = float(dr.min(gamma_min / span)[0]) * (1 - 1e-4) - 1e-6
-            hi = float(dr.max(gamma_max / span)[0]) * (1 + 1e-4) + 1e-6
+            lo = u_lo * (1 - 1e-4) - 1e-6
+            hi = u_hi * (1 + 1e-4) + 1e-6
             u_range = (lo if lo >= U_TRIM else 0.0, hi if hi <= 1 - U_TRIM else 1.0)
         if n_gamma < settings.gamma_samples:
             skipped["gamma samples"] = (f"{n_gamma} of {settings.gamma_samples}: the farthest "
@@ -311,7 +313,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                         "[0, pi], or a node that is not the min/max below it): their in-scatter "
                         "is unreliable (stages['corrupt'])")
         sigma_t = med.sigma_t
-        depth = np.max(sigma_t) * (2 * float(dr.max(rays.depth)[0]) + frame.D)  # >= sigma_t (t + r)
+        depth = np.max(sigma_t) * (2 * depth_max + frame.D)  # >= sigma_t (t + r)
         if skips and med.g == 0 and 0 < depth <= tol:
             sigma_t = np.zeros(3)      # exp(-sigma_t (t + r)) >= 1 - tol on every visible path
             skipped["attenuation"] = (f"sigma_t (t + r) <= {depth:.2g} <= table_tolerance "

@@ -205,7 +205,7 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         dr.scatter(B, _angle(frame, t, dr.gather(mi.Float, sin_g, j),
                              dr.gather(mi.Float, cos_g, j)), row * n + j, j < n)
         dr.eval(r, shape, prim, planar, B)
-        return int(dr.count(active)[0]) if gamma_limit is not None else dr.width(cell)
+        return dr.count(active) if gamma_limit is not None else mi.UInt32(dr.width(cell))
 
     def fill(first, L):
         """B of the rays ``[j0, j0 + L)`` on the chords that start at the cells ``first``
@@ -259,7 +259,7 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         fine = dr.gather(mi.UInt32, start, dr.compress(~long))
         m = C // step                              # the step intervals of the others
         if not dr.width(fine):
-            return B, traced
+            return B, int(traced[0])
         q = dr.arange(mi.UInt32, dr.width(fine) * (m - 1))
         inside = dr.gather(mi.UInt32, fine, q // (m - 1)) + (q % (m - 1) + 1) * step
         traced += trace(inside, False)
@@ -282,7 +282,7 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         traced += trace(split + L, False)          # scattered rays: incoherent
         half = dr.arange(mi.UInt32, 2 * dr.width(split))
         start = dr.gather(mi.UInt32, split, half // 2) + (half % 2) * L   # the two halves
-    return B, traced
+    return B, int(traced[0])          # one read: the counts stay on the device until here
 
 
 def _angle(frame: Frame, r, sin_g, cos_g):
