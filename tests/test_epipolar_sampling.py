@@ -122,8 +122,9 @@ def test_tolerance_zero_integrates_every_ray(shafts):
 
 def test_sampled_close_to_per_ray(shafts):
     """Default settings: in-scatter within 0.1 % of the per-ray render (max over pixels,
-    relative to the maximum; measured 0.038 %), relMSE (99th percentile scale) below 1e-7
-    (measured 7.7e-8; 1.8e-8 with the samples' partner-slice walk and 1-pixel slices)."""
+    relative to the maximum; measured 0.045 %), relMSE (99th percentile scale) below 1e-7
+    (measured 3.3e-8; 1.8e-8 with the samples' partner-slice walk and 1-pixel even slices,
+    9.8e-8 with the samples on every other slice where two slices are within 1.25 pixels)."""
     setup, r = shafts
     per_ray = render(setup, Settings(sample_spacing=0))
     a, b = r.inscatter, per_ray.inscatter
