@@ -320,3 +320,25 @@ def test_auto_slices_light_beside_the_camera(z):
     setup = _setup_with_light([5.0, 1.0, z], origin=(0, 1, 4), target=(0, 1, 0))
     density, sl = _min_slice_density(setup, spacing=1.0)
     assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"
+
+
+def test_auto_slices_random_placements():
+    """24 random cameras and lights (fov 20-120 deg, 8-48 px, the light at a random film point
+    in front of or behind the camera, near or far): every pixel's slice coordinate lies on the
+    slices, and neighbours are at most ~1 pixel apart (measured least density 0.997 over 60
+    such placements, seed 5)."""
+    rng = np.random.default_rng(5)
+    for _ in range(24):
+        fov = float(rng.uniform(20, 120))
+        uv = tuple(rng.uniform(-2, 3, 2))
+        w, h = int(rng.integers(8, 49)), int(rng.integers(8, 49))
+        cam = _setup_with_light([0.0, 3.0, 0.0], fov=fov, width=w, height=h).camera
+        L = cam.origin + float(rng.choice([-6.0, 0.5, 6.0, 30.0])) * film_point_direction(cam, *uv)
+        setup = _setup_with_light(L, fov=fov, width=w, height=h)
+        density, sl = _slice_density(setup, spacing=1.0)
+        assert density.min() >= 0.95, (fov, uv, w, h, sl.count, density.min())
+        frame = make_frame(setup.camera.origin, setup.light.position)
+        u, v = film_grid(w, h)
+        d = camera_directions(setup.camera, u, v)
+        s = to_np(sl.coordinate(mi.Float(np.arctan2(d @ frame.e2, d @ frame.e1))))
+        assert s.min() >= -0.5 - 1e-3 and s.max() <= sl.count - 0.5 + 1e-3
