@@ -3,12 +3,12 @@
 Light shafts run along the epipolar lines (they radiate from the light's image), so along a
 slice the in-scatter changes slowly except where the depth jumps. Samples sit on the slices
 themselves (no blending between slices) at view angles ``betas[j]``, on every slice; only the
-samples that some ray needs (the 4 around it) are traced (their depth) and integrated. A ray takes the bilinear blend of its 4
-samples' interval sums ``sum dG_m`` and applies its own ``A_m(beta)`` and halo factor
-(``radiance.combine``), where the samples stand for it (``interpolate``: away from the light,
-no depth edge between them that would move more than ``tolerance`` of its lit length, and
-values that differ by at most ``tolerance`` along and across the slices); every other ray is
-integrated itself (``radiance.integrate``).
+samples that some ray needs (the 4 around it) are traced (their depth) and integrated. A ray
+takes the bilinear blend of its 4 samples' interval sums ``sum dG_m`` and applies its own
+``A_m(beta)`` and halo factor (``radiance.combine``), where the samples stand for it
+(``interpolate``: away from the light, no depth edge between them that would move more than
+``tolerance`` of its lit length, and values that differ by at most ``tolerance`` along and
+across the slices); every other ray is integrated itself (``radiance.integrate``).
 """
 from __future__ import annotations
 
@@ -221,8 +221,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, interpolate=<setting>) -> Inscatter``
     integrates rays (the samples, on their slices: ``interpolate=False``); ``sigma_t`` (RGB)
-    and ``g``:
-    the medium the tables were built for (the kernel at the samples' ends,
+    and ``g``: the medium the tables were built for (the kernel at the samples' ends,
     ``lowrank.kernel_terms``).
     Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
     and whether one of their samples' walks was ``unfinished``.
