@@ -24,12 +24,13 @@ from dataclasses import dataclass
 import drjit as dr
 import mitsuba as mi
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from .epipolar import sin_beta
 from .scene import opaque
 
 BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
+BLAS = ThreadpoolController()   # found once (``threadpool_limits`` searches per call: 0.6 ms)
 
 
 def phase_hg(cos_theta, g: float):
@@ -63,6 +64,25 @@ def kernel(beta, u, sigma_t_D, g: float):
     dr.eval(k)
     out = [np.asarray(v).reshape(beta.shape) for v in k]
     return out if many else out[0]
+
+
+def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int):
+    """The kernel (Float64, one launch: float32 loses sin(beta + gamma) near pi) on the SVD
+    grid, ``beta_i`` from end to end and ``u_j`` at the ``grid[1]`` cell centres, and along the
+    fine table axes: ``rows`` at ``fine`` betas x ``u_j``, ``cols`` at ``beta_i`` x ``fine`` u
+    from end to end. numpy ``(grid, rows, cols)``, each ``(C, n_beta, n_u)``."""
+    (b_lo, b_hi), (u_lo, u_hi), (kb, ku) = beta_range, u_range, grid
+    shapes = ((kb, ku, 0.5), (fine, ku, 0.5), (kb, fine, 0.0))
+    out, T = [], mi.Float64
+    for nb, nu, at in shapes:
+        i = dr.arange(mi.UInt32, nb * nu)
+        beta = opaque(b_lo, T) + T(i // nu) * opaque((b_hi - b_lo) / (nb - 1), T)
+        beta = dr.minimum(beta, math.pi - BETA_EPS)
+        u = opaque(u_lo, T) + (T(i % nu) + at) * opaque((u_hi - u_lo) / (nu - 1 + 2 * at), T)
+        out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g))
+    dr.eval(out)
+    return tuple(np.array([np.asarray(v, np.float64).reshape(nb, nu) for v in k])
+                 for k, (nb, nu, _) in zip(out, shapes))
 
 
 @dataclass
@@ -101,7 +121,7 @@ def kept_rank(M: np.ndarray, U: np.ndarray, s: np.ndarray, Vt: np.ndarray, rank:
     return rank
 
 
-@threadpool_limits.wrap(limits=1)   # BLAS threads on 64x64 only fight Dr.Jit's thread pool
+@BLAS.wrap(limits=1, user_api="blas")   # threads on 64x64 only fight Dr.Jit's pool
 def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: int = 4,
                  fine=1024, tolerance: float = 0.0, u_range=(0.0, 1.0)) -> LowRankTables:
     """SVD tables over ``beta_range`` x ``u_range`` for each distinct channel of ``sigma_t``
@@ -122,11 +142,7 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
         s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
         return LowRankTables(A, u_f[None, None, :].copy(), s, (1,), b_lo, dbeta, u_min, u_max,
                              "sigma_t D = 0 and isotropic phase: k = 1 / (4 pi)")
-    beta = np.linspace(b_lo, b_hi, kb)
-    u = u_min + (np.arange(ku) + 0.5) / ku * (u_max - u_min)
-    beta_f = np.linspace(b_lo, b_hi, fine)
-    grid, rows, cols = (kernel(b[:, None], x[None, :], channels * D, g)
-                        for b, x in ((beta, u), (beta_f, u), (beta, u_f)))
+    grid, rows, cols = kernel_samples(channels * D, g, beta_range, (u_min, u_max), grid, fine)
     A, G, S, ranks = [], [], [], []
     for c in range(len(channels)):
         M = grid[c]
