@@ -105,26 +105,21 @@ def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     return out, spacing
 
 
-def needed_samples(grid: SampleGrid, slices: Slices, corners):
-    """(index, local): the grid indices of the samples that some ray reads (its
-    ``ray_corners``), ascending, and those corners with each grid index replaced by the
-    sample's position in ``index`` (what ``interpolate`` reads)."""
+def needed_samples(grid: SampleGrid, slices: Slices, corners) -> mi.UInt32:
+    """The grid indices of the samples that some ray reads (its ``ray_corners``), ascending."""
     flag = dr.zeros(mi.UInt32, slices.count * grid.rows)
-    quads, spacing = corners
-    for idx, _ in quads[0::2]:        # rows j0 of both slices (j0 <= rows - 2)
+    for idx, _ in corners[0][0::2]:   # rows j0 of both slices (j0 <= rows - 2)
         dr.scatter(flag, 1, idx)
     at = dr.arange(mi.UInt32, dr.width(flag))
     flag |= dr.gather(mi.UInt32, flag, at - 1, at > 0)   # and the rows j0 + 1 after them
-    index, rank = dr.compress(flag > 0), dr.prefix_sum(flag)     # rank: exclusive sum
-    local = [(dr.gather(mi.UInt32, rank, idx), w) for idx, w in quads]
-    dr.eval(index, local)
-    return index, (local, spacing)
+    return dr.compress(flag > 0)
 
 
 @dataclass
 class SampleRays:
-    """View rays of the samples ``index`` (flattened grid indices)."""
+    """View rays of the samples ``index`` (flattened grid indices, of ``grid_size``)."""
     index: mi.UInt32
+    grid_size: int
     beta: mi.Float
     alpha: mi.Float
     gamma_min: mi.Float
@@ -153,15 +148,14 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     gmax = dr.select(ahead, gmax, dr.nan)
     gmin = dr.select(ahead, gmin, gmax)
     dr.eval(beta, alpha, gmin, gmax)
-    return SampleRays(index, beta, alpha, gmin, gmax)
+    return SampleRays(index, slices.count * grid.rows, beta, alpha, gmin, gmax)
 
 
-def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, beta,
+def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, corners, beta,
                 gamma_min, gamma_max, tolerance: float):
     """(sums, unfinished, intervals, valid) per ray: the bilinear blend of its 4 samples'
     ``at.sums``, whether one of their walks was unfinished, their most lit intervals, and
-    whether the samples stand for the ray (``local``: the rays' corners from
-    ``needed_samples``). They do
+    whether the samples stand for the ray (``corners``: ``ray_corners``). They do
     - at least ``HALO_GUARD`` row spacings from beta = 0 and pi;
     - where the two rows of each slice, and the two slices of each row, differ in ``value``
       (the samples' halo-free in-scatter) by at most ``tolerance`` of the larger (floor:
@@ -172,8 +166,9 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
       blended lit length ``Int w dgamma``, and by at most what changes the value by
       ``tolerance`` of it (``|dgamma| rate <= tolerance value``; ``rates``: the samples' value
       per radian of gamma at their two ends, from the unshadowed kernel).
-    The samples' fields are packed side by side (``4 * blocks`` floats per sample), so that a
-    corner reads them with ``blocks`` packet gathers.
+    The samples' fields are packed side by side (``4 * blocks`` floats per sample, at its grid
+    index: only the needed ones are written), so that a corner reads them with ``blocks``
+    packet gathers.
     """
     blended = [*at.sums, rays.gamma_min, rays.gamma_max, at.lit_length, *rates, value]
     nb = len(blended)                 # then FLAGS = 2 intervals + unfinished
@@ -183,14 +178,14 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
     blocks = -(-len(fields) // 4)
     fields += [mi.Float(0.0)] * (4 * blocks - len(fields))
     n = dr.width(rays.index)
-    packed = dr.empty(mi.Float, 4 * blocks * n)          # every entry is written below
-    base = dr.arange(mi.UInt32, n) * blocks
+    packed = dr.empty(mi.Float, 4 * blocks * rays.grid_size)   # the corners' entries written
+    base = rays.index * blocks
     for b in range(blocks):
         dr.scatter(packed, mi.Array4f(*fields[4 * b:4 * b + 4]), base + b)
     floor = opaque(VALUE_FLOOR * float(dr.max(value)[0]) if n else 0.0)
     out = [dr.zeros(mi.Float, dr.width(beta)) for _ in range(nb)]
     unfinished, most = mi.Bool(False), mi.UInt32(0)
-    corners, spacing = local
+    corners, spacing = corners
     valid = dr.minimum(beta, dr.pi - beta) >= HALO_GUARD * spacing
     values = []
     for q, (pos, weight) in enumerate(corners):
@@ -213,10 +208,10 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, local, 
 
 
 def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g: float,
-                      samples: SampleRays, local, integrate_rays, beta, alpha, gamma_min,
+                      samples: SampleRays, corners, integrate_rays, beta, alpha, gamma_min,
                       gamma_max, tolerance: float, beta_min: float) -> Inscatter:
     """In-scatter of the rays (beta, alpha, gamma_min, gamma_max): from the blend of their
-    samples' sums (``interpolate``; ``local``: their corners from ``needed_samples``) and their own
+    samples' sums (``interpolate``; ``corners``: ``ray_corners``) and their own
     ``A_m(beta)`` (``radiance.combine``) where valid, integrated per ray elsewhere.
 
     ``integrate_rays(beta, alpha, gamma_min, gamma_max, interpolate=<setting>) -> Inscatter``
@@ -235,7 +230,7 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
                  zip(sigma_s_I, kernel_terms(samples.beta, end, sigma_t_D, g)))
              for end in (samples.gamma_min, samples.gamma_max)]
     sums, unfinished, intervals, valid = interpolate(
-        samples, at, value, rates, local, beta, gamma_min, gamma_max, tolerance)
+        samples, at, value, rates, corners, beta, gamma_min, gamma_max, tolerance)
     N = dr.width(beta)
     fields = [combine(frame, tables, sigma_s_I, beta, sums, beta_min), intervals,
               dr.zeros(mi.UInt32, N), unfinished, dr.zeros(mi.UInt32, N)]

@@ -199,7 +199,8 @@ def _slice_gamma_limit(slices, alpha, gamma_max, gamma_range: float):
     whose first slice it is, or the slice before (a ray's second slice is the next one, or its
     first at the clamped ends)."""
     first = dr.zeros(mi.Float, slices.count)
-    dr.scatter_reduce(dr.ReduceOp.Max, first, gamma_max, _ray_slices(slices, alpha)[0])
+    dr.scatter_reduce(dr.ReduceOp.Max, first, gamma_max, _ray_slices(slices, alpha)[0],
+                      mode=dr.ReduceMode.Direct)   # atomics per lane: faster than Local here
     i = dr.arange(mi.Int32, slices.count)
     limit = dr.maximum(first, dr.gather(mi.Float, first, slices.index(i - 1)))
     dr.eval(limit)
@@ -302,13 +303,16 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             if settings.validate != "off":    # the trees are built here: checked on request
                 check = settings.validate == "trees" and settings.traversal == "tree"
                 bad = corrupt_slices(rect, tree if check else None)
-                i0, i1 = _ray_slices(slices, alpha)
-                corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
+                n_bad = int(dr.count(bad)[0])      # the rays are looked at only if one is bad
+                corrupt = dr.zeros(mi.Bool, dr.width(alpha))
+                if n_bad:
+                    i0, i1 = _ray_slices(slices, alpha)
+                    corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
                 clock.lap("validate", corrupt)
                 per_ray["corrupt"] = corrupt
-                if dr.width(corrupt) and dr.any(corrupt)[0]:
+                if n_bad and dr.any(corrupt)[0]:
                     warnings["corrupt stage data"] = (
-                        f"{int(dr.count(corrupt)[0])} rays read one of {int(dr.count(bad)[0])} "
+                        f"{int(dr.count(corrupt)[0])} rays read one of {n_bad} "
                         "slices whose rectified map or tree holds invalid values (NaN, out of "
                         "[0, pi], or a node that is not the min/max below it): their in-scatter "
                         "is unreliable (stages['corrupt'])")
@@ -345,12 +349,12 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         if skips and settings.sample_spacing > 0 and tree is not None:
             grid = sample_grid(slices, cam, settings.sample_spacing)
             corners = ray_corners(grid, slices, beta, alpha)
-            needed, local = needed_samples(grid, slices, corners)
+            needed = needed_samples(grid, slices, corners)
             if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):
                 samples = trace_samples(setup.scene, frame, cam, near, far, grid, slices, needed)
                 clock.lap("sampling", samples.gamma_max)
                 ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, sigma_t,
-                                        med.g, samples, local, integrate_rays,
+                                        med.g, samples, corners, integrate_rays,
                                         beta, alpha, gamma_min, gamma_max,
                                         settings.sample_tolerance, beta_min)
                 per_ray["sampled"] = ins.sampled

@@ -46,17 +46,16 @@ def test_grid_rows_cover_the_range_and_invert(shafts):
 
 def test_needed_samples_hold_every_corner(shafts):
     """Every ray's 4 samples (numpy: the slice pair and row pair around it) are needed, and
-    the local corners point at them in the needed list."""
+    the corners point at them."""
     setup, r = shafts
     sl, grid = r.parts["slices"], _grid(setup, r)
     beta, alpha = (r.stages[k].ravel() for k in ("beta", "alpha"))
     corners = ray_corners(grid, sl, mi.Float(beta), mi.Float(alpha))
-    index, (local, _) = needed_samples(grid, sl, corners)
-    index = np.asarray(index)
+    index = np.asarray(needed_samples(grid, sl, corners))
     assert np.all(np.diff(index) > 0)
-    for (idx, _), (pos, _) in zip(corners[0], local):
-        np.testing.assert_array_equal(index[np.asarray(pos)], np.asarray(idx))
     have = set(index.tolist())
+    for idx, _ in corners[0]:
+        assert set(np.asarray(idx).tolist()) <= have
     for (i0, i1), (j0, j1), _ in _numpy_corners(grid, sl, beta, alpha):
         for i in (i0, i1):
             assert {int(i) * grid.rows + int(j0), int(i) * grid.rows + int(j1)} <= have
