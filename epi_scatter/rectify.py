@@ -15,11 +15,10 @@ both rays hit one rectangle or disk and the interval's wedge meets no other shap
 box, or both miss and it meets none (``free_intervals``; exact: nothing else can be hit in it).
 In the other intervals every ``step``-th light ray is traced. An interval between two traced
 rays that hit the same planar primitive (a triangle of a mesh, a rectangle, a disk; not a
-sphere or cylinder) at distances within ``CHORD_TOLERANCE`` of each other (or that both miss)
-gives the rays inside it the
-distance to the chord of the two hits in the slice plane, ``1/r(g) = (sin(g1 - g) / r0 +
+sphere or cylinder) at distances within ``CHORD_TOLERANCE`` of each other gives the rays
+inside it the distance to the chord of the two hits in the slice plane, ``1/r(g) = (sin(g1 - g) / r0 +
 sin(g - g0) / r1) / sin(g1 - g0)`` (exact for a planar primitive: in polar coordinates about L
-a line has ``1/r = A cos g + B sin g``); any other interval (an edge, two shapes, a hit and a
+a line has ``1/r = A cos g + B sin g``; two misses leave them at +inf); any other interval (an edge, two shapes, a hit and a
 miss) has its middle ray traced and is split in two, down to single samples. An occluder that
 lies wholly between two traced rays which both hit one primitive behind it (narrower than
 ``step`` samples, seen from the light) is missed; ``step`` = 1 traces them all.
@@ -207,15 +206,20 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         dr.eval(r, shape, prim, planar, B)
         return dr.count(active) if gamma_limit is not None else mi.UInt32(dr.width(cell))
 
-    def fill(first, L):
+    def fill(first, L, blank=False):
         """B of the rays ``[j0, j0 + L)`` on the chords that start at the cells ``first``
         (``j0`` a multiple of L; the traced j0 recomputed): a thread per chord and packet of
         4 (2 for L = 2) rays, ``x`` from sin/cos of the packet's first offset rotated by o
-        dgamma."""
+        dgamma; ``blank``: +inf (chords between two misses, or beyond the limit)."""
         size = min(L, 4)
         P = L // size
         q = dr.arange(mi.UInt32, dr.width(first) * P)
         c0, p = dr.gather(mi.UInt32, first, q // P), q % P
+        packet = mi.Array4f if size == 4 else mi.Array2f
+        at = ((c0 // w) * n + c0 % w) // size + p
+        if blank:
+            dr.scatter(B, packet(dr.inf), at)
+            return dr.eval(B)
         inv0, inv1 = (dr.rcp(dr.gather(mi.Float, r, c)) for c in (c0, c0 + L))
         j0 = c0 % w
         sin0, cos0 = dr.gather(mi.Float, sin_g, j0), dr.gather(mi.Float, cos_g, j0)
@@ -232,8 +236,7 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
             inv = (cx - sx * cot_h) * inv0 + (sx * csc_h) * inv1
             angles.append(dr.select(inv > 0, dr.atan2(
                 sin0 * cx + cos0 * sx, opaque(frame.D) * inv - (cos0 * cx - sin0 * sx)), dr.inf))
-        packet = mi.Array4f if size == 4 else mi.Array2f
-        dr.scatter(B, packet(*angles), ((c0 // w) * n + j0) // size + p)
+        dr.scatter(B, packet(*angles), at)
         dr.eval(B)
 
     C = max(step, min(COARSE, n))
@@ -246,16 +249,17 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         one, none = free_intervals(scene, frame, slices, dg, C, k)
         s0, s1 = dr.gather(mi.UInt32, shape, start), dr.gather(mi.UInt32, shape, start + C)
         hit = s0 != NO_SHAPE
-        long = ((hit & (s0 == s1) & dr.gather(mi.Bool, single, s0, hit) & one)
-                | (~hit & (s1 == NO_SHAPE) & none))
+        plane = hit & (s0 == s1) & dr.gather(mi.Bool, single, s0, hit) & one
+        long = plane | (~hit & (s1 == NO_SHAPE) & none)
         if gamma_limit is not None:                # beyond the limit: +inf, whatever is there
             row = start // w
-            long |= ~_before_limit(gamma_limit, row, (mi.Float(start % w) + 0.5) * opaque(dg),
-                                   dg)
-        dr.eval(long, s0, s1)     # evaluated: a lazy gather of an array that is scattered
-        on = dr.compress(long)
-        if dr.width(on):
-            fill(dr.gather(mi.UInt32, start, on), C)
+            beyond = ~_before_limit(gamma_limit, row, (mi.Float(start % w) + 0.5) * opaque(dg),
+                                    dg)
+            long, plane = long | beyond, plane & ~beyond
+        dr.eval(long, plane, s0, s1)   # evaluated: a lazy gather of an array that is scattered
+        for on, blank in ((dr.compress(plane), False), (dr.compress(long & ~plane), True)):
+            if dr.width(on):
+                fill(dr.gather(mi.UInt32, start, on), C, blank)
         fine = dr.gather(mi.UInt32, start, dr.compress(~long))
         m = C // step                              # the step intervals of the others
         if not dr.width(fine):
