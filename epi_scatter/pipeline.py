@@ -48,8 +48,8 @@ class Settings:
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
     surface_refine: int = 4            # subpixels > 1: m x m surface samples per cell at edges
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
-    sample_spacing: float = 8.0        # pixels between epipolar samples along a slice (0: off)
-    sample_tolerance: float = 0.1      # interpolate where misplaced gamma <= this x lit length
+    sample_spacing: float = 11.0       # pixels between epipolar samples along a slice (0: off)
+    sample_tolerance: float = 0.15     # interpolate where misplaced gamma <= this x lit length
     table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
     validate: str = "map"              # report rays on invalid data: "map", "trees" (also), "off"
     skips: bool = True                 # skip what the scene does not need (False: run everything,

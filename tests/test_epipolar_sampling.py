@@ -122,8 +122,9 @@ def test_tolerance_zero_integrates_every_ray(shafts):
 def test_sampled_close_to_per_ray(shafts):
     """Default settings: in-scatter within 0.1 % of the per-ray render (max over pixels,
     relative to the maximum; measured 0.045 %), relMSE (99th percentile scale) below 1e-7
-    (measured 3.3e-8; 1.8e-8 with the samples' partner-slice walk and 1-pixel even slices,
-    9.8e-8 with the samples on every other slice where two slices are within 1.25 pixels)."""
+    (measured 6.7e-8; 3.3e-8 with the samples 8 pixels apart and tolerance 0.1, 1.8e-8 with
+    the samples' partner-slice walk and 1-pixel even slices, 9.8e-8 with the samples on every
+    other slice where two slices are within 1.25 pixels)."""
     setup, r = shafts
     per_ray = render(setup, Settings(sample_spacing=0))
     a, b = r.inscatter, per_ray.inscatter
@@ -206,8 +207,9 @@ def test_random_cases_close_to_per_ray():
 
 @pytest.mark.slow
 def test_random_cases_close_to_per_ray_slow():
-    """40 random cases of seed 1 and 60 of seed 2 (measured: 33 and 48 of them sampled, max
-    relMSE 3.5e-5 and 1.4e-5 with samples 8 pixels apart, 1.7e-5 and 1.5e-5 at 4; 1.2e-4
-    before the value and kernel-rate checks: a dense medium near the light)."""
+    """40 random cases of seed 1 and 60 of seed 2 (measured: 32 and 37 of them sampled, max
+    relMSE 4.6e-6 and 3.4e-6 at the defaults, 11 pixels and tolerance 0.15; in earlier
+    versions 3.5e-5 and 1.4e-5 at 8 pixels, 1.7e-5 and 1.5e-5 at 4; 1.2e-4 before the value
+    and kernel-rate checks: a dense medium near the light)."""
     errors = _random_cases_against_per_ray(1, 40) + _random_cases_against_per_ray(2, 60)
     assert len(errors) >= 50 and max(errors) <= 1e-4, max(errors)
