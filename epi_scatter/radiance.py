@@ -42,26 +42,32 @@ class Inscatter:
     sums: tuple | None = None   # sum_intervals dG_m per [channel, rank] (``combine``)
 
 
-def _lerp_table(table: mi.Float, row: int, n: int, x):
-    """Linear interpolation of row ``row`` of a flat table with ``n`` samples, ``x`` in [0, n-1]."""
+def _packed(T: np.ndarray):
+    """A table T (C, r, n) as packets: per channel and sample i, ``T(i)`` then ``T(i+1)``,
+    each padded to a multiple of 4 ranks, so that one lerp reads 2 packets of 4 per block of
+    ranks (``_lerp``). Returns (packets, blocks, n)."""
+    C, r, n = T.shape
+    blocks = -(-r // 4)
+    pad = np.zeros((C, n + 1, 4 * blocks), np.float32)
+    pad[:, :n, :r] = np.moveaxis(T, 1, 2)
+    pad[:, n, :r] = T[:, :, -1]
+    pairs = np.stack([pad[:, :n], pad[:, 1:]], axis=2)          # (C, n, 2, 4 blocks)
+    return mi.Float(pairs.reshape(-1)), blocks, n
+
+
+def _lerp(packed, c: int, ranks: int, x, active=True) -> list:
+    """``T_m(x)`` of channel ``c`` for the ranks ``m < ranks``, linear between the samples of
+    a ``_packed`` table, ``x`` in samples (clamped to [0, n-1])."""
+    table, blocks, n = packed
     x = dr.clip(x, 0.0, n - 1.0)
     i = mi.UInt32(dr.minimum(dr.floor(x), n - 2.0))
     f = x - mi.Float(i)
-    v0 = dr.gather(mi.Float, table, row * n + i)
-    v1 = dr.gather(mi.Float, table, row * n + i + 1)
-    return dr.fma(f, v1 - v0, v0)
-
-
-def _packed(G: np.ndarray):
-    """G (C, r, n_u) as packets: per channel and u sample i, ``G(i)`` then ``G(i+1)``, each
-    padded to a multiple of 4 ranks, so that one lerp reads 2 packets of 4 per block of ranks."""
-    C, r, nu = G.shape
-    blocks = -(-r // 4)
-    pad = np.zeros((C, nu + 1, 4 * blocks), np.float32)
-    pad[:, :nu, :r] = np.moveaxis(G, 1, 2)
-    pad[:, nu, :r] = G[:, :, -1]
-    pairs = np.stack([pad[:, :nu], pad[:, 1:]], axis=2)          # (C, nu, 2, 4 blocks)
-    return mi.Float(pairs.reshape(-1)), blocks
+    out = []
+    for b in range(-(-ranks // 4)):
+        v0 = dr.gather(mi.Array4f, table, ((c * n + i) * 2) * blocks + b, active)
+        v1 = dr.gather(mi.Array4f, table, ((c * n + i) * 2 + 1) * blocks + b, active)
+        out += [dr.fma(f, v1[q] - v0[q], v0[q]) for q in range(min(4, ranks - 4 * b))]
+    return out
 
 
 AT_LIGHT_NODES = 128   # Gauss-Legendre nodes in log t for a camera at the light
@@ -93,24 +99,16 @@ def _accumulator(tables: LowRankTables, beta):
     """``accumulate(acc, gamma, coeff, active)``: acc_m += coeff * G_m(gamma / (pi - beta)),
     for the kept ranks of each channel (``tables.ranks``)."""
     C, r = tables.channels, tables.rank
-    nu = tables.G.shape[2]
-    G, blocks = _packed(tables.G)
-    cells, u_min = opaque((nu - 1) / (tables.u_max - tables.u_min)), opaque(tables.u_min)
-    inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
+    G = _packed(tables.G)
+    cells = opaque((G[2] - 1) / (tables.u_max - tables.u_min))
+    u_min, inv_span = opaque(tables.u_min), 1.0 / dr.maximum(dr.pi - beta, 1e-7)
 
     def accumulate(acc, gamma, coeff, active):
-        x = dr.clip((gamma * inv_span - u_min) * cells, 0.0, nu - 1.0)
-        i = mi.UInt32(dr.minimum(dr.floor(x), nu - 2.0))
-        f = x - mi.Float(i)
+        x = (gamma * inv_span - u_min) * cells
         out = list(acc)
         for c in range(C):
-            for b in range(-(-tables.ranks[c] // 4)):
-                g0 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2) * blocks + b, active)
-                g1 = dr.gather(mi.Array4f, G, ((c * nu + i) * 2 + 1) * blocks + b, active)
-                for q in range(min(4, tables.ranks[c] - 4 * b)):
-                    m = c * r + 4 * b + q
-                    out[m] = dr.select(active, dr.fma(coeff, dr.fma(f, g1[q] - g0[q], g0[q]), out[m]),
-                                       out[m])
+            for q, g in enumerate(_lerp(G, c, tables.ranks[c], x, active)):
+                out[c * r + q] = dr.select(active, dr.fma(coeff, g, out[c * r + q]), out[c * r + q])
         return tuple(out)
     return accumulate
 
@@ -289,10 +287,9 @@ def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, su
     """``L_in = max(0, sigma_s I h(beta) sum_m A_m(beta) sums_m)`` per channel, ``sums`` the
     traversal's ``sum_intervals dG_m`` (flattened ``[channel, rank]``)."""
     C, r = tables.channels, tables.rank
-    A = mi.Float(tables.A.reshape(-1).astype(np.float32))
+    A = _packed(tables.A)
     fb = (beta - opaque(tables.beta0)) / opaque(tables.dbeta)
-    nb = tables.A.shape[2]
-    total = [sum(_lerp_table(A, c * r + m, nb, fb) * sums[c * r + m] for m in range(tables.ranks[c]))
+    total = [sum(a * sums[c * r + q] for q, a in enumerate(_lerp(A, c, tables.ranks[c], fb)))
              for c in range(C)]
     if C == 1:
         total = total * 3
