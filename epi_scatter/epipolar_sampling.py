@@ -75,7 +75,7 @@ def sample_grid(slices: Slices, camera, spacing: float) -> SampleGrid:
     h = (f(hi) - f(lo)) / (rows - 1)
     target = f(lo) + h * np.arange(rows)
     a, c = np.full(rows, lo), np.full(rows, hi)
-    for _ in range(60):                              # bisection: f is increasing
+    for _ in range(32):      # bisection (f is increasing) to 2^-32 of the range: below float32
         m = 0.5 * (a + c)
         low = f(m) < target
         a, c = np.where(low, m, a), np.where(low, c, m)
@@ -182,7 +182,7 @@ def interpolate(rays: SampleRays, at: Inscatter, value: mi.Float, rates, corners
     base = rays.index * blocks
     for b in range(blocks):
         dr.scatter(packed, mi.Array4f(*fields[4 * b:4 * b + 4]), base + b)
-    floor = opaque(VALUE_FLOOR * float(dr.max(value)[0]) if n else 0.0)
+    floor = dr.max(value) * VALUE_FLOOR if n else mi.Float(0.0)   # on the device: no wait
     out = [dr.zeros(mi.Float, dr.width(beta)) for _ in range(nb)]
     unfinished, most = mi.Bool(False), mi.UInt32(0)
     corners, spacing = corners

@@ -193,18 +193,17 @@ def _ray_slices(slices, alpha):
     return slices.index(c), slices.index(c + 1)
 
 
-def _slice_gamma_limit(slices, alpha, gamma_max, gamma_range: float):
-    """(per-slice largest gamma_max of the rays that read the slice, either of the two around a
-    ray; fraction of ``[0, gamma_range]`` beyond it). One scatter: the maximum over the rays
-    whose first slice it is, or the slice before (a ray's second slice is the next one, or its
-    first at the clamped ends)."""
+def _slice_gamma_limit(slices, alpha, gamma_max):
+    """Per slice, the largest gamma_max of the rays that read the slice, either of the two
+    around a ray. One scatter: the maximum over the rays whose first slice it is, or the slice
+    before (a ray's second slice is the next one, or its first at the clamped ends)."""
     first = dr.zeros(mi.Float, slices.count)
     dr.scatter_reduce(dr.ReduceOp.Max, first, gamma_max, _ray_slices(slices, alpha)[0],
                       mode=dr.ReduceMode.Direct)   # atomics per lane: faster than Local here
     i = dr.arange(mi.Int32, slices.count)
     limit = dr.maximum(first, dr.gather(mi.Float, first, slices.index(i - 1)))
     dr.eval(limit)
-    return limit, 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1.0)))
+    return limit
 
 
 def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
@@ -282,16 +281,18 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             skipped["shadow_map"] = "rectification='trace' traces the rectified light rays"
         rect = tree = limit = None
         if skips and source is setup.scene:
-            limit, untraced = _slice_gamma_limit(slices, alpha, gamma_max, gamma_range)
-            if untraced > 0:
-                skipped["rectified rays"] = (f"{untraced:.1%} not traced: beyond every visible "
-                                             "point of their slice")
+            limit = _slice_gamma_limit(slices, alpha, gamma_max)
         if point_free:
             skipped["minmax"] = "no occluder and a point light: every ray is lit"
         else:
             step = settings.rectify_step if skips else 1
             rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit, step)
             clock.lap("rectify", rect.B)
+            if limit is not None:     # read once the stage is done: the message needs no wait
+                untraced = 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1)))
+                if untraced > 0:
+                    skipped["rectified rays"] = (f"{untraced:.1%} not traced: beyond every "
+                                                 "visible point of their slice")
             if step > 1 and source is setup.scene:
                 skipped["light rays"] = (
                     f"{rect.traced} of {rect.n_slices * rect.n_gamma} traced: one in "
@@ -358,13 +359,14 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                                         beta, alpha, gamma_min, gamma_max,
                                         settings.sample_tolerance, beta_min)
                 per_ray["sampled"] = ins.sampled
-                skipped["per-ray integration"] = (
-                    f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
-                    f"{ins.samples} epipolar samples ({settings.sample_spacing:g} pixels apart)")
         if ins is None:
             ins = integrate_rays(beta, alpha, gamma_min, gamma_max)
         inscatter = ins.radiance
         clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
+        if ins.sampled is not None:
+            skipped["per-ray integration"] = (
+                f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
+                f"{ins.samples} epipolar samples ({settings.sample_spacing:g} pixels apart)")
         if ins.closed_form:
             skipped["tree walk"] = (f"{ins.closed_form} of {dr.width(beta)} rays: their slices are "
                                     "uniformly lit or shadowed (closed form)")
