@@ -15,7 +15,7 @@ from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
-from .lowrank import build_tables
+from .lowrank import BLAS, build_tables
 from .minmax import build_tree, corrupt_slices
 from .radiance import WALKERS, inscatter_at_light, integrate
 from .rectify import COARSE, rectify
@@ -206,6 +206,7 @@ def _slice_gamma_limit(slices, alpha, gamma_max):
     return limit
 
 
+@BLAS.wrap(limits=1, user_api="blas")   # BLAS threads spin after small products, on Dr.Jit's cores
 def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
     """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm.
 
