@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 
 import drjit as dr
@@ -89,12 +90,32 @@ class Settings:
         need(self.validate in VALIDATE, "validate", f"supported: {', '.join(VALIDATE)}")
 
 
+class Stages(Mapping):
+    """``Result.stages``: numpy tensors by name, each made from its Dr.Jit array when first
+    read (a caller that wants the image alone does not copy the trees)."""
+
+    def __init__(self, items: dict):
+        self._items = items      # name -> numpy array, or a function that makes it
+
+    def __getitem__(self, name):
+        value = self._items[name]
+        if callable(value):
+            value = self._items[name] = value()
+        return value
+
+    def __iter__(self):
+        return iter(self._items)
+
+    def __len__(self):
+        return len(self._items)
+
+
 @dataclass
 class Result:
     """What ``render`` returns.
 
     ``image``, ``inscatter``, ``surface``: numpy HxWx3 float32 linear radiance.
-    ``stages``: numpy tensors of every stage. Per camera ray (HxW, or HxWxN for N subpixel
+    ``stages``: numpy tensors of every stage (``Stages``: each converted when first read). Per camera ray (HxW, or HxWxN for N subpixel
     rays; x3 for colours): depth, surface, beta, alpha, gamma_min, gamma_max, slice,
     intervals (lit runs), iterations (tree nodes visited), unfinished, corrupt (read a slice
     with invalid data, ``minmax.corrupt_slices``; unless ``Settings.validate="off"``). Per slice:
@@ -108,7 +129,7 @@ class Result:
     image: np.ndarray
     inscatter: np.ndarray
     surface: np.ndarray
-    stages: dict = field(default_factory=dict)
+    stages: Mapping = field(default_factory=dict)
     parts: dict = field(default_factory=dict)
     timings: dict = field(default_factory=dict)
     settings: dict = field(default_factory=dict)
@@ -167,7 +188,9 @@ def _per_ray(values, cam, n) -> np.ndarray:
 
 
 def _pixels(values, cam, n) -> np.ndarray:
-    """Average n x n subpixel rays into an HxW(x3) numpy image."""
+    """Average n x n subpixel rays into an HxW(x3) numpy image (float32)."""
+    if n == 1:                          # one ray per pixel: its value
+        return _per_ray(values, cam, 1).astype(np.float32)
     a = np.asarray(values, dtype=np.float64)
     a = a.T if a.ndim == 2 else a
     return a.reshape(cam.height, cam.width, n * n, *a.shape[1:]).mean(axis=2).astype(np.float32)
@@ -275,7 +298,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                 if hit:
                     skipped["shadow_map"] = "reused from the frame cache (same light and geometry)"
             clock.lap("shadow_map", smap.distance)
-            stages["shadow_map"] = np.asarray(smap.distance).reshape(-1, smap.res, smap.res)
+            stages["shadow_map"] = lambda: np.asarray(smap.distance).reshape(-1, smap.res,
+                                                                            smap.res)
             parts["shadow_map"] = source = smap
         else:
             source = setup.scene
@@ -379,11 +403,11 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                       singular_values=tables.singular_values)
         if rect is not None:
             S = slices.count
-            stages.update(rectified=np.asarray(rect.B).reshape(S, n_gamma),
-                          minmax_min=np.asarray(tree.nodes)[0::2].reshape(S, 2 * n_gamma),
-                          minmax_max=np.asarray(tree.nodes)[1::2].reshape(S, 2 * n_gamma))
+            nodes = lambda: np.asarray(tree.nodes).reshape(S, 2 * n_gamma, 2)   # noqa: E731
+            stages.update(rectified=lambda: np.asarray(rect.B).reshape(S, n_gamma),
+                          minmax_min=lambda: nodes()[:, :, 0], minmax_max=lambda: nodes()[:, :, 1])
             if rect.weight is not None:
-                stages["spot_weight"] = np.asarray(rect.weight).reshape(S, n_gamma)
+                stages["spot_weight"] = lambda: np.asarray(rect.weight).reshape(S, n_gamma)
         parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree, lowrank=tables,
                      inscatter=ins)
     if med is not None:
@@ -393,9 +417,9 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         # 0 * inf would be NaN where the attenuated in-scatter underflowed to 0.
         inscatter = dr.select(inscatter > 0, dr.exp(dr.log(inscatter) + vec3(
             med.sigma_t, mi.Color3f) * rays.start), 0.0)
-    stages.update({k: _per_ray(v, cam, n) for k, v in per_ray.items()})
+    stages.update({k: (lambda v=v: _per_ray(v, cam, n)) for k, v in per_ray.items()})
     surface = _pixels(rays.surface, cam, n)
     ins_img = _pixels(inscatter, cam, n)
     clock.timings["total"] = sum(clock.timings.values())
-    return Result(surface + ins_img, ins_img, surface, stages, parts, clock.timings,
+    return Result(surface + ins_img, ins_img, surface, Stages(stages), parts, clock.timings,
                   asdict(settings), skipped, warnings)
