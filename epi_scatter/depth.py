@@ -8,6 +8,7 @@ hit-light distance, ``w`` the spot weight, ``V`` exact visibility (``scene.ray_t
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import drjit as dr
@@ -67,42 +68,95 @@ def _shade(setup: SceneSetup, ray):
     return hit, si.t, surface
 
 
-SURFACE_REFINE_TOL = 0.02   # sub-sample range, relative to the pixel, above which it is refined
+REFINE_TOL = 0.02   # sub-sample range, relative to the pixel, above which a pixel is refined
 
 
-def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int):
-    """Surface term of n x n sub-pixel rays, with the pixels whose sub-samples differ by more
-    than ``SURFACE_REFINE_TOL`` times their mean (floor: 1e-3 of the image's 99th percentile),
-    and their 8 neighbours, recomputed as the mean of a ``refine x refine`` grid inside each
-    sub-pixel cell (an edge through the pixel). Returns (surface, number of refined pixels)."""
-    cam, n, m = setup.camera, subpixels, refine
-    W, H = cam.width, cam.height
-    s = np.asarray(surface, np.float64).T.reshape(H, W, n * n, 3)
-    lum = s.mean(axis=3)
+def edge_pixels(values: np.ndarray):
+    """(py, px) of the pixels whose n x n sub-samples (``values``: H x W x n^2 x 3) differ by
+    more than ``REFINE_TOL`` times their mean (floor: 1e-3 of the image's 99th percentile),
+    and of their 8 neighbours: an edge runs through them."""
+    H, W = values.shape[:2]
+    lum = values.mean(axis=3)
     mean = lum.mean(axis=2)
     floor = 1e-3 * float(np.percentile(mean, 99))
-    flag = (lum.max(axis=2) - lum.min(axis=2)) > SURFACE_REFINE_TOL * np.maximum(mean, floor)
+    flag = (lum.max(axis=2) - lum.min(axis=2)) > REFINE_TOL * np.maximum(mean, floor)
     grown = flag.copy()
     for dy in (-1, 0, 1):
         for dx in (-1, 0, 1):
             grown[max(dy, 0):H + min(dy, 0), max(dx, 0):W + min(dx, 0)] |= \
                 flag[max(-dy, 0):H + min(-dy, 0), max(-dx, 0):W + min(-dx, 0)]
-    py, px = np.nonzero(grown)
-    if py.size == 0:
-        return surface, 0
+    return np.nonzero(grown)
+
+
+def nonplanar_pixels(values: np.ndarray):
+    """(py, px) of the pixels whose n x n sub-samples (``values``: H x W x n^2 x 3, the cell
+    centres) the grid average may integrate badly, judged as the antialiased oracle does: the
+    luminance leaves its least-squares plane over the pixel (which the average integrates
+    exactly) by more than ``REFINE_TOL`` times the pixel's value (floor: 1e-3 of the image's
+    99th percentile), or neither of two 4-neighbours' planes, extrapolated by one pixel,
+    predicts the other (an edge between their sub-samples)."""
+    k = values.shape[2]
+    n = math.isqrt(k)
+    lum = values.mean(axis=3)
+    j = np.arange(k)
+    X = np.column_stack([np.ones(k), (j % n + 0.5) / n - 0.5, (j // n + 0.5) / n - 0.5])
+    plane = lum @ np.linalg.pinv(X).T                  # per pixel: mean, x and y slopes
+    mean = plane[..., 0]
+    thr = REFINE_TOL * np.maximum(mean, 1e-3 * float(np.percentile(mean, 99)))
+    flag = np.abs(lum - plane @ X.T).max(axis=2) > thr
+    for axis in (1, 0):                                # x neighbours, then y neighbours
+        lo = (slice(None), slice(None, -1)) if axis else (slice(None, -1), slice(None))
+        hi = (slice(None), slice(1, None)) if axis else (slice(1, None), slice(None))
+        slope, t = plane[..., 2 - axis], np.maximum(thr[lo], thr[hi])
+        bad = ((np.abs(mean[hi] - mean[lo] - slope[lo]) > t)
+               & (np.abs(mean[lo] - mean[hi] + slope[hi]) > t))
+        flag[lo] |= bad
+        flag[hi] |= bad
+    return np.nonzero(flag)
+
+
+def fine_rays(setup: SceneSetup, py, px, subpixels: int, refine: int):
+    """Camera rays of a ``refine x refine`` grid of cell centres inside each of the n x n
+    sub-pixel cells of the pixels (py, px): per pixel, per cell, per fine position."""
+    cam, n, m = setup.camera, subpixels, refine
     k = np.arange(n * n * m * m)
     sub, fine = k // (m * m), k % (m * m)
     ox = ((sub % n) + ((fine % m) + 0.5) / m) / n
     oy = ((sub // n) + ((fine // m) + 0.5) / m) / n
-    x = (px[:, None] + ox[None, :]).ravel() / W
-    y = (py[:, None] + oy[None, :]).ravel() / H
-    ray, _ = setup.scene.sensors()[0].sample_ray(
+    x = (px[:, None] + ox[None, :]).ravel() / cam.width
+    y = (py[:, None] + oy[None, :]).ravel() / cam.height
+    return setup.scene.sensors()[0].sample_ray(
         0.0, 0.0, mi.Point2f(mi.Float(x.astype(np.float32)), mi.Float(y.astype(np.float32))),
-        mi.Point2f(0.5))
-    fine_surface = np.asarray(_shade(setup, ray)[2], np.float64).T.reshape(py.size, n * n, m * m, 3)
-    s[py, px] = fine_surface.mean(axis=2)
+        mi.Point2f(0.5))[0]
+
+
+def cell_means(values, count: int, refine: int) -> np.ndarray:
+    """Per sub-pixel cell, the mean of its ``refine x refine`` fine values (``fine_rays`` order,
+    Dr.Jit colours): numpy (count, n^2, 3) float64 for ``count`` pixels."""
+    a = np.asarray(values, np.float64).T
+    return a.reshape(count, -1, refine * refine, 3).mean(axis=2)
+
+
+def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int):
+    """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed as the mean
+    of a ``refine x refine`` grid inside each sub-pixel cell. Returns (surface, number of
+    refined pixels)."""
+    cam, n = setup.camera, subpixels
+    s = np.asarray(surface, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
+    py, px = edge_pixels(s)
+    if py.size == 0:
+        return surface, 0
+    s[py, px] = cell_means(_shade(setup, fine_rays(setup, py, px, n, refine))[2], py.size,
+                           refine)
     flat = s.reshape(-1, 3).astype(np.float32)
     return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
+
+
+def ray_extent(setup: SceneSetup, ray, hit, t):
+    """(start, depth) of camera rays: distances from the camera to the ray origin (the near
+    clip) and to the first hit (or the far clip)."""
+    start = dr.norm(ray.o - vec3(setup.camera.origin, mi.Point3f))
+    return start, start + dr.select(hit, t, ray.maxt)
 
 
 def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1) -> CameraRays:
@@ -114,8 +168,7 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1)
     ray, _ = sensor.sample_ray(0.0, 0.0, pixel_samples(cam.width, cam.height, subpixels),
                                mi.Point2f(0.5))
     hit, t, surface = _shade(setup, ray)
-    start = dr.norm(ray.o - vec3(cam.origin, mi.Point3f))
-    depth = start + dr.select(hit, t, ray.maxt)
+    start, depth = ray_extent(setup, ray, hit, t)
     refined = 0
     if subpixels > 1 and surface_refine > 1:
         dr.eval(surface)

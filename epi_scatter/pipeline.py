@@ -3,6 +3,7 @@ min-max trees -> low-rank tables -> epipolar samples -> radiance). Each stage li
 module."""
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import Mapping
@@ -12,7 +13,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .depth import trace_camera
+from .depth import cell_means, fine_rays, nonplanar_pixels, ray_extent, trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
@@ -48,6 +49,7 @@ class Settings:
     resolve_edges: bool = True         # linear: trace a ray's own light rays where slices disagree
     subpixels: int = 1                 # n x n camera rays per pixel (1: pixel centres)
     surface_refine: int = 4            # subpixels > 1: m x m surface samples per cell at edges
+    inscatter_refine: int = 4          # subpixels > 1: m x m in-scatter rays per cell at edges
     traversal: str = "tree"            # "tree": min-max trees; "scan": every leaf (ablation)
     sample_spacing: float = 11.0       # pixels between epipolar samples along a slice (0: off)
     sample_tolerance: float = 0.15     # interpolate where misplaced gamma <= this x lit length
@@ -81,8 +83,9 @@ class Settings:
              f"supported: {', '.join(SLICE_INTERPOLATION)}")
         need(isinstance(self.subpixels, int) and self.subpixels >= 1, "subpixels",
              "must be an integer >= 1")
-        need(isinstance(self.surface_refine, int) and self.surface_refine >= 1, "surface_refine",
-             "must be an integer >= 1")
+        for name in ("surface_refine", "inscatter_refine"):
+            need(isinstance(getattr(self, name), int) and getattr(self, name) >= 1, name,
+                 "must be an integer >= 1")
         need(self.traversal in WALKERS, "traversal", f"supported: {', '.join(WALKERS)}")
         need(self.sample_spacing >= 0, "sample_spacing", "must be >= 0 pixels (0: off)")
         need(self.sample_tolerance >= 0, "sample_tolerance", "must be >= 0")
@@ -196,6 +199,35 @@ def _pixels(values, cam, n) -> np.ndarray:
     return a.reshape(cam.height, cam.width, n * n, *a.shape[1:]).mean(axis=2).astype(np.float32)
 
 
+def _near_clip(inscatter, start, medium):
+    """Mitsuba's camera rays start at the near clip (``start`` from the camera): the medium in
+    front of it neither scatters (gamma_min) nor attenuates, as in volpath, so the in-scatter
+    is multiplied by ``exp(sigma_t start)``. In log space: that factor overflows float32
+    beyond 88 optical depths, and 0 * inf would be NaN where the in-scatter underflowed."""
+    return dr.select(inscatter > 0, dr.exp(dr.log(inscatter) + vec3(
+        medium.sigma_t, mi.Color3f) * start), 0.0)
+
+
+def _refine_inscatter(setup: SceneSetup, inscatter, n: int, m: int, inscatter_of, medium):
+    """In-scatter of n x n sub-pixel rays with its ``depth.nonplanar_pixels`` recomputed as
+    the mean of an m x m grid of rays inside each sub-pixel cell (the pixel average where a
+    shaft or depth edge runs through the pixel, as the antialiased oracle refines it).
+    ``inscatter_of(direction, start, depth)``: the in-scatter of camera rays. Returns
+    (in-scatter, number of refined pixels)."""
+    cam = setup.camera
+    s = np.asarray(inscatter, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
+    py, px = nonplanar_pixels(s)
+    if py.size == 0:
+        return inscatter, 0
+    ray = fine_rays(setup, py, px, n, m)
+    pi = setup.scene.ray_intersect_preliminary(ray, coherent=True)
+    start, depth = ray_extent(setup, ray, pi.is_valid(), pi.t)
+    s[py, px] = cell_means(_near_clip(inscatter_of(ray.d, start, depth), start, medium),
+                           py.size, m)
+    flat = s.reshape(-1, 3).astype(np.float32)
+    return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
+
+
 def _light_key(light) -> tuple:
     return (light.kind, *np.round(np.asarray(light.position, float), 9), *(
         () if light.kind == "point" else (*np.round(light.axis, 9), light.cutoff, light.beam_width)))
@@ -243,7 +275,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     n = settings.subpixels
     per_ray = {"depth": rays.depth, "surface": rays.surface}
     stages, parts, skipped, warnings = {}, {"rays": rays}, {}, {}
-    inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
+    inscatter, inscatter_of = dr.zeros(mi.Color3f, dr.width(rays.depth)), None
     frame = make_frame(cam.origin, light.position)
     sensor = mi.traverse(setup.scene.sensors()[0])
     near, far = float(sensor["near_clip"]), float(sensor["far_clip"])
@@ -253,7 +285,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         skipped["inscatter"] = ("the scene has no medium" if med is None
                                 else "the medium does not scatter (sigma_s = 0)")
     elif frame.D <= AT_LIGHT * near:
-        inscatter = inscatter_at_light(light, med, rays.direction, rays.start, rays.depth)
+        inscatter_of = functools.partial(inscatter_at_light, light, med)
+        inscatter = inscatter_of(rays.direction, rays.start, rays.depth)
         clock.lap("radiance", inscatter)
         skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
                                       f"{AT_LIGHT} x near clip): integrated along each view ray")
@@ -360,17 +393,26 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             skipped["rank"] = f"ranks {tables.ranks} of {settings.rank} (table_tolerance {tol:g})"
         clock.lap("lowrank")
         # A ray exactly through the light has an infinite halo 1/sin(beta). Pixel-centre rays
-        # are point samples: exact down to 1e-6 rad. Supersampled rays estimate the pixel
-        # average: within half a cell radius p of the light, 1/beta takes its cell average 2/p.
-        beta_min = (0.25 * math.radians(cam.fov_x) / cam.width / settings.subpixels
-                    if settings.subpixels > 1 else 1e-6)
+        # are point samples: exact down to 1e-6 rad. Supersampled rays (k x k cells a pixel)
+        # estimate the cell average: within half a cell radius p of the light, 1/beta takes its
+        # cell average 2/p.
+        def halo_floor(k):
+            return 0.25 * math.radians(cam.fov_x) / cam.width / k if k > 1 else 1e-6
+        beta_min = halo_floor(settings.subpixels)
 
-        def integrate_rays(b, a, g0, g1, interpolate=settings.slice_interpolation == "linear"):
+        def integrate_rays(b, a, g0, g1, interpolate=settings.slice_interpolation == "linear",
+                           beta_min=beta_min):
             return integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
                              b, a, g0, g1, interpolate,
                              setup.scene if settings.resolve_edges and occluders else None, light,
                              beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
                              traversal=settings.traversal)
+
+        def inscatter_of(direction, start, depth):      # the rays of refined cells: finer
+            b, a = view_angles(frame, direction)
+            return integrate_rays(b, a, gamma_at(b, start, frame.D), gamma_at(b, depth, frame.D),
+                                  beta_min=halo_floor(settings.subpixels
+                                                      * settings.inscatter_refine)).radiance
         ins = None
         if skips and settings.sample_spacing > 0 and tree is not None:
             grid = sample_grid(slices, cam, settings.sample_spacing)
@@ -411,12 +453,11 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree, lowrank=tables,
                      inscatter=ins)
     if med is not None:
-        # Mitsuba's camera rays start at the near clip (``rays.start`` from the camera): the
-        # medium in front of it neither scatters (gamma_min) nor attenuates, as in volpath.
-        # In log space: exp(sigma_t start) overflows float32 beyond 88 optical depths, and
-        # 0 * inf would be NaN where the attenuated in-scatter underflowed to 0.
-        inscatter = dr.select(inscatter > 0, dr.exp(dr.log(inscatter) + vec3(
-            med.sigma_t, mi.Color3f) * rays.start), 0.0)
+        inscatter = _near_clip(inscatter, rays.start, med)
+    if n > 1 and settings.inscatter_refine > 1 and inscatter_of is not None:
+        inscatter, parts["inscatter_refined"] = _refine_inscatter(
+            setup, inscatter, n, settings.inscatter_refine, inscatter_of, med)
+        clock.lap("refine", inscatter)
     stages.update({k: (lambda v=v: _per_ray(v, cam, n)) for k, v in per_ray.items()})
     surface = _pixels(rays.surface, cam, n)
     ins_img = _pixels(inscatter, cam, n)

@@ -235,14 +235,29 @@ def test_linear_slices_across_the_seam(scene_path, n):
 
 def test_subpixels_equal_box_filtered_double_resolution(scene_path):
     """2 x 2 sub-pixel rays at 16 x 16 are exactly the pixel centres of 32 x 32, box filtered
-    (without the surface refinement at edges, which samples finer than 32 x 32)."""
+    (without the refinement of the surface and in-scatter at edges, which sample finer)."""
     s = Settings(slices=200, gamma_samples=256, sample_spacing=0)   # the same rays: per ray
     sub = render(load_scene(scene_path("shafts_point"), res=16),
-                 dataclasses.replace(s, subpixels=2, surface_refine=1))
+                 dataclasses.replace(s, subpixels=2, surface_refine=1, inscatter_refine=1))
     full = render(load_scene(scene_path("shafts_point"), res=32), s)
     assert sub.image.shape == (16, 16, 3) and sub.stages["depth"].shape == (16, 16, 4)
     box = full.image.reshape(16, 2, 16, 2, 3).mean(axis=(1, 3))
     np.testing.assert_allclose(sub.image, box, rtol=1e-4, atol=1e-6 * box.max())
+
+
+def test_inscatter_refinement_is_the_finer_grid(scene_path):
+    """2 x 2 sub-pixel rays refined 4 x 4 at edges: a refined pixel's in-scatter is the mean of
+    the 8 x 8 grid (the rays of subpixels=8), any other keeps its 2 x 2 mean."""
+    setup = load_scene(scene_path("shafts_point"), res=64)
+    s = Settings(slices=200, gamma_samples=256, sample_spacing=0, surface_refine=1)
+    ref = render(setup, dataclasses.replace(s, subpixels=2, inscatter_refine=4))
+    coarse, fine = (render(setup, dataclasses.replace(s, subpixels=k, inscatter_refine=1))
+                    for k in (2, 8))
+    tol = dict(rtol=1e-4, atol=1e-6 * fine.inscatter.max())
+    changed = ~np.all(np.isclose(ref.inscatter, coarse.inscatter, **tol), axis=2)
+    assert 20 <= changed.sum() <= ref.parts["inscatter_refined"] < changed.size / 2
+    np.testing.assert_allclose(ref.inscatter[changed], fine.inscatter[changed], **tol)
+    assert "inscatter_refined" not in coarse.parts
 
 
 def test_resample_mode(small_setup):
