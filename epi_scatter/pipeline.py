@@ -36,7 +36,7 @@ VALIDATE = ("map", "trees", "off")   # rectified map only (cheap), also the tree
 class Settings:
     """Algorithm settings. Defaults give the accuracy the project promises (README)."""
     slices: int | None = None          # epipolar slices over the screen's alpha range (None: auto)
-    slice_spacing: float = 1.25        # auto slices: largest distance between slices, pixels
+    slice_spacing: float = 2.0         # auto slices: largest distance between slices, pixels
     gamma_samples: int = 1024          # rectified samples per slice (power of two: tree leaves)
     rectification: str = "trace"       # "trace" the light rays, or "resample" a shadow map
     rectify_step: int = 4              # trace: every k-th light ray traced, the others from chords

@@ -121,8 +121,9 @@ def test_tolerance_zero_integrates_every_ray(shafts):
 
 def test_sampled_close_to_per_ray(shafts):
     """Default settings: in-scatter within 0.1 % of the per-ray render (max over pixels,
-    relative to the maximum; measured 0.045 %), relMSE (99th percentile scale) below 1e-7
-    (measured 6.7e-8; 3.3e-8 with the samples 8 pixels apart and tolerance 0.1, 1.8e-8 with
+    relative to the maximum; measured 0.038 %), relMSE (99th percentile scale) below 1e-7
+    (measured 6.5e-8; 6.7e-8 with slices 1.25 pixels apart, 3.3e-8 with them and the
+    samples 8 pixels apart at tolerance 0.1, 1.8e-8 with
     the samples' partner-slice walk and 1-pixel even slices, 9.8e-8 with the samples on every
     other slice where two slices are within 1.25 pixels)."""
     setup, r = shafts
@@ -165,9 +166,9 @@ def test_depth_edges_stay_close_to_per_ray():
 
 
 def test_skips_off_spacing_zero_and_small_images_integrate_every_ray(shafts):
-    """Also where the samples would be more than SAMPLE_SHARE of the rays (48 x 48: 86 %)."""
+    """Also where the samples would be more than SAMPLE_SHARE of the rays (32 x 32: 68 %)."""
     setup, _ = shafts
-    small = load_scene(scene_path("shafts_point"), res=48)
+    small = load_scene(scene_path("shafts_point"), res=32)
     for st, s in ((setup, Settings(skips=False)), (setup, Settings(sample_spacing=0)),
                   (small, Settings())):
         r = render(st, s)
