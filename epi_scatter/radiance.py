@@ -126,38 +126,45 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
                   run_length, beta, alpha, gamma_min, gamma_max, scene, light):
     """Per ray, the change of the traversal's sums when every leaf of the runs
     ``[run_start, run_start + run_length)`` (where the blended slices disagree) takes the
-    visibility of the ray's own light ray at the leaf centre (traced) instead of the blend:
-    ``sum_leaves delta (G(u_hi) - G(u_lo))``, ``delta = w_exact - w_blend``. Along leaves that
-    touch, the terms telescope: the loop records ``(gamma, coeff)`` only where delta changes
-    or a chain of touching leaves starts or ends (at most 2 per leaf), ``fold_records`` sums
-    them."""
+    visibility of the ray's own light ray at the leaf centre instead of the blend:
+    ``sum_leaves delta (G(u_hi) - G(u_lo))``, ``delta = w_exact - w_blend``.
+
+    One iteration per traced leaf: the light rays of every other leaf of a run (offsets 0, 2,
+    4, ..., and its last leaf) are traced; the leaf between two traced ones takes their
+    visibility where they agree, else its own ray is traced too (a shadow narrower than a
+    leaf between two lit ones is missed, as ``rectify``'s chords may miss one). Along leaves
+    that touch, the terms telescope: the loop records ``(gamma, coeff)`` only where delta
+    changes or a chain of touching leaves starts or ends (at most 2 per leaf),
+    ``fold_records`` sums them."""
     dg, n, N = opaque(rect.dgamma), rect.n_gamma, dr.width(beta)
-    total = sum(run_length, mi.UInt32(0))
-    base = dr.prefix_sum(2 * total)
-    size = int(dr.sum(2 * total)[0]) if N else 0
+    points = [dr.select(length > 0, (length + 2) // 2, 0) for length in run_length]
+    total, leaves = sum(points, mi.UInt32(0)), sum(run_length, mi.UInt32(0))
+    base = dr.prefix_sum(2 * leaves)
+    size = int(dr.sum(2 * leaves)[0]) if N else 0
     records = [dr.empty(mi.Float, max(size, 1)) for _ in range(2)]
 
-    def cond(t, count, d_prev, hi_prev):
-        return t < total
+    def visible(leaf, active):
+        """The ray's own light ray at the centre of ``leaf``: whether it is lit, its weight."""
+        g = (mi.Float(leaf) + 0.5) * dg
+        d = light_direction(frame, alpha, g)
+        lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), g)
+        return lit, spot_weight(light, d)
 
-    def body(t, count, d_prev, hi_prev):
-        leaf, first = mi.UInt32(0), mi.UInt32(0)
-        for start, length in zip(run_start, run_length):
-            here = (t >= first) & (t < first + length)
-            leaf = dr.select(here, start + (t - first), leaf)
-            first += length
+    def span(leaf):
         glo = dr.maximum(mi.Float(leaf) * dg, gamma_min)
         ghi = dr.minimum(mi.Float(leaf + 1) * dg, gamma_max)
-        active = ghi > glo
+        return glo, ghi, ghi > glo
+
+    def leaf_delta(leaf, lit, w, active):
+        """``w_exact - w_blend`` at ``leaf``."""
         blend = mi.Float(0.0)
         for i, weight in picks:
             b = dr.gather(mi.Float, rect.B, i * n + leaf, active)
             lw = dr.gather(mi.Float, rect.weight, i * n + leaf, active) if rect.weight is not None else 1.0
             blend += dr.select(b > beta, weight * lw, 0.0)
-        g = (mi.Float(leaf) + 0.5) * dg
-        d = light_direction(frame, alpha, g)
-        lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), g)
-        delta = dr.select(lit, spot_weight(light, d), 0.0) - blend
+        return dr.select(lit, w, 0.0) - blend
+
+    def emit(glo, ghi, active, delta, count, d_prev, hi_prev):
         touch = glo == hi_prev
         close = active & ~touch & (d_prev != 0)          # the previous chain ends at hi_prev
         record(records, base + count, hi_prev, d_prev, close)
@@ -166,11 +173,36 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
         opened = active & (coeff != 0)
         record(records, base + count, glo, coeff, opened)
         count += mi.UInt32(opened)
-        return (t + 1, count, dr.select(active, delta, d_prev), dr.select(active, ghi, hi_prev))
+        return count, dr.select(active, delta, d_prev), dr.select(active, ghi, hi_prev)
 
-    zero = dr.zeros(mi.Float, N)
-    state = (dr.zeros(mi.UInt32, N), dr.zeros(mi.UInt32, N), zero, mi.Float(zero))
-    _, count, d_prev, hi_prev = dr.while_loop(state, cond, body, label="correct_edges")
+    def cond(t, count, d_prev, hi_prev, lit_prev, known):
+        return t < total
+
+    def body(t, count, d_prev, hi_prev, lit_prev, known):
+        k, start, length, first = mi.UInt32(0), mi.UInt32(0), mi.UInt32(0), mi.UInt32(0)
+        for s, r, p in zip(run_start, run_length, points):
+            here = (t >= first) & (t < first + p)
+            k = dr.select(here, t - first, k)
+            start, length = dr.select(here, s, start), dr.select(here, r, length)
+            first += p
+        x = dr.minimum(2 * k, length - 1)                # offset of the traced leaf
+        glo, ghi, active = span(start + x)
+        lit, w = visible(start + x, active)
+        mid = (k > 0) & (x == 2 * k)                     # a leaf between it and the last one
+        m_glo, m_ghi, m_active = span(start + x - 1)
+        m_active &= mid
+        guess = known & (lit_prev == lit) & active
+        m_lit, m_w = visible(start + x - 1, m_active & ~guess)
+        m_lit = dr.select(guess, lit, m_lit)
+        state = (count, d_prev, hi_prev)
+        state = emit(m_glo, m_ghi, m_active, leaf_delta(start + x - 1, m_lit, m_w, m_active), *state)
+        state = emit(glo, ghi, active, leaf_delta(start + x, lit, w, active), *state)
+        return (t + 1, *state, lit, active)
+
+    zero, false = dr.zeros(mi.Float, N), dr.full(mi.Bool, False, N)
+    state = (dr.zeros(mi.UInt32, N), dr.zeros(mi.UInt32, N), zero, mi.Float(zero), false,
+             mi.Bool(false))
+    _, count, d_prev, hi_prev, *_ = dr.while_loop(state, cond, body, label="correct_edges")
     dr.eval(count, d_prev, hi_prev, records)
     accumulate = _accumulator(tables, beta)
     acc = fold_records(_zeros(tables.channels * tables.rank, N), accumulate, records, base, count,
