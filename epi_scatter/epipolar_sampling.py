@@ -86,8 +86,9 @@ def sample_grid(slices: Slices, camera, spacing: float) -> SampleGrid:
 
 def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     """The 4 samples around each ray and their bilinear weights: [(sample index, weight)],
-    those on the ray's first slice first; and the row spacing there (radians). Evaluated:
-    ``needed_samples`` and ``interpolate`` both read them."""
+    those on the ray's first slice first; and the row spacing there (radians). The first
+    row's index on each slice, the two fractions and the spacing are evaluated (``needed_samples``
+    and ``interpolate`` both read them); the weights and second rows are formed where read."""
     rows = opaque(grid.rows, mi.UInt32)             # the frame's row count (not a literal)
     x = dr.clip(grid.row(beta), 0.0, mi.Float(rows) - 1.0)
     j0 = mi.UInt32(dr.minimum(dr.floor(x), mi.Float(rows) - 2.0))
@@ -97,12 +98,10 @@ def ray_corners(grid: SampleGrid, slices: Slices, beta, alpha):
     s = slices.coordinate(alpha)
     i0 = dr.floor(s)
     fs = s - i0
-    out = []
-    for i, wi in ((i0, 1.0 - fs), (i0 + 1, fs)):      # the index clamps or wraps
-        row = slices.index(mi.Int32(i)) * rows + j0
-        out += [(row, wi * (1.0 - fb)), (row + 1, wi * fb)]
-    dr.eval(out, spacing)                   # one kernel (each later use would redo them)
-    return out, spacing
+    r0, r1 = (slices.index(mi.Int32(i)) * rows + j0 for i in (i0, i0 + 1))   # clamp or wrap
+    dr.eval(r0, r1, fs, fb, spacing)        # one kernel (each later use would redo them)
+    return [(r0, (1.0 - fs) * (1.0 - fb)), (r0 + 1, (1.0 - fs) * fb), (r1, fs * (1.0 - fb)),
+            (r1 + 1, fs * fb)], spacing
 
 
 def needed_samples(grid: SampleGrid, slices: Slices, corners) -> mi.UInt32:

@@ -263,9 +263,7 @@ def corrupt_slices(rect: Rectified, tree: MinMaxTree | None) -> mi.Bool:
     B = rect.B
     bad = dr.isnan(B) | (dr.isfinite(B) & ((B < 0) | (B > dr.pi)))
     bad |= (B == -dr.inf) & (True if rect.weight is None else rect.weight > 0)
-    flag = dr.zeros(mi.UInt32, S)
-    row = dr.arange(mi.UInt32, S * n) // n
-    dr.scatter_reduce(dr.ReduceOp.Add, flag, mi.UInt32(bad), row)
+    flag = dr.block_reduce(dr.ReduceOp.Max, mi.UInt32(bad), n)    # per slice (a row each)
     if tree is not None:
         idx = dr.arange(mi.UInt32, S * 2 * n)
         s, k = idx // (2 * n), idx % (2 * n)
@@ -282,5 +280,5 @@ def corrupt_slices(rect: Rectified, tree: MinMaxTree | None) -> mi.Bool:
         want_lo = dr.select(leaf, want_lo, dr.minimum(c0[0], c1[0]))
         want_hi = dr.select(leaf, want_hi, dr.maximum(c0[1], c1[1]))
         wrong = (k > 0) & ~((lo == want_lo) & (hi == want_hi))
-        dr.scatter_reduce(dr.ReduceOp.Add, flag, mi.UInt32(wrong), s)
+        flag = dr.maximum(flag, dr.block_reduce(dr.ReduceOp.Max, mi.UInt32(wrong), 2 * n))
     return flag > 0
