@@ -90,6 +90,13 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
         medium.sigma_s * light.intensity, mi.Color3f)
 
 
+def recurring(size: int) -> int:
+    """``size`` rounded up to a power of two, for an array that a kernel scatters to: the
+    kernel holds its target's size as a literal, and a size that recurs across frames lets a
+    new frame reuse the compiled kernel."""
+    return 1 << max(size - 1, 0).bit_length()
+
+
 UNIFORM_SHARE = 0.125   # skip_uniform: smallest share of uniform rays for the closed-form path
 RECORD_RUNS = 4   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
 WALKERS = {"tree": traverse, "scan": scan}   # Settings.traversal: min-max trees, or leaf scan
@@ -141,7 +148,7 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
     total, leaves = sum(points, mi.UInt32(0)), sum(run_length, mi.UInt32(0))
     base = dr.prefix_sum(2 * leaves)
     size = int(dr.sum(2 * leaves)[0]) if N else 0
-    records = [dr.empty(mi.Float, max(size, 1)) for _ in range(2)]
+    records = [dr.empty(mi.Float, recurring(size)) for _ in range(2)]
 
     def visible(leaf, active):
         """The ray's own light ray at the centre of ``leaf``: whether it is lit, its weight."""
@@ -298,10 +305,14 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                         for vs in (walk.run_start, walk.run_length)]
                 delta = correct_edges(frame, rect, tables, _picks(slices, sub[1], True), *runs,
                                       *sub, scene, light)
-                part[0] = tuple(mi.Float(a) for a in walk.acc)
-                dr.eval(delta)     # apart from the scatter (its target's size is a literal)
-                for a, da in zip(part[0], delta):
-                    dr.scatter_add(a, da, idx)
+                dr.eval(delta)     # apart from the scatters (their target's size is a literal)
+                W = dr.width(sb)
+                spread = [dr.zeros(mi.Float, recurring(W)) for _ in delta]
+                for d, da in zip(spread, delta):
+                    dr.scatter(d, da, idx)
+                dr.eval(spread)
+                at = dr.arange(mi.UInt32, W)
+                part[0] = tuple(a + dr.gather(mi.Float, d, at) for a, d in zip(walk.acc, spread))
         if todo is None:
             acc, intervals, iterations, unfinished, mixed, lit_length = part
         else:
