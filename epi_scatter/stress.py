@@ -214,7 +214,8 @@ def unshadowed_inscatter(case: Case, rays) -> np.ndarray:
     v = np.asarray(case.light) - (o[:, None, None, :] + t[..., None] * w[:, None, None, :])
     d = np.maximum(np.linalg.norm(v, axis=-1), 1e-300)
     cos_th = np.einsum("rpkc,rc->rpk", v, w) / d
-    with np.errstate(under="ignore", over="ignore"):
+    # a node on the light (a ray through it: a core pixel, which check_case leaves out) is inf
+    with np.errstate(under="ignore", over="ignore", divide="ignore"):
         f = hg_phase(cos_th, case.g) / d ** 2 * np.exp(-case.sigma_t * (t + d))
         total = np.sum(0.5 * (hi - lo) * wg * f, axis=(1, 2))
     return (case.sigma_t * case.albedo * 10.0 * total).reshape(case.height, case.width)
