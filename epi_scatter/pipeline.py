@@ -118,13 +118,13 @@ class Result:
     """What ``render`` returns.
 
     ``image``, ``inscatter``, ``surface``: numpy HxWx3 float32 linear radiance.
-    ``stages``: numpy tensors of every stage (``Stages``: each converted when first read). Per camera ray (HxW, or HxWxN for N subpixel
-    rays; x3 for colours): depth, surface, beta, alpha, gamma_min, gamma_max, slice,
-    intervals (lit runs), iterations (tree nodes visited), unfinished, corrupt (read a slice
-    with invalid data, ``minmax.corrupt_slices``; unless ``Settings.validate="off"``). Per slice:
-    rectified (S x n, radians), minmax_min / minmax_max (S x 2n heap), alphas (S), and
-    shadow_map (F x res x res) in resample mode. Tables: lowrank_A (C x r x n_beta),
-    lowrank_G (C x r x n_u), singular_values (C x K).
+    ``stages``: numpy tensors of every stage (``Stages``: each converted when first read).
+    Per camera ray (HxW, or HxWxN for N subpixel rays; x3 for colours): depth, surface, beta,
+    alpha, gamma_min, gamma_max, slice, intervals (lit runs), iterations (tree nodes visited),
+    unfinished, corrupt (read a slice with invalid data, ``minmax.corrupt_slices``; unless
+    ``Settings.validate="off"``). Per slice: rectified (S x n, radians), minmax_min /
+    minmax_max (S x 2n heap), alphas (S), and shadow_map (F x res x res) in resample mode.
+    Tables: lowrank_A (C x r x n_beta), lowrank_G (C x r x n_u), singular_values (C x K).
     ``parts``: the stages' own result objects (Slices, Rectified, MinMaxTree, LowRankTables,
     ...), to call single stages again. ``timings``: seconds per stage (Dr.Jit synchronised).
     ``skipped``: stages not run, with the reason. ``warnings``: what went wrong and where.
@@ -261,7 +261,7 @@ def _slice_gamma_limit(slices, alpha, gamma_max):
     return limit
 
 
-@BLAS.wrap(limits=1, user_api="blas")   # BLAS threads spin after small products, on Dr.Jit's cores
+@BLAS.wrap(limits=1, user_api="blas")   # BLAS's threads spin after small products, on our cores
 def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
     """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm.
 

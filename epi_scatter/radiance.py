@@ -202,7 +202,8 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
         m_lit, m_w = visible(start + x - 1, m_active & ~guess)
         m_lit = dr.select(guess, lit, m_lit)
         state = (count, d_prev, hi_prev)
-        state = emit(m_glo, m_ghi, m_active, leaf_delta(start + x - 1, m_lit, m_w, m_active), *state)
+        m_delta = leaf_delta(start + x - 1, m_lit, m_w, m_active)
+        state = emit(m_glo, m_ghi, m_active, m_delta, *state)
         state = emit(glo, ghi, active, leaf_delta(start + x, lit, w, active), *state)
         return (t + 1, *state, lit, active)
 
