@@ -130,26 +130,29 @@ def fine_rays(setup: SceneSetup, py, px, subpixels: int, refine: int):
         mi.Point2f(0.5))[0]
 
 
-def cell_means(values, count: int, refine: int) -> np.ndarray:
-    """Per sub-pixel cell, the mean of its ``refine x refine`` fine values (``fine_rays`` order,
-    Dr.Jit colours): numpy (count, n^2, 3) float64 for ``count`` pixels."""
-    a = np.asarray(values, np.float64).T
-    return a.reshape(count, -1, refine * refine, 3).mean(axis=2)
+def refine_cells(setup: SceneSetup, values: mi.Color3f, subpixels: int, refine: int, pick,
+                 fine_values):
+    """``values`` of n x n sub-pixel rays (Dr.Jit colours, pixel-major), with the pixels that
+    ``pick`` selects (from them as H x W x n^2 x 3; ``edge_pixels``, ``nonplanar_pixels``)
+    recomputed as the mean of a ``refine x refine`` grid inside each sub-pixel cell, whose
+    colours ``fine_values(rays)`` gives for their ``fine_rays``. Returns (values, number of
+    refined pixels)."""
+    cam, n, m = setup.camera, subpixels, refine
+    s = np.asarray(values, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
+    py, px = pick(s)
+    if py.size == 0:
+        return values, 0
+    fine = np.asarray(fine_values(fine_rays(setup, py, px, n, m)), np.float64).T
+    s[py, px] = fine.reshape(py.size, n * n, m * m, 3).mean(axis=2)
+    flat = s.reshape(-1, 3).astype(np.float32)
+    return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
 
 
 def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int):
-    """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed as the mean
-    of a ``refine x refine`` grid inside each sub-pixel cell. Returns (surface, number of
-    refined pixels)."""
-    cam, n = setup.camera, subpixels
-    s = np.asarray(surface, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
-    py, px = edge_pixels(s)
-    if py.size == 0:
-        return surface, 0
-    s[py, px] = cell_means(_shade(setup, fine_rays(setup, py, px, n, refine))[2], py.size,
-                           refine)
-    flat = s.reshape(-1, 3).astype(np.float32)
-    return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
+    """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed on a finer
+    grid (``refine_cells``). Returns (surface, number of refined pixels)."""
+    return refine_cells(setup, surface, subpixels, refine, edge_pixels,
+                        lambda ray: _shade(setup, ray)[2])
 
 
 def ray_extent(setup: SceneSetup, ray, hit, t):

@@ -13,7 +13,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .depth import cell_means, fine_rays, nonplanar_pixels, ray_extent, trace_camera
+from .depth import nonplanar_pixels, ray_extent, refine_cells, trace_camera
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
@@ -208,24 +208,13 @@ def _near_clip(inscatter, start, medium):
         medium.sigma_t, mi.Color3f) * start), 0.0)
 
 
-def _refine_inscatter(setup: SceneSetup, inscatter, n: int, m: int, inscatter_of, medium):
-    """In-scatter of n x n sub-pixel rays with its ``depth.nonplanar_pixels`` recomputed as
-    the mean of an m x m grid of rays inside each sub-pixel cell (the pixel average where a
-    shaft or depth edge runs through the pixel, as the antialiased oracle refines it).
-    ``inscatter_of(direction, start, depth)``: the in-scatter of camera rays. Returns
-    (in-scatter, number of refined pixels)."""
-    cam = setup.camera
-    s = np.asarray(inscatter, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
-    py, px = nonplanar_pixels(s)
-    if py.size == 0:
-        return inscatter, 0
-    ray = fine_rays(setup, py, px, n, m)
+def _fine_inscatter(setup: SceneSetup, ray, inscatter_of, medium):
+    """In-scatter of the camera rays ``ray`` (``refine_cells``' fine grid, where a shaft or
+    depth edge runs through a pixel, as the antialiased oracle refines it);
+    ``inscatter_of(direction, start, depth)``: the in-scatter of camera rays."""
     pi = setup.scene.ray_intersect_preliminary(ray, coherent=True)
     start, depth = ray_extent(setup, ray, pi.is_valid(), pi.t)
-    s[py, px] = cell_means(_near_clip(inscatter_of(ray.d, start, depth), start, medium),
-                           py.size, m)
-    flat = s.reshape(-1, 3).astype(np.float32)
-    return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
+    return _near_clip(inscatter_of(ray.d, start, depth), start, medium)
 
 
 def _light_key(light) -> tuple:
@@ -455,8 +444,9 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     if med is not None:
         inscatter = _near_clip(inscatter, rays.start, med)
     if n > 1 and settings.inscatter_refine > 1 and inscatter_of is not None:
-        inscatter, parts["inscatter_refined"] = _refine_inscatter(
-            setup, inscatter, n, settings.inscatter_refine, inscatter_of, med)
+        inscatter, parts["inscatter_refined"] = refine_cells(
+            setup, inscatter, n, settings.inscatter_refine, nonplanar_pixels,
+            lambda ray: _fine_inscatter(setup, ray, inscatter_of, med))
         clock.lap("refine", inscatter)
     stages.update({k: (lambda v=v: _per_ray(v, cam, n)) for k, v in per_ray.items()})
     surface = _pixels(rays.surface, cam, n)
