@@ -40,14 +40,14 @@ def phase_hg(cos_theta, g: float):
     return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
 
 
-def kernel_terms(beta, gamma, sigma_t_D, g: float) -> list:
+def kernel_terms(beta, gamma, sigma_t_D, g: float, sin_b=None) -> list:
     """Per channel ``sigma_t D`` (Dr.Jit, any float type): ``rho(theta) exp(-sigma_t D geo)``,
     ``theta = beta + gamma``, ``geo = (sin beta + sin gamma) / sin theta``; ``geo`` is +inf for
     points at infinity (``sin theta <= 0``, ``exp(...) = 0``: the limit 1 when ``sigma_t = 0``)
-    and 1 at beta = gamma = 0; ``sin beta`` is ``epipolar.sin_beta``."""
+    and 1 at beta = gamma = 0; ``sin beta`` is ``epipolar.sin_beta`` (``sin_b``, when given)."""
     theta = beta + gamma
     s = dr.sin(theta)
-    geo = dr.select(s > 0, (sin_beta(beta) + dr.sin(gamma)) / s,
+    geo = dr.select(s > 0, ((sin_beta(beta) if sin_b is None else sin_b) + dr.sin(gamma)) / s,
                     dr.select(theta < 1.0, 1.0, dr.inf))
     rho = phase_hg(dr.cos(theta), g)
     return [rho if st == 0 else rho * dr.exp(opaque(-st, type(geo)) * geo) for st in sigma_t_D]
@@ -75,11 +75,14 @@ def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int):
     shapes = ((kb, ku, 0.5), (fine, ku, 0.5), (kb, fine, 0.0))
     out, T = [], mi.Float64
     for nb, nu, at in shapes:
+        row = opaque(b_lo, T) + T(dr.arange(mi.UInt32, nb)) * opaque((b_hi - b_lo) / (nb - 1), T)
+        row = dr.minimum(row, math.pi - BETA_EPS)
+        row = (row, sin_beta(row))           # per beta row, read by its nu samples
+        dr.eval(row)
         i = dr.arange(mi.UInt32, nb * nu)
-        beta = opaque(b_lo, T) + T(i // nu) * opaque((b_hi - b_lo) / (nb - 1), T)
-        beta = dr.minimum(beta, math.pi - BETA_EPS)
+        beta, sin_b = (dr.gather(T, v, i // nu) for v in row)
         u = opaque(u_lo, T) + (T(i % nu) + at) * opaque((u_hi - u_lo) / (nu - 1 + 2 * at), T)
-        out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g))
+        out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g, sin_b))
     dr.eval(out)
     return tuple(np.array([np.asarray(v, np.float64).reshape(nb, nu) for v in k])
                  for k, (nb, nu, _) in zip(out, shapes))
