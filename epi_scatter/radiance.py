@@ -23,7 +23,7 @@ from .minmax import MinMaxTree, fold_records, record, scan, traverse
 from .depth import spot_weight
 from .rectify import Rectified, occluder_angle
 from .shadow_map import trace_distance
-from .scene import opaque, vec3
+from .scene import opaque, recurring, vec3
 
 
 @dataclass
@@ -88,13 +88,6 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
         total += float(wi) * dr.exp(-2.0 * sig * t) / t          # e^{-2 sigma t} / t^2 * dt/ds
     return total * half * phase_hg(-1.0, medium.g) * spot_weight(light, direction) * vec3(
         medium.sigma_s * light.intensity, mi.Color3f)
-
-
-def recurring(size: int) -> int:
-    """``size`` rounded up to a power of two, for an array that a kernel scatters to: the
-    kernel holds its target's size as a literal, and a size that recurs across frames lets a
-    new frame reuse the compiled kernel."""
-    return 1 << max(size - 1, 0).bit_length()
 
 
 UNIFORM_SHARE = 0.125   # skip_uniform: smallest share of uniform rays for the closed-form path

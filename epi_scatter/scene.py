@@ -138,6 +138,13 @@ def opaque(x, cls=None):
     return cls(v)
 
 
+def recurring(size: int) -> int:
+    """``size`` rounded up to a power of two, for an array that a kernel scatters to: the
+    kernel holds its target's size as a literal, and a size that recurs across frames lets a
+    new frame reuse the compiled kernel (as ``opaque`` does for scalars)."""
+    return 1 << max(size - 1, 0).bit_length()
+
+
 def divide(index: mi.UInt32, d: int, end: int):
     """``(index // d, index % d)`` for indices below ``end``, with ``d`` opaque: divided in
     float32 and corrected in integers (exact below 2^21; beyond it the integer division by
