@@ -4,7 +4,8 @@ One ray per pixel centre (or an n x n stratified grid per pixel), Mitsuba's own 
 they start at the near clip and end at the far clip, as volpath's do, and distances are
 measured from the camera position. For a surface hit at ``t_s`` from the ray origin:
 ``L_surf = exp(-sigma_t t_s) * f_r cos * I w / d^2 * exp(-sigma_t d) * V`` with ``d`` the
-hit-light distance, ``w`` the spot weight, ``V`` exact visibility (``scene.ray_test``).
+hit-light distance, ``w`` the light's weight (spot falloff), ``V`` exact visibility
+(``scene.ray_test``), summed over the lights.
 """
 from __future__ import annotations
 
@@ -41,30 +42,24 @@ def pixel_samples(width: int, height: int, subpixels: int = 1) -> mi.Point2f:
     return mi.Point2f(x / width, y / height)
 
 
-def spot_weight(light, direction: mi.Vector3f):
-    """Mitsuba's spot falloff for unit directions leaving the light (1 for a point light)."""
-    if light.kind == "point":
-        return mi.Float(1.0)
-    cos_t = dr.dot(direction, vec3(light.axis))
-    theta = dr.acos(dr.clip(cos_t, -1.0, 1.0))
-    return dr.clip((light.cutoff - theta) / (light.cutoff - light.beam_width), 0.0, 1.0)
-
-
-def _shade(setup: SceneSetup, ray):
-    """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface term."""
-    light, med = setup.light, setup.medium
+def _shade(setup: SceneSetup, ray, lights):
+    """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface
+    term, summed over ``lights``."""
+    med = setup.medium
     si = setup.scene.ray_intersect(ray, +mi.RayFlags.All, True)   # coherent: pixel order
     hit = si.is_valid()
-    to_light = vec3(light.position, mi.Point3f) - si.p
-    dist = dr.norm(to_light)
-    wl = to_light / dist
-    visible = hit & ~setup.scene.ray_test(si.spawn_ray_to(vec3(light.position, mi.Point3f)),
-                                          True, hit)   # coherent: towards one point
-    f = si.bsdf().eval(mi.BSDFContext(), si, si.to_local(wl), hit)
     sig = vec3(med.sigma_t if med is not None else np.zeros(3), mi.Color3f)
-    atten = dr.exp(-sig * (dr.select(hit, si.t, 0.0) + dist))
-    surface = dr.select(visible, f * vec3(light.intensity, mi.Color3f) * spot_weight(light, -wl)
-                        * atten / dr.square(dist), 0.0)
+    surface = dr.zeros(mi.Color3f, dr.width(hit))
+    for light in lights:
+        to_light = vec3(light.position, mi.Point3f) - si.p
+        dist = dr.norm(to_light)
+        wl = to_light / dist
+        visible = hit & ~setup.scene.ray_test(si.spawn_ray_to(vec3(light.position, mi.Point3f)),
+                                              True, hit)   # coherent: towards one point
+        f = si.bsdf().eval(mi.BSDFContext(), si, si.to_local(wl), hit)
+        atten = dr.exp(-sig * (dr.select(hit, si.t, 0.0) + dist))
+        surface += dr.select(visible, f * vec3(light.intensity, mi.Color3f) * light.weight(-wl)
+                             * atten / dr.square(dist), 0.0)
     return hit, si.t, surface
 
 
@@ -148,11 +143,12 @@ def refine_cells(setup: SceneSetup, values: mi.Color3f, subpixels: int, refine: 
     return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
 
 
-def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int):
+def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int,
+                   lights):
     """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed on a finer
     grid (``refine_cells``). Returns (surface, number of refined pixels)."""
     return refine_cells(setup, surface, subpixels, refine, edge_pixels,
-                        lambda ray: _shade(setup, ray)[2])
+                        lambda ray: _shade(setup, ray, lights)[2])
 
 
 def ray_extent(setup: SceneSetup, ray, hit, t):
@@ -162,20 +158,22 @@ def ray_extent(setup: SceneSetup, ray, hit, t):
     return start, start + dr.select(hit, t, ray.maxt)
 
 
-def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1) -> CameraRays:
-    """Camera rays, their depth and the surface term (see module docstring); with
-    ``subpixels > 1`` and ``surface_refine > 1`` the surface term of edge pixels is refined
-    (``refine_surface``)."""
+def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,
+                 lights=None) -> CameraRays:
+    """Camera rays, their depth and the surface term of ``lights`` (default: the scene's) (see
+    module docstring); with ``subpixels > 1`` and ``surface_refine > 1`` the surface term of
+    edge pixels is refined (``refine_surface``)."""
+    lights = setup.lights if lights is None else lights
     cam = setup.camera
     sensor = setup.scene.sensors()[0]
     ray, _ = sensor.sample_ray(0.0, 0.0, pixel_samples(cam.width, cam.height, subpixels),
                                mi.Point2f(0.5))
-    hit, t, surface = _shade(setup, ray)
+    hit, t, surface = _shade(setup, ray, lights)
     start, depth = ray_extent(setup, ray, hit, t)
     refined = 0
     if subpixels > 1 and surface_refine > 1:
         dr.eval(surface)
-        surface, refined = refine_surface(setup, surface, subpixels, surface_refine)
+        surface, refined = refine_surface(setup, surface, subpixels, surface_refine, lights)
     rays = CameraRays(ray.d, start, depth, surface, cam.width, cam.height, subpixels, refined)
     dr.eval(rays.direction, rays.start, rays.depth, rays.surface)   # no reference to the scene
     return rays

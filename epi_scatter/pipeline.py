@@ -1,10 +1,9 @@
-"""The pipeline: compose the stages (scene -> depth/surface -> shadow map -> rectified map ->
-min-max trees -> low-rank tables -> epipolar samples -> radiance). Each stage lives in its own
+"""The pipeline: compose the stages. One camera pass (depth and the surface term of every
+light), then one epipolar pass per light (``light_pass``: frame, slices, rectified map, min-max
+trees, low-rank tables, epipolar samples, radiance), then the sum. Each stage lives in its own
 module."""
 from __future__ import annotations
 
-import functools
-import math
 import time
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
@@ -14,20 +13,12 @@ import mitsuba as mi
 import numpy as np
 
 from .depth import nonplanar_pixels, ray_extent, refine_cells, trace_camera
-from .epipolar import gamma_at, make_frame, screen_slices, view_angles
-from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
-                                trace_samples)
-from .lowrank import BLAS, build_tables
-from .minmax import build_tree, corrupt_slices
-from .radiance import WALKERS, inscatter_at_light, integrate
-from .rectify import COARSE, rectify
-from .scene import SceneSetup, load_scene, vec3
-from .shadow_map import render_shadow_map
+from .light_pass import light_pass
+from .lowrank import BLAS
+from .radiance import WALKERS
+from .scene import UNSUPPORTED_EMITTERS, SceneSetup, load_scene, vec3
 
 RECTIFICATION_MODES = ("trace", "resample")
-U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
-SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
-AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
 SLICE_INTERPOLATION = ("linear", "nearest")
 VALIDATE = ("map", "trees", "off")   # rectified map only (cheap), also the trees, nothing
 
@@ -57,6 +48,8 @@ class Settings:
     validate: str = "map"              # report rays on invalid data: "map", "trees" (also), "off"
     skips: bool = True                 # skip what the scene does not need (False: run everything,
                                        # every ray integrated itself: no epipolar sampling)
+    unsupported_emitters: str = "error"  # "error", or "ignore": render the supported lights and
+                                         # name the others in Result.warnings
 
     def __post_init__(self):
         def need(ok, name, what):
@@ -91,6 +84,8 @@ class Settings:
         need(self.sample_tolerance >= 0, "sample_tolerance", "must be >= 0")
         need(0 <= self.table_tolerance < 1, "table_tolerance", "must be in [0, 1)")
         need(self.validate in VALIDATE, "validate", f"supported: {', '.join(VALIDATE)}")
+        need(self.unsupported_emitters in UNSUPPORTED_EMITTERS, "unsupported_emitters",
+             f"supported: {', '.join(UNSUPPORTED_EMITTERS)}")
 
 
 class Stages(Mapping):
@@ -114,20 +109,44 @@ class Stages(Mapping):
 
 
 @dataclass
+class LightResult:
+    """One light's part of a render (``Result.lights[emitter id]``).
+
+    ``inscatter``: numpy HxWx3 float32, this light's share of ``Result.inscatter`` (the parts
+    sum to it). ``stages``, ``parts``, ``timings``, ``skipped``, ``warnings``: as in ``Result``,
+    for this light's pass alone (rectified map, trees, tables, the per-ray beta, alpha,
+    gamma, slice, intervals, ...). ``skipped["light"]`` says why a light reaching no visible
+    point was not rendered.
+    """
+    kind: str
+    inscatter: np.ndarray
+    stages: Mapping = field(default_factory=dict)
+    parts: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)
+    warnings: dict = field(default_factory=dict)
+
+
+@dataclass
 class Result:
     """What ``render`` returns.
 
-    ``image``, ``inscatter``, ``surface``: numpy HxWx3 float32 linear radiance.
+    ``image``, ``inscatter``, ``surface``: numpy HxWx3 float32 linear radiance, every light
+    summed. ``lights``: each light's ``LightResult``, by emitter id, in the scene's order.
     ``stages``: numpy tensors of every stage (``Stages``: each converted when first read).
-    Per camera ray (HxW, or HxWxN for N subpixel rays; x3 for colours): depth, surface, beta,
-    alpha, gamma_min, gamma_max, slice, intervals (lit runs), iterations (tree nodes visited),
-    unfinished, corrupt (read a slice with invalid data, ``minmax.corrupt_slices``; unless
-    ``Settings.validate="off"``). Per slice: rectified (S x n, radians), minmax_min /
-    minmax_max (S x 2n heap), alphas (S), and shadow_map (F x res x res) in resample mode.
-    Tables: lowrank_A (C x r x n_beta), lowrank_G (C x r x n_u), singular_values (C x K).
+    Per camera ray (HxW, or HxWxN for N subpixel rays; x3 for colours): depth, surface, and
+    per light beta, alpha, gamma_min, gamma_max, slice, intervals (lit runs), iterations (tree
+    nodes visited), unfinished, corrupt (read a slice with invalid data,
+    ``minmax.corrupt_slices``; unless ``Settings.validate="off"``). Per slice: rectified
+    (S x n, radians), minmax_min / minmax_max (S x 2n heap), alphas (S), spot_weight (S x n),
+    and shadow_map (F x res x res) in resample mode. Tables: lowrank_A (C x r x n_beta),
+    lowrank_G (C x r x n_u), singular_values (C x K).
     ``parts``: the stages' own result objects (Slices, Rectified, MinMaxTree, LowRankTables,
     ...), to call single stages again. ``timings``: seconds per stage (Dr.Jit synchronised).
-    ``skipped``: stages not run, with the reason. ``warnings``: what went wrong and where.
+    ``skipped``: stages not run, with the reason. ``warnings``: what may be wrong and where.
+    ``stages``, ``parts``, ``timings``, ``skipped`` and ``warnings`` hold the camera pass's
+    entries and every light's: under their own names when the scene has one light, as
+    ``"<light id>/<name>"`` when it has several (``lights[id]`` has them unprefixed).
     """
     image: np.ndarray
     inscatter: np.ndarray
@@ -138,6 +157,7 @@ class Result:
     settings: dict = field(default_factory=dict)
     skipped: dict = field(default_factory=dict)
     warnings: dict = field(default_factory=dict)
+    lights: dict = field(default_factory=dict)
 
 
 class FrameCache:
@@ -147,21 +167,23 @@ class FrameCache:
     Mitsuba scene object, the light and the map size, so it stays valid while that scene's
     geometry is not edited (call ``clear`` after editing it; moving the sensor is fine).
     The low-rank tables are keyed by everything they are built from (medium, D, beta and u
-    ranges, table settings). ``hits`` counts the reuses per stage.
+    ranges, table settings). One entry per stage and light; ``hits`` counts the reuses per
+    stage.
     """
 
     def __init__(self):
         self._entries, self.hits = {}, {}
 
-    def get(self, stage: str, key, build, keep=None):
-        """(value, reused) of ``stage`` for ``key``, built by ``build()`` when absent. ``keep``
-        is held with the entry (an object whose ``id`` is part of ``key`` must outlive it)."""
-        if (stage, key) in self._entries:
+    def get(self, stage: str, key, build, keep=None, slot=None):
+        """(value, reused) of ``stage`` for ``key``, built by ``build()`` when absent; one
+        entry per stage and ``slot`` (a light's id). ``keep`` is held with the entry (an object
+        whose ``id`` is part of ``key`` must outlive it)."""
+        if (stage, slot, key) in self._entries:
             self.hits[stage] = self.hits.get(stage, 0) + 1
-            return self._entries[stage, key][0], True
+            return self._entries[stage, slot, key][0], True
         value = build()
-        self._entries = {k: v for k, v in self._entries.items() if k[0] != stage}  # one per stage
-        self._entries[stage, key] = (value, keep)
+        self._entries = {k: v for k, v in self._entries.items() if k[:2] != (stage, slot)}
+        self._entries[stage, slot, key] = (value, keep)
         return value, False
 
     def clear(self):
@@ -217,240 +239,75 @@ def _fine_inscatter(setup: SceneSetup, ray, inscatter_of, medium):
     return _near_clip(inscatter_of(ray.d, start, depth), start, medium)
 
 
-def _light_key(light) -> tuple:
-    return (light.kind, *np.round(np.asarray(light.position, float), 9), *(
-        () if light.kind == "point" else (*np.round(light.axis, 9), light.cutoff, light.beam_width)))
+def _merged(own: dict, lights: dict) -> dict:
+    """``own`` and each light's entries (``lights``: id -> dict): under their own names for
+    one light, as ``"<id>/<name>"`` for several."""
+    out = dict(own)
+    for lid, entries in lights.items():
+        out.update(entries if len(lights) == 1 else
+                   {f"{lid}/{k}": v for k, v in entries.items()})
+    return out
 
 
-def _gamma_samples(settings: Settings, gamma_need: float, gamma_full: float, skips: bool):
-    """(samples, range): the default spacing ``gamma_full / gamma_samples``, over the smallest
-    power-of-two number of samples that reaches ``gamma_need`` (everything when not skipping)."""
-    n, dg = settings.gamma_samples, gamma_full / settings.gamma_samples
-    if skips and gamma_need < gamma_full:
-        n = min(n, max(2, 1 << max(0, math.ceil(math.log2(max(gamma_need / dg, 1.0))))))
-    return n, n * dg
-
-
-def _ray_slices(slices, alpha):
-    """The two slices around each ray (the nearest one is either)."""
-    c = mi.Int32(dr.floor(slices.coordinate(alpha)))
-    return slices.index(c), slices.index(c + 1)
-
-
-def _slice_gamma_limit(slices, alpha, gamma_max):
-    """Per slice, the largest gamma_max of the rays that read the slice, either of the two
-    around a ray. One scatter: the maximum over the rays whose first slice it is, or the slice
-    before (a ray's second slice is the next one, or its first at the clamped ends)."""
-    first = dr.zeros(mi.Float, slices.count)
-    dr.scatter_reduce(dr.ReduceOp.Max, first, gamma_max, _ray_slices(slices, alpha)[0],
-                      mode=dr.ReduceMode.Direct)   # atomics per lane: faster than Local here
-    i = dr.arange(mi.Int32, slices.count)
-    limit = dr.maximum(first, dr.gather(mi.Float, first, slices.index(i - 1)))
-    dr.eval(limit)
-    return limit
+def _light_result(setup, settings, light, rays, med, near, far, depth_max, cache):
+    """(LightResult, per-ray in-scatter) of one light: its ``light_pass``, the near-clip
+    factor, and the refinement of supersampled cells where its in-scatter is not planar."""
+    cam, n = setup.camera, settings.subpixels
+    clock = _Clock()
+    p = light_pass(setup, light, rays, settings, cache, clock, near, far, depth_max)
+    ins = _near_clip(p.inscatter, rays.start, med)
+    if n > 1 and settings.inscatter_refine > 1 and p.inscatter_of is not None:
+        ins, p.parts["inscatter_refined"] = refine_cells(
+            setup, ins, n, settings.inscatter_refine, nonplanar_pixels,
+            lambda ray: _fine_inscatter(setup, ray, p.inscatter_of, med))
+        clock.lap("refine", ins)
+    stages = Stages({**p.stages, **{k: (lambda v=v: _per_ray(v, cam, n))
+                                    for k, v in p.per_ray.items()}})
+    return LightResult(light.kind, _pixels(ins, cam, n), stages, p.parts, clock.timings,
+                       p.skipped, p.warnings), ins
 
 
 @BLAS.wrap(limits=1, user_api="blas")   # BLAS's threads spin after small products, on our cores
 def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
-    """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm.
+    """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm:
+    the camera pass, one ``light_pass`` per light, their sum.
 
     ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse)."""
     settings = settings or Settings()
-    setup = scene if isinstance(scene, SceneSetup) else load_scene(scene)
-    cam, light, med = setup.camera, setup.light, setup.medium
+    setup = scene if isinstance(scene, SceneSetup) else load_scene(
+        scene, settings.unsupported_emitters)
+    cam, med, n = setup.camera, setup.medium, settings.subpixels
     clock = _Clock()
-    rays = trace_camera(setup, settings.subpixels, settings.surface_refine)
+    rays = trace_camera(setup, n, settings.surface_refine)
     clock.lap("depth", rays.depth, rays.surface)
-    n = settings.subpixels
-    per_ray = {"depth": rays.depth, "surface": rays.surface}
-    stages, parts, skipped, warnings = {}, {"rays": rays}, {}, {}
-    inscatter, inscatter_of = dr.zeros(mi.Color3f, dr.width(rays.depth)), None
-    frame = make_frame(cam.origin, light.position)
     sensor = mi.traverse(setup.scene.sensors()[0])
     near, far = float(sensor["near_clip"]), float(sensor["far_clip"])
-    skips, tol = settings.skips, settings.table_tolerance if settings.skips else 0.0
-    cache = cache if skips else None
+    skipped, warnings, lights = {}, {}, {}
+    if setup.ignored:
+        warnings["ignored emitters"] = (
+            f"{', '.join(setup.ignored)} not rendered (unsupported kind; Settings."
+            "unsupported_emitters='ignore'): the image lacks their light")
+    inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
     if med is None or not np.any(med.sigma_s > 0):
         skipped["inscatter"] = ("the scene has no medium" if med is None
                                 else "the medium does not scatter (sigma_s = 0)")
-    elif frame.D <= AT_LIGHT * near:
-        inscatter_of = functools.partial(inscatter_at_light, light, med)
-        inscatter = inscatter_of(rays.direction, rays.start, rays.depth)
-        clock.lap("radiance", inscatter)
-        skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
-                                      f"{AT_LIGHT} x near clip): integrated along each view ray")
     else:
-        slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
-                               settings.slice_spacing)
-        beta, alpha = view_angles(frame, rays.direction)
-        gamma_min = gamma_at(beta, rays.start, frame.D)
-        gamma_max = gamma_at(beta, rays.depth, frame.D)
-        clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
-        gamma_full = math.pi - slices.beta_range[0]
-        # Screen coverage: gamma and u only as far as the farthest visible point.
-        span = dr.maximum(dr.pi - beta, 1e-7)
-        ends = (dr.max(gamma_max), dr.min(gamma_min / span), dr.max(gamma_max / span),
-                dr.max(rays.depth))
-        gamma_need, u_lo, u_hi, depth_max = (float(v[0]) for v in ends)   # one wait
-        n_gamma, gamma_range = _gamma_samples(settings, gamma_need, gamma_full, skips)
-        u_range = (0.0, 1.0)
-        if skips:   # u = gamma / (pi - beta) of the visible segments, 1e-4 margin
-            lo = u_lo * (1 - 1e-4) - 1e-6
-            hi = u_hi * (1 + 1e-4) + 1e-6
-            u_range = (lo if lo >= U_TRIM else 0.0, hi if hi <= 1 - U_TRIM else 1.0)
-        if n_gamma < settings.gamma_samples:
-            skipped["gamma samples"] = (f"{n_gamma} of {settings.gamma_samples}: the farthest "
-                                        f"visible point is at gamma {gamma_need:.4f} rad")
-        if u_range != (0.0, 1.0):
-            skipped["table range"] = ("u = gamma / (pi - beta) only over the visible "
-                                      f"[{u_range[0]:.4g}, {u_range[1]:.4g}]")
-        occluders = not (skips and len(setup.scene.shapes()) == 0)
-        point_free = not occluders and light.kind == "point" and settings.traversal == "tree"
-        if not occluders:
-            skipped["shadow_map"] = skipped["rectify"] = "the scene has no shape: nothing occludes"
-            source = None
-        elif settings.rectification == "resample":
-            build = lambda: render_shadow_map(setup.scene, light, settings.shadow_map_size)  # noqa: E731
-            if cache is None:
-                smap = build()
-            else:
-                smap, hit = cache.get("shadow_map", (id(setup.scene), _light_key(light),
-                                                     settings.shadow_map_size), build,
-                                      keep=setup.scene)
-                if hit:
-                    skipped["shadow_map"] = "reused from the frame cache (same light and geometry)"
-            clock.lap("shadow_map", smap.distance)
-            stages["shadow_map"] = lambda: np.asarray(smap.distance).reshape(-1, smap.res,
-                                                                            smap.res)
-            parts["shadow_map"] = source = smap
-        else:
-            source = setup.scene
-            skipped["shadow_map"] = "rectification='trace' traces the rectified light rays"
-        rect = tree = limit = None
-        if skips and source is setup.scene:
-            limit = _slice_gamma_limit(slices, alpha, gamma_max)
-        if point_free:
-            skipped["minmax"] = "no occluder and a point light: every ray is lit"
-        else:
-            step = settings.rectify_step if skips else 1
-            rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit, step)
-            clock.lap("rectify", rect.B)
-            if limit is not None:     # read once the stage is done: the message needs no wait
-                untraced = 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1)))
-                if untraced > 0:
-                    skipped["rectified rays"] = (f"{untraced:.1%} not traced: beyond every "
-                                                 "visible point of their slice")
-            if step > 1 and source is setup.scene:
-                skipped["light rays"] = (
-                    f"{rect.traced} of {rect.n_slices * rect.n_gamma} traced: one in "
-                    f"{max(step, min(COARSE, rect.n_gamma))}, one in {step} where bounding boxes "
-                    "of other shapes are near, and those between that may not take the chord of "
-                    "one planar primitive")
-            tree = build_tree(rect, leaves_only=settings.traversal == "scan")
-            clock.lap("minmax", tree.nodes)
-            if settings.validate != "off":    # the trees are built here: checked on request
-                check = settings.validate == "trees" and settings.traversal == "tree"
-                bad = corrupt_slices(rect, tree if check else None)
-                n_bad = int(dr.count(bad)[0])      # the rays are looked at only if one is bad
-                corrupt = dr.zeros(mi.Bool, dr.width(alpha))
-                if n_bad:
-                    i0, i1 = _ray_slices(slices, alpha)
-                    corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
-                clock.lap("validate", corrupt)
-                per_ray["corrupt"] = corrupt
-                if n_bad and dr.any(corrupt)[0]:
-                    warnings["corrupt stage data"] = (
-                        f"{int(dr.count(corrupt)[0])} rays read one of {n_bad} "
-                        "slices whose rectified map or tree holds invalid values (NaN, out of "
-                        "[0, pi], or a node that is not the min/max below it): their in-scatter "
-                        "is unreliable (stages['corrupt'])")
-        sigma_t = med.sigma_t
-        depth = np.max(sigma_t) * (2 * depth_max + frame.D)  # >= sigma_t (t + r)
-        if skips and med.g == 0 and 0 < depth <= tol:
-            sigma_t = np.zeros(3)      # exp(-sigma_t (t + r)) >= 1 - tol on every visible path
-            skipped["attenuation"] = (f"sigma_t (t + r) <= {depth:.2g} <= table_tolerance "
-                                      f"{tol:g}: attenuation-free closed form")
-        args = (tuple(sigma_t), frame.D, med.g, slices.beta_range, settings.kernel_grid,
-                settings.rank, settings.table_samples, tol, u_range)
-        build = lambda: build_tables(*args)   # noqa: E731
-        tables, hit = (build(), False) if cache is None else cache.get("lowrank", args, build)
-        if hit:
-            skipped["lowrank"] = "reused from the frame cache (same medium, D and ranges)"
-        elif tables.exact:
-            skipped["lowrank"] = tables.exact
-        elif tables.ranks != (settings.rank,) * tables.channels:
-            skipped["rank"] = f"ranks {tables.ranks} of {settings.rank} (table_tolerance {tol:g})"
-        clock.lap("lowrank")
-        # A ray exactly through the light has an infinite halo 1/sin(beta). Pixel-centre rays
-        # are point samples: exact down to 1e-6 rad. Supersampled rays (k x k cells a pixel)
-        # estimate the cell average: within half a cell radius p of the light, 1/beta takes its
-        # cell average 2/p.
-        def halo_floor(k):
-            return 0.25 * math.radians(cam.fov_x) / cam.width / k if k > 1 else 1e-6
-        beta_min = halo_floor(settings.subpixels)
-
-        def integrate_rays(b, a, g0, g1, interpolate=settings.slice_interpolation == "linear",
-                           beta_min=beta_min):
-            return integrate(frame, slices, rect, tree, tables, med.sigma_s * light.intensity,
-                             b, a, g0, g1, interpolate,
-                             setup.scene if settings.resolve_edges and occluders else None, light,
-                             beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
-                             traversal=settings.traversal)
-
-        def inscatter_of(direction, start, depth):      # the rays of refined cells: finer
-            b, a = view_angles(frame, direction)
-            return integrate_rays(b, a, gamma_at(b, start, frame.D), gamma_at(b, depth, frame.D),
-                                  beta_min=halo_floor(settings.subpixels
-                                                      * settings.inscatter_refine)).radiance
-        ins = None
-        if skips and settings.sample_spacing > 0 and tree is not None:
-            grid = sample_grid(slices, cam, settings.sample_spacing)
-            corners = ray_corners(grid, slices, beta, alpha)
-            needed = needed_samples(grid, slices, corners)
-            if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):
-                samples = trace_samples(setup.scene, frame, cam, near, far, grid, slices, needed)
-                clock.lap("sampling", samples.gamma_max)
-                ins = sampled_inscatter(frame, tables, med.sigma_s * light.intensity, sigma_t,
-                                        med.g, samples, corners, integrate_rays,
-                                        beta, alpha, gamma_min, gamma_max,
-                                        settings.sample_tolerance, beta_min)
-                per_ray["sampled"] = ins.sampled
-        if ins is None:
-            ins = integrate_rays(beta, alpha, gamma_min, gamma_max)
-        inscatter = ins.radiance
-        clock.lap("radiance", inscatter, ins.intervals, ins.iterations)
-        if ins.sampled is not None:
-            skipped["per-ray integration"] = (
-                f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
-                f"{ins.samples} epipolar samples ({settings.sample_spacing:g} pixels apart)")
-        if ins.closed_form:
-            skipped["tree walk"] = (f"{ins.closed_form} of {dr.width(beta)} rays: their slices are "
-                                    "uniformly lit or shadowed (closed form)")
-        per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,
-                       slice=slices.coordinate(alpha), intervals=ins.intervals,
-                       iterations=ins.iterations, unfinished=ins.unfinished,
-                       mixed_leaves=ins.mixed)
-        stages.update(alphas=slices.alphas, lowrank_A=tables.A, lowrank_G=tables.G,
-                      singular_values=tables.singular_values)
-        if rect is not None:
-            S = slices.count
-            nodes = lambda: np.asarray(tree.nodes).reshape(S, 2 * n_gamma, 2)   # noqa: E731
-            stages.update(rectified=lambda: np.asarray(rect.B).reshape(S, n_gamma),
-                          minmax_min=lambda: nodes()[:, :, 0], minmax_max=lambda: nodes()[:, :, 1])
-            if rect.weight is not None:
-                stages["spot_weight"] = lambda: np.asarray(rect.weight).reshape(S, n_gamma)
-        parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree, lowrank=tables,
-                     inscatter=ins)
-    if med is not None:
-        inscatter = _near_clip(inscatter, rays.start, med)
-    if n > 1 and settings.inscatter_refine > 1 and inscatter_of is not None:
-        inscatter, parts["inscatter_refined"] = refine_cells(
-            setup, inscatter, n, settings.inscatter_refine, nonplanar_pixels,
-            lambda ray: _fine_inscatter(setup, ray, inscatter_of, med))
-        clock.lap("refine", inscatter)
-    stages.update({k: (lambda v=v: _per_ray(v, cam, n)) for k, v in per_ray.items()})
+        depth_max = float(dr.max(rays.depth)[0])
+        for light in setup.lights:
+            lights[light.id], ins = _light_result(setup, settings, light, rays, med, near, far,
+                                                  depth_max, cache if settings.skips else None)
+            inscatter = ins if len(setup.lights) == 1 else inscatter + ins
     surface = _pixels(rays.surface, cam, n)
-    ins_img = _pixels(inscatter, cam, n)
-    clock.timings["total"] = sum(clock.timings.values())
-    return Result(surface + ins_img, ins_img, surface, Stages(stages), parts, clock.timings,
-                  asdict(settings), skipped, warnings)
+    ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
+        _pixels(inscatter, cam, n)
+    per_ray = {k: (lambda v=v: _per_ray(v, cam, n)) for k, v in
+               (("depth", rays.depth), ("surface", rays.surface))}
+    stages = _merged(per_ray, {lid: {k: (lambda s=lr.stages, k=k: s[k]) for k in lr.stages}
+                               for lid, lr in lights.items()})
+    timings = _merged(clock.timings, {lid: lr.timings for lid, lr in lights.items()})
+    timings["total"] = sum(timings.values())
+    return Result(surface + ins_img, ins_img, surface, Stages(stages),
+                  _merged({"rays": rays}, {lid: lr.parts for lid, lr in lights.items()}),
+                  timings, asdict(settings),
+                  _merged(skipped, {lid: lr.skipped for lid, lr in lights.items()}),
+                  _merged(warnings, {lid: lr.warnings for lid, lr in lights.items()}), lights)

@@ -20,7 +20,6 @@ import numpy as np
 from .epipolar import Frame, Slices, light_direction, sin_beta
 from .lowrank import LowRankTables, phase_hg
 from .minmax import MinMaxTree, fold_records, record, scan, traverse
-from .depth import spot_weight
 from .rectify import Rectified, occluder_angle
 from .shadow_map import trace_distance
 from .scene import opaque, recurring, vec3
@@ -86,7 +85,7 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
     for xi, wi in zip(x, wts):
         t = dr.exp(mid + half * float(xi))
         total += float(wi) * dr.exp(-2.0 * sig * t) / t          # e^{-2 sigma t} / t^2 * dt/ds
-    return total * half * phase_hg(-1.0, medium.g) * spot_weight(light, direction) * vec3(
+    return total * half * phase_hg(-1.0, medium.g) * light.weight(direction) * vec3(
         medium.sigma_s * light.intensity, mi.Color3f)
 
 
@@ -148,7 +147,7 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
         g = (mi.Float(leaf) + 0.5) * dg
         d = light_direction(frame, alpha, g)
         lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), g)
-        return lit, spot_weight(light, d)
+        return lit, light.weight(d)
 
     def span(leaf):
         glo = dr.maximum(mi.Float(leaf) * dg, gamma_min)

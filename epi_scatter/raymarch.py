@@ -20,7 +20,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .depth import spot_weight, trace_camera
+from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, view_angles
 from .lowrank import phase_hg
 from .scene import SceneSetup, load_scene, vec3
@@ -67,7 +67,7 @@ def march(setup: SceneSetup, rays, smap, steps: int, placement: str = "equiangul
         dir_ = to_x / d
         lit = smap.lookup(dir_) > d * (1 - SHADOW_BIAS)
         cos_theta = -dr.dot(dir_, w)   # deviation: light travels along dir_, then along -w
-        f = phase_hg(cos_theta, med.g) * spot_weight(light, dir_) * dr.exp(-sig * (t - t0 + d))
+        f = phase_hg(cos_theta, med.g) * light.weight(dir_) * dr.exp(-sig * (t - t0 + d))
         if placement == "uniform":
             f = f / dr.square(d)
         return j + 1, dr.select(lit & (d > 0), total + f * weight, total)

@@ -32,7 +32,6 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .depth import spot_weight
 from .epipolar import Frame, Slices, light_direction
 from .scene import divide, opaque, vec3
 from .shadow_map import ShadowMap, trace_distance
@@ -328,8 +327,8 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
         B = occluder_angle(frame, r, gamma)
         traced = int(dr.count(active)[0]) if gamma_limit is not None else dr.width(gamma)
     weight = None
-    if light.kind == "spot":
-        weight = spot_weight(light, d)
+    if light.weighted:
+        weight = light.weight(d)
         B = dr.select(weight > 0, B, -dr.inf)
         dr.eval(B, weight)
     else:

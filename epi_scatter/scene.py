@@ -1,13 +1,14 @@
-"""Step 0: scene extraction. Camera, the one point/spot light and the homogeneous medium.
+"""Step 0: scene extraction. Camera, lights and the homogeneous medium.
 
 The Mitsuba scene itself is kept for ray tracing (Embree), camera rays and BSDFs.
 Supported: one perspective camera whose ``medium`` is a homogeneous medium (isotropic or HG
-phase), one ``point`` or ``spot`` emitter. Anything else raises ``SceneError`` naming what was
-found and what is supported.
+phase) filling the scene, any number of ``point`` and ``spot`` emitters (``epi_scatter.lights``).
+Anything else raises ``SceneError`` naming what was found and what is supported; other emitter
+kinds may be ignored on request (``load_scene(..., unsupported_emitters="ignore")``), which
+``SceneSetup.ignored`` records.
 """
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 
@@ -28,28 +29,6 @@ class Camera:
     fov_x: float            # degrees
     width: int
     height: int
-
-
-@dataclass(frozen=True)
-class Light:
-    """Point or spot light of radiant intensity ``intensity`` (RGB, W/sr).
-
-    Spot (Mitsuba 3.9): ``I / d^2 * clamp((cutoff - theta) / (cutoff - beam_width), 0, 1)``,
-    ``theta`` the angle from ``axis``; angles in radians.
-    """
-    kind: str               # "point" or "spot"
-    position: np.ndarray    # (3,)
-    intensity: np.ndarray   # (3,)
-    axis: np.ndarray | None = None
-    cutoff: float = math.pi
-    beam_width: float = math.pi
-
-    def falloff(self, cos_theta):
-        """Angular weight w of a direction with ``cos_theta`` to the spot axis (1 for a point)."""
-        if self.kind == "point":
-            return np.ones_like(np.asarray(cos_theta, dtype=np.float64))
-        theta = np.arccos(np.clip(cos_theta, -1.0, 1.0))
-        return np.clip((self.cutoff - theta) / (self.cutoff - self.beam_width), 0.0, 1.0)
 
 
 @dataclass(frozen=True)
@@ -74,26 +53,43 @@ class SceneSetup:
     """Everything the stages need from a scene."""
     scene: mi.Scene
     camera: Camera
-    light: Light
+    lights: tuple           # epi_scatter.lights kinds, in the scene's order
     medium: Medium | None   # None: no medium, surfaces only
     source: str             # file name or "<dict>" / "<Scene>", for messages
+    ignored: tuple = ()     # emitters of unsupported kinds left out, e.g. "'sky' (...Emitter)"
+
+    @property
+    def light(self):
+        """The scene's light, when it holds exactly one (else ``SceneError``)."""
+        if len(self.lights) != 1:
+            raise SceneError(f"{self.source}: {len(self.lights)} lights; use SceneSetup.lights")
+        return self.lights[0]
 
     @property
     def camera_light_distance(self) -> float:
         return float(np.linalg.norm(self.light.position - self.camera.origin))
 
 
-def load_scene(scene, **params) -> SceneSetup:
+UNSUPPORTED_EMITTERS = ("error", "ignore")
+
+
+def load_scene(scene, unsupported_emitters: str = "error", **params) -> SceneSetup:
     """Load ``scene`` (XML path, ``load_dict`` dict or ``mitsuba.Scene``) and extract it.
 
-    ``params`` replace the XML's ``<default>`` values (e.g. ``res=64``).
+    ``unsupported_emitters``: "error" (an emitter of another kind raises ``SceneError``) or
+    "ignore" (left out, named in ``SceneSetup.ignored``). ``params`` replace the XML's
+    ``<default>`` values (e.g. ``res=64``).
     """
+    if unsupported_emitters not in UNSUPPORTED_EMITTERS:
+        raise ValueError(f"unsupported_emitters={unsupported_emitters!r}: supported: "
+                         f"{', '.join(UNSUPPORTED_EMITTERS)}")
+    ignore = unsupported_emitters == "ignore"
     if isinstance(scene, mi.Scene):
-        return extract(scene, "<Scene>")
+        return extract(scene, "<Scene>", ignore)
     if isinstance(scene, dict):
         _check_dict(scene)
         try:
-            return extract(mi.load_dict(scene, optimize=False), "<dict>")
+            return extract(mi.load_dict(scene, optimize=False), "<dict>", ignore)
         except SceneError:
             raise
         except Exception as exc:  # Mitsuba's own parse errors
@@ -105,7 +101,7 @@ def load_scene(scene, **params) -> SceneSetup:
         loaded = mi.load_file(path, optimize=False, **{k: str(v) for k, v in params.items()})
     except Exception as exc:
         raise SceneError(f"{path}: Mitsuba could not load the scene: {exc}") from exc
-    return extract(loaded, path)
+    return extract(loaded, path, ignore)
 
 
 def _check_dict(d: dict, where: str = "scene dict") -> None:
@@ -162,12 +158,13 @@ def vec3(x, cls=None):
     return (cls or mi.Vector3f)(*(opaque(c) for c in np.asarray(x).ravel()[:3]))
 
 
-def _vec(x) -> np.ndarray:
+def read_vector(x) -> np.ndarray:
+    """A Mitsuba parameter (scalar or 3-vector) as a numpy 3-vector (a scalar repeated)."""
     a = np.asarray(x, dtype=np.float64).ravel()
     return np.repeat(a, 3) if a.size == 1 else a[:3]
 
 
-def _matrix(transform) -> np.ndarray:
+def read_matrix(transform) -> np.ndarray:
     return np.asarray(transform.matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
 
 
@@ -178,40 +175,22 @@ def _camera(scene, source) -> Camera:
     s = sensors[0]
     if s.class_name() != "PerspectiveCamera":
         raise SceneError(f"{source}: sensor is a {s.class_name()}; only 'perspective' is supported")
-    m = _matrix(s.world_transform())
+    m = read_matrix(s.world_transform())
     w, h = (int(v) for v in s.film().size())
     return Camera(origin=m[:3, 3].copy(), to_world=m, fov_x=float(mi.traverse(s)["x_fov"][0]),
                   width=w, height=h)
 
 
-def _light(scene, source) -> Light:
-    emitters = scene.emitters()
-    if len(emitters) != 1:
-        raise SceneError(f"{source}: expected exactly one emitter (point or spot), found "
-                         f"{len(emitters)}" + (": " + ", ".join(e.class_name() for e in emitters)
-                                                if emitters else ""))
-    e = emitters[0]
-    p = mi.traverse(e)
-    kind = {"PointLight": "point", "SpotLight": "spot"}.get(e.class_name())
-    if kind is None:
-        raise SceneError(f"{source}: emitter '{e.id()}' is a {e.class_name()}; "
-                         "only 'point' and 'spot' emitters are supported")
-    intensity = _vec(p["intensity.value"])
-    if not np.all(np.isfinite(intensity)) or np.any(intensity < 0):
-        raise SceneError(f"{source}: emitter intensity must be finite and >= 0, got {intensity}")
-    position = _vec(p["position"]) if kind == "point" else _matrix(p["to_world"])[:3, 3].copy()
-    if not np.all(np.isfinite(position)):
-        raise SceneError(f"{source}: emitter '{e.id()}' position must be finite, got {position}")
-    if kind == "point":
-        return Light("point", position, intensity)
-    m = _matrix(p["to_world"])
-    axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
-    cutoff = math.radians(float(p["cutoff_angle"][0]))
-    beam = min(math.radians(float(p["beam_width"][0])), cutoff * (1 - 1e-6))
-    if "texture.data" in p:
-        raise SceneError(f"{source}: textured spot lights are not supported")
-    return Light("spot", m[:3, 3].copy(), intensity * float(_vec(p["texture.value"])[0]),
-                 axis, cutoff, beam)
+def _bounded_media(scene, source) -> None:
+    """Refuse media attached to shapes (fog bounded by a shape is not rendered yet: the
+    sensor's medium alone would be wrong inside and outside the shape)."""
+    for sh in scene.shapes():
+        for side in ("interior", "exterior"):
+            med = getattr(sh, f"{side}_medium")()
+            if med is not None:
+                raise SceneError(f"{source}: shape '{sh.id()}' has an {side} medium; a fog "
+                                 "bounded by a shape is not supported (only the sensor's "
+                                 "medium, filling the scene)")
 
 
 def _medium(sensor, source) -> Medium | None:
@@ -223,8 +202,8 @@ def _medium(sensor, source) -> Medium | None:
                          "only 'homogeneous' media are supported")
     p = mi.traverse(med)
     scale = float(p["scale"]) if "scale" in p else 1.0
-    sigma_t = _vec(p["sigma_t.value.value"]) * scale
-    albedo = _vec(p["albedo.value.value"])
+    sigma_t = read_vector(p["sigma_t.value.value"]) * scale
+    albedo = read_vector(p["albedo.value.value"])
     g = float(p["phase_function.g"][0]) if "phase_function.g" in p else 0.0
     if not np.all(np.isfinite(sigma_t)) or np.any(sigma_t < 0):
         raise SceneError(f"{source}: medium sigma_t must be finite and >= 0, got {sigma_t}")
@@ -238,8 +217,12 @@ def _medium(sensor, source) -> Medium | None:
     return Medium(sigma_t, albedo, g)
 
 
-def extract(scene: mi.Scene, source: str = "<Scene>") -> SceneSetup:
-    """Camera, light and medium of a loaded Mitsuba scene (see module docstring)."""
+def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool = False
+            ) -> SceneSetup:
+    """Camera, lights and medium of a loaded Mitsuba scene (see module docstring)."""
+    from .lights import extract_lights    # the light kinds read this module's helpers
     camera = _camera(scene, source)
-    return SceneSetup(scene, camera, _light(scene, source), _medium(scene.sensors()[0], source),
-                      source)
+    _bounded_media(scene, source)
+    lights, ignored = extract_lights(scene, source, ignore_unsupported)
+    return SceneSetup(scene, camera, lights, _medium(scene.sensors()[0], source), source,
+                      ignored)

@@ -57,22 +57,15 @@ def test_malformed_scene_file(tmp_path, capsys):
 
 
 def test_no_emitter(tmp_path, capsys):
-    fails(tmp_path, capsys, scene_xml(emitters=""), "scene.xml: expected exactly one emitter",
+    fails(tmp_path, capsys, scene_xml(emitters=""), "scene.xml: no emitter to render",
           "found 0")
-
-
-def test_two_emitters(tmp_path, capsys):
-    fails(tmp_path, capsys, scene_xml(emitters=POINT + POINT), "found 2: PointLight, PointLight")
 
 
 def test_area_emitter(tmp_path, capsys):
     """An area light on the floor (Mitsuba lists it among the emitters)."""
     fails(tmp_path, capsys, scene_xml(
         emitters=POINT, floor_extra='<emitter type="area"><rgb name="radiance" value="1"/></emitter>'),
-        "found 2: PointLight, AreaLight")
-    fails(tmp_path, capsys, scene_xml(
-        emitters="", floor_extra='<emitter type="area"><rgb name="radiance" value="1"/></emitter>'),
-        "is a AreaLight; only 'point' and 'spot' emitters are supported")
+        "is a AreaLight; supported: 'point', 'spot'")
 
 
 @pytest.mark.parametrize("emitter, kind", [
@@ -82,7 +75,7 @@ def test_area_emitter(tmp_path, capsys):
 ])
 def test_environment_and_other_emitters(tmp_path, capsys, emitter, kind):
     err = fails(tmp_path, capsys, scene_xml(emitters=emitter),
-                "only 'point' and 'spot' emitters are supported")
+                "supported: 'point', 'spot'", "unsupported_emitters='ignore'")
     assert "Emitter" in err or kind in err
 
 

@@ -14,7 +14,7 @@ import pytest
 from conftest import (camera_dict, camera_directions, camera_local_directions, film_grid,
                       floor_dict, point_light, scene_dict, setup_of, sphere_dict, spot_light,
                       to_np, to_vec3)
-from epi_scatter.depth import pixel_samples, spot_weight, trace_camera
+from epi_scatter.depth import pixel_samples, trace_camera
 
 WIDTH, HEIGHT = 32, 24
 HALF = 3.0                                  # floor |x|, |z| <= HALF at y = 0
@@ -145,18 +145,22 @@ def test_subpixel_rays():
                                atol=1e-6)
 
 
-def test_spot_weight_matches_light_falloff(rng):
-    setup = _scene("spot")
-    light = setup.light
-    d = rng.normal(size=(4000, 3))
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    d[:2000] = light.axis + 0.4 * d[:2000]         # many inside the cone and its ramp
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    w = to_np(spot_weight(light, to_vec3(d)))
-    ref = light.falloff(d @ light.axis)
-    assert np.any((ref > 0) & (ref < 1)) and np.any(ref == 1) and np.any(ref == 0)
-    np.testing.assert_allclose(w, ref, atol=2e-4)
-    assert float(to_np(spot_weight(_scene().light, to_vec3(d)))[0]) == 1.0
+def test_surface_sums_every_light():
+    """Two lights: the surface term is the sum of each light's (``trace_camera(lights=...)``),
+    and each light's is the one-light brute force."""
+    one = _scene()
+    spot = _scene("spot")
+    both = setup_of(scene_dict(camera_dict(
+        (0.0, 1.5, 4.0), (0.2, 0.4, 0.0), fov=55, width=WIDTH, height=HEIGHT,
+        sigma_t=SIGMA_T, near_clip=NEAR), point_light((1.5, 3.0, 1.0), 10.0),
+        lamp=spot_light((1.5, 3.0, 1.0), (0.0, 0.0, -0.3), 40.0, cutoff=35.0, beam=20.0),
+        floor=floor_dict(HALF, r=R_FLOOR), ball=sphere_dict(SPHERE_C, SPHERE_R, r=R_SPHERE)))
+    total = to_np(trace_camera(both).surface)
+    parts = [to_np(trace_camera(both, lights=[lt]).surface) for lt in both.lights]
+    np.testing.assert_allclose(total, parts[0] + parts[1], rtol=1e-5, atol=1e-7)
+    for setup, part in ((one, parts[0]), (spot, parts[1])):
+        *_, L, robust, _, _ = brute_force(setup)
+        np.testing.assert_allclose(part[robust], L[robust], rtol=2e-4, atol=1e-7)
 
 
 LIFETIME_SCRIPT = """

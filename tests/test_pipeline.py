@@ -480,7 +480,7 @@ def test_rays_on_a_corrupt_slice_are_reported(monkeypatch):
     rectified map only, the trees being built from it): the image stays finite, the rays that
     read that slice (one of the two around them) are flagged in stages['corrupt'] and counted
     in the warning."""
-    import epi_scatter.pipeline as P
+    import epi_scatter.light_pass as P
     from epi_scatter.minmax import MinMaxTree
     setup = load_scene(_scene("shafts_point"), res=24)
     bad = 40
@@ -512,7 +512,7 @@ def test_valid_renders_have_no_warnings():
 def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):
     """NaN and negative angles in one slice's rectified map (as a broken shadow map gives) are
     found by the default check; the image stays finite and >= 0."""
-    import epi_scatter.pipeline as P
+    import epi_scatter.light_pass as P
     setup = load_scene(_scene("spot_window"), res=24)
     rectify = P.rectify
 
@@ -561,3 +561,83 @@ def test_a_new_camera_compiles_few_kernels():
     jit = [k for k in history if str(k["type"]).endswith("JIT")]
     compiled = [k for k in jit if not k.get("cache_hit")]
     assert len(jit) > 30 and len(compiled) <= 4, (jitter, len(compiled), len(jit))
+
+
+def _lamps_setup(spot_target=(0.0, 0.0, 0.0), spot_origin=(-1.5, 3.0, -0.5), res=24, **extra):
+    """Fog, a floor, a ball and two lights of different kinds: a point and a spot."""
+    from conftest import spot_light
+    cam = camera_dict((0.0, 1.5, 5.0), (0.0, 0.5, 0.0), fov=55, width=res, height=res,
+                      sigma_t=0.2, albedo=0.8)
+    return setup_of(scene_dict(cam, point_light((1.2, 2.5, 0.5), 15.0),
+                               lamp=spot_light(spot_origin, spot_target, 40.0, cutoff=25,
+                                               beam=15),
+                               floor=floor_dict(3.0), ball=sphere_dict((0.2, 0.6, 0.0), 0.5),
+                               **extra))
+
+
+def _alone(setup, light_id):
+    """The same scene with one of its lights (the other removed from the dict)."""
+    from conftest import spot_light
+    cam = camera_dict((0.0, 1.5, 5.0), (0.0, 0.5, 0.0), fov=55, width=24, height=24,
+                      sigma_t=0.2, albedo=0.8)
+    lights = {"light": point_light((1.2, 2.5, 0.5), 15.0),
+              "lamp": spot_light((-1.5, 3.0, -0.5), (0.0, 0.0, 0.0), 40.0, cutoff=25, beam=15)}
+    d = {"type": "scene", "camera": cam, light_id: lights[light_id],
+         "floor": floor_dict(3.0), "ball": sphere_dict((0.2, 0.6, 0.0), 0.5)}
+    return setup_of(d)
+
+
+def test_several_lights_are_the_sum_of_each_alone():
+    """Two lights of different kinds: each light's part equals the scene rendered with that
+    light alone (the passes share only the camera rays), the parts sum to the in-scatter, the
+    surface term sums both; per-light keys are prefixed at the top level."""
+    both = render(_lamps_setup())
+    assert list(both.lights) == ["light", "lamp"]
+    assert [lr.kind for lr in both.lights.values()] == ["point", "spot"]
+    for lid in both.lights:
+        alone = render(_alone(None, lid))
+        np.testing.assert_allclose(both.lights[lid].inscatter, alone.inscatter, rtol=1e-6,
+                                   atol=1e-9)
+        assert both.lights[lid].skipped == alone.skipped
+        assert set(both.lights[lid].stages) == set(alone.stages) - {"depth", "surface"}
+        assert f"{lid}/rectified" in both.stages and f"{lid}/radiance" in both.timings
+    np.testing.assert_allclose(both.inscatter, sum(lr.inscatter for lr in both.lights.values()),
+                               rtol=1e-6, atol=1e-9)
+    surf = sum(render(_alone(None, lid)).surface for lid in both.lights)
+    np.testing.assert_allclose(both.surface, surf, rtol=1e-5, atol=1e-8)
+    assert "rectified" not in both.stages and both.stages["lamp/rectified"].ndim == 2
+    assert both.timings["total"] == pytest.approx(sum(
+        v for k, v in both.timings.items() if k != "total"))
+
+
+def test_a_light_that_reaches_no_visible_point_is_skipped():
+    """A spot behind the camera pointing away from everything it sees, and a zero-intensity
+    lamp: no pass, the reason in ``skipped``, and the image is that of the other light alone."""
+    away = _lamps_setup(spot_origin=(-1.5, 3.0, 7.0), spot_target=(-1.5, 10.0, 12.0))
+    r = render(away)
+    assert "cone misses the view frustum" in r.lights["lamp"].skipped["light"]
+    assert "lamp/light" in r.skipped and not r.lights["lamp"].stages
+    assert not np.any(r.lights["lamp"].inscatter)
+    np.testing.assert_allclose(r.inscatter, render(_alone(None, "light")).inscatter, rtol=1e-6)
+    dark = _lamps_setup(dim=point_light((0.0, 2.0, 0.0), 0.0))
+    assert render(dark).lights["dim"].skipped["light"] == "reaches no visible point: zero intensity"
+
+
+def test_a_cone_that_misses_the_surfaces_still_lights_the_fog():
+    """A spot aimed over the floor and ball, into the fog in front of them: not skipped."""
+    r = render(_lamps_setup(spot_target=(0.0, 3.5, 2.0)))
+    assert "light" not in r.lights["lamp"].skipped
+    assert np.any(r.lights["lamp"].inscatter > 0)
+
+
+def test_unsupported_emitters_are_named_in_the_warnings():
+    """``Settings(unsupported_emitters="ignore")``: an environment light is left out, and the
+    warnings say so; by default the scene is refused."""
+    d = {"type": "scene", "camera": camera_dict((0.0, 0.0, 6.0), (0.0, 0.0, 0.0), width=8,
+                                                height=8),
+         "light": point_light((0.8, 1.2, 0.0), 20.0), "sky": {"type": "constant"}}
+    with pytest.raises(epi_scatter.SceneError, match="'sky' is a ConstantBackgroundEmitter"):
+        render(d)
+    r = render(d, Settings(unsupported_emitters="ignore"))
+    assert "'sky' (ConstantBackgroundEmitter)" in r.warnings["ignored emitters"]
+    assert np.all(np.isfinite(r.image)) and np.any(r.inscatter > 0)

@@ -51,15 +51,37 @@ def test_no_medium_is_surfaces_only():
 
 
 @pytest.mark.parametrize("over, message", [
-    ({"light": None}, "expected exactly one emitter .* found 0"),
-    ({"light2": {"type": "point", "position": [0, 1, 0]}}, "found 2: PointLight, PointLight"),
-    ({"light": {"type": "constant"}}, "only 'point' and 'spot' emitters are supported"),
-    ({"light": {"type": "directional", "direction": [0, -1, 0]}}, "only 'point' and 'spot'"),
+    ({"light": None}, r"no emitter to render \(found 0\); supported: 'point', 'spot'"),
+    ({"light": {"type": "constant"}}, "emitter 'light' is a ConstantBackgroundEmitter; "
+                                      "supported: 'point', 'spot'"),
+    ({"light": {"type": "directional", "direction": [0, -1, 0]}},
+     "'light' is a DirectionalEmitter; supported: 'point', 'spot'"),
     ({"camera": {"type": "orthographic"}}, "only 'perspective' is supported"),
 ])
 def test_unsupported_content_is_named(over, message):
     with pytest.raises(SceneError, match=message):
         load_scene(scene_dict(**over))
+
+
+def test_unsupported_emitters_ignored_on_request():
+    """``unsupported_emitters="ignore"``: the supported lights, the others named; with none
+    supported left, still an error."""
+    s = load_scene(scene_dict(sky={"type": "constant"}), unsupported_emitters="ignore")
+    assert [lt.id for lt in s.lights] == ["light"]
+    assert s.ignored == ("'sky' (ConstantBackgroundEmitter)",)
+    with pytest.raises(SceneError, match=r"no emitter to render \(found 1: Constant"):
+        load_scene(scene_dict(light={"type": "constant"}), unsupported_emitters="ignore")
+    with pytest.raises(ValueError, match="unsupported_emitters='maybe': supported: error, ignore"):
+        load_scene(scene_dict(), unsupported_emitters="maybe")
+
+
+def test_fog_bounded_by_a_shape_refused():
+    """A medium attached to a shape (the usual way to bound a fog) is refused by name, never
+    rendered with the sensor's medium alone."""
+    box = {"type": "cube", "bsdf": {"type": "null"},
+           "interior": {"type": "homogeneous", "sigma_t": 0.5}}
+    with pytest.raises(SceneError, match="shape 'box' has an interior medium; a fog bounded"):
+        load_scene(scene_dict(box=box))
 
 
 def test_heterogeneous_medium_refused():

@@ -332,7 +332,7 @@ CORRUPT = """
 import json, sys
 import epi_scatter
 import drjit as dr, mitsuba as mi, numpy as np
-import epi_scatter.pipeline as P
+import epi_scatter.light_pass as P
 from epi_scatter import Settings, render
 from epi_scatter.stress import Case, scene_of
 stage = sys.argv[1]

@@ -1,0 +1,303 @@
+"""One light's in-scatter: the epipolar pass (frame -> slices -> rectified map -> min-max trees
+-> low-rank tables -> epipolar samples -> radiance) over the camera rays that every light
+shares. ``render`` runs one pass per light and sums them."""
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass, field
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .epipolar import gamma_at, make_frame, screen_slices, view_angles
+from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
+                                trace_samples)
+from .lowrank import build_tables
+from .minmax import build_tree, corrupt_slices
+from .radiance import inscatter_at_light, integrate
+from .rectify import COARSE, rectify
+from .shadow_map import render_shadow_map
+
+U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
+SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
+AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
+
+
+@dataclass
+class LightPass:
+    """What one light's pass leaves: ``inscatter`` per camera ray (Dr.Jit colours, before the
+    near-clip factor), ``inscatter_of(direction, start, depth)`` for further camera rays (None
+    when the light adds nothing), and its per-ray tensors, stage tensors and objects, skips
+    and warnings (the keys of ``Result``)."""
+    inscatter: mi.Color3f
+    inscatter_of: object = None
+    per_ray: dict = field(default_factory=dict)
+    stages: dict = field(default_factory=dict)
+    parts: dict = field(default_factory=dict)
+    skipped: dict = field(default_factory=dict)
+    warnings: dict = field(default_factory=dict)
+
+
+def _gamma_samples(settings, gamma_need: float, gamma_full: float, skips: bool):
+    """(samples, range): the default spacing ``gamma_full / gamma_samples``, over the smallest
+    power-of-two number of samples that reaches ``gamma_need`` (everything when not skipping)."""
+    n, dg = settings.gamma_samples, gamma_full / settings.gamma_samples
+    if skips and gamma_need < gamma_full:
+        n = min(n, max(2, 1 << max(0, math.ceil(math.log2(max(gamma_need / dg, 1.0))))))
+    return n, n * dg
+
+
+def _ray_slices(slices, alpha):
+    """The two slices around each ray (the nearest one is either)."""
+    c = mi.Int32(dr.floor(slices.coordinate(alpha)))
+    return slices.index(c), slices.index(c + 1)
+
+
+def _slice_gamma_limit(slices, alpha, gamma_max):
+    """Per slice, the largest gamma_max of the rays that read the slice, either of the two
+    around a ray. One scatter: the maximum over the rays whose first slice it is, or the slice
+    before (a ray's second slice is the next one, or its first at the clamped ends)."""
+    first = dr.zeros(mi.Float, slices.count)
+    dr.scatter_reduce(dr.ReduceOp.Max, first, gamma_max, _ray_slices(slices, alpha)[0],
+                      mode=dr.ReduceMode.Direct)   # atomics per lane: faster than Local here
+    i = dr.arange(mi.Int32, slices.count)
+    limit = dr.maximum(first, dr.gather(mi.Float, first, slices.index(i - 1)))
+    dr.eval(limit)
+    return limit
+
+
+def frustum_vertices(camera, depth_max: float) -> np.ndarray:
+    """Apex and far corners (5 x 3, world) of the camera's pyramid cut at camera-space
+    ``z = depth_max``: it holds every visible point (distance <= depth_max implies z <=
+    depth_max)."""
+    tx = math.tan(math.radians(camera.fov_x) / 2)
+    ty = tx * camera.height / camera.width
+    local = np.array([[sx * tx, sy * ty, 1.0] for sx in (-1, 1) for sy in (-1, 1)])
+    far = camera.origin + depth_max * local @ camera.to_world[:3, :3].T
+    return np.vstack([camera.origin, far])
+
+
+def unlit_reason(light, camera, depth_max: float) -> str | None:
+    """Why ``light`` cannot reach any visible point (zero intensity, a spot cone that misses
+    the view frustum up to the farthest visible depth), or None."""
+    if not np.any(light.intensity > 0):
+        return "zero intensity"
+    if not light.reaches(frustum_vertices(camera, depth_max)):
+        return ("its cone misses the view frustum up to the farthest visible depth "
+                f"({depth_max:.4g})")
+    return None
+
+
+def _ranges(settings, frame, slices, beta, gamma_min, gamma_max, skipped):
+    """(n_gamma, gamma_range, u_range, gamma_need) of the screen's coverage: gamma and u only
+    as far as the farthest visible point."""
+    skips = settings.skips
+    gamma_full = math.pi - slices.beta_range[0]
+    span = dr.maximum(dr.pi - beta, 1e-7)
+    ends = (dr.max(gamma_max), dr.min(gamma_min / span), dr.max(gamma_max / span))
+    gamma_need, u_lo, u_hi = (float(v[0]) for v in ends)   # one wait
+    n_gamma, gamma_range = _gamma_samples(settings, gamma_need, gamma_full, skips)
+    u_range = (0.0, 1.0)
+    if skips:   # u = gamma / (pi - beta) of the visible segments, 1e-4 margin
+        lo = u_lo * (1 - 1e-4) - 1e-6
+        hi = u_hi * (1 + 1e-4) + 1e-6
+        u_range = (lo if lo >= U_TRIM else 0.0, hi if hi <= 1 - U_TRIM else 1.0)
+    if n_gamma < settings.gamma_samples:
+        skipped["gamma samples"] = (f"{n_gamma} of {settings.gamma_samples}: the farthest "
+                                    f"visible point is at gamma {gamma_need:.4f} rad")
+    if u_range != (0.0, 1.0):
+        skipped["table range"] = ("u = gamma / (pi - beta) only over the visible "
+                                  f"[{u_range[0]:.4g}, {u_range[1]:.4g}]")
+    return n_gamma, gamma_range, u_range
+
+
+def _visibility(setup, light, settings, cache, clock, frame, slices, alpha, gamma_max,
+                n_gamma, gamma_range, out: LightPass):
+    """(rect, tree, occluders): the rectified map and its min-max trees (None, None where
+    nothing occludes a point light), with the checks of ``Settings.validate``."""
+    skips, skipped = settings.skips, out.skipped
+    occluders = not (skips and len(setup.scene.shapes()) == 0)
+    if not occluders:
+        skipped["shadow_map"] = skipped["rectify"] = "the scene has no shape: nothing occludes"
+        source = None
+    elif settings.rectification == "resample":
+        build = lambda: render_shadow_map(setup.scene, light, settings.shadow_map_size)  # noqa: E731
+        if cache is None:
+            smap = build()
+        else:
+            smap, hit = cache.get("shadow_map", (id(setup.scene), light.key(),
+                                                 settings.shadow_map_size), build,
+                                  keep=setup.scene, slot=light.id)
+            if hit:
+                skipped["shadow_map"] = "reused from the frame cache (same light and geometry)"
+        clock.lap("shadow_map", smap.distance)
+        out.stages["shadow_map"] = lambda: np.asarray(smap.distance).reshape(-1, smap.res,
+                                                                            smap.res)
+        out.parts["shadow_map"] = source = smap
+    else:
+        source = setup.scene
+        skipped["shadow_map"] = "rectification='trace' traces the rectified light rays"
+    if not occluders and not light.weighted and settings.traversal == "tree":
+        skipped["minmax"] = "no occluder and a point light: every ray is lit"
+        return None, None, occluders
+    limit = _slice_gamma_limit(slices, alpha, gamma_max) if skips and source is setup.scene \
+        else None
+    step = settings.rectify_step if skips else 1
+    rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit, step)
+    clock.lap("rectify", rect.B)
+    if limit is not None:     # read once the stage is done: the message needs no wait
+        untraced = 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1)))
+        if untraced > 0:
+            skipped["rectified rays"] = (f"{untraced:.1%} not traced: beyond every "
+                                         "visible point of their slice")
+    if step > 1 and source is setup.scene:
+        skipped["light rays"] = (
+            f"{rect.traced} of {rect.n_slices * rect.n_gamma} traced: one in "
+            f"{max(step, min(COARSE, rect.n_gamma))}, one in {step} where bounding boxes "
+            "of other shapes are near, and those between that may not take the chord of "
+            "one planar primitive")
+    tree = build_tree(rect, leaves_only=settings.traversal == "scan")
+    clock.lap("minmax", tree.nodes)
+    if settings.validate != "off":    # the trees are built here: checked on request
+        check = settings.validate == "trees" and settings.traversal == "tree"
+        bad = corrupt_slices(rect, tree if check else None)
+        n_bad = int(dr.count(bad)[0])      # the rays are looked at only if one is bad
+        corrupt = dr.zeros(mi.Bool, dr.width(alpha))
+        if n_bad:
+            i0, i1 = _ray_slices(slices, alpha)
+            corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
+        clock.lap("validate", corrupt)
+        out.per_ray["corrupt"] = corrupt
+        if n_bad and dr.any(corrupt)[0]:
+            out.warnings["corrupt stage data"] = (
+                f"{int(dr.count(corrupt)[0])} rays read one of {n_bad} "
+                "slices whose rectified map or tree holds invalid values (NaN, out of "
+                "[0, pi], or a node that is not the min/max below it): their in-scatter "
+                "is unreliable (stages['corrupt'])")
+    return rect, tree, occluders
+
+
+def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped):
+    """Low-rank tables of the light's kernel (``lowrank.build_tables``), attenuation-free
+    where the whole visible path is optically thin; returns (tables, sigma_t used)."""
+    skips, tol = settings.skips, settings.table_tolerance if settings.skips else 0.0
+    sigma_t = med.sigma_t
+    depth = np.max(sigma_t) * (2 * depth_max + frame.D)  # >= sigma_t (t + r)
+    if skips and med.g == 0 and 0 < depth <= tol:
+        sigma_t = np.zeros(3)      # exp(-sigma_t (t + r)) >= 1 - tol on every visible path
+        skipped["attenuation"] = (f"sigma_t (t + r) <= {depth:.2g} <= table_tolerance "
+                                  f"{tol:g}: attenuation-free closed form")
+    args = (tuple(sigma_t), frame.D, med.g, slices.beta_range, settings.kernel_grid,
+            settings.rank, settings.table_samples, tol, u_range)
+    build = lambda: build_tables(*args)   # noqa: E731
+    tables, hit = (build(), False) if cache is None else cache.get("lowrank", args, build,
+                                                                  slot=light.id)
+    if hit:
+        skipped["lowrank"] = "reused from the frame cache (same medium, D and ranges)"
+    elif tables.exact:
+        skipped["lowrank"] = tables.exact
+    elif tables.ranks != (settings.rank,) * tables.channels:
+        skipped["rank"] = f"ranks {tables.ranks} of {settings.rank} (table_tolerance {tol:g})"
+    return tables, sigma_t
+
+
+def halo_floor(camera, k: int) -> float:
+    """Smallest beta of the halo factor. A ray exactly through the light has an infinite halo
+    1/sin(beta). Pixel-centre rays are point samples: exact down to 1e-6 rad. Supersampled
+    rays (k x k cells a pixel) estimate the cell average: within half a cell radius p of the
+    light, 1/beta takes its cell average 2/p."""
+    return 0.25 * math.radians(camera.fov_x) / camera.width / k if k > 1 else 1e-6
+
+
+def light_pass(setup, light, rays, settings, cache, clock, near: float, far: float,
+               depth_max: float) -> LightPass:
+    """The in-scatter of ``light`` over the camera rays ``rays`` (``depth.CameraRays``):
+    skipped when the light reaches no visible point, along each view ray when the camera sits
+    at the light, else the epipolar pass. The medium scatters (``render`` checks)."""
+    cam, med = setup.camera, setup.medium
+    N = dr.width(rays.depth)
+    out = LightPass(dr.zeros(mi.Color3f, N))
+    skipped = out.skipped
+    frame = make_frame(cam.origin, light.position)
+    skips = settings.skips
+    unlit = unlit_reason(light, cam, depth_max) if skips else None
+    if unlit is not None:
+        skipped["light"] = f"reaches no visible point: {unlit}"
+        return out
+    if frame.D <= AT_LIGHT * near:
+        out.inscatter_of = functools.partial(inscatter_at_light, light, med)
+        out.inscatter = out.inscatter_of(rays.direction, rays.start, rays.depth)
+        clock.lap("radiance", out.inscatter)
+        skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
+                                      f"{AT_LIGHT} x near clip): integrated along each view ray")
+        return out
+    slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
+                           settings.slice_spacing)
+    beta, alpha = view_angles(frame, rays.direction)
+    gamma_min = gamma_at(beta, rays.start, frame.D)
+    gamma_max = gamma_at(beta, rays.depth, frame.D)
+    clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
+    n_gamma, gamma_range, u_range = _ranges(settings, frame, slices, beta, gamma_min,
+                                            gamma_max, skipped)
+    rect, tree, occluders = _visibility(setup, light, settings, cache, clock, frame, slices,
+                                        alpha, gamma_max, n_gamma, gamma_range, out)
+    tables, sigma_t = _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped)
+    clock.lap("lowrank")
+    beta_min = halo_floor(cam, settings.subpixels)
+    sigma_s_I = med.sigma_s * light.intensity
+
+    def integrate_rays(b, a, g0, g1, interpolate=settings.slice_interpolation == "linear",
+                       beta_min=beta_min):
+        return integrate(frame, slices, rect, tree, tables, sigma_s_I, b, a, g0, g1,
+                         interpolate,
+                         setup.scene if settings.resolve_edges and occluders else None, light,
+                         beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
+                         traversal=settings.traversal)
+
+    def inscatter_of(direction, start, depth):      # the rays of refined cells: finer
+        b, a = view_angles(frame, direction)
+        return integrate_rays(b, a, gamma_at(b, start, frame.D), gamma_at(b, depth, frame.D),
+                              beta_min=halo_floor(cam, settings.subpixels
+                                                  * settings.inscatter_refine)).radiance
+    ins = None
+    if skips and settings.sample_spacing > 0 and tree is not None:
+        grid = sample_grid(slices, cam, settings.sample_spacing)
+        corners = ray_corners(grid, slices, beta, alpha)
+        needed = needed_samples(grid, slices, corners)
+        if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):
+            samples = trace_samples(setup.scene, frame, cam, near, far, grid, slices, needed)
+            clock.lap("sampling", samples.gamma_max)
+            ins = sampled_inscatter(frame, tables, sigma_s_I, sigma_t, med.g, samples, corners,
+                                    integrate_rays, beta, alpha, gamma_min, gamma_max,
+                                    settings.sample_tolerance, beta_min)
+            out.per_ray["sampled"] = ins.sampled
+    if ins is None:
+        ins = integrate_rays(beta, alpha, gamma_min, gamma_max)
+    out.inscatter, out.inscatter_of = ins.radiance, inscatter_of
+    clock.lap("radiance", ins.radiance, ins.intervals, ins.iterations)
+    if ins.sampled is not None:
+        skipped["per-ray integration"] = (
+            f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "
+            f"{ins.samples} epipolar samples ({settings.sample_spacing:g} pixels apart)")
+    if ins.closed_form:
+        skipped["tree walk"] = (f"{ins.closed_form} of {dr.width(beta)} rays: their slices are "
+                                "uniformly lit or shadowed (closed form)")
+    out.per_ray.update(beta=beta, alpha=alpha, gamma_min=gamma_min, gamma_max=gamma_max,
+                       slice=slices.coordinate(alpha), intervals=ins.intervals,
+                       iterations=ins.iterations, unfinished=ins.unfinished,
+                       mixed_leaves=ins.mixed)
+    out.stages.update(alphas=slices.alphas, lowrank_A=tables.A, lowrank_G=tables.G,
+                      singular_values=tables.singular_values)
+    if rect is not None:
+        S = slices.count
+        nodes = lambda: np.asarray(tree.nodes).reshape(S, 2 * n_gamma, 2)   # noqa: E731
+        out.stages.update(rectified=lambda: np.asarray(rect.B).reshape(S, n_gamma),
+                          minmax_min=lambda: nodes()[:, :, 0],
+                          minmax_max=lambda: nodes()[:, :, 1])
+        if rect.weight is not None:
+            out.stages["spot_weight"] = lambda: np.asarray(rect.weight).reshape(S, n_gamma)
+    out.parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree, lowrank=tables,
+                     inscatter=ins)
+    return out

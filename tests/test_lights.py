@@ -1,0 +1,103 @@
+"""epi_scatter.lights: reading each kind, unique ids, the weight per light ray against its numpy
+twin, and the cone-meets-hull test against brute-force sampling of the hull."""
+import math
+
+import numpy as np
+import pytest
+
+from conftest import camera_dict, point_light, scene_dict, setup_of, spot_light, to_np, to_vec3
+from epi_scatter.lights import PointLight, SpotLight, light_ids
+from epi_scatter.lights.spot import cone_meets_hull
+from epi_scatter.scene import SceneError, load_scene
+
+
+def _spot_setup():
+    return setup_of(scene_dict(camera_dict((0, 1.5, 4), (0, 0, 0)),
+                               spot_light((1.5, 3.0, 1.0), (0.0, 0.0, -0.3), 40.0, cutoff=35.0,
+                                          beam=20.0)))
+
+
+def test_spot_weight_matches_light_falloff(rng):
+    light = _spot_setup().light
+    d = rng.normal(size=(4000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    d[:2000] = light.axis + 0.4 * d[:2000]         # many inside the cone and its ramp
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    w = to_np(light.weight(to_vec3(d)))
+    ref = light.falloff(d @ light.axis)
+    assert np.any((ref > 0) & (ref < 1)) and np.any(ref == 1) and np.any(ref == 0)
+    np.testing.assert_allclose(w, ref, atol=2e-4)
+    point = PointLight("p", np.zeros(3), np.ones(3))
+    assert float(to_np(point.weight(to_vec3(d)))[0]) == 1.0 and not point.weighted
+
+
+def test_several_lights_in_scene_order_with_ids():
+    d = scene_dict(camera_dict((0, 1.5, 4), (0, 0, 0)), point_light((1, 2, 3), 4.0),
+                   lamp=spot_light((0, 3, 0), (0, 0, 0)), other=point_light((0, 5, 0), 2.0))
+    s = load_scene(d)
+    assert [(lt.id, lt.kind) for lt in s.lights] == [("light", "point"), ("lamp", "spot"),
+                                                     ("other", "point")]
+    assert isinstance(s.lights[1], SpotLight)
+    with pytest.raises(SceneError, match="3 lights; use SceneSetup.lights"):
+        s.light
+
+
+class _Emitter:
+    def __init__(self, name, cls="PointLight"):
+        self.name, self.cls = name, cls
+
+    def id(self):
+        return self.name
+
+    def class_name(self):
+        return self.cls
+
+
+def test_light_ids_are_unique():
+    ems = [_Emitter("a"), _Emitter(""), _Emitter("a", "SpotLight"), _Emitter("b")]
+    assert light_ids(ems) == ["a", "point1", "spot2", "b"]
+
+
+def _hull_samples(rng, vertices, n):
+    """Random convex combinations of the vertices (Dirichlet weights, some near the faces)."""
+    w = rng.dirichlet(np.full(len(vertices), 0.3), size=n)
+    return w @ vertices
+
+
+def _cone_holds(apex, axis, half, pts):
+    d = pts - apex
+    cos = d @ axis / np.linalg.norm(d, axis=1)
+    return cos >= math.cos(half)
+
+
+def test_cone_meets_hull_vs_sampling(rng):
+    """Where sampled hull points lie in the cone, the test says it meets; where it says it
+    meets, samples lie in a cone 0.1 rad wider (it is not blindly conservative); both answers
+    occur."""
+    met = missed = 0
+    for _ in range(300):
+        verts = rng.normal(size=(5, 3)) * rng.uniform(0.2, 2.0) + rng.normal(size=3) * 3
+        apex = rng.normal(size=3) * 3
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        half = rng.uniform(0.05, 1.2)
+        pts = np.vstack([verts, _hull_samples(rng, verts, 4000)])
+        meets = cone_meets_hull(apex, axis, half, verts)
+        if np.any(_cone_holds(apex, axis, half, pts)):
+            assert meets
+        if meets:
+            assert np.any(_cone_holds(apex, axis, half + 0.1, pts))
+        met += meets
+        missed += not meets
+    assert met > 30 and missed > 30
+
+
+def test_cone_meets_hull_apex_inside_and_axis_through():
+    cube = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    assert cone_meets_hull(np.zeros(3), np.array([0, 0, 1.0]), 0.01, cube)  # apex inside
+    far = cube + [0, 0, 10]
+    assert cone_meets_hull(np.zeros(3), np.array([0, 0, 1.0]), 0.01, far)   # axis through
+    assert not cone_meets_hull(np.zeros(3), np.array([0, 0, -1.0]), 1.0, far)
+    # a thin cone passing between two vertices through a face's interior
+    quad = np.array([[-1, -1, 5], [1, -1, 5], [1, 1, 5], [-1, 1, 5]], float)
+    assert cone_meets_hull(np.zeros(3), np.array([0, 0, 1.0]), 1e-4, quad)
