@@ -115,7 +115,7 @@ def cmd_accuracy(args) -> int:
 
 
 def cmd_stress(args) -> int:
-    from .stress import run, write_summary
+    from validation.stress import run, write_summary
     if args.cases < 1:
         raise ValueError(f"--cases {args.cases}: must be >= 1")
     summary = run(args.cases, args.seed, progress=True, steps=args.steps)

@@ -9,10 +9,11 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from epi_scatter import Settings, load_scene, render, stress
+from epi_scatter import Settings, load_scene, render
 from epi_scatter.epipolar_sampling import (HALO_GUARD, needed_samples, ray_corners,
                                            sample_grid, trace_samples)
 from epi_scatter.radiance import combine, integrate
+from validation import stress
 from validation.accuracy import scene_path
 
 RES = 160

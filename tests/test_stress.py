@@ -1,5 +1,5 @@
 """Stress suite (issue 6): named degenerate cases, float32 geometry against float64, corrupt
-stage inputs, and the property-based random cases of ``epi_scatter.stress``."""
+stage inputs, and the property-based random cases of ``validation.stress``."""
 import math
 import os
 
@@ -198,11 +198,11 @@ def test_view_angles_float32_near_the_axis(rng):
 
 
 # ------------------------------------------------------------------------------------------
-# Property-based: random cases of epi_scatter.stress (fast slice; the long mode runs 1000)
+# Property-based: random cases of validation.stress (fast slice; the long mode runs 1000)
 # ------------------------------------------------------------------------------------------
 from hypothesis import HealthCheck, Phase, assume, given, settings as hsettings, strategies as st  # noqa: E402
 
-from epi_scatter import stress  # noqa: E402
+from validation import stress  # noqa: E402
 
 FAST_SAMPLES = 1 << 12        # slices x gamma samples (cost of the fast slice)
 FAST_CASES = 36               # fixed cases of the default run (deterministic: seed FAST_SEED)
@@ -334,7 +334,7 @@ import epi_scatter
 import drjit as dr, mitsuba as mi, numpy as np
 import epi_scatter.pipeline as P
 from epi_scatter import Settings, render
-from epi_scatter.stress import Case, scene_of
+from validation.stress import Case, scene_of
 stage = sys.argv[1]
 kind = None
 VALUES = {"nan": np.nan, "+inf": np.inf, "-inf": -np.inf, "negative": -1.0}

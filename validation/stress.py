@@ -129,7 +129,7 @@ def scene_of(case: Case) -> dict:
 
 
 def settings_of(case: Case):
-    from .pipeline import Settings
+    from epi_scatter.pipeline import Settings
     return Settings(slices=case.slices, gamma_samples=case.gamma_samples, rank=case.rank,
                     rectification=case.rectification, shadow_map_size=64)
 
@@ -253,8 +253,8 @@ def check_case(case: Case, steps: int = 1024) -> dict:
     ``reason``, ``ok``, ``failures`` (what failed), ``seconds``."""
     from validation import metrics
     from validation.oracle import render_oracle
-    from .pipeline import render
-    from .scene import load_scene
+    from epi_scatter.pipeline import render
+    from epi_scatter.scene import load_scene
     t0 = time.perf_counter()
     setup = load_scene(scene_of(case))
     r = render(setup, settings_of(case))
@@ -390,7 +390,7 @@ def write_summary(summary: dict, base: str, command: str = "") -> list[str]:
     if command:
         lines += [f"Command: `{command}`", ""]
     lines += [f"- failed cases: {summary['failed']}, of which labelled known (see "
-              f"`epi_scatter.stress.known_failure`; {summary['known_cases']} cases carry the "
+              f"`validation.stress.known_failure`; {summary['known_cases']} cases carry the "
               f"label): {summary['known_failures']}; exceptions {summary['exceptions']}; non-finite "
               f"images {summary['non_finite']}, negative {summary['negative']}",
               f"- largest tree walk / its bound 2n: {summary['max_iterations_over_bound']:.3g}",
