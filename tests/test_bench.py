@@ -133,7 +133,7 @@ def test_bad_input_fails_before_writing(tmp_path, capsys):
 
 
 def test_cli_forwards_to_bench(capsys):
-    from epi_scatter import cli
+    from validation import cli
     assert cli.main(["bench", "frame", "--scene", "no_such_scene"]) == 2
     assert "bench frame: error" in capsys.readouterr().err
 

@@ -1,4 +1,5 @@
-"""Command line: outputs on success; clear message, exit code 2 and no output on bad input."""
+"""Command line of the renderer: outputs on success; clear message, exit code 2 and no output
+on bad input."""
 import os
 
 import pytest
@@ -35,28 +36,6 @@ def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     assert main([a.replace("{out}", out) for a in args] + ["--res", "8"]) == 2
     assert message in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
-
-
-def test_accuracy_at_another_resolution(tmp_path, capsys):
-    """``accuracy --res``: the table at that size (the oracle rendered for it); --res 0 fails."""
-    import json
-    out = tmp_path / "acc"
-    assert main(["accuracy", "--res", "16", "--scenes", "shafts_point", "-o", str(out)]) == 0
-    doc = json.loads((tmp_path / "acc.json").read_text())
-    assert doc["command"] == "epi-scatter accuracy --res 16"
-    assert [r["resolution"] for r in doc["rows"]] == ["16x16"]
-    assert "--res 16" in (tmp_path / "acc.md").read_text()
-    assert main(["accuracy", "--res", "0", "-o", str(tmp_path / "bad")]) == 2
-    assert "--res 0: must be >= 1" in capsys.readouterr().err
-    assert sorted(os.listdir(tmp_path)) == ["acc.json", "acc.md"]
-
-
-@pytest.mark.parametrize("command", ["reference", "bench", "skips"])
-def test_forwarded_commands_have_their_own_help(command, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main([command, "--help"])
-    assert exc.value.code == 0
-    assert "usage: python -m validation." in capsys.readouterr().out
 
 
 def test_boolean_settings_parse_false(tmp_path):

@@ -371,7 +371,7 @@ def test_chromium_hostile_strings_are_text_and_do_not_run(browser):
 
 
 def test_cli_report_and_demo(tmp_path, capsys):
-    from epi_scatter import cli
+    from validation import cli
     out = tmp_path / "r"
     assert cli.main(["report", "--scenes", "no_such_scene", "-o", str(out)]) == 1
     doc = json.loads((out / "results.json").read_text())

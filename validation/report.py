@@ -659,7 +659,7 @@ def generate(scenes, out: str, settings=None, res: int | None = None,
 
 
 def add_arguments(ap: argparse.ArgumentParser) -> None:
-    """The options of ``epi-scatter report`` (also used by epi_scatter.cli)."""
+    """The options of ``epi-scatter report`` (also used by validation.cli)."""
     from epi_scatter.cli import add_settings_arguments
     ap.add_argument("--scenes", nargs="*", help="scene stems or files (default: all)")
     ap.add_argument("-o", "--output", default=os.path.join("reports", "report"),
