@@ -1,9 +1,14 @@
 """Command line of the renderer: outputs on success; clear message, exit code 2 and no output
-on bad input."""
+on bad input; no module of epi_scatter imports validation."""
+import ast
 import os
+import pathlib
+import subprocess
+import sys
 
 import pytest
 
+import epi_scatter
 from epi_scatter.cli import main
 from epi_scatter.exr import read_exr
 
@@ -46,3 +51,21 @@ def test_boolean_settings_parse_false(tmp_path):
     with pytest.raises(SystemExit):
         main(["render", SCENE, "--res", "8", "-o", str(out), "--resolve-edges", "maybe"])
     assert not out.exists()
+
+
+def test_renderer_does_not_import_validation():
+    """Importing every module of epi_scatter (cli included) loads no validation module, and no
+    epi_scatter source imports one, not even inside a function."""
+    package = pathlib.Path(epi_scatter.__file__).parent
+    code = ("import pkgutil, sys, epi_scatter\n"
+            "for m in pkgutil.walk_packages(epi_scatter.__path__, 'epi_scatter.'):\n"
+            "    __import__(m.name)\n"
+            "print(sorted(n for n in sys.modules if n.split('.')[0] == 'validation'))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=package.parent, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "[]", p.stdout + p.stderr
+    for path in package.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not [n for n in names if n.split(".")[0] == "validation"], f"{path}:{node.lineno}"
