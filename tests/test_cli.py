@@ -1,8 +1,14 @@
-"""Command line: outputs on success; clear message, exit code 2 and no output on bad input."""
+"""Command line of the renderer: outputs on success; clear message, exit code 2 and no output
+on bad input; no module of epi_scatter imports validation."""
+import ast
 import os
+import pathlib
+import subprocess
+import sys
 
 import pytest
 
+import epi_scatter
 from epi_scatter.cli import main
 from epi_scatter.exr import read_exr
 
@@ -37,28 +43,6 @@ def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     assert os.listdir(tmp_path) == []
 
 
-def test_accuracy_at_another_resolution(tmp_path, capsys):
-    """``accuracy --res``: the table at that size (the oracle rendered for it); --res 0 fails."""
-    import json
-    out = tmp_path / "acc"
-    assert main(["accuracy", "--res", "16", "--scenes", "shafts_point", "-o", str(out)]) == 0
-    doc = json.loads((tmp_path / "acc.json").read_text())
-    assert doc["command"] == "epi-scatter accuracy --res 16"
-    assert [r["resolution"] for r in doc["rows"]] == ["16x16"]
-    assert "--res 16" in (tmp_path / "acc.md").read_text()
-    assert main(["accuracy", "--res", "0", "-o", str(tmp_path / "bad")]) == 2
-    assert "--res 0: must be >= 1" in capsys.readouterr().err
-    assert sorted(os.listdir(tmp_path)) == ["acc.json", "acc.md"]
-
-
-@pytest.mark.parametrize("command", ["reference", "bench", "skips"])
-def test_forwarded_commands_have_their_own_help(command, capsys):
-    with pytest.raises(SystemExit) as exc:
-        main([command, "--help"])
-    assert exc.value.code == 0
-    assert "usage: python -m validation." in capsys.readouterr().out
-
-
 def test_boolean_settings_parse_false(tmp_path):
     """--resolve-edges false must give False (bool("false") is True)."""
     from epi_scatter.cli import _boolean
@@ -67,3 +51,21 @@ def test_boolean_settings_parse_false(tmp_path):
     with pytest.raises(SystemExit):
         main(["render", SCENE, "--res", "8", "-o", str(out), "--resolve-edges", "maybe"])
     assert not out.exists()
+
+
+def test_renderer_does_not_import_validation():
+    """Importing every module of epi_scatter (cli included) loads no validation module, and no
+    epi_scatter source imports one, not even inside a function."""
+    package = pathlib.Path(epi_scatter.__file__).parent
+    code = ("import pkgutil, sys, epi_scatter\n"
+            "for m in pkgutil.walk_packages(epi_scatter.__path__, 'epi_scatter.'):\n"
+            "    __import__(m.name)\n"
+            "print(sorted(n for n in sys.modules if n.split('.')[0] == 'validation'))")
+    p = subprocess.run([sys.executable, "-c", code], cwd=package.parent, capture_output=True,
+                       text=True, timeout=120)
+    assert p.returncode == 0 and p.stdout.strip() == "[]", p.stdout + p.stderr
+    for path in package.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import)
+                     else [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
+            assert not [n for n in names if n.split(".")[0] == "validation"], f"{path}:{node.lineno}"
