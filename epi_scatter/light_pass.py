@@ -252,7 +252,8 @@ def light_pass(setup, light, rays, settings, cache, clock, near: float, far: flo
                        beta_min=beta_min):
         return integrate(frame, slices, rect, tree, tables, sigma_s_I, b, a, g0, g1,
                          interpolate,
-                         setup.scene if settings.resolve_edges and occluders else None, light,
+                         setup.scene if settings.resolve_edges and (occluders or light.weighted)
+                         else None, light,
                          beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
                          traversal=settings.traversal)
 

@@ -4,8 +4,10 @@ Implicit binary heap ("Ahnentafel" order) over the ``n`` gamma samples of a slic
 the root, node k has children 2k and 2k+1, leaves are nodes n..2n-1. Node k at level
 ``l = floor(log2 k)`` covers leaves ``[(k - 2^l) n / 2^l, (k - 2^l + 1) n / 2^l)``. A view ray
 with angle beta is lit in a node where ``min > beta``, shadowed where ``max <= beta``.
-Spot leaves whose weight lies strictly between 0 and 1 are stored as (-inf, +inf) so that
-traversal always reaches them and can apply their weight.
+A light with a weight per light ray (spot falloff, texture) gets a second tree of the weights'
+(min, max): a lit node is taken whole only where its weight is one value (``min == max``), so
+that a weight edge (the end of a spot's beam, a gobo's pattern) is resolved to the leaf, as a
+shadow edge is.
 """
 from __future__ import annotations
 
@@ -17,6 +19,8 @@ import mitsuba as mi
 from .rectify import Rectified
 from .scene import opaque
 
+WEIGHT_EDGE = 0.25   # two slices' weights this far apart (relative) disagree: a texture edge
+
 
 @dataclass
 class MinMaxTree:
@@ -27,6 +31,7 @@ class MinMaxTree:
     nodes: mi.Float
     n_slices: int
     n_leaves: int
+    weights: mi.Float | None = None   # the weights' tree, same layout (None: no weight)
 
     @property
     def levels(self) -> int:
@@ -44,15 +49,19 @@ class MinMaxTree:
 
 
 def build_tree(rect: Rectified, leaves_only: bool = False) -> MinMaxTree:
-    """Build all slices' trees level by level by parallel min/max reduction; ``leaves_only``:
-    write the leaf level only (all that ``scan`` reads; the inner nodes stay unset)."""
+    """Build all slices' trees (of B, and of the weights where there are) level by level by
+    parallel min/max reduction; ``leaves_only``: write the leaf level only (all that ``scan``
+    reads; the inner nodes stay unset)."""
     n, S = rect.n_gamma, rect.n_slices
     if n & (n - 1):
         raise ValueError(f"gamma samples must be a power of two, got {n}")
-    lo, hi = rect.B, rect.B
-    if rect.weight is not None:
-        ramp = (rect.weight > 0) & (rect.weight < 1)
-        lo, hi = dr.select(ramp, -dr.inf, lo), dr.select(ramp, dr.inf, hi)
+    weights = None if rect.weight is None else _levels(rect.weight, S, n, leaves_only)
+    return MinMaxTree(_levels(rect.B, S, n, leaves_only), S, n, weights)
+
+
+def _levels(values: mi.Float, S: int, n: int, leaves_only: bool) -> mi.Float:
+    """Heap nodes ``[slice, node, (min, max)]`` of ``values`` (flattened ``[slice, leaf]``)."""
+    lo = hi = values
     nodes = dr.empty(mi.Float, S * 2 * n * 2)     # every node but the unused node 0 is written
     count = n
     while count >= (n if leaves_only else 1):   # level of `count` nodes per slice, leaves up
@@ -65,7 +74,7 @@ def build_tree(rect: Rectified, leaves_only: bool = False) -> MinMaxTree:
         dr.eval(lo, hi)               # with the scatter: one kernel per level
         count //= 2
     dr.eval(nodes)
-    return MinMaxTree(nodes, S, n)
+    return nodes
 
 
 @dataclass
@@ -154,11 +163,11 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
 
     The loop records each change of w (its gamma and ``w_before - w_after``) in a ray's slots,
     and ``accumulate`` folds them after it: the table reads then cost one lookup per change,
-    not a masked one per visited node. Spot lights (whose ramp leaves change w at every leaf)
-    and rays with more changes than slots (walked again) fold them in the loop."""
+    not a masked one per visited node. Weighted lights (whose ramp or texture leaves change w
+    at every leaf) and rays with more changes than slots (walked again) fold them in the loop."""
     n, dg, K = tree.n_leaves, opaque(rect.dgamma), record_runs
     bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
-    has_weight = rect.weight is not None
+    has_weight = tree.weights is not None
     bound = 2 * n
     width = dr.width(beta)
     ray = dr.arange(mi.UInt32, width)
@@ -185,18 +194,20 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             before = ghi <= gamma_min                # wholly in front of the near clip
             leaf = span == 1
             uniform, all_lit, all_dark = mi.Bool(True), mi.Bool(True), mi.Bool(True)
-            w = mi.Float(0.0)
+            w, first, differ = mi.Float(0.0), None, mi.Bool(False)
             for base, row, weight in bases:
                 bmin, bmax = dr.gather(mi.Array2f, tree.nodes, base + k)
                 lit = bmin > beta
                 dark = bmax <= beta
-                if has_weight:                       # spot ramp leaves are stored (-inf, inf)
-                    ramp = leaf & (bmin == -dr.inf) & (bmax == dr.inf)
-                    b = dr.gather(mi.Float, rect.B, row + lo, ramp)
-                    lw = dr.gather(mi.Float, rect.weight, row + lo, ramp)
-                    lit = dr.select(ramp, b > beta, lit)
-                    dark = dr.select(ramp, b <= beta, dark)
-                    w += weight * dr.select(ramp, dr.select(lit, lw, 0.0), dr.select(lit, 1.0, 0.0))
+                if has_weight:                       # lit and one weight, or dark
+                    wmin, wmax = dr.gather(mi.Array2f, tree.weights, base + k, ~dark)
+                    lw = dr.select(lit, wmin, 0.0)
+                    w += weight * lw
+                    lit &= wmin == wmax
+                    if first is None:
+                        first = lw
+                    elif rect.weight_edges:          # lit in both, weights apart: an edge
+                        differ |= dr.abs(lw - first) > WEIGHT_EDGE * dr.maximum(lw, first)
                 else:
                     w += dr.select(lit, weight, 0.0)
                 uniform &= lit | dark
@@ -206,7 +217,7 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             take = live & (uniform | leaf)
             lit_len += dr.select(take, w * (ghi - glo), 0.0)
             if len(bases) > 1:                       # one slice never disagrees with itself
-                mix = take & ~(all_lit | all_dark)
+                mix = take & (~(all_lit | all_dark) | differ)
                 mixed += dr.select(mix, span, 0)
                 fresh = mix & (lo != last)           # not continuing the previous mixed node
                 for q in range(K):
@@ -254,31 +265,34 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
 def corrupt_slices(rect: Rectified, tree: MinMaxTree | None) -> mi.Bool:
     """Per slice: True where the rectified map or the tree holds what no valid input gives.
 
-    Rectified: ``B`` NaN, finite outside ``[0, pi]``, or ``-inf`` where no spot weight is 0.
-    Tree (``build_tree``'s invariants): a node that is not the (min, max) of its two children,
-    or a leaf that is not its sample (``(-inf, inf)`` for a spot ramp) -- NaN, ``min > max``
+    Rectified: ``B`` NaN, finite outside ``[0, pi]``, or ``-inf`` where no weight is 0.
+    Trees (``build_tree``'s invariants, for B and the weights): a node that is not the
+    (min, max) of its two children, or a leaf that is not its sample -- NaN, ``min > max``
     and values changed after the build all break one of these.
     """
-    S, n = rect.n_slices, rect.n_gamma
+    n = rect.n_gamma
     B = rect.B
     bad = dr.isnan(B) | (dr.isfinite(B) & ((B < 0) | (B > dr.pi)))
     bad |= (B == -dr.inf) & (True if rect.weight is None else rect.weight > 0)
     flag = dr.block_reduce(dr.ReduceOp.Max, mi.UInt32(bad), n)    # per slice (a row each)
     if tree is not None:
-        idx = dr.arange(mi.UInt32, S * 2 * n)
-        s, k = idx // (2 * n), idx % (2 * n)
-        leaf = k >= n
-        lo, hi = dr.gather(mi.Array2f, tree.nodes, idx)
-        c0 = dr.gather(mi.Array2f, tree.nodes, s * (2 * n) + 2 * k, ~leaf & (k > 0))
-        c1 = dr.gather(mi.Array2f, tree.nodes, s * (2 * n) + 2 * k + 1, ~leaf & (k > 0))
-        b = dr.gather(mi.Float, B, s * n + k - n, leaf)
-        want_lo, want_hi = b, b
-        if rect.weight is not None:
-            w = dr.gather(mi.Float, rect.weight, s * n + k - n, leaf)
-            ramp = (w > 0) & (w < 1)
-            want_lo, want_hi = dr.select(ramp, -dr.inf, b), dr.select(ramp, dr.inf, b)
-        want_lo = dr.select(leaf, want_lo, dr.minimum(c0[0], c1[0]))
-        want_hi = dr.select(leaf, want_hi, dr.maximum(c0[1], c1[1]))
-        wrong = (k > 0) & ~((lo == want_lo) & (hi == want_hi))
-        flag = dr.maximum(flag, dr.block_reduce(dr.ReduceOp.Max, mi.UInt32(wrong), 2 * n))
+        flag = dr.maximum(flag, _broken(tree.nodes, B, rect.n_slices, n))
+        if tree.weights is not None:
+            flag = dr.maximum(flag, _broken(tree.weights, rect.weight, rect.n_slices, n))
     return flag > 0
+
+
+def _broken(nodes: mi.Float, values: mi.Float, S: int, n: int) -> mi.UInt32:
+    """Per slice: 1 where a node of ``nodes`` is not the (min, max) of its children, or a leaf
+    not its value of ``values``."""
+    idx = dr.arange(mi.UInt32, S * 2 * n)
+    s, k = idx // (2 * n), idx % (2 * n)
+    leaf = k >= n
+    lo, hi = dr.gather(mi.Array2f, nodes, idx)
+    c0 = dr.gather(mi.Array2f, nodes, s * (2 * n) + 2 * k, ~leaf & (k > 0))
+    c1 = dr.gather(mi.Array2f, nodes, s * (2 * n) + 2 * k + 1, ~leaf & (k > 0))
+    b = dr.gather(mi.Float, values, s * n + k - n, leaf)
+    want_lo = dr.select(leaf, b, dr.minimum(c0[0], c1[0]))
+    want_hi = dr.select(leaf, b, dr.maximum(c0[1], c1[1]))
+    wrong = (k > 0) & ~((lo == want_lo) & (hi == want_hi))
+    return dr.block_reduce(dr.ReduceOp.Max, mi.UInt32(wrong), 2 * n)

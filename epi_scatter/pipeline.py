@@ -13,7 +13,7 @@ import mitsuba as mi
 import numpy as np
 
 from .depth import nonplanar_pixels, ray_extent, refine_cells, trace_camera
-from .light_pass import light_pass
+from .light_pass import LightPass, light_pass
 from .lowrank import BLAS
 from .radiance import WALKERS
 from .scene import UNSUPPORTED_EMITTERS, SceneSetup, load_scene, vec3
@@ -197,10 +197,11 @@ class _Clock:
         self.timings, self._t = {}, time.perf_counter()
 
     def lap(self, name, *values):
+        """Time since the last lap, added to ``name``'s (a stage run once per pass)."""
         dr.eval(*values)
         dr.sync_thread()
         now = time.perf_counter()
-        self.timings[name] = now - self._t
+        self.timings[name] = self.timings.get(name, 0.0) + now - self._t
         self._t = now
 
 
@@ -249,12 +250,30 @@ def _merged(own: dict, lights: dict) -> dict:
     return out
 
 
+def _channel_passes(passes: list) -> LightPass:
+    """One light's passes, one per colour channel (a coloured texture), as one: in-scatter
+    summed, every other entry under ``"<r|g|b>/<name>"``."""
+    if len(passes) == 1:
+        return passes[0]
+    out = LightPass(sum((p.inscatter for p in passes[1:]), passes[0].inscatter))
+    if all(p.inscatter_of is not None for p in passes):
+        def inscatter_of(*rays):
+            return sum((p.inscatter_of(*rays) for p in passes[1:]), passes[0].inscatter_of(*rays))
+        out.inscatter_of = inscatter_of
+    for c, p in zip("rgb", passes):
+        for name in ("per_ray", "stages", "parts", "skipped", "warnings"):
+            getattr(out, name).update({f"{c}/{k}": v for k, v in getattr(p, name).items()})
+    return out
+
+
 def _light_result(setup, settings, light, rays, med, near, far, depth_max, cache):
-    """(LightResult, per-ray in-scatter) of one light: its ``light_pass``, the near-clip
-    factor, and the refinement of supersampled cells where its in-scatter is not planar."""
+    """(LightResult, per-ray in-scatter) of one light: its ``light_pass`` (one per colour
+    channel for a coloured texture, ``Light.passes``), the near-clip factor, and the
+    refinement of supersampled cells where its in-scatter is not planar."""
     cam, n = setup.camera, settings.subpixels
     clock = _Clock()
-    p = light_pass(setup, light, rays, settings, cache, clock, near, far, depth_max)
+    p = _channel_passes([light_pass(setup, view, rays, settings, cache, clock, near, far,
+                                    depth_max) for view in light.passes()])
     ins = _near_clip(p.inscatter, rays.start, med)
     if n > 1 and settings.inscatter_refine > 1 and p.inscatter_of is not None:
         ins, p.parts["inscatter_refined"] = refine_cells(

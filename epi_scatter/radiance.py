@@ -91,6 +91,7 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
 
 UNIFORM_SHARE = 0.125   # skip_uniform: smallest share of uniform rays for the closed-form path
 RECORD_RUNS = 4   # runs of disagreeing leaves per ray that are corrected (the rest: blend)
+RECORD_RUNS_EDGES = 8   # the same for a light whose weight has edges (a texture's)
 WALKERS = {"tree": traverse, "scan": scan}   # Settings.traversal: min-max trees, or leaf scan
 
 
@@ -211,17 +212,25 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
 
 
 def uniform_rays(tree: MinMaxTree | None, picks, beta):
-    """Per ray, from the roots of its slices' trees: (lit, dark) = every slice is lit over the
-    whole tree (``min > beta``) / every slice is shadowed (``max <= beta``). ``tree=None``: no
-    occluder, every ray is lit."""
+    """Per ray, from the roots of its slices' trees: (lit, dark, w) = every slice is lit over
+    the whole tree (``min > beta``, and one weight where the light has weights) / every slice
+    is shadowed (``max <= beta``); ``w`` the blended weight of the lit ones (1 without
+    weights). ``tree=None``: no occluder, every ray is lit."""
     if tree is None:
-        return dr.full(mi.Bool, True, dr.width(beta)), dr.full(mi.Bool, False, dr.width(beta))
+        return (dr.full(mi.Bool, True, dr.width(beta)), dr.full(mi.Bool, False, dr.width(beta)),
+                1.0)
     lit, dark = mi.Bool(True), mi.Bool(True)
-    for i, _ in picks:
-        bmin, bmax = dr.gather(mi.Array2f, tree.nodes, i * (2 * tree.n_leaves) + 1)
+    w = 1.0 if tree.weights is None else mi.Float(0.0)
+    for i, weight in picks:
+        root = i * (2 * tree.n_leaves) + 1
+        bmin, bmax = dr.gather(mi.Array2f, tree.nodes, root)
         lit &= bmin > beta
         dark &= bmax <= beta
-    return lit, dark
+        if tree.weights is not None:
+            wmin, wmax = dr.gather(mi.Array2f, tree.weights, root)
+            lit &= wmin == wmax
+            w += weight * wmin
+    return lit, dark, w
 
 
 def halo(frame: Frame, beta, beta_min: float):
@@ -260,26 +269,28 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
     """
     C, r = tables.channels, tables.rank
     N = dr.width(beta)
-    K = RECORD_RUNS if interpolate and scene is not None else 0
+    K = 0
+    if interpolate and scene is not None:
+        K = RECORD_RUNS_EDGES if rect is not None and rect.weight_edges else RECORD_RUNS
     uniform = None
     if skip_uniform:
-        lit, dark = uniform_rays(tree, _picks(slices, alpha, interpolate), beta)
+        lit, dark, w = uniform_rays(tree, _picks(slices, alpha, interpolate), beta)
         uniform = lit | dark
         if tree is not None and dr.count(uniform)[0] < UNIFORM_SHARE * N:
             uniform = None                       # too few: the compaction would cost more
     if uniform is not None:
         whole = lit & (gamma_max > gamma_min)
         accumulate = _accumulator(tables, beta)
-        acc = accumulate(accumulate(_zeros(C * r, N), gamma_max, 1.0, whole), gamma_min, -1.0, whole)
+        acc = accumulate(accumulate(_zeros(C * r, N), gamma_max, w, whole), gamma_min, -w, whole)
         todo = dr.compress(~uniform)
         dr.eval(acc, todo)
     elif tree is None:
         raise ValueError("integrate: tree=None (no occluder) needs skip_uniform=True")
     else:
-        whole, acc, todo = dr.full(mi.Bool, False, N), _zeros(C * r, N), None
+        whole, acc, todo, w = dr.full(mi.Bool, False, N), _zeros(C * r, N), None, 1.0
     intervals, iterations = mi.UInt32(whole), dr.zeros(mi.UInt32, N)
     unfinished, mixed = dr.full(mi.Bool, False, N), dr.zeros(mi.UInt32, N)
-    lit_length = dr.select(whole, gamma_max - gamma_min, 0.0)
+    lit_length = dr.select(whole, w * (gamma_max - gamma_min), 0.0)
     resolved = 0
     if todo is None or dr.width(todo):
         take = (lambda v: v) if todo is None else (lambda v: dr.gather(type(v), v, todo))

@@ -48,11 +48,12 @@ NO_SHAPE = 0xFFFFFFFF    # shape index of a miss
 class Rectified:
     """Rectified map, flattened row-major ``[slice, gamma]``."""
     B: mi.Float
-    weight: mi.Float | None    # spot falloff per entry; None for a point light
+    weight: mi.Float | None    # the light's weight per entry (spot falloff, texture); None: 1
     n_slices: int
     n_gamma: int
     dgamma: float              # radians per gamma sample
     traced: int = 0            # light rays traced (trace mode)
+    weight_edges: bool = False  # the weight has edges (a texture), not only a smooth falloff
 
 
 def _ray(frame: Frame, slices: Slices, dgamma: float, row, j):
@@ -333,4 +334,5 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
         dr.eval(B, weight)
     else:
         dr.eval(B)
-    return Rectified(B, weight, slices.count, n_gamma, gamma_range / n_gamma, traced)
+    return Rectified(B, weight, slices.count, n_gamma, gamma_range / n_gamma, traced,
+                     light.weight_edges)

@@ -64,11 +64,12 @@ def _cube_faces() -> np.ndarray:
 
 def light_faces(light) -> tuple[np.ndarray, float]:
     """Face frames and half-width for ``light`` (see module docstring)."""
-    if light.kind == "spot" and light.cutoff <= MAX_SPOT_FACE_ANGLE:
-        fwd = np.asarray(light.axis, np.float64)
+    cone = light.cone()
+    if cone is not None and cone[1] <= MAX_SPOT_FACE_ANGLE:
+        fwd = np.asarray(cone[0], np.float64)
         right, up = (np.array(v, np.float64) for v in
                      mi.scalar_rgb.coordinate_system(mi.ScalarVector3f(fwd)))
-        return np.array([[right, up, fwd]]), math.tan(light.cutoff) * (1 + 1e-4)
+        return np.array([[right, up, fwd]]), math.tan(cone[1]) * (1 + 1e-4)
     return _cube_faces(), 1.0
 
 

@@ -7,7 +7,7 @@ import pytest
 
 from conftest import camera_dict, point_light, scene_dict, setup_of, spot_light, to_np, to_vec3
 from epi_scatter.lights import PointLight, SpotLight, light_ids
-from epi_scatter.lights.spot import cone_meets_hull
+from epi_scatter.lights.cone import cone_meets_hull
 from epi_scatter.scene import SceneError, load_scene
 
 
@@ -101,3 +101,69 @@ def test_cone_meets_hull_apex_inside_and_axis_through():
     # a thin cone passing between two vertices through a face's interior
     quad = np.array([[-1, -1, 5], [1, -1, 5], [1, 1, 5], [-1, 1, 5]], float)
     assert cone_meets_hull(np.zeros(3), np.array([0, 0, 1.0]), 1e-4, quad)
+
+
+def _textured(emitter):
+    return load_scene(scene_dict(camera_dict((0, 1.5, 4), (0, 0, 0)), emitter)).light
+
+
+def _local_dirs(rng, light, n=3000, spread=0.5):
+    """Unit directions around the light's axis (world), and their local (x, y, z)."""
+    m = light.emitter.world_transform().matrix.numpy().reshape(-1, 4, 4)[0][:3, :3]
+    frame = m / np.linalg.norm(m, axis=0)
+    local = np.column_stack([rng.normal(0, spread, (n, 2)), np.ones(n)])
+    local /= np.linalg.norm(local, axis=1, keepdims=True)
+    return local @ frame.T, local
+
+
+def test_textured_spot_weight_is_intensity_falloff_texture(rng):
+    """A spot with a texture: I(d) = I * falloff * T(uv), uv = 0.5 + 0.5 (x, y) / (z tan
+    cutoff) in the light's frame (the texture evaluated by Mitsuba at that uv)."""
+    import mitsuba as mi
+    T = mi.ScalarTransform4f
+    em = dict(spot_light((0, 3, 0), (0, 0, 0), 40.0, cutoff=30.0, beam=20.0, up=(0, 0, 1)),
+              texture={"type": "checkerboard", "to_uv": T().scale([4, 4, 1])})
+    light = _textured(em)
+    assert light.kind == "spot" and light.grey and len(light.passes()) == 1
+    assert light.half_angle == pytest.approx(math.radians(30), abs=2 * math.pi / 256)
+    d, local = _local_dirs(rng, light)
+    w = to_np(light.weight(to_vec3(d)))
+    spot = SpotLight("s", light.position, np.full(3, 40.0), light.axis, math.radians(30),
+                     math.radians(20))
+    uv = 0.5 + 0.5 * local[:, :2] / (local[:, 2:] * math.tan(math.radians(30)))
+    tex = mi.load_dict({"type": "checkerboard", "to_uv": T().scale([4, 4, 1])})
+    si = mi.SurfaceInteraction3f()
+    si.uv = mi.Point2f(*(mi.Float(c) for c in uv.T.astype(np.float32)))
+    t = to_np(mi.Color3f(tex.eval(si)))
+    want = 40.0 * spot.falloff(local[:, 2])[:, None] * t
+    inside = np.abs(((uv * 4) % 1) - 0.5).min(axis=1) < 0.49       # away from the edges
+    np.testing.assert_allclose(w[inside], want[inside], rtol=2e-3, atol=1e-5)
+
+
+def test_projector_weight_and_cone(rng):
+    """A projector: I(d) = pi scale E(uv) / cos^3 (irradiance pi scale E on the plane z = 1);
+    a constant E makes a grey light whose lit cone is the frustum's half-diagonal; a coloured
+    bitmap gives one pass per channel, each weighing by its channel."""
+    import mitsuba as mi
+    look = mi.ScalarTransform4f().look_at(origin=[0, 3, 0], target=[0, 0, 0], up=[0, 0, 1])
+    light = _textured({"type": "projector", "fov": 40, "scale": 2.0, "to_world": look})
+    assert light.kind == "projector" and light.grey
+    half = math.atan(math.tan(math.radians(20)) * math.sqrt(2))
+    assert half <= light.half_angle <= half + 2 * math.pi / 256
+    d, local = _local_dirs(rng, light, spread=0.2)
+    w = to_np(light.weight(to_vec3(d)))
+    lit = np.all(np.abs(local[:, :2] / local[:, 2:]) < math.tan(math.radians(20)) * 0.99, 1)
+    np.testing.assert_allclose(w[lit], (2 * math.pi / local[lit, 2] ** 3)[:, None] * np.ones(3),
+                               rtol=1e-4)
+    assert np.all(w[np.any(np.abs(local[:, :2] / local[:, 2:]) > 0.37, 1)] == 0)
+    bitmap = mi.Bitmap(rng.random((4, 8, 3)).astype(np.float32))
+    colour = _textured({"type": "projector", "fov": 40, "to_world": look,
+                        "irradiance": {"type": "bitmap", "bitmap": bitmap}})
+    views = colour.passes()
+    assert not colour.grey and [v.channel for v in views] == [0, 1, 2]
+    full = to_np(colour.weight(to_vec3(d)))
+    for c, v in enumerate(views):
+        np.testing.assert_array_equal(v.intensity, np.eye(3)[c])
+        np.testing.assert_allclose(to_np(v.weight(to_vec3(d))), full[:, c], rtol=1e-6)
+    with pytest.raises(TypeError, match="no falloff"):
+        colour.falloff(0.5)

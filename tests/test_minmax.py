@@ -162,17 +162,19 @@ def test_build_tree_vs_numpy_reduction(rng, n):
     assert np.array_equal(got_max[:, 1:], tmax[:, 1:])
 
 
-def test_build_tree_spot_ramp_leaves_are_unbounded(rng):
+def test_build_tree_of_weights(rng):
+    """A weighted light: the tree of B as without weights, and the weights' (min, max) tree."""
     S, n = 3, 64
     B = random_B(rng, S, n)
-    W = rng.choice([0.0, 0.4, 1.0], size=(S, n), p=[0.2, 0.2, 0.6])
+    W = rng.choice([0.0, 0.4, 1.0, 2.5], size=(S, n), p=[0.2, 0.2, 0.4, 0.2])
     B = np.where(W == 0, -np.inf, B)
     tree = build_tree(make_rect(B, W))
-    ramp = (W > 0) & (W < 1)
-    tmin, tmax = brute_tree(np.where(ramp, -np.inf, B).astype(np.float32),
-                            np.where(ramp, np.inf, B).astype(np.float32))
-    assert np.array_equal(to_np(tree.tmin).reshape(S, 2 * n)[:, 1:], tmin[:, 1:])
-    assert np.array_equal(to_np(tree.tmax).reshape(S, 2 * n)[:, 1:], tmax[:, 1:])
+    for nodes, values in ((tree.nodes, B), (tree.weights, W)):
+        tmin, tmax = brute_tree(values.astype(np.float32), values.astype(np.float32))
+        got = to_np(nodes).reshape(S, 2 * n, 2)
+        assert np.array_equal(got[:, 1:, 0], tmin[:, 1:])
+        assert np.array_equal(got[:, 1:, 1], tmax[:, 1:])
+    assert build_tree(make_rect(B)).weights is None
 
 
 def test_build_tree_rejects_non_power_of_two():
@@ -275,16 +277,23 @@ def test_traverse_records_disagreeing_leaves_vs_brute_force(rng, n):
 
 
 @pytest.mark.parametrize("two", [False, True])
-def test_traverse_spot_weights_vs_brute_force(rng, two):
+@pytest.mark.parametrize("pattern", ["spot", "texture"])
+def test_traverse_weights_vs_brute_force(rng, two, pattern):
+    """Spot weights (0 outside, ramps, 1 inside) and texture weights (runs of values above and
+    below 1 with edges between them, and ramps)."""
     S, n, lanes, gr = 4, 128, 3000, 2.5
     B = random_B(rng, S, n)
     W = np.ones((S, n))
-    for s in range(S):                                        # 0 outside, ramps, 1 inside
+    for s in range(S):
+        if pattern == "texture":
+            cuts = np.sort(rng.integers(0, n, 6))
+            for a, b in zip(cuts[:-1], cuts[1:]):
+                W[s, a:b] = rng.choice([0.3, 0.7, 1.9])
         a, b = sorted(rng.integers(0, n, 2))
         W[s, :a] = 0.0
         W[s, b:] = 0.0
         k = min(int(rng.integers(1, 12)), b - a)
-        W[s, a:a + k] = np.linspace(0.1, 0.9, k)
+        W[s, a:a + k] *= np.linspace(0.1, 0.9, k)
     B = np.where(W == 0, -np.inf, B)
     rect = make_rect(B, W, gr)
     tree = build_tree(rect)
@@ -451,13 +460,19 @@ def test_corrupt_slices_flag_exactly_the_spoilt_slice(rng, where, value):
 
 
 def test_corrupt_slices_accepts_spot_weights(rng):
-    """-inf where the spot weight is 0, and ramp leaves stored (-inf, inf), are valid."""
+    """-inf where the spot weight is 0 is valid; a weight tree changed after the build is
+    not."""
     S, n = 3, 32
     B = _valid_B(rng, S, n)
     W = np.clip(rng.uniform(-0.5, 1.5, (S, n)), 0, 1)
     B = np.where(W == 0, -np.inf, B)
     rect = make_rect(B, W)
     assert not np.any(to_np(corrupt_slices(rect, build_tree(rect))))
+    tree = build_tree(rect)
+    nodes = to_np(tree.weights).reshape(S, 2 * n, 2).copy()
+    nodes[2, 5, 1] = 7.0
+    tree.weights = mi.Float(nodes.ravel().astype(np.float32))
+    assert list(np.nonzero(to_np(corrupt_slices(rect, tree)))[0]) == [2]
     B[1, 4] = -np.inf
     W[1, 4] = 0.5                                          # -inf with light: invalid
     assert list(np.nonzero(to_np(corrupt_slices(make_rect(B, W), None)))[0]) == [1]

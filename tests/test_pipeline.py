@@ -641,3 +641,71 @@ def test_unsupported_emitters_are_named_in_the_warnings():
     r = render(d, Settings(unsupported_emitters="ignore"))
     assert "'sky' (ConstantBackgroundEmitter)" in r.warnings["ignored emitters"]
     assert np.all(np.isfinite(r.image)) and np.any(r.inscatter > 0)
+
+
+def _textured_setup(kind, res=24):
+    """Unoccluded fog lit by a textured light in front of the camera: a spot with a
+    checkerboard, a spot with a coloured 4x4 bitmap (nearest: hard edges), a projector with a
+    bitmap (bilinear)."""
+    from conftest import spot_light
+    T = mi.ScalarTransform4f
+    rng = np.random.default_rng(3)
+    cam = camera_dict((0.0, 0.0, 6.0), (0.0, 0.0, 0.0), fov=50, width=res, height=res,
+                      near_clip=1e-4, sigma_t=0.15, albedo=0.8)
+    look = T().look_at(origin=[0.8, 2.5, 0.0], target=[0.0, 0.0, 0.0], up=[0, 0, 1])
+    bitmap = mi.Bitmap(rng.random((4, 4, 3)).astype(np.float32))
+    lamp = {"checker": dict(spot_light((0.8, 2.5, 0.0), (0, 0, 0), 30.0, cutoff=30, beam=20),
+                            texture={"type": "checkerboard", "to_uv": T().scale([5, 5, 1])}),
+            "colour": dict(spot_light((0.8, 2.5, 0.0), (0, 0, 0), 30.0, cutoff=30, beam=20),
+                           texture={"type": "bitmap", "bitmap": bitmap,
+                                    "filter_type": "nearest"}),
+            "projector": {"type": "projector", "fov": 40, "scale": 5.0, "to_world": look,
+                          "irradiance": {"type": "bitmap", "bitmap": bitmap}}}[kind]
+    return setup_of({"type": "scene", "camera": cam, "lamp": lamp})
+
+
+def textured_quadrature(setup, steps=4096):
+    """Brute force for ``_textured_setup``: along each pixel-centre ray from the camera, the
+    midpoint rule in the angle gamma at the light (t = D sin g / sin(b + g), dt = d^2 /
+    (D sin b) dg: smooth near the light), the light's value at each point from Mitsuba's own
+    ``sample_direction`` (texture, falloff, scale: I(d) / d^2), phase 1 / (4 pi), attenuation
+    exp(-sigma_t (t + d))."""
+    import drjit as dr
+    from conftest import camera_directions, film_grid
+    cam, med = setup.camera, setup.medium
+    em = setup.scene.emitters()[0]
+    u, v = film_grid(cam.width, cam.height)
+    w = camera_directions(cam, u, v)
+    to_l = setup.light.position - cam.origin
+    D = np.linalg.norm(to_l)
+    beta = np.arccos(np.clip(w @ to_l / D, -1, 1))
+    g = (np.arange(steps) + 0.5)[None, :] / steps * (np.pi - beta)[:, None]
+    s_bg = np.sin(beta[:, None] + g)
+    t, d = D * np.sin(g) / s_bg, D * np.sin(beta)[:, None] / s_bg
+    x = (cam.origin + w[:, None, :] * t[..., None]).reshape(-1, 3)
+    it = dr.zeros(mi.Interaction3f, len(x))
+    it.p = mi.Point3f(*(mi.Float(c) for c in x.T.astype(np.float32)))
+    spec = np.asarray(mi.Color3f(em.sample_direction(it, mi.Point2f(0.5), True)[1]))
+    spec = spec.T.reshape(len(w), steps, 3)
+    f = spec * (d ** 2 * np.exp(-med.sigma_t[0] * (t + d)))[..., None]
+    dg = ((np.pi - beta) / steps / (D * np.sin(beta)))[:, None]
+    return (med.sigma_s[0] / (4 * math.pi) * dg * f.sum(axis=1)).reshape(cam.height, cam.width, 3)
+
+
+@pytest.mark.parametrize("kind", ["checker", "colour", "projector"])
+def test_textured_lights_vs_quadrature(kind):
+    """Textured spots and a projector at 48^2 against the brute force of Mitsuba's own emitter
+    values along each view ray (``textured_quadrature``, converged: 2048 and 8192 steps agree
+    to 1e-6). In-scatter relMSE (``validation.metrics.relmse``), measured: every ray
+    integrated itself 2.1e-5 / 1.2e-5 / 1.0e-5 (checker / colour / projector), with the
+    default skips 1.5e-4 / 8.9e-5 / 1.9e-5 (the epipolar samples interpolate across some
+    texture edges between slices 2 pixels = 2 degrees apart); bounds 1e-4 and the
+    project's 2e-4. A coloured texture runs one pass per channel."""
+    from validation.metrics import relmse
+    setup = _textured_setup(kind, res=48)
+    ref = textured_quadrature(setup, steps=2048)
+    assert len(setup.light.passes()) == (1 if kind == "checker" else 3)
+    for settings, bound in ((Settings(skips=False), 1e-4), (Settings(), 2e-4)):
+        r = render(setup, settings)
+        err = relmse(ref, r.inscatter)
+        assert err <= bound, (kind, settings.skips, err)

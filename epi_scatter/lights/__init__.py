@@ -12,9 +12,10 @@ import numpy as np
 from ..scene import SceneError
 from .point import PointLight
 from .spot import SpotLight
+from .textured import TexturedLight
 
-KINDS = {"PointLight": PointLight, "SpotLight": SpotLight}
-SUPPORTED = ", ".join(f"'{c.kind}'" for c in KINDS.values())
+KINDS = {"PointLight": PointLight, "SpotLight": SpotLight, "Projector": TexturedLight}
+SUPPORTED = "'point', 'spot' (with or without a texture), 'projector'"
 Light = PointLight       # the base of every kind
 
 
@@ -47,9 +48,11 @@ def extract_lights(scene, source: str, ignore_unsupported: bool = False
                         f"{SUPPORTED} (Settings.unsupported_emitters='ignore' renders the "
                         "others and names it in the warnings)")
         params = mi.traverse(e)
-        if kind is SpotLight and "texture.data" in params:
-            raise SceneError(f"{source}: emitter '{name}': textured spot lights are not supported")
-        light = kind.from_params(name, params)
+        textured = kind is TexturedLight or any(k.startswith("texture.") and k != "texture.value"
+                                                for k in params.keys())
+        light = (TexturedLight.from_emitter(name, "spot" if kind is SpotLight else "projector",
+                                            e, params) if textured
+                 else kind.from_params(name, params))
         if not np.all(np.isfinite(light.intensity)) or np.any(light.intensity < 0):
             raise SceneError(f"{source}: emitter '{name}' intensity must be finite and >= 0, got "
                         f"{light.intensity}")
@@ -64,4 +67,5 @@ def extract_lights(scene, source: str, ignore_unsupported: bool = False
     return tuple(lights), tuple(ignored)
 
 
-__all__ = ["KINDS", "Light", "PointLight", "SpotLight", "extract_lights", "light_ids"]
+__all__ = ["KINDS", "Light", "PointLight", "SpotLight", "TexturedLight", "extract_lights",
+           "light_ids"]

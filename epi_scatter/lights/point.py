@@ -7,6 +7,7 @@ import mitsuba as mi
 import numpy as np
 
 from ..scene import read_vector
+from .cone import cone_meets_hull
 
 
 @dataclass(frozen=True)
@@ -17,6 +18,7 @@ class PointLight:
     intensity: np.ndarray   # (3,) W/sr
     kind = "point"
     weighted = False        # no weight per light ray (``weight`` is 1)
+    weight_edges = False    # the weight has edges between light rays (a texture's)
 
     def weight(self, direction: mi.Vector3f):
         """Weight of the unit directions leaving the light: 1."""
@@ -30,9 +32,21 @@ class PointLight:
         """What the light's shadow map depends on (``FrameCache``)."""
         return (self.kind, *np.round(np.asarray(self.position, float), 9))
 
+    def cone(self):
+        """(unit axis, half-angle in radians) of a cone holding every lit direction, or None
+        (every direction)."""
+        return None
+
     def reaches(self, vertices: np.ndarray) -> bool:
         """Whether some point of the convex hull of ``vertices`` (N x 3) receives light."""
-        return bool(np.any(self.intensity > 0))
+        cone = self.cone()
+        return bool(np.any(self.intensity > 0)) and (
+            cone is None or cone_meets_hull(self.position, *cone, vertices))
+
+    def passes(self) -> list:
+        """The lights whose epipolar passes sum to this one's in-scatter: itself (a light with
+        a coloured texture: one grey pass per channel)."""
+        return [self]
 
     @classmethod
     def from_params(cls, id: str, params) -> PointLight:
