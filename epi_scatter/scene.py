@@ -193,12 +193,12 @@ def _bounded_media(scene, source) -> None:
                                  "medium, filling the scene)")
 
 
-def _medium(sensor, source) -> Medium | None:
-    med = sensor.get_medium()
+def read_medium(med, source, what: str = "the camera's medium") -> Medium | None:
+    """The homogeneous Mitsuba medium ``med`` (None: None); ``what`` names it in errors."""
     if med is None:
         return None
     if not med.is_homogeneous():
-        raise SceneError(f"{source}: the camera's medium is heterogeneous; "
+        raise SceneError(f"{source}: {what} is heterogeneous; "
                          "only 'homogeneous' media are supported")
     p = mi.traverse(med)
     scale = float(p["scale"]) if "scale" in p else 1.0
@@ -224,5 +224,5 @@ def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool =
     camera = _camera(scene, source)
     _bounded_media(scene, source)
     lights, ignored = extract_lights(scene, source, ignore_unsupported)
-    return SceneSetup(scene, camera, lights, _medium(scene.sensors()[0], source), source,
-                      ignored)
+    medium = read_medium(scene.sensors()[0].get_medium(), source)
+    return SceneSetup(scene, camera, lights, medium, source, ignored)
