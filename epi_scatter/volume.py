@@ -41,8 +41,8 @@ class FogVolume:
     to_world: np.ndarray    # (4, 4) sphere: the transform of the unit sphere
 
     def margin(self, points) -> np.ndarray:
-        """How far (N x 3) ``points`` lie outside the boundary (negative inside): world units
-        for planes, the unit sphere's radial units for a sphere."""
+        """Signed inside test of (N x 3) ``points``: negative inside, 0 on the boundary (the
+        largest signed distance to a face plane, world units; sphere: the local radius - 1)."""
         p = np.atleast_2d(np.asarray(points, np.float64))
         if self.kind == "sphere":
             local = (p - self.to_world[:3, 3]) @ np.linalg.inv(self.to_world[:3, :3]).T
