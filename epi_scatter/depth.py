@@ -4,8 +4,9 @@ One ray per pixel centre (or an n x n stratified grid per pixel), Mitsuba's own 
 they start at the near clip and end at the far clip, as volpath's do, and distances are
 measured from the camera position. For a surface hit at ``t_s`` from the ray origin:
 ``L_surf = exp(-sigma_t t_s) * f_r cos * I w / d^2 * exp(-sigma_t d) * V`` with ``d`` the
-hit-light distance, ``w`` the light's weight (spot falloff), ``V`` exact visibility
-(``scene.ray_test``), summed over the lights.
+hit-light distance, ``w`` the light's weight (spot falloff, texture), ``V`` exact visibility
+(``scene.ray_test``), summed over the lights. With a fog volume (``volume``) ``t_s`` and ``d``
+are the lengths of the two paths inside it.
 """
 from __future__ import annotations
 
@@ -17,6 +18,7 @@ import mitsuba as mi
 import numpy as np
 
 from .scene import SceneSetup, vec3
+from .volume import ray_interval
 
 
 @dataclass
@@ -45,11 +47,14 @@ def pixel_samples(width: int, height: int, subpixels: int = 1) -> mi.Point2f:
 def _shade(setup: SceneSetup, ray, lights):
     """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface
     term, summed over ``lights``."""
-    med = setup.medium
+    med, volume = setup.medium, setup.volume
     si = setup.scene.ray_intersect(ray, +mi.RayFlags.All, True)   # coherent: pixel order
     hit = si.is_valid()
     sig = vec3(med.sigma_t if med is not None else np.zeros(3), mi.Color3f)
     surface = dr.zeros(mi.Color3f, dr.width(hit))
+    t_s = dr.select(hit, si.t, 0.0)
+    if volume is not None:                  # only the part inside the volume attenuates
+        t_s = ray_interval(volume, ray.o, ray.d, 0.0, t_s).length(0.0, t_s)
     for light in lights:
         to_light = vec3(light.position, mi.Point3f) - si.p
         dist = dr.norm(to_light)
@@ -57,7 +62,9 @@ def _shade(setup: SceneSetup, ray, lights):
         visible = hit & ~setup.scene.ray_test(si.spawn_ray_to(vec3(light.position, mi.Point3f)),
                                               True, hit)   # coherent: towards one point
         f = si.bsdf().eval(mi.BSDFContext(), si, si.to_local(wl), hit)
-        atten = dr.exp(-sig * (dr.select(hit, si.t, 0.0) + dist))
+        d_l = dist if volume is None else ray_interval(volume, si.p, wl, 0.0, dist).length(
+            0.0, dist)
+        atten = dr.exp(-sig * (t_s + d_l))
         surface += dr.select(visible, f * vec3(light.intensity, mi.Color3f) * light.weight(-wl)
                              * atten / dr.square(dist), 0.0)
     return hit, si.t, surface

@@ -23,6 +23,7 @@ from .epipolar import BETA_GAP, Frame, Slices, gamma_at
 from .lowrank import LowRankTables, kernel_terms
 from .radiance import Inscatter, combine, halo
 from .scene import divide, opaque, vec3
+from .volume import fog_segment
 
 
 HALO_ROWS = 4.0   # b / step of ``SampleGrid``: rows are finer within a few steps of the light
@@ -126,10 +127,11 @@ class SampleRays:
 
 
 def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float,
-                  grid: SampleGrid, slices: Slices, index: mi.UInt32) -> SampleRays:
+                  grid: SampleGrid, slices: Slices, index: mi.UInt32, volume=None) -> SampleRays:
     """Trace the view rays of the samples ``index`` as the perspective camera would: from the
     near clip ``near / z`` to the first hit or the far clip ``far / z`` (z: the direction's
-    component along the camera's forward axis); gamma at both ends (``epipolar.gamma_at``)."""
+    component along the camera's forward axis), the part inside the fog ``volume`` where there
+    is one (``volume.fog_segment``); gamma at both ends (``epipolar.gamma_at``)."""
     i, j = divide(index, grid.rows, slices.count * grid.rows)
     alpha = slices.alpha(i)
     beta = dr.gather(mi.Float, mi.Float(grid.betas.astype(np.float32)), j)
@@ -143,6 +145,7 @@ def trace_samples(scene: mi.Scene, frame: Frame, camera, near: float, far: float
     ray = mi.Ray3f(vec3(frame.C, mi.Point3f) + w * start, w, end - start, 0.0, [])
     pi = scene.ray_intersect_preliminary(ray, coherent=True, active=ahead)   # slice order
     depth = start + dr.select(pi.is_valid(), pi.t, end - start)
+    start, depth = fog_segment(volume, frame.C, w, start, depth)
     gmin, gmax = gamma_at(beta, start, frame.D), gamma_at(beta, depth, frame.D)
     gmax = dr.select(ahead, gmax, dr.nan)
     gmin = dr.select(ahead, gmin, gmax)

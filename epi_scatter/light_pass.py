@@ -211,10 +211,11 @@ def halo_floor(camera, k: int) -> float:
     return 0.25 * math.radians(camera.fov_x) / camera.width / k if k > 1 else 1e-6
 
 
-def light_pass(setup, light, rays, settings, cache, clock, near: float, far: float,
+def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far: float,
                depth_max: float) -> LightPass:
-    """The in-scatter of ``light`` over the camera rays ``rays`` (``depth.CameraRays``):
-    skipped when the light reaches no visible point, along each view ray when the camera sits
+    """The in-scatter of ``light`` over the camera rays ``rays`` (``depth.CameraRays``), on
+    their segments ``fog = (t0, t1)`` in the medium (camera distances; ``volume.fog_segment``):
+    skipped when the light reaches no point of them, along each view ray when the camera sits
     at the light, else the epipolar pass. The medium scatters (``render`` checks)."""
     cam, med = setup.camera, setup.medium
     N = dr.width(rays.depth)
@@ -228,7 +229,7 @@ def light_pass(setup, light, rays, settings, cache, clock, near: float, far: flo
         return out
     if frame.D <= AT_LIGHT * near:
         out.inscatter_of = functools.partial(inscatter_at_light, light, med)
-        out.inscatter = out.inscatter_of(rays.direction, rays.start, rays.depth)
+        out.inscatter = out.inscatter_of(rays.direction, *fog)
         clock.lap("radiance", out.inscatter)
         skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
                                       f"{AT_LIGHT} x near clip): integrated along each view ray")
@@ -236,8 +237,8 @@ def light_pass(setup, light, rays, settings, cache, clock, near: float, far: flo
     slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
                            settings.slice_spacing)
     beta, alpha = view_angles(frame, rays.direction)
-    gamma_min = gamma_at(beta, rays.start, frame.D)
-    gamma_max = gamma_at(beta, rays.depth, frame.D)
+    gamma_min = gamma_at(beta, fog[0], frame.D)
+    gamma_max = gamma_at(beta, fog[1], frame.D)
     clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
     n_gamma, gamma_range, u_range = _ranges(settings, frame, slices, beta, gamma_min,
                                             gamma_max, skipped)
@@ -268,7 +269,8 @@ def light_pass(setup, light, rays, settings, cache, clock, near: float, far: flo
         corners = ray_corners(grid, slices, beta, alpha)
         needed = needed_samples(grid, slices, corners)
         if dr.width(needed) <= SAMPLE_SHARE * dr.width(beta):
-            samples = trace_samples(setup.scene, frame, cam, near, far, grid, slices, needed)
+            samples = trace_samples(setup.scene, frame, cam, near, far, grid, slices, needed,
+                                    setup.volume)
             clock.lap("sampling", samples.gamma_max)
             ins = sampled_inscatter(frame, tables, sigma_s_I, sigma_t, med.g, samples, corners,
                                     integrate_rays, beta, alpha, gamma_min, gamma_max,

@@ -17,6 +17,7 @@ from .light_pass import LightPass, light_pass
 from .lowrank import BLAS
 from .radiance import WALKERS
 from .scene import UNSUPPORTED_EMITTERS, SceneSetup, load_scene, vec3
+from .volume import fog_segment, seen_from_inside
 
 RECTIFICATION_MODES = ("trace", "resample")
 SLICE_INTERPOLATION = ("linear", "nearest")
@@ -223,12 +224,18 @@ def _pixels(values, cam, n) -> np.ndarray:
 
 
 def _near_clip(inscatter, start, medium):
-    """Mitsuba's camera rays start at the near clip (``start`` from the camera): the medium in
-    front of it neither scatters (gamma_min) nor attenuates, as in volpath, so the in-scatter
-    is multiplied by ``exp(sigma_t start)``. In log space: that factor overflows float32
-    beyond 88 optical depths, and 0 * inf would be NaN where the in-scatter underflowed."""
+    """Mitsuba's camera rays start at the near clip, and enter a fog volume where they meet
+    it (``start``, from the camera: the start of ``volume.fog_segment``): the medium in front
+    neither scatters (gamma_min) nor attenuates, as in volpath, so the in-scatter is
+    multiplied by ``exp(sigma_t start)``. In log space: that factor overflows float32 beyond
+    88 optical depths, and 0 * inf would be NaN where the in-scatter underflowed."""
     return dr.select(inscatter > 0, dr.exp(dr.log(inscatter) + vec3(
         medium.sigma_t, mi.Color3f) * start), 0.0)
+
+
+def _fog(setup: SceneSetup, direction, start, depth):
+    """The camera rays' segments in the medium (``volume.fog_segment``)."""
+    return fog_segment(setup.volume, setup.camera.origin, direction, start, depth)
 
 
 def _fine_inscatter(setup: SceneSetup, ray, inscatter_of, medium):
@@ -236,8 +243,8 @@ def _fine_inscatter(setup: SceneSetup, ray, inscatter_of, medium):
     depth edge runs through a pixel, as the antialiased oracle refines it);
     ``inscatter_of(direction, start, depth)``: the in-scatter of camera rays."""
     pi = setup.scene.ray_intersect_preliminary(ray, coherent=True)
-    start, depth = ray_extent(setup, ray, pi.is_valid(), pi.t)
-    return _near_clip(inscatter_of(ray.d, start, depth), start, medium)
+    fog = _fog(setup, ray.d, *ray_extent(setup, ray, pi.is_valid(), pi.t))
+    return _near_clip(inscatter_of(ray.d, *fog), fog[0], medium)
 
 
 def _merged(own: dict, lights: dict) -> dict:
@@ -266,15 +273,17 @@ def _channel_passes(passes: list) -> LightPass:
     return out
 
 
-def _light_result(setup, settings, light, rays, med, near, far, depth_max, cache):
+def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, cache):
     """(LightResult, per-ray in-scatter) of one light: its ``light_pass`` (one per colour
-    channel for a coloured texture, ``Light.passes``), the near-clip factor, and the
-    refinement of supersampled cells where its in-scatter is not planar."""
+    channel for a coloured texture, ``Light.passes``; as the fog volume receives it,
+    ``volume.seen_from_inside``), the near-clip factor, and the refinement of supersampled
+    cells where its in-scatter is not planar."""
     cam, n = setup.camera, settings.subpixels
     clock = _Clock()
-    p = _channel_passes([light_pass(setup, view, rays, settings, cache, clock, near, far,
-                                    depth_max) for view in light.passes()])
-    ins = _near_clip(p.inscatter, rays.start, med)
+    p = _channel_passes([light_pass(setup, view, rays, fog, settings, cache, clock, near, far,
+                                    depth_max)
+                         for view in seen_from_inside(setup.volume, light).passes()])
+    ins = _near_clip(p.inscatter, fog[0], med)
     if n > 1 and settings.inscatter_refine > 1 and p.inscatter_of is not None:
         ins, p.parts["inscatter_refined"] = refine_cells(
             setup, ins, n, settings.inscatter_refine, nonplanar_pixels,
@@ -307,14 +316,18 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             f"{', '.join(setup.ignored)} not rendered (unsupported kind; Settings."
             "unsupported_emitters='ignore'): the image lacks their light")
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
+    fog = _fog(setup, rays.direction, rays.start, rays.depth)
     if med is None or not np.any(med.sigma_s > 0):
         skipped["inscatter"] = ("the scene has no medium" if med is None
                                 else "the medium does not scatter (sigma_s = 0)")
+    elif setup.volume is not None and not dr.any(fog[1] > fog[0])[0]:
+        skipped["inscatter"] = "no view ray meets the fog volume"
     else:
-        depth_max = float(dr.max(rays.depth)[0])
+        depth_max = float(dr.max(fog[1])[0])
         for light in setup.lights:
-            lights[light.id], ins = _light_result(setup, settings, light, rays, med, near, far,
-                                                  depth_max, cache if settings.skips else None)
+            lights[light.id], ins = _light_result(setup, settings, light, rays, fog, med, near,
+                                                  far, depth_max,
+                                                  cache if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \

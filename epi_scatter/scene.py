@@ -1,8 +1,10 @@
 """Step 0: scene extraction. Camera, lights and the homogeneous medium.
 
 The Mitsuba scene itself is kept for ray tracing (Embree), camera rays and BSDFs.
-Supported: one perspective camera whose ``medium`` is a homogeneous medium (isotropic or HG
-phase) filling the scene, any number of ``point`` and ``spot`` emitters (``epi_scatter.lights``).
+Supported: one perspective camera; a homogeneous medium (isotropic or HG phase), either the
+sensor's, filling the scene, or the interior of one convex null-boundary shape
+(``epi_scatter.volume``); any number of ``point``, ``spot`` (textured or not) and ``projector``
+emitters (``epi_scatter.lights``).
 Anything else raises ``SceneError`` naming what was found and what is supported; other emitter
 kinds may be ignored on request (``load_scene(..., unsupported_emitters="ignore")``), which
 ``SceneSetup.ignored`` records.
@@ -57,6 +59,8 @@ class SceneSetup:
     medium: Medium | None   # None: no medium, surfaces only
     source: str             # file name or "<dict>" / "<Scene>", for messages
     ignored: tuple = ()     # emitters of unsupported kinds left out, e.g. "'sky' (...Emitter)"
+    volume: object = None   # volume.FogVolume when the fog is bounded by a shape (``scene``
+                            # is then the scene without that null boundary, for every trace)
 
     @property
     def light(self):
@@ -181,18 +185,6 @@ def _camera(scene, source) -> Camera:
                   width=w, height=h)
 
 
-def _bounded_media(scene, source) -> None:
-    """Refuse media attached to shapes (fog bounded by a shape is not rendered yet: the
-    sensor's medium alone would be wrong inside and outside the shape)."""
-    for sh in scene.shapes():
-        for side in ("interior", "exterior"):
-            med = getattr(sh, f"{side}_medium")()
-            if med is not None:
-                raise SceneError(f"{source}: shape '{sh.id()}' has an {side} medium; a fog "
-                                 "bounded by a shape is not supported (only the sensor's "
-                                 "medium, filling the scene)")
-
-
 def read_medium(med, source, what: str = "the camera's medium") -> Medium | None:
     """The homogeneous Mitsuba medium ``med`` (None: None); ``what`` names it in errors."""
     if med is None:
@@ -220,9 +212,14 @@ def read_medium(med, source, what: str = "the camera's medium") -> Medium | None
 def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool = False
             ) -> SceneSetup:
     """Camera, lights and medium of a loaded Mitsuba scene (see module docstring)."""
-    from .lights import extract_lights    # the light kinds read this module's helpers
+    from .lights import extract_lights    # the light kinds and the volume read this module
+    from .volume import bounded_fog, check_lights, occluder_scene
     camera = _camera(scene, source)
-    _bounded_media(scene, source)
+    volume = bounded_fog(scene, source)
     lights, ignored = extract_lights(scene, source, ignore_unsupported)
-    medium = read_medium(scene.sensors()[0].get_medium(), source)
-    return SceneSetup(scene, camera, lights, medium, source, ignored)
+    check_lights(volume, lights, source)
+    if volume is None:
+        return SceneSetup(scene, camera, lights, read_medium(scene.sensors()[0].get_medium(),
+                                                              source), source, ignored)
+    return SceneSetup(occluder_scene(scene, volume), camera, lights, volume.medium, source,
+                      ignored, volume)

@@ -220,3 +220,77 @@ def light_entry(volume: FogVolume, position, d: mi.Vector3f) -> mi.Float:
     """``r_in``: distance from the light at ``position`` along unit ``d`` to where the light
     ray enters the volume (0 inside, inf where it misses)."""
     return ray_interval(volume, np.asarray(position, np.float64), d).t_in
+
+
+def fog_segment(volume: FogVolume | None, origin, d: mi.Vector3f, start, depth):
+    """``(t0, t1)``: the part of ``[start, depth]`` of the rays ``origin + t d`` inside the
+    volume (``[start, depth]`` itself without a volume; ``t0 = t1 = depth`` where a ray
+    misses it)."""
+    if volume is None:
+        return start, depth
+    iv = ray_interval(volume, origin, d, start, depth)
+    return dr.select(iv.hit, iv.t_in, depth), dr.select(iv.hit, iv.t_out, depth)
+
+
+@dataclass(frozen=True)
+class ShiningIn:
+    """A light outside the fog volume, seen from inside it: a medium point at distance ``r``
+    on the light ray ``d`` receives ``exp(-sigma_t (r - r_in(d)))`` (``light_entry``), so the
+    light ray's weight is the light's times ``exp(sigma_t r_in(d))`` (0 where it misses the
+    volume), and the kernel's ``exp(-sigma_t r)`` does the rest. The volume's silhouette is an
+    edge of that weight. A grey medium (``sigma_t`` one value): ``check_lights``."""
+    light: object
+    volume: FogVolume
+    sigma_t: float
+    weighted = True
+    weight_edges = True
+
+    def __getattr__(self, name):      # id, kind, position, intensity, cone, reaches, ...
+        return getattr(self.light, name)
+
+    def weight(self, direction: mi.Vector3f):
+        r = light_entry(self.volume, self.light.position, direction)
+        return dr.select(r < dr.inf, self.light.weight(direction)
+                         * dr.exp(opaque(self.sigma_t) * dr.minimum(r, 1e30)), 0.0)
+
+    def key(self) -> tuple:
+        return (*self.light.key(), "shining in", id(self.volume.shape), self.sigma_t)
+
+    def passes(self) -> list:
+        return [ShiningIn(p, self.volume, self.sigma_t) for p in self.light.passes()]
+
+
+def seen_from_inside(volume: FogVolume | None, light):
+    """``light`` as the fog inside ``volume`` receives it: itself when there is no volume or
+    the light is inside it, else ``ShiningIn``."""
+    if volume is None or volume.margin(light.position)[0] <= 0:
+        return light
+    return ShiningIn(light, volume, float(volume.medium.sigma_t[0]))
+
+
+MAX_SHINING_IN = 60.0   # sigma_t r_in above which exp(sigma_t r_in) leaves float32's range
+
+
+def check_lights(volume: FogVolume | None, lights, source: str) -> None:
+    """Refuse a light outside a fog volume of chromatic ``sigma_t`` (its per-channel
+    attenuation into the volume is not one weight per light ray), or so far outside that the
+    weight ``exp(sigma_t r_in)`` (``ShiningIn``) may exceed ``exp(MAX_SHINING_IN)``."""
+    if volume is None:
+        return
+    box = volume.shape.bbox()
+    corners = np.array([[(box.min, box.max)[k >> i & 1][i] for i in range(3)]
+                        for k in range(8)], np.float64)
+    for light in lights:
+        if volume.margin(light.position)[0] <= 0:
+            continue
+        if not volume.medium.grey:
+            raise SceneError(f"{source}: emitter '{light.id}' lies outside the fog volume, "
+                             f"whose sigma_t {volume.medium.sigma_t} is chromatic; supported: "
+                             "lights inside a chromatic fog volume, or a grey one")
+        depth = float(volume.medium.sigma_t[0] * np.linalg.norm(corners - light.position,
+                                                                 axis=1).max())
+        if depth > MAX_SHINING_IN:
+            raise SceneError(f"{source}: emitter '{light.id}': sigma_t x its distance to the "
+                             f"far side of the fog volume is {depth:.3g} (> {MAX_SHINING_IN:g}: "
+                             "the factor exp(sigma_t r_in) that undoes the kernel's attenuation "
+                             "outside the volume leaves float32's range); move it closer")

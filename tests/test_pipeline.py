@@ -709,3 +709,107 @@ def test_textured_lights_vs_quadrature(kind):
         r = render(setup, settings)
         err = relmse(ref, r.inscatter)
         assert err <= bound, (kind, settings.skips, err)
+
+
+HALF = 1.5   # the fog volume of ``_fog_setup``: the cube |x|, |y|, |z| <= HALF, or that sphere
+
+
+def _fog_setup(light_pos, camera=(0.0, 1.0, 6.0), shape="cube", res=24, sigma_t=0.6):
+    """Fog inside a null-boundary cube or sphere (vacuum outside), a point light, a floor
+    below the volume; the sensor carries the interior medium when the camera is inside."""
+    T = mi.ScalarTransform4f
+    inside = max(abs(c) for c in camera) < HALF if shape == "cube" else \
+        np.linalg.norm(camera) < HALF
+    cam = camera_dict(camera, (0.0, 0.0, 0.0), fov=50, width=res, height=res, medium=inside,
+                      sigma_t=sigma_t, albedo=0.8)
+    box = {"type": shape, "bsdf": {"type": "null"}, "to_world": T().scale(HALF),
+           "interior": {"type": "homogeneous", "sigma_t": sigma_t, "albedo": 0.8}}
+    if shape == "sphere":
+        box = {**box, "to_world": T().scale(HALF)}
+    return setup_of({"type": "scene", "camera": cam, "light": point_light(light_pos, 20.0),
+                     "box": box, "floor": floor_dict(4.0, y=-2.0)})
+
+
+def _inside_length(shape, o, d, t0, t1):
+    """numpy: length of the part of ``o + t d``, t in [t0, t1] (per row), inside the volume."""
+    if shape == "cube":
+        with np.errstate(divide="ignore", invalid="ignore"):
+            a, b = (-HALF - o) / d, (HALF - o) / d
+        lo = np.nanmax(np.where(np.isnan(a), -np.inf, np.minimum(a, b)), axis=-1)
+        hi = np.nanmin(np.where(np.isnan(a), np.inf, np.maximum(a, b)), axis=-1)
+    else:
+        bq = np.sum(o * d, -1)
+        disc = bq * bq - (np.sum(o * o, -1) - HALF ** 2)
+        h = np.sqrt(np.maximum(disc, 0))
+        lo, hi = np.where(disc > 0, -bq - h, np.inf), np.where(disc > 0, -bq + h, -np.inf)
+    return np.maximum(np.minimum(hi, t1) - np.maximum(lo, t0), 0.0), lo, hi
+
+
+def fog_volume_reference(setup, shape, steps=4096):
+    """Brute force (numpy) of ``_fog_setup``: per pixel-centre ray, the in-scatter over its
+    part inside the volume by the midpoint rule in gamma (around the light), each point's
+    light path attenuated over its own inside length; the floor's direct light attenuated
+    over the inside lengths of both paths."""
+    from conftest import camera_directions, camera_local_directions, film_grid
+    cam, med, light = setup.camera, setup.medium, setup.light
+    sig, sig_s, I = med.sigma_t[0], med.sigma_s[0], light.intensity[0]
+    u, v = film_grid(cam.width, cam.height)
+    w = camera_directions(cam, u, v)
+    dz = camera_local_directions(cam, u, v)[:, 2]
+    C, L = cam.origin, light.position
+    start = float(setup.scene.sensors()[0].near_clip()) / dz
+    with np.errstate(divide="ignore", invalid="ignore"):
+        tf = np.where(w[:, 1] < 0, (-2.0 - C[1]) / w[:, 1], np.inf)
+    pf = C + np.where(np.isfinite(tf), tf, 0)[:, None] * w
+    on_floor = np.isfinite(tf) & (np.abs(pf[:, 0]) <= 4) & (np.abs(pf[:, 2]) <= 4)
+    depth = np.where(on_floor, tf, 1e4 / dz)
+    _, lo, hi = _inside_length(shape, C, w, start, depth)
+    t0, t1 = np.maximum(lo, start), np.minimum(hi, depth)
+    seg = t1 > t0
+    t0, t1 = np.where(seg, t0, 0.0), np.where(seg, t1, 0.0)
+    D = np.linalg.norm(L - C)
+    beta = np.arccos(np.clip(w @ (L - C) / D, -1, 1))
+
+    def gam(t):
+        return np.arctan2(t * np.sin(beta), D - t * np.cos(beta))
+    g0, g1 = gam(t0), gam(t1)
+    g = g0[:, None] + (np.arange(steps) + 0.5)[None, :] / steps * (g1 - g0)[:, None]
+    s_bg = np.sin(beta[:, None] + g)
+    t, dl = D * np.sin(g) / s_bg, D * np.sin(beta)[:, None] / s_bg
+    x = C + w[:, None, :] * t[..., None]
+    to_l = (L - x) / dl[..., None]
+    l_light = _inside_length(shape, x, to_l, np.zeros_like(dl), dl)[0]
+    f = np.exp(-sig * (t - t0[:, None] + l_light)) / (4 * math.pi)
+    ins = sig_s * I * f.sum(1) * (g1 - g0) / steps / (D * np.sin(beta))
+    p = C + np.where(on_floor, tf, 0)[:, None] * w
+    to_l = L - p
+    dist = np.linalg.norm(to_l, axis=1)
+    cos = np.maximum(to_l[:, 1] / dist, 0)
+    l_cam = _inside_length(shape, C, w, start, np.where(on_floor, tf, 0))[0]
+    l_lit = _inside_length(shape, p, to_l / dist[:, None], np.zeros_like(dist), dist)[0]
+    srf = np.where(on_floor, 0.6 / math.pi * cos * I / dist ** 2 * np.exp(-sig * (l_cam + l_lit)), 0)
+    shape3 = (cam.height, cam.width, 1)
+    return (np.repeat(ins.reshape(shape3), 3, 2), np.repeat(srf.reshape(shape3), 3, 2),
+            (np.abs(np.abs(pf[:, 0]) - 4) > 0.05).reshape(cam.height, cam.width))
+
+
+@pytest.mark.parametrize("case", ["light inside", "light outside", "camera inside", "sphere"])
+def test_fog_volume_vs_brute_force(case):
+    """Fog bounded by a null cube or sphere (vacuum outside) against the numpy brute force:
+    in-scatter only inside, each path attenuated over its inside part, the boundary neither
+    shading nor occluding. Bounds: in-scatter relMSE 1e-4, the floor's surface term within
+    1e-4 (away from the floor's edge). Measured (per ray / default skips): light inside
+    3.6e-7 / 3.8e-7, light outside shining in 3.8e-5 / 1.2e-5, camera inside 2.1e-8,
+    sphere (light outside) 4.0e-5 / 3.8e-5; surface within 2.9e-6."""
+    from validation.metrics import relmse
+    light, camera, shape = {"light inside": ((0.3, 0.5, 0.2), (0.0, 1.0, 6.0), "cube"),
+                            "light outside": ((2.5, 3.0, 0.5), (0.0, 1.0, 6.0), "cube"),
+                            "camera inside": ((0.3, 0.5, 0.2), (0.2, 0.6, 1.2), "cube"),
+                            "sphere": ((2.5, 3.0, 0.5), (0.0, 1.0, 6.0), "sphere")}[case]
+    setup = _fog_setup(light, camera, shape)
+    ins, srf, robust = fog_volume_reference(setup, shape)
+    for settings in (Settings(skips=False), Settings()):
+        r = render(setup, settings)
+        err = relmse(ins, r.inscatter)
+        assert err <= 1e-4, (case, settings.skips, err)
+    np.testing.assert_allclose(r.surface[robust], srf[robust], rtol=1e-4, atol=1e-7)

@@ -75,13 +75,21 @@ def test_unsupported_emitters_ignored_on_request():
         load_scene(scene_dict(), unsupported_emitters="maybe")
 
 
-def test_fog_bounded_by_a_shape_refused():
-    """A medium attached to a shape (the usual way to bound a fog) is refused by name, never
-    rendered with the sensor's medium alone."""
+def test_fog_bounded_by_a_null_shape():
+    """A medium inside a null-boundary cube: the setup's medium is that interior, ``volume``
+    holds the shape, and ``scene`` (every trace) lacks the boundary; a medium on a diffuse
+    shell is refused by name."""
     box = {"type": "cube", "bsdf": {"type": "null"},
            "interior": {"type": "homogeneous", "sigma_t": 0.5}}
-    with pytest.raises(SceneError, match="shape 'box' has an interior medium; a fog bounded"):
-        load_scene(scene_dict(box=box))
+    d = scene_dict(box=box)
+    del d["fog"], d["camera"]["medium"]
+    s = load_scene(d)
+    assert s.volume is not None and s.volume.kind == "cube" and not s.volume.camera_inside
+    np.testing.assert_allclose(s.medium.sigma_t, 0.5)
+    assert [sh.id() for sh in s.scene.shapes()] == []
+    box["bsdf"] = {"type": "diffuse"}
+    with pytest.raises(SceneError, match="shape 'box' has a medium and a SmoothDiffuse BSDF"):
+        load_scene(d)
 
 
 def test_heterogeneous_medium_refused():
