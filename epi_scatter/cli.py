@@ -48,9 +48,10 @@ def settings_from_args(args):
     return Settings(**kw)
 
 
-def _load(args):
+def _load(args, settings):
     from .scene import load_scene
-    return load_scene(args.scene, **({"res": args.res} if args.res else {}))
+    return load_scene(args.scene, settings.unsupported_emitters,
+                      **({"res": args.res} if args.res else {}))
 
 
 def cmd_render(args) -> int:
@@ -60,7 +61,7 @@ def cmd_render(args) -> int:
     settings = settings_from_args(args)
     if not args.output.lower().endswith(".exr"):
         raise ValueError(f"-o {args.output}: the output must be an .exr file")
-    result = render(_load(args), settings)
+    result = render(_load(args, settings), settings)
     write_exr(args.output, result.image)
     if args.inscatter:
         write_exr(args.inscatter, result.inscatter)

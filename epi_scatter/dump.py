@@ -64,37 +64,49 @@ def _plot_tables(path, stages):
 
 
 def dump_stages(result, folder: str, slice_index: int | None = None) -> list[str]:
-    """Write all of ``result``'s stages into ``folder`` (replaced whole, atomically)."""
+    """Write all of ``result``'s stages into ``folder`` (replaced whole, atomically); a light's
+    stages of a scene with several (``"<id>/<name>"``) go to its subfolder. Returns the files,
+    relative to ``folder``."""
     parent = os.path.dirname(os.path.abspath(folder))
     os.makedirs(parent, exist_ok=True)
     tmp = tempfile.mkdtemp(prefix=".stages-", dir=parent)
+
+    def at(name):
+        path = os.path.join(tmp, name)
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        return path
     try:
         st = result.stages
         for name in ("image", "inscatter", "surface"):
-            write_exr(os.path.join(tmp, name + ".exr"), getattr(result, name))
-            _png(os.path.join(tmp, name + ".png"), getattr(result, name))
+            write_exr(at(name + ".exr"), getattr(result, name))
+            _png(at(name + ".png"), getattr(result, name))
         for name, a in st.items():
-            if name != "singular_values" and (a.ndim == 2 or (a.ndim == 3 and a.shape[-1] == 3)):
+            if not name.endswith("singular_values") and (
+                    a.ndim == 2 or (a.ndim == 3 and a.shape[-1] == 3)):
                 data = a.astype(np.float32)
-                write_exr(os.path.join(tmp, name + ".exr"), data)
-                _png(os.path.join(tmp, name + ".png"), data)
-        if "minmax_min" in st:
-            S = st["minmax_min"].shape[0]
+                write_exr(at(name + ".exr"), data)
+                _png(at(name + ".png"), data)
+        for key in (k for k in st if k.endswith("minmax_min")):
+            pre = key[:-len("minmax_min")]          # "" or "<light id>/" (and "<channel>/")
+            S = st[key].shape[0]
             i = S // 2 if slice_index is None else slice_index
             if not 0 <= i < S:
                 raise ValueError(f"--dot-slice {i} out of range: the render has {S} slices")
-            with open(os.path.join(tmp, f"minmax_slice{i}.dot"), "w") as f:
-                f.write(tree_dot(st["minmax_min"][i], st["minmax_max"][i]))
-            _plot_tables(os.path.join(tmp, "lowrank_tables.png"), st)
-            np.savez_compressed(os.path.join(tmp, "lowrank.npz"), A=st["lowrank_A"],
-                                G=st["lowrank_G"], singular_values=st["singular_values"])
-        with open(os.path.join(tmp, "result.json"), "w") as f:
+            with open(at(f"{pre}minmax_slice{i}.dot"), "w") as f:
+                f.write(tree_dot(st[key][i], st[pre + "minmax_max"][i]))
+            tables = {k: st[pre + k] for k in ("lowrank_A", "lowrank_G", "singular_values")}
+            _plot_tables(at(pre + "lowrank_tables.png"), tables)
+            np.savez_compressed(at(pre + "lowrank.npz"), A=tables["lowrank_A"],
+                                G=tables["lowrank_G"], singular_values=tables["singular_values"])
+        with open(at("result.json"), "w") as f:
             json.dump({"timings": result.timings, "settings": result.settings,
-                       "skipped": result.skipped}, f, indent=2, default=str)
+                       "skipped": result.skipped, "warnings": result.warnings}, f, indent=2,
+                      default=str)
         if os.path.isdir(folder):
             shutil.rmtree(folder)
         os.replace(tmp, folder)
     finally:
         if os.path.isdir(tmp):
             shutil.rmtree(tmp)
-    return sorted(os.listdir(folder))
+    return sorted(os.path.relpath(os.path.join(d, f), folder)
+                  for d, _, files in os.walk(folder) for f in files)

@@ -27,6 +27,47 @@ def test_render_writes_exr_and_stages(tmp_path, capsys):
     assert "time per stage" in capsys.readouterr().out
 
 
+TWO_LAMPS = """<scene version="3.0.0">
+  <medium type="homogeneous" id="fog"><float name="sigma_t" value="0.2"/></medium>
+  <sensor type="perspective"><float name="fov" value="50"/><ref id="fog"/>
+    <transform name="to_world"><lookat origin="0, 1, 5" target="0, 0, 0" up="0, 1, 0"/></transform>
+    <film type="hdrfilm"><integer name="width" value="16"/><integer name="height" value="16"/>
+    </film></sensor>
+  <emitter type="point" id="bulb"><point name="position" x="1" y="2" z="0"/>
+    <rgb name="intensity" value="5"/></emitter>
+  <emitter type="spot" id="lamp"><float name="cutoff_angle" value="30"/>
+    <transform name="to_world"><lookat origin="-1, 2, 0" target="0, 0, 0" up="0, 0, 1"/></transform>
+    <rgb name="intensity" value="20"/></emitter>
+  {extra}
+  <shape type="sphere"><float name="radius" value="0.5"/><bsdf type="diffuse"/></shape>
+</scene>"""
+
+
+def test_two_lights_dump_one_folder_each(tmp_path, capsys):
+    """A scene with two lights: each light's stages in its subfolder."""
+    scene, out, stages = tmp_path / "s.xml", tmp_path / "o.exr", tmp_path / "stages"
+    scene.write_text(TWO_LAMPS.format(extra=""))
+    assert main(["render", str(scene), "-o", str(out), "--dump-stages", str(stages)]) == 0
+    files = set(os.listdir(stages))
+    assert {"image.exr", "result.json", "bulb", "lamp"} <= files
+    for lamp in ("bulb", "lamp"):
+        assert {"rectified.exr", "lowrank_tables.png"} <= set(os.listdir(stages / lamp))
+
+
+def test_unsupported_emitters_ignored_on_request(tmp_path, capsys):
+    """An environment light: refused by name (exit 2), or with ``--unsupported-emitters
+    ignore`` rendered without it and named on stderr (exit 0)."""
+    scene, out = tmp_path / "s.xml", tmp_path / "o.exr"
+    scene.write_text(TWO_LAMPS.format(extra='<emitter type="constant" id="sky"/>'))
+    assert main(["render", str(scene), "-o", str(out)]) == 2
+    assert "emitter 'sky' is a ConstantBackgroundEmitter" in capsys.readouterr().err
+    assert not out.exists()
+    assert main(["render", str(scene), "-o", str(out), "--unsupported-emitters", "ignore"]) == 0
+    err = capsys.readouterr().err
+    assert "warning, ignored emitters: 'sky' (ConstantBackgroundEmitter) not rendered" in err
+    assert out.exists()
+
+
 @pytest.mark.parametrize("args, message", [
     (["render", "missing.xml", "-o", "{out}"], "scene file not found: missing.xml"),
     (["render", SCENE, "-o", "{out}", "--slices", "0"], "Settings.slices=0"),
