@@ -264,7 +264,10 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
                               beta_min=halo_floor(cam, settings.subpixels
                                                   * settings.inscatter_refine)).radiance
     ins = None
-    if skips and settings.sample_spacing > 0 and tree is not None:
+    if light.weight_edges:       # a texture's edges cross the slices: no interpolation
+        skipped["epipolar sampling"] = ("not used: the light's weight has edges (a texture, "
+                                        "a fog volume's silhouette) that samples would blur")
+    elif skips and settings.sample_spacing > 0 and tree is not None:
         grid = sample_grid(slices, cam, settings.sample_spacing)
         corners = ray_corners(grid, slices, beta, alpha)
         needed = needed_samples(grid, slices, corners)

@@ -696,19 +696,18 @@ def textured_quadrature(setup, steps=4096):
 def test_textured_lights_vs_quadrature(kind):
     """Textured spots and a projector at 48^2 against the brute force of Mitsuba's own emitter
     values along each view ray (``textured_quadrature``, converged: 2048 and 8192 steps agree
-    to 1e-6). In-scatter relMSE (``validation.metrics.relmse``), measured: every ray
-    integrated itself 2.1e-5 / 1.2e-5 / 1.0e-5 (checker / colour / projector), with the
-    default skips 1.5e-4 / 8.9e-5 / 1.9e-5 (the epipolar samples interpolate across some
-    texture edges between slices 2 pixels = 2 degrees apart); bounds 1e-4 and the
-    project's 2e-4. A coloured texture runs one pass per channel."""
+    to 1e-6). In-scatter relMSE (``validation.metrics.relmse``) measured 2.1e-5 / 1.2e-5 /
+    1.0e-5 (checker / colour / projector), every ray integrated itself and with the default
+    skips alike (no epipolar sampling for textured lights); bound 1e-4. A coloured texture
+    runs one pass per channel."""
     from validation.metrics import relmse
     setup = _textured_setup(kind, res=48)
     ref = textured_quadrature(setup, steps=2048)
     assert len(setup.light.passes()) == (1 if kind == "checker" else 3)
-    for settings, bound in ((Settings(skips=False), 1e-4), (Settings(), 2e-4)):
+    for settings in (Settings(skips=False), Settings()):
         r = render(setup, settings)
         err = relmse(ref, r.inscatter)
-        assert err <= bound, (kind, settings.skips, err)
+        assert err <= 1e-4, (kind, settings.skips, err)
 
 
 HALF = 1.5   # the fog volume of ``_fog_setup``: the cube |x|, |y|, |z| <= HALF, or that sphere

@@ -4,7 +4,9 @@
 bench ...`` forwards here) sweeps each method's quality knob on several scenes and writes
 ``bench.json``, ``bench.md`` and one ``<scene>.png`` (log-log time against relMSE) into the
 output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a few points).
-``python -m validation.bench frame`` times warm renders of one frame (per stage).
+``python -m validation.bench frame`` times warm renders of one frame (per stage);
+``python -m validation.bench lights`` the cost of a scene's several lights against each alone,
+and of a textured spot against its untextured twin (``lights_cost``).
 
 Methods (``METHODS``): ``epipolar`` (ours, ``Settings`` knobs), ``epipolar scan`` (ours with
 ``traversal="scan"``: the rectified map scanned leaf by leaf, no min-max tree), ``raymarch
@@ -615,6 +617,50 @@ def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
             "settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance()}
 
 
+def untextured_twin(light):
+    """The spot light of a textured spot's emitter without its texture (position, axis, cone
+    and intensity of the emitter), or None for other lights."""
+    from epi_scatter.lights import SpotLight, TexturedLight
+    from epi_scatter.scene import read_vector
+    if not isinstance(light, TexturedLight) or light.kind != "spot":
+        return None
+    import mitsuba as mi
+    p = mi.traverse(light.emitter)
+    cutoff = math.radians(float(p["cutoff_angle"][0]))
+    beam = min(math.radians(float(p["beam_width"][0])), cutoff * (1 - 1e-6))
+    return SpotLight(light.id, light.position, read_vector(p["intensity.value"]), light.axis,
+                     cutoff, beam)
+
+
+def lights_cost(scene: str, res: int = 256, repeats: int = 7, settings=None) -> dict:
+    """Warm total ms (median of ``repeats`` rounds, each variant once per round, in turns) of
+    ``scene`` with all its lights, with each light alone (``SceneSetup.lights`` of one: its
+    pass and its surface term), and with each textured spot replaced by its
+    ``untextured_twin``; ratios ``all / sum(alone)`` and ``textured / untextured``."""
+    from dataclasses import replace
+
+    from epi_scatter import Settings, load_scene, render
+    settings = settings or Settings()
+    setup = load_scene(scene_path(scene), res=res)
+    variants = {"all": setup, **{f"alone {lt.id}": replace(setup, lights=(lt,))
+                                 for lt in setup.lights}}
+    twins = {lt.id: untextured_twin(lt) for lt in setup.lights}
+    variants.update({f"untextured {k}": replace(setup, lights=(t,)) for k, t in twins.items()
+                     if t is not None})
+    times = {k: [] for k in variants}
+    for _ in range(repeats + 1):               # the first round compiles
+        for k, v in variants.items():
+            times[k].append(render(v, settings).timings["total"])
+    ms = {k: 1e3 * float(np.median(t[1:])) for k, t in times.items()}
+    alone = sum(v for k, v in ms.items() if k.startswith("alone "))
+    return {"scene": scene, "resolution": res, "repeats": repeats, "total_ms": ms,
+            "all_over_sum_alone": ms["all"] / alone,
+            "textured_over_untextured": {k: ms[f"alone {k}"] / ms[f"untextured {k}"]
+                                         for k, t in twins.items() if t is not None},
+            "settings": {k: str(v) for k, v in vars(settings).items()},
+            "provenance": provenance()}
+
+
 def write_report(doc, output):
     """bench.md and the PNGs of a sweep's ``doc`` into ``output`` (also from a saved JSON)."""
     _atomic(os.path.join(output, "bench.md"), lambda p: _write(p, markdown(doc)))
@@ -647,6 +693,13 @@ def main(argv=None) -> int:
                    help="a new camera position per render (times include compiling)")
     p.add_argument("-o", "--output", help="also write the result as JSON here")
     add_settings_arguments(p)
+    p = sub.add_parser("lights", help="several lights against each alone; textured spots "
+                                      "against their untextured twins")
+    p.add_argument("--scenes", nargs="+", default=["two_lights", "gobo_spot"])
+    p.add_argument("--res", type=int, default=256)
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("-o", "--output", help="also write the results as JSON here")
+    add_settings_arguments(p)
     p = sub.add_parser("point", help="(internal) measure one point, print it as JSON")
     p.add_argument("spec")
     args = ap.parse_args(argv)
@@ -657,6 +710,17 @@ def main(argv=None) -> int:
         elif args.command == "report":
             with open(args.json) as f:
                 write_report(json.load(f), os.path.dirname(os.path.abspath(args.json)))
+        elif args.command == "lights":
+            out = [lights_cost(sc, args.res, args.repeats, settings_from_args(args))
+                   for sc in args.scenes]
+            for doc in out:
+                print(f"{doc['scene']}: " + ", ".join(f"{k} {v:.1f} ms" for k, v in
+                                                      doc["total_ms"].items())
+                      + f"; all / sum(alone) {doc['all_over_sum_alone']:.2f}" + "".join(
+                          f"; {k} textured / untextured {r:.2f}"
+                          for k, r in doc["textured_over_untextured"].items()))
+            if args.output:
+                _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
         elif args.command == "sweep":
             doc = sweep(args.mode, os.path.abspath(args.output))
             _print_ratios(doc)
