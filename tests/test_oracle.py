@@ -9,13 +9,15 @@ import numpy as np
 import pytest
 
 from conftest import SCENE_DIR
-from epi_scatter.scene import load_scene
 from validation import metrics
-from validation.agreement import compare, light_core_mask, simple_scene
+from validation.agreement import compare, light_core_mask, pixel_beta, simple_scene
 from validation.ground_truth import volpath_integrator
-from validation.oracle import (_average, _spot_weight, camera_rays, fibonacci_nearest, lattice_offsets,
-                               refine_flags, hg_phase, inscatter_brute_force,
-                               mitsuba_shadow_epsilon, render_oracle, subpixel_offsets)
+from validation.oracle import (OracleSceneError, _average, _trace, camera_rays, emitted,
+                               fibonacci_nearest, hg_phase, inscatter_brute_force,
+                               lattice_offsets, load_setup, mitsuba_shadow_epsilon,
+                               refine_flags, render_oracle, scene_lights, subpixel_offsets)
+
+REFERENCES = SCENE_DIR.parent / "validation" / "references"
 
 
 def _rays_np(setup):
@@ -28,7 +30,29 @@ def _rays_np(setup):
 
 def _no_occluder(res=8, **kw):
     kw.setdefault("reflectance", None)
-    return load_scene(simple_scene(res=res, **kw))
+    return load_setup(simple_scene(res=res, **kw))
+
+
+def _light(setup, i=0):
+    """Numpy description of emitter ``i`` (point or untextured spot), read independently of
+    the oracle from ``mi.traverse``: kind, position, intensity, axis, cutoff, beam, falloff."""
+    em = setup.scene.emitters()[i]
+    p = mi.traverse(em)
+    I = np.array(p["intensity.value"], dtype=np.float64).ravel()
+    I = np.repeat(I, 3) if I.size == 1 else I
+    if em.class_name() == "PointLight":
+        return types.SimpleNamespace(kind="point", intensity=I, axis=None, falloff=None,
+                                     position=np.array(p["position"], np.float64).ravel())
+    m = np.array(p["to_world"].matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
+    cutoff = np.radians(float(p["cutoff_angle"][0]))
+    beam = np.radians(float(p["beam_width"][0]))
+    axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
+
+    def falloff(cos):            # DESIGN §5: linear in the angle from the axis
+        th = np.arccos(np.clip(cos, -1.0, 1.0))
+        return np.clip((cutoff - th) / (cutoff - beam), 0.0, 1.0)
+    return types.SimpleNamespace(kind="spot", intensity=I, axis=axis, falloff=falloff,
+                                 position=m[:3, 3].copy(), to_world=m, cutoff=cutoff)
 
 
 # --- Mitsuba conventions ------------------------------------------------------------------------
@@ -70,14 +94,15 @@ def test_sigma_t_zero_closed_form():
     medium = types.SimpleNamespace(sigma_t=np.zeros(3), sigma_s=sig_s, g=0.0)
     img = render_oracle(dataclasses.replace(setup, medium=medium), steps=64)
     o, d, tmax = _rays_np(setup)
-    to_l = setup.light.position - o
+    lt = _light(setup)
+    to_l = lt.position - o
     D = np.linalg.norm(to_l, axis=1)
     cos_b = np.sum(d * to_l, 1) / D
     sin_b = np.linalg.norm(np.cross(d, to_l), axis=1) / D
     beta = np.arctan2(sin_b, cos_b)
     gmax = np.arctan2(tmax * sin_b, D - tmax * cos_b)
     assert np.allclose(gmax, np.pi - beta, atol=1e-5)      # far clip 1e7: the sky limit
-    want = sig_s[None, :] * setup.light.intensity[None, :] * (np.pi - beta)[:, None] / (
+    want = sig_s[None, :] * lt.intensity[None, :] * (np.pi - beta)[:, None] / (
         4 * np.pi * D * sin_b)[:, None]
     np.testing.assert_allclose(img.inscatter.reshape(-1, 3), want, rtol=1e-5)
     assert np.all(img.surface == 0)
@@ -89,7 +114,7 @@ def test_inscatter_matches_brute_force_in_t(light, g):
     setup = _no_occluder(res=6, light=light, g=g, sigma_t=0.3, light_in_view=True)
     img = render_oracle(setup, steps=1024, shadow_epsilon=0.0)
     o, d, tmax = _rays_np(setup)
-    lt = setup.light
+    lt = _light(setup)
     falloff = None if lt.kind == "point" else (lambda u: lt.falloff(u @ lt.axis))
     for i in (0, 7, 14, 21, 35):
         bf = inscatter_brute_force(o[i], d[i], tmax[i], lt.position, lt.intensity,
@@ -101,7 +126,7 @@ def test_convergence_with_steps():
     """Smooth integrand (no occluder): midpoint error falls ~ steps^-2."""
     setup = _no_occluder(res=4, light="point", g=0.5, sigma_t=0.5, light_in_view=True)
     o, d, tmax = _rays_np(setup)
-    lt, med = setup.light, setup.medium
+    lt, med = _light(setup), setup.medium
     ref = np.array([inscatter_brute_force(o[i], d[i], tmax[i], lt.position, lt.intensity,
                                           med.sigma_t, med.sigma_s, med.g) for i in range(16)])
     err = []
@@ -112,7 +137,7 @@ def test_convergence_with_steps():
 
 
 def test_steps_converge_with_occluder():
-    setup = load_scene(simple_scene(res=8, light="spot"))
+    setup = load_setup(simple_scene(res=8, light="spot"))
     a = render_oracle(setup, steps=256).inscatter
     b = render_oracle(setup, steps=4096).inscatter
     np.testing.assert_allclose(a, b, rtol=2e-2, atol=1e-3 * float(b.max()))
@@ -120,14 +145,14 @@ def test_steps_converge_with_occluder():
 
 def test_surface_term_closed_form():
     """Albedo 0: pixel = exp(-sigma_t t) R/pi cos I/d^2 exp(-sigma_t d (1 - eps)) on the floor."""
-    setup = load_scene(simple_scene(res=8, light="point", albedo=0.0, occluder=False))
+    setup = load_setup(simple_scene(res=8, light="point", albedo=0.0, occluder=False))
     img = render_oracle(setup, steps=8)
     assert np.all(img.inscatter == 0)
     o, d, _ = _rays_np(setup)
     t = (-1.0 - o[:, 1]) / d[:, 1]                   # floor y = -1
     p = o + t[:, None] * d
     hit = (t > 0) & (np.abs(p[:, 0]) < 6) & (np.abs(p[:, 2]) < 6)
-    to_l = setup.light.position - p
+    to_l = _light(setup).position - p
     dist = np.linalg.norm(to_l, axis=1)
     cos = to_l[:, 1] / dist
     sig = setup.medium.sigma_t[0]
@@ -140,24 +165,33 @@ def test_surface_term_closed_form():
 def test_no_medium_surfaces_only():
     d = simple_scene(res=8, light="point", occluder=False)
     del d["fog"], d["sensor"]["medium"]
-    setup = load_scene(d)
+    setup = load_setup(d)
     assert setup.medium is None
     img = render_oracle(setup, steps=8)
     assert np.all(img.inscatter == 0) and img.surface.max() > 0
     np.testing.assert_array_equal(img.full, img.surface)
 
 
-def test_spot_weight_matches_light_falloff():
-    """The Dr.Jit spot weight is ``Light.falloff`` (linear in the angle, Mitsuba 3.9)."""
+def test_mitsuba_spot_value_is_the_linear_falloff():
+    """The spot's value the oracle takes from Mitsuba (``emitted``) is ``I / d^2`` times the
+    falloff linear in the angle from the axis (DESIGN §5), 1 inside the beam, 0 outside."""
     setup = _no_occluder(res=6, light="spot", g=0.0, sigma_t=0.3, light_in_view=True)
-    cos = np.cos(np.linspace(0, np.pi, 181))
-    ours = _spot_weight(setup.light, mi.Float64(cos)).numpy()
-    np.testing.assert_allclose(ours, setup.light.falloff(cos), atol=1e-12)
-    assert ours[0] == 1 and ours[-1] == 0
+    lt = _light(setup)
+    (ol,) = scene_lights(setup.scene)
+    th = np.linspace(0, np.pi / 2, 91)
+    e1 = np.cross(lt.axis, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    dirs = np.cos(th)[:, None] * lt.axis + np.sin(th)[:, None] * e1
+    pts = lt.position + 2.0 * dirs
+    ds, spec = emitted(ol, mi.Point3f(pts.T.astype(np.float32)))
+    val = np.array(spec, dtype=np.float64)[0] * np.array(ds.dist, dtype=np.float64) ** 2
+    want = lt.intensity[0] * lt.falloff(np.cos(th))
+    np.testing.assert_allclose(val, want, atol=3e-4 * lt.intensity[0])
+    assert val[0] == pytest.approx(lt.intensity[0], rel=1e-6) and val[-1] == 0
 
 
 def test_subpixels_and_refine_are_averages():
-    setup = load_scene(simple_scene(res=6, light="spot"))
+    setup = load_setup(simple_scene(res=6, light="spot"))
     px = render_oracle(setup, steps=64, subpixels=1)
     aa = render_oracle(setup, steps=64, subpixels=4, surface_subpixels=8, refine=2)
     assert aa.refined_pixels["surface"] > 0
@@ -198,10 +232,10 @@ def test_refine_flags_sees_edges_between_subsamples():
 
 
 def test_light_core_mask():
-    setup = load_scene(simple_scene(res=64, light="point", light_in_view=True))
+    setup = load_setup(simple_scene(res=64, light="point", light_in_view=True))
     core = light_core_mask(setup, 4.0)
     assert 40 <= core.sum() <= 60                      # ~ pi * 4^2 pixels
-    far = load_scene(simple_scene(res=64, light="point", light_in_view=False))
+    far = load_setup(simple_scene(res=64, light="point", light_in_view=False))
     assert light_core_mask(far, 4.0).sum() == 0
 
 
@@ -217,7 +251,7 @@ def _volpath(setup, spp, chunks):
 @pytest.mark.parametrize("light,in_view", [("spot", False), ("point", True)])
 def test_agrees_with_volpath(light, in_view):
     """24x24, occluder: antialiased oracle vs volpath (2048 spp, 32 chunks), Z-test and bias."""
-    setup = load_scene(simple_scene(res=24, light=light, light_in_view=in_view))
+    setup = load_setup(simple_scene(res=24, light=light, light_in_view=in_view))
     mean, var = _volpath(setup, 2048, 32)
     img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
     core = light_core_mask(setup)
@@ -244,7 +278,7 @@ def test_shadow_epsilon_matters_for_volpath():
 @pytest.mark.slow
 def test_agrees_with_volpath_high_spp():
     """Tighter: 32x32, 4096 spp in 32 chunks; pass rate >= 0.99 (z = 3, t with 31 dof)."""
-    setup = load_scene(simple_scene(res=32, light="spot", light_in_view=True))
+    setup = load_setup(simple_scene(res=32, light="spot", light_in_view=True))
     mean, var = _volpath(setup, 4096, 32)
     img = render_oracle(setup, steps=1024, subpixels=4, surface_subpixels=16, refine=4)
     r = compare(mean, var, img.full, light_core_mask(setup))
@@ -257,7 +291,7 @@ def test_halo_cell_average_at_the_light_pixel():
     unbounded 1/beta halo depend on how close a sample falls to the light (measured: 35.5,
     40.8, 152, 39.8, 38.8 for 16, 64, 256, 1024, 4096 lattice points); with the cell average
     for the sample whose cell holds the light they are 39.1, 38.5, 38.8, 38.9, 39.0."""
-    setup = load_scene(str(SCENE_DIR / "dense.xml"), res=256)
+    setup = load_setup(str(SCENE_DIR / "dense.xml"), res=256)
     pix = np.array([110 * 256 + 141])
     eps = mitsuba_shadow_epsilon()
 
@@ -277,15 +311,14 @@ def test_ray_pointing_exactly_away_from_the_light():
     """beta = pi (light straight behind the camera, on the ray's axis): sin(beta + gamma) is
     taken from the clamped sin(beta), so the quadrature stays finite and equals the numpy
     quadrature in t (before, sin(pi + gamma) rounded to <= 0 and the pixel was inf)."""
-    from conftest import camera_dict, point_light, scene_dict, setup_of
-    from validation.oracle import _trace
-    setup = setup_of(scene_dict(camera_dict((0, 0, 0), (0, 0, 1), width=3, height=3,
+    from conftest import camera_dict, point_light, scene_dict
+    setup = load_setup(scene_dict(camera_dict((0, 0, 0), (0, 0, 1), width=3, height=3,
                                             sigma_t=0.2, far_clip=20.0),
                                 point_light((0, 0, -2), 10.0)))
     ray = mi.Ray3f(mi.Point3f(0, 0, 0.01), mi.Vector3f(0, 0, 1), 20.0 - 0.01, 0.0, [])
     ins, _ = _trace(setup, ray, 4096, want_surface=False)
     got = np.array([np.asarray(c)[0] for c in ins])
-    med, lt = setup.medium, setup.light
+    med, lt = setup.medium, _light(setup)
     ref = inscatter_brute_force((0, 0, 0.01), (0, 0, 1), 20.0 - 0.01, lt.position, lt.intensity,
                                 med.sigma_t, med.sigma_s)
     assert np.all(np.isfinite(got))

@@ -9,9 +9,10 @@ compares the antialiased oracle image (``aa``: box-filter pixel average, see
   elements except two precisely defined sets, both counted in the report:
 
   - the **light core**: pixels whose centre ray passes within ``CORE_RADIUS_PX`` pixel widths
-    of the light, i.e. ``beta < CORE_RADIUS_PX * fov_x / W`` (``beta`` = angle between the
+    of a light, i.e. ``beta < CORE_RADIUS_PX * fov_x / W`` (``beta`` = angle between the
     pixel-centre ray and the direction to the light, ``fov_x / W`` the angular width of a pixel
-    at the image centre). There the in-scatter is singular (``1 / sin beta``), volpath's
+    at the image centre); with several lights, the union of their cores (``beta`` to the
+    nearest light; positions read from the Mitsuba emitters, ``oracle.scene_lights``). There the in-scatter is singular (``1 / sin beta``), volpath's
     free-flight distance sampling rarely lands near the light, so the estimator is heavy-tailed
     and its sample variance is not a usable error bar;
   - **zero-variance elements**: volpath's sample variance is exactly 0 (all chunks equal,
@@ -39,11 +40,10 @@ import mitsuba as mi
 import numpy as np
 
 from epi_scatter.exr import read_exr
-from epi_scatter.scene import load_scene
 from validation import metrics
 from validation.ground_truth import (REFERENCE_ROOT, SCENE_DIR, VARIANTS, load_ground_truth,
                                      oracle_path)
-from validation.oracle import camera_rays
+from validation.oracle import camera_rays, load_setup, scene_lights
 
 CORE_RADIUS_PX = 4.0
 Z = 3.0
@@ -112,17 +112,22 @@ REPORT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 
 
 def pixel_beta(setup) -> np.ndarray:
-    """Angle (radians) between each pixel-centre camera ray and the direction to the light."""
+    """Angle (radians) between each pixel-centre camera ray and the direction to the nearest
+    light (every point-like emitter of ``setup.scene``, see ``oracle.scene_lights``); +inf
+    everywhere for a scene without emitters."""
     W, H = setup.camera.width, setup.camera.height
     n = W * H
     ray = camera_rays(setup, np.arange(n), np.full(n, 0.5), np.full(n, 0.5))
     o = np.array(ray.o, dtype=np.float64).reshape(3, -1).T
     d = np.array(ray.d, dtype=np.float64).reshape(3, -1).T
-    to_l = setup.light.position[None, :] - o
-    cos_b = np.sum(d * to_l, 1) / (np.linalg.norm(d, axis=1) * np.linalg.norm(to_l, axis=1))
-    sin_b = np.linalg.norm(np.cross(d, to_l), axis=1) / (np.linalg.norm(d, axis=1)
-                                                        * np.linalg.norm(to_l, axis=1))
-    return np.arctan2(sin_b, cos_b).reshape(H, W)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    beta = np.full(n, np.inf)
+    for light in scene_lights(setup.scene):
+        to_l = light.position[None, :] - o
+        to_l = to_l / np.linalg.norm(to_l, axis=1, keepdims=True)
+        b = np.arctan2(np.linalg.norm(np.cross(d, to_l), axis=1), np.sum(d * to_l, 1))
+        beta = np.minimum(beta, b)
+    return beta.reshape(H, W)
 
 
 def beta_in_pixels(setup) -> np.ndarray:
@@ -220,7 +225,7 @@ def scene_agreement(stem, root=REFERENCE_ROOT, scene_dir=SCENE_DIR,
     with open(os.path.join(out_dir, stem + ".json")) as f:
         index = json.load(f)
     res = index["resolution"][0]
-    setup = load_scene(os.path.join(scene_dir, stem + ".xml"), res=res)
+    setup = load_setup(os.path.join(scene_dir, stem + ".xml"), res=res)
     beta_px = beta_in_pixels(setup)
     core = beta_px < radius_px
     result = {"scene": stem, "resolution": index["resolution"],

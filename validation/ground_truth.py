@@ -2,8 +2,9 @@
 
 The integrator is built here, whatever the scene file says: ``volpath`` with ``max_depth = 2``
 (attenuated direct surface light + single scattering, nothing else). The scene is loaded by
-``epi_scatter.scene.load_scene`` (``optimize=False``); its film must use the ``box`` filter and
-its sensor the fog medium (both checked).
+``validation.oracle.load_setup`` (``optimize=False``; independent of the renderer's scene
+extraction: any number of point, spot and projector emitters); its film must use the ``box``
+filter and its sensor the fog medium (both checked).
 
 The ``spp`` samples per pixel are rendered in ``chunks`` independent renders of ``spp / chunks``
 samples, chunk ``k`` with ``seed = k``. Per pixel the float64 sum and sum of squares of the
@@ -54,7 +55,7 @@ import mitsuba as mi
 import numpy as np
 
 from epi_scatter.exr import read_exr, write_exr
-from epi_scatter.scene import SceneError, load_scene
+from validation.oracle import OracleSceneError, load_setup
 
 VARIANTS = ("full", "inscatter")
 INTEGRATORS = ("volpath", "volpathmis")
@@ -201,8 +202,8 @@ def validate_request(scene_path, spp, chunks, variant, res, integrator="volpath"
     if not (isinstance(spp, int) and spp >= chunks and spp % chunks == 0):
         raise GroundTruthError(f"spp must be a positive multiple of chunks ({chunks}), got {spp!r}")
     try:
-        setup = load_scene(scene_path, res=res)
-    except SceneError as exc:
+        setup = load_setup(scene_path, res=res)
+    except OracleSceneError as exc:
         raise GroundTruthError(str(exc)) from exc
     w, h = setup.camera.width, setup.camera.height
     if (w, h) != (res, res):
@@ -410,7 +411,7 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
                     and all(os.path.isfile(f) for f in files)):
                 oracles[kind] = old
                 continue
-            setup = load_scene(path, res=res)
+            setup = load_setup(path, res=res)
             img = render_oracle(setup, progress=progress, **kw)
             for term, f in zip(VARIANTS, files):
                 write_exr(f, img.full if term == "full" else img.inscatter, stem=stem,

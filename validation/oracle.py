@@ -3,19 +3,24 @@
 For every camera ray (Mitsuba's own sensor rays, so the near/far clip and the pixel mapping are
 exactly those of volpath) the oracle computes
 
-* the **in-scatter** by quadrature in the angle ``gamma`` at the light (DESIGN §1-§2) -- the
-  change of variable ``t -> gamma`` *is* equiangular sampling, so the integrand is smooth and
+* the **in-scatter**, summed over every emitter of the Mitsuba scene (``scene_lights``:
+  ``point``, ``spot`` with or without a ``texture``, ``projector``; any other kind is an error),
+  by quadrature in the angle ``gamma`` at that light (DESIGN §1-§2) -- the change of variable
+  ``t -> gamma`` *is* equiangular sampling around each light, so the integrand is smooth and
   bounded -- with ``steps`` midpoints over ``[0, gamma_max]``::
 
-      L_in = sigma_s I / (D sin beta) * sum_j rho(beta + gamma_j) exp(-sigma_t (t_j + d_j'))
-                                        * V(x_j) * w_spot(x_j) * dgamma
+      L_in = sum_lights sigma_s / (D sin beta) * sum_j rho(beta + gamma_j)
+                 exp(-sigma_t (t_j + d_j')) * V(x_j) * E(x_j) d_j^2 * dgamma
 
   ``t_j = D sin(gamma_j) / sin(beta + gamma_j)``, ``d_j = D sin(beta) / sin(beta + gamma_j)``,
   ``x_j = o + t_j w``, ``d_j' = d_j (1 - eps)`` (see below); ``V`` is exact
-  (``scene.ray_test`` from ``x_j`` to the light) and ``w_spot`` the spot light's angular
-  falloff (``Light.falloff``, linear in the angle);
-* the **surface** term of the first hit: ``exp(-sigma_t t_s) * f_r cos * I w_spot / d^2 *
-  exp(-sigma_t d (1 - eps)) * V`` with ``f_r cos`` from the Mitsuba BSDF itself.
+  (``scene.ray_test`` from ``x_j`` to the light) and ``E(x_j)`` is the light's emitted value at
+  ``x_j`` as Mitsuba itself computes it (``emitter.sample_direction``: intensity x spot falloff
+  x texture / d^2, or the projector's ``pi scale E(uv) / (z^2 cos)``), so ``E d^2`` is the
+  ``I w_spot`` of DESIGN §2 with any texture included, never re-implemented here;
+* the **surface** term of the first hit, per light: ``exp(-sigma_t t_s) * f_r cos * E(x_s) *
+  exp(-sigma_t d (1 - eps)) * V`` with ``f_r cos`` from the Mitsuba BSDF and ``E`` from the
+  emitter's ``sample_direction`` (exactly what volpath's emitter sampling evaluates).
 
 ``D``, ``beta`` and ``t`` are measured from the camera ray's origin ``o`` (Mitsuba moves it by
 the near clip) and ``gamma_max = gamma(beta, min(t_surface, ray.maxt))`` (``ray.maxt`` is the far
@@ -56,6 +61,7 @@ the fast one, for the tests.
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass
 
@@ -63,8 +69,6 @@ import epi_scatter  # noqa: F401  (selects LLVM and the Mitsuba variant before d
 import drjit as dr
 import mitsuba as mi
 import numpy as np
-
-from epi_scatter.scene import SceneSetup
 
 DEFAULT_STEPS = 1024
 #: largest number of lanes (rays) of one launch; each lane holds a few dozen float64 values
@@ -140,7 +144,7 @@ def lattice_offsets(n_points: int) -> np.ndarray:
     return np.column_stack([(i + 0.5) / n_points, ((i * a) % n_points + 0.5) / n_points])
 
 
-def camera_rays(setup: SceneSetup, pixels, ox, oy):
+def camera_rays(setup, pixels, ox, oy):
     """Sensor rays through the points ``(x + ox, y + oy)`` (pixel units) of pixels ``pixels``.
 
     ``pixels``: flat indices ``i = y * W + x`` (``y = 0`` is the top row of ``mi.render``'s
@@ -159,57 +163,228 @@ def camera_rays(setup: SceneSetup, pixels, ox, oy):
     return ray
 
 
-def _spot_weight(light, cos_axis):
-    """Dr.Jit version of ``Light.falloff`` (linear in the angle from the axis)."""
-    if light.kind == "point":
-        return cos_axis * 0.0 + 1.0
-    theta = dr.acos(dr.clip(cos_axis, -1.0, 1.0))
-    return dr.clip((light.cutoff - theta) / (light.cutoff - light.beam_width), 0.0, 1.0)
+#: Mitsuba emitter classes the oracle integrates (delta-position lights), by their plugin name
+EMITTER_KINDS = {"PointLight": "point", "SpotLight": "spot", "Projector": "projector"}
 
 
-def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True,
-           shadow_epsilon=0.0, halo_radius=None):
-    """In-scatter and surface radiance (lists of 3 Float64 arrays) of the rays ``ray``.
+class OracleSceneError(ValueError):
+    """The scene cannot be integrated by the oracle (unsupported or invalid content)."""
+
+
+@dataclass(frozen=True)
+class OracleLight:
+    """One delta-position emitter of the Mitsuba scene: the emitter itself (its value at a
+    point is always Mitsuba's own ``sample_direction``), its kind and its position."""
+    emitter: object         # mi.Emitter
+    kind: str               # "point", "spot" or "projector"
+    id: str
+    position: np.ndarray    # (3,) float64
+
+
+@dataclass(frozen=True)
+class OracleCamera:
+    """Perspective camera (``to_world`` 4x4, looks along local +z; ``fov_x`` in degrees)."""
+    origin: np.ndarray
+    to_world: np.ndarray
+    fov_x: float
+    width: int
+    height: int
+
+
+@dataclass(frozen=True)
+class OracleMedium:
+    """The sensor's homogeneous medium: ``sigma_t`` (effective, RGB), ``albedo`` (RGB), HG ``g``."""
+    sigma_t: np.ndarray
+    albedo: np.ndarray
+    g: float = 0.0
+
+    @property
+    def sigma_s(self) -> np.ndarray:
+        return self.albedo * self.sigma_t
+
+
+@dataclass(frozen=True)
+class OracleSetup:
+    """What the oracle reads of a scene: ``scene`` (ray tracing, BSDFs, sensor rays and the
+    emitters), ``camera`` and ``medium``. Any object with these three attributes will do
+    (e.g. the renderer's own setup)."""
+    scene: object           # mi.Scene
+    camera: OracleCamera
+    medium: OracleMedium | None
+    source: str = "<Scene>"
+
+
+def _rgb(x) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64).ravel()
+    return np.repeat(a, 3) if a.size == 1 else a[:3]
+
+
+def _matrix(transform) -> np.ndarray:
+    return np.asarray(transform.matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
+
+
+def emitter_position(emitter) -> np.ndarray:
+    """Position of a point (``position``), spot or projector (``to_world`` translation)."""
+    p = mi.traverse(emitter)
+    if "position" in p:
+        return _rgb(p["position"])
+    return _matrix(p["to_world"])[:3, 3].copy()
+
+
+def scene_lights(scene, source: str = "<Scene>") -> list[OracleLight]:
+    """Every emitter of ``scene`` as an ``OracleLight``, in the scene's order.
+
+    Raises ``OracleSceneError`` naming an emitter of another kind (area, envmap, constant,
+    directional, ...): the oracle integrates delta-position lights only."""
+    out = []
+    for e in scene.emitters():
+        kind = EMITTER_KINDS.get(e.class_name())
+        if kind is None:
+            raise OracleSceneError(
+                f"{source}: emitter '{e.id()}' is a {e.class_name()}; the oracle integrates "
+                "point, spot and projector emitters only")
+        pos = emitter_position(e)
+        if not np.all(np.isfinite(pos)):
+            raise OracleSceneError(f"{source}: emitter '{e.id()}' position must be finite, "
+                                   f"got {pos}")
+        out.append(OracleLight(e, kind, e.id(), pos))
+    return out
+
+
+def _oracle_camera(scene, source) -> OracleCamera:
+    sensors = scene.sensors()
+    if len(sensors) != 1:
+        raise OracleSceneError(f"{source}: expected one sensor, found {len(sensors)}")
+    s = sensors[0]
+    if s.class_name() != "PerspectiveCamera":
+        raise OracleSceneError(f"{source}: sensor is a {s.class_name()}; only 'perspective' "
+                               "is supported")
+    m = _matrix(s.world_transform())
+    w, h = (int(v) for v in s.film().size())
+    return OracleCamera(m[:3, 3].copy(), m, float(mi.traverse(s)["x_fov"][0]), w, h)
+
+
+def _oracle_medium(sensor, source) -> OracleMedium | None:
+    med = sensor.get_medium()
+    if med is None:
+        return None
+    if not med.is_homogeneous():
+        raise OracleSceneError(f"{source}: the camera's medium is heterogeneous; only "
+                               "'homogeneous' media are supported")
+    phase = med.phase_function().class_name()
+    if phase not in ("HGPhaseFunction", "IsotropicPhaseFunction"):
+        raise OracleSceneError(f"{source}: phase function {phase} is not supported "
+                               "(isotropic, hg)")
+    p = mi.traverse(med)
+    scale = float(p["scale"]) if "scale" in p else 1.0
+    sigma_t = _rgb(p["sigma_t.value.value"]) * scale
+    albedo = _rgb(p["albedo.value.value"])
+    g = float(p["phase_function.g"][0]) if "phase_function.g" in p else 0.0
+    if not np.all(np.isfinite(sigma_t)) or np.any(sigma_t < 0):
+        raise OracleSceneError(f"{source}: medium sigma_t must be finite and >= 0, got {sigma_t}")
+    return OracleMedium(sigma_t, albedo, g)
+
+
+def load_setup(scene, **params) -> OracleSetup:
+    """Load ``scene`` (XML path, ``load_dict`` dict or ``mitsuba.Scene``; ``optimize=False``)
+    for the oracle and the ground truth, independently of the renderer's scene extraction.
+
+    ``params`` replace the XML's ``<default>`` values (e.g. ``res=64``). The emitters are
+    checked (``scene_lights``) but stay in the Mitsuba scene, where the oracle reads them."""
+    if isinstance(scene, mi.Scene):
+        loaded, source = scene, "<Scene>"
+    elif isinstance(scene, dict):
+        source = "<dict>"
+        try:
+            loaded = mi.load_dict(scene, optimize=False)
+        except Exception as exc:  # Mitsuba's own parse errors
+            raise OracleSceneError(f"scene dict could not be loaded: {exc}") from exc
+    else:
+        source = os.fspath(scene)
+        if not os.path.isfile(source):
+            raise OracleSceneError(f"scene file not found: {source}")
+        try:
+            loaded = mi.load_file(source, optimize=False,
+                                  **{k: str(v) for k, v in params.items()})
+        except Exception as exc:
+            raise OracleSceneError(f"{source}: Mitsuba could not load the scene: {exc}") from exc
+    scene_lights(loaded, source)
+    return OracleSetup(loaded, _oracle_camera(loaded, source),
+                       _oracle_medium(loaded.sensors()[0], source), source)
+
+
+def emitted(light: OracleLight, p, time=None, wavelengths=None, active=True):
+    """Mitsuba's value of ``light`` at the points ``p`` (mi.Point3f): ``(ds, spec)`` of the
+    emitter's own ``sample_direction``, ``spec`` = intensity x angular falloff x texture / d^2
+    (spot), ``pi scale E(uv) / (z_local^2 cos)`` (projector), ``I / d^2`` (point), 0 outside a
+    cone or a projector's frame; ``ds.dist`` is the distance Mitsuba divided by."""
+    it = dr.zeros(mi.Interaction3f, dr.width(p))
+    it.p = p
+    if time is not None:
+        it.time = time
+    if wavelengths is not None:
+        it.wavelengths = wavelengths
+    return light.emitter.sample_direction(it, mi.Point2f(0.5, 0.5), active)
+
+
+def _lights_of(setup) -> list[OracleLight]:
+    return scene_lights(setup.scene, getattr(setup, "source", "<Scene>"))
+
+
+def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_epsilon=0.0,
+           halo_radius=None, lights=None):
+    """In-scatter and surface radiance (lists of 3 Float64 arrays) of the rays ``ray``: the
+    sums over ``lights`` (default: every emitter of ``setup.scene``, ``scene_lights``).
 
     ``halo_radius`` (per ray, radians; None: point samples): a ray that passes within it of
-    the light stands for its whole sample cell, approximated by a disk of that radius, so its
+    a light stands for its whole sample cell, approximated by a disk of that radius, so its
     halo factor ``1 / sin(beta)`` takes the disk average ``2 / radius``."""
-    scene, light, med = setup.scene, setup.light, setup.medium
-    F64, V3d = mi.Float64, mi.Vector3d
-    Lp = [float(v) for v in light.position]
-    L64 = V3d(*Lp)
-    Lf = mi.Point3f(*Lp)
-    I = [float(v) for v in light.intensity]
+    scene, med = setup.scene, setup.medium
+    lights = _lights_of(setup) if lights is None else lights
+    F64 = mi.Float64
     sig_t = [float(v) for v in med.sigma_t] if med is not None else [0.0, 0.0, 0.0]
     sig_s = [float(v) for v in med.sigma_s] if med is not None else [0.0, 0.0, 0.0]
-    grey = sig_t[0] == sig_t[1] == sig_t[2]
-    axis = V3d(*[float(v) for v in light.axis]) if light.kind == "spot" else None
 
     si = scene.ray_intersect(ray)
     hit = si.is_valid()
     t_max = F64(dr.select(hit, si.t, ray.maxt))
-
-    # --- surface term ------------------------------------------------------------------------
     surface = [F64(0.0)] * 3
-    if want_surface and any(v > 0 for v in I):
-        to_l = V3d(L64 - V3d(si.p))
-        dist = dr.norm(to_l)
-        wo = to_l / dist
-        vis = hit & ~scene.ray_test(si.spawn_ray_to(Lf), hit)
-        bsdf = si.bsdf(ray)
-        f = bsdf.eval(mi.BSDFContext(), si, si.to_local(mi.Vector3f(wo)), vis)
-        w_spot = _spot_weight(light, dr.dot(-wo, axis)) if axis is not None else F64(1.0)
-        t_s = F64(si.t)
-        geo = dr.select(vis, w_spot / dr.square(dist), 0.0)
-        tau_s = t_s + dist * (1.0 - shadow_epsilon)
-        surface = [F64(f[c]) * I[c] * geo * dr.exp(-sig_t[c] * tau_s) for c in range(3)]
-
     inscatter = [F64(0.0)] * 3
-    if (not want_inscatter or med is None or not any(s > 0 for s in sig_s)
-            or not any(v > 0 for v in I)):
-        return inscatter, surface
+    in_fog = med is not None and any(s > 0 for s in sig_s)
+    for light in lights:
+        if want_surface:
+            s = _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon)
+            surface = [a + b for a, b in zip(surface, s)]
+        if want_inscatter and in_fog:
+            s = _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, med.g,
+                               shadow_epsilon, halo_radius)
+            inscatter = [a + b for a, b in zip(inscatter, s)]
+    return inscatter, surface
 
-    # --- in-scatter: midpoint quadrature in gamma ---------------------------------------------
+
+def _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon):
+    """``exp(-sigma_t (t_s + d (1 - eps))) f_r cos spec V`` of one light at the first hits."""
+    F64, V3d = mi.Float64, mi.Vector3d
+    Lf = mi.Point3f(*[float(v) for v in light.position])
+    to_l = V3d(*[float(v) for v in light.position]) - V3d(si.p)
+    dist = dr.norm(to_l)
+    wo = to_l / dist
+    vis = hit & ~scene.ray_test(si.spawn_ray_to(Lf), hit)
+    _, spec = light.emitter.sample_direction(si, mi.Point2f(0.5, 0.5), vis)
+    f = si.bsdf(ray).eval(mi.BSDFContext(), si, si.to_local(mi.Vector3f(wo)), vis)
+    tau_s = F64(si.t) + dist * (1.0 - shadow_epsilon)
+    return [dr.select(vis, F64(f[c]) * F64(spec[c]) * dr.exp(-sig_t[c] * tau_s), 0.0)
+            for c in range(3)]
+
+
+def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsilon,
+                   halo_radius):
+    """Midpoint quadrature in the angle ``gamma`` at ``light`` (module docstring)."""
+    F64, V3d = mi.Float64, mi.Vector3d
+    Lp = [float(v) for v in light.position]
+    L64 = V3d(*Lp)
+    Lf = mi.Point3f(*Lp)
+    grey = sig_t[0] == sig_t[1] == sig_t[2]
     o = V3d(ray.o)
     w = dr.normalize(V3d(ray.d))
     ol = L64 - o
@@ -222,7 +397,6 @@ def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True
     gamma_max = dr.atan2(t_max * sin_b, D - t_max * cos_b)
     n_steps = dr.opaque(mi.UInt32, steps)
     dg = gamma_max / F64(n_steps)
-    g = med.g if med is not None else 0.0
     ray_time, ray_wav = ray.time, ray.wavelengths
 
     def body(j, a0, a1, a2):
@@ -237,16 +411,19 @@ def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True
         df = dr.norm(to_l)
         vis = ~scene.ray_test(mi.Ray3f(xf, mi.Vector3f(to_l / df), df * (1.0 - SHADOW_SHORTEN),
                                          ray_time, ray_wav))
-        k = hg_phase(cos_b * c_g - sin_b * s_g, g)
-        if axis is not None:
-            k *= _spot_weight(light, dr.dot(x - L64, axis) / d_l)
-        k = dr.select(vis, k, 0.0)
+        # Mitsuba's emitted value at x (falloff, texture, 1/d^2); times d^2: the "I w" of
+        # DESIGN §2, whose 1/d^2 the change of variable t -> gamma has already absorbed
+        ds, spec = emitted(light, xf, ray_time, ray_wav, vis)
+        d2 = dr.square(F64(ds.dist))
+        k = dr.select(vis, hg_phase(cos_b * c_g - sin_b * s_g, g), 0.0)
         tau = t + d_l * (1.0 - shadow_epsilon)
         if grey:
-            e = k * dr.exp(-sig_t[0] * tau)
-            return j + 1, a0 + e, a1 + e, a2 + e
-        return (j + 1, a0 + k * dr.exp(-sig_t[0] * tau), a1 + k * dr.exp(-sig_t[1] * tau),
-                a2 + k * dr.exp(-sig_t[2] * tau))
+            e = k * dr.exp(-sig_t[0] * tau) * d2
+            return (j + 1, a0 + e * F64(spec[0]), a1 + e * F64(spec[1]),
+                    a2 + e * F64(spec[2]))
+        return (j + 1, a0 + k * d2 * F64(spec[0]) * dr.exp(-sig_t[0] * tau),
+                a1 + k * d2 * F64(spec[1]) * dr.exp(-sig_t[1] * tau),
+                a2 + k * d2 * F64(spec[2]) * dr.exp(-sig_t[2] * tau))
 
     zero = dr.zeros(F64, dr.width(D))
     state = (dr.zeros(mi.UInt32, dr.width(D)), zero, F64(zero), F64(zero))
@@ -256,11 +433,10 @@ def _trace(setup: SceneSetup, ray, steps, want_surface=True, want_inscatter=True
     if halo_radius is not None:
         halo = dr.select(beta < halo_radius, 2.0 / halo_radius, halo)
     scale = dg * halo / D
-    inscatter = [acc * (sig_s[c] * I[c]) * scale for c, acc in enumerate((a0, a1, a2))]
-    return inscatter, surface
+    return [acc * sig_s[c] * scale for c, acc in enumerate((a0, a1, a2))]
 
 
-def render_oracle(setup: SceneSetup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
+def render_oracle(setup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
                   surface_subpixels: int | None = None, refine: int = 1,
                   refine_tol: float = REFINE_TOL, shadow_epsilon: float | None = None,
                   progress: bool = False, max_lanes: int = MAX_LANES,
@@ -459,7 +635,6 @@ def main(argv=None) -> int:
     import sys
 
     from epi_scatter.exr import write_exr
-    from epi_scatter.scene import SceneError, load_scene
 
     ap = argparse.ArgumentParser(prog="python -m validation.oracle",
                                  description="Deterministic single-scattering oracle images.")
@@ -475,11 +650,11 @@ def main(argv=None) -> int:
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args(argv)
     try:
-        setup = load_scene(args.scene, res=args.res)
+        setup = load_setup(args.scene, res=args.res)
         img = render_oracle(setup, args.steps, args.subpixels, args.surface_subpixels,
                             args.refine, shadow_epsilon=0.0 if args.physical else None,
                             progress=not args.quiet)
-    except (SceneError, ValueError) as exc:
+    except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     stem = os.path.splitext(os.path.basename(args.scene))[0]
