@@ -17,8 +17,6 @@ from validation.oracle import (OracleSceneError, _average, _trace, camera_rays, 
                                lattice_offsets, load_setup, mitsuba_shadow_epsilon,
                                refine_flags, render_oracle, scene_lights, subpixel_offsets)
 
-REFERENCES = SCENE_DIR.parent / "validation" / "references"
-
 
 def _rays_np(setup):
     n = setup.camera.width * setup.camera.height
@@ -323,3 +321,244 @@ def test_ray_pointing_exactly_away_from_the_light():
                                 med.sigma_t, med.sigma_s)
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, ref, rtol=1e-5)
+
+
+# --- several lights, textured spots, projectors ----------------------------------------------------
+
+T4 = mi.ScalarTransform4f
+
+
+def _fog_camera(width=4, height=4, sigma_t=0.3, albedo=0.8, g=0.3):
+    from conftest import camera_dict
+    return camera_dict((0, 1.5, -6), (0, 1.5, 0), width=width, height=height, sigma_t=sigma_t,
+                       albedo=albedo, g=g)
+
+
+def _asymmetric_bitmap(h=6, w=9):
+    """An RGB bitmap with no symmetry (a flipped u or v changes it), values in [0.05, 1]."""
+    y, x = np.mgrid[0:h, 0:w]
+    img = np.stack([(x + 1) / w, (y + 1) / h, ((x * 7 + y * 3) % 5 + 1) / 5], -1)
+    img[0, 0] = (1.0, 0.05, 0.05)
+    return mi.Bitmap(np.ascontiguousarray(img, dtype=np.float32))
+
+
+def _texture_eval(tex, u, v):
+    """``tex.eval`` at the uv points (numpy) -> (n, 3) float64: Mitsuba's own texture lookup."""
+    si = dr.zeros(mi.SurfaceInteraction3f, len(u))
+    si.uv = mi.Point2f(mi.Float(np.asarray(u, np.float32)), mi.Float(np.asarray(v, np.float32)))
+    return np.array(tex.eval(si), dtype=np.float64).T.reshape(len(u), 3)
+
+
+def _spot_uv(local, cutoff):
+    """DESIGN §7: spot uv = 0.5 + 0.5 (x, y) / (z tan(cutoff)) in the light's local frame."""
+    t = np.tan(cutoff)
+    return 0.5 + 0.5 * local[:, 0] / (local[:, 2] * t), 0.5 + 0.5 * local[:, 1] / (local[:, 2] * t)
+
+
+def _projector_uv(local, fov_x, aspect):
+    """DESIGN §7: projector u = 0.5 - 0.5 x / (z tan(fov/2)), v = 0.5 - 0.5 aspect y / (...)."""
+    t = np.tan(np.radians(fov_x) / 2)
+    return (0.5 - 0.5 * local[:, 0] / (local[:, 2] * t),
+            0.5 - 0.5 * aspect * local[:, 1] / (local[:, 2] * t))
+
+
+def _one_ray(setup, o, d, t_max, steps=8192, surface=False):
+    d = np.asarray(d, np.float64) / np.linalg.norm(d)
+    ray = mi.Ray3f(mi.Point3f(*map(float, o)), mi.Vector3f(*map(float, d)), float(t_max),
+                   0.0, [])
+    ins, srf = _trace(setup, ray, steps, want_surface=surface, want_inscatter=True)
+    return (np.array([np.asarray(c)[0] for c in ins]),
+            np.array([np.asarray(c)[0] for c in srf]))
+
+
+SPOT_POS, SPOT_TARGET = (0.2, 3.0, 0.3), (0.0, 0.0, 0.6)
+RAYS = [((-3.0, 1.5, 0.4), (1.0, 0.0, 0.1)), ((-2.5, 1.1, -0.8), (1.0, 0.1, 0.45)),
+        ((2.5, 2.0, 1.5), (-1.0, -0.15, -0.5))]
+
+
+@pytest.mark.parametrize("texture", ["bitmap", "checkerboard"])
+def test_textured_spot_matches_brute_force(texture):
+    """A spot with a texture (a bilinear bitmap with no symmetry, or Mitsuba's procedural
+    checkerboard) on single rays through its cone: the oracle (Mitsuba's sample_direction
+    inside the gamma quadrature) == a numpy quadrature in t whose texture value is the
+    texture's own ``eval`` at the uv of DESIGN §7 -- an independent check of the mapping."""
+    tex = ({"type": "bitmap", "bitmap": _asymmetric_bitmap(), "raw": True} if texture == "bitmap"
+           else {"type": "checkerboard",                    # 2 x 2 cells over the cone
+                 "color0": {"type": "rgb", "value": [0.9, 0.6, 0.2]},
+                 "color1": {"type": "rgb", "value": [0.1, 0.3, 0.8]}})
+    spot = {"type": "spot", "cutoff_angle": 40.0, "beam_width": 30.0, "texture": tex,
+            "to_world": T4().look_at(origin=list(SPOT_POS), target=list(SPOT_TARGET),
+                                     up=[0, 0, 1]),
+            "intensity": {"type": "rgb", "value": [30.0, 20.0, 10.0]}}
+    setup = load_setup({"type": "scene", "camera": _fog_camera(), "gobo": spot})
+    lt = _light(setup)
+    tex_obj = mi.load_dict(tex)
+    R = lt.to_world[:3, :3]
+    med = setup.medium
+
+    def weight(u, flip=False):              # unit directions light -> x, (n, 3)
+        local = u @ R                        # R^T u: the light's local frame (+z the axis)
+        uu, vv = _spot_uv(local, lt.cutoff)
+        if flip:
+            uu = 1.0 - uu
+        T = _texture_eval(tex_obj, uu, vv)
+        return (lt.falloff(local[:, 2]) * (local[:, 2] > 0))[:, None] * T
+
+    for o, d in RAYS:
+        got, _ = _one_ray(setup, o, d, 8.0)
+        want = _brute_rgb(o, d, 8.0, lt, med, weight)
+        np.testing.assert_allclose(got, want, rtol=2e-3 if texture == "checkerboard" else 2e-4)
+        assert got.max() > 0
+    # the test can fail: with a mirrored u the twin is far off on the first ray
+    o, d = RAYS[0]
+    wrong = _brute_rgb(o, d, 8.0, lt, med, lambda u: weight(u, flip=True))
+    assert np.max(np.abs(wrong / _one_ray(setup, o, d, 8.0)[0] - 1)) > 0.1
+
+
+def _brute_rgb(o, d, t_max, lt, med, weight):
+    """``inscatter_brute_force`` with an RGB angular weight: one channel at a time."""
+    out = np.zeros(3)
+    for c in range(3):
+        out[c] = inscatter_brute_force(o, d, t_max, lt.position, lt.intensity,
+                                       med.sigma_t, med.sigma_s, med.g,
+                                       lambda u: weight(u)[:, c])[c]
+    return out
+
+
+def test_projector_matches_brute_force():
+    """A textured projector (bitmap of aspect 3:2, no symmetry) on single rays and on a floor:
+    the oracle == a numpy twin with the value pi scale E(uv) / (z^2 cos) and the uv of
+    DESIGN §7 (zero outside the frame), E from the bitmap's own ``eval``."""
+    bmp = _asymmetric_bitmap(6, 9)
+    tex = {"type": "bitmap", "bitmap": bmp, "raw": True}
+    fov, scale = 50.0, 4.0
+    to_world = T4().look_at(origin=list(SPOT_POS), target=list(SPOT_TARGET), up=[0, 0, 1])
+    proj = {"type": "projector", "fov": fov, "scale": scale, "irradiance": tex,
+            "to_world": to_world}
+    from conftest import floor_dict
+    setup = load_setup({"type": "scene", "camera": _fog_camera(), "slide": proj,
+                        "floor": floor_dict(half=6.0, y=0.0, r=0.5)})
+    (ol,) = scene_lights(setup.scene)
+    assert ol.kind == "projector"
+    np.testing.assert_allclose(ol.position, SPOT_POS, atol=1e-6)
+    tex_obj = mi.load_dict(tex)
+    R = np.array(to_world.matrix, dtype=np.float64)[:3, :3]
+    med = setup.medium
+    lt = types.SimpleNamespace(position=np.array(SPOT_POS), intensity=np.ones(3))
+
+    def weight(u):                           # pi scale E(uv) / cos^3 = (value) * d^2
+        local = u @ R
+        uu, vv = _projector_uv(local, fov, 9 / 6)
+        inside = (uu >= 0) & (uu <= 1) & (vv >= 0) & (vv <= 1) & (local[:, 2] > 0)
+        E = _texture_eval(tex_obj, np.clip(uu, 0, 1), np.clip(vv, 0, 1))
+        return np.where(inside[:, None], np.pi * scale * E / local[:, 2:3] ** 3, 0.0)
+
+    for o, d in RAYS:
+        got, _ = _one_ray(setup, o, d, 6.0, steps=65536)     # clear of the floor; the frame
+        # edge is a jump, where the midpoint rule converges in 1 / steps
+        want = _brute_rgb(o, d, 6.0, lt, med, weight)
+        np.testing.assert_allclose(got, want, rtol=2e-4)
+        assert got.max() > 0
+    # surface term on the floor: exp(-s (t + d)) R/pi cos * value (_trace: shadow_epsilon 0)
+    o = np.array([-1.0, 2.5, -1.0])
+    for target in ((0.3, 0.0, 0.9), (-0.4, 0.0, 0.2), (0.8, 0.0, 1.4)):
+        d = np.array(target) - o
+        t = np.linalg.norm(d)
+        _, got = _one_ray(setup, o, d, 100.0, steps=8, surface=True)
+        to_l = np.array(SPOT_POS) - np.array(target)
+        dist = np.linalg.norm(to_l)
+        u = -to_l / dist
+        val = weight(u[None, :])[0] / dist ** 2
+        tau = t + dist
+        want = 0.5 / np.pi * (to_l[1] / dist) * val * np.exp(-med.sigma_t * tau)
+        np.testing.assert_allclose(got, want, rtol=2e-5)
+        assert got.max() > 0
+
+
+def _two_light_scene(which=("point", "spot"), res=8):
+    from conftest import floor_dict, sphere_dict
+    d = {"type": "scene", "camera": _fog_camera(res, res),
+         "floor": floor_dict(half=6.0, y=0.0), "ball": sphere_dict((0.3, 1.2, 0.5), 0.4)}
+    if "point" in which:
+        d["lamp"] = {"type": "point", "position": [-1.2, 2.6, 0.8],
+                     "intensity": {"type": "rgb", "value": [20.0, 15.0, 10.0]}}
+    if "spot" in which:
+        d["gobo"] = {"type": "spot", "cutoff_angle": 35.0, "beam_width": 25.0,
+                     "texture": {"type": "checkerboard",
+                                 "to_uv": mi.ScalarTransform3f().scale([4.0, 4.0])},
+                     "to_world": T4().look_at(origin=[1.5, 3.0, 0.5], target=[0.0, 0.0, 0.5],
+                                              up=[0, 0, 1]),
+                     "intensity": {"type": "rgb", "value": [40.0, 40.0, 40.0]}}
+    if "projector" in which:
+        d["slide"] = {"type": "projector", "fov": 45.0, "scale": 3.0,
+                      "irradiance": {"type": "bitmap", "bitmap": _asymmetric_bitmap(6, 9),
+                                     "raw": True, "filter_type": "nearest"},
+                      "to_world": T4().look_at(origin=[-1.0, 3.2, -0.5], target=[0.3, 0.0, 0.8],
+                                               up=[0, 0, 1])}
+    return load_setup(d)
+
+
+def test_two_lights_are_the_sum_of_each_alone():
+    both = render_oracle(_two_light_scene(), steps=256, subpixels=2)
+    a = render_oracle(_two_light_scene(("point",)), steps=256, subpixels=2)
+    b = render_oracle(_two_light_scene(("spot",)), steps=256, subpixels=2)
+    for term in ("inscatter", "surface", "full"):
+        x, y = getattr(a, term).astype(np.float64), getattr(b, term).astype(np.float64)
+        assert x.max() > 0 and y.max() > 0
+        np.testing.assert_allclose(getattr(both, term), x + y, rtol=1e-5,
+                                   atol=1e-7 * float((x + y).max()))
+    assert [lt.kind for lt in scene_lights(_two_light_scene().scene)] == ["point", "spot"]
+
+
+@pytest.mark.parametrize("emitter,cls", [
+    ({"type": "directional", "direction": [0, -1, 0]}, "DirectionalEmitter"),
+    ({"type": "constant"}, "ConstantBackgroundEmitter"),
+    (None, "AreaLight"),
+])
+def test_unsupported_emitter_is_an_error(emitter, cls):
+    d = simple_scene(res=4, light="point")
+    if emitter is None:
+        d["box"]["emitter"] = {"type": "area", "radiance": {"type": "rgb", "value": [1, 1, 1]}}
+    else:
+        d["sun"] = emitter
+    with pytest.raises(OracleSceneError, match=cls) as exc:
+        load_setup(d)
+    assert isinstance(exc.value, ValueError)
+    if emitter is not None:
+        assert "'sun'" in str(exc.value)
+    # the same from a scene loaded elsewhere: the oracle reads the emitters itself
+    scene = mi.load_dict(d, optimize=False)
+    with pytest.raises(ValueError, match=cls):
+        scene_lights(scene)
+
+
+def test_light_core_covers_every_light():
+    """Two point lights in view: the core mask is the union of the two cores."""
+    def setup_with(*positions):
+        d = simple_scene(res=64, light="point", light_in_view=True)
+        del d["light"]
+        for k, p in enumerate(positions):
+            d[f"lamp{k}"] = {"type": "point", "position": list(p),
+                             "intensity": {"type": "rgb", "value": [5, 5, 5]}}
+        return load_setup(d)
+    p0, p1 = (-0.8, 1.6, 1.0), (0.9, 0.2, 1.0)
+    m0 = light_core_mask(setup_with(p0))
+    m1 = light_core_mask(setup_with(p1))
+    both = light_core_mask(setup_with(p0, p1))
+    assert 40 <= m0.sum() <= 60 and 40 <= m1.sum() <= 60 and not np.any(m0 & m1)
+    np.testing.assert_array_equal(both, m0 | m1)
+    assert np.all(np.isinf(pixel_beta(load_setup({"type": "scene", "camera": _fog_camera()}))))
+
+
+@pytest.mark.parametrize("which", [("point", "spot"), ("projector",)])
+def test_textured_lights_agree_with_volpath(which):
+    """24x24: a point light plus a checkerboard spot, and a projector with a nearest-filtered
+    bitmap (hard texel edges): antialiased oracle vs volpath (2048 spp, 32 chunks)."""
+    setup = _two_light_scene(which, res=24)
+    mean, var = _volpath(setup, 2048, 32)
+    img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
+    core = light_core_mask(setup)
+    r = compare(mean, var, img.full, core)
+    assert r["elements_tested"] > 300, r
+    assert r["ztest_pass_rate"] >= 0.98, r
+    assert abs(r["bias_percent_outside_core"]) < max(1.0, 4 * r["bias_percent_outside_core_sigma"]), r
