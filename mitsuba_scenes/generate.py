@@ -11,17 +11,25 @@ Conventions: ``y`` is up, the floor is the plane ``y = 0``. Every surface is an 
 BSDF with a constant reflectance (no textures, no interior/exterior media: all rays stay in the
 sensor's medium ``fog``). Walls, slats and bars are thin cubes, so both of their sides face
 outward (Mitsuba's ``diffuse`` is one-sided).
+
+Lights: one or more emitters, each with an ``id``, of kind ``point``, ``spot`` (optionally with
+a ``texture``: Mitsuba's procedural ``checkerboard`` or a ``bitmap``) or ``projector`` (a
+``bitmap`` irradiance). The bitmaps are small PNGs in ``textures/``, written here too (pure
+Python, ``write_png``: byte for byte reproducible).
 """
 from __future__ import annotations
 
 import json
 import math
 import random
+import struct
 import sys
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+TEXTURE_DIR = "textures"          # bitmaps, relative to the scene files (Mitsuba resolves them so)
 
 DEFAULT_THRESHOLDS = {"relmse": 2e-4, "flip_mean": 0.02, "reason": None}
 
@@ -112,7 +120,7 @@ class Scene:
     cam_origin: tuple
     cam_target: tuple
     fov: float
-    light: dict                       # {"type": "point", "position", "intensity"} or spot
+    light: dict | None                # {"type": "point", "position", "intensity"} or spot
     sigma_t: tuple                    # rgb in [0, 1] (or a grey float)
     scale: float                      # effective sigma_t = sigma_t * scale
     albedo: tuple
@@ -120,11 +128,26 @@ class Scene:
     shapes: list[str] = field(default_factory=list)
     cam_up: tuple = (0.0, 1.0, 0.0)
     thresholds: dict = field(default_factory=lambda: dict(DEFAULT_THRESHOLDS))
+    #: several emitters, each a light dict with an "id" (then ``light`` is None); a scene with
+    #: ``light`` has the one emitter ``id="light"``
+    lights: list | None = None
+    #: bitmaps the scene needs: file name (in TEXTURE_DIR) -> rows of (r, g, b) bytes
+    bitmaps: dict = field(default_factory=dict)
 
     # ---- derived quantities ------------------------------------------------------------
     @property
+    def all_lights(self) -> list[dict]:
+        if self.lights is None:
+            return [dict(self.light, id="light")]
+        assert self.light is None and self.lights
+        ids = [lt["id"] for lt in self.lights]
+        assert len(set(ids)) == len(ids), ids
+        return list(self.lights)
+
+    @property
     def light_position(self):
-        return tuple(self.light["position"])
+        """The first light's position (the one ``D`` and ``epipole`` describe)."""
+        return tuple(self.all_lights[0]["position"])
 
     @property
     def D(self) -> float:
@@ -134,9 +157,11 @@ class Scene:
     def sigma_t_eff(self):
         return [s * self.scale for s in self.sigma_t]
 
-    def epipole(self, aspect: float = 1.0) -> str:
-        """Where the light projects: ``on_screen``, ``off_screen`` or ``behind_camera``."""
-        C, T, L = self.cam_origin, self.cam_target, self.light_position
+    def epipole(self, aspect: float = 1.0, position=None) -> str:
+        """Where the light (default: the first) projects: ``on_screen``, ``off_screen`` or
+        ``behind_camera``."""
+        C, T = self.cam_origin, self.cam_target
+        L = self.light_position if position is None else tuple(position)
         fwd = _norm(_sub(T, C))
         right = _norm(_cross(fwd, self.cam_up))
         up = _cross(right, fwd)
@@ -196,24 +221,10 @@ class Scene:
                 '            <rfilter type="box"/>',
                 "        </film>",
                 "    </sensor>", ""]
-        lt = self.light
-        if lt["type"] == "point":
-            out += ['    <emitter type="point" id="light">',
-                    f'        <point name="position" value="{_v(lt["position"])}"/>',
-                    f'        <rgb name="intensity" value="{_v(lt["intensity"])}"/>',
-                    "    </emitter>"]
-        elif lt["type"] == "spot":
-            out += ['    <emitter type="spot" id="light">',
-                    '        <transform name="to_world">',
-                    f'            <lookat origin="{_v(lt["position"])}" target="{_v(lt["target"])}" '
-                    f'up="{_v(lt.get("up", (0, 1, 0)))}"/>',
-                    "        </transform>",
-                    f'        <float name="cutoff_angle" value="{_f(lt["cutoff_angle"])}"/>',
-                    f'        <float name="beam_width" value="{_f(lt["beam_width"])}"/>',
-                    f'        <rgb name="intensity" value="{_v(lt["intensity"])}"/>',
-                    "    </emitter>"]
-        else:
-            raise ValueError(lt["type"])
+        for k, lt in enumerate(self.all_lights):
+            if k:
+                out.append("")
+            out += _emitter_xml(lt)
         if self.shapes:
             out.append("")
             out.append("".join(self.shapes).rstrip("\n"))
@@ -227,7 +238,9 @@ class Scene:
             "name": self.name,
             "description": self.description,
             "stresses": list(self.stresses),
-            "light": self.light["type"],
+            "light": (self.all_lights[0]["type"] if len(self.all_lights) == 1
+                      else [lt["type"] for lt in self.all_lights]),
+            "lights": [self._light_meta(lt) for lt in self.all_lights],
             "camera_light_distance": round(D, 6),
             "sigma_t": [round(s, 6) for s in st],
             "albedo": [round(a, 6) for a in self.albedo],
@@ -238,7 +251,23 @@ class Scene:
             "thresholds": dict(self.thresholds),
         }
 
+    def _light_meta(self, lt) -> dict:
+        D = math.dist(self.cam_origin, lt["position"])
+        tex = lt.get("texture")
+        return {"id": lt["id"], "type": lt["type"],
+                "position": [round(x, 6) for x in lt["position"]],
+                "camera_light_distance": round(D, 6),
+                "sigma_t_D": [round(s * D, 6) for s in self.sigma_t_eff],
+                "epipole": self.epipole(position=lt["position"]),
+                "texture": None if tex is None else (
+                    {"type": "bitmap", "file": f"{TEXTURE_DIR}/{tex['file']}",
+                     "filter_type": tex.get("filter_type", "bilinear")}
+                    if tex["type"] == "bitmap" else dict(tex))}
+
     def write(self, directory: Path = HERE) -> None:
+        for name, rows in self.bitmaps.items():
+            (directory / TEXTURE_DIR).mkdir(exist_ok=True)
+            write_png(directory / TEXTURE_DIR / name, rows)
         (directory / f"{self.name}.xml").write_text(self.xml())
         meta_path = directory / f"{self.name}.json"
         meta = self.metadata()
@@ -247,6 +276,68 @@ class Scene:
             meta["reference"] = old.get("reference", meta["reference"])
             meta["thresholds"] = old.get("thresholds", meta["thresholds"])
         meta_path.write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def _texture_xml(tex, name: str, indent: str) -> list[str]:
+    """A light's texture: ``checkerboard`` (``color0``, ``color1``, ``scale`` of ``to_uv``) or
+    ``bitmap`` (``file`` in TEXTURE_DIR, ``filter_type``; sRGB PNG, converted to linear by
+    Mitsuba)."""
+    if tex["type"] == "checkerboard":
+        sx, sy = tex["scale"]
+        return [f'{indent}<texture type="checkerboard" name="{name}">',
+                f'{indent}    <rgb name="color0" value="{_v(tex["color0"])}"/>',
+                f'{indent}    <rgb name="color1" value="{_v(tex["color1"])}"/>',
+                f'{indent}    <transform name="to_uv">',
+                f'{indent}        <scale x="{_f(sx)}" y="{_f(sy)}"/>',
+                f'{indent}    </transform>',
+                f'{indent}</texture>']
+    if tex["type"] == "bitmap":
+        return [f'{indent}<texture type="bitmap" name="{name}">',
+                f'{indent}    <string name="filename" value="{TEXTURE_DIR}/{tex["file"]}"/>',
+                f'{indent}    <string name="filter_type" value="{tex.get("filter_type", "bilinear")}"/>',
+                f'{indent}</texture>']
+    raise ValueError(tex["type"])
+
+
+def _emitter_xml(lt: dict) -> list[str]:
+    """One ``point``, ``spot`` (optional ``texture``) or ``projector`` emitter with its id."""
+    head = f'    <emitter type="{lt["type"]}" id="{lt["id"]}">'
+    if lt["type"] == "point":
+        return [head,
+                f'        <point name="position" value="{_v(lt["position"])}"/>',
+                f'        <rgb name="intensity" value="{_v(lt["intensity"])}"/>',
+                "    </emitter>"]
+    frame = ['        <transform name="to_world">',
+             f'            <lookat origin="{_v(lt["position"])}" target="{_v(lt["target"])}" '
+             f'up="{_v(lt.get("up", (0, 1, 0)))}"/>',
+             "        </transform>"]
+    if lt["type"] == "spot":
+        out = [head] + frame + [
+            f'        <float name="cutoff_angle" value="{_f(lt["cutoff_angle"])}"/>',
+            f'        <float name="beam_width" value="{_f(lt["beam_width"])}"/>',
+            f'        <rgb name="intensity" value="{_v(lt["intensity"])}"/>']
+        if lt.get("texture"):
+            out += _texture_xml(lt["texture"], "texture", "        ")
+        return out + ["    </emitter>"]
+    if lt["type"] == "projector":
+        return ([head] + frame + [f'        <float name="fov" value="{_f(lt["fov"])}"/>',
+                                  f'        <float name="scale" value="{_f(lt["scale"])}"/>']
+                + _texture_xml(lt["texture"], "irradiance", "        ") + ["    </emitter>"])
+    raise ValueError(lt["type"])
+
+
+def write_png(path: Path, rows) -> None:
+    """8-bit RGB PNG of ``rows`` (a list of rows of (r, g, b) ints), pure Python: zlib level 9,
+    no timestamps or other chunks, so the same rows always give the same bytes."""
+    h, w = len(rows), len(rows[0])
+    raw = b"".join(b"\x00" + bytes(c for px in row for c in px) for row in rows)
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + tag + data
+                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0))
+           + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
+    Path(path).write_bytes(png)
 
 
 def _sub(a, b):
@@ -481,8 +572,106 @@ def open_fog() -> Scene:
         shapes=[])
 
 
+def two_lights() -> Scene:
+    shapes = [floor(14.0, rgb=grey(0.5)),
+              box((-7.0, 0.0, -4.2), (7.0, 6.0, -4.0), grey(0.6))]              # back wall
+    # Point light (left, on screen) above a grate of slats along z: sheets fanning downwards.
+    y0, y1, pitch, w = 3.0, 3.1, 0.35, 0.06
+    for i in range(9):
+        x = -3.4 + i * pitch
+        shapes.append(box((x - w, y0, -1.6), (x + w, y1, 1.6), grey(0.6)))
+    # Spot light (right, off screen) shining down-left through a louvre of horizontal bars
+    # along z: tilted sheets that run down to the left and cross the point light's fan.
+    for i in range(7):
+        y = 1.6 + i * 0.32
+        shapes.append(box((2.9, y - 0.05, -1.8), (3.0, y + 0.05, 1.8), grey(0.6)))
+    return Scene(
+        name="two_lights",
+        description="Two lights of different kinds: a point light above a slatted grate (a fan "
+                    "of sheets down to the floor) and a spot light shining down-left through a "
+                    "louvre of horizontal bars (tilted sheets); the two sets of shafts cross in "
+                    "front of the back wall.",
+        stresses=["several lights (sum over emitters)", "shafts of two lights crossing",
+                  "point and spot together", "light on screen (halo)"],
+        cam_origin=(0.0, 2.0, 9.0), cam_target=(0.0, 1.9, 0.0), fov=60.0,
+        light=None,
+        lights=[{"id": "lamp", "type": "point", "position": (-2.0, 4.3, 0.0),
+                 "intensity": grey(50.0)},
+                {"id": "spot", "type": "spot", "position": (5.6, 4.4, 0.3),
+                 "target": (-1.0, 0.6, 0.0), "cutoff_angle": 30.0, "beam_width": 22.0,
+                 "intensity": (700.0, 600.0, 480.0)}],
+        sigma_t=grey(1.0), scale=0.12, albedo=grey(0.85), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def gobo_spot() -> Scene:
+    shapes = [floor(14.0, rgb=grey(0.5)),
+              box((-7.0, 0.0, -4.2), (7.0, 6.0, -4.0), grey(0.6))]              # back wall
+    return Scene(
+        name="gobo_spot",
+        description="A spot light with a sharp checkerboard gobo (Mitsuba's procedural "
+                    "checkerboard texture, 8 x 8 cells across its uv square, black and white) "
+                    "shining down through the fog onto the floor: a grid of square beams with "
+                    "hard edges, no occluder at all.",
+        stresses=["textured spot (procedural texture)", "hard texture edges as shaft edges",
+                  "light texture as a per-light-ray factor"],
+        cam_origin=(0.5, 1.8, 8.5), cam_target=(0.0, 1.5, 0.0), fov=55.0,
+        light=None,
+        lights=[{"id": "gobo", "type": "spot", "position": (0.8, 5.2, -0.6),
+                 "target": (-0.2, 0.0, 0.6), "up": (0, 0, 1), "cutoff_angle": 30.0,
+                 "beam_width": 26.0, "intensity": grey(900.0),
+                 "texture": {"type": "checkerboard", "color0": grey(1.0),
+                             "color1": grey(0.0), "scale": (4.0, 4.0)}}],
+        sigma_t=grey(1.0), scale=0.12, albedo=grey(0.9), phase={"type": "isotropic"},
+        shapes=shapes)
+
+
+def slide_rows(w: int = 48, h: int = 32):
+    """The projector's slide: a window of 3 x 2 panes with hard-edged dark mullions and frame
+    (white panes, one amber pane top left, a small notch in the top right pane), so that a
+    flipped u or v shows."""
+    rows = []
+    for y in range(h):
+        row = []
+        for x in range(w):
+            frame = x < 3 or x >= w - 3 or y < 3 or y >= h - 3
+            mullion = abs(x - 16) <= 1 or abs(x - 32) <= 1 or abs(y - 16) <= 1
+            notch = 38 <= x < 42 and 6 <= y < 10
+            if frame or mullion or notch:
+                row.append((0, 0, 0))
+            elif x < 16 and y < 16:
+                row.append((255, 176, 64))
+            else:
+                row.append((255, 255, 255))
+        rows.append(row)
+    return rows
+
+
+def projector_slide() -> Scene:
+    shapes = [floor(14.0, rgb=grey(0.5)),
+              box((-7.0, 0.0, -4.2), (7.0, 6.0, -4.0), grey(0.6)),             # back wall
+              sphere((0.4, 1.9, -1.6), 0.35, grey(0.7))]                        # in the beam
+    return Scene(
+        name="projector_slide",
+        description="A projector throwing a 48 x 32 slide of a window (3 x 2 panes, dark "
+                    "mullions, nearest-neighbour filtering: hard edges; one amber pane, one "
+                    "notch) through the fog onto the back wall; a sphere in the beam casts a "
+                    "shadow shaft.",
+        stresses=["projector emitter (perspective mapping, 1 / cos^3 falloff)",
+                  "bitmap texture with hard edges", "frustum edges"],
+        cam_origin=(3.2, 1.0, 7.5), cam_target=(-0.6, 2.2, -1.5), fov=60.0,
+        light=None,
+        lights=[{"id": "slide", "type": "projector", "position": (-1.5, 2.6, 3.5),
+                 "target": (0.3, 2.2, -4.0), "fov": 42.0, "scale": 150.0,
+                 "texture": {"type": "bitmap", "file": "projector_slide.png",
+                             "filter_type": "nearest"}}],
+        sigma_t=grey(1.0), scale=0.12, albedo=grey(0.9), phase={"type": "isotropic"},
+        shapes=shapes, bitmaps={"projector_slide.png": slide_rows()})
+
+
 SCENES = {f.__name__: f for f in [shafts_point, spot_window, facing_light, light_behind, dense,
-                                  thin_haze, chromatic_back, colonnade, open_fog]}
+                                  thin_haze, chromatic_back, colonnade, open_fog, two_lights,
+                                  gobo_spot, projector_slide]}
 
 
 def main(argv: list[str]) -> None:
@@ -491,7 +680,8 @@ def main(argv: list[str]) -> None:
         s = SCENES[n]()
         s.write()
         print(f"{n:16s} D={s.D:7.3f}  sigma_t*D={[round(x * s.D, 3) for x in s.sigma_t_eff]}  "
-              f"{s.light['type']:5s}  epipole={s.epipole()}  shapes={len(s.shapes)}")
+              f"{'+'.join(lt['type'] for lt in s.all_lights):5s}  epipole={s.epipole()}  "
+              f"shapes={len(s.shapes)}")
 
 
 if __name__ == "__main__":

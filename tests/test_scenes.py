@@ -1,5 +1,8 @@
 """The scene set of ``mitsuba_scenes/``: every XML loads, follows the rules the pipeline and the
-ground truth rely on, and its metadata JSON agrees with what Mitsuba actually loads."""
+ground truth rely on, and its metadata JSON agrees with what Mitsuba actually loads.
+
+Scenes are read with Mitsuba directly (``mi.load_file(..., optimize=False)``), not through the
+renderer's scene extraction: a scene may hold several emitters, textured spots and projectors."""
 import json
 import math
 import xml.etree.ElementTree as ET
@@ -16,11 +19,18 @@ SCENE_FILES = sorted(SCENE_DIR.glob("*.xml"))
 STEMS = [p.stem for p in SCENE_FILES]
 
 REQUIRED = ["shafts_point", "spot_window", "facing_light", "light_behind", "dense",
-            "thin_haze", "chromatic_back", "colonnade", "open_fog"]
-META_KEYS = {"name", "description", "stresses", "light", "camera_light_distance", "sigma_t",
-             "albedo", "phase", "sigma_t_D", "epipole", "reference", "thresholds"}
+            "thin_haze", "chromatic_back", "colonnade", "open_fog", "two_lights", "gobo_spot",
+            "projector_slide"]
+META_KEYS = {"name", "description", "stresses", "light", "lights", "camera_light_distance",
+             "sigma_t", "albedo", "phase", "sigma_t_D", "epipole", "reference", "thresholds"}
+LIGHT_KEYS = {"id", "type", "position", "camera_light_distance", "sigma_t_D", "epipole",
+              "texture"}
 BUILTIN_SHAPES = {"rectangle", "cube", "sphere", "disk", "cylinder"}
-EMITTER_CLASS = {"point": "PointLight", "spot": "SpotLight"}
+EMITTER_CLASS = {"point": "PointLight", "spot": "SpotLight", "projector": "Projector"}
+#: the texture child of each emitter kind that may (spot) or must (projector) have one, and the
+#: texture plugins allowed there
+TEXTURE_SLOT = {"spot": ("texture", {"checkerboard", "bitmap"}),
+                "projector": ("irradiance", {"bitmap"})}
 
 
 class Loaded:
@@ -37,12 +47,17 @@ class Loaded:
         self.sensor = self.scene.sensors()[0]
         self.medium = self.sensor.get_medium()
 
-    def light_position(self) -> np.ndarray:
-        (em,) = self.scene.emitters()
-        p = mi.traverse(em)
-        if "position" in p:                               # point light
-            return np.array(p["position"], dtype=np.float64).ravel()
-        return np.array(em.world_transform().translation(), dtype=np.float64).ravel()
+    def light_positions(self) -> list[np.ndarray]:
+        """Every emitter's position: point ``position``, spot/projector ``to_world`` origin."""
+        out = []
+        for em in self.scene.emitters():
+            p = mi.traverse(em)
+            if "position" in p:                           # point light
+                out.append(np.array(p["position"], dtype=np.float64).ravel())
+            else:
+                m = np.array(p["to_world"].matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
+                out.append(m[:3, 3].copy())
+        return out
 
     def camera_position(self) -> np.ndarray:
         return np.array(self.sensor.world_transform().translation(), dtype=np.float64).ravel()
@@ -94,7 +109,26 @@ def test_xml_rules(scenes, stem):
     assert {s.get("name"): s.get("value") for s in film.findall("string")}["pixel_format"] == "rgb"
 
     emitters = root.findall("emitter")
-    assert len(emitters) == 1 and emitters[0].get("type") in ("point", "spot")
+    assert emitters
+    ids = [e.get("id") for e in emitters]
+    assert all(ids) and len(set(ids)) == len(ids), f"emitter ids must be unique: {ids}"
+    for em in emitters:
+        kind = em.get("type")
+        assert kind in EMITTER_CLASS, f"emitter '{em.get('id')}' is a {kind}"
+        textures = em.findall("texture")
+        if kind == "point":
+            assert textures == []
+            continue
+        slot, allowed = TEXTURE_SLOT[kind]
+        assert len(textures) <= 1 and [t.get("name") for t in textures] in ([], [slot])
+        if kind == "projector":
+            assert len(textures) == 1, "a projector carries its slide (a bitmap irradiance)"
+        for tex in textures:
+            assert tex.get("type") in allowed
+            if tex.get("type") == "bitmap":
+                (fn,) = [x.get("value") for x in tex.findall("string")
+                         if x.get("name") == "filename"]
+                assert (SCENE_DIR / fn).is_file(), f"missing texture file {fn}"
 
     for shape in root.findall("shape"):
         assert shape.get("type") in BUILTIN_SHAPES
@@ -114,8 +148,8 @@ def test_xml_rules(scenes, stem):
 def test_loaded_scene(scenes, stem):
     sc = scenes[stem]
     emitters = sc.scene.emitters()
-    assert len(emitters) == 1
-    assert emitters[0].class_name() in EMITTER_CLASS.values()
+    assert [e.id() for e in emitters] == [e.get("id") for e in sc.tree.findall("emitter")]
+    assert all(e.class_name() in EMITTER_CLASS.values() for e in emitters)
     assert sc.sensor.class_name() == "PerspectiveCamera"
     assert sc.medium is not None and sc.medium.is_homogeneous() and sc.medium.id() == "fog"
     film = sc.sensor.film()
@@ -154,7 +188,8 @@ def _back_face_fraction(scene: mi.Scene, origin: np.ndarray, n: int = 512) -> fl
 @pytest.mark.parametrize("stem", STEMS)
 def test_light_and_camera_outside_occluders(scenes, stem):
     sc = scenes[stem]
-    assert _back_face_fraction(sc.scene, sc.light_position()) < 0.5
+    for pos in sc.light_positions():
+        assert _back_face_fraction(sc.scene, pos) < 0.5
     assert _back_face_fraction(sc.scene, sc.camera_position()) < 0.5
 
 
@@ -171,16 +206,15 @@ def test_metadata(scenes, stem):
     assert isinstance(meta["description"], str) and meta["description"]
     assert isinstance(meta["stresses"], list) and meta["stresses"]
 
-    (em,) = sc.scene.emitters()
-    assert EMITTER_CLASS[meta["light"]] == em.class_name()
+    emitters = sc.scene.emitters()
+    kinds = [meta["light"]] if isinstance(meta["light"], str) else meta["light"]
+    assert isinstance(meta["light"], str) == (len(emitters) == 1)
+    assert [EMITTER_CLASS[k] for k in kinds] == [e.class_name() for e in emitters]
+    assert len(meta["lights"]) == len(emitters)
 
-    C, L = sc.camera_position(), sc.light_position()
-    D = float(np.linalg.norm(L - C))
-    assert abs(meta["camera_light_distance"] - D) < 1e-3
-
+    C = sc.camera_position()
     np.testing.assert_allclose(meta["sigma_t"], sc.medium_rgb("sigma_t"), rtol=1e-5, atol=1e-7)
     np.testing.assert_allclose(meta["albedo"], sc.medium_rgb("albedo"), rtol=1e-5, atol=1e-7)
-    np.testing.assert_allclose(meta["sigma_t_D"], np.array(meta["sigma_t"]) * D, rtol=1e-3)
 
     mp = mi.traverse(sc.medium)
     if meta["phase"]["type"] == "hg":
@@ -189,19 +223,19 @@ def test_metadata(scenes, stem):
         assert meta["phase"] == {"type": "isotropic"}
         assert "phase_function.g" not in mp
 
-    # Epipole class from the loaded camera (fov along x, square film).
-    M = np.array(sc.sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
-    right, up, fwd = M[:3, 0], M[:3, 1], M[:3, 2]
-    d = L - C
-    z = d @ fwd / np.linalg.norm(fwd)
-    if z <= 0:
-        epipole = "behind_camera"
-    else:
-        t = math.tan(math.radians(float(mi.traverse(sc.sensor)["x_fov"][0])) / 2)
-        x = d @ right / np.linalg.norm(right) / z / t
-        y = d @ up / np.linalg.norm(up) / z / t
-        epipole = "on_screen" if abs(x) < 1 and abs(y) < 1 else "off_screen"
-    assert meta["epipole"] == epipole
+    for lm, em, L, kind in zip(meta["lights"], emitters, sc.light_positions(), kinds):
+        assert LIGHT_KEYS <= set(lm), f"missing keys {LIGHT_KEYS - set(lm)}"
+        assert lm["id"] == em.id() and lm["type"] == kind
+        np.testing.assert_allclose(lm["position"], L, atol=1e-5)
+        D = float(np.linalg.norm(L - C))
+        assert abs(lm["camera_light_distance"] - D) < 1e-3
+        np.testing.assert_allclose(lm["sigma_t_D"], np.array(meta["sigma_t"]) * D, rtol=1e-3)
+        assert lm["epipole"] == _epipole(sc, L)
+        _check_texture(lm, em)
+    # the top-level fields describe the first light
+    first = meta["lights"][0]
+    assert meta["camera_light_distance"] == first["camera_light_distance"]
+    assert meta["sigma_t_D"] == first["sigma_t_D"] and meta["epipole"] == first["epipole"]
 
     ref = meta["reference"]
     assert ref["resolution"] == [256, 256]
@@ -209,6 +243,49 @@ def test_metadata(scenes, stem):
     th = meta["thresholds"]
     assert {"relmse", "flip_mean", "reason"} <= set(th)
     assert th["relmse"] > 0 and th["flip_mean"] > 0
+
+
+def _epipole(sc, L) -> str:
+    """Epipole class of a light at ``L`` from the loaded camera (fov along x, square film)."""
+    C = sc.camera_position()
+    M = np.array(sc.sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
+    right, up, fwd = M[:3, 0], M[:3, 1], M[:3, 2]
+    d = L - C
+    z = d @ fwd / np.linalg.norm(fwd)
+    if z <= 0:
+        return "behind_camera"
+    t = math.tan(math.radians(float(mi.traverse(sc.sensor)["x_fov"][0])) / 2)
+    x = d @ right / np.linalg.norm(right) / z / t
+    y = d @ up / np.linalg.norm(up) / z / t
+    return "on_screen" if abs(x) < 1 and abs(y) < 1 else "off_screen"
+
+
+def _check_texture(lm, em):
+    """The JSON's texture entry is what the loaded emitter holds (a spot without texture has
+    the constant 1; a bitmap's resolution is its file's)."""
+    p = mi.traverse(em)
+    slot = {"SpotLight": "texture", "Projector": "irradiance"}.get(em.class_name())
+    tex = lm["texture"]
+    if slot is None:
+        assert tex is None
+        return
+    if tex is None:
+        assert em.class_name() == "SpotLight"
+        assert np.all(np.array(p["texture.value"]) == 1.0), "untextured spot: constant 1"
+        return
+    if tex["type"] == "checkerboard":
+        assert f"{slot}.color0.value" in p and f"{slot}.color1.value" in p
+        np.testing.assert_allclose(np.array(p[f"{slot}.color0.value"]).ravel(),
+                                   np.broadcast_to(tex["color0"], 3), atol=1e-6)
+        np.testing.assert_allclose(np.array(p[f"{slot}.color1.value"]).ravel(),
+                                   np.broadcast_to(tex["color1"], 3), atol=1e-6)
+    else:
+        assert tex["type"] == "bitmap"
+        path = SCENE_DIR / tex["file"]
+        assert path.is_file(), f"missing texture file {path}"
+        data = np.array(p[f"{slot}.data"])
+        bmp = mi.Bitmap(str(path))
+        assert data.shape[:2] == (bmp.height(), bmp.width())
 
 
 def test_required_scene_properties(scenes):
@@ -225,6 +302,43 @@ def test_required_scene_properties(scenes):
     assert m["chromatic_back"]["phase"]["type"] == "hg" and m["chromatic_back"]["phase"]["g"] < 0
     assert len(scenes["colonnade"].scene.shapes()) >= 50
     assert len(scenes["open_fog"].scene.shapes()) == 0
+    assert isinstance(m["two_lights"]["light"], list) and len(set(m["two_lights"]["light"])) >= 2
+    gobo = m["gobo_spot"]["lights"]
+    assert gobo[0]["type"] == "spot" and gobo[0]["texture"]["type"] == "checkerboard"
+    slide = m["projector_slide"]["lights"]
+    assert slide[0]["type"] == "projector" and slide[0]["texture"]["type"] == "bitmap"
+    assert slide[0]["texture"]["filter_type"] == "nearest"          # hard edges
+
+
+def test_two_lights_shafts_cross(scenes):
+    """two_lights: some medium points seen by the camera are lit by both lights, some by one
+    only, for each of them (the two sets of shafts overlap in the view), checked by shadow
+    rays from points along the centre row of pixels."""
+    sc = scenes["two_lights"]
+    C = sc.camera_position()
+    M = np.array(sc.sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
+    t = math.tan(math.radians(float(mi.traverse(sc.sensor)["x_fov"][0])) / 2)
+    xs, ts = np.linspace(-0.9, 0.9, 64), np.linspace(2.0, 10.0, 64)
+    d = (M[:3, :3] @ np.stack([xs * t, np.full_like(xs, -0.2 * t), np.ones_like(xs)])).T
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = (C + ts[:, None, None] * d[None]).reshape(-1, 3)
+    si = sc.scene.ray_intersect(mi.Ray3f(mi.Point3f(*map(float, C)),
+                                         mi.Vector3f(d.T.astype(np.float32))))
+    t_hit = np.array(dr.select(si.is_valid(), si.t, np.inf))
+    visible = (ts[:, None] < t_hit[None, :]).ravel()
+    lit = []
+    for em, L in zip(sc.scene.emitters(), sc.light_positions()):
+        to_l = L - pts
+        dist = np.linalg.norm(to_l, axis=1)
+        ray = mi.Ray3f(mi.Point3f(pts.T.astype(np.float32)),
+                       mi.Vector3f((to_l / dist[:, None]).T.astype(np.float32)),
+                       mi.Float((dist * 0.999).astype(np.float32)))
+        it = dr.zeros(mi.Interaction3f, len(pts))
+        it.p = mi.Point3f(pts.T.astype(np.float32))
+        _, spec = em.sample_direction(it, mi.Point2f(0.5, 0.5), True)
+        lit.append(~np.array(sc.scene.ray_test(ray)) & (np.array(spec)[0] > 0) & visible)
+    both = lit[0] & lit[1]
+    assert both.sum() > 50 and (lit[0] & ~lit[1]).sum() > 50 and (lit[1] & ~lit[0]).sum() > 50
 
 
 def test_open_fog_renders_with_volpath():
