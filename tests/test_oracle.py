@@ -562,3 +562,36 @@ def test_textured_lights_agree_with_volpath(which):
     assert r["elements_tested"] > 300, r
     assert r["ztest_pass_rate"] >= 0.98, r
     assert abs(r["bias_percent_outside_core"]) < max(1.0, 4 * r["bias_percent_outside_core_sigma"]), r
+
+
+def test_texture_orientation_of_spot_and_projector():
+    """Which texel lands where (DESIGN §7 asks which image row v = 0 is): a bitmap's uv (0, 0)
+    is its first row and column (the top-left pixel of the image file). With Mitsuba's look_at
+    frame (local +x = left, +y = up, seen from behind the light looking along its axis), a
+    projector throws the image upright (top-left texel to the upper left); a spot's uv runs the
+    other way on both axes, so its texture lands rotated by 180 degrees (top-left texel to the
+    lower right)."""
+    img = np.full((4, 4, 3), 0.1, np.float32)
+    img[0, 0] = (1.0, 0.0, 0.0)                      # top-left texel of the image: red
+    tex = {"type": "bitmap", "bitmap": mi.Bitmap(img), "raw": True, "filter_type": "nearest"}
+    np.testing.assert_allclose(_texture_eval(mi.load_dict(tex), [0.1], [0.1])[0], (1, 0, 0))
+    frame = T4().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, 1, 0])
+    left = np.array(frame.matrix)[:3, 0]             # local +x in world space
+    assert np.allclose(left, (1, 0, 0)) or np.allclose(left, (-1, 0, 0))
+    scene = mi.load_dict({"type": "scene",
+                          "spot": {"type": "spot", "cutoff_angle": 45.0, "beam_width": 44.0,
+                                   "texture": tex, "to_world": frame},
+                          "proj": {"type": "projector", "fov": 90.0, "irradiance": tex,
+                                   "to_world": frame}})
+    spot, proj = scene_lights(scene)
+    up_left = np.array([0.0, 0.0, 1.0]) + 0.7 * left + 0.7 * np.array([0, 1, 0])
+    down_right = np.array([0.0, 0.0, 1.0]) - 0.7 * left - 0.7 * np.array([0, 1, 0])
+
+    def colour(light, p):
+        _, spec = emitted(light, mi.Point3f(*map(float, p)))
+        c = np.array(spec, dtype=np.float64).ravel()
+        return c / c.max()
+    np.testing.assert_allclose(colour(proj, up_left), (1, 0, 0), atol=1e-6)
+    np.testing.assert_allclose(colour(proj, down_right), (1, 1, 1), atol=1e-6)
+    np.testing.assert_allclose(colour(spot, down_right), (1, 0, 0), atol=1e-6)
+    np.testing.assert_allclose(colour(spot, up_left), (1, 1, 1), atol=1e-6)
