@@ -102,6 +102,18 @@ NOTES = (
     "estimate there is the heaviest-tailed of all; the core radius is fixed "
     f"({CORE_RADIUS_PX:g} pixel widths) for every scene, and the failure rate by distance shows "
     "the scenes without the follow-up at the Student-t rate already just outside it.",
+    "- **several lights, textured spot, projector** (two_lights, gobo_spot, projector_slide): "
+    "the oracle sums over every emitter of the Mitsuba scene and takes each light's value "
+    "(falloff, texture, projector mapping) from the emitter's own `sample_direction`, so the "
+    "texture lookup is Mitsuba's; the light core is the union of the lights' cores. "
+    "gobo_spot's per-pixel failures at 2048 spp lie along the cone's silhouette, the floor line "
+    "of the beams and next to the light (see the failure rate by distance), most of them with "
+    "z > 0 (`failed_positive_fraction` in the JSON), where volpath sees few events per pixel: "
+    "the skewed chunk means of dense and thin_haze again; the block test passes and the bias "
+    "is zero within its noise. Follow-up: 16x the samples (32768 spp) over the whole frame "
+    "(rendered as the crop (0, 0, 256), so that it keeps its own file names). "
+    "projector_slide's large `zero-var max` is a pixel on the frustum's upper edge next to the "
+    "projector where none of volpath's 2048 samples scattered.",
     "- **zero-variance elements** (spot_window, thin_haze, a few in dense) are mostly pixels "
     "outside the spot cone, black in volpath and in the oracle; the large `zero-var max` "
     "values of thin_haze are pixels next to the light with no volpath event at 2048 spp, "
@@ -175,6 +187,8 @@ def compare(ref_mean, ref_var, test, core, beta_px=None, block=BLOCK) -> dict:
         "ztest_pass_rate": rate,
         "elements_tested": tested,
         "elements_failed": int(np.count_nonzero(np.abs(zt) > Z)),
+        "failed_positive_fraction": (float(np.mean(zt[np.abs(zt) > Z] > 0))
+                                     if np.any(np.abs(zt) > Z) else None),
         "core_pixels": int(np.count_nonzero(core)),
         "zero_variance_elements": int(np.count_nonzero(zero_var)),
         "zero_variance_max_test_over_scale": (float(np.max(np.abs(test[zero_var])) / scale)

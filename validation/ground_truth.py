@@ -73,9 +73,14 @@ REFERENCE_CHUNKS = 32
 #: dense, thin_haze: too few volpath events per pixel (binary transmittance at sigma_t d ~ 6;
 #:   ~1 % of the camera rays scatter at all): 32x the samples in the central 64x64 window
 #:   (thin_haze: and in the 64x64 window around the light, which is on screen).
+#: gobo_spot: the per-pixel failures sit along the cone's silhouette, the floor line of the
+#:   beams and next to the light (few volpath events per pixel, skewed chunk means, mean z > 0
+#:   there): 16x the samples over the whole frame (as the crop (0, 0, 256): a render with
+#:   the same integrator and no crop would take the reference's file names).
 REFERENCE_DIAGNOSTICS = {
     "chromatic_back": {"volpathmis": ("volpathmis", 2048, None)},
     "dense": {"crop32x": ("volpath", 65536, (96, 96, 64))},
+    "gobo_spot": {"frame16x": ("volpath", 32768, (0, 0, 256))},
     "thin_haze": {"crop32x": ("volpath", 65536, (96, 96, 64)),
                   "light32x": ("volpath", 65536, (95, 0, 64))},   # the window around the light
 }
