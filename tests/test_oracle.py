@@ -595,3 +595,124 @@ def test_texture_orientation_of_spot_and_projector():
     np.testing.assert_allclose(colour(proj, down_right), (1, 1, 1), atol=1e-6)
     np.testing.assert_allclose(colour(spot, down_right), (1, 0, 0), atol=1e-6)
     np.testing.assert_allclose(colour(spot, up_left), (1, 1, 1), atol=1e-6)
+
+
+# --- fog bounded by a null shape ---------------------------------------------------------------
+
+BOX_LO, BOX_HI = np.array([-2.0, 0.2, -2.0]), np.array([2.0, 2.2, 2.0])
+
+
+def _fog_box_scene(res=4, sigma_t=0.4, light=(0.3, 0.9, 0.2), camera=(0.5, 1.2, -7.0),
+                   sensor_medium=False, shapes=True):
+    """A fog box (null cube, interior medium) above a floor; camera outside by default."""
+    from conftest import camera_dict, floor_dict, sphere_dict
+    cam = camera_dict(camera, (0, 0.8, 0), width=res, height=res, medium=False)
+    if sensor_medium:
+        cam["medium"] = {"type": "ref", "id": "fog"}
+    c, h = (BOX_LO + BOX_HI) / 2, (BOX_HI - BOX_LO) / 2
+    d = {"type": "scene", "camera": cam,
+         "fog": {"type": "homogeneous", "id": "fog", "sigma_t": sigma_t, "albedo": 0.8,
+                 "phase": {"type": "hg", "g": 0.3}},
+         "box": {"type": "cube", "to_world": T4().translate(c.tolist()).scale(h.tolist()),
+                 "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+         "lamp": {"type": "point", "position": list(light),
+                  "intensity": {"type": "rgb", "value": [10.0, 10.0, 10.0]}}}
+    if shapes:
+        d["floor"] = floor_dict(half=5, y=0.0)
+        d["ball"] = sphere_dict((0.6, 0.9, 0.5), 0.25)
+    return d
+
+
+def _slab(o, d, lo, hi):
+    """Entry and exit distances of the rays o + t d (d (n, 3)) through the box [lo, hi]."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = (lo - o) / d, (hi - o) / d
+    t0 = np.max(np.minimum(a, b), axis=-1)
+    t1 = np.min(np.maximum(a, b), axis=-1)
+    return np.maximum(t0, 0.0), np.maximum(t1, np.maximum(t0, 0.0))
+
+
+@pytest.mark.parametrize("light", [(0.3, 0.9, 0.2), (3.2, 1.5, 0.4)])
+def test_bounded_fog_matches_brute_force(light):
+    """Camera outside a fog box, a light inside it or outside it; single rays without
+    occluders: the oracle == a numpy quadrature in t over the inside part of the ray only,
+    ``sigma_s I rho / d^2 exp(-sigma_t ((t - t_in) + inside part of x -> L))``."""
+    setup = load_setup(_fog_box_scene(light=light, shapes=False))
+    med = setup.medium
+    assert med is None                                   # the sensor sees vacuum
+    from validation.oracle import fog_bounds
+    fb = fog_bounds(setup.scene)
+    assert fb.shape_id == "box" and not fb.camera_inside
+    sig_t, sig_s, g = 0.4, 0.4 * 0.8, 0.3
+    L = np.array(light)
+    rays = [((-5.0, 0.6, 0.1), (1.0, 0.05, 0.02)), ((0.5, 1.2, -7.0), (0.02, -0.03, 1.0)),
+            ((1.0, 3.5, -4.0), (-0.1, -0.35, 1.0))]
+    for o, d in rays:
+        o, d = np.array(o), np.array(d) / np.linalg.norm(d)
+        got, _ = _one_ray(setup, o, d, 50.0, steps=8192)
+        t_in, t_out = _slab(o, d, BOX_LO, BOX_HI)
+        assert t_out > t_in + 1.0
+        xg, wg = np.polynomial.legendre.leggauss(64)
+        edges = np.linspace(t_in, t_out, 2001)
+        t = (0.5 * (edges[1:] - edges[:-1])[:, None] * xg + 0.5 * (edges[1:] + edges[:-1])[:, None]).ravel()
+        w = (0.5 * (edges[1:] - edges[:-1])[:, None] * wg).ravel()
+        x = o + t[:, None] * d
+        v = L - x
+        dist = np.linalg.norm(v, axis=1)
+        a, b = _slab(x, v / dist[:, None], BOX_LO, BOX_HI)
+        inside_l = np.minimum(b, dist) - np.minimum(a, dist)
+        f = hg_phase((v @ d) / dist, g) / dist ** 2 * np.exp(-sig_t * ((t - t_in) + inside_l))
+        want = sig_s * 10.0 * np.sum(w * f)
+        np.testing.assert_allclose(got, want, rtol=1e-4)
+        assert want > 0
+
+
+def test_bounded_fog_that_holds_everything_is_the_unbounded_fog():
+    """Camera, light and shapes inside the fog box (the sensor references its medium) and
+    every camera ray ends on the floor inside it: the same images as the fog filling all space
+    (sensor medium, no box)."""
+    d = _fog_box_scene(res=8, camera=(0.5, 1.8, -1.0), sensor_medium=True)
+    d["camera"]["fov"] = 20.0
+    d["camera"]["to_world"] = T4().look_at(origin=[0.5, 1.8, -1.0], target=[0.2, 0.3, 0.4],
+                                           up=[0, 1, 0])
+    d["ball"]["center"] = [0.3, 1.0, 0.8]
+    d["floor"]["to_world"] = T4().translate([0.0, 0.3, 0.0]).rotate([1, 0, 0], -90).scale(1.9)
+    bounded = render_oracle(load_setup(d), steps=256)
+    assert np.all(bounded.surface > 0)                  # every ray ends on the floor or ball
+    free = dict(d)
+    del free["box"]
+    free["camera"] = dict(d["camera"], medium={"type": "ref", "id": "fog"})
+    unbounded = render_oracle(load_setup(free), steps=256)
+    for term in ("inscatter", "surface"):
+        ref = getattr(unbounded, term)
+        assert ref.max() > 0
+        np.testing.assert_allclose(getattr(bounded, term), ref, rtol=2e-5,
+                                   atol=1e-6 * float(ref.max()))
+
+
+def test_bounded_fog_errors():
+    d = _fog_box_scene()
+    d["box2"] = dict(d["box"], to_world=T4().translate([6.0, 1.0, 0.0]))
+    with pytest.raises(OracleSceneError, match="2 fog boundaries"):
+        load_setup(d)
+    d = _fog_box_scene()
+    d["ball"]["interior"] = {"type": "ref", "id": "fog"}
+    with pytest.raises(OracleSceneError, match="'ball' has a medium"):
+        load_setup(d)
+    with pytest.raises(OracleSceneError, match="inside the fog boundary 'box'"):
+        load_setup(_fog_box_scene(camera=(0.5, 1.2, -1.5)))        # inside, no sensor medium
+    with pytest.raises(OracleSceneError, match="outside the fog boundary 'box'"):
+        load_setup(_fog_box_scene(sensor_medium=True))              # outside, sensor medium
+
+
+def test_bounded_fog_agrees_with_volpath():
+    """24x24, camera outside the fog box, light inside, a sphere and a floor (outside the
+    box, lit through its walls): antialiased oracle vs volpath (2048 spp, 32 chunks)."""
+    setup = load_setup(_fog_box_scene(res=24))
+    mean, var = _volpath(setup, 2048, 32)
+    img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
+    assert img.inscatter.max() > 0
+    r = compare(mean, var, img.full, light_core_mask(setup))
+    assert r["elements_tested"] > 1000, r
+    assert r["ztest_pass_rate"] >= 0.98, r
+    assert abs(r["bias_percent_outside_core"]) < max(1.0, 4 * r["bias_percent_outside_core_sigma"]), r

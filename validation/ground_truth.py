@@ -134,15 +134,18 @@ def blacken_surfaces(scene: mi.Scene) -> int:
 
 
 def check_setup(setup) -> None:
-    """The scene must have the box filter and a sensor medium (else volpath sees vacuum)."""
+    """The scene must have the box filter and a sensor medium (else volpath sees vacuum), or a
+    fog bounded by a null shape (``validation.oracle.fog_bounds``)."""
     sensor = setup.scene.sensors()[0]
     rf = sensor.film().rfilter().class_name()
     if rf != "BoxFilter":
         raise GroundTruthError(f"{setup.source}: the film's reconstruction filter is {rf}; "
                                "pixel-to-pixel comparison needs <rfilter type=\"box\"/>")
-    if setup.medium is None:
+    from validation.oracle import fog_bounds
+    if setup.medium is None and fog_bounds(setup.scene, setup.source) is None:
         raise GroundTruthError(f"{setup.source}: the sensor has no medium (camera rays would see "
-                               "vacuum); set <ref id=\"fog\" name=\"medium\"/> in the sensor")
+                               "vacuum) and no null shape bounds a fog; set <ref id=\"fog\" "
+                               "name=\"medium\"/> in the sensor")
 
 
 def file_sha256(path) -> str:

@@ -266,10 +266,12 @@ def _oracle_camera(scene, source) -> OracleCamera:
 
 def _oracle_medium(sensor, source) -> OracleMedium | None:
     med = sensor.get_medium()
-    if med is None:
-        return None
+    return None if med is None else _medium_of(med, source, "the camera's medium")
+
+
+def _medium_of(med, source, what) -> OracleMedium:
     if not med.is_homogeneous():
-        raise OracleSceneError(f"{source}: the camera's medium is heterogeneous; only "
+        raise OracleSceneError(f"{source}: {what} is heterogeneous; only "
                                "'homogeneous' media are supported")
     phase = med.phase_function().class_name()
     if phase not in ("HGPhaseFunction", "IsotropicPhaseFunction"):
@@ -309,6 +311,7 @@ def load_setup(scene, **params) -> OracleSetup:
         except Exception as exc:
             raise OracleSceneError(f"{source}: Mitsuba could not load the scene: {exc}") from exc
     scene_lights(loaded, source)
+    fog_bounds(loaded, source)
     return OracleSetup(loaded, _oracle_camera(loaded, source),
                        _oracle_medium(loaded.sensors()[0], source), source)
 
@@ -327,6 +330,105 @@ def emitted(light: OracleLight, p, time=None, wavelengths=None, active=True):
     return light.emitter.sample_direction(it, mi.Point2f(0.5, 0.5), active)
 
 
+@dataclass(frozen=True)
+class FogBounds:
+    """Fog bounded by a closed convex shape with a ``null`` BSDF and an ``interior``
+    homogeneous medium (DESIGN §7): in-scatter only inside, attenuation only over the inside
+    part of each path. ``shell``: a scene of that shape alone (entry and exit distances);
+    ``occluders``: a scene of every other shape (visibility and first surfaces: a null surface
+    stops nothing); ``medium``: its interior medium."""
+    shell: object
+    occluders: object
+    medium: OracleMedium
+    shape_id: str
+    camera_inside: bool
+
+
+_FOG_BOUNDS: dict = {}      # id(scene) -> (scene, FogBounds | None), built once per scene
+
+
+def fog_bounds(scene, source: str = "<Scene>") -> FogBounds | None:
+    """The ``FogBounds`` of ``scene``, or None when no shape has a medium (the fog, if any, is
+    the sensor's and fills all space). Raises ``OracleSceneError`` for media the oracle
+    cannot integrate: several bounding shapes, a medium on a non-null shape, a null shape
+    without an interior medium or with an exterior one, a sensor medium other than the
+    interior one, or a camera inside the shape whose sensor does not reference the medium."""
+    key = id(scene)
+    hit = _FOG_BOUNDS.get(key)
+    if hit is None or hit[0] is not scene:
+        hit = _FOG_BOUNDS[key] = (scene, _fog_geometry(scene, source))
+    if hit[1] is None:
+        return None
+    shell, occ, sh, inside = hit[1]
+    # the medium is read now (a traverse update of its parameters is seen), the rest is kept
+    medium = _medium_of(sh.interior_medium(), source, f"the interior of '{sh.id()}'")
+    return FogBounds(shell, occ, medium, sh.id(), inside)
+
+
+def _fog_geometry(scene, source):
+    """``(shell scene, occluder scene, boundary shape, camera inside)`` or None, see
+    ``fog_bounds`` (which checks what this finds)."""
+    shells, others = [], []
+    for sh in scene.shapes():
+        null = sh.bsdf() is not None and sh.bsdf().class_name() == "Null"
+        inner, outer = sh.interior_medium(), sh.exterior_medium()
+        if not null and (inner is not None or outer is not None):
+            raise OracleSceneError(f"{source}: shape '{sh.id()}' has a medium but a "
+                                   f"{sh.bsdf().class_name()} BSDF; only null boundaries "
+                                   "bound a fog that lights shine through")
+        if null:
+            if inner is None or outer is not None:
+                raise OracleSceneError(f"{source}: null shape '{sh.id()}' must have an "
+                                       "interior medium and no exterior one")
+            shells.append(sh)
+        else:
+            others.append(sh)
+    if not shells:
+        return None
+    if len(shells) > 1:
+        raise OracleSceneError(f"{source}: {len(shells)} fog boundaries "
+                               f"({', '.join(sh.id() for sh in shells)}); the oracle "
+                               "handles one closed convex boundary")
+    (sh,) = shells
+    _medium_of(sh.interior_medium(), source, f"the interior of '{sh.id()}'")
+    ids = {o: o.id() for o in [sh, *others]}      # load_dict renames by its keys
+    shell = mi.load_dict({"type": "scene", "shell": sh})
+    occ = mi.load_dict({"type": "scene", **{f"s{k}": o for k, o in enumerate(others)}})
+    for o, name in ids.items():
+        o.set_id(name)
+    sensor = scene.sensors()[0]
+    origin = mi.Point3f(*[float(v) for v in
+                          np.asarray(_matrix(sensor.world_transform()))[:3, 3]])
+    t_in, t_out = _segment_inside(shell, origin, mi.Vector3f(0.0, 0.0, 1.0),
+                                  mi.Float64(math.inf))
+    inside = bool(dr.all(t_in == 0) and dr.all(t_out > 0))
+    cam_med = sensor.get_medium()
+    if (cam_med is not None) != inside or (inside and cam_med != sh.interior_medium()):
+        raise OracleSceneError(
+            f"{source}: the camera is {'inside' if inside else 'outside'} the fog "
+            f"boundary '{sh.id()}', so the sensor must {'' if inside else 'not '}"
+            "reference its interior medium")
+    return shell, occ, sh, inside
+
+
+def _segment_inside(shell, o, d, length):
+    """Distances ``(t_in, t_out)`` (Float64) along the rays ``o + t d`` (d unit), clipped to
+    ``[0, length]``, between which they are inside the closed convex ``shell``: the first hit
+    is an exit (back face: the origin is inside, ``t_in = 0``) or an entry followed by an
+    exit found by a second ray from there. ``t_out - t_in`` is the inside length (0 outside)."""
+    F64 = mi.Float64
+    s1 = shell.ray_intersect(mi.Ray3f(o, d))
+    h1 = s1.is_valid()
+    leaving = h1 & (dr.dot(s1.n, d) > 0)
+    entering = h1 & ~leaving
+    s2 = shell.ray_intersect(s1.spawn_ray(d), entering)
+    t1 = F64(s1.t)
+    t2 = t1 + F64(dr.norm(s2.p - s1.p))
+    t_in = dr.select(leaving, 0.0, dr.select(entering, t1, length))
+    t_out = dr.select(leaving, t1, dr.select(entering & s2.is_valid(), t2, t_in))
+    return dr.minimum(t_in, length), dr.minimum(t_out, length)
+
+
 def _lights_of(setup) -> list[OracleLight]:
     return scene_lights(setup.scene, getattr(setup, "source", "<Scene>"))
 
@@ -338,8 +440,15 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
 
     ``halo_radius`` (per ray, radians; None: point samples): a ray that passes within it of
     a light stands for its whole sample cell, approximated by a disk of that radius, so its
-    halo factor ``1 / sin(beta)`` takes the disk average ``2 / radius``."""
-    scene, med = setup.scene, setup.medium
+    halo factor ``1 / sin(beta)`` takes the disk average ``2 / radius``.
+
+    Fog bounded by a null shape (``fog_bounds``): rays are traced in the scene of the other
+    shapes, the in-scatter is integrated over the inside part of each camera ray only and
+    every path is attenuated over its inside parts only."""
+    source = getattr(setup, "source", "<Scene>")
+    bounds = fog_bounds(setup.scene, source)
+    scene, med = ((setup.scene, setup.medium) if bounds is None
+                  else (bounds.occluders, bounds.medium))
     lights = _lights_of(setup) if lights is None else lights
     F64 = mi.Float64
     sig_t = [float(v) for v in med.sigma_t] if med is not None else [0.0, 0.0, 0.0]
@@ -348,22 +457,27 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
     si = scene.ray_intersect(ray)
     hit = si.is_valid()
     t_max = F64(dr.select(hit, si.t, ray.maxt))
+    cam = None                  # bounded fog: the inside interval of each camera ray
+    if bounds is not None:
+        t_in, t_out = _segment_inside(bounds.shell, ray.o, dr.normalize(ray.d), t_max)
+        cam = (bounds.shell, t_in, t_out)
     surface = [F64(0.0)] * 3
     inscatter = [F64(0.0)] * 3
     in_fog = med is not None and any(s > 0 for s in sig_s)
     for light in lights:
         if want_surface:
-            s = _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon)
+            s = _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon, cam)
             surface = [a + b for a, b in zip(surface, s)]
         if want_inscatter and in_fog:
             s = _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, med.g,
-                               shadow_epsilon, halo_radius)
+                               shadow_epsilon, halo_radius, cam)
             inscatter = [a + b for a, b in zip(inscatter, s)]
     return inscatter, surface
 
 
-def _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon):
-    """``exp(-sigma_t (t_s + d (1 - eps))) f_r cos spec V`` of one light at the first hits."""
+def _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon, cam=None):
+    """``exp(-sigma_t (t_s + d (1 - eps))) f_r cos spec V`` of one light at the first hits
+    (``cam = (shell, t_in, t_out)``: only the inside parts of both segments attenuate)."""
     F64, V3d = mi.Float64, mi.Vector3d
     Lf = mi.Point3f(*[float(v) for v in light.position])
     to_l = V3d(*[float(v) for v in light.position]) - V3d(si.p)
@@ -372,14 +486,21 @@ def _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon):
     vis = hit & ~scene.ray_test(si.spawn_ray_to(Lf), hit)
     _, spec = light.emitter.sample_direction(si, mi.Point2f(0.5, 0.5), vis)
     f = si.bsdf(ray).eval(mi.BSDFContext(), si, si.to_local(mi.Vector3f(wo)), vis)
-    tau_s = F64(si.t) + dist * (1.0 - shadow_epsilon)
+    if cam is None:
+        tau_s = F64(si.t) + dist * (1.0 - shadow_epsilon)
+    else:
+        shell, t_in, t_out = cam
+        a, b = _segment_inside(shell, si.p, mi.Vector3f(wo), dist * (1.0 - shadow_epsilon))
+        tau_s = (t_out - t_in) + (b - a)      # t_out <= t_s: the camera ray's inside part
     return [dr.select(vis, F64(f[c]) * F64(spec[c]) * dr.exp(-sig_t[c] * tau_s), 0.0)
             for c in range(3)]
 
 
 def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsilon,
-                   halo_radius):
-    """Midpoint quadrature in the angle ``gamma`` at ``light`` (module docstring)."""
+                   halo_radius, cam=None):
+    """Midpoint quadrature in the angle ``gamma`` at ``light`` (module docstring); with
+    ``cam = (shell, t_in, t_out)`` over ``[gamma(t_in), gamma(t_out)]`` only, the camera
+    segment attenuated over ``t - t_in`` and the light segment over its inside part."""
     F64, V3d = mi.Float64, mi.Vector3d
     Lp = [float(v) for v in light.position]
     L64 = V3d(*Lp)
@@ -394,13 +515,19 @@ def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsi
     sin_b = dr.norm(dr.cross(w, a))
     beta = dr.atan2(sin_b, cos_b)
     sin_b = dr.maximum(sin_b, SIN_BETA_MIN)
-    gamma_max = dr.atan2(t_max * sin_b, D - t_max * cos_b)
+    if cam is None:
+        gamma_0 = F64(0.0)
+        gamma_max = dr.atan2(t_max * sin_b, D - t_max * cos_b)
+    else:
+        shell, t_in, t_out = cam
+        gamma_0 = dr.atan2(t_in * sin_b, D - t_in * cos_b)
+        gamma_max = dr.atan2(t_out * sin_b, D - t_out * cos_b)
     n_steps = dr.opaque(mi.UInt32, steps)
-    dg = gamma_max / F64(n_steps)
+    dg = (gamma_max - gamma_0) / F64(n_steps)
     ray_time, ray_wav = ray.time, ray.wavelengths
 
     def body(j, a0, a1, a2):
-        gam = (F64(j) + 0.5) * dg
+        gam = gamma_0 + (F64(j) + 0.5) * dg
         s_g, c_g = dr.sin(gam), dr.cos(gam)
         s_bg = sin_b * c_g + cos_b * s_g        # sin(beta + gamma) from the clamped sin(beta):
         t = D * s_g / s_bg                      # stays > 0 at beta = pi (ray away from L)
@@ -416,7 +543,11 @@ def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsi
         ds, spec = emitted(light, xf, ray_time, ray_wav, vis)
         d2 = dr.square(F64(ds.dist))
         k = dr.select(vis, hg_phase(cos_b * c_g - sin_b * s_g, g), 0.0)
-        tau = t + d_l * (1.0 - shadow_epsilon)
+        if cam is None:
+            tau = t + d_l * (1.0 - shadow_epsilon)
+        else:                                   # inside parts only
+            a, b = _segment_inside(shell, xf, ds.d, F64(ds.dist) * (1.0 - shadow_epsilon))
+            tau = (t - t_in) + (b - a)
         if grey:
             e = k * dr.exp(-sig_t[0] * tau) * d2
             return (j + 1, a0 + e * F64(spec[0]), a1 + e * F64(spec[1]),
