@@ -133,6 +133,9 @@ class Scene:
     lights: list | None = None
     #: bitmaps the scene needs: file name (in TEXTURE_DIR) -> rows of (r, g, b) bytes
     bitmaps: dict = field(default_factory=dict)
+    #: fog bounded by a box (corners lo, hi): a null-BSDF cube ``id="fog_box"`` whose interior
+    #: is the medium; the camera is outside it, so the sensor references no medium
+    fog_box: tuple | None = None
 
     # ---- derived quantities ------------------------------------------------------------
     @property
@@ -209,9 +212,10 @@ class Scene:
                 '        <transform name="to_world">',
                 f'            <lookat origin="{_v(self.cam_origin)}" target="{_v(self.cam_target)}" '
                 f'up="{_v(self.cam_up)}"/>',
-                "        </transform>",
-                '        <ref id="fog" name="medium"/>',
-                '        <sampler type="independent">',
+                "        </transform>"]
+        if self.fog_box is None:
+            out.append('        <ref id="fog" name="medium"/>')
+        out += ['        <sampler type="independent">',
                 '            <integer name="sample_count" value="$spp"/>',
                 "        </sampler>",
                 '        <film type="hdrfilm">',
@@ -225,6 +229,19 @@ class Scene:
             if k:
                 out.append("")
             out += _emitter_xml(lt)
+        if self.fog_box is not None:
+            lo, hi = self.fog_box
+            c = [(a + b) / 2 for a, b in zip(lo, hi)]
+            h = [(b - a) / 2 for a, b in zip(lo, hi)]
+            out += ["", "    <!-- the fog's boundary: no surface, the medium inside -->",
+                    '    <shape type="cube" id="fog_box">',
+                    '        <transform name="to_world">',
+                    f'            <scale value="{_v(h)}"/>',
+                    f'            <translate value="{_v(c)}"/>',
+                    "        </transform>",
+                    '        <bsdf type="null"/>',
+                    '        <ref name="interior" id="fog"/>',
+                    "    </shape>"]
         if self.shapes:
             out.append("")
             out.append("".join(self.shapes).rstrip("\n"))
@@ -247,6 +264,10 @@ class Scene:
             "phase": dict(self.phase),
             "sigma_t_D": [round(s * D, 6) for s in st],
             "epipole": self.epipole(),
+            "fog_boundary": None if self.fog_box is None else {
+                "id": "fog_box", "type": "cube", "bsdf": "null",
+                "lo": list(self.fog_box[0]), "hi": list(self.fog_box[1]),
+                "camera_inside": False},
             "reference": {"resolution": [256, 256], "spp": None},
             "thresholds": dict(self.thresholds),
         }
@@ -669,9 +690,33 @@ def projector_slide() -> Scene:
         shapes=shapes, bitmaps={"projector_slide.png": slide_rows()})
 
 
+def fog_box_inside() -> Scene:
+    lo, hi = (-3.0, 0.6, -2.5), (3.0, 4.6, 2.5)
+    shapes = [floor(14.0, rgb=grey(0.5)),                                      # 0.6 below
+              box((-7.0, 0.0, -4.4), (7.0, 6.5, -4.2), grey(0.6))]              # back wall
+    # A grate inside the box, 0.9 below the light, clear of the box's faces by >= 1.
+    for i in range(11):
+        x = -1.75 + 0.35 * i
+        shapes.append(box((x - 0.06, 2.6, -1.5), (x + 0.06, 2.7, 1.5), grey(0.6)))
+    return Scene(
+        name="fog_box_inside",
+        description="Fog bounded by a box (a null-BSDF cube with the homogeneous medium "
+                    "inside), seen from outside; the point light inside it above a slatted "
+                    "grate: the shafts end at the box's faces, the floor and the back wall "
+                    "outside are lit through them (attenuated over the inside part only).",
+        stresses=["fog bounded by a null shape", "camera outside the fog (vacuum)",
+                  "attenuation over the inside part of each path", "light on screen (halo)"],
+        cam_origin=(1.0, 2.4, 9.5), cam_target=(0.0, 2.2, 0.0), fov=55.0,
+        light=None,
+        lights=[{"id": "lamp", "type": "point", "position": (0.4, 3.6, 0.1),
+                 "intensity": grey(30.0)}],
+        sigma_t=grey(1.0), scale=0.2, albedo=grey(0.85), phase={"type": "isotropic"},
+        shapes=shapes, fog_box=(lo, hi))
+
+
 SCENES = {f.__name__: f for f in [shafts_point, spot_window, facing_light, light_behind, dense,
                                   thin_haze, chromatic_back, colonnade, open_fog, two_lights,
-                                  gobo_spot, projector_slide]}
+                                  gobo_spot, projector_slide, fog_box_inside]}
 
 
 def main(argv: list[str]) -> None:

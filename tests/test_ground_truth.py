@@ -205,3 +205,48 @@ def test_crop_and_integrator(scene_file, tmp_path):
     with pytest.raises(gt.GroundTruthError, match="integrator"):
         gt.render_ground_truth(scene_file, 32, 2, "full", 8, str(tmp_path), progress=False,
                                integrator="path")
+
+
+def test_null_fog_boundary_alone_changes_nothing():
+    """fog_box_inside (the fog bounded by a null cube) with sigma_t -> 0 (scale 1e-9): volpath
+    through the boundary agrees with the exact boundary-free image (the oracle, which then has
+    only the surface term) and with volpath of the same scene without the boundary shape;
+    DESIGN §7 saw a null boundary 1 unit from the walls of a Cornell box change 15 of 705 lit
+    pixels by up to 40 % at sigma_t ~ 0."""
+    import xml.etree.ElementTree as ET
+    from validation.agreement import compare, light_core_mask
+    from validation.oracle import load_setup, render_oracle
+
+    path = os.path.join(gt.SCENE_DIR, "fog_box_inside.xml")
+    res, spp, chunks = 32, 2048, 32
+    setup = load_setup(path, res=res)
+    params = mi.traverse(setup.scene)
+    params["fog.scale"] = 1e-9
+    params.update()
+    root = ET.parse(path).getroot()
+    root.remove(next(sh for sh in root.findall("shape") if sh.get("id") == "fog_box"))
+    bare = mi.load_string(ET.tostring(root, encoding="unicode"), res=str(res), optimize=False)
+
+    def volpath(scene):
+        ims = np.array([np.array(mi.render(scene, integrator=gt.volpath_integrator(),
+                                           spp=spp // chunks, seed=k), dtype=np.float64)
+                        for k in range(chunks)])
+        return ims.mean(0), ims.var(0, ddof=1) / chunks
+    (m_box, v_box), (m_bare, v_bare) = volpath(setup.scene), volpath(bare)
+    exact = render_oracle(setup, steps=16, subpixels=4, surface_subpixels=16, refine=4)
+    assert float(exact.inscatter.max()) < 1e-5 * float(exact.surface.max())
+    core = light_core_mask(setup)
+    lit = int(np.count_nonzero((exact.surface > 0).any(-1)))
+    for mean, var in ((m_box, v_box), (m_bare, v_bare)):
+        r = compare(mean, var, exact.full, core)
+        print(f"volpath {'with' if mean is m_box else 'without'} the boundary vs exact: "
+              f"pass {r['ztest_pass_rate']:.4f} of {r['elements_tested']} elements "
+              f"({lit} lit pixels), bias {r['bias_percent']:+.3f} +- "
+              f"{r['bias_percent_sigma']:.3f} %")
+        assert r["elements_tested"] > 2000, r
+        assert r["ztest_pass_rate"] >= 0.98, r
+        assert abs(r["bias_percent"]) < max(0.5, 4 * r["bias_percent_sigma"]), r
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(v_box + v_bare > 0, (m_box - m_bare) / np.sqrt(v_box + v_bare), 0.0)
+    print(f"with vs without the boundary: |z| > 3 for {np.mean(np.abs(z) > 3):.4f} of the elements")
+    assert np.mean(np.abs(z) > 3) < 0.02

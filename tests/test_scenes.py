@@ -20,9 +20,10 @@ STEMS = [p.stem for p in SCENE_FILES]
 
 REQUIRED = ["shafts_point", "spot_window", "facing_light", "light_behind", "dense",
             "thin_haze", "chromatic_back", "colonnade", "open_fog", "two_lights", "gobo_spot",
-            "projector_slide"]
+            "projector_slide", "fog_box_inside"]
 META_KEYS = {"name", "description", "stresses", "light", "lights", "camera_light_distance",
-             "sigma_t", "albedo", "phase", "sigma_t_D", "epipole", "reference", "thresholds"}
+             "sigma_t", "albedo", "phase", "sigma_t_D", "epipole", "fog_boundary", "reference",
+             "thresholds"}
 LIGHT_KEYS = {"id", "type", "position", "camera_light_distance", "sigma_t_D", "epipole",
               "texture"}
 BUILTIN_SHAPES = {"rectangle", "cube", "sphere", "disk", "cylinder"}
@@ -45,7 +46,11 @@ class Loaded:
         self.scene = mi.load_file(str(path), optimize=False)
         self.params = mi.traverse(self.scene)
         self.sensor = self.scene.sensors()[0]
-        self.medium = self.sensor.get_medium()
+        # the fog: the sensor's medium, or the interior of the null shape that bounds it
+        self.boundaries = [sh for sh in self.scene.shapes()
+                           if sh.bsdf().class_name() == "Null"]
+        self.medium = (self.sensor.get_medium() if not self.boundaries
+                       else self.boundaries[0].interior_medium())
 
     def light_positions(self) -> list[np.ndarray]:
         """Every emitter's position: point ``position``, spot/projector ``to_world`` origin."""
@@ -98,9 +103,17 @@ def test_xml_rules(scenes, stem):
     assert medium.get("type") == "homogeneous" and medium.get("id") == "fog"
     assert medium.findall("phase") == [] or medium.find("phase").get("type") in ("isotropic", "hg")
 
+    # the fog fills all space (the sensor references it) or is bounded by one null cube
+    # ``fog_box`` with the medium as its interior (the camera outside: no sensor medium)
+    bounds = [sh for sh in root.findall("shape") if sh.find("bsdf").get("type") == "null"]
+    assert len(bounds) <= 1
     (sensor,) = root.findall("sensor")
     assert sensor.get("type") == "perspective"
-    assert [r.get("id") for r in sensor.findall("ref") if r.get("name") == "medium"] == ["fog"]
+    assert ([r.get("id") for r in sensor.findall("ref") if r.get("name") == "medium"]
+            == ([] if bounds else ["fog"]))
+    for sh in bounds:
+        assert sh.get("type") == "cube" and sh.get("id") == "fog_box"
+        assert [(r.get("name"), r.get("id")) for r in sh.findall("ref")] == [("interior", "fog")]
     film = sensor.find("film")
     assert film.get("type") == "hdrfilm"
     ints = {i.get("name"): i.get("value") for i in film.findall("integer")}
@@ -131,6 +144,8 @@ def test_xml_rules(scenes, stem):
                 assert (SCENE_DIR / fn).is_file(), f"missing texture file {fn}"
 
     for shape in root.findall("shape"):
+        if shape in bounds:
+            continue
         assert shape.get("type") in BUILTIN_SHAPES
         assert shape.findall("ref") == [], "shapes must not carry interior/exterior media"
         assert shape.findall("medium") == []
@@ -156,9 +171,10 @@ def test_loaded_scene(scenes, stem):
     assert list(film.size()) == [256, 256]
     assert film.rfilter().class_name() == "BoxFilter"
     assert sc.scene.integrator().class_name() == "VolumetricPathIntegrator"
-    # The in-scatter-only variant zeroes every 'reflectance.value': one per shape.
+    # The in-scatter-only variant zeroes every 'reflectance.value': one per shape (the null
+    # fog boundary has none).
     refl = [k for k in sc.params.keys() if k.endswith("reflectance.value")]
-    assert len(refl) == len(sc.scene.shapes())
+    assert len(refl) == len(sc.scene.shapes()) - len(sc.boundaries)
     albedo = sc.medium_rgb("albedo")
     assert np.all((albedo >= 0) & (albedo <= 1))
     assert np.all(sc.medium_rgb("sigma_t") > 0)
@@ -188,8 +204,12 @@ def _back_face_fraction(scene: mi.Scene, origin: np.ndarray, n: int = 512) -> fl
 @pytest.mark.parametrize("stem", STEMS)
 def test_light_and_camera_outside_occluders(scenes, stem):
     sc = scenes[stem]
+    occluders = sc.scene
+    if sc.boundaries:                     # the lights may be inside the fog box: test the rest
+        occluders = mi.load_dict({"type": "scene", **{
+            f"s{k}": sh for k, sh in enumerate(sc.scene.shapes()) if sh not in sc.boundaries}})
     for pos in sc.light_positions():
-        assert _back_face_fraction(sc.scene, pos) < 0.5
+        assert _back_face_fraction(occluders, pos) < 0.5
     assert _back_face_fraction(sc.scene, sc.camera_position()) < 0.5
 
 
@@ -236,6 +256,27 @@ def test_metadata(scenes, stem):
     first = meta["lights"][0]
     assert meta["camera_light_distance"] == first["camera_light_distance"]
     assert meta["sigma_t_D"] == first["sigma_t_D"] and meta["epipole"] == first["epipole"]
+
+    fb = meta["fog_boundary"]
+    assert (fb is None) == (not sc.boundaries)
+    if fb is not None:
+        (sh,) = sc.boundaries
+        bb = sh.bbox()
+        np.testing.assert_allclose([list(bb.min), list(bb.max)], [fb["lo"], fb["hi"]], atol=1e-5)
+        assert fb["camera_inside"] is False and not np.all(
+            (sc.camera_position() > np.array(fb["lo"])) & (sc.camera_position() < np.array(fb["hi"])))
+        # boundaries clear of every surface: no other shape's bbox within 0.5 of a face
+        for other in sc.scene.shapes():
+            if other is sh:
+                continue
+            ob = other.bbox()
+            lo, hi = np.array(list(ob.min)), np.array(list(ob.max))
+            for axis in range(3):
+                for face in (fb["lo"][axis], fb["hi"][axis]):
+                    crosses = lo[axis] - 0.5 < face < hi[axis] + 0.5
+                    overlaps = all(lo[k] < fb["hi"][k] and hi[k] > fb["lo"][k]
+                                   for k in range(3) if k != axis)
+                    assert not (crosses and overlaps), (other.id(), axis, face)
 
     ref = meta["reference"]
     assert ref["resolution"] == [256, 256]
@@ -305,6 +346,11 @@ def test_required_scene_properties(scenes):
     assert isinstance(m["two_lights"]["light"], list) and len(set(m["two_lights"]["light"])) >= 2
     gobo = m["gobo_spot"]["lights"]
     assert gobo[0]["type"] == "spot" and gobo[0]["texture"]["type"] == "checkerboard"
+    fb = m["fog_box_inside"]
+    assert fb["fog_boundary"]["type"] == "cube" and not fb["fog_boundary"]["camera_inside"]
+    assert all(np.all(np.array(fb["fog_boundary"]["lo"]) < lt["position"])
+               and np.all(lt["position"] < np.array(fb["fog_boundary"]["hi"]))
+               for lt in fb["lights"])                        # the light inside the fog box
     slide = m["projector_slide"]["lights"]
     assert slide[0]["type"] == "projector" and slide[0]["texture"]["type"] == "bitmap"
     assert slide[0]["texture"]["filter_type"] == "nearest"          # hard edges
