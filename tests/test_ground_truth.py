@@ -250,3 +250,10 @@ def test_null_fog_boundary_alone_changes_nothing():
         z = np.where(v_box + v_bare > 0, (m_box - m_bare) / np.sqrt(v_box + v_bare), 0.0)
     print(f"with vs without the boundary: |z| > 3 for {np.mean(np.abs(z) > 3):.4f} of the elements")
     assert np.mean(np.abs(z) > 3) < 0.02
+
+
+def test_blacken_surfaces_keeps_null_fog_boundaries():
+    scene = mi.load_file(os.path.join(gt.SCENE_DIR, "fog_box_inside.xml"), res=4,
+                         optimize=False)
+    n = gt.blacken_surfaces(scene)
+    assert n == len(scene.shapes()) - 1 > 0                 # every shape but the fog box

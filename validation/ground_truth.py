@@ -110,7 +110,8 @@ def volpath_integrator(kind: str = "volpath"):
 def blacken_surfaces(scene: mi.Scene) -> int:
     """Set every BSDF reflectance of ``scene`` to 0 (in place); return how many were set.
 
-    Raises ``GroundTruthError`` for a BSDF with a texture or without a constant reflectance.
+    Raises ``GroundTruthError`` for a BSDF with a texture or without a constant reflectance
+    (a ``null`` BSDF, the boundary of a bounded fog, has no surface and is left as it is).
     """
     params = mi.traverse(scene)
     keys = [k for k in params.keys() if k.endswith("reflectance.value")]
@@ -120,7 +121,7 @@ def blacken_surfaces(scene: mi.Scene) -> int:
                                f"parameters: {', '.join(textured)}")
     for shape in scene.shapes():
         bsdf = shape.bsdf()
-        if bsdf is None:
+        if bsdf is None or bsdf.class_name() == "Null":    # a fog boundary: no surface
             continue
         bp = mi.traverse(bsdf)
         if not any(k.endswith("reflectance.value") for k in bp.keys()):
