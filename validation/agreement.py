@@ -114,6 +114,15 @@ NOTES = (
     "(rendered as the crop (0, 0, 256), so that it keeps its own file names). "
     "projector_slide's large `zero-var max` is a pixel on the frustum's upper edge next to the "
     "projector where none of volpath's 2048 samples scattered.",
+    "- **fog_box_inside** (the fog bounded by a null cube, camera outside, light inside): the "
+    "oracle integrates the in-scatter over the inside part of each camera ray and attenuates "
+    "every path over its inside parts only (`oracle.fog_bounds`); the zero-variance elements "
+    "are the pixels whose rays miss the box and the lit surfaces (black in both). Its "
+    "outside-core bias is about 2 sigma below zero in both variants (see the table; the two "
+    "are correlated, the in-scatter dominates both); among 26 rows a deviation of that size is "
+    "not unusual, and it was not investigated further. The "
+    "boundary alone, at sigma_t -> 0, changes nothing in volpath "
+    "(`tests/test_ground_truth.py::test_null_fog_boundary_alone_changes_nothing`).",
     "- **zero-variance elements** (spot_window, thin_haze, a few in dense) are mostly pixels "
     "outside the spot cone, black in volpath and in the oracle; the large `zero-var max` "
     "values of thin_haze are pixels next to the light with no volpath event at 2048 spp, "
