@@ -313,9 +313,10 @@ def _texture_xml(tex, name: str, indent: str) -> list[str]:
                 f'{indent}    </transform>',
                 f'{indent}</texture>']
     if tex["type"] == "bitmap":
+        filt = tex.get("filter_type", "bilinear")
         return [f'{indent}<texture type="bitmap" name="{name}">',
                 f'{indent}    <string name="filename" value="{TEXTURE_DIR}/{tex["file"]}"/>',
-                f'{indent}    <string name="filter_type" value="{tex.get("filter_type", "bilinear")}"/>',
+                f'{indent}    <string name="filter_type" value="{filt}"/>',
                 f'{indent}</texture>']
     raise ValueError(tex["type"])
 

@@ -256,7 +256,8 @@ def test_agrees_with_volpath(light, in_view):
     assert (core.sum() > 0) == in_view
     r = compare(mean, var, img.full, core)
     assert r["ztest_pass_rate"] >= 0.98, r
-    assert abs(r["bias_percent_outside_core"]) < max(1.0, 4 * r["bias_percent_outside_core_sigma"]), r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r
     # the same through the metrics dispatcher, mask = core + zero variance
     mask = np.broadcast_to(core[..., None], mean.shape) | (var == 0)
     rate = metrics.compute("ztest_pass_rate", mean, img.full, reference_variance=var, mask=mask)
@@ -323,7 +324,7 @@ def test_ray_pointing_exactly_away_from_the_light():
     np.testing.assert_allclose(got, ref, rtol=1e-5)
 
 
-# --- several lights, textured spots, projectors ----------------------------------------------------
+# --- several lights, textured spots, projectors -----------------------------------------------
 
 T4 = mi.ScalarTransform4f
 
@@ -561,7 +562,8 @@ def test_textured_lights_agree_with_volpath(which):
     r = compare(mean, var, img.full, core)
     assert r["elements_tested"] > 300, r
     assert r["ztest_pass_rate"] >= 0.98, r
-    assert abs(r["bias_percent_outside_core"]) < max(1.0, 4 * r["bias_percent_outside_core_sigma"]), r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r
 
 
 def test_texture_orientation_of_spot_and_projector():
@@ -654,8 +656,8 @@ def test_bounded_fog_matches_brute_force(light):
         assert t_out > t_in + 1.0
         xg, wg = np.polynomial.legendre.leggauss(64)
         edges = np.linspace(t_in, t_out, 2001)
-        t = (0.5 * (edges[1:] - edges[:-1])[:, None] * xg + 0.5 * (edges[1:] + edges[:-1])[:, None]).ravel()
-        w = (0.5 * (edges[1:] - edges[:-1])[:, None] * wg).ravel()
+        half, mid = 0.5 * (edges[1:] - edges[:-1])[:, None], 0.5 * (edges[1:] + edges[:-1])[:, None]
+        t, w = (half * xg + mid).ravel(), (half * wg).ravel()
         x = o + t[:, None] * d
         v = L - x
         dist = np.linalg.norm(v, axis=1)
@@ -715,4 +717,5 @@ def test_bounded_fog_agrees_with_volpath():
     r = compare(mean, var, img.full, light_core_mask(setup))
     assert r["elements_tested"] > 1000, r
     assert r["ztest_pass_rate"] >= 0.98, r
-    assert abs(r["bias_percent_outside_core"]) < max(1.0, 4 * r["bias_percent_outside_core_sigma"]), r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r

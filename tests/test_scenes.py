@@ -263,8 +263,9 @@ def test_metadata(scenes, stem):
         (sh,) = sc.boundaries
         bb = sh.bbox()
         np.testing.assert_allclose([list(bb.min), list(bb.max)], [fb["lo"], fb["hi"]], atol=1e-5)
-        assert fb["camera_inside"] is False and not np.all(
-            (sc.camera_position() > np.array(fb["lo"])) & (sc.camera_position() < np.array(fb["hi"])))
+        C = sc.camera_position()
+        assert fb["camera_inside"] is False
+        assert not np.all((C > np.array(fb["lo"])) & (C < np.array(fb["hi"])))
         # boundaries clear of every surface: no other shape's bbox within 0.5 of a face
         for other in sc.scene.shapes():
             if other is sh:

@@ -12,9 +12,10 @@ compares the antialiased oracle image (``aa``: box-filter pixel average, see
     of a light, i.e. ``beta < CORE_RADIUS_PX * fov_x / W`` (``beta`` = angle between the
     pixel-centre ray and the direction to the light, ``fov_x / W`` the angular width of a pixel
     at the image centre); with several lights, the union of their cores (``beta`` to the
-    nearest light; positions read from the Mitsuba emitters, ``oracle.scene_lights``). There the in-scatter is singular (``1 / sin beta``), volpath's
-    free-flight distance sampling rarely lands near the light, so the estimator is heavy-tailed
-    and its sample variance is not a usable error bar;
+    nearest light; positions read from the Mitsuba emitters, ``oracle.scene_lights``). There
+    the in-scatter is singular (``1 / sin beta``), volpath's free-flight distance sampling
+    rarely lands near the light, so the estimator is heavy-tailed and its sample variance is
+    not a usable error bar;
   - **zero-variance elements**: volpath's sample variance is exactly 0 (all chunks equal,
     usually all 0: no sample found light, e.g. outside a spot cone or at a dense medium's
     exp(-30) attenuation); a Z-test cannot judge them. The report gives the oracle's largest
