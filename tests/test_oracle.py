@@ -719,3 +719,17 @@ def test_bounded_fog_agrees_with_volpath():
     assert r["ztest_pass_rate"] >= 0.98, r
     bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
     assert abs(bias) < max(1.0, 4 * sigma), r
+
+
+def test_cli_compare_to(tmp_path, capsys):
+    from validation.oracle import image_difference, main
+    scene = str(SCENE_DIR / "shafts_point.xml")
+    assert main([scene, "--out", str(tmp_path / "a"), "--res", "8", "--steps", "64",
+                 "--quiet"]) == 0
+    assert main([scene, "--out", str(tmp_path / "b"), "--res", "8", "--steps", "64",
+                 "--quiet", "--compare-to", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    assert "shafts_point full vs" in out and "max_rel 0," in out
+    d = image_difference(np.array([1.0, 2.0, 0.0]), np.array([1.1, 2.0, 0.5]))
+    assert d["max_rel"] == pytest.approx(0.1) and d["zero_mismatch"] == 1
+    assert d["max_abs_over_p99"] == pytest.approx(0.5 / np.percentile([1.0, 2.0, 0.0], 99))

@@ -779,6 +779,9 @@ def main(argv=None) -> int:
     ap.add_argument("--physical", action="store_true",
                     help="no Mitsuba shadow epsilon (exact exp(-sigma_t d))")
     ap.add_argument("--quiet", action="store_true")
+    ap.add_argument("--compare-to", metavar="DIR",
+                    help="after rendering, print the differences to the oracle EXRs of the "
+                         "same scene in DIR (e.g. rendered by another version)")
     args = ap.parse_args(argv)
     try:
         setup = load_setup(args.scene, res=args.res)
@@ -800,7 +803,26 @@ def main(argv=None) -> int:
         json.dump(dict(meta, scene=os.path.basename(args.scene), resolution=[args.res] * 2), f,
                   indent=2)
     print(f"{stem}: oracle in {img.seconds:.1f} s")
+    if args.compare_to:
+        from epi_scatter.exr import read_exr
+        for term in ("full", "inscatter"):
+            other = read_exr(os.path.join(args.compare_to, f"{stem}_oracle_{term}.exr"))
+            d = image_difference(other, getattr(img, term))
+            print(f"{stem} {term} vs {args.compare_to}: " + ", ".join(
+                f"{k} {v:.3g}" for k, v in d.items()))
     return 0
+
+
+def image_difference(ref, test) -> dict:
+    """Largest relative difference of ``test`` to ``ref`` over the elements above 1e-3 of
+    ref's 99th percentile, largest absolute difference over that percentile, and the number of
+    elements that are zero in one image only."""
+    ref, test = np.asarray(ref, np.float64), np.asarray(test, np.float64)
+    p99 = float(np.percentile(ref, 99))
+    m = ref > 1e-3 * p99
+    return {"max_rel": float(np.max(np.abs(test[m] / ref[m] - 1))) if np.any(m) else 0.0,
+            "max_abs_over_p99": float(np.max(np.abs(test - ref))) / p99 if p99 > 0 else 0.0,
+            "zero_mismatch": int(np.count_nonzero((ref == 0) != (test == 0)))}
 
 
 if __name__ == "__main__":
