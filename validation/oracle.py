@@ -344,7 +344,8 @@ class FogBounds:
     camera_inside: bool
 
 
-_FOG_BOUNDS: dict = {}      # id(scene) -> (scene, FogBounds | None), built once per scene
+_FOG_BOUNDS: dict = {}      # id(scene) -> (scene, geometry | None), built once per scene
+FOG_BOUNDS_KEPT = 32        # scenes whose fog geometry is kept (each holds its scene alive)
 
 
 def fog_bounds(scene, source: str = "<Scene>") -> FogBounds | None:
@@ -356,6 +357,8 @@ def fog_bounds(scene, source: str = "<Scene>") -> FogBounds | None:
     key = id(scene)
     hit = _FOG_BOUNDS.get(key)
     if hit is None or hit[0] is not scene:
+        if len(_FOG_BOUNDS) >= FOG_BOUNDS_KEPT:
+            _FOG_BOUNDS.clear()
         hit = _FOG_BOUNDS[key] = (scene, _fog_geometry(scene, source))
     if hit[1] is None:
         return None
