@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 
 from conftest import SCENE_DIR
-from epi_scatter.scene import load_scene
 from validation import metrics
-from validation.agreement import compare, light_core_mask, simple_scene
+from validation.agreement import compare, light_core_mask, pixel_beta, simple_scene
 from validation.ground_truth import volpath_integrator
-from validation.oracle import (_average, _spot_weight, camera_rays, fibonacci_nearest, lattice_offsets,
-                               refine_flags, hg_phase, inscatter_brute_force,
-                               mitsuba_shadow_epsilon, render_oracle, subpixel_offsets)
+from validation.oracle import (OracleSceneError, _average, _trace, camera_rays, emitted,
+                               fibonacci_nearest, hg_phase, inscatter_brute_force,
+                               lattice_offsets, load_setup, mitsuba_shadow_epsilon,
+                               refine_flags, render_oracle, scene_lights, subpixel_offsets)
 
 
 def _rays_np(setup):
@@ -28,7 +28,29 @@ def _rays_np(setup):
 
 def _no_occluder(res=8, **kw):
     kw.setdefault("reflectance", None)
-    return load_scene(simple_scene(res=res, **kw))
+    return load_setup(simple_scene(res=res, **kw))
+
+
+def _light(setup, i=0):
+    """Numpy description of emitter ``i`` (point or untextured spot), read independently of
+    the oracle from ``mi.traverse``: kind, position, intensity, axis, cutoff, beam, falloff."""
+    em = setup.scene.emitters()[i]
+    p = mi.traverse(em)
+    I = np.array(p["intensity.value"], dtype=np.float64).ravel()
+    I = np.repeat(I, 3) if I.size == 1 else I
+    if em.class_name() == "PointLight":
+        return types.SimpleNamespace(kind="point", intensity=I, axis=None, falloff=None,
+                                     position=np.array(p["position"], np.float64).ravel())
+    m = np.array(p["to_world"].matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
+    cutoff = np.radians(float(p["cutoff_angle"][0]))
+    beam = np.radians(float(p["beam_width"][0]))
+    axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
+
+    def falloff(cos):            # DESIGN §5: linear in the angle from the axis
+        th = np.arccos(np.clip(cos, -1.0, 1.0))
+        return np.clip((cutoff - th) / (cutoff - beam), 0.0, 1.0)
+    return types.SimpleNamespace(kind="spot", intensity=I, axis=axis, falloff=falloff,
+                                 position=m[:3, 3].copy(), to_world=m, cutoff=cutoff)
 
 
 # --- Mitsuba conventions ------------------------------------------------------------------------
@@ -70,14 +92,15 @@ def test_sigma_t_zero_closed_form():
     medium = types.SimpleNamespace(sigma_t=np.zeros(3), sigma_s=sig_s, g=0.0)
     img = render_oracle(dataclasses.replace(setup, medium=medium), steps=64)
     o, d, tmax = _rays_np(setup)
-    to_l = setup.light.position - o
+    lt = _light(setup)
+    to_l = lt.position - o
     D = np.linalg.norm(to_l, axis=1)
     cos_b = np.sum(d * to_l, 1) / D
     sin_b = np.linalg.norm(np.cross(d, to_l), axis=1) / D
     beta = np.arctan2(sin_b, cos_b)
     gmax = np.arctan2(tmax * sin_b, D - tmax * cos_b)
     assert np.allclose(gmax, np.pi - beta, atol=1e-5)      # far clip 1e7: the sky limit
-    want = sig_s[None, :] * setup.light.intensity[None, :] * (np.pi - beta)[:, None] / (
+    want = sig_s[None, :] * lt.intensity[None, :] * (np.pi - beta)[:, None] / (
         4 * np.pi * D * sin_b)[:, None]
     np.testing.assert_allclose(img.inscatter.reshape(-1, 3), want, rtol=1e-5)
     assert np.all(img.surface == 0)
@@ -89,7 +112,7 @@ def test_inscatter_matches_brute_force_in_t(light, g):
     setup = _no_occluder(res=6, light=light, g=g, sigma_t=0.3, light_in_view=True)
     img = render_oracle(setup, steps=1024, shadow_epsilon=0.0)
     o, d, tmax = _rays_np(setup)
-    lt = setup.light
+    lt = _light(setup)
     falloff = None if lt.kind == "point" else (lambda u: lt.falloff(u @ lt.axis))
     for i in (0, 7, 14, 21, 35):
         bf = inscatter_brute_force(o[i], d[i], tmax[i], lt.position, lt.intensity,
@@ -101,7 +124,7 @@ def test_convergence_with_steps():
     """Smooth integrand (no occluder): midpoint error falls ~ steps^-2."""
     setup = _no_occluder(res=4, light="point", g=0.5, sigma_t=0.5, light_in_view=True)
     o, d, tmax = _rays_np(setup)
-    lt, med = setup.light, setup.medium
+    lt, med = _light(setup), setup.medium
     ref = np.array([inscatter_brute_force(o[i], d[i], tmax[i], lt.position, lt.intensity,
                                           med.sigma_t, med.sigma_s, med.g) for i in range(16)])
     err = []
@@ -112,7 +135,7 @@ def test_convergence_with_steps():
 
 
 def test_steps_converge_with_occluder():
-    setup = load_scene(simple_scene(res=8, light="spot"))
+    setup = load_setup(simple_scene(res=8, light="spot"))
     a = render_oracle(setup, steps=256).inscatter
     b = render_oracle(setup, steps=4096).inscatter
     np.testing.assert_allclose(a, b, rtol=2e-2, atol=1e-3 * float(b.max()))
@@ -120,14 +143,14 @@ def test_steps_converge_with_occluder():
 
 def test_surface_term_closed_form():
     """Albedo 0: pixel = exp(-sigma_t t) R/pi cos I/d^2 exp(-sigma_t d (1 - eps)) on the floor."""
-    setup = load_scene(simple_scene(res=8, light="point", albedo=0.0, occluder=False))
+    setup = load_setup(simple_scene(res=8, light="point", albedo=0.0, occluder=False))
     img = render_oracle(setup, steps=8)
     assert np.all(img.inscatter == 0)
     o, d, _ = _rays_np(setup)
     t = (-1.0 - o[:, 1]) / d[:, 1]                   # floor y = -1
     p = o + t[:, None] * d
     hit = (t > 0) & (np.abs(p[:, 0]) < 6) & (np.abs(p[:, 2]) < 6)
-    to_l = setup.light.position - p
+    to_l = _light(setup).position - p
     dist = np.linalg.norm(to_l, axis=1)
     cos = to_l[:, 1] / dist
     sig = setup.medium.sigma_t[0]
@@ -140,24 +163,33 @@ def test_surface_term_closed_form():
 def test_no_medium_surfaces_only():
     d = simple_scene(res=8, light="point", occluder=False)
     del d["fog"], d["sensor"]["medium"]
-    setup = load_scene(d)
+    setup = load_setup(d)
     assert setup.medium is None
     img = render_oracle(setup, steps=8)
     assert np.all(img.inscatter == 0) and img.surface.max() > 0
     np.testing.assert_array_equal(img.full, img.surface)
 
 
-def test_spot_weight_matches_light_falloff():
-    """The Dr.Jit spot weight is ``Light.falloff`` (linear in the angle, Mitsuba 3.9)."""
+def test_mitsuba_spot_value_is_the_linear_falloff():
+    """The spot's value the oracle takes from Mitsuba (``emitted``) is ``I / d^2`` times the
+    falloff linear in the angle from the axis (DESIGN §5), 1 inside the beam, 0 outside."""
     setup = _no_occluder(res=6, light="spot", g=0.0, sigma_t=0.3, light_in_view=True)
-    cos = np.cos(np.linspace(0, np.pi, 181))
-    ours = _spot_weight(setup.light, mi.Float64(cos)).numpy()
-    np.testing.assert_allclose(ours, setup.light.falloff(cos), atol=1e-12)
-    assert ours[0] == 1 and ours[-1] == 0
+    lt = _light(setup)
+    (ol,) = scene_lights(setup.scene)
+    th = np.linspace(0, np.pi / 2, 91)
+    e1 = np.cross(lt.axis, [1.0, 0.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    dirs = np.cos(th)[:, None] * lt.axis + np.sin(th)[:, None] * e1
+    pts = lt.position + 2.0 * dirs
+    ds, spec = emitted(ol, mi.Point3f(pts.T.astype(np.float32)))
+    val = np.array(spec, dtype=np.float64)[0] * np.array(ds.dist, dtype=np.float64) ** 2
+    want = lt.intensity[0] * lt.falloff(np.cos(th))
+    np.testing.assert_allclose(val, want, atol=3e-4 * lt.intensity[0])
+    assert val[0] == pytest.approx(lt.intensity[0], rel=1e-6) and val[-1] == 0
 
 
 def test_subpixels_and_refine_are_averages():
-    setup = load_scene(simple_scene(res=6, light="spot"))
+    setup = load_setup(simple_scene(res=6, light="spot"))
     px = render_oracle(setup, steps=64, subpixels=1)
     aa = render_oracle(setup, steps=64, subpixels=4, surface_subpixels=8, refine=2)
     assert aa.refined_pixels["surface"] > 0
@@ -198,10 +230,10 @@ def test_refine_flags_sees_edges_between_subsamples():
 
 
 def test_light_core_mask():
-    setup = load_scene(simple_scene(res=64, light="point", light_in_view=True))
+    setup = load_setup(simple_scene(res=64, light="point", light_in_view=True))
     core = light_core_mask(setup, 4.0)
     assert 40 <= core.sum() <= 60                      # ~ pi * 4^2 pixels
-    far = load_scene(simple_scene(res=64, light="point", light_in_view=False))
+    far = load_setup(simple_scene(res=64, light="point", light_in_view=False))
     assert light_core_mask(far, 4.0).sum() == 0
 
 
@@ -217,14 +249,15 @@ def _volpath(setup, spp, chunks):
 @pytest.mark.parametrize("light,in_view", [("spot", False), ("point", True)])
 def test_agrees_with_volpath(light, in_view):
     """24x24, occluder: antialiased oracle vs volpath (2048 spp, 32 chunks), Z-test and bias."""
-    setup = load_scene(simple_scene(res=24, light=light, light_in_view=in_view))
+    setup = load_setup(simple_scene(res=24, light=light, light_in_view=in_view))
     mean, var = _volpath(setup, 2048, 32)
     img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
     core = light_core_mask(setup)
     assert (core.sum() > 0) == in_view
     r = compare(mean, var, img.full, core)
     assert r["ztest_pass_rate"] >= 0.98, r
-    assert abs(r["bias_percent_outside_core"]) < max(1.0, 4 * r["bias_percent_outside_core_sigma"]), r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r
     # the same through the metrics dispatcher, mask = core + zero variance
     mask = np.broadcast_to(core[..., None], mean.shape) | (var == 0)
     rate = metrics.compute("ztest_pass_rate", mean, img.full, reference_variance=var, mask=mask)
@@ -244,7 +277,7 @@ def test_shadow_epsilon_matters_for_volpath():
 @pytest.mark.slow
 def test_agrees_with_volpath_high_spp():
     """Tighter: 32x32, 4096 spp in 32 chunks; pass rate >= 0.99 (z = 3, t with 31 dof)."""
-    setup = load_scene(simple_scene(res=32, light="spot", light_in_view=True))
+    setup = load_setup(simple_scene(res=32, light="spot", light_in_view=True))
     mean, var = _volpath(setup, 4096, 32)
     img = render_oracle(setup, steps=1024, subpixels=4, surface_subpixels=16, refine=4)
     r = compare(mean, var, img.full, light_core_mask(setup))
@@ -257,7 +290,7 @@ def test_halo_cell_average_at_the_light_pixel():
     unbounded 1/beta halo depend on how close a sample falls to the light (measured: 35.5,
     40.8, 152, 39.8, 38.8 for 16, 64, 256, 1024, 4096 lattice points); with the cell average
     for the sample whose cell holds the light they are 39.1, 38.5, 38.8, 38.9, 39.0."""
-    setup = load_scene(str(SCENE_DIR / "dense.xml"), res=256)
+    setup = load_setup(str(SCENE_DIR / "dense.xml"), res=256)
     pix = np.array([110 * 256 + 141])
     eps = mitsuba_shadow_epsilon()
 
@@ -277,16 +310,426 @@ def test_ray_pointing_exactly_away_from_the_light():
     """beta = pi (light straight behind the camera, on the ray's axis): sin(beta + gamma) is
     taken from the clamped sin(beta), so the quadrature stays finite and equals the numpy
     quadrature in t (before, sin(pi + gamma) rounded to <= 0 and the pixel was inf)."""
-    from conftest import camera_dict, point_light, scene_dict, setup_of
-    from validation.oracle import _trace
-    setup = setup_of(scene_dict(camera_dict((0, 0, 0), (0, 0, 1), width=3, height=3,
+    from conftest import camera_dict, point_light, scene_dict
+    setup = load_setup(scene_dict(camera_dict((0, 0, 0), (0, 0, 1), width=3, height=3,
                                             sigma_t=0.2, far_clip=20.0),
                                 point_light((0, 0, -2), 10.0)))
     ray = mi.Ray3f(mi.Point3f(0, 0, 0.01), mi.Vector3f(0, 0, 1), 20.0 - 0.01, 0.0, [])
     ins, _ = _trace(setup, ray, 4096, want_surface=False)
     got = np.array([np.asarray(c)[0] for c in ins])
-    med, lt = setup.medium, setup.light
+    med, lt = setup.medium, _light(setup)
     ref = inscatter_brute_force((0, 0, 0.01), (0, 0, 1), 20.0 - 0.01, lt.position, lt.intensity,
                                 med.sigma_t, med.sigma_s)
     assert np.all(np.isfinite(got))
     np.testing.assert_allclose(got, ref, rtol=1e-5)
+
+
+# --- several lights, textured spots, projectors -----------------------------------------------
+
+T4 = mi.ScalarTransform4f
+
+
+def _fog_camera(width=4, height=4, sigma_t=0.3, albedo=0.8, g=0.3):
+    from conftest import camera_dict
+    return camera_dict((0, 1.5, -6), (0, 1.5, 0), width=width, height=height, sigma_t=sigma_t,
+                       albedo=albedo, g=g)
+
+
+def _asymmetric_bitmap(h=6, w=9):
+    """An RGB bitmap with no symmetry (a flipped u or v changes it), values in [0.05, 1]."""
+    y, x = np.mgrid[0:h, 0:w]
+    img = np.stack([(x + 1) / w, (y + 1) / h, ((x * 7 + y * 3) % 5 + 1) / 5], -1)
+    img[0, 0] = (1.0, 0.05, 0.05)
+    return mi.Bitmap(np.ascontiguousarray(img, dtype=np.float32))
+
+
+def _texture_eval(tex, u, v):
+    """``tex.eval`` at the uv points (numpy) -> (n, 3) float64: Mitsuba's own texture lookup."""
+    si = dr.zeros(mi.SurfaceInteraction3f, len(u))
+    si.uv = mi.Point2f(mi.Float(np.asarray(u, np.float32)), mi.Float(np.asarray(v, np.float32)))
+    return np.array(tex.eval(si), dtype=np.float64).T.reshape(len(u), 3)
+
+
+def _spot_uv(local, cutoff):
+    """DESIGN §7: spot uv = 0.5 + 0.5 (x, y) / (z tan(cutoff)) in the light's local frame."""
+    t = np.tan(cutoff)
+    return 0.5 + 0.5 * local[:, 0] / (local[:, 2] * t), 0.5 + 0.5 * local[:, 1] / (local[:, 2] * t)
+
+
+def _projector_uv(local, fov_x, aspect):
+    """DESIGN §7: projector u = 0.5 - 0.5 x / (z tan(fov/2)), v = 0.5 - 0.5 aspect y / (...)."""
+    t = np.tan(np.radians(fov_x) / 2)
+    return (0.5 - 0.5 * local[:, 0] / (local[:, 2] * t),
+            0.5 - 0.5 * aspect * local[:, 1] / (local[:, 2] * t))
+
+
+def _one_ray(setup, o, d, t_max, steps=8192, surface=False):
+    d = np.asarray(d, np.float64) / np.linalg.norm(d)
+    ray = mi.Ray3f(mi.Point3f(*map(float, o)), mi.Vector3f(*map(float, d)), float(t_max),
+                   0.0, [])
+    ins, srf = _trace(setup, ray, steps, want_surface=surface, want_inscatter=True)
+    return (np.array([np.asarray(c)[0] for c in ins]),
+            np.array([np.asarray(c)[0] for c in srf]))
+
+
+SPOT_POS, SPOT_TARGET = (0.2, 3.0, 0.3), (0.0, 0.0, 0.6)
+RAYS = [((-3.0, 1.5, 0.4), (1.0, 0.0, 0.1)), ((-2.5, 1.1, -0.8), (1.0, 0.1, 0.45)),
+        ((2.5, 2.0, 1.5), (-1.0, -0.15, -0.5))]
+
+
+@pytest.mark.parametrize("texture", ["bitmap", "checkerboard"])
+def test_textured_spot_matches_brute_force(texture):
+    """A spot with a texture (a bilinear bitmap with no symmetry, or Mitsuba's procedural
+    checkerboard) on single rays through its cone: the oracle (Mitsuba's sample_direction
+    inside the gamma quadrature) == a numpy quadrature in t whose texture value is the
+    texture's own ``eval`` at the uv of DESIGN §7 -- an independent check of the mapping."""
+    tex = ({"type": "bitmap", "bitmap": _asymmetric_bitmap(), "raw": True} if texture == "bitmap"
+           else {"type": "checkerboard",                    # 2 x 2 cells over the cone
+                 "color0": {"type": "rgb", "value": [0.9, 0.6, 0.2]},
+                 "color1": {"type": "rgb", "value": [0.1, 0.3, 0.8]}})
+    spot = {"type": "spot", "cutoff_angle": 40.0, "beam_width": 30.0, "texture": tex,
+            "to_world": T4().look_at(origin=list(SPOT_POS), target=list(SPOT_TARGET),
+                                     up=[0, 0, 1]),
+            "intensity": {"type": "rgb", "value": [30.0, 20.0, 10.0]}}
+    setup = load_setup({"type": "scene", "camera": _fog_camera(), "gobo": spot})
+    lt = _light(setup)
+    tex_obj = mi.load_dict(tex)
+    R = lt.to_world[:3, :3]
+    med = setup.medium
+
+    def weight(u, flip=False):              # unit directions light -> x, (n, 3)
+        local = u @ R                        # R^T u: the light's local frame (+z the axis)
+        uu, vv = _spot_uv(local, lt.cutoff)
+        if flip:
+            uu = 1.0 - uu
+        T = _texture_eval(tex_obj, uu, vv)
+        return (lt.falloff(local[:, 2]) * (local[:, 2] > 0))[:, None] * T
+
+    for o, d in RAYS:
+        got, _ = _one_ray(setup, o, d, 8.0)
+        want = _brute_rgb(o, d, 8.0, lt, med, weight)
+        np.testing.assert_allclose(got, want, rtol=2e-3 if texture == "checkerboard" else 2e-4)
+        assert got.max() > 0
+    # the test can fail: with a mirrored u the twin is far off on the first ray
+    o, d = RAYS[0]
+    wrong = _brute_rgb(o, d, 8.0, lt, med, lambda u: weight(u, flip=True))
+    assert np.max(np.abs(wrong / _one_ray(setup, o, d, 8.0)[0] - 1)) > 0.1
+
+
+def _brute_rgb(o, d, t_max, lt, med, weight):
+    """``inscatter_brute_force`` with an RGB angular weight: one channel at a time."""
+    out = np.zeros(3)
+    for c in range(3):
+        out[c] = inscatter_brute_force(o, d, t_max, lt.position, lt.intensity,
+                                       med.sigma_t, med.sigma_s, med.g,
+                                       lambda u: weight(u)[:, c])[c]
+    return out
+
+
+def test_projector_matches_brute_force():
+    """A textured projector (bitmap of aspect 3:2, no symmetry) on single rays and on a floor:
+    the oracle == a numpy twin with the value pi scale E(uv) / (z^2 cos) and the uv of
+    DESIGN §7 (zero outside the frame), E from the bitmap's own ``eval``."""
+    bmp = _asymmetric_bitmap(6, 9)
+    tex = {"type": "bitmap", "bitmap": bmp, "raw": True}
+    fov, scale = 50.0, 4.0
+    to_world = T4().look_at(origin=list(SPOT_POS), target=list(SPOT_TARGET), up=[0, 0, 1])
+    proj = {"type": "projector", "fov": fov, "scale": scale, "irradiance": tex,
+            "to_world": to_world}
+    from conftest import floor_dict
+    setup = load_setup({"type": "scene", "camera": _fog_camera(), "slide": proj,
+                        "floor": floor_dict(half=6.0, y=0.0, r=0.5)})
+    (ol,) = scene_lights(setup.scene)
+    assert ol.kind == "projector"
+    np.testing.assert_allclose(ol.position, SPOT_POS, atol=1e-6)
+    tex_obj = mi.load_dict(tex)
+    R = np.array(to_world.matrix, dtype=np.float64)[:3, :3]
+    med = setup.medium
+    lt = types.SimpleNamespace(position=np.array(SPOT_POS), intensity=np.ones(3))
+
+    def weight(u):                           # pi scale E(uv) / cos^3 = (value) * d^2
+        local = u @ R
+        uu, vv = _projector_uv(local, fov, 9 / 6)
+        inside = (uu >= 0) & (uu <= 1) & (vv >= 0) & (vv <= 1) & (local[:, 2] > 0)
+        E = _texture_eval(tex_obj, np.clip(uu, 0, 1), np.clip(vv, 0, 1))
+        return np.where(inside[:, None], np.pi * scale * E / local[:, 2:3] ** 3, 0.0)
+
+    for o, d in RAYS:
+        got, _ = _one_ray(setup, o, d, 6.0, steps=65536)     # clear of the floor; the frame
+        # edge is a jump, where the midpoint rule converges in 1 / steps
+        want = _brute_rgb(o, d, 6.0, lt, med, weight)
+        np.testing.assert_allclose(got, want, rtol=2e-4)
+        assert got.max() > 0
+    # surface term on the floor: exp(-s (t + d)) R/pi cos * value (_trace: shadow_epsilon 0)
+    o = np.array([-1.0, 2.5, -1.0])
+    for target in ((0.3, 0.0, 0.9), (-0.4, 0.0, 0.2), (0.8, 0.0, 1.4)):
+        d = np.array(target) - o
+        t = np.linalg.norm(d)
+        _, got = _one_ray(setup, o, d, 100.0, steps=8, surface=True)
+        to_l = np.array(SPOT_POS) - np.array(target)
+        dist = np.linalg.norm(to_l)
+        u = -to_l / dist
+        val = weight(u[None, :])[0] / dist ** 2
+        tau = t + dist
+        want = 0.5 / np.pi * (to_l[1] / dist) * val * np.exp(-med.sigma_t * tau)
+        np.testing.assert_allclose(got, want, rtol=2e-5)
+        assert got.max() > 0
+
+
+def _two_light_scene(which=("point", "spot"), res=8):
+    from conftest import floor_dict, sphere_dict
+    d = {"type": "scene", "camera": _fog_camera(res, res),
+         "floor": floor_dict(half=6.0, y=0.0), "ball": sphere_dict((0.3, 1.2, 0.5), 0.4)}
+    if "point" in which:
+        d["lamp"] = {"type": "point", "position": [-1.2, 2.6, 0.8],
+                     "intensity": {"type": "rgb", "value": [20.0, 15.0, 10.0]}}
+    if "spot" in which:
+        d["gobo"] = {"type": "spot", "cutoff_angle": 35.0, "beam_width": 25.0,
+                     "texture": {"type": "checkerboard",
+                                 "to_uv": mi.ScalarTransform3f().scale([4.0, 4.0])},
+                     "to_world": T4().look_at(origin=[1.5, 3.0, 0.5], target=[0.0, 0.0, 0.5],
+                                              up=[0, 0, 1]),
+                     "intensity": {"type": "rgb", "value": [40.0, 40.0, 40.0]}}
+    if "projector" in which:
+        d["slide"] = {"type": "projector", "fov": 45.0, "scale": 3.0,
+                      "irradiance": {"type": "bitmap", "bitmap": _asymmetric_bitmap(6, 9),
+                                     "raw": True, "filter_type": "nearest"},
+                      "to_world": T4().look_at(origin=[-1.0, 3.2, -0.5], target=[0.3, 0.0, 0.8],
+                                               up=[0, 0, 1])}
+    return load_setup(d)
+
+
+def test_two_lights_are_the_sum_of_each_alone():
+    both = render_oracle(_two_light_scene(), steps=256, subpixels=2)
+    a = render_oracle(_two_light_scene(("point",)), steps=256, subpixels=2)
+    b = render_oracle(_two_light_scene(("spot",)), steps=256, subpixels=2)
+    for term in ("inscatter", "surface", "full"):
+        x, y = getattr(a, term).astype(np.float64), getattr(b, term).astype(np.float64)
+        assert x.max() > 0 and y.max() > 0
+        np.testing.assert_allclose(getattr(both, term), x + y, rtol=1e-5,
+                                   atol=1e-7 * float((x + y).max()))
+    assert [lt.kind for lt in scene_lights(_two_light_scene().scene)] == ["point", "spot"]
+
+
+@pytest.mark.parametrize("emitter,cls", [
+    ({"type": "directional", "direction": [0, -1, 0]}, "DirectionalEmitter"),
+    ({"type": "constant"}, "ConstantBackgroundEmitter"),
+    (None, "AreaLight"),
+])
+def test_unsupported_emitter_is_an_error(emitter, cls):
+    d = simple_scene(res=4, light="point")
+    if emitter is None:
+        d["box"]["emitter"] = {"type": "area", "radiance": {"type": "rgb", "value": [1, 1, 1]}}
+    else:
+        d["sun"] = emitter
+    with pytest.raises(OracleSceneError, match=cls) as exc:
+        load_setup(d)
+    assert isinstance(exc.value, ValueError)
+    if emitter is not None:
+        assert "'sun'" in str(exc.value)
+    # the same from a scene loaded elsewhere: the oracle reads the emitters itself
+    scene = mi.load_dict(d, optimize=False)
+    with pytest.raises(ValueError, match=cls):
+        scene_lights(scene)
+
+
+def test_light_core_covers_every_light():
+    """Two point lights in view: the core mask is the union of the two cores."""
+    def setup_with(*positions):
+        d = simple_scene(res=64, light="point", light_in_view=True)
+        del d["light"]
+        for k, p in enumerate(positions):
+            d[f"lamp{k}"] = {"type": "point", "position": list(p),
+                             "intensity": {"type": "rgb", "value": [5, 5, 5]}}
+        return load_setup(d)
+    p0, p1 = (-0.8, 1.6, 1.0), (0.9, 0.2, 1.0)
+    m0 = light_core_mask(setup_with(p0))
+    m1 = light_core_mask(setup_with(p1))
+    both = light_core_mask(setup_with(p0, p1))
+    assert 40 <= m0.sum() <= 60 and 40 <= m1.sum() <= 60 and not np.any(m0 & m1)
+    np.testing.assert_array_equal(both, m0 | m1)
+    assert np.all(np.isinf(pixel_beta(load_setup({"type": "scene", "camera": _fog_camera()}))))
+
+
+@pytest.mark.parametrize("which", [("point", "spot"), ("projector",)])
+def test_textured_lights_agree_with_volpath(which):
+    """24x24: a point light plus a checkerboard spot, and a projector with a nearest-filtered
+    bitmap (hard texel edges): antialiased oracle vs volpath (2048 spp, 32 chunks)."""
+    setup = _two_light_scene(which, res=24)
+    mean, var = _volpath(setup, 2048, 32)
+    img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
+    core = light_core_mask(setup)
+    r = compare(mean, var, img.full, core)
+    assert r["elements_tested"] > 300, r
+    assert r["ztest_pass_rate"] >= 0.98, r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r
+
+
+def test_texture_orientation_of_spot_and_projector():
+    """Which texel lands where (DESIGN §7 asks which image row v = 0 is): a bitmap's uv (0, 0)
+    is its first row and column (the top-left pixel of the image file). With Mitsuba's look_at
+    frame (local +x = left, +y = up, seen from behind the light looking along its axis), a
+    projector throws the image upright (top-left texel to the upper left); a spot's uv runs the
+    other way on both axes, so its texture lands rotated by 180 degrees (top-left texel to the
+    lower right)."""
+    img = np.full((4, 4, 3), 0.1, np.float32)
+    img[0, 0] = (1.0, 0.0, 0.0)                      # top-left texel of the image: red
+    tex = {"type": "bitmap", "bitmap": mi.Bitmap(img), "raw": True, "filter_type": "nearest"}
+    np.testing.assert_allclose(_texture_eval(mi.load_dict(tex), [0.1], [0.1])[0], (1, 0, 0))
+    frame = T4().look_at(origin=[0, 0, 0], target=[0, 0, 1], up=[0, 1, 0])
+    left = np.array(frame.matrix)[:3, 0]             # local +x in world space
+    assert np.allclose(left, (1, 0, 0)) or np.allclose(left, (-1, 0, 0))
+    scene = mi.load_dict({"type": "scene",
+                          "spot": {"type": "spot", "cutoff_angle": 45.0, "beam_width": 44.0,
+                                   "texture": tex, "to_world": frame},
+                          "proj": {"type": "projector", "fov": 90.0, "irradiance": tex,
+                                   "to_world": frame}})
+    spot, proj = scene_lights(scene)
+    up_left = np.array([0.0, 0.0, 1.0]) + 0.7 * left + 0.7 * np.array([0, 1, 0])
+    down_right = np.array([0.0, 0.0, 1.0]) - 0.7 * left - 0.7 * np.array([0, 1, 0])
+
+    def colour(light, p):
+        _, spec = emitted(light, mi.Point3f(*map(float, p)))
+        c = np.array(spec, dtype=np.float64).ravel()
+        return c / c.max()
+    np.testing.assert_allclose(colour(proj, up_left), (1, 0, 0), atol=1e-6)
+    np.testing.assert_allclose(colour(proj, down_right), (1, 1, 1), atol=1e-6)
+    np.testing.assert_allclose(colour(spot, down_right), (1, 0, 0), atol=1e-6)
+    np.testing.assert_allclose(colour(spot, up_left), (1, 1, 1), atol=1e-6)
+
+
+# --- fog bounded by a null shape ---------------------------------------------------------------
+
+BOX_LO, BOX_HI = np.array([-2.0, 0.2, -2.0]), np.array([2.0, 2.2, 2.0])
+
+
+def _fog_box_scene(res=4, sigma_t=0.4, light=(0.3, 0.9, 0.2), camera=(0.5, 1.2, -7.0),
+                   sensor_medium=False, shapes=True):
+    """A fog box (null cube, interior medium) above a floor; camera outside by default."""
+    from conftest import camera_dict, floor_dict, sphere_dict
+    cam = camera_dict(camera, (0, 0.8, 0), width=res, height=res, medium=False)
+    if sensor_medium:
+        cam["medium"] = {"type": "ref", "id": "fog"}
+    c, h = (BOX_LO + BOX_HI) / 2, (BOX_HI - BOX_LO) / 2
+    d = {"type": "scene", "camera": cam,
+         "fog": {"type": "homogeneous", "id": "fog", "sigma_t": sigma_t, "albedo": 0.8,
+                 "phase": {"type": "hg", "g": 0.3}},
+         "box": {"type": "cube", "to_world": T4().translate(c.tolist()).scale(h.tolist()),
+                 "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+         "lamp": {"type": "point", "position": list(light),
+                  "intensity": {"type": "rgb", "value": [10.0, 10.0, 10.0]}}}
+    if shapes:
+        d["floor"] = floor_dict(half=5, y=0.0)
+        d["ball"] = sphere_dict((0.6, 0.9, 0.5), 0.25)
+    return d
+
+
+def _slab(o, d, lo, hi):
+    """Entry and exit distances of the rays o + t d (d (n, 3)) through the box [lo, hi]."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a, b = (lo - o) / d, (hi - o) / d
+    t0 = np.max(np.minimum(a, b), axis=-1)
+    t1 = np.min(np.maximum(a, b), axis=-1)
+    return np.maximum(t0, 0.0), np.maximum(t1, np.maximum(t0, 0.0))
+
+
+@pytest.mark.parametrize("light", [(0.3, 0.9, 0.2), (3.2, 1.5, 0.4)])
+def test_bounded_fog_matches_brute_force(light):
+    """Camera outside a fog box, a light inside it or outside it; single rays without
+    occluders: the oracle == a numpy quadrature in t over the inside part of the ray only,
+    ``sigma_s I rho / d^2 exp(-sigma_t ((t - t_in) + inside part of x -> L))``."""
+    setup = load_setup(_fog_box_scene(light=light, shapes=False))
+    med = setup.medium
+    assert med is None                                   # the sensor sees vacuum
+    from validation.oracle import fog_bounds
+    fb = fog_bounds(setup.scene)
+    assert fb.shape_id == "box" and not fb.camera_inside
+    sig_t, sig_s, g = 0.4, 0.4 * 0.8, 0.3
+    L = np.array(light)
+    rays = [((-5.0, 0.6, 0.1), (1.0, 0.05, 0.02)), ((0.5, 1.2, -7.0), (0.02, -0.03, 1.0)),
+            ((1.0, 3.5, -4.0), (-0.1, -0.35, 1.0))]
+    for o, d in rays:
+        o, d = np.array(o), np.array(d) / np.linalg.norm(d)
+        got, _ = _one_ray(setup, o, d, 50.0, steps=8192)
+        t_in, t_out = _slab(o, d, BOX_LO, BOX_HI)
+        assert t_out > t_in + 1.0
+        xg, wg = np.polynomial.legendre.leggauss(64)
+        edges = np.linspace(t_in, t_out, 2001)
+        half, mid = 0.5 * (edges[1:] - edges[:-1])[:, None], 0.5 * (edges[1:] + edges[:-1])[:, None]
+        t, w = (half * xg + mid).ravel(), (half * wg).ravel()
+        x = o + t[:, None] * d
+        v = L - x
+        dist = np.linalg.norm(v, axis=1)
+        a, b = _slab(x, v / dist[:, None], BOX_LO, BOX_HI)
+        inside_l = np.minimum(b, dist) - np.minimum(a, dist)
+        f = hg_phase((v @ d) / dist, g) / dist ** 2 * np.exp(-sig_t * ((t - t_in) + inside_l))
+        want = sig_s * 10.0 * np.sum(w * f)
+        np.testing.assert_allclose(got, want, rtol=1e-4)
+        assert want > 0
+
+
+def test_bounded_fog_that_holds_everything_is_the_unbounded_fog():
+    """Camera, light and shapes inside the fog box (the sensor references its medium) and
+    every camera ray ends on the floor inside it: the same images as the fog filling all space
+    (sensor medium, no box)."""
+    d = _fog_box_scene(res=8, camera=(0.5, 1.8, -1.0), sensor_medium=True)
+    d["camera"]["fov"] = 20.0
+    d["camera"]["to_world"] = T4().look_at(origin=[0.5, 1.8, -1.0], target=[0.2, 0.3, 0.4],
+                                           up=[0, 1, 0])
+    d["ball"]["center"] = [0.3, 1.0, 0.8]
+    d["floor"]["to_world"] = T4().translate([0.0, 0.3, 0.0]).rotate([1, 0, 0], -90).scale(1.9)
+    bounded = render_oracle(load_setup(d), steps=256)
+    assert np.all(bounded.surface > 0)                  # every ray ends on the floor or ball
+    free = dict(d)
+    del free["box"]
+    free["camera"] = dict(d["camera"], medium={"type": "ref", "id": "fog"})
+    unbounded = render_oracle(load_setup(free), steps=256)
+    for term in ("inscatter", "surface"):
+        ref = getattr(unbounded, term)
+        assert ref.max() > 0
+        np.testing.assert_allclose(getattr(bounded, term), ref, rtol=2e-5,
+                                   atol=1e-6 * float(ref.max()))
+
+
+def test_bounded_fog_errors():
+    d = _fog_box_scene()
+    d["box2"] = dict(d["box"], to_world=T4().translate([6.0, 1.0, 0.0]))
+    with pytest.raises(OracleSceneError, match="2 fog boundaries"):
+        load_setup(d)
+    d = _fog_box_scene()
+    d["ball"]["interior"] = {"type": "ref", "id": "fog"}
+    with pytest.raises(OracleSceneError, match="'ball' has a medium"):
+        load_setup(d)
+    with pytest.raises(OracleSceneError, match="inside the fog boundary 'box'"):
+        load_setup(_fog_box_scene(camera=(0.5, 1.2, -1.5)))        # inside, no sensor medium
+    with pytest.raises(OracleSceneError, match="outside the fog boundary 'box'"):
+        load_setup(_fog_box_scene(sensor_medium=True))              # outside, sensor medium
+
+
+def test_bounded_fog_agrees_with_volpath():
+    """24x24, camera outside the fog box, light inside, a sphere and a floor (outside the
+    box, lit through its walls): antialiased oracle vs volpath (2048 spp, 32 chunks)."""
+    setup = load_setup(_fog_box_scene(res=24))
+    mean, var = _volpath(setup, 2048, 32)
+    img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
+    assert img.inscatter.max() > 0
+    r = compare(mean, var, img.full, light_core_mask(setup))
+    assert r["elements_tested"] > 1000, r
+    assert r["ztest_pass_rate"] >= 0.98, r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r
+
+
+def test_cli_compare_to(tmp_path, capsys):
+    from validation.oracle import image_difference, main
+    scene = str(SCENE_DIR / "shafts_point.xml")
+    assert main([scene, "--out", str(tmp_path / "a"), "--res", "8", "--steps", "64",
+                 "--quiet"]) == 0
+    assert main([scene, "--out", str(tmp_path / "b"), "--res", "8", "--steps", "64",
+                 "--quiet", "--compare-to", str(tmp_path / "a")]) == 0
+    out = capsys.readouterr().out
+    assert "shafts_point full vs" in out and "max_rel 0," in out
+    d = image_difference(np.array([1.0, 2.0, 0.0]), np.array([1.1, 2.0, 0.5]))
+    assert d["max_rel"] == pytest.approx(0.1) and d["zero_mismatch"] == 1
+    assert d["max_abs_over_p99"] == pytest.approx(0.5 / np.percentile([1.0, 2.0, 0.0], 99))

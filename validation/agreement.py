@@ -9,11 +9,13 @@ compares the antialiased oracle image (``aa``: box-filter pixel average, see
   elements except two precisely defined sets, both counted in the report:
 
   - the **light core**: pixels whose centre ray passes within ``CORE_RADIUS_PX`` pixel widths
-    of the light, i.e. ``beta < CORE_RADIUS_PX * fov_x / W`` (``beta`` = angle between the
+    of a light, i.e. ``beta < CORE_RADIUS_PX * fov_x / W`` (``beta`` = angle between the
     pixel-centre ray and the direction to the light, ``fov_x / W`` the angular width of a pixel
-    at the image centre). There the in-scatter is singular (``1 / sin beta``), volpath's
-    free-flight distance sampling rarely lands near the light, so the estimator is heavy-tailed
-    and its sample variance is not a usable error bar;
+    at the image centre); with several lights, the union of their cores (``beta`` to the
+    nearest light; positions read from the Mitsuba emitters, ``oracle.scene_lights``). There
+    the in-scatter is singular (``1 / sin beta``), volpath's free-flight distance sampling
+    rarely lands near the light, so the estimator is heavy-tailed and its sample variance is
+    not a usable error bar;
   - **zero-variance elements**: volpath's sample variance is exactly 0 (all chunks equal,
     usually all 0: no sample found light, e.g. outside a spot cone or at a dense medium's
     exp(-30) attenuation); a Z-test cannot judge them. The report gives the oracle's largest
@@ -39,11 +41,10 @@ import mitsuba as mi
 import numpy as np
 
 from epi_scatter.exr import read_exr
-from epi_scatter.scene import load_scene
 from validation import metrics
 from validation.ground_truth import (REFERENCE_ROOT, SCENE_DIR, VARIANTS, load_ground_truth,
                                      oracle_path)
-from validation.oracle import camera_rays
+from validation.oracle import camera_rays, load_setup, scene_lights
 
 CORE_RADIUS_PX = 4.0
 Z = 3.0
@@ -102,6 +103,27 @@ NOTES = (
     "estimate there is the heaviest-tailed of all; the core radius is fixed "
     f"({CORE_RADIUS_PX:g} pixel widths) for every scene, and the failure rate by distance shows "
     "the scenes without the follow-up at the Student-t rate already just outside it.",
+    "- **several lights, textured spot, projector** (two_lights, gobo_spot, projector_slide): "
+    "the oracle sums over every emitter of the Mitsuba scene and takes each light's value "
+    "(falloff, texture, projector mapping) from the emitter's own `sample_direction`, so the "
+    "texture lookup is Mitsuba's; the light core is the union of the lights' cores. "
+    "gobo_spot's per-pixel failures at 2048 spp lie along the cone's silhouette, the floor line "
+    "of the beams and next to the light (see the failure rate by distance), most of them with "
+    "z > 0 (`failed_positive_fraction` in the JSON), where volpath sees few events per pixel: "
+    "the skewed chunk means of dense and thin_haze again; the block test passes and the bias "
+    "is zero within its noise. Follow-up: 16x the samples (32768 spp) over the whole frame "
+    "(rendered as the crop (0, 0, 256), so that it keeps its own file names). "
+    "projector_slide's large `zero-var max` is a pixel on the frustum's upper edge next to the "
+    "projector where none of volpath's 2048 samples scattered.",
+    "- **fog_box_inside** (the fog bounded by a null cube, camera outside, light inside): the "
+    "oracle integrates the in-scatter over the inside part of each camera ray and attenuates "
+    "every path over its inside parts only (`oracle.fog_bounds`); the zero-variance elements "
+    "are the pixels whose rays miss the box and the lit surfaces (black in both). Its "
+    "outside-core bias is about 2 sigma below zero in both variants (see the table; the two "
+    "are correlated, the in-scatter dominates both); among 26 rows a deviation of that size is "
+    "not unusual, and it was not investigated further. The "
+    "boundary alone, at sigma_t -> 0, changes nothing in volpath "
+    "(`tests/test_ground_truth.py::test_null_fog_boundary_alone_changes_nothing`).",
     "- **zero-variance elements** (spot_window, thin_haze, a few in dense) are mostly pixels "
     "outside the spot cone, black in volpath and in the oracle; the large `zero-var max` "
     "values of thin_haze are pixels next to the light with no volpath event at 2048 spp, "
@@ -112,17 +134,22 @@ REPORT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 
 
 def pixel_beta(setup) -> np.ndarray:
-    """Angle (radians) between each pixel-centre camera ray and the direction to the light."""
+    """Angle (radians) between each pixel-centre camera ray and the direction to the nearest
+    light (every point-like emitter of ``setup.scene``, see ``oracle.scene_lights``); +inf
+    everywhere for a scene without emitters."""
     W, H = setup.camera.width, setup.camera.height
     n = W * H
     ray = camera_rays(setup, np.arange(n), np.full(n, 0.5), np.full(n, 0.5))
     o = np.array(ray.o, dtype=np.float64).reshape(3, -1).T
     d = np.array(ray.d, dtype=np.float64).reshape(3, -1).T
-    to_l = setup.light.position[None, :] - o
-    cos_b = np.sum(d * to_l, 1) / (np.linalg.norm(d, axis=1) * np.linalg.norm(to_l, axis=1))
-    sin_b = np.linalg.norm(np.cross(d, to_l), axis=1) / (np.linalg.norm(d, axis=1)
-                                                        * np.linalg.norm(to_l, axis=1))
-    return np.arctan2(sin_b, cos_b).reshape(H, W)
+    d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    beta = np.full(n, np.inf)
+    for light in scene_lights(setup.scene):
+        to_l = light.position[None, :] - o
+        to_l = to_l / np.linalg.norm(to_l, axis=1, keepdims=True)
+        b = np.arctan2(np.linalg.norm(np.cross(d, to_l), axis=1), np.sum(d * to_l, 1))
+        beta = np.minimum(beta, b)
+    return beta.reshape(H, W)
 
 
 def beta_in_pixels(setup) -> np.ndarray:
@@ -170,6 +197,8 @@ def compare(ref_mean, ref_var, test, core, beta_px=None, block=BLOCK) -> dict:
         "ztest_pass_rate": rate,
         "elements_tested": tested,
         "elements_failed": int(np.count_nonzero(np.abs(zt) > Z)),
+        "failed_positive_fraction": (float(np.mean(zt[np.abs(zt) > Z] > 0))
+                                     if np.any(np.abs(zt) > Z) else None),
         "core_pixels": int(np.count_nonzero(core)),
         "zero_variance_elements": int(np.count_nonzero(zero_var)),
         "zero_variance_max_test_over_scale": (float(np.max(np.abs(test[zero_var])) / scale)
@@ -220,7 +249,7 @@ def scene_agreement(stem, root=REFERENCE_ROOT, scene_dir=SCENE_DIR,
     with open(os.path.join(out_dir, stem + ".json")) as f:
         index = json.load(f)
     res = index["resolution"][0]
-    setup = load_scene(os.path.join(scene_dir, stem + ".xml"), res=res)
+    setup = load_setup(os.path.join(scene_dir, stem + ".xml"), res=res)
     beta_px = beta_in_pixels(setup)
     core = beta_px < radius_px
     result = {"scene": stem, "resolution": index["resolution"],

@@ -2,8 +2,9 @@
 
 The integrator is built here, whatever the scene file says: ``volpath`` with ``max_depth = 2``
 (attenuated direct surface light + single scattering, nothing else). The scene is loaded by
-``epi_scatter.scene.load_scene`` (``optimize=False``); its film must use the ``box`` filter and
-its sensor the fog medium (both checked).
+``validation.oracle.load_setup`` (``optimize=False``; independent of the renderer's scene
+extraction: any number of point, spot and projector emitters); its film must use the ``box``
+filter and its sensor the fog medium (both checked).
 
 The ``spp`` samples per pixel are rendered in ``chunks`` independent renders of ``spp / chunks``
 samples, chunk ``k`` with ``seed = k``. Per pixel the float64 sum and sum of squares of the
@@ -54,7 +55,7 @@ import mitsuba as mi
 import numpy as np
 
 from epi_scatter.exr import read_exr, write_exr
-from epi_scatter.scene import SceneError, load_scene
+from validation.oracle import OracleSceneError, load_setup
 
 VARIANTS = ("full", "inscatter")
 INTEGRATORS = ("volpath", "volpathmis")
@@ -72,9 +73,14 @@ REFERENCE_CHUNKS = 32
 #: dense, thin_haze: too few volpath events per pixel (binary transmittance at sigma_t d ~ 6;
 #:   ~1 % of the camera rays scatter at all): 32x the samples in the central 64x64 window
 #:   (thin_haze: and in the 64x64 window around the light, which is on screen).
+#: gobo_spot: the per-pixel failures sit along the cone's silhouette, the floor line of the
+#:   beams and next to the light (few volpath events per pixel, skewed chunk means, mean z > 0
+#:   there): 16x the samples over the whole frame (as the crop (0, 0, 256): a render with
+#:   the same integrator and no crop would take the reference's file names).
 REFERENCE_DIAGNOSTICS = {
     "chromatic_back": {"volpathmis": ("volpathmis", 2048, None)},
     "dense": {"crop32x": ("volpath", 65536, (96, 96, 64))},
+    "gobo_spot": {"frame16x": ("volpath", 32768, (0, 0, 256))},
     "thin_haze": {"crop32x": ("volpath", 65536, (96, 96, 64)),
                   "light32x": ("volpath", 65536, (95, 0, 64))},   # the window around the light
 }
@@ -104,7 +110,8 @@ def volpath_integrator(kind: str = "volpath"):
 def blacken_surfaces(scene: mi.Scene) -> int:
     """Set every BSDF reflectance of ``scene`` to 0 (in place); return how many were set.
 
-    Raises ``GroundTruthError`` for a BSDF with a texture or without a constant reflectance.
+    Raises ``GroundTruthError`` for a BSDF with a texture or without a constant reflectance
+    (a ``null`` BSDF, the boundary of a bounded fog, has no surface and is left as it is).
     """
     params = mi.traverse(scene)
     keys = [k for k in params.keys() if k.endswith("reflectance.value")]
@@ -114,7 +121,7 @@ def blacken_surfaces(scene: mi.Scene) -> int:
                                f"parameters: {', '.join(textured)}")
     for shape in scene.shapes():
         bsdf = shape.bsdf()
-        if bsdf is None:
+        if bsdf is None or bsdf.class_name() == "Null":    # a fog boundary: no surface
             continue
         bp = mi.traverse(bsdf)
         if not any(k.endswith("reflectance.value") for k in bp.keys()):
@@ -128,15 +135,18 @@ def blacken_surfaces(scene: mi.Scene) -> int:
 
 
 def check_setup(setup) -> None:
-    """The scene must have the box filter and a sensor medium (else volpath sees vacuum)."""
+    """The scene must have the box filter and a sensor medium (else volpath sees vacuum), or a
+    fog bounded by a null shape (``validation.oracle.fog_bounds``)."""
     sensor = setup.scene.sensors()[0]
     rf = sensor.film().rfilter().class_name()
     if rf != "BoxFilter":
         raise GroundTruthError(f"{setup.source}: the film's reconstruction filter is {rf}; "
                                "pixel-to-pixel comparison needs <rfilter type=\"box\"/>")
-    if setup.medium is None:
+    from validation.oracle import fog_bounds
+    if setup.medium is None and fog_bounds(setup.scene, setup.source) is None:
         raise GroundTruthError(f"{setup.source}: the sensor has no medium (camera rays would see "
-                               "vacuum); set <ref id=\"fog\" name=\"medium\"/> in the sensor")
+                               "vacuum) and no null shape bounds a fog; set <ref id=\"fog\" "
+                               "name=\"medium\"/> in the sensor")
 
 
 def file_sha256(path) -> str:
@@ -201,8 +211,8 @@ def validate_request(scene_path, spp, chunks, variant, res, integrator="volpath"
     if not (isinstance(spp, int) and spp >= chunks and spp % chunks == 0):
         raise GroundTruthError(f"spp must be a positive multiple of chunks ({chunks}), got {spp!r}")
     try:
-        setup = load_scene(scene_path, res=res)
-    except SceneError as exc:
+        setup = load_setup(scene_path, res=res)
+    except OracleSceneError as exc:
         raise GroundTruthError(str(exc)) from exc
     w, h = setup.camera.width, setup.camera.height
     if (w, h) != (res, res):
@@ -410,7 +420,7 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
                     and all(os.path.isfile(f) for f in files)):
                 oracles[kind] = old
                 continue
-            setup = load_scene(path, res=res)
+            setup = load_setup(path, res=res)
             img = render_oracle(setup, progress=progress, **kw)
             for term, f in zip(VARIANTS, files):
                 write_exr(f, img.full if term == "full" else img.inscatter, stem=stem,
