@@ -134,6 +134,9 @@ TIMINGS = ("depth", "epipolar", "rectify", "minmax", "lowrank", "radiance", "tot
 
 @pytest.mark.parametrize("stem", SCENE_STEMS)
 def test_render_every_scene(small_setup, stem):
+    """Every bundled scene: finite non-negative images, image = surface + in-scatter (the sum
+    of the lights' parts), and each light's stages (per colour channel for a coloured
+    texture: ``"<r|g|b>/<name>"``), their shapes and timings."""
     setup = small_setup(stem, 24)
     r = render(setup, Settings(gamma_samples=256))
     for img in (r.image, r.inscatter, r.surface):
@@ -141,22 +144,34 @@ def test_render_every_scene(small_setup, stem):
         assert np.all(np.isfinite(img)) and np.all(img >= 0)
     np.testing.assert_allclose(r.image, r.surface + r.inscatter, rtol=1e-6)
     assert r.inscatter.max() > 0
+    assert list(r.lights) == [lt.id for lt in setup.lights]
+    np.testing.assert_allclose(r.inscatter, sum(lr.inscatter for lr in r.lights.values()),
+                               rtol=1e-5, atol=1e-7)
+    assert r.stages["depth"].shape == r.stages["surface"].shape[:2] == (24, 24)
     # open_fog has no shape: no occluder, so no rectified map and no trees (issue 7 skip)
     tree_free = {"rectified", "minmax_min", "minmax_max"} if stem == "open_fog" else set()
-    assert ("minmax" in r.skipped) == bool(tree_free)
-    missing = [k for k in STAGES if k not in r.stages and k not in tree_free]
-    assert not missing, missing
-    for k in PER_RAY:
-        assert r.stages[k].shape[:2] == (24, 24), k
-    S = r.stages["alphas"].shape[0]
-    if not tree_free:
-        n = r.stages["rectified"].shape[1]       # fewer when no visible point needs them all
-        assert r.stages["rectified"].shape == (S, n) and n <= 256 and n & (n - 1) == 0
-        assert r.stages["minmax_min"].shape == (S, 2 * n)
-    assert not np.any(r.stages["unfinished"])
-    assert (setup.light.kind == "spot") == ("spot_weight" in r.stages)
-    assert all(k in r.timings and r.timings[k] >= 0 for k in TIMINGS if k not in r.skipped)
-    assert r.timings["total"] >= r.timings["radiance"]
+    for light, lr in zip(setup.lights, r.lights.values()):
+        assert lr.kind == light.kind
+        passes = sorted({k.split("/")[0] + "/" if k[1:2] == "/" else "" for k in lr.stages})
+        assert passes == ([""] if len(light.passes()) == 1 else ["b/", "g/", "r/"]), passes
+        for pre in passes:
+            st = {k[len(pre):]: lr.stages[k] for k in lr.stages if k.startswith(pre)}
+            assert ("minmax" in lr.skipped or pre + "minmax" in lr.skipped) == bool(tree_free)
+            missing = [k for k in STAGES if k not in st and k not in tree_free
+                       and k not in ("depth", "surface")]       # the camera pass's
+            assert not missing, missing
+            for k in PER_RAY[2:]:
+                assert st[k].shape[:2] == (24, 24), k
+            S = st["alphas"].shape[0]
+            if not tree_free:
+                n = st["rectified"].shape[1]     # fewer when no visible point needs them all
+                assert st["rectified"].shape == (S, n) and n <= 256 and n & (n - 1) == 0
+                assert st["minmax_min"].shape == (S, 2 * n)
+            assert not np.any(st["unfinished"])
+            assert light.weighted == ("spot_weight" in st)
+        assert all(k in lr.timings and lr.timings[k] >= 0 for k in TIMINGS[1:-1]
+                   if k not in lr.skipped), lr.timings
+    assert r.timings["total"] >= r.timings["depth"]
     assert r.settings["gamma_samples"] == 256
 
 
