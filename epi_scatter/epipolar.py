@@ -1,4 +1,4 @@
-"""Epipolar geometry shared by all stages (DESIGN.md §1).
+"""Epipolar geometry shared by all stages (docs/design.md §1).
 
 ``C`` camera, ``L`` light, ``D = |L - C|``, axis ``a = (L - C) / D``, frame ``(a, e1, e2)``.
 View direction ``w``: ``beta = acos(w.a)`` in [0, pi], slice angle ``alpha = atan2(w.e2, w.e1)``.
@@ -53,7 +53,7 @@ def view_angles(frame: Frame, w: mi.Vector3f):
 
     ``beta = 2 atan2(|w - a|, |w + a|)`` (Kahan's angle between unit vectors: float32-accurate
     near 0 and pi, where ``acos(w.a)`` loses half its digits, 3e-4 rad at beta = 0), at most
-    ``pi - BETA_GAP`` (the 0/0 limit of DESIGN §2 is taken there). ``alpha`` comes from the
+    ``pi - BETA_GAP`` (the 0/0 limit of docs/design.md §2 is taken there). ``alpha`` comes from the
     part of ``w`` across the axis, read from ``w -+ a`` (the shorter: no cancellation near the
     axis).
     """

@@ -1,4 +1,4 @@
-"""Step 4: low-rank (SVD) tables of the visibility-free scattering kernel (DESIGN.md §2).
+"""Step 4: low-rank (SVD) tables of the visibility-free scattering kernel (docs/design.md §2).
 
 Kernel, with ``u = gamma / (pi - beta)`` in [0, 1] (the normalised coordinate that makes the
 triangular domain ``gamma < pi - beta`` a square; the naive (beta, gamma) domain is not low rank):

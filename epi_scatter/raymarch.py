@@ -5,7 +5,7 @@ surface (or far clip), each looking visibility up in the light's shadow map (nea
 ``shadow_map.ShadowMap.lookup``) and evaluating the single-scattering integrand exactly:
 
 * ``"equiangular"``: uniform in the angle gamma at the light (equiangular sampling):
-  ``L_in = sigma_s I / (D sin beta) * sum_j k(beta, gamma_j) V_j w_j dgamma`` (DESIGN.md §2);
+  ``L_in = sigma_s I / (D sin beta) * sum_j k(beta, gamma_j) V_j w_j dgamma`` (docs/design.md §2);
 * ``"uniform"``: uniform in t: ``L_in = sum_j sigma_s I rho exp(-sigma_t (t + d)) / d^2 V_j w_j dt``
   (sky rays are marched to where the transmittance falls below 1e-4, or the far clip).
 

@@ -1,4 +1,4 @@
-"""Step 2: epipolar rectification of the shadow map into ``B[slice, gamma]`` (DESIGN.md §1).
+"""Step 2: epipolar rectification of the shadow map into ``B[slice, gamma]`` (docs/design.md §1).
 
 For the light ray (alpha_i, gamma_j), gamma_j = (j + 0.5) * dgamma, whose first hit lies at
 distance r from L: ``B = atan2(r sin(gamma), D - r cos(gamma))``, the view angle under which the

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Make sure a Dr.Jit-usable LLVM (Debian's libllvm19) is on the machine.
-# Dr.Jit 1.5 aborts with Debian 12's LLVM 15 and refuses LLVM 14 (shared/DESIGN.md §5).
+# Dr.Jit 1.5 aborts with Debian 12's LLVM 15 and refuses LLVM 14 (docs/design.md §7).
 set -euo pipefail
 if ls /usr/lib/*/libLLVM.so.19* /usr/lib/*/libLLVM-19.so >/dev/null 2>&1; then exit 0; fi
 if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null; then

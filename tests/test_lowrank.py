@@ -1,4 +1,4 @@
-"""epi_scatter.lowrank: the kernel against the geometry of DESIGN §1, the SVD tables' interval
+"""epi_scatter.lowrank: the kernel against the geometry of docs/design.md §1, the SVD tables' interval
 integrals against a fine numpy quadrature of the same kernel, channels and validation."""
 import math
 

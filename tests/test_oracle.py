@@ -63,7 +63,7 @@ def test_shadow_epsilon_is_mitsubas():
 # --- closed forms and brute force ---------------------------------------------------------------
 
 def test_sigma_t_zero_closed_form():
-    """sigma_t = 0: L_in = sigma_s I gamma_max / (4 pi D sin beta) (DESIGN §2), exactly."""
+    """sigma_t = 0: L_in = sigma_s I gamma_max / (4 pi D sin beta) (docs/design.md §2), exactly."""
     setup = _no_occluder(res=8, light="point", g=0.0, light_in_view=True, near_clip=1e-6,
                          far_clip=1e7)
     sig_s = np.array([0.1, 0.2, 0.3])

@@ -106,7 +106,7 @@ def _light_near_camera(offset, res=8):
 
 @pytest.mark.parametrize("offset,tol", [(1e-3, 0.025), (0.05, 1e-4)])
 def test_light_close_to_the_camera(offset, tol):
-    """D -> 0 (DESIGN §2 singular places): measured ratio to the quadrature 0.984 .. 0.997 at
+    """D -> 0 (docs/design.md §2 singular places): measured ratio to the quadrature 0.984 .. 0.997 at
     D = 1.4e-3 (the segment starts at u ~ 0.99, the tables' last cells), 1 +- 7e-6 at D = 0.07."""
     setup = _light_near_camera(offset)
     r = render(setup, Settings(slices=64, gamma_samples=256))

@@ -1,4 +1,4 @@
-"""epi_scatter.radiance: ``integrate`` against the closed form at sigma_t = 0 (DESIGN §2) and
+"""epi_scatter.radiance: ``integrate`` against the closed form at sigma_t = 0 (docs/design.md §2) and
 against a brute-force numpy integration of the kernel over the lit leaves of the rectified
 map (the same visibility model: nearest slice, or the linear blend of the two nearest)."""
 import math
@@ -98,7 +98,7 @@ XG, WG = np.polynomial.legendre.leggauss(6)
 
 
 def k_numpy(beta, gamma, sigma_t_D, g):
-    """rho(beta + gamma) exp(-sigma_t D (sin beta + sin gamma) / sin(beta + gamma)) (DESIGN §2)."""
+    """rho(beta + gamma) exp(-sigma_t D (sin beta + sin gamma) / sin(beta + gamma)) (docs/design.md §2)."""
     th = beta + gamma
     rho = (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * np.cos(th)) ** 1.5)
     s = np.sin(th)

@@ -33,7 +33,7 @@ def rays_of(result):
 # Named degenerate cases
 # ------------------------------------------------------------------------------------------
 def test_light_behind_camera_on_the_axis():
-    """The 0/0 limit of DESIGN §2: the light right behind the camera, the centre pixel of an
+    """The 0/0 limit of docs/design.md §2: the light right behind the camera, the centre pixel of an
     odd image looks exactly away from it (beta = pi in float32). Expected: that pixel is the
     finite limit ``sigma_s I rho(pi) / D * Int_0^1 exp(-sigma_t D (1 + u) / (1 - u)) du``
     (the t-quadrature), not 0 (the value before view_angles/sin_beta: float32 pi - beta = 0)

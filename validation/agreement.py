@@ -1,4 +1,4 @@
-"""Statistical agreement of the antialiased oracle with Mitsuba volpath (DESIGN §3).
+"""Statistical agreement of the antialiased oracle with Mitsuba volpath (docs/design.md §5).
 
 For every scene with committed references (``validation/references/<stem>/``, built by
 ``python -m validation.ground_truth --all``) and both variants (``full``, ``inscatter``) this
@@ -64,7 +64,7 @@ NOTES = (
     "`sigma_t d * 8.9e-4` (0.25 % in the red channel of chromatic_back; on one ray with "
     "sigma_t = 2 at distance 1 from a point light -0.26 %, z = -7.5). The oracle follows "
     "Mitsuba by default (`render_oracle(shadow_epsilon=None)`, recorded in the reference "
-    "metadata); `shadow_epsilon=0` gives the physical integral of DESIGN §2. Everything else "
+    "metadata); `shadow_epsilon=0` gives the physical integral of docs/design.md §2. Everything else "
     "(HG sign, spot falloff linear in the angle, near/far clip, pixel mapping, box filter) "
     "agreed as implemented.",
     "- **Oracle bug found on the way: edges between the sub-samples.** In thin_haze's window "

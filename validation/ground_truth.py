@@ -1,4 +1,4 @@
-"""Mitsuba volpath ground truth with a per-pixel variance of the mean (DESIGN §3).
+"""Mitsuba volpath ground truth with a per-pixel variance of the mean (docs/design.md §5).
 
 The integrator is built here, whatever the scene file says: ``volpath`` with ``max_depth = 2``
 (attenuated direct surface light + single scattering, nothing else). The scene is loaded by

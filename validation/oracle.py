@@ -1,9 +1,9 @@
-"""Deterministic single-scattering oracle: the noise-free per-pixel reference (DESIGN §3).
+"""Deterministic single-scattering oracle: the noise-free per-pixel reference (docs/design.md §5).
 
 For every camera ray (Mitsuba's own sensor rays, so the near/far clip and the pixel mapping are
 exactly those of volpath) the oracle computes
 
-* the **in-scatter** by quadrature in the angle ``gamma`` at the light (DESIGN §1-§2) -- the
+* the **in-scatter** by quadrature in the angle ``gamma`` at the light (docs/design.md §1-§2) -- the
   change of variable ``t -> gamma`` *is* equiangular sampling, so the integrand is smooth and
   bounded -- with ``steps`` midpoints over ``[0, gamma_max]``::
 
@@ -35,7 +35,7 @@ red channel of ``chromatic_back``, where the physical oracle was found darker th
 that amount; on a single ray with sigma_t = 2 at distance 1 from a point light: -0.26 %,
 z = -7.5, with 67 M samples; +0.01 %, z = 0.5, with the epsilon and 268 M other samples). The
 oracle follows Mitsuba by default (``shadow_epsilon=None``); ``shadow_epsilon=0`` gives the
-physical integral of DESIGN §2. The camera segment ``exp(-sigma_t t)`` is not affected.
+physical integral of docs/design.md §2. The camera segment ``exp(-sigma_t t)`` is not affected.
 
 ``subpixels = n`` averages an ``n x n`` grid of stratified (cell-centre) positions per pixel,
 which integrates the same pixel footprint as volpath with the ``box`` filter; ``n = 1`` is the
