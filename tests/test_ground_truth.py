@@ -210,9 +210,8 @@ def test_crop_and_integrator(scene_file, tmp_path):
 def test_null_fog_boundary_alone_changes_nothing():
     """fog_box_inside (the fog bounded by a null cube) with sigma_t -> 0 (scale 1e-9): volpath
     through the boundary agrees with the exact boundary-free image (the oracle, which then has
-    only the surface term) and with volpath of the same scene without the boundary shape;
-    DESIGN §7 saw a null boundary 1 unit from the walls of a Cornell box change 15 of 705 lit
-    pixels by up to 40 % at sigma_t ~ 0."""
+    only the surface term) and with volpath of the same scene without the boundary shape (a
+    boundary too close to a wall does change volpath's image: docs/design.md §4)."""
     import xml.etree.ElementTree as ET
     from validation.agreement import compare, light_core_mask
     from validation.oracle import load_setup, render_oracle

@@ -46,7 +46,7 @@ def _light(setup, i=0):
     beam = np.radians(float(p["beam_width"][0]))
     axis = m[:3, 2] / np.linalg.norm(m[:3, 2])
 
-    def falloff(cos):            # DESIGN §5: linear in the angle from the axis
+    def falloff(cos):            # docs/design.md §3: linear in the angle from the axis
         th = np.arccos(np.clip(cos, -1.0, 1.0))
         return np.clip((cutoff - th) / (cutoff - beam), 0.0, 1.0)
     return types.SimpleNamespace(kind="spot", intensity=I, axis=axis, falloff=falloff,
@@ -85,7 +85,7 @@ def test_shadow_epsilon_is_mitsubas():
 # --- closed forms and brute force ---------------------------------------------------------------
 
 def test_sigma_t_zero_closed_form():
-    """sigma_t = 0: L_in = sigma_s I gamma_max / (4 pi D sin beta) (DESIGN §2), exactly."""
+    """sigma_t = 0: L_in = sigma_s I gamma_max / (4 pi D sin beta) (docs/design.md §2), exactly."""
     setup = _no_occluder(res=8, light="point", g=0.0, light_in_view=True, near_clip=1e-6,
                          far_clip=1e7)
     sig_s = np.array([0.1, 0.2, 0.3])
@@ -172,7 +172,7 @@ def test_no_medium_surfaces_only():
 
 def test_mitsuba_spot_value_is_the_linear_falloff():
     """The spot's value the oracle takes from Mitsuba (``emitted``) is ``I / d^2`` times the
-    falloff linear in the angle from the axis (DESIGN §5), 1 inside the beam, 0 outside."""
+    falloff linear in the angle from the axis (docs/design.md §3), 1 inside the beam, 0 outside."""
     setup = _no_occluder(res=6, light="spot", g=0.0, sigma_t=0.3, light_in_view=True)
     lt = _light(setup)
     (ol,) = scene_lights(setup.scene)
@@ -351,13 +351,13 @@ def _texture_eval(tex, u, v):
 
 
 def _spot_uv(local, cutoff):
-    """DESIGN §7: spot uv = 0.5 + 0.5 (x, y) / (z tan(cutoff)) in the light's local frame."""
+    """docs/design.md §3: spot uv = 0.5 + 0.5 (x, y) / (z tan(cutoff)) in the light's local frame."""
     t = np.tan(cutoff)
     return 0.5 + 0.5 * local[:, 0] / (local[:, 2] * t), 0.5 + 0.5 * local[:, 1] / (local[:, 2] * t)
 
 
 def _projector_uv(local, fov_x, aspect):
-    """DESIGN §7: projector u = 0.5 - 0.5 x / (z tan(fov/2)), v = 0.5 - 0.5 aspect y / (...)."""
+    """docs/design.md §3: projector u = 0.5 - 0.5 x / (z tan(fov/2)), v = 0.5 - 0.5 aspect y / (...)."""
     t = np.tan(np.radians(fov_x) / 2)
     return (0.5 - 0.5 * local[:, 0] / (local[:, 2] * t),
             0.5 - 0.5 * aspect * local[:, 1] / (local[:, 2] * t))
@@ -382,7 +382,7 @@ def test_textured_spot_matches_brute_force(texture):
     """A spot with a texture (a bilinear bitmap with no symmetry, or Mitsuba's procedural
     checkerboard) on single rays through its cone: the oracle (Mitsuba's sample_direction
     inside the gamma quadrature) == a numpy quadrature in t whose texture value is the
-    texture's own ``eval`` at the uv of DESIGN §7 -- an independent check of the mapping."""
+    texture's own ``eval`` at the uv of docs/design.md §3 -- an independent check of the mapping."""
     tex = ({"type": "bitmap", "bitmap": _asymmetric_bitmap(), "raw": True} if texture == "bitmap"
            else {"type": "checkerboard",                    # 2 x 2 cells over the cone
                  "color0": {"type": "rgb", "value": [0.9, 0.6, 0.2]},
@@ -429,7 +429,7 @@ def _brute_rgb(o, d, t_max, lt, med, weight):
 def test_projector_matches_brute_force():
     """A textured projector (bitmap of aspect 3:2, no symmetry) on single rays and on a floor:
     the oracle == a numpy twin with the value pi scale E(uv) / (z^2 cos) and the uv of
-    DESIGN §7 (zero outside the frame), E from the bitmap's own ``eval``."""
+    docs/design.md §3 (zero outside the frame), E from the bitmap's own ``eval``."""
     bmp = _asymmetric_bitmap(6, 9)
     tex = {"type": "bitmap", "bitmap": bmp, "raw": True}
     fov, scale = 50.0, 4.0
@@ -567,7 +567,7 @@ def test_textured_lights_agree_with_volpath(which):
 
 
 def test_texture_orientation_of_spot_and_projector():
-    """Which texel lands where (DESIGN §7 asks which image row v = 0 is): a bitmap's uv (0, 0)
+    """Which texel lands where (docs/design.md §3 asks which image row v = 0 is): a bitmap's uv (0, 0)
     is its first row and column (the top-left pixel of the image file). With Mitsuba's look_at
     frame (local +x = left, +y = up, seen from behind the light looking along its axis), a
     projector throws the image upright (top-left texel to the upper left); a spot's uv runs the

@@ -1,11 +1,11 @@
-"""Deterministic single-scattering oracle: the noise-free per-pixel reference (DESIGN §3).
+"""Deterministic single-scattering oracle: the noise-free per-pixel reference (docs/design.md §5).
 
 For every camera ray (Mitsuba's own sensor rays, so the near/far clip and the pixel mapping are
 exactly those of volpath) the oracle computes
 
 * the **in-scatter**, summed over every emitter of the Mitsuba scene (``scene_lights``:
   ``point``, ``spot`` with or without a ``texture``, ``projector``; any other kind is an error),
-  by quadrature in the angle ``gamma`` at that light (DESIGN §1-§2) -- the change of variable
+  by quadrature in the angle ``gamma`` at that light (docs/design.md §1-§2) -- the change of variable
   ``t -> gamma`` *is* equiangular sampling around each light, so the integrand is smooth and
   bounded -- with ``steps`` midpoints over ``[0, gamma_max]``::
 
@@ -17,7 +17,7 @@ exactly those of volpath) the oracle computes
   (``scene.ray_test`` from ``x_j`` to the light) and ``E(x_j)`` is the light's emitted value at
   ``x_j`` as Mitsuba itself computes it (``emitter.sample_direction``: intensity x spot falloff
   x texture / d^2, or the projector's ``pi scale E(uv) / (z^2 cos)``), so ``E d^2`` is the
-  ``I w_spot`` of DESIGN §2 with any texture included, never re-implemented here;
+  ``I w_spot`` of docs/design.md §2 with any texture included, never re-implemented here;
 * the **surface** term of the first hit, per light: ``exp(-sigma_t t_s) * f_r cos * E(x_s) *
   exp(-sigma_t d (1 - eps)) * V`` with ``f_r cos`` from the Mitsuba BSDF and ``E`` from the
   emitter's ``sample_direction`` (exactly what volpath's emitter sampling evaluates).
@@ -40,7 +40,7 @@ red channel of ``chromatic_back``, where the physical oracle was found darker th
 that amount; on a single ray with sigma_t = 2 at distance 1 from a point light: -0.26 %,
 z = -7.5, with 67 M samples; +0.01 %, z = 0.5, with the epsilon and 268 M other samples). The
 oracle follows Mitsuba by default (``shadow_epsilon=None``); ``shadow_epsilon=0`` gives the
-physical integral of DESIGN §2. The camera segment ``exp(-sigma_t t)`` is not affected.
+physical integral of docs/design.md §2. The camera segment ``exp(-sigma_t t)`` is not affected.
 
 ``subpixels = n`` averages an ``n x n`` grid of stratified (cell-centre) positions per pixel,
 which integrates the same pixel footprint as volpath with the ``box`` filter; ``n = 1`` is the
@@ -333,7 +333,7 @@ def emitted(light: OracleLight, p, time=None, wavelengths=None, active=True):
 @dataclass(frozen=True)
 class FogBounds:
     """Fog bounded by a closed convex shape with a ``null`` BSDF and an ``interior``
-    homogeneous medium (DESIGN §7): in-scatter only inside, attenuation only over the inside
+    homogeneous medium (docs/design.md §4): in-scatter only inside, attenuation only over the inside
     part of each path. ``shell``: a scene of that shape alone (entry and exit distances);
     ``occluders``: a scene of every other shape (visibility and first surfaces: a null surface
     stops nothing); ``medium``: its interior medium."""
@@ -542,7 +542,7 @@ def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsi
         vis = ~scene.ray_test(mi.Ray3f(xf, mi.Vector3f(to_l / df), df * (1.0 - SHADOW_SHORTEN),
                                          ray_time, ray_wav))
         # Mitsuba's emitted value at x (falloff, texture, 1/d^2); times d^2: the "I w" of
-        # DESIGN §2, whose 1/d^2 the change of variable t -> gamma has already absorbed
+        # docs/design.md §2, whose 1/d^2 the change of variable t -> gamma has already absorbed
         ds, spec = emitted(light, xf, ray_time, ray_wav, vis)
         d2 = dr.square(F64(ds.dist))
         k = dr.select(vis, hg_phase(cos_b * c_g - sin_b * s_g, g), 0.0)
