@@ -152,3 +152,28 @@ def test_nan_light_position(tmp_path, capsys):
     err = fails(tmp_path, capsys, scene_xml(emitters=POINT.replace('x="1"', 'x="nan"')),
                 "scene.xml")
     assert "position must be finite" in err, err
+
+
+def test_gobo_texture_file_missing(tmp_path, capsys):
+    """A textured spot whose bitmap is not there: Mitsuba's own message names the file."""
+    spot = ('<emitter type="spot"><texture type="bitmap" name="texture">'
+            '<string name="filename" value="missing/gobo.png"/></texture></emitter>')
+    fails(tmp_path, capsys, scene_xml(emitters=spot), "Mitsuba could not load the scene",
+          '"missing/gobo.png": I/O error')
+
+
+BOX = """<shape type="cube" id="{id}"><transform name="to_world"><scale value="{s}"/></transform>
+  <bsdf type="{bsdf}"/><medium type="homogeneous" name="interior"><float name="sigma_t" value="0.5"/>
+  </medium></shape>"""
+
+
+def test_medium_on_a_non_null_shape(tmp_path, capsys):
+    fails(tmp_path, capsys, scene_xml(medium="", emitters=POINT + BOX.format(
+        id="glass", s=0.5, bsdf="dielectric")),
+        "shape 'glass' has a medium and a SmoothDielectric BSDF; only a 'null' BSDF bounds a fog")
+
+
+def test_nested_fog_volumes(tmp_path, capsys):
+    fails(tmp_path, capsys, scene_xml(medium="", emitters=POINT + BOX.format(
+        id="outer", s=2, bsdf="null") + BOX.format(id="inner", s=0.5, bsdf="null")),
+        "shapes 'inner', 'outer' carry media; supported: one fog volume")
