@@ -12,6 +12,10 @@ Z-test, with the volpath references.
 
     epi-scatter accuracy -o reports/accuracy
     epi-scatter accuracy --subpixels 4 -o reports/accuracy_aa
+
+``regressions`` says what a row does wrong: a threshold crossed, or a relMSE or FLIP more than
+``DRIFT`` above the committed record (``recorded``: ``reports/accuracy.json``), so that the
+default test run catches slow drift below the thresholds too (``tests/test_accuracy.py``).
 """
 from __future__ import annotations
 
@@ -95,8 +99,9 @@ def volpath_images(setup, stem: str):
 
 
 def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | None = None,
-                  res: int | None = None, repeats: int = 3) -> dict:
-    """Metrics, thresholds and warm stage times (ms) of one scene; see the module docstring."""
+                  res: int | None = None, repeats: int = 3, measures=METRICS) -> dict:
+    """Metrics (``measures``, which must hold the thresholds' relmse and flip), thresholds and
+    warm stage times (ms) of one scene; see the module docstring."""
     settings = settings or Settings()
     path = scene_path(scene)
     stem = os.path.splitext(os.path.basename(path))[0]
@@ -110,7 +115,7 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
            "reference": source, "thresholds": limits, "threshold_reason": reason}
     ok = True
     for term, ref, img in (("inscatter", ins, result.inscatter), ("full", full, result.image)):
-        row[term] = {m: float(metrics.compute(m, ref, img)) for m in METRICS}
+        row[term] = {m: float(metrics.compute(m, ref, img)) for m in measures}
         ok &= all(row[term][m] <= limits[m] for m in limits)
         if term in volpath:          # antialiased renders: also a Z-test against volpath
             mean, var = volpath[term]
@@ -118,10 +123,16 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
                 "ztest_pass_rate", mean, img, reference_variance=var))
             row[term]["volpath_bias_percent"] = float(metrics.compute("bias_percent", mean, img))
     row["pass"] = bool(ok)
-    row["timings_ms"] = {k: 1e3 * float(np.median([r.timings[k] for r in runs[1:]]))
-                         for k in result.timings}
-    row["slices"] = int(result.stages["alphas"].shape[0]) if "alphas" in result.stages else 0
-    row["mean_iterations"] = float(result.stages["iterations"].mean()) if "iterations" in result.stages else 0.0
+    timed = runs[1:] or runs           # repeats = 0: the one (compiling) render
+    row["timings_ms"] = {}
+    for k in result.timings:           # each stage over the lights ("<id>/<stage>")
+        stage = k.split("/")[-1]
+        row["timings_ms"][stage] = row["timings_ms"].get(stage, 0.0) + 1e3 * float(
+            np.median([r.timings[k] for r in timed]))
+    per_pass = lambda name: [v for k, v in result.stages.items()   # noqa: E731
+                             if k.split("/")[-1] == name]            # every light's, summed
+    row["slices"] = sum(int(a.shape[0]) for a in per_pass("alphas"))
+    row["mean_iterations"] = sum(float(it.mean()) for it in per_pass("iterations"))
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         write_exr(os.path.join(out_dir, f"{stem}.exr"), result.image)
@@ -131,6 +142,34 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
         with open(os.path.join(out_dir, f"{stem}_metrics.json"), "w") as f:
             json.dump(row, f, indent=2)
     return row
+
+
+DRIFT = 0.25     # a figure may exceed its record by this share before it counts as a regression
+RECORD = os.path.join(ROOT, "reports", "accuracy.json")
+
+
+def recorded(stem: str, path: str = RECORD) -> dict | None:
+    """The committed row of scene ``stem`` in the accuracy record ``path`` (None: none)."""
+    if not os.path.isfile(path):
+        return None
+    with open(path) as f:
+        rows = json.load(f)["rows"]
+    return next((r for r in rows if r["scene"] == stem), None)
+
+
+def regressions(row: dict, record: dict | None, margin: float = DRIFT) -> list[str]:
+    """What ``row`` (``compare_scene``) does wrong: each threshold crossed, and each relMSE or
+    FLIP of either term more than ``margin`` above the ``record`` row (None: no record)."""
+    out = []
+    for term in ("inscatter", "full"):
+        for m, limit in row["thresholds"].items():
+            if not row[term][m] <= limit:
+                out.append(f"{row['scene']} {term} {m} {row[term][m]:.3g} > threshold {limit:g}")
+        for m in ("relmse", "flip") if record else ():
+            if not row[term][m] <= (1 + margin) * record[term][m]:
+                out.append(f"{row['scene']} {term} {m} {row[term][m]:.3g} > {1 + margin:g} x "
+                           f"the record {record[term][m]:.3g}")
+    return out
 
 
 def provenance() -> dict:
