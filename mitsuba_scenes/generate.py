@@ -715,9 +715,47 @@ def fog_box_inside() -> Scene:
         shapes=shapes, fog_box=(lo, hi))
 
 
+def fog_box_window() -> Scene:
+    lo, hi = (-3.0, 0.6, -2.5), (3.0, 4.4, 2.5)
+    shapes = [floor(14.0, rgb=grey(0.5))]                                       # 0.6 below
+    # The wall x in [-4.2, -4.0] (1.0 left of the box's face x = -3), z in [-5, 5], y in
+    # [0, 7.5], with a slatted window z in [-1.5, 1.5], y in [2.1, 4.5]: five horizontal slats
+    # along z. The spot outside, left of the wall, shines down-right through the window into
+    # the box: six sheets of light, all containing the z axis (the camera looks nearly along
+    # it, so they converge in the view), enter the box through its face x = -3 and leave it
+    # through its bottom and far faces; the floor below the box is lit through them.
+    t0, t1, z0, z1, y0, y1, H, Z = -4.2, -4.0, -1.5, 1.5, 2.1, 4.5, 7.5, 5.0
+    wall = grey(0.6)
+    shapes += [box((t0, 0.0, -Z), (t1, y0, Z), wall),          # below the window
+               box((t0, y1, -Z), (t1, H, Z), wall),            # above
+               box((t0, y0, -Z), (t1, y1, z0), wall),          # left
+               box((t0, y0, z1), (t1, y1, Z), wall)]           # right
+    for i in range(5):                                         # slats, pitch 0.4, gaps 0.28
+        y = y0 + 0.4 * (i + 1)
+        shapes.append(box((t0 + 0.03, y - 0.06, z0), (t1 - 0.03, y + 0.06, z1), wall))
+    return Scene(
+        name="fog_box_window",
+        description="Fog bounded by a box (a null-BSDF cube with the homogeneous medium "
+                    "inside), seen from outside; a spot light outside the box, behind a wall, "
+                    "shines in through a slatted window: sheets of light enter the box through "
+                    "its side face, end at its bottom and far faces and light the floor below "
+                    "it (attenuated over the inside part only).",
+        stresses=["fog bounded by a null shape", "light outside the fog shining in",
+                  "camera outside the fog (vacuum)", "sheets of light cut off by the box",
+                  "attenuation over the inside part of each path"],
+        cam_origin=(0.5, 1.7, 9.5), cam_target=(-0.3, 2.8, 0.0), fov=55.0,
+        light=None,
+        lights=[{"id": "spot", "type": "spot", "position": (-7.6, 6.2, 0.3),
+                 "target": (-1.0, 1.4, 0.0), "cutoff_angle": 26.0, "beam_width": 20.0,
+                 "intensity": grey(900.0)}],
+        sigma_t=grey(1.0), scale=0.2, albedo=grey(0.9), phase={"type": "isotropic"},
+        shapes=shapes, fog_box=(lo, hi))
+
+
 SCENES = {f.__name__: f for f in [shafts_point, spot_window, facing_light, light_behind, dense,
                                   thin_haze, chromatic_back, colonnade, open_fog, two_lights,
-                                  gobo_spot, projector_slide, fog_box_inside]}
+                                  gobo_spot, projector_slide, fog_box_inside,
+                                  fog_box_window]}
 
 
 def main(argv: list[str]) -> None:
