@@ -9,6 +9,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import epi_scatter  # noqa: F401  (selects LLVM and the variant before mitsuba/drjit)
+from epi_scatter.volume import MAX_SHINING_IN
 import drjit as dr
 import mitsuba as mi
 import numpy as np
@@ -20,7 +21,7 @@ STEMS = [p.stem for p in SCENE_FILES]
 
 REQUIRED = ["shafts_point", "spot_window", "facing_light", "light_behind", "dense",
             "thin_haze", "chromatic_back", "colonnade", "open_fog", "two_lights", "gobo_spot",
-            "projector_slide", "fog_box_inside"]
+            "projector_slide", "fog_box_inside", "fog_box_window"]
 META_KEYS = {"name", "description", "stresses", "light", "lights", "camera_light_distance",
              "sigma_t", "albedo", "phase", "sigma_t_D", "epipole", "fog_boundary", "reference",
              "thresholds"}
@@ -278,6 +279,22 @@ def test_metadata(scenes, stem):
                     overlaps = all(lo[k] < fb["hi"][k] and hi[k] > fb["lo"][k]
                                    for k in range(3) if k != axis)
                     assert not (crosses and overlaps), (other.id(), axis, face)
+        # the box's silhouette on screen: every corner in front of the camera, inside the frame
+        corners = np.array([[(fb["lo"], fb["hi"])[k >> i & 1][i] for i in range(3)]
+                            for k in range(8)], np.float64)
+        for P in corners:
+            z, x, y = _image_coords(sc, P)
+            assert z > 0 and abs(x) < 1 and abs(y) < 1, (P, x, y)
+        # a light outside the box shines in: only through a grey fog (the renderer refuses a
+        # chromatic one), from close enough that sigma_t times its distance to the far side of
+        # the box stays far from float32's limit (epi_scatter.volume.MAX_SHINING_IN = 60)
+        for lm in meta["lights"]:
+            L = np.array(lm["position"])
+            if np.all((np.array(fb["lo"]) < L) & (L < np.array(fb["hi"]))):
+                continue
+            assert len(set(meta["sigma_t"])) == 1, "a light outside needs a grey fog"
+            far = float(np.linalg.norm(corners - L, axis=1).max())
+            assert meta["sigma_t"][0] * far < 0.5 * MAX_SHINING_IN, (lm["id"], far)
 
     ref = meta["reference"]
     assert ref["resolution"] == [256, 256]
@@ -287,18 +304,23 @@ def test_metadata(scenes, stem):
     assert th["relmse"] > 0 and th["flip_mean"] > 0
 
 
-def _epipole(sc, L) -> str:
-    """Epipole class of a light at ``L`` from the loaded camera (fov along x, square film)."""
+def _image_coords(sc, P):
+    """``(z, x, y)`` of the point ``P`` for the loaded camera: depth along the view axis and
+    the image coordinates in [-1, 1] across the frame (fov along x, square film)."""
     C = sc.camera_position()
     M = np.array(sc.sensor.world_transform().matrix, dtype=np.float64).reshape(4, 4)
     right, up, fwd = M[:3, 0], M[:3, 1], M[:3, 2]
-    d = L - C
+    d = np.asarray(P, np.float64) - C
     z = d @ fwd / np.linalg.norm(fwd)
+    t = math.tan(math.radians(float(mi.traverse(sc.sensor)["x_fov"][0])) / 2)
+    return z, d @ right / np.linalg.norm(right) / z / t, d @ up / np.linalg.norm(up) / z / t
+
+
+def _epipole(sc, L) -> str:
+    """Epipole class of a light at ``L`` from the loaded camera (fov along x, square film)."""
+    z, x, y = _image_coords(sc, L)
     if z <= 0:
         return "behind_camera"
-    t = math.tan(math.radians(float(mi.traverse(sc.sensor)["x_fov"][0])) / 2)
-    x = d @ right / np.linalg.norm(right) / z / t
-    y = d @ up / np.linalg.norm(up) / z / t
     return "on_screen" if abs(x) < 1 and abs(y) < 1 else "off_screen"
 
 
@@ -352,6 +374,12 @@ def test_required_scene_properties(scenes):
     assert all(np.all(np.array(fb["fog_boundary"]["lo"]) < lt["position"])
                and np.all(lt["position"] < np.array(fb["fog_boundary"]["hi"]))
                for lt in fb["lights"])                        # the light inside the fog box
+    fw = m["fog_box_window"]
+    assert fw["fog_boundary"]["type"] == "cube" and not fw["fog_boundary"]["camera_inside"]
+    assert fw["lights"][0]["type"] == "spot"
+    assert not any(np.all(np.array(fw["fog_boundary"]["lo"]) < lt["position"])
+                   and np.all(lt["position"] < np.array(fw["fog_boundary"]["hi"]))
+                   for lt in fw["lights"])                    # the light outside the fog box
     slide = m["projector_slide"]["lights"]
     assert slide[0]["type"] == "projector" and slide[0]["texture"]["type"] == "bitmap"
     assert slide[0]["texture"]["filter_type"] == "nearest"          # hard edges
@@ -386,6 +414,41 @@ def test_two_lights_shafts_cross(scenes):
         lit.append(~np.array(sc.scene.ray_test(ray)) & (np.array(spec)[0] > 0) & visible)
     both = lit[0] & lit[1]
     assert both.sum() > 50 and (lit[0] & ~lit[1]).sum() > 50 and (lit[1] & ~lit[0]).sum() > 50
+
+
+def test_fog_box_window_shafts_enter_the_box(scenes):
+    """fog_box_window: the spot outside shines into the box through the slatted window only:
+    of the points inside the box within the spot's cone some are lit and some lie in the
+    shadow of the wall or of a slat, and the lit ones form several separate sheets (runs along
+    a vertical line of points near the box's face on the window side). Shadow rays through the
+    scene without the null boundary (volpath's light passes through it)."""
+    sc = scenes["fog_box_window"]
+    fb = sc.meta["fog_boundary"]
+    occluders = mi.load_dict({"type": "scene", **{
+        f"s{k}": sh for k, sh in enumerate(sc.scene.shapes()) if sh not in sc.boundaries}})
+    (em,) = sc.scene.emitters()
+    (L,) = sc.light_positions()
+
+    def lit(pts):
+        to_l = L - pts
+        dist = np.linalg.norm(to_l, axis=1)
+        ray = mi.Ray3f(mi.Point3f(pts.T.astype(np.float32)),
+                       mi.Vector3f((to_l / dist[:, None]).T.astype(np.float32)),
+                       mi.Float((dist * 0.999).astype(np.float32)))
+        it = dr.zeros(mi.Interaction3f, len(pts))
+        it.p = mi.Point3f(pts.T.astype(np.float32))
+        _, spec = em.sample_direction(it, mi.Point2f(0.5, 0.5), True)
+        return ~np.array(occluders.ray_test(ray)), np.array(spec)[0] > 0
+
+    rng = np.random.default_rng(3)
+    lo, hi = np.array(fb["lo"]), np.array(fb["hi"])
+    visible, in_cone = lit(lo + (hi - lo) * rng.random((4096, 3)))
+    assert (visible & in_cone).mean() > 0.1 and (~visible & in_cone).mean() > 0.1
+    ys = np.linspace(lo[1] + 0.01, hi[1] - 0.01, 400)
+    line = np.stack([np.full_like(ys, lo[0] + 0.3), ys, np.zeros_like(ys)], axis=1)
+    visible, in_cone = lit(line)
+    on = (visible & in_cone).astype(int)
+    assert np.count_nonzero(np.diff(on) == 1) + on[0] >= 5      # separate sheets of light
 
 
 def test_open_fog_renders_with_volpath():
