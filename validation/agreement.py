@@ -124,6 +124,17 @@ NOTES = (
     "not unusual, and it was not investigated further. The "
     "boundary alone, at sigma_t -> 0, changes nothing in volpath "
     "(`tests/test_ground_truth.py::test_null_fog_boundary_alone_changes_nothing`).",
+    "- **fog_box_window** (the same bounded fog lit from outside: a spot behind a wall shines "
+    "in through a slatted window): the oracle takes the light path's attenuation over its "
+    "inside part only, from the ray's entry into the box; most elements are zero-variance "
+    "(black in both: the pixels whose rays miss the sheets of light, the unlit floor and "
+    "wall, the vacuum), so only about 40000 (full) and 31000 (in-scatter) are tested, none in "
+    "a light core (the spot is off screen). The failures are scattered over the sheets, "
+    "somewhat more often next to a black pixel (28 % of the in-scatter failures, 12 % of the "
+    "tested pixels), mostly with z > 0 (`failed_positive_fraction`: few volpath events per "
+    "pixel at an edge, as in gobo_spot); the bias is zero within its noise. The boundary "
+    "alone, at sigma_t -> 0, changes nothing in volpath here either "
+    "(`test_null_fog_boundary_alone_changes_nothing` takes both bounded-fog scenes).",
     "- **zero-variance elements** (spot_window, thin_haze, a few in dense) are mostly pixels "
     "outside the spot cone, black in volpath and in the oracle; the large `zero-var max` "
     "values of thin_haze are pixels next to the light with no volpath event at 2048 spp, "
