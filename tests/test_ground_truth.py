@@ -207,16 +207,22 @@ def test_crop_and_integrator(scene_file, tmp_path):
                                integrator="path")
 
 
-def test_null_fog_boundary_alone_changes_nothing():
-    """fog_box_inside (the fog bounded by a null cube) with sigma_t -> 0 (scale 1e-9): volpath
-    through the boundary agrees with the exact boundary-free image (the oracle, which then has
-    only the surface term) and with volpath of the same scene without the boundary shape (a
-    boundary too close to a wall does change volpath's image: docs/design.md §4)."""
+@pytest.mark.parametrize("stem,min_elements", [("fog_box_inside", 2000),
+                                               ("fog_box_window", 300)])
+def test_null_fog_boundary_alone_changes_nothing(stem, min_elements):
+    """The bounded-fog scenes (the fog bounded by a null cube; fog_box_inside: the light
+    inside it, fog_box_window: a spot outside shining in through a window) with sigma_t -> 0
+    (scale 1e-9): volpath through the boundary agrees with the exact boundary-free image (the
+    oracle, which then has only the surface term) and with volpath of the same scene without
+    the boundary shape (a boundary too close to a wall does change volpath's image:
+    docs/design.md §4). fog_box_window's lit floor and window reveals are ~120 of the 1024
+    pixels (the rest is black in both: zero variance, not tested), hence its smaller
+    ``min_elements``."""
     import xml.etree.ElementTree as ET
     from validation.agreement import compare, light_core_mask
     from validation.oracle import load_setup, render_oracle
 
-    path = os.path.join(gt.SCENE_DIR, "fog_box_inside.xml")
+    path = os.path.join(gt.SCENE_DIR, f"{stem}.xml")
     res, spp, chunks = 32, 2048, 32
     setup = load_setup(path, res=res)
     params = mi.traverse(setup.scene)
@@ -242,7 +248,7 @@ def test_null_fog_boundary_alone_changes_nothing():
               f"pass {r['ztest_pass_rate']:.4f} of {r['elements_tested']} elements "
               f"({lit} lit pixels), bias {r['bias_percent']:+.3f} +- "
               f"{r['bias_percent_sigma']:.3f} %")
-        assert r["elements_tested"] > 2000, r
+        assert r["elements_tested"] > min_elements, r
         assert r["ztest_pass_rate"] >= 0.98, r
         assert abs(r["bias_percent"]) < max(0.5, 4 * r["bias_percent_sigma"]), r
     with np.errstate(divide="ignore", invalid="ignore"):
