@@ -203,20 +203,24 @@ def stage_images(folder, prefix, result, image8) -> dict:
     st, out = result.stages, {}
 
     def name(key):
-        out[key] = f"{prefix}_stage_{key}.png"
+        out[key] = f"{prefix}_stage_{key.replace('/', '-')}.png"
         return os.path.join(folder, out[key])
     from matplotlib.colors import LogNorm
     depth = np.where(np.isfinite(st["depth"]) & (st["depth"] > 0), st["depth"], np.nan)
     _heatmap(name("depth"), depth, "depth (far clip where no surface)", "distance to the camera",
              norm=LogNorm())
-    if "shadow_map" in st:
-        _shadow_map_figure(name("shadow_map"), st["shadow_map"])
-    if "rectified" in st:
-        chosen = choose_slice(st)
-        _rectified_figure(name("rectified"), st, chosen, image8)
-        _minmax_figure(name("minmax"), st, chosen)
-        _plot_tables(name("tables"), st)
-        _intervals_figure(name("intervals"), st)
+    # one set per light pass: "" for one light, "<id>/" (and "<channel>/") for several
+    for pre in sorted({k[:-len("rectified")] for k in st if k.endswith("rectified")} or
+                      {k[:-len("shadow_map")] for k in st if k.endswith("shadow_map")}):
+        sub = {k[len(pre):]: st[k] for k in st if k.startswith(pre)}
+        if "shadow_map" in sub:
+            _shadow_map_figure(name(pre + "shadow_map"), sub["shadow_map"])
+        if "rectified" in sub:
+            chosen = choose_slice(sub)
+            _rectified_figure(name(pre + "rectified"), sub, chosen, image8)
+            _minmax_figure(name(pre + "minmax"), sub, chosen)
+            _plot_tables(name(pre + "tables"), sub)
+            _intervals_figure(name(pre + "intervals"), sub)
     return out
 
 
@@ -275,6 +279,7 @@ def scene_report(scene: str, folder: str, settings, res: int | None = None,
         result = render(setup, settings)
         entry["timings_ms"] = {k: 1e3 * v for k, v in result.timings.items()}
         entry["skipped"] = dict(result.skipped)
+        entry["warnings"] = dict(result.warnings)
         step = "computing the metrics"
         ours = {"full": result.image, "inscatter": result.inscatter}
         entry["metrics"] = {t: scene_metrics(refs[t], ours[t], volpath.get(t)) for t in TERMS}
@@ -532,6 +537,9 @@ def _scene_html(e) -> str:
     st = img["stages"]
     out.append("<h3>stages</h3><div class=\"row\">"
                + "".join(_figure(src, key, "plot") for key, src in st.items()) + "</div>")
+    if e.get("warnings"):
+        out.append("<p class=\"regress\">warnings: " + "; ".join(
+            f"{esc(k)}: {esc(v)}" for k, v in e["warnings"].items()) + "</p>")
     if e["skipped"]:
         out.append("<p>skipped: " + "; ".join(f"{esc(k)}: {esc(v)}" for k, v in e["skipped"].items())
                    + "</p>")
