@@ -296,14 +296,17 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
 
 
 @BLAS.wrap(limits=1, user_api="blas")   # BLAS's threads spin after small products, on our cores
-def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
+def render(scene, settings: Settings | None = None, cache: FrameCache | None = None,
+           sensor=0) -> Result:
     """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm:
     the camera pass, one ``light_pass`` per light, their sum.
 
-    ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse)."""
+    ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse).
+    ``sensor``: index or ``mitsuba.Sensor`` of the camera (not for a SceneSetup, which has
+    its own)."""
     settings = settings or Settings()
     setup = scene if isinstance(scene, SceneSetup) else load_scene(
-        scene, settings.unsupported_emitters)
+        scene, settings.unsupported_emitters, sensor)
     cam, med, n = setup.camera, setup.medium, settings.subpixels
     clock = _Clock()
     rays = trace_camera(setup, n, settings.surface_refine)

@@ -77,23 +77,25 @@ class SceneSetup:
 UNSUPPORTED_EMITTERS = ("error", "ignore")
 
 
-def load_scene(scene, unsupported_emitters: str = "error", **params) -> SceneSetup:
+def load_scene(scene, unsupported_emitters: str = "error", sensor=0, **params
+               ) -> SceneSetup:
     """Load ``scene`` (XML path, ``load_dict`` dict or ``mitsuba.Scene``) and extract it.
 
     ``unsupported_emitters``: "error" (an emitter of another kind raises ``SceneError``) or
-    "ignore" (left out, named in ``SceneSetup.ignored``). ``params`` replace the XML's
-    ``<default>`` values (e.g. ``res=64``).
+    "ignore" (left out, named in ``SceneSetup.ignored``). ``sensor``: the camera, a sensor
+    index or a ``mitsuba.Sensor`` (``extract``). ``params`` replace the XML's ``<default>``
+    values (e.g. ``res=64``).
     """
     if unsupported_emitters not in UNSUPPORTED_EMITTERS:
         raise ValueError(f"unsupported_emitters={unsupported_emitters!r}: supported: "
                          f"{', '.join(UNSUPPORTED_EMITTERS)}")
     ignore = unsupported_emitters == "ignore"
     if isinstance(scene, mi.Scene):
-        return extract(scene, "<Scene>", ignore)
+        return extract(scene, "<Scene>", ignore, sensor)
     if isinstance(scene, dict):
         _check_dict(scene)
         try:
-            return extract(mi.load_dict(scene, optimize=False), "<dict>", ignore)
+            return extract(mi.load_dict(scene, optimize=False), "<dict>", ignore, sensor)
         except SceneError:
             raise
         except Exception as exc:  # Mitsuba's own parse errors
@@ -105,7 +107,7 @@ def load_scene(scene, unsupported_emitters: str = "error", **params) -> SceneSet
         loaded = mi.load_file(path, optimize=False, **{k: str(v) for k, v in params.items()})
     except Exception as exc:
         raise SceneError(f"{path}: Mitsuba could not load the scene: {exc}") from exc
-    return extract(loaded, path, ignore)
+    return extract(loaded, path, ignore, sensor)
 
 
 def _check_dict(d: dict, where: str = "scene dict") -> None:
@@ -172,11 +174,7 @@ def read_matrix(transform) -> np.ndarray:
     return np.asarray(transform.matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
 
 
-def _camera(scene, source) -> Camera:
-    sensors = scene.sensors()
-    if len(sensors) != 1:
-        raise SceneError(f"{source}: expected one sensor, found {len(sensors)}")
-    s = sensors[0]
+def _camera(s, source) -> Camera:
     if s.class_name() != "PerspectiveCamera":
         raise SceneError(f"{source}: sensor is a {s.class_name()}; only 'perspective' is supported")
     m = read_matrix(s.world_transform())
@@ -209,12 +207,23 @@ def read_medium(med, source, what: str = "the camera's medium") -> Medium | None
     return Medium(sigma_t, albedo, g)
 
 
-def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool = False
-            ) -> SceneSetup:
-    """Camera, lights and medium of a loaded Mitsuba scene (see module docstring)."""
+def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool = False,
+            sensor=0) -> SceneSetup:
+    """Camera, lights and medium of a loaded Mitsuba scene (see module docstring).
+
+    ``sensor``: the camera, an index into ``scene.sensors()`` or a ``mitsuba.Sensor``; for
+    another than the first, ``SceneSetup.scene`` is a copy of the scene with that sensor
+    alone (``volume.scene_copy``)."""
     from .lights import extract_lights    # the light kinds and the volume read this module
-    from .volume import bounded_fog, check_lights, occluder_scene
-    camera = _camera(scene, source)
+    from .volume import bounded_fog, check_lights, occluder_scene, scene_copy
+    sensors = scene.sensors()
+    if isinstance(sensor, int) and not 0 <= sensor < len(sensors):
+        raise SceneError(f"{source}: sensor {sensor} asked for, the scene has {len(sensors)} "
+                         "sensors")
+    sensor = sensors[sensor] if isinstance(sensor, int) else sensor
+    if not sensors or sensor is not sensors[0]:
+        scene = scene_copy(scene, sensor)
+    camera = _camera(sensor, source)
     volume = bounded_fog(scene, source)
     lights, ignored = extract_lights(scene, source, ignore_unsupported)
     check_lights(volume, lights, source)

@@ -159,11 +159,17 @@ def _same(a: Medium | None, b: Medium) -> bool:
 
 
 def occluder_scene(scene: mi.Scene, volume: FogVolume) -> mi.Scene:
-    """The scene without the volume's null boundary (which Mitsuba's traces would hit): the
-    same sensor, other shapes (with their BSDFs) and emitters not attached to a shape, under
-    their ids (an object without one gets ``_unnamed_<index>``)."""
-    objects = [scene.sensors()[0], *(sh for sh in scene.shapes() if sh is not volume.shape),
-               *(e for e in scene.emitters() if e.get_shape() is None)]
+    """The scene without the volume's null boundary (which Mitsuba's traces would hit)."""
+    return scene_copy(scene, scene.sensors()[0], volume.shape)
+
+
+def scene_copy(scene: mi.Scene, sensor: mi.Sensor, leave_out=None) -> mi.Scene:
+    """A scene of ``scene``'s objects with ``sensor`` its only sensor: the shapes (with their
+    BSDFs and media) but ``leave_out``, the emitters not attached to a shape and the
+    integrator, under their ids (an object without one gets ``_unnamed_<index>``)."""
+    objects = [sensor, *(sh for sh in scene.shapes() if sh is not leave_out),
+               *(e for e in scene.emitters() if e.get_shape() is None),
+               *([scene.integrator()] if scene.integrator() is not None else [])]
     return mi.load_dict({"type": "scene", **{o.id() or f"_unnamed_{i}": o
                                              for i, o in enumerate(objects)}}, optimize=False)
 

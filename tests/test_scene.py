@@ -75,6 +75,21 @@ def test_unsupported_emitters_ignored_on_request():
         load_scene(scene_dict(), unsupported_emitters="maybe")
 
 
+def test_any_sensor_of_the_scene():
+    """``sensor``: an index or a sensor object (default the first); another than the first is
+    the only sensor of ``SceneSetup.scene`` (a copy); out of range: named."""
+    side = {**scene_dict()["camera"], "film": {"type": "hdrfilm", "width": 4, "height": 3},
+            "to_world": T().look_at(origin=[5, 0, 0], target=[0, 0, 0], up=[0, 1, 0])}
+    scene = mi.load_dict(scene_dict(side=side), optimize=False)
+    assert load_scene(scene).camera.width == 8 and load_scene(scene).scene is scene
+    for s in (load_scene(scene, sensor=1), load_scene(scene, sensor=scene.sensors()[1])):
+        np.testing.assert_allclose(s.camera.origin, [5, 0, 0], atol=1e-6)
+        assert s.camera.width == 4 and [x.id() for x in s.scene.sensors()] == ["side"]
+        np.testing.assert_allclose(s.medium.sigma_t, 0.5)
+    with pytest.raises(SceneError, match="sensor 2 asked for, the scene has 2 sensors"):
+        load_scene(scene, sensor=2)
+
+
 def test_fog_bounded_by_a_null_shape():
     """A medium inside a null-boundary cube: the setup's medium is that interior, ``volume``
     holds the shape, and ``scene`` (every trace) lacks the boundary; a medium on a diffuse
