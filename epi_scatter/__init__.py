@@ -2,7 +2,8 @@
 
 Importing the package selects a usable LLVM for Dr.Jit (see ``epi_scatter.llvm``) and, when no
 Mitsuba variant is set yet, the ``llvm_ad_rgb`` variant (``EPI_SCATTER_VARIANT`` overrides it,
-e.g. ``cuda_ad_rgb``).
+e.g. ``cuda_ad_rgb``), and registers the Mitsuba integrator ``epipolar``
+(``epi_scatter.integrator``) for that variant.
 """
 import os
 
@@ -19,5 +20,6 @@ __all__ = ["LLVMNotFoundError", "mi"]
 
 from .pipeline import FrameCache, Result, Settings, render  # noqa: E402
 from .scene import SceneError, load_scene  # noqa: E402
+from . import integrator  # noqa: E402,F401  (registers the "epipolar" Mitsuba integrator)
 
 __all__ += ["FrameCache", "Result", "SceneError", "Settings", "load_scene", "render"]

@@ -1,0 +1,90 @@
+"""The Mitsuba integrator plugin ``epipolar``, registered by ``import epi_scatter``.
+
+``<integrator type="epipolar"/>`` in a scene, then ``mi.render(scene)``: the HxWx3 TensorXf
+(linear RGB) of ``epi_scatter.render(scene, settings).image``. Its properties are the fields
+of ``Settings``, under the same names and with the same defaults; ``slices`` 0 is automatic
+(None) and ``kernel_grid`` is a string "64x64". ``spp`` = n^2 renders n x n subpixel rays per
+pixel (``Settings.subpixels``); 0 (the default) keeps the ``subpixels`` property; the seed is
+unused (the algorithm is deterministic). ``render``'s warnings go to Mitsuba's log.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import mitsuba as mi
+
+from .pipeline import Settings, render
+
+TYPE = "epipolar"
+
+
+def kernel_grid(text: str) -> tuple[int, int]:
+    """``Settings.kernel_grid`` from its spelling "KxK" (e.g. "64x64")."""
+    try:
+        kb, ku = (int(x) for x in text.lower().split("x"))
+    except ValueError:
+        raise ValueError(f"kernel_grid {text!r}: expected e.g. 64x64") from None
+    return kb, ku
+
+
+def properties(settings: Settings) -> dict:
+    """``settings`` as the plugin's properties (a ``mi.load_dict`` entry, with "type")."""
+    out = {"type": TYPE}
+    for name, value in dataclasses.asdict(settings).items():
+        out[name] = (0 if value is None else "x".join(map(str, value))
+                     if isinstance(value, tuple) else value)
+    return out
+
+
+def settings_of(props: mi.Properties) -> Settings:
+    """The Settings that the plugin's ``props`` spell; an unknown name or a wrong type raises
+    ValueError naming the property, a wrong value the error of ``Settings``."""
+    fields = {f.name: f.default for f in dataclasses.fields(Settings)}
+    kw = {}
+    for name in props.keys():
+        if name not in fields:
+            raise ValueError(f"{TYPE} integrator: unknown property {name!r}; known: "
+                             f"{', '.join(fields)}")
+        value, default = props[name], fields[name]
+        kind = (int if default is None else str if isinstance(default, tuple)
+                else type(default))
+        if not (type(value) is kind or kind is float and type(value) is int):
+            raise ValueError(f"{TYPE} integrator: property {name!r} = {value!r} has type "
+                             f"{type(value).__name__}, expected {kind.__name__}")
+        kw[name] = (None if default is None and value == 0 else kernel_grid(value)
+                    if isinstance(default, tuple) else kind(value))
+    return Settings(**kw)
+
+
+class EpipolarIntegrator(mi.SamplingIntegrator):
+    """``epi_scatter.render`` as a Mitsuba integrator (module docstring)."""
+
+    def __init__(self, props: mi.Properties):
+        super().__init__(props)
+        self.settings = settings_of(props)
+
+    def render(self, scene, sensor=0, seed=0, spp=0, develop=True, evaluate=True):
+        """The image, HxWx3 TensorXf; ``spp`` = n^2: n x n subpixel rays (0: the setting)."""
+        if not develop:
+            raise ValueError(f"{TYPE} integrator: renders the developed image only "
+                             "(develop=True)")
+        settings = self.settings
+        if spp:
+            n = max(math.isqrt(spp), 1)
+            if n * n != spp:
+                mi.Log(mi.LogLevel.Warn, f"{TYPE} integrator: spp={spp} is not a square; "
+                                         f"rendering {n} x {n} = {n * n} rays per pixel")
+            settings = dataclasses.replace(settings, subpixels=n)
+        result = render(scene, settings, sensor=sensor)
+        for name, why in result.warnings.items():
+            mi.Log(mi.LogLevel.Warn, f"{TYPE} integrator, {name}: {why}")
+        return mi.TensorXf(result.image)
+
+    def to_string(self):
+        return f"{type(self).__name__}[\n" + "".join(
+            f"  {k} = {v!r},\n" for k, v in properties(self.settings).items()
+            if k != "type") + "]"
+
+
+mi.register_integrator(TYPE, EpipolarIntegrator)

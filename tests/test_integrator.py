@@ -1,0 +1,125 @@
+"""The Mitsuba integrator plugin ``epipolar``: ``mi.render`` returns ``render``'s image bitwise
+(every bundled scene, several sensors, ``load_dict``, Mitsuba's default mesh merging), its
+properties are the Settings."""
+import re
+
+import mitsuba as mi
+import numpy as np
+import pytest
+
+import epi_scatter
+from conftest import SCENE_DIR, SCENE_STEMS, camera_dict, floor_dict, point_light, sphere_dict
+from epi_scatter import Settings
+from epi_scatter.integrator import EpipolarIntegrator, properties
+
+OURS = Settings(slices=300, kernel_grid=(32, 48), rank=3, rectification="resample",
+                shadow_map_size=256, sample_tolerance=0.2, resolve_edges=False)
+INTEGRATOR = re.compile(r"<integrator .*?</integrator>", re.S)
+
+
+def scene_file(tmp_path, stem, integrator):
+    """The bundled scene ``stem`` with its integrator element replaced, written next to a link
+    to the bundled textures (relative paths resolve)."""
+    (tmp_path / "textures").symlink_to(SCENE_DIR / "textures")
+    path = tmp_path / f"{stem}.xml"
+    path.write_text(INTEGRATOR.sub(integrator, (SCENE_DIR / f"{stem}.xml").read_text(), 1))
+    return path
+
+
+def xml(settings):
+    """``<integrator type="epipolar">`` with ``settings``' properties."""
+    tag = {int: "integer", float: "float", bool: "boolean", str: "string"}
+    body = "".join(
+        f'<{tag[type(v)]} name="{k}" value="{str(v).lower() if type(v) is bool else v}"/>'
+        for k, v in properties(settings).items() if k != "type")
+    return f'<integrator type="epipolar">{body}</integrator>'
+
+
+def two_lamps(**integrator):
+    return {"type": "scene", "integrator": {"type": "epipolar", **integrator},
+            "camera": camera_dict((0, 1.5, 5), (0, 0.5, 0), width=20, height=16),
+            "light": point_light((0.5, 2.5, 0), 8.0), "floor": floor_dict(),
+            "ball": sphere_dict((0, 0.6, 0), 0.5)}
+
+
+@pytest.mark.parametrize("stem", SCENE_STEMS)
+def test_every_scene_renders_bitwise_through_mi_render(stem, tmp_path):
+    """The XML line, Mitsuba's defaults (mesh merging on): ``render``'s image, bitwise."""
+    scene = mi.load_file(str(scene_file(tmp_path, stem, '<integrator type="epipolar"/>')),
+                         res="32")
+    image = mi.render(scene)
+    assert isinstance(image, mi.TensorXf) and image.shape == (32, 32, 3)
+    want = epi_scatter.render(epi_scatter.load_scene(SCENE_DIR / f"{stem}.xml", res=32)).image
+    np.testing.assert_array_equal(np.asarray(image), want)
+
+
+def test_properties_are_the_settings(tmp_path):
+    """XML and dict spellings round-trip; to_string lists the settings in force."""
+    path = scene_file(tmp_path, "shafts_point", xml(OURS))
+    scene = mi.load_file(str(path), res="32")
+    assert scene.integrator().settings == OURS
+    assert mi.load_dict(properties(OURS)).settings == OURS
+    assert mi.load_dict({"type": "epipolar"}).settings == Settings()
+    text = scene.integrator().to_string()
+    assert "kernel_grid = '32x48'" in text and "rank = 3" in text and "slices = 300" in text
+    np.testing.assert_array_equal(np.asarray(mi.render(scene)),
+                                  epi_scatter.render(scene, OURS).image)
+
+
+@pytest.mark.parametrize("props, message", [
+    ({"rnak": 3}, "unknown property 'rnak'"),
+    ({"rank": "3"}, "property 'rank' = '3' has type str, expected int"),
+    ({"skips": 1}, "property 'skips' = 1 has type int, expected bool"),
+    ({"rank": 99}, re.escape("Settings.rank=99: must be in 1..64")),
+    ({"slices": -2}, re.escape("Settings.slices=-2")),
+    ({"kernel_grid": "big"}, "kernel_grid 'big': expected e.g. 64x64"),
+    ({"rectification": "magic"}, "Settings.rectification='magic': supported: trace, resample"),
+])
+def test_bad_properties_fail_clearly(props, message):
+    with pytest.raises(Exception, match=message):
+        mi.load_dict({"type": "epipolar", **props})
+
+
+def test_spp_is_subpixels_and_warnings_reach_the_log(capfd):
+    """spp = n^2: n x n subpixel rays; another spp: the square below it, said in the log; the
+    Result's warnings (an ignored envmap) go to Mitsuba's log."""
+    scene = mi.load_dict({**two_lamps(unsupported_emitters="ignore"),
+                          "sky": {"type": "constant", "radiance": 0.1}})
+    aa = epi_scatter.render(scene, Settings(subpixels=2, unsupported_emitters="ignore")).image
+    np.testing.assert_array_equal(np.asarray(mi.render(scene, spp=4)), aa)
+    capfd.readouterr()
+    np.testing.assert_array_equal(np.asarray(mi.render(scene, spp=5)), aa)
+    log = capfd.readouterr().out       # Mitsuba's log writes to stdout
+    assert "spp=5 is not a square; rendering 2 x 2 = 4 rays per pixel" in log
+    assert "WARN" in log and "ignored emitters: 'sky'" in log
+
+
+def test_write_bitmap_reads_back_equal(tmp_path):
+    scene = mi.load_dict(two_lamps())
+    image = mi.render(scene)
+    mi.util.write_bitmap(str(tmp_path / "o.exr"), image, write_async=False)
+    mi.util.write_bitmap(str(tmp_path / "o.png"), image, write_async=False)
+    np.testing.assert_array_equal(np.asarray(mi.Bitmap(str(tmp_path / "o.exr"))),
+                                  np.asarray(image))
+    assert np.asarray(mi.Bitmap(str(tmp_path / "o.png"))).shape == (16, 20, 3)
+
+
+def test_several_sensors():
+    """``mi.render`` in a loop over the sensors (index or object): each sensor's image is
+    that of the scene holding that sensor alone."""
+    views = [camera_dict((0, 1.5, 5), (0, 0.5, 0), width=20, height=16),
+             camera_dict((4, 2, 2), (0, 0.5, 0), width=12, height=18)]
+    scene = mi.load_dict({**two_lamps(), "camera": views[0], "side": views[1]})
+    for i, sensor in enumerate(scene.sensors()):
+        alone = epi_scatter.render({**two_lamps(), "camera": views[i]}).image
+        np.testing.assert_array_equal(np.asarray(mi.render(scene, sensor=i)), alone)
+        np.testing.assert_array_equal(np.asarray(mi.render(scene, sensor=sensor)), alone)
+        np.testing.assert_array_equal(epi_scatter.render(scene, sensor=i).image, alone)
+
+
+def test_load_dict_scene_with_the_integrator():
+    d = two_lamps(rank=2, slices=64)
+    scene = mi.load_dict(d)
+    assert isinstance(scene.integrator(), EpipolarIntegrator)
+    want = epi_scatter.render(d, Settings(rank=2, slices=64)).image
+    np.testing.assert_array_equal(np.asarray(mi.render(scene)), want)
