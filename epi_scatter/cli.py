@@ -32,36 +32,32 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
                            help=f"default {f.default}")
 
 
-def settings_from_args(args):
+def settings_from_args(args, base=None):
+    """``base`` (default: the defaults) with the fields given on the command line replaced."""
+    from .integrator import kernel_grid
     from .pipeline import Settings
     kw = {}
     for f in dataclasses.fields(Settings):
         v = getattr(args, f.name)
-        if v is None:
-            continue
-        if isinstance(f.default, tuple):
-            try:
-                v = tuple(int(x) for x in v.lower().split("x"))
-            except ValueError:
-                raise ValueError(f"--{f.name.replace('_', '-')} {v!r}: expected e.g. 64x64") from None
-        kw[f.name] = v
-    return Settings(**kw)
-
-
-def _load(args, settings):
-    from .scene import load_scene
-    return load_scene(args.scene, settings.unsupported_emitters,
-                      **({"res": args.res} if args.res else {}))
+        if v is not None:
+            kw[f.name] = kernel_grid(v) if isinstance(f.default, tuple) else v
+    return dataclasses.replace(base or Settings(), **kw)
 
 
 def cmd_render(args) -> int:
+    """Render with the settings of the scene's epipolar integrator (if any), which the
+    command line's flags override."""
     from .dump import dump_stages
     from .exr import write_exr
+    from .integrator import settings_in
     from .pipeline import render
-    settings = settings_from_args(args)
+    from .scene import load_scene
     if not args.output.lower().endswith(".exr"):
         raise ValueError(f"-o {args.output}: the output must be an .exr file")
-    result = render(_load(args, settings), settings)
+    setup = load_scene(args.scene, args.unsupported_emitters,
+                       **({"res": args.res} if args.res else {}))
+    settings = settings_from_args(args, settings_in(setup.scene))
+    result = render(setup, settings)
     write_exr(args.output, result.image)
     if args.inscatter:
         write_exr(args.inscatter, result.inscatter)

@@ -11,12 +11,19 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 
 import mitsuba as mi
 
 from .pipeline import Settings, render
 
 TYPE = "epipolar"
+# Mitsuba integrators that render what the algorithm does, at max_depth 2 (single scattering
+# and direct surface light), by class name -> plugin name
+VOLUMETRIC = {"VolumetricPathIntegrator": "volpath", "VolpathMisIntegratorImpl": "volpathmis",
+              "PRBVolpathIntegrator": "prbvolpath"}
+SURFACE = {"PathIntegrator": "path", "DirectIntegrator": "direct", "PRBIntegrator": "prb",
+           "BasicPRBIntegrator": "prb_basic"}
 
 
 def kernel_grid(text: str) -> tuple[int, int]:
@@ -55,6 +62,37 @@ def settings_of(props: mi.Properties) -> Settings:
         kw[name] = (None if default is None and value == 0 else kernel_grid(value)
                     if isinstance(default, tuple) else kind(value))
     return Settings(**kw)
+
+
+def settings_in(scene: mi.Scene) -> Settings | None:
+    """The settings of ``scene``'s integrator when it is this plugin, else None."""
+    own = scene.integrator()
+    return own.settings if isinstance(own, EpipolarIntegrator) else None
+
+
+def difference(integrator) -> str | None:
+    """Why the image of ``integrator`` (a scene's) differs from the algorithm's, or None
+    (this plugin, none, or a volumetric path tracer at max_depth 2)."""
+    if integrator is None or isinstance(integrator, EpipolarIntegrator):
+        return None
+    cls = integrator.class_name()
+    found = re.search(r"max_depth = (-?\d+)", str(integrator))
+    depth = int(found[1]) if found else None
+    depth = -1 if depth == 0xFFFFFFFF else depth     # Mitsuba holds "unlimited" as uint32 -1
+    what = f"{VOLUMETRIC.get(cls) or SURFACE.get(cls) or cls}" + (
+        f" with max_depth {depth}" if depth is not None else "")
+    if cls in VOLUMETRIC:
+        if depth == 2:
+            return None
+        differs = ("it also renders multiple scattering and indirect surface light"
+                   if depth < 0 or depth > 2 else "it renders no scattered light (and delta "
+                   "lights, which camera rays never see, leave it black)")
+    elif cls in SURFACE:
+        differs = "it ignores participating media: no in-scatter and no attenuation by the fog"
+    else:
+        differs = "its image may differ"
+    return (f"the scene's integrator is {what}: {differs}; epi_scatter renders single "
+            "scattering and direct surface light, as volpath with max_depth 2")
 
 
 class EpipolarIntegrator(mi.SamplingIntegrator):

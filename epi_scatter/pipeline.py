@@ -301,12 +301,14 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm:
     the camera pass, one ``light_pass`` per light, their sum.
 
+    ``settings``: None takes those of the scene's epipolar integrator, else the defaults.
     ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse).
     ``sensor``: index or ``mitsuba.Sensor`` of the camera (not for a SceneSetup, which has
     its own)."""
-    settings = settings or Settings()
+    from .integrator import difference, settings_in   # the plugin module imports this one
     setup = scene if isinstance(scene, SceneSetup) else load_scene(
-        scene, settings.unsupported_emitters, sensor)
+        scene, settings and settings.unsupported_emitters, sensor)
+    settings = settings or settings_in(setup.scene) or Settings()
     cam, med, n = setup.camera, setup.medium, settings.subpixels
     clock = _Clock()
     rays = trace_camera(setup, n, settings.surface_refine)
@@ -318,6 +320,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         warnings["ignored emitters"] = (
             f"{', '.join(setup.ignored)} not rendered (unsupported kind; Settings."
             "unsupported_emitters='ignore'): the image lacks their light")
+    if (differs := difference(setup.scene.integrator())) is not None:
+        warnings["integrator"] = differs
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
     fog = _fog(setup, rays.direction, rays.start, rays.depth)
     if med is None or not np.any(med.sigma_s > 0):

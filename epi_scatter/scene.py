@@ -77,19 +77,20 @@ class SceneSetup:
 UNSUPPORTED_EMITTERS = ("error", "ignore")
 
 
-def load_scene(scene, unsupported_emitters: str = "error", sensor=0, **params
+def load_scene(scene, unsupported_emitters: str | None = "error", sensor=0, **params
                ) -> SceneSetup:
     """Load ``scene`` (XML path, ``load_dict`` dict or ``mitsuba.Scene``) and extract it.
 
-    ``unsupported_emitters``: "error" (an emitter of another kind raises ``SceneError``) or
-    "ignore" (left out, named in ``SceneSetup.ignored``). ``sensor``: the camera, a sensor
-    index or a ``mitsuba.Sensor`` (``extract``). ``params`` replace the XML's ``<default>``
-    values (e.g. ``res=64``).
+    ``unsupported_emitters``: "error" (an emitter of another kind raises ``SceneError``),
+    "ignore" (left out, named in ``SceneSetup.ignored``) or None (the setting of the scene's
+    epipolar integrator, else "error"). ``sensor``: the camera, a sensor index or a
+    ``mitsuba.Sensor`` (``extract``). ``params`` replace the XML's ``<default>`` values (e.g.
+    ``res=64``).
     """
-    if unsupported_emitters not in UNSUPPORTED_EMITTERS:
+    if unsupported_emitters not in (*UNSUPPORTED_EMITTERS, None):
         raise ValueError(f"unsupported_emitters={unsupported_emitters!r}: supported: "
                          f"{', '.join(UNSUPPORTED_EMITTERS)}")
-    ignore = unsupported_emitters == "ignore"
+    ignore = None if unsupported_emitters is None else unsupported_emitters == "ignore"
     if isinstance(scene, mi.Scene):
         return extract(scene, "<Scene>", ignore, sensor)
     if isinstance(scene, dict):
@@ -207,13 +208,15 @@ def read_medium(med, source, what: str = "the camera's medium") -> Medium | None
     return Medium(sigma_t, albedo, g)
 
 
-def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool = False,
+def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool | None = False,
             sensor=0) -> SceneSetup:
     """Camera, lights and medium of a loaded Mitsuba scene (see module docstring).
 
+    ``ignore_unsupported`` None: the setting of the scene's epipolar integrator (else False).
     ``sensor``: the camera, an index into ``scene.sensors()`` or a ``mitsuba.Sensor``; for
     another than the first, ``SceneSetup.scene`` is a copy of the scene with that sensor
     alone (``volume.scene_copy``)."""
+    from .integrator import settings_in
     from .lights import extract_lights    # the light kinds and the volume read this module
     from .volume import bounded_fog, check_lights, occluder_scene, scene_copy
     sensors = scene.sensors()
@@ -223,6 +226,9 @@ def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool =
     sensor = sensors[sensor] if isinstance(sensor, int) else sensor
     if not sensors or sensor is not sensors[0]:
         scene = scene_copy(scene, sensor)
+    if ignore_unsupported is None:
+        own = settings_in(scene)
+        ignore_unsupported = own is not None and own.unsupported_emitters == "ignore"
     camera = _camera(sensor, source)
     volume = bounded_fog(scene, source)
     lights, ignored = extract_lights(scene, source, ignore_unsupported)

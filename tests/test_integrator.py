@@ -1,7 +1,8 @@
 """The Mitsuba integrator plugin ``epipolar``: ``mi.render`` returns ``render``'s image bitwise
 (every bundled scene, several sensors, ``load_dict``, Mitsuba's default mesh merging), its
-properties are the Settings."""
+properties are the Settings, the scene's integrator is honoured or explained."""
 import re
+from dataclasses import replace
 
 import mitsuba as mi
 import numpy as np
@@ -9,8 +10,10 @@ import pytest
 
 import epi_scatter
 from conftest import SCENE_DIR, SCENE_STEMS, camera_dict, floor_dict, point_light, sphere_dict
-from epi_scatter import Settings
-from epi_scatter.integrator import EpipolarIntegrator, properties
+from epi_scatter import SceneError, Settings
+from epi_scatter.cli import main
+from epi_scatter.exr import read_exr
+from epi_scatter.integrator import EpipolarIntegrator, difference, properties
 
 OURS = Settings(slices=300, kernel_grid=(32, 48), rank=3, rectification="resample",
                 shadow_map_size=256, sample_tolerance=0.2, resolve_edges=False)
@@ -54,7 +57,8 @@ def test_every_scene_renders_bitwise_through_mi_render(stem, tmp_path):
 
 
 def test_properties_are_the_settings(tmp_path):
-    """XML and dict spellings round-trip; to_string lists the settings in force."""
+    """XML and dict spellings round-trip; to_string lists the settings in force; a scene's
+    integrator properties are ``render``'s settings when it is given none."""
     path = scene_file(tmp_path, "shafts_point", xml(OURS))
     scene = mi.load_file(str(path), res="32")
     assert scene.integrator().settings == OURS
@@ -62,6 +66,8 @@ def test_properties_are_the_settings(tmp_path):
     assert mi.load_dict({"type": "epipolar"}).settings == Settings()
     text = scene.integrator().to_string()
     assert "kernel_grid = '32x48'" in text and "rank = 3" in text and "slices = 300" in text
+    result = epi_scatter.render(path)
+    assert result.settings == epi_scatter.render(path, OURS).settings
     np.testing.assert_array_equal(np.asarray(mi.render(scene)),
                                   epi_scatter.render(scene, OURS).image)
 
@@ -123,3 +129,54 @@ def test_load_dict_scene_with_the_integrator():
     assert isinstance(scene.integrator(), EpipolarIntegrator)
     want = epi_scatter.render(d, Settings(rank=2, slices=64)).image
     np.testing.assert_array_equal(np.asarray(mi.render(scene)), want)
+    np.testing.assert_array_equal(epi_scatter.render(d).image, want)
+
+
+def test_render_takes_the_scene_integrators_settings():
+    """``render(scene)`` without settings: the integrator's, ``unsupported_emitters`` too."""
+    d = {**two_lamps(unsupported_emitters="ignore", rank=2), "sky": {"type": "constant"}}
+    result = epi_scatter.render(d)
+    assert result.settings["rank"] == 2 and "ignored emitters" in result.warnings
+    with pytest.raises(SceneError, match="'sky' is a ConstantBackgroundEmitter"):
+        epi_scatter.render(d, Settings())
+
+
+@pytest.mark.parametrize("integrator, found", [
+    ({"type": "volpath", "max_depth": 8}, "volpath with max_depth 8: it also renders multiple"),
+    ({"type": "volpath", "max_depth": -1}, "volpath with max_depth -1: it also renders"),
+    ({"type": "volpathmis", "max_depth": 1}, "volpathmis with max_depth 1: it renders no "
+                                             "scattered light"),
+    ({"type": "path", "max_depth": 3}, "path with max_depth 3: it ignores participating media"),
+    ({"type": "direct"}, "direct: it ignores participating media"),
+])
+def test_another_integrator_is_explained(integrator, found):
+    d = {**two_lamps(), "integrator": integrator}
+    result = epi_scatter.render(d)
+    assert found in result.warnings["integrator"]
+    assert "as volpath with max_depth 2" in result.warnings["integrator"]
+    np.testing.assert_array_equal(result.image, epi_scatter.render(two_lamps()).image)
+
+
+def test_same_integrators_are_not_explained():
+    for integrator in ({"type": "volpath", "max_depth": 2}, {"type": "volpathmis", "max_depth": 2},
+                       {"type": "epipolar"}, None):
+        assert difference(None if integrator is None else mi.load_dict(integrator)) is None
+
+
+def test_cli_takes_the_integrators_properties_and_flags_override(tmp_path):
+    path = scene_file(tmp_path, "shafts_point", xml(OURS))
+    out = tmp_path / "o.exr"
+    assert main(["render", str(path), "--res", "24", "-o", str(out)]) == 0
+    want = epi_scatter.render(epi_scatter.load_scene(path, res=24), OURS).image
+    np.testing.assert_array_equal(read_exr(out), want)
+    assert main(["render", str(path), "--res", "24", "-o", str(out), "--rank", "2"]) == 0
+    want = epi_scatter.render(epi_scatter.load_scene(path, res=24), replace(OURS, rank=2)).image
+    np.testing.assert_array_equal(read_exr(out), want)
+
+
+def test_cli_names_another_integrator(tmp_path, capsys):
+    path = scene_file(tmp_path, "shafts_point", '<integrator type="volpath">'
+                      '<integer name="max_depth" value="8"/></integrator>')
+    assert main(["render", str(path), "--res", "16", "-o", str(tmp_path / "o.exr")]) == 0
+    assert ("warning, integrator: the scene's integrator is volpath with max_depth 8: it also "
+            "renders multiple scattering") in capsys.readouterr().err
