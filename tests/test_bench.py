@@ -128,8 +128,9 @@ def test_bad_input_fails_before_writing(tmp_path, capsys):
     with pytest.raises(SystemExit):
         bench.main(["sweep", "--mode", "fast"])
     assert "invalid choice" in capsys.readouterr().err
-    assert bench.main(["frame", "--scene", "no_such_scene"]) == 2
-    assert "no_such_scene" in capsys.readouterr().err
+    for command in ("frame", "plugin"):
+        assert bench.main([command, "--scene", "no_such_scene"]) == 2
+        assert "no_such_scene" in capsys.readouterr().err
 
 
 def test_cli_forwards_to_bench(capsys):

@@ -6,7 +6,9 @@ bench ...`` forwards here) sweeps each method's quality knob on several scenes a
 output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a few points).
 ``python -m validation.bench frame`` times warm renders of one frame (per stage);
 ``python -m validation.bench lights`` the cost of a scene's several lights against each alone,
-and of a textured spot against its untextured twin (``lights_cost``).
+and of a textured spot against its untextured twin (``lights_cost``);
+``python -m validation.bench plugin`` the cost of ``mi.render`` with the ``epipolar``
+integrator over ``render`` (``plugin_overhead``).
 
 Methods (``METHODS``): ``epipolar`` (ours, ``Settings`` knobs), ``epipolar scan`` (ours with
 ``traversal="scan"``: the rectified map scanned leaf by leaf, no min-max tree), ``raymarch
@@ -617,6 +619,42 @@ def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
             "settings": {k: str(v) for k, v in vars(settings).items()}, "provenance": provenance()}
 
 
+def plugin_overhead(scene: str = "shafts_point", res: int = 512, repeats: int = 15,
+                    settings=None) -> dict:
+    """Warm wall ms (median of ``repeats`` rounds, each way once per round, in alternating
+    order) of one frame through ``mi.render`` with the ``epipolar`` integrator (the image a
+    TensorXf, evaluated) and through ``render`` (the image numpy), from the same loaded
+    Mitsuba scene; ``overhead`` = mi.render / render - 1; ``paired_difference_ms``: the
+    median of the rounds' differences (less exposed to a load that drifts between rounds)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from epi_scatter import Settings, render
+    from epi_scatter.integrator import properties
+    settings = settings or Settings()
+    loaded = mi.load_file(scene_path(scene), res=str(res), optimize=False)
+    plugin = mi.load_dict(properties(settings))
+
+    def through_mi():
+        dr.eval(image := mi.render(loaded, integrator=plugin))
+        dr.sync_thread()
+        return image
+
+    ways = {"mi.render": through_mi, "render": lambda: render(loaded, settings).image}
+    times = {k: [] for k in ways}
+    for i in range(repeats + 1):               # the first round compiles
+        for k in list(ways)[::1 if i % 2 else -1]:
+            t = time.perf_counter()
+            ways[k]()
+            times[k].append(time.perf_counter() - t)
+    ms = {k: 1e3 * float(np.median(t[1:])) for k, t in times.items()}
+    paired = 1e3 * float(np.median(np.subtract(times["mi.render"], times["render"])[1:]))
+    return {"scene": scene, "resolution": res, "repeats": repeats, "wall_ms": ms,
+            "overhead": ms["mi.render"] / ms["render"] - 1, "paired_difference_ms": paired,
+            "settings": {k: str(v) for k, v in vars(settings).items()},
+            "provenance": provenance()}
+
+
 def untextured_twin(light):
     """The spot light of a textured spot's emitter without its texture (position, axis, cone
     and intensity of the emitter), or None for other lights."""
@@ -700,6 +738,12 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("-o", "--output", help="also write the results as JSON here")
     add_settings_arguments(p)
+    p = sub.add_parser("plugin", help="mi.render with the epipolar integrator against render")
+    p.add_argument("--scene", default="shafts_point")
+    p.add_argument("--res", type=int, default=512)
+    p.add_argument("--repeats", type=int, default=15)
+    p.add_argument("-o", "--output", help="also write the result as JSON here")
+    add_settings_arguments(p)
     p = sub.add_parser("point", help="(internal) measure one point, print it as JSON")
     p.add_argument("spec")
     args = ap.parse_args(argv)
@@ -719,6 +763,13 @@ def main(argv=None) -> int:
                       + f"; all / sum(alone) {doc['all_over_sum_alone']:.2f}" + "".join(
                           f"; {k} textured / untextured {r:.2f}"
                           for k, r in doc["textured_over_untextured"].items()))
+            if args.output:
+                _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
+        elif args.command == "plugin":
+            out = plugin_overhead(args.scene, args.res, args.repeats, settings_from_args(args))
+            print(", ".join(f"{k} {v:.1f} ms" for k, v in out["wall_ms"].items())
+                  + f" (medians of {args.repeats}); overhead {100 * out['overhead']:+.1f} %, "
+                  f"median paired difference {out['paired_difference_ms']:+.1f} ms")
             if args.output:
                 _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
         elif args.command == "sweep":
