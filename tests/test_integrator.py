@@ -80,6 +80,9 @@ def test_properties_are_the_settings(tmp_path):
     ({"slices": -2}, re.escape("Settings.slices=-2")),
     ({"kernel_grid": "big"}, "kernel_grid 'big': expected e.g. 64x64"),
     ({"rectification": "magic"}, "Settings.rectification='magic': supported: trace, resample"),
+    ({"aovs": "d:normals"}, "aovs 'd:normals': expected \"name:type,...\" with type one of "
+                            "inscatter, surface, depth, intervals, slice"),
+    ({"aovs": "depth"}, "aovs 'depth': expected"),
 ])
 def test_bad_properties_fail_clearly(props, message):
     with pytest.raises(Exception, match=message):
@@ -100,6 +103,31 @@ def test_spp_is_subpixels_and_warnings_reach_the_log(capfd):
     assert "WARN" in log and "ignored emitters: 'sky'" in log
 
 
+def test_aovs_are_the_results_tensors(capfd):
+    """Channels after the colour, named in the film's bitmap; per-ray stages averaged over a
+    pixel's subpixel rays, one channel per light; none (said in the log) without a pass."""
+    path = SCENE_DIR / "two_lights.xml"
+    scene = mi.load_file(str(path), res="16")
+    plugin = mi.load_dict({"type": "epipolar", "aovs": "i:inscatter, s:surface,d:depth,"
+                                                       "n:intervals,k:slice"})
+    assert "aovs = 'i:inscatter,s:surface,d:depth,n:intervals,k:slice'" in str(plugin)
+    image = np.asarray(mi.render(scene, integrator=plugin, spp=4))
+    film = scene.sensors()[0].film().bitmap().struct_()
+    assert [film[i].name for i in range(len(film))] == [
+        "R", "G", "B", "i.R", "i.G", "i.B", "s.R", "s.G", "s.B", "d.T", "n.lamp", "n.spot",
+        "k.lamp", "k.spot"]
+    r = epi_scatter.render(epi_scatter.load_scene(path, res=16), Settings(subpixels=2))
+    stages = [r.stages[k].mean(axis=2).astype(np.float32) for k in
+              ("depth", "lamp/intervals", "spot/intervals", "lamp/slice", "spot/slice")]
+    np.testing.assert_array_equal(image, np.dstack([r.image, r.inscatter, r.surface, *stages]))
+    dark = mi.load_dict({**two_lamps(aovs="n:intervals,d:depth"), "camera": camera_dict(
+        (0, 1.5, 5), (0, 0.5, 0), width=20, height=16, medium=False)})
+    capfd.readouterr()
+    assert mi.render(dark).shape == (16, 20, 4)
+    assert "no channel for aovs n: no light pass ran (the scene has no medium)" in \
+        capfd.readouterr().out
+
+
 def test_write_bitmap_reads_back_equal(tmp_path):
     scene = mi.load_dict(two_lamps())
     image = mi.render(scene)
@@ -108,6 +136,15 @@ def test_write_bitmap_reads_back_equal(tmp_path):
     np.testing.assert_array_equal(np.asarray(mi.Bitmap(str(tmp_path / "o.exr"))),
                                   np.asarray(image))
     assert np.asarray(mi.Bitmap(str(tmp_path / "o.png"))).shape == (16, 20, 3)
+
+
+def test_any_film_gets_the_values():
+    """A gaussian filter changes nothing; an rgba film adds alpha 1."""
+    d = two_lamps()
+    d["camera"]["film"].update(pixel_format="rgba", rfilter={"type": "gaussian"})
+    image = np.asarray(mi.render(mi.load_dict(d)))
+    np.testing.assert_array_equal(image[..., :3], epi_scatter.render(two_lamps()).image)
+    assert np.all(image[..., 3] == 1)
 
 
 def test_several_sensors():
