@@ -1,12 +1,13 @@
 """The Mitsuba integrator plugin ``epipolar``, registered by ``import epi_scatter``.
 
 ``<integrator type="epipolar"/>`` in a scene, then ``mi.render(scene)``: the HxWx3 TensorXf
-(linear RGB) of ``epi_scatter.render(scene, settings).image``, developed by the sensor's film
-(so ``film.bitmap()`` holds it too; an ``rgba`` film adds alpha 1). Its properties are the
-fields of ``Settings``, under the same names and with the same defaults; ``slices`` 0 is
-automatic (None) and ``kernel_grid`` is a string "64x64". ``aovs`` adds channels after the
-colour, spelt as by Mitsuba's ``aov`` integrator, "name:type,...", type one of ``AOVS``; the
-film's bitmap names them ("name.R", "name.T", or per light "name.<light id>"). ``spp`` = n^2
+(linear RGB) of ``epi_scatter.render(scene, settings).image``. Its properties are the fields
+of ``Settings``, under the same names and with the same defaults; ``slices`` 0 is automatic
+(None) and ``kernel_grid`` is a string "64x64". ``aovs`` adds channels after the colour,
+spelt as by Mitsuba's ``aov`` integrator, "name:type,...", type one of ``AOVS``: the tensor
+is then developed by the sensor's film, whose ``bitmap()`` names them ("name.R", "name.T", or
+per light "name.<light id>"; an ``rgba`` film adds alpha 1 after the colour; without AOVs the
+film is left alone, which saves 3-7 ms at 512^2 here). ``spp`` = n^2
 renders n x n subpixel rays per pixel (``Settings.subpixels``; per-ray AOVs are their mean);
 0 (the default) keeps the ``subpixels`` property; the seed is unused (the algorithm is
 deterministic). ``render``'s warnings go to Mitsuba's log.
@@ -180,7 +181,8 @@ class EpipolarIntegrator(mi.SamplingIntegrator):
             mi.Log(mi.LogLevel.Warn, f"{TYPE} integrator: no channel for aovs "
                                      f"{', '.join(missing)}: no light pass ran "
                                      f"({'; '.join(result.skipped.values())})")
-        return developed(sensor.film(), result.image, channels)
+        return (developed(sensor.film(), result.image, channels) if self.aovs
+                else mi.TensorXf(result.image))
 
     def to_string(self):
         aovs = ",".join(":".join(pair) for pair in self.aovs)

@@ -123,7 +123,7 @@ def test_aovs_are_the_results_tensors(capfd):
     dark = mi.load_dict({**two_lamps(aovs="n:intervals,d:depth"), "camera": camera_dict(
         (0, 1.5, 5), (0, 0.5, 0), width=20, height=16, medium=False)})
     capfd.readouterr()
-    assert mi.render(dark).shape == (16, 20, 4)
+    assert mi.render(dark).shape == (16, 20, 4)          # colour and depth
     assert "no channel for aovs n: no light pass ran (the scene has no medium)" in \
         capfd.readouterr().out
 
@@ -138,13 +138,16 @@ def test_write_bitmap_reads_back_equal(tmp_path):
     assert np.asarray(mi.Bitmap(str(tmp_path / "o.png"))).shape == (16, 20, 3)
 
 
-def test_any_film_gets_the_values():
-    """A gaussian filter changes nothing; an rgba film adds alpha 1."""
-    d = two_lamps()
+def test_aovs_through_any_film():
+    """With AOVs, the film develops the values: a gaussian filter changes nothing, an rgba
+    film adds alpha 1."""
+    d = two_lamps(aovs="d:depth")
     d["camera"]["film"].update(pixel_format="rgba", rfilter={"type": "gaussian"})
     image = np.asarray(mi.render(mi.load_dict(d)))
-    np.testing.assert_array_equal(image[..., :3], epi_scatter.render(two_lamps()).image)
+    r = epi_scatter.render(two_lamps())
+    np.testing.assert_array_equal(image[..., :3], r.image)
     assert np.all(image[..., 3] == 1)
+    np.testing.assert_array_equal(image[..., 4], r.stages["depth"])
 
 
 def test_several_sensors():
