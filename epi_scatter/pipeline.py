@@ -296,14 +296,19 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
 
 
 @BLAS.wrap(limits=1, user_api="blas")   # BLAS's threads spin after small products, on our cores
-def render(scene, settings: Settings | None = None, cache: FrameCache | None = None) -> Result:
+def render(scene, settings: Settings | None = None, cache: FrameCache | None = None,
+           sensor=0) -> Result:
     """Render ``scene`` (path, scene dict, ``mitsuba.Scene`` or SceneSetup) with the algorithm:
     the camera pass, one ``light_pass`` per light, their sum.
 
-    ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse)."""
-    settings = settings or Settings()
+    ``settings``: None takes those of the scene's epipolar integrator, else the defaults.
+    ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse).
+    ``sensor``: index or ``mitsuba.Sensor`` of the camera (not for a SceneSetup, which has
+    its own)."""
+    from .integrator import difference, settings_in   # the plugin module imports this one
     setup = scene if isinstance(scene, SceneSetup) else load_scene(
-        scene, settings.unsupported_emitters)
+        scene, settings and settings.unsupported_emitters, sensor)
+    settings = settings or settings_in(setup.scene) or Settings()
     cam, med, n = setup.camera, setup.medium, settings.subpixels
     clock = _Clock()
     rays = trace_camera(setup, n, settings.surface_refine)
@@ -315,6 +320,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         warnings["ignored emitters"] = (
             f"{', '.join(setup.ignored)} not rendered (unsupported kind; Settings."
             "unsupported_emitters='ignore'): the image lacks their light")
+    if (differs := difference(setup.scene.integrator())) is not None:
+        warnings["integrator"] = differs
     inscatter = dr.zeros(mi.Color3f, dr.width(rays.depth))
     fog = _fog(setup, rays.direction, rays.start, rays.depth)
     if med is None or not np.any(med.sigma_s > 0):
