@@ -122,6 +122,33 @@ def _picks(slices: Slices, alpha, interpolate: bool):
     return [(slices.index(mi.Int32(s0)), 1.0 - (s - s0)), (slices.index(mi.Int32(s0) + 1), s - s0)]
 
 
+SHORT_LEAVES = 4   # rays whose segment spans fewer leaves than this: visibility traced instead
+SHORT_STEPS = 16   # ... at this many midpoints of the segment (``short_segments``)
+
+
+def short_segments(frame: Frame, tables: LowRankTables, light, scene, beta, alpha, gamma_min,
+                   gamma_max):
+    """Sums of rays whose segment ``[gamma_min, gamma_max]`` spans fewer than SHORT_LEAVES
+    leaves, from their own light rays: ``sum_j V_j w_j (G(u_j+1) - G(u_j))`` over SHORT_STEPS
+    equal parts, ``V_j``, ``w_j`` traced at the part's centre. One leaf of the rectified map
+    holds one B for its light rays, and where B changes across the leaf as fast as beta does
+    (near the light's image, an occluder between camera and light makes B grow like gamma)
+    the leaf's B alone would light a ray that is shadowed all along (a light hidden behind a
+    wall leaked into the pixels around its image); the parts place such an edge to 1/16 of
+    the segment instead of to a leaf."""
+    accumulate = _accumulator(tables, beta)
+    acc = _zeros(tables.channels * tables.rank, dr.width(beta))
+    step = (gamma_max - gamma_min) * (1.0 / SHORT_STEPS)
+    for j in range(SHORT_STEPS):
+        g = gamma_min + (j + 0.5) * step
+        d = light_direction(frame, alpha, g)
+        lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d), g)
+        w = dr.select(lit, light.weight(d), 0.0)
+        acc = accumulate(accumulate(acc, gamma_min + (j + 1) * step, w, True),
+                         gamma_min + j * step, -w, True)
+    return acc
+
+
 def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, run_start,
                   run_length, beta, alpha, gamma_min, gamma_max, scene, light):
     """Per ray, the change of the traversal's sums when every leaf of the runs
@@ -324,6 +351,22 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                                 (*part[0], *part[1:])):
                 dr.scatter(dst, src, todo)
             dr.eval(acc, intervals, iterations, unfinished, mixed, lit_length)   # not dirty
+    if scene is not None and rect is not None:      # segments too short for the leaves
+        short = (gamma_max > gamma_min) & (gamma_max - gamma_min
+                                           < opaque(SHORT_LEAVES * rect.dgamma))
+        idx = dr.compress(short)
+        if dr.width(idx):
+            exact = short_segments(frame, tables, light, scene,
+                                   *(dr.gather(mi.Float, v, idx) for v in
+                                     (beta, alpha, gamma_min, gamma_max)))
+            dr.eval(exact)
+            spread = [dr.zeros(mi.Float, recurring(N)) for _ in exact]
+            for dst, src in zip(spread, exact):
+                dr.scatter(dst, src, idx)
+            at = dr.arange(mi.UInt32, N)
+            acc = tuple(dr.select(short, dr.gather(mi.Float, e, at), a)
+                        for a, e in zip(acc, spread))
+            dr.eval(acc)
     return Inscatter(combine(frame, tables, sigma_s_I, beta, acc, beta_min), intervals,
                      iterations, unfinished, mixed, resolved,
                      0 if todo is None else N - dr.width(todo), lit_length=lit_length, sums=acc)

@@ -194,3 +194,25 @@ def test_chromatic_channels_differ(small_setup):
     got = to_np(st.integrate().radiance) / SIGMA_S_I
     lit = got[:, 0] > 0
     assert np.all(got[lit, 0] < got[lit, 2])                  # red is extinguished most
+
+
+def test_a_light_hidden_behind_a_wall_on_the_view_axis_leaks_nothing():
+    """A point light right behind a wall on the view axis: the pixels around its image see the
+    wall, and the fog in front of it is in the wall's shadow: each within 1e-3 of the oracle's
+    99th percentile of the oracle. Without ``short_segments`` the leaves' B lit the last leaf
+    of these short segments: 3.1e-3 of it here, 0.086 in spot_window (pixel 47, 185)."""
+    import mitsuba as mi
+    from epi_scatter import Settings, render
+    from validation.oracle import render_oracle
+    wall = {"type": "cube", "bsdf": {"type": "diffuse"},
+            "to_world": mi.ScalarTransform4f().scale([0.3, 0.3, 0.05])}
+    setup = setup_of({"type": "scene", "light": point_light((0.0, 0.0, -4.0), 50.0), "wall": wall,
+                      "camera": camera_dict((0.0, 0.0, 6.0), (0.0, 0.0, 0.0), fov=8, width=32,
+                                            height=32, sigma_t=0.2, albedo=0.8)})
+    ours = render(setup, Settings()).inscatter
+    ref = render_oracle(setup, steps=512, shadow_epsilon=0.0).inscatter
+    scale = np.percentile(ref, 99)
+    near = np.zeros(ours.shape[:2], bool)
+    near[12:20, 12:20] = True                      # within ~4 pixels of the light's image
+    assert np.all(ref[near] == 0) and scale > 0
+    assert np.abs(ours[near] - ref[near]).max() <= 1e-3 * scale, np.abs(ours[near]).max() / scale
