@@ -259,7 +259,8 @@ def _merged(own: dict, lights: dict) -> dict:
 
 def _channel_passes(passes: list) -> LightPass:
     """One light's passes, one per colour channel (a coloured texture), as one: in-scatter
-    summed, every other entry under ``"<r|g|b>/<name>"``."""
+    summed, every other entry under ``"<r|g|b>/<name>"``; a skip or warning that every pass
+    has alike (the light reaches no visible point, ...) also under its own name."""
     if len(passes) == 1:
         return passes[0]
     out = LightPass(sum((p.inscatter for p in passes[1:]), passes[0].inscatter))
@@ -270,6 +271,10 @@ def _channel_passes(passes: list) -> LightPass:
     for c, p in zip("rgb", passes):
         for name in ("per_ray", "stages", "parts", "skipped", "warnings"):
             getattr(out, name).update({f"{c}/{k}": v for k, v in getattr(p, name).items()})
+    for name in ("skipped", "warnings"):
+        first, *rest = (getattr(p, name) for p in passes)
+        getattr(out, name).update({k: v for k, v in first.items()
+                                   if all(other.get(k) == v for other in rest)})
     return out
 
 
