@@ -437,7 +437,7 @@ def _lights_of(setup) -> list[OracleLight]:
 
 
 def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_epsilon=0.0,
-           halo_radius=None, lights=None):
+           halo_radius=None, lights=None, shadows=True):
     """In-scatter and surface radiance (lists of 3 Float64 arrays) of the rays ``ray``: the
     sums over ``lights`` (default: every emitter of ``setup.scene``, ``scene_lights``).
 
@@ -447,7 +447,8 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
 
     Fog bounded by a null shape (``fog_bounds``): rays are traced in the scene of the other
     shapes, the in-scatter is integrated over the inside part of each camera ray only and
-    every path is attenuated over its inside parts only."""
+    every path is attenuated over its inside parts only. ``shadows=False``: no light path is
+    occluded (the camera rays still end at their first surface)."""
     source = getattr(setup, "source", "<Scene>")
     bounds = fog_bounds(setup.scene, source)
     scene, med = ((setup.scene, setup.medium) if bounds is None
@@ -459,6 +460,7 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
 
     si = scene.ray_intersect(ray)
     hit = si.is_valid()
+    occluders = scene if shadows else _empty_scene()
     t_max = F64(dr.select(hit, si.t, ray.maxt))
     cam = None                  # bounded fog: the inside interval of each camera ray
     if bounds is not None:
@@ -469,13 +471,23 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
     in_fog = med is not None and any(s > 0 for s in sig_s)
     for light in lights:
         if want_surface:
-            s = _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon, cam)
+            s = _surface_one(occluders, ray, si, hit, light, sig_t, shadow_epsilon, cam)
             surface = [a + b for a, b in zip(surface, s)]
         if want_inscatter and in_fog:
-            s = _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, med.g,
+            s = _inscatter_one(occluders, ray, t_max, light, steps, sig_t, sig_s, med.g,
                                shadow_epsilon, halo_radius, cam)
             inscatter = [a + b for a, b in zip(inscatter, s)]
     return inscatter, surface
+
+
+_EMPTY: list = []
+
+
+def _empty_scene():
+    """A scene without shapes (nothing occludes), made once."""
+    if not _EMPTY:
+        _EMPTY.append(mi.load_dict({"type": "scene"}))
+    return _EMPTY[0]
 
 
 def _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon, cam=None):
@@ -574,7 +586,7 @@ def render_oracle(setup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
                   surface_subpixels: int | None = None, refine: int = 1,
                   refine_tol: float = REFINE_TOL, shadow_epsilon: float | None = None,
                   progress: bool = False, max_lanes: int = MAX_LANES,
-                  halo: str = "point") -> OracleImages:
+                  halo: str = "point", shadows: bool = True) -> OracleImages:
     """Oracle images of ``setup``.
 
     ``subpixels = n``: the in-scatter of a pixel is the average over an ``n x n`` grid of
@@ -590,6 +602,7 @@ def render_oracle(setup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
     ``halo = "cell"`` (sub-pixel renders): the sample whose ray passes within its cell's radius
     of the light carries the cell average of the light's ``1 / beta`` halo instead of its point
     value, which is unbounded (``_trace``); "point": every sample is a point value.
+    ``shadows=False``: no light path is occluded (the unshadowed scale of ``validation.stress``).
     """
     if halo not in ("point", "cell"):
         raise ValueError(f"halo must be 'point' or 'cell', got {halo!r}")
@@ -611,7 +624,7 @@ def render_oracle(setup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
     images, refined = {}, {}
     for term, n in (("surface", n_surf), ("inscatter", subpixels)):
         img, resid, slope = _average(setup, steps, eps, pixels, subpixel_offsets(n), term,
-                                     bar, max_lanes, halo_cells=halo == "cell")
+                                     bar, max_lanes, halo_cells=halo == "cell", shadows=shadows)
         refined[term] = 0
         if refine > 1:
             flag = refine_flags(img.reshape(H, W, 3), resid.reshape(H, W, 3),
@@ -621,7 +634,8 @@ def render_oracle(setup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
             if sel.size:
                 offs = lattice_offsets(fibonacci_nearest((n * refine) ** 2))
                 img[sel] = _average(setup, steps, eps, sel, offs, term, bar, max_lanes,
-                                    want_residual=False, halo_cells=halo == "cell")[0]
+                                    want_residual=False, halo_cells=halo == "cell",
+                                    shadows=shadows)[0]
         images[term] = img.reshape(H, W, 3)
     if bar is not None:
         bar.close()
@@ -662,7 +676,7 @@ def refine_flags(img, resid, slope, tol):
 
 
 def _average(setup, steps, eps, pixels, offsets, term, bar, max_lanes, want_residual=True,
-             halo_cells=False):
+             halo_cells=False, shadows=True):
     """Mean over the sub-pixel points ``offsets`` of one term ("surface" or "inscatter") for the
     flat pixel indices ``pixels``, the largest deviation of the sub-samples from their
     least-squares plane (the midpoint rule's blind spot), each (len(pixels), 3), and that
@@ -686,7 +700,8 @@ def _average(setup, steps, eps, pixels, offsets, term, bar, max_lanes, want_resi
             fwd = mi.Vector3f(*(float(v) for v in cam.to_world[:3, 2]))
             cz = dr.dot(dr.normalize(ray.d), fwd)
             radius = mi.Float64(side * dr.square(cz) / math.sqrt(math.pi * n_sub))
-        ins, srf = _trace(setup, ray, steps, term == "surface", term == "inscatter", eps, radius)
+        ins, srf = _trace(setup, ray, steps, term == "surface", term == "inscatter", eps, radius,
+                          shadows=shadows)
         res = srf if term == "surface" else ins
         dr.eval(res)
         vals = np.stack([_np(c, m * n_sub) for c in res], -1).reshape(m, n_sub, 3)
