@@ -47,11 +47,16 @@ def cmd_stress(args) -> int:
     from validation import stress
     if args.cases < 1:
         raise ValueError(f"--cases {args.cases}: must be >= 1")
-    summary = stress.run(args.cases, args.seed, progress=True, steps=args.steps)
-    cmd = f"epi-scatter stress --cases {args.cases} --seed {args.seed} --steps {args.steps} -o {args.output}"
+    args.output = args.output or ("reports/stress_summary" if args.family == "point"
+                                  else f"reports/stress_{args.family}")
+    summary = stress.run(args.cases, args.seed, progress=True, steps=args.steps,
+                         family=args.family)
+    cmd = (f"epi-scatter stress --family {args.family} --cases {args.cases} --seed {args.seed} "
+           f"--steps {args.steps} -o {args.output}")
     files = stress.write_summary(summary, args.output, cmd)
     print(f"wrote {', '.join(files)}; {summary['failed']}/{summary['cases']} cases failed "
-          f"({summary['known_failures']} known)")
+          f"({summary['known_failures']} known); {sum(summary['refused'].values())} refused "
+          "by design")
     return 0
 
 
@@ -87,11 +92,18 @@ def main(argv=None) -> int:
     report.add_arguments(p)
     p.set_defaults(func=lambda a: report.run(
         a, "epi-scatter " + " ".join(argv)))
+    from validation import stress
     p = sub.add_parser("stress", help="random stress cases, checked; summary JSON + MD")
     p.add_argument("--cases", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=1024, help="oracle quadrature steps")
-    p.add_argument("-o", "--output", default="reports/stress_summary", help="path without extension")
+    p.add_argument("--family", choices=list(stress.FAMILIES), default="point",
+                   help="point: one point light in fog filling the scene (validation.stress."
+                        "case_from_unit); lamps: 1..3 point, spot, textured and projector lights, "
+                        "fog filling the scene or inside a null cube or sphere "
+                        "(lamp_case_from_unit)")
+    p.add_argument("-o", "--output", help="path without extension (default "
+                   "reports/stress_summary; lamps: reports/stress_lamps)")
     p.set_defaults(func=cmd_stress)
     for name, (module, what) in FORWARD.items():       # listed here, run by main directly
         sub.add_parser(name, help=f"{what} (python -m {module})", add_help=False)

@@ -1,13 +1,22 @@
 """Stress cases (issue 6): random placements, media and settings, each rendered and checked.
 
-A case is a point of the unit cube ``[0, 1]^N_UNIT`` plus a light placement (``PLACEMENTS``);
-``case_from_unit`` maps it to a scene and settings, so that the random long mode (numpy) and
-the property-based tests (hypothesis, which likes the cube's corners: sigma_t = 0, g = +-0.99,
-1 slice, 2 gamma samples, 1x1 images) draw from the same space. ``check_case`` renders it and
-checks: the image is finite and >= 0, every tree walk ended within its bound (``2 n`` nodes,
-n the gamma samples used), and the in-scatter relMSE against the oracle (physical light
-paths, ``shadow_epsilon = 0``), floored at the unshadowed scale (``floored_relmse``), is
-within ``error_bound(case)``. ``run`` checks many cases and
+Two families of cases share the checks, records and summaries. The point family (``Case``):
+one point light in fog filling the scene. A case is a point of the unit cube
+``[0, 1]^N_UNIT`` plus a light placement (``PLACEMENTS``); ``case_from_unit`` maps it to a
+scene and settings, so that the random long mode (numpy) and the property-based tests
+(hypothesis, which likes the cube's corners: sigma_t = 0, g = +-0.99, 1 slice, 2 gamma
+samples, 1x1 images) draw from the same space. The lamps family (``LampCase``,
+``lamp_case_from_unit``): 1 to 3 point, spot (plain, checkerboard, grey or colour bitmap) and
+projector (uniform or bitmap) lights, the fog filling the scene or inside a null-boundary
+cube or sphere with the camera and the lights inside, outside or within 1e-3 of its
+boundary, default settings but for 1 case in 5. ``check_case`` renders a case and checks:
+the image is finite and >= 0, every tree walk ended within its bound (``2 n`` nodes, n the
+gamma samples used), and the in-scatter relMSE against the oracle (physical light paths,
+``shadow_epsilon = 0``), floored at the unshadowed scale (``floored_relmse``; lamps: at the
+lamps' peak intensity, ``unweighted``), is within ``error_bound(case)``; the lights' parts
+sum to the in-scatter, a skipped light's part is 0 and a light that cannot reach a visible
+point is skipped with its reason; a case the renderer refuses by design (``refusal``) must
+raise that ``SceneError``, counted as a refusal. ``run`` checks many cases of a family and
 ``write_summary`` records them (JSON + Markdown) under ``reports/``.
 """
 from __future__ import annotations
@@ -17,7 +26,7 @@ import math
 import os
 import tempfile
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
@@ -90,15 +99,28 @@ def case_from_unit(placement: str, u, max_samples: int = MAX_SAMPLES) -> Case:
     else:
         light = cam + 10 ** (3 + 2 * u[0]) * _direction(math.pi, u[1], u[2])
     D = float(np.linalg.norm(light - cam))
-    tau = 0.0 if u[3] < 0.05 else SIGMA_T_D_MAX * (u[3] - 0.05) / 0.95
-    gamma = 1 << (1 + round(12 * u[7]))
-    slices = max(1, round(4096 ** u[6]))
+    slices, gamma, rank, rectification = _settings_from_unit(u[6], u[7], u[8], u[12], max_samples)
+    return Case(placement, tuple(float(x) for x in light), _tau(u[3]) / D, u[4], _g(u[5]),
+                slices, gamma, rank, 1 + min(15, int(16 * u[9])), 1 + min(15, int(16 * u[10])),
+                u[11] >= 0.5, rectification)
+
+
+def _tau(u: float) -> float:
+    """sigma_t D in [0, SIGMA_T_D_MAX] (0 below u = 0.05)."""
+    return 0.0 if u < 0.05 else SIGMA_T_D_MAX * (u - 0.05) / 0.95
+
+
+def _g(u: float) -> float:
+    return G_MAX * (2 * u - 1)
+
+
+def _settings_from_unit(u_slices, u_gamma, u_rank, u_rect, max_samples):
+    """(slices, gamma samples, rank, rectification) of ``case_from_unit``."""
+    gamma = 1 << (1 + round(12 * u_gamma))
+    slices = max(1, round(4096 ** u_slices))
     while slices > 1 and slices * gamma > max_samples:
         slices //= 2
-    return Case(placement, tuple(float(x) for x in light), tau / D, u[4], G_MAX * (2 * u[5] - 1),
-                slices, gamma, 1 + min(15, int(16 * u[8])), 1 + min(15, int(16 * u[9])),
-                1 + min(15, int(16 * u[10])), u[11] >= 0.5,
-                "resample" if u[12] >= 0.75 else "trace")
+    return slices, gamma, 1 + min(15, int(16 * u_rank)), "resample" if u_rect >= 0.75 else "trace"
 
 
 def random_case(rng: np.random.Generator) -> Case:
@@ -106,24 +128,35 @@ def random_case(rng: np.random.Generator) -> Case:
     return case_from_unit(PLACEMENTS[rng.integers(len(PLACEMENTS))], rng.random(N_UNIT))
 
 
-def scene_of(case: Case) -> dict:
+def scene_of(case) -> dict:
     """The case's Mitsuba scene dict: camera in the medium, the point light, a floor at y = -1
-    and (``occluder``) a sphere between them."""
+    and (``occluder``) a sphere between them (a ``LampCase``: ``_lamp_scene``)."""
+    if isinstance(case, LampCase):
+        return _lamp_scene(case)
+    d = _scene(CAMERA, (0, 0, 0), case.width, case.height, case.occluder,
+               {"type": "homogeneous", "sigma_t": case.sigma_t, "albedo": case.albedo,
+                "phase": {"type": "hg", "g": case.g}})
+    d["light"] = {"type": "point", "position": list(case.light),
+                  "intensity": {"type": "rgb", "value": [10.0] * 3}}
+    return d
+
+
+def _scene(origin, target, width, height, occluder, medium) -> dict:
+    """Camera (``medium``: the sensor's, or None) looking at ``target``, a floor at y = -1
+    and (``occluder``) the ball."""
     import mitsuba as mi
     diffuse = {"type": "diffuse", "reflectance": {"type": "rgb", "value": [0.6, 0.6, 0.6]}}
     T = mi.ScalarTransform4f()
-    d = {"type": "scene",
-         "camera": {"type": "perspective", "fov": FOV,
-                    "to_world": T.look_at(origin=list(CAMERA), target=[0, 0, 0], up=[0, 1, 0]),
-                    "film": {"type": "hdrfilm", "width": case.width, "height": case.height,
-                             "rfilter": {"type": "box"}},
-                    "medium": {"type": "homogeneous", "sigma_t": case.sigma_t,
-                               "albedo": case.albedo, "phase": {"type": "hg", "g": case.g}}},
-         "light": {"type": "point", "position": list(case.light),
-                   "intensity": {"type": "rgb", "value": [10.0] * 3}},
+    cam = {"type": "perspective", "fov": FOV,
+           "to_world": T.look_at(origin=list(origin), target=list(target), up=[0, 1, 0]),
+           "film": {"type": "hdrfilm", "width": width, "height": height,
+                    "rfilter": {"type": "box"}}}
+    if medium is not None:
+        cam["medium"] = medium
+    d = {"type": "scene", "camera": cam,
          "floor": {"type": "rectangle", "bsdf": diffuse,
                    "to_world": T.translate([0, -1, 0]).rotate([1, 0, 0], -90).scale(5.0)}}
-    if case.occluder:
+    if occluder:
         d["ball"] = {"type": "sphere", "center": [0.3, 0.2, 0.5], "radius": 0.4, "bsdf": diffuse}
     return d
 
@@ -134,10 +167,309 @@ def settings_of(case: Case):
                     rectification=case.rectification, shadow_map_size=64)
 
 
+# ------------------------------------------------------------------------------------------
+# The lamps family: several lights of every kind, textures, fog bounded by a shape
+# ------------------------------------------------------------------------------------------
+FOGS = ("scene", "cube", "sphere")
+LAMP_KINDS = (("point", None), ("point", None), ("spot", None), ("spot", "checker"),
+              ("spot", "grey"), ("spot", "colour"), ("projector", None),
+              ("projector", "grey"), ("projector", "colour"))     # (kind, texture), by weight
+BOUNDARY = 1e-3                 # "on the boundary": within this of it (and >= 1e-5, see below)
+MAX_LAMPS = 3
+N_SCENE = 24                    # unit coordinates of the scene, then N_LAMP per lamp
+N_LAMP = 11
+N_LAMP_UNIT = N_SCENE + MAX_LAMPS * N_LAMP
+
+
+@dataclass(frozen=True)
+class Lamp:
+    """One light of a ``LampCase`` (world units, degrees). ``texture``: spot: None,
+    "checker" (random to_uv scale and colours), a small random "grey" or "colour" bitmap
+    (nearest filter); projector: None (uniform), "grey" or "colour" bitmap; ``seed`` draws
+    it. ``away``: a spot behind the camera facing away from everything it sees."""
+    kind: str                   # "point", "spot", "projector"
+    position: tuple
+    target: tuple               # spot, projector: the axis points at it
+    intensity: float            # point, spot: W/sr (grey); projector: scale
+    angle: float                # spot: cutoff (beam width 0.7 x); projector: fov
+    texture: str | None = None
+    seed: int = 0
+    away: bool = False
+
+
+@dataclass(frozen=True)
+class LampCase:
+    """A stress case of the lamps family: 1 to MAX_LAMPS lamps; the fog filling the scene
+    (the sensor's medium, ``fog="scene"``) or inside a null-boundary ``cube`` (rotated by
+    ``rotation`` degrees about y) or ``sphere`` of half-size ``size`` at ``center``, vacuum
+    outside; the floor and (``occluder``) the ball of ``Case``; settings as ``Case``'s, the
+    defaults being ``Settings()``'s (``slices=None``: auto)."""
+    lamps: tuple
+    fog: str
+    camera: tuple
+    target: tuple
+    center: tuple
+    size: float
+    rotation: float
+    sigma_t: tuple              # RGB
+    albedo: float
+    g: float
+    width: int
+    height: int
+    occluder: bool
+    slices: int | None = None
+    gamma_samples: int = 1024
+    rank: int = 4
+    rectification: str = "trace"
+
+    @property
+    def distance(self) -> float:
+        """Camera to the farthest lamp."""
+        return max(float(np.linalg.norm(np.subtract(lp.position, self.camera)))
+                   for lp in self.lamps)
+
+    def to_world(self) -> np.ndarray:
+        """The fog volume's to_world (4 x 4): a unit cube or sphere moved, turned, scaled."""
+        a = math.radians(self.rotation)
+        m = np.diag([self.size, self.size, self.size, 1.0])
+        m[:3, :3] = np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0],
+                              [-math.sin(a), 0, math.cos(a)]]) * self.size
+        m[:3, 3] = self.center
+        return m
+
+    def margin(self, p) -> float:
+        """Signed distance-like inside test of point ``p``: < 0 inside the volume (cube: the
+        L-inf distance to its faces, sphere: to its surface), > 0 outside."""
+        local = np.linalg.solve(self.to_world(), [*p, 1.0])[:3]
+        return float((np.linalg.norm(local) if self.fog == "sphere"
+                      else np.abs(local).max()) - 1.0) * self.size
+
+
+def _unit_dir(u1, u2, max_elevation=90.0):
+    """Unit vector of azimuth 2 pi u1 and elevation within +-max_elevation deg (u2)."""
+    el = math.radians(max_elevation * (2 * u2 - 1))
+    az = 2 * math.pi * u1
+    return np.array([math.cos(el) * math.cos(az), math.sin(el), math.cos(el) * math.sin(az)])
+
+
+def _volume_point(fog, u1, u2, u3):
+    """(local point, local outward normal) on the unit cube or sphere's surface."""
+    if fog == "sphere":
+        n = _unit_dir(u1, u2)
+        return n, n
+    axis, side = int(3 * u1) % 3, 1.0 if u1 * 6 % 2 < 1 else -1.0
+    p = np.array([2 * u2 - 1, 2 * u3 - 1, 0.0])
+    p = np.insert(p[:2], axis, side)
+    return p, np.eye(3)[axis] * side
+
+
+def _place(m, fog, where, u1, u2, u3, u_off, nearest=-5):
+    """A point ``where`` ("inside", "outside" 0.05 .. 3 off the boundary, "near": 10^nearest
+    .. BOUNDARY off it, inside or outside (u_off), "on": on it) of the volume ``m`` (to_world)."""
+    if where == "inside":
+        local = (_unit_dir(u1, u2) * u3 ** (1 / 3) if fog == "sphere"
+                 else 2 * np.array([u1, u2, u3]) - 1) * 0.9
+        return m[:3, :3] @ local + m[:3, 3]
+    p, n = _volume_point(fog, u1, u2, u3)
+    off = {"outside": 0.05 + 3 * u_off, "on": 0.0,
+           "near": math.copysign(BOUNDARY * 10 ** ((nearest + 3) * abs(2 * u_off - 1)),
+                                 u_off - 0.5)}[where]
+    world_n = m[:3, :3] @ n
+    return m[:3, :3] @ p + m[:3, 3] + off * world_n / np.linalg.norm(world_n)
+
+
+def lamp_case_from_unit(u, max_samples: int = MAX_SAMPLES) -> LampCase:
+    """The lamps-family case at unit coordinates ``u`` (N_LAMP_UNIT floats in [0, 1]).
+
+    Scene (N_SCENE coordinates). Fog: the scene's, a cube or a sphere (half-size 0.8 .. 1.6,
+    its centre above the floor, the cube turned by 0 .. 90 deg about y). Camera: scene fog:
+    x -1.5 .. 1.5, y 0.75 .. 2.25, z 4 .. 8, looking at the origin; volume: inside (0.4),
+    outside (0.4: 1.8 .. 3.8 half-sizes from the centre, up to 36 deg above it), 1e-4 ..
+    BOUNDARY off its surface on either side (0.16; the renderer's camera tolerance is 1e-5
+    relative) or on it (0.04: a refusal). Medium: sigma_t D as ``Case``'s (D: the camera's
+    distance to its target, or the volume's diameter), chromatic (0.3; 0.03 when a lamp is
+    outside the volume: a refusal), albedo and g as ``Case``'s. Images 8 .. 24 px a side,
+    the ball (1/2), the random settings of ``Case`` (1/5; else the defaults). Lamps: 1 .. 3
+    of N_LAMP coordinates each: a (kind, texture) of LAMP_KINDS; scene fog: anywhere in
+    x -3 .. 3, y -0.8 .. 3, z -3 .. 5; volume: inside (0.4), outside (0.3: 0.05 .. 3.05 off
+    its surface) or 1e-5 .. BOUNDARY off it on either side (0.3); a spot facing away
+    (``away``, 0.1, behind the camera), a zero intensity (0.08).
+    """
+    u = [min(1.0, max(0.0, float(x))) for x in u]
+    fog = FOGS[min(2, int(3 * u[1]))]
+    size, rotation = 0.8 + 0.8 * u[6], 90.0 * u[7] if fog == "cube" else 0.0
+    center = np.array([0.6 * u[22] - 0.3, -0.5 + 1.8 * size, 0.6 * u[23] - 0.3])
+    proto = LampCase((), fog, (0, 0, 0), (0, 0, 0), tuple(center), size, rotation, (0,) * 3,
+                     0, 0, 1, 1, False)
+    m = proto.to_world()
+    if fog == "scene":
+        cam = np.array([3 * u[3] - 1.5, 0.75 + 1.5 * u[4], 4 + 4 * u[5]])
+        target, D = np.zeros(3), float(np.linalg.norm(cam))
+    else:
+        D = 2 * size
+        where = ("inside" if u[2] < 0.4 else "outside" if u[2] < 0.8 else
+                 "near" if u[2] < 0.96 else "on")
+        if where == "outside":
+            cam = center + size * (1.8 + 2 * u[5]) * _unit_dir(u[3], 0.5 + u[4] * 0.45, 40)
+        else:
+            cam = _place(m, fog, where, u[3], u[4], u[5], u[4], nearest=-4)
+        target = (cam + _unit_dir(u[3] + 0.5, u[4], 30) if where == "inside"
+                  else center + size * 0.3 * (2 * np.array(u[3:6]) - 1))
+    chromatic = u[9] < 0.3
+    lamps = []
+    for k in range(1 + min(2, int(3 * u[0]))):
+        v = u[N_SCENE + k * N_LAMP:N_SCENE + (k + 1) * N_LAMP]
+        kind, texture = LAMP_KINDS[min(len(LAMP_KINDS) - 1, int(len(LAMP_KINDS) * v[0]))]
+        away = kind == "spot" and v[1] < 0.1
+        aim = center + size * (2 * np.array(v[5:8]) - 1)
+        if away:
+            back = -(target - cam) / np.linalg.norm(target - cam)
+            pos = cam + back * (0.5 + v[2]) + 0.2 * (2 * np.array(v[2:5]) - 1)
+            aim = pos + back + 0.3 * (2 * np.array(v[5:8]) - 1)      # within 28 deg of back
+        elif fog == "scene":
+            pos = np.array([6 * v[2] - 3, -0.8 + 3.8 * v[3], 8 * v[4] - 3])
+        else:
+            where = "inside" if v[1] < 0.4 else "outside" if v[1] < 0.7 else "near"
+            pos = _place(m, fog, where, v[2], v[3], v[4], v[8])
+        lamps.append(Lamp(kind, tuple(float(x) for x in pos), tuple(float(x) for x in aim),
+                          0.0 if v[9] < 0.08 else (1 + 9 * v[9] if kind == "projector"
+                                                   else 5 + 35 * v[9]),
+                          15 + 45 * v[8] if kind == "projector" else 10 + 50 * v[8],
+                          texture, int(v[10] * 2 ** 31), away))
+    if fog != "scene" and any(proto.margin(lp.position) > 0 for lp in lamps):
+        chromatic = u[9] < 0.03
+    sigma = _tau(u[8]) / D * (np.array([1.0, 0.3 + 0.7 * u[10], 0.3 + 0.7 * u[11]])
+                               if chromatic else np.ones(3))
+    tuned = (_settings_from_unit(u[18], u[19], u[20], u[21], max_samples) if u[17] < 0.2
+             else (None, 1024, 4, "trace"))
+    return LampCase(tuple(lamps), fog, tuple(float(x) for x in cam),
+                    tuple(float(x) for x in target), tuple(float(x) for x in center), size,
+                    rotation, tuple(float(x) for x in sigma), u[12], _g(u[13]),
+                    8 + min(16, int(17 * u[14])), 8 + min(16, int(17 * u[15])), u[16] >= 0.5,
+                    *tuned)
+
+
+def random_lamp_case(rng: np.random.Generator) -> LampCase:
+    """A uniformly drawn lamps-family case."""
+    return lamp_case_from_unit(rng.random(N_LAMP_UNIT))
+
+
+def _rgb(v) -> dict:
+    return {"type": "rgb", "value": [float(x) for x in np.broadcast_to(v, 3)]}
+
+
+def _texture(name: str, seed: int) -> dict:
+    """A lamp's texture drawn from ``seed``: a checkerboard (to_uv scale 1 .. 8, grey or
+    coloured squares) or an h x w bitmap (2 .. 6 a side, nearest filter)."""
+    import mitsuba as mi
+    rng = np.random.default_rng(seed)
+    if name == "checker":
+        s = float(rng.uniform(1, 8))
+        c = rng.random((2, 1 if rng.random() < 0.5 else 3))
+        return {"type": "checkerboard", "color0": _rgb(c[0]), "color1": _rgb(c[1]),
+                "to_uv": mi.ScalarTransform4f().scale([s, s, 1.0])}
+    h, w = rng.integers(2, 7, 2)
+    a = np.repeat(rng.random((h, w, 1)), 3, 2) if name == "grey" else rng.random((h, w, 3))
+    return {"type": "bitmap", "bitmap": mi.Bitmap(a.astype(np.float32)),
+            "filter_type": "nearest"}
+
+
+def _lamp_dict(lamp: Lamp) -> dict:
+    import mitsuba as mi
+    if lamp.kind == "point":
+        return {"type": "point", "position": list(lamp.position),
+                "intensity": _rgb(lamp.intensity)}
+    axis = np.subtract(lamp.target, lamp.position)
+    up = [0, 1, 0] if abs(axis[1]) < 0.9 * np.linalg.norm(axis) else [1, 0, 0]
+    look = mi.ScalarTransform4f().look_at(origin=list(lamp.position), target=list(lamp.target),
+                                         up=up)
+    if lamp.kind == "spot":
+        d = {"type": "spot", "cutoff_angle": lamp.angle, "beam_width": 0.7 * lamp.angle,
+             "to_world": look, "intensity": _rgb(lamp.intensity)}
+        key = "texture"
+    else:
+        d = {"type": "projector", "fov": lamp.angle, "scale": lamp.intensity, "to_world": look}
+        key = "irradiance"
+    if lamp.texture:
+        d[key] = _texture(lamp.texture, lamp.seed)
+    return d
+
+
+def _lamp_scene(case: LampCase) -> dict:
+    """The lamps-family scene dict (``LampCase``)."""
+    import mitsuba as mi
+    inside = case.fog == "scene" or case.margin(case.camera) < 0
+    d = _scene(case.camera, case.target, case.width, case.height, case.occluder,
+               {"type": "ref", "id": "fog"} if inside else None)
+    scale = max(case.sigma_t) or 1.0           # an RGB spectrum in [0, 1] (load_dict)
+    d["fog"] = {"type": "homogeneous", "id": "fog", "scale": scale,
+                "sigma_t": _rgb(np.divide(case.sigma_t, scale)), "albedo": case.albedo,
+                "phase": {"type": "hg", "g": case.g}}
+    if case.fog != "scene":
+        d["volume"] = {"type": case.fog, "to_world": mi.ScalarTransform4f(case.to_world()),
+                       "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}}
+    d.update({f"lamp{i}": _lamp_dict(lp) for i, lp in enumerate(case.lamps)})
+    return d
+
+
+def peak_intensity(lamp: Lamp) -> np.ndarray:
+    """RGB upper bound of the lamp's radiant intensity over all directions (W/sr): a spot's
+    intensity x its texture's maximum; a projector's ``pi scale E / cos^3`` at the corners of
+    its frame (``tan^2 = tan^2(fov / 2) (1 + aspect^2)``, aspect >= 1 either way round)."""
+    tex = _texture(lamp.texture, lamp.seed) if lamp.texture else None
+    e = (np.ones(3) if tex is None else
+         np.maximum(tex["color0"]["value"], tex["color1"]["value"]) if "color0" in tex else
+         np.asarray(tex["bitmap"]).reshape(-1, 3).max(0))
+    if lamp.kind != "projector":
+        return lamp.intensity * e
+    h, w = (1, 1) if tex is None else np.asarray(tex["bitmap"]).shape[:2]
+    tan2 = math.tan(math.radians(lamp.angle) / 2) ** 2 * (1 + max(w / h, h / w) ** 2)
+    return math.pi * lamp.intensity * e * (1 + tan2) ** 1.5
+
+
+def unweighted(case: LampCase) -> LampCase:
+    """``case`` with each lamp an isotropic point of its ``peak_intensity`` (those expected
+    to be skipped left out): the scale against which the tables' error counts. The tables
+    integrate the kernel of the whole segment; a weight that removes its peak (a spot's cone,
+    a projector's frame, a texture) leaves a residue far below it, as a shadow does, where
+    float32 differences of the cumulative tables leave ~1e-7 of the peak (measured: a
+    projector's beam in fog of sigma_t D = 14 seen from behind it, error 3e-7 of this scale,
+    up to 10 x the residue itself)."""
+    skips = _expected_skips(case)
+    return replace(case, lamps=tuple(
+        Lamp("point", lp.position, lp.position, tuple(peak_intensity(lp)), 0.0)
+        for i, lp in enumerate(case.lamps) if f"lamp{i}" not in skips))
+
+
+def refusal(case) -> str | None:
+    """What the ``SceneError`` of a case the renderer refuses by design (docs/design.md §4)
+    says, or None: a camera on the volume's boundary, a lamp outside a chromatic volume, or
+    so far outside that sigma_t x its distance to the far corner of the volume's bounding
+    box exceeds ``volume.MAX_SHINING_IN``."""
+    from epi_scatter.volume import MAX_SHINING_IN
+    if not isinstance(case, LampCase) or case.fog == "scene":
+        return None
+    if abs(case.margin(case.camera)) < 1e-6 * case.size:
+        return "lies on the boundary"
+    outside = [lp.position for lp in case.lamps if case.margin(lp.position) > 0]
+    if outside and len(set(case.sigma_t)) > 1:
+        return "is chromatic"
+    m = case.to_world()
+    local = np.array(np.meshgrid(*[[-1.0, 1.0]] * 3)).reshape(3, -1).T
+    corners = local @ m[:3, :3].T + m[:3, 3]
+    lo, hi = ((corners.min(0), corners.max(0)) if case.fog == "cube" else
+              (m[:3, 3] - case.size, m[:3, 3] + case.size))
+    box = np.array(np.meshgrid(*zip(lo, hi))).reshape(3, -1).T
+    if any(case.sigma_t[0] * np.linalg.norm(box - p, axis=1).max() > MAX_SHINING_IN
+           for p in outside):
+        return "move it closer"
+    return None
+
+
 NEAR_CLIP = 0.01                # Mitsuba's default near clip (the scenes here keep it)
 
 
-def known_failure(case: Case) -> str | None:
+def known_failure(case) -> str | None:
     """Why the case may be outside what the method handles (a label: the case is checked as
     any other, its failures counted apart), or None.
 
@@ -146,9 +478,16 @@ def known_failure(case: Case) -> str | None:
     amplifies the tables' error, relative to the kernel's peak over the whole segment
     camera-light, by that factor. Found by this suite with the light inside the near-clip
     sphere (relMSE 0.06 .. 1e94) and just outside it (D = 0.013 .. 0.042: relMSE 0.06 .. 1e3).
+    sigma_t entry > 1: the same factor where the camera rays enter a fog volume from outside,
+    ``start >= entry`` (the camera's distance to the volume, ``LampCase.margin``). Found by
+    the lamps family: a point light inside a sphere of sigma_t 13.4, the camera 2.45 outside
+    (relMSE 1.07; 2.9e-4 at 1.0 outside, 1e-7 at 0.05).
     """
-    if case.sigma_t * NEAR_CLIP > 1.0:
+    if np.max(case.sigma_t) * NEAR_CLIP > 1.0:
         return "sigma_t near > 1: table error x exp(sigma_t start)"
+    if (isinstance(case, LampCase) and case.fog != "scene"
+            and np.max(case.sigma_t) * case.margin(case.camera) > 1.0):
+        return "sigma_t entry > 1: table error x exp(sigma_t start)"
     return None
 
 
@@ -171,9 +510,9 @@ def error_bound(case: Case) -> tuple[float, str]:
     signal itself, <= 1 (measured 0.13 at sigma_t D = 47, 5e-6 at rank 4). Rank 2..3:
     kernel approximation, <= 0.1. Otherwise 0.01.
     """
-    if (case.gamma_samples < 64 or case.slices < 16 or case.rectification == "resample"
+    if (case.gamma_samples < 64 or (case.slices or 16) < 16 or case.rectification == "resample"
             or SHAPES_SIZE / case.distance * case.gamma_samples / math.pi < COARSE_CELLS):
-        return math.inf, COARSE
+        return math.inf, coarse_reason(case)
     if abs(case.g) > 0.9:
         return 3.0, "|g| > 0.9: phase peak narrower than the 64^2 kernel grid"
     if case.rank == 1:
@@ -181,6 +520,21 @@ def error_bound(case: Case) -> tuple[float, str]:
     if case.rank < 4:
         return 0.1, "rank 2..3: kernel approximation"
     return 0.01, "resolved settings"
+
+
+COARSE_WEIGHTS = "coarse visibility, a light shining into the fog volume: no bound"
+
+
+def coarse_reason(case) -> str:
+    """COARSE, or COARSE_WEIGHTS for a ``LampCase`` with a lamp outside its fog volume: the
+    weight ``exp(sigma_t r_in)`` of a blended slice's light ray (``volume.ShiningIn``) is not
+    that of the pixel's own, and may undo more attenuation than the pixel's kernel has, so
+    ``range_bound`` does not hold (spot and texture weights stay below ``peak_intensity``,
+    which ``unweighted`` uses: it does)."""
+    if isinstance(case, LampCase) and case.fog != "scene" and any(
+            case.margin(lp.position) > 0 for lp in case.lamps):
+        return COARSE_WEIGHTS
+    return COARSE
 
 
 def range_bound(ref: np.ndarray, free: np.ndarray, unshadowed_scale: float) -> float:
@@ -244,47 +598,68 @@ def floored_relmse(ref: np.ndarray, test: np.ndarray, unshadowed_scale: float) -
         return float(np.mean(((t - r) / S) ** 2 / ((r / S) ** 2 + metrics.RELMSE_EPS)))
 
 
-def check_case(case: Case, steps: int = 1024) -> dict:
-    """Render ``case`` and check it (module docstring). Returns a JSON-able record: the case,
-    ``finite``, ``non_negative``, ``max_iterations`` / ``iteration_bound``, ``unfinished``
-    rays, ``relmse_raw`` (in-scatter ``metrics.relmse``, light-core pixels excluded:
-    ``core_pixels``), ``relmse`` (the same floored at the unshadowed scale, ``floored_relmse``;
-    checked against ``bound``), ``unshadowed_scale``, ``bound``,
-    ``reason``, ``ok``, ``failures`` (what failed), ``seconds``."""
+def check_case(case, steps: int = 1024) -> dict:
+    """Render ``case`` (a ``Case`` or a ``LampCase``) and check it (module docstring).
+    Returns a JSON-able record: the case, ``finite``, ``non_negative``, ``max_iterations`` /
+    ``iteration_bound`` (the worst pass), ``unfinished`` rays, ``relmse_raw`` (in-scatter
+    ``metrics.relmse``, light-core pixels excluded: ``core_pixels``), ``relmse`` (the same
+    floored at the unshadowed scale, ``floored_relmse``; checked against ``bound``),
+    ``unshadowed_scale``, ``bound``, ``reason``, ``parts_error`` (the lights' parts summed
+    against the in-scatter, relative to its maximum), ``skipped`` (lamp id: why), ``ok``,
+    ``failures`` (what failed), ``seconds``. A case that ``refusal`` expects the renderer to
+    refuse records ``refused`` (the SceneError) instead, and fails if it renders."""
     from validation import metrics
-    from validation.oracle import render_oracle
+    from validation.oracle import load_setup, render_oracle
     from epi_scatter.pipeline import render
-    from epi_scatter.scene import load_scene
+    from epi_scatter.scene import SceneError, load_scene
     t0 = time.perf_counter()
-    setup = load_scene(scene_of(case))
-    r = render(setup, settings_of(case))
-    rec = {"case": asdict(case), "finite": bool(np.all(np.isfinite(r.image))),
-           "non_negative": bool(np.all(r.image >= 0))}
-    n = r.stages["rectified"].shape[1] if "rectified" in r.stages else case.gamma_samples
-    it = r.stages.get("iterations")
-    rec["max_iterations"] = int(it.max()) if it is not None else 0
-    rec["iteration_bound"] = 2 * n
-    rec["unfinished"] = int(np.sum(r.stages["unfinished"])) if "unfinished" in r.stages else 0
+    rec = {"case": asdict(case)}
+    expected = refusal(case)
+    try:
+        r = render(load_scene(scene_of(case)), settings_of(case))
+    except SceneError as exc:
+        if expected is None or expected not in str(exc):
+            raise
+        rec.update(refused=expected, error=str(exc), failures=[], ok=True, relmse=0.0,
+                   seconds=time.perf_counter() - t0)
+        return rec
+    rec["finite"] = bool(np.all(np.isfinite(r.image)))
+    rec["non_negative"] = bool(np.all(r.image >= 0))
+    walks = [(int(lr.stages[p + "iterations"].max()), 2 * lr.stages[p + "rectified"].shape[1])
+             for lr, p in _passes(r)]
+    rec["max_iterations"], rec["iteration_bound"] = max(
+        walks, key=lambda w: w[0] / w[1], default=(0, 2 * case.gamma_samples))
+    rec["unfinished"] = sum(int(np.sum(lr.stages[p + "unfinished"])) for lr, p in _passes(r))
     w = np.asarray(r.parts["rays"].direction, np.float64).T
-    to_light = np.subtract(case.light, CAMERA)
-    cos_b = w @ to_light / max(np.linalg.norm(to_light), 1e-300)
-    core = (np.abs(cos_b) > math.cos(CORE)).reshape(case.height, case.width)
+    core = np.zeros((case.height, case.width), bool)
+    origin = CAMERA if isinstance(case, Case) else case.camera
+    for light in _positions(case):
+        to_light = np.subtract(light, origin)
+        cos_b = w @ to_light / max(np.linalg.norm(to_light), 1e-300)
+        core |= (np.abs(cos_b) > math.cos(CORE)).reshape(core.shape)
     rec["core_pixels"] = int(core.sum())
-    ref = render_oracle(setup, steps=steps, shadow_epsilon=0.0).inscatter
+    oracle = load_setup(scene_of(case))
+    ref = render_oracle(oracle, steps=steps, shadow_epsilon=0.0).inscatter
     keep = ~core & np.all(np.isfinite(ref), axis=-1)
     rec["oracle_nonfinite"] = int(np.sum(~np.all(np.isfinite(ref), axis=-1) & ~core))
     rec["bound"], rec["reason"] = error_bound(case)
-    rect = r.parts.get("rectified")
     rec["gamma_cells"] = math.inf
-    if rect is not None and keep.any():
-        span = (r.stages["gamma_max"] - r.stages["gamma_min"]).reshape(core.shape)[keep]
-        rec["gamma_cells"] = float(span.min() / rect.dgamma)
-        if rec["gamma_cells"] < COARSE_CELLS:
-            rec["bound"], rec["reason"] = math.inf, COARSE
+    for lr, p in _passes(r):
+        span = (lr.stages[p + "gamma_max"] - lr.stages[p + "gamma_min"]).reshape(core.shape)
+        span = span[keep & (span > 0)]           # a ray missing the fog volume: no segment
+        if span.size:
+            rec["gamma_cells"] = min(rec["gamma_cells"],
+                                     float(span.min() / lr.parts[p + "rectified"].dgamma))
+    if rec["gamma_cells"] < COARSE_CELLS:
+        rec["bound"], rec["reason"] = math.inf, coarse_reason(case)
     if keep.any() and rec["finite"]:
         rec["relmse_raw"] = metrics.compute("relmse", ref[keep], r.inscatter[keep])
-        free = unshadowed_inscatter(case, r.parts["rays"])
-        free = np.repeat(free[..., None], 3, axis=-1)        # grey medium and light
+        if isinstance(case, Case):
+            free = unshadowed_inscatter(case, r.parts["rays"])
+            free = np.repeat(free[..., None], 3, axis=-1)        # grey medium and light
+        else:
+            free = render_oracle(load_setup(scene_of(unweighted(case))), steps=steps,
+                                 shadow_epsilon=0.0, shadows=False).inscatter
         rec["unshadowed_scale"] = _scale(free[keep])
         rec["relmse"] = floored_relmse(ref[keep], r.inscatter[keep], rec["unshadowed_scale"])
         if rec["reason"] == COARSE:
@@ -293,19 +668,55 @@ def check_case(case: Case, steps: int = 1024) -> dict:
         rec["relmse_raw"] = rec["relmse"] = 0.0 if rec["finite"] else math.inf
         if rec["reason"] == COARSE:
             rec["bound"] = 0.0
+    parts = sum((lr.inscatter.astype(np.float64) for lr in r.lights.values()),
+                np.zeros(r.inscatter.shape))
+    rec["parts_error"] = float(np.abs(parts - r.inscatter).max()
+                               / max(float(np.abs(r.inscatter).max()), 1e-300))
+    rec["skipped"] = {lid: lr.skipped["light"] for lid, lr in r.lights.items()
+                      if "light" in lr.skipped}
+    skips_ok = all(not np.any(r.lights[lid].inscatter) for lid in rec["skipped"]) and all(
+        want in rec["skipped"].get(lid, "") for lid, want in _expected_skips(case).items()
+        if lid in r.lights)
     rec["known_failure"] = known_failure(case)
     fails = [name for name, bad in (
+        ("not refused", expected is not None),
         ("non-finite", not rec["finite"]), ("negative", not rec["non_negative"]),
         ("iterations", rec["max_iterations"] > rec["iteration_bound"]),
-        ("unfinished", rec["unfinished"] > 0), ("error", not rec["relmse"] <= rec["bound"]))
-        if bad]
+        ("unfinished", rec["unfinished"] > 0), ("error", not rec["relmse"] <= rec["bound"]),
+        ("parts", not rec["parts_error"] <= PARTS_TOL), ("skip", not skips_ok)) if bad]
     rec["failures"], rec["ok"] = fails, not fails
     rec["seconds"] = time.perf_counter() - t0
     return rec
 
 
-def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024) -> dict:
-    """Check ``cases`` random cases (seed ``seed``); the summary ``write_summary`` records."""
+PARTS_TOL = 1e-6                # the lights' parts summed, relative to the in-scatter's maximum
+
+
+def _passes(r) -> list:
+    """(LightResult, stage prefix) of every epipolar pass of ``r`` (a coloured texture: one
+    per channel, ``r/``, ``g/``, ``b/``)."""
+    return [(lr, p) for lr in r.lights.values() for p in ("", "r/", "g/", "b/")
+            if p + "iterations" in lr.stages]
+
+
+def _positions(case) -> list:
+    return [case.light] if isinstance(case, Case) else [lp.position for lp in case.lamps]
+
+
+def _expected_skips(case) -> dict:
+    """Lamp id -> what its ``skipped["light"]`` must say: a zero intensity or a spot facing
+    away from everything the camera sees (``Lamp.away``)."""
+    if isinstance(case, Case):
+        return {}
+    return {f"lamp{i}": "zero intensity" if lp.intensity == 0 else "cone misses the view frustum"
+            for i, lp in enumerate(case.lamps) if lp.intensity == 0 or lp.away}
+
+
+def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024,
+        family: str = "point") -> dict:
+    """Check ``cases`` random cases of ``family`` (FAMILIES; seed ``seed``); the summary
+    ``write_summary`` records."""
+    draw = FAMILIES[family]
     rng = np.random.default_rng(seed)
     records = []
     bar = None
@@ -313,7 +724,7 @@ def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024) -> 
         from tqdm import tqdm
         bar = tqdm(total=cases, desc="stress cases", unit="case")
     for _ in range(cases):
-        case = random_case(rng)
+        case = draw(rng)
         try:
             rec = check_case(case, steps)
         except Exception as exc:              # an error is a failure of the case, recorded
@@ -325,7 +736,10 @@ def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024) -> 
             bar.set_postfix(failed=sum(not r["ok"] for r in records))
     if bar is not None:
         bar.close()
-    return summarise(records, seed)
+    return summarise(records, seed, family)
+
+
+FAMILIES = {"point": random_case, "lamps": random_lamp_case}
 
 
 def _ratio(rec: dict) -> float:
@@ -333,7 +747,7 @@ def _ratio(rec: dict) -> float:
     return rec["relmse"] / rec["bound"] if rec["bound"] > 0 else (0.0 if rec["relmse"] == 0 else math.inf)
 
 
-def summarise(records: list, seed: int) -> dict:
+def summarise(records: list, seed: int, family: str = "point") -> dict:
     """Counts, failures by class, and per bound class the case worst relative to its bound
     (coarse visibility: each case's own ``range_bound``)."""
     checked = [r for r in records if "reason" in r]
@@ -350,7 +764,11 @@ def summarise(records: list, seed: int) -> dict:
             cls.update(worst_ratio=_ratio(rec), bound=rec["bound"], worst_relmse=rec["relmse"],
                        worst_relmse_raw=rec.get("relmse_raw", rec["relmse"]), worst_case=rec["case"])
     worst = max(checked, key=_ratio, default=None)
-    return {"cases": len(records), "seed": seed,
+    refused = {}
+    for rec in records:
+        if "refused" in rec:
+            refused[rec["refused"]] = refused.get(rec["refused"], 0) + 1
+    return {"cases": len(records), "seed": seed, "family": family, "refused": refused,
             "failures": [r for r in records if not r["ok"]],
             "failed": sum(not r["ok"] for r in records),
             "known_failures": sum(r.get("known_failure") is not None and not r["ok"]
@@ -386,13 +804,17 @@ def _atomic_write(path: str, text: str) -> None:
 def write_summary(summary: dict, base: str, command: str = "") -> list[str]:
     """``base``.json (everything) and ``base``.md (a table), each written atomically."""
     _atomic_write(base + ".json", json.dumps(summary, indent=1, default=float) + "\n")
-    lines = [f"# Stress summary: {summary['cases']} random cases (seed {summary['seed']})", ""]
+    lines = [f"# Stress summary: {summary['cases']} random cases of the "
+             f"{summary.get('family', 'point')} family (seed {summary['seed']})", ""]
     if command:
         lines += [f"Command: `{command}`", ""]
     lines += [f"- failed cases: {summary['failed']}, of which labelled known (see "
               f"`validation.stress.known_failure`; {summary['known_cases']} cases carry the "
               f"label): {summary['known_failures']}; exceptions {summary['exceptions']}; non-finite "
               f"images {summary['non_finite']}, negative {summary['negative']}",
+              "- refused by design (SceneError, `validation.stress.refusal`): "
+              + (", ".join(f"{n} '{why}'" for why, n in sorted(summary.get("refused", {}).items()))
+                 or "none"),
               f"- largest tree walk / its bound 2n: {summary['max_iterations_over_bound']:.3g}",
               f"- light-core pixels (within {CORE:g} rad of the light or its antipode, no oracle "
               f"value): {summary['core_pixels']}; other pixels where the oracle is not finite: "
@@ -425,6 +847,8 @@ def write_summary(summary: dict, base: str, command: str = "") -> list[str]:
 def _fmt(v):
     if isinstance(v, float):
         return f"{v:.4g}"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k}={_fmt(x)}" for k, x in v.items()) + "}"
     if isinstance(v, (tuple, list)):
         return "(" + ", ".join(_fmt(x) for x in v) + ")"
     return str(v)
