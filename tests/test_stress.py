@@ -2,6 +2,7 @@
 stage inputs, and the property-based random cases of ``validation.stress``."""
 import math
 import os
+from dataclasses import replace
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import numpy as np
@@ -399,3 +400,103 @@ def test_corrupt_stage_data_terminates_finite(stage):
         assert rec["finite"] and rec["non_negative"], rec
         assert rec["max_iterations"] <= rec["bound"] and rec["unfinished"] == 0, rec
         assert (rec["corrupt"] > 0) == (rec["kind"] in detectable), rec
+
+
+# ------------------------------------------------------------------------------------------
+# The lamps family (validation.stress.LampCase): several lights, textures, fog volumes
+# ------------------------------------------------------------------------------------------
+def _on_volume(case, local, off):
+    """World point ``off`` outside (< 0: inside) the face or surface point ``local`` of the
+    case's unit cube or sphere, along its normal (``local`` on the +x face / unit sphere)."""
+    m = case.to_world()
+    n = m[:3, :3] @ np.array([1.0, 0.0, 0.0] if case.fog == "cube" else local)
+    p = m[:3, :3] @ np.asarray(local, float) + m[:3, 3] + off * n / np.linalg.norm(n)
+    return tuple(float(x) for x in p)
+
+
+def _lamp_cases():
+    """Named LampCases: every lamp kind and texture, the fog filling the scene or inside a
+    cube (camera outside and inside) or a sphere, a lamp within 1e-3 of the boundary on
+    either side, a spot facing away and a zero-intensity lamp (skipped), and a refusal."""
+    L, C = stress.Lamp, stress.LampCase
+    grey = (0.3,) * 3
+    cube = C((), "cube", (0.6, 1.6, 4.0), (0.0, 1.2, 0.0), (0.0, 1.2, 0.0), 1.2, 30.0, grey,
+             0.8, 0.3, 10, 9, True)
+    sphere = C((), "sphere", (-0.3, 1.4, 3.5), (0.0, 1.3, 0.0), (0.0, 1.3, 0.0), 1.1, 0.0,
+               grey, 0.7, -0.2, 9, 10, True)
+    inside = replace(cube, camera=(0.3, 1.0, 0.6), target=(0.0, 0.8, -1.0),
+                     sigma_t=(0.5, 0.3, 0.2))
+    return {
+        "spots in scene fog": C(
+            (L("spot", (1.0, 2.5, 1.0), (0.0, 0.0, 0.0), 20.0, 30.0),
+             L("spot", (-1.2, 2.0, 0.5), (0.0, 0.3, 0.0), 25.0, 35.0, "checker", 3),
+             L("spot", (0.3, 2.8, -0.8), (0.2, 0.0, 0.3), 30.0, 25.0, "colour", 4)),
+            "scene", (0.0, 0.75, 6.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, 0.0,
+            (0.15, 0.1, 0.05), 0.8, 0.2, 10, 8, True),
+        "cube, camera outside": replace(cube, lamps=(
+            L("point", _on_volume(cube, (1.0, 0.3, -0.2), -4e-4), (0, 0, 0), 15.0, 0.0),
+            L("projector", (0.2, 1.5, 0.1), (-0.5, 0.8, -0.6), 2.0, 45.0, "grey", 7))),
+        "cube, camera inside, chromatic": replace(inside, lamps=(
+            L("projector", (0.5, 1.8, 0.3), (0.0, 0.5, -0.8), 4.0, 40.0),
+            L("point", (-0.4, 0.9, -0.5), (0, 0, 0), 10.0, 0.0))),
+        "sphere, lamps outside and on the boundary": replace(sphere, lamps=(
+            L("projector", (1.5, 2.6, 1.0), (0.0, 1.2, 0.0), 3.0, 35.0, "colour", 6),
+            L("point", _on_volume(sphere, (0.0, 0.6, 0.8), 5e-4), (0, 0, 0), 8.0, 0.0),
+            L("spot", _on_volume(sphere, (0.6, 0.8, 0.0), -7e-4), (0.0, 0.8, 0.0), 25.0,
+              40.0, "grey", 5))),
+        "skipped lamps": C(
+            (L("point", (0.8, 1.2, 0.0), (0, 0, 0), 10.0, 0.0),
+             L("spot", (0.0, 0.9, 7.2), (0.1, 1.0, 9.0), 30.0, 40.0, away=True),
+             L("projector", (-0.5, 2.0, 0.0), (0.0, 0.0, 0.0), 0.0, 30.0)),
+            "scene", (0.0, 0.75, 6.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 1.0, 0.0,
+            (0.2,) * 3, 0.8, 0.0, 8, 8, False),
+        "refused: chromatic volume, a lamp outside": replace(cube, sigma_t=(0.5, 0.3, 0.2), lamps=(
+            L("point", (0.0, 3.0, 0.0), (0, 0, 0), 10.0, 0.0),)),
+    }
+
+
+LAMP_CASES = _lamp_cases()
+
+
+@pytest.mark.parametrize("name", list(LAMP_CASES))
+def test_lamp_cases_fast(name):
+    """Fixed lamps-family cases (``_lamp_cases``), oracle with 256 steps: finite, >= 0, walks
+    within 2n, floored relMSE within stress.error_bound, the lights' parts summing to the
+    in-scatter, the skipped lamps' parts 0 and their reasons given; the refusal is the
+    renderer's SceneError."""
+    case = LAMP_CASES[name]
+    rec = stress.check_case(case, steps=256)
+    assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}) -> {rec}"
+    if name.startswith("refused"):
+        assert rec["refused"] == "is chromatic" and "chromatic" in rec["error"], rec
+        return
+    assert stress.known_failure(case) is None and rec["bound"] < math.inf and rec["relmse"] > 0, rec
+    if name == "skipped lamps":
+        assert rec["skipped"].keys() == {"lamp1", "lamp2"}, rec
+
+
+def test_lamp_cases_cover_the_family():
+    """The fixed cases hold every lamp kind and texture, both volume shapes, the camera on
+    both sides of a volume and lamps within stress.BOUNDARY of it on both sides."""
+    cases = list(LAMP_CASES.values())
+    kinds = {(lp.kind, lp.texture) for c in cases for lp in c.lamps}
+    assert kinds >= set(stress.LAMP_KINDS), set(stress.LAMP_KINDS) - kinds
+    vol = [c for c in cases if c.fog != "scene"]
+    assert {c.fog for c in vol} == {"cube", "sphere"}
+    assert {c.margin(c.camera) < 0 for c in vol} == {True, False}
+    near = [c.margin(lp.position) for c in vol for lp in c.lamps
+            if abs(c.margin(lp.position)) < stress.BOUNDARY]
+    assert min(near) < 0 < max(near)
+
+
+@pytest.mark.slow
+@hsettings(max_examples=300, deadline=None, derandomize=True, database=None,
+           phases=NO_SHRINK, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(st.floats(0.0, 1.0), min_size=stress.N_LAMP_UNIT, max_size=stress.N_LAMP_UNIT))
+def test_lamp_cases_slow(u):
+    """Lamps-family cases (stress.lamp_case_from_unit), oracle 512 steps; refusals must be
+    the renderer's SceneError; cases labelled by stress.known_failure are left out."""
+    case = stress.lamp_case_from_unit(u)
+    assume(stress.known_failure(case) is None)
+    rec = stress.check_case(case, steps=512)
+    assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}, steps=512) -> {rec}"
