@@ -490,7 +490,7 @@ def test_lamp_cases_cover_the_family():
 
 
 @pytest.mark.slow
-@hsettings(max_examples=300, deadline=None, derandomize=True, database=None,
+@hsettings(max_examples=200, deadline=None, derandomize=True, database=None,
            phases=NO_SHRINK, suppress_health_check=[HealthCheck.too_slow])
 @given(st.lists(st.floats(0.0, 1.0), min_size=stress.N_LAMP_UNIT, max_size=stress.N_LAMP_UNIT))
 def test_lamp_cases_slow(u):

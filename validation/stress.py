@@ -12,8 +12,8 @@ cube or sphere with the camera and the lights inside, outside or within 1e-3 of 
 boundary, default settings but for 1 case in 5. ``check_case`` renders a case and checks:
 the image is finite and >= 0, every tree walk ended within its bound (``2 n`` nodes, n the
 gamma samples used), and the in-scatter relMSE against the oracle (physical light paths,
-``shadow_epsilon = 0``), floored at the unshadowed scale (``floored_relmse``; lamps: at the
-lamps' peak intensity, ``unweighted``), is within ``error_bound(case)``; the lights' parts
+``shadow_epsilon = 0``), floored at the unshadowed scale (``floored_relmse``, ``unshadowed``),
+is within ``error_bound(case)``; the lights' parts
 sum to the in-scatter, a skipped light's part is 0 and a light that cannot reach a visible
 point is skipped with its reason; a case the renderer refuses by design (``refusal``) must
 raise that ``SceneError``, counted as a refusal. ``run`` checks many cases of a family and
@@ -429,12 +429,7 @@ def peak_intensity(lamp: Lamp) -> np.ndarray:
 
 def unweighted(case: LampCase) -> LampCase:
     """``case`` with each lamp an isotropic point of its ``peak_intensity`` (those expected
-    to be skipped left out): the scale against which the tables' error counts. The tables
-    integrate the kernel of the whole segment; a weight that removes its peak (a spot's cone,
-    a projector's frame, a texture) leaves a residue far below it, as a shadow does, where
-    float32 differences of the cumulative tables leave ~1e-7 of the peak (measured: a
-    projector's beam in fog of sigma_t D = 14 seen from behind it, error 3e-7 of this scale,
-    up to 10 x the residue itself)."""
+    to be skipped left out), for ``unshadowed``."""
     skips = _expected_skips(case)
     return replace(case, lamps=tuple(
         Lamp("point", lp.position, lp.position, tuple(peak_intensity(lp)), 0.0)
@@ -604,7 +599,8 @@ def check_case(case, steps: int = 1024) -> dict:
     ``iteration_bound`` (the worst pass), ``unfinished`` rays, ``relmse_raw`` (in-scatter
     ``metrics.relmse``, light-core pixels excluded: ``core_pixels``), ``relmse`` (the same
     floored at the unshadowed scale, ``floored_relmse``; checked against ``bound``),
-    ``unshadowed_scale``, ``bound``, ``reason``, ``parts_error`` (the lights' parts summed
+    ``unshadowed_scale``, ``weighted_share`` (its P99 with the lamps' weights against
+    without, ``unshadowed``), ``bound``, ``reason``, ``parts_error`` (the lights' parts summed
     against the in-scatter, relative to its maximum), ``skipped`` (lamp id: why), ``ok``,
     ``failures`` (what failed), ``seconds``. A case that ``refusal`` expects the renderer to
     refuse records ``refused`` (the SceneError) instead, and fails if it renders."""
@@ -654,16 +650,13 @@ def check_case(case, steps: int = 1024) -> dict:
         rec["bound"], rec["reason"] = math.inf, coarse_reason(case)
     if keep.any() and rec["finite"]:
         rec["relmse_raw"] = metrics.compute("relmse", ref[keep], r.inscatter[keep])
-        if isinstance(case, Case):
-            free = unshadowed_inscatter(case, r.parts["rays"])
-            free = np.repeat(free[..., None], 3, axis=-1)        # grey medium and light
-        else:
-            free = render_oracle(load_setup(scene_of(unweighted(case))), steps=steps,
-                                 shadow_epsilon=0.0, shadows=False).inscatter
-        rec["unshadowed_scale"] = _scale(free[keep])
+        free, peak = unshadowed(case, r.parts["rays"], steps)
+        rec["unshadowed_scale"] = max(_scale(free[keep]), settings_of(case).table_tolerance
+                                      * _scale(peak[keep]))
+        rec["weighted_share"] = _scale(free[keep]) / (_scale(peak[keep]) or 1.0)
         rec["relmse"] = floored_relmse(ref[keep], r.inscatter[keep], rec["unshadowed_scale"])
         if rec["reason"] == COARSE:
-            rec["bound"] = range_bound(ref[keep], free[keep], rec["unshadowed_scale"])
+            rec["bound"] = range_bound(ref[keep], peak[keep], rec["unshadowed_scale"])
     else:
         rec["relmse_raw"] = rec["relmse"] = 0.0 if rec["finite"] else math.inf
         if rec["reason"] == COARSE:
@@ -690,6 +683,22 @@ def check_case(case, steps: int = 1024) -> dict:
 
 
 PARTS_TOL = 1e-6                # the lights' parts summed, relative to the in-scatter's maximum
+
+
+def unshadowed(case, rays, steps: int) -> tuple:
+    """(free, peak), HxWx3: the in-scatter of ``case`` with nothing occluding the lights, and
+    with each lamp an isotropic point of its peak intensity too (``unweighted``; a ``Case``:
+    ``unshadowed_inscatter`` both). ``check_case`` floors the relMSE at ``free``'s scale and
+    at ``Settings.table_tolerance`` x ``peak``'s, the tables' nominal relative error: they
+    approximate the unweighted kernel, whatever part of a segment a weight (a spot's cone, a
+    projector's frame, a texture) leaves lit. ``peak`` bounds what coarse visibility may give
+    (``range_bound``)."""
+    from validation.oracle import load_setup, render_oracle
+    if isinstance(case, Case):
+        free = np.repeat(unshadowed_inscatter(case, rays)[..., None], 3, axis=-1)
+        return free, free
+    return tuple(render_oracle(load_setup(scene_of(c)), steps=steps, shadow_epsilon=0.0,
+                               shadows=False).inscatter for c in (case, unweighted(case)))
 
 
 def _passes(r) -> list:
