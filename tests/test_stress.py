@@ -500,3 +500,16 @@ def test_lamp_cases_slow(u):
     assume(stress.known_failure(case) is None)
     rec = stress.check_case(case, steps=512)
     assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}, steps=512) -> {rec}"
+
+
+@pytest.mark.xfail(strict=True, reason="renderer: a coloured texture's skip reason is under "
+                   "skipped['r/light'], ['g/light'], ['b/light'] (one per channel pass), not "
+                   "skipped['light'] as LightResult documents (found by the lamps family)")
+def test_coloured_spot_facing_away_says_why_under_light():
+    """A spot with a coloured bitmap facing away from the view: skipped, part 0, and the
+    reason under ``skipped["light"]`` (a grey texture's is)."""
+    case = replace(LAMP_CASES["skipped lamps"], lamps=(
+        stress.Lamp("point", (0.8, 1.2, 0.0), (0, 0, 0), 10.0, 0.0),
+        stress.Lamp("spot", (0.0, 0.9, 7.2), (0.1, 1.0, 9.0), 30.0, 40.0, "colour", 11, True)))
+    rec = stress.check_case(case, steps=128)
+    assert rec["ok"], rec

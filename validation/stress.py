@@ -691,8 +691,11 @@ def unshadowed(case, rays, steps: int) -> tuple:
     ``unshadowed_inscatter`` both). ``check_case`` floors the relMSE at ``free``'s scale and
     at ``Settings.table_tolerance`` x ``peak``'s, the tables' nominal relative error: they
     approximate the unweighted kernel, whatever part of a segment a weight (a spot's cone, a
-    projector's frame, a texture) leaves lit. ``peak`` bounds what coarse visibility may give
-    (``range_bound``)."""
+    projector's frame, a texture) leaves lit. (At the default table settings their error is
+    larger: 1.2 % of ``peak`` per pixel, measured with a projector's beam in fog of sigma_t D
+    = 14 seen from behind it, where the frame removes the kernel's peak; 0 with kernel_grid
+    256^2, rank 16, 8192 table samples. The floor does not hide that: such cases fail.)
+    ``peak`` bounds what coarse visibility may give (``range_bound``)."""
     from validation.oracle import load_setup, render_oracle
     if isinstance(case, Case):
         free = np.repeat(unshadowed_inscatter(case, rays)[..., None], 3, axis=-1)
