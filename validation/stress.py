@@ -792,6 +792,9 @@ def summarise(records: list, seed: int, family: str = "point") -> dict:
             "max_iterations_over_bound": max((r["max_iterations"] / r["iteration_bound"]
                                               for r in records if "iteration_bound" in r), default=0),
             "core_pixels": sum(r.get("core_pixels", 0) for r in records),
+            "parts_error_max": max((r["parts_error"] for r in records if "parts_error" in r),
+                                   default=0.0),
+            "skipped_lights": sum(len(r.get("skipped", ())) for r in records),
             "oracle_nonfinite_pixels": sum(r.get("oracle_nonfinite", 0) for r in records),
             "worst_relative_to_bound": None if worst is None else {
                 "relmse": worst["relmse"], "relmse_raw": worst.get("relmse_raw"),
@@ -828,6 +831,9 @@ def write_summary(summary: dict, base: str, command: str = "") -> list[str]:
               + (", ".join(f"{n} '{why}'" for why, n in sorted(summary.get("refused", {}).items()))
                  or "none"),
               f"- largest tree walk / its bound 2n: {summary['max_iterations_over_bound']:.3g}",
+              f"- lights' parts against the in-scatter: largest difference "
+              f"{summary.get('parts_error_max', 0.0):.3g} of its maximum (bound {PARTS_TOL:g}); "
+              f"skipped lights {summary.get('skipped_lights', 0)}",
               f"- light-core pixels (within {CORE:g} rad of the light or its antipode, no oracle "
               f"value): {summary['core_pixels']}; other pixels where the oracle is not finite: "
               f"{summary['oracle_nonfinite_pixels']}",
