@@ -502,12 +502,10 @@ def test_lamp_cases_slow(u):
     assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}, steps=512) -> {rec}"
 
 
-@pytest.mark.xfail(strict=True, reason="renderer: a coloured texture's skip reason is under "
-                   "skipped['r/light'], ['g/light'], ['b/light'] (one per channel pass), not "
-                   "skipped['light'] as LightResult documents (found by the lamps family)")
 def test_coloured_spot_facing_away_says_why_under_light():
     """A spot with a coloured bitmap facing away from the view: skipped, part 0, and the
-    reason under ``skipped["light"]`` (a grey texture's is)."""
+    reason under ``skipped["light"]`` as for a grey texture (found by the lamps family: it was
+    under each channel pass's "r/light", "g/light", "b/light" only)."""
     case = replace(LAMP_CASES["skipped lamps"], lamps=(
         stress.Lamp("point", (0.8, 1.2, 0.0), (0, 0, 0), 10.0, 0.0),
         stress.Lamp("spot", (0.0, 0.9, 7.2), (0.1, 1.0, 9.0), 30.0, 40.0, "colour", 11, True)))
