@@ -229,8 +229,30 @@ def _near_clip(inscatter, start, medium):
     neither scatters (gamma_min) nor attenuates, as in volpath, so the in-scatter is
     multiplied by ``exp(sigma_t start)``. In log space: that factor overflows float32 beyond
     88 optical depths, and 0 * inf would be NaN where the in-scatter underflowed."""
-    return dr.select(inscatter > 0, dr.exp(dr.log(inscatter) + vec3(
-        medium.sigma_t, mi.Color3f) * start), 0.0)
+    out = dr.exp(dr.log(inscatter) + vec3(medium.sigma_t, mi.Color3f) * start)
+    return dr.select((inscatter > 0) & dr.isfinite(out), out, 0.0)   # overflow: ``_overflow``
+
+
+FLOAT32_EXP = 88.0   # exp beyond this overflows float32
+
+
+def _overflow(inscatter, start, medium, warnings) -> None:
+    """Name in ``warnings`` the rays whose factor ``exp(sigma_t start)`` (``_near_clip``)
+    overflowed float32, their in-scatter set to 0: the medium in front of where the rays start
+    (the near clip, a fog volume's entry) is so thick that the tables' kernel, which counts
+    it, underflows. Looked at only when ``sigma_t start`` can exceed ``FLOAT32_EXP``."""
+    depth = float(np.max(medium.sigma_t)) * float(dr.max(start)[0])
+    if depth <= FLOAT32_EXP - 8:
+        return
+    bad = (inscatter > 0) & ~dr.isfinite(dr.exp(dr.log(inscatter) + vec3(
+        medium.sigma_t, mi.Color3f) * start))
+    lost = int(dr.count(bad[0] | bad[1] | bad[2])[0])
+    if lost:
+        warnings["near-clip overflow"] = (
+            f"{lost} rays start {depth:.3g} optical depths into the medium (sigma_t x start > "
+            f"{FLOAT32_EXP:g}): exp(sigma_t start) overflows float32 and their in-scatter is "
+            "set to 0; the tables cannot represent so thick a medium in front of the near "
+            "clip or the fog volume's entry")
 
 
 def _fog(setup: SceneSetup, direction, start, depth):
@@ -289,6 +311,7 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
                                     depth_max)
                          for view in seen_from_inside(setup.volume, light).passes()])
     ins = _near_clip(p.inscatter, fog[0], med)
+    _overflow(p.inscatter, fog[0], med, p.warnings)
     if n > 1 and settings.inscatter_refine > 1 and p.inscatter_of is not None:
         ins, p.parts["inscatter_refined"] = refine_cells(
             setup, ins, n, settings.inscatter_refine, nonplanar_pixels,

@@ -827,3 +827,16 @@ def test_fog_volume_vs_brute_force(case):
         err = relmse(ins, r.inscatter)
         assert err <= 1e-4, (case, settings.skips, err)
     np.testing.assert_allclose(r.surface[robust], srf[robust], rtol=1e-4, atol=1e-7)
+
+
+def test_an_overflowing_near_clip_factor_is_zeroed_and_named():
+    """A light 3e-4 from the camera in a medium of sigma_t 7.7e4 (the stress case that gave an
+    inf pixel): rays starting 970 optical depths into the medium, exp(sigma_t start)
+    overflows float32; the image stays finite and the warning names the count and figure."""
+    from validation import stress
+    case = stress.Case("close", (1.344e-4, -8.73e-5, 5.9996758), 76666.79, 0.0439, 0.546, 15,
+                       4096, 16, 10, 15, False, "trace")
+    r = render(load_scene(stress.scene_of(case)), stress.settings_of(case))
+    assert np.all(np.isfinite(r.image))
+    assert "optical depths into the medium" in r.warnings["near-clip overflow"]
+    assert not render(fog_setup()).warnings
