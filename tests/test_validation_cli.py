@@ -37,6 +37,18 @@ def test_accuracy_at_another_resolution(tmp_path, capsys):
     assert sorted(os.listdir(tmp_path)) == ["acc.json", "acc.md"]
 
 
+def test_accuracy_and_demo_exit_1_when_a_scene_misses_its_thresholds(tmp_path, capsys):
+    """One slice over shafts_point's fan of thin shafts misses the thresholds: the table is
+    written, the scene named, and the exit status is 1 (0 only when every scene passes); the
+    same for ``demo``."""
+    out = tmp_path / "acc"
+    assert main(["accuracy", "--res", "16", "--scenes", "shafts_point", "--slices", "1",
+                 "-o", str(out)]) == 1
+    assert "0/1 scenes within their thresholds; over: shafts_point" in capsys.readouterr().out
+    assert main(["demo", "--res", "16", "--slices", "1", "--out", str(tmp_path / "demo")]) == 1
+    assert "within the scene's thresholds" in capsys.readouterr().out
+
+
 @pytest.mark.parametrize("command", ["reference", "bench", "skips"])
 def test_forwarded_commands_have_their_own_help(command, capsys):
     with pytest.raises(SystemExit) as exc:

@@ -29,7 +29,7 @@ def cmd_demo(args) -> int:
     doc = generate([args.scene], folder, settings_from_args(args), args.res, compute_missing=True,
                    command="epi-scatter demo (report)")
     print(f"report: {os.path.join(folder, 'index.html')}")
-    return 1 if doc["summary"]["failed"] else 0
+    return 1 if doc["summary"]["failed"] or not row["pass"] else 0   # 1: missed or failed
 
 
 def cmd_accuracy(args) -> int:
@@ -40,7 +40,7 @@ def cmd_accuracy(args) -> int:
     failed = [r["scene"] for r in rows if not r["pass"]]
     print(f"wrote {args.output}.md and .json; {len(rows) - len(failed)}/{len(rows)} scenes within "
           "their thresholds" + (f"; over: {', '.join(failed)}" if failed else ""))
-    return 0
+    return 1 if failed else 0
 
 
 def cmd_stress(args) -> int:
