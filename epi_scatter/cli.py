@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
 import sys
 
 
@@ -44,6 +45,23 @@ def settings_from_args(args, base=None):
     return dataclasses.replace(base or Settings(), **kw)
 
 
+def check_output(flag: str, path: str, folder: bool = False) -> None:
+    """Refuse, before any work, an output ``path`` (a file, or a ``folder``) that cannot be
+    written: an existing one of the other kind, a parent that is a file, or a parent folder
+    (the nearest existing one: the rest is created) that is not writable."""
+    full = os.path.abspath(path)
+    if os.path.exists(full) and os.path.isdir(full) != folder:
+        raise ValueError(f"{flag} {path}: is {'a file' if folder else 'a folder'}; expected "
+                         f"{'a folder' if folder else 'a file'}")
+    parent = os.path.dirname(full)
+    while not os.path.exists(parent):
+        parent = os.path.dirname(parent)
+    if not os.path.isdir(parent):
+        raise ValueError(f"{flag} {path}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise ValueError(f"{flag} {path}: the folder {parent} is not writable")
+
+
 def cmd_render(args) -> int:
     """Render with the settings of the scene's epipolar integrator (if any), which the
     command line's flags override."""
@@ -54,6 +72,10 @@ def cmd_render(args) -> int:
     from .scene import load_scene
     if not args.output.lower().endswith(".exr"):
         raise ValueError(f"-o {args.output}: the output must be an .exr file")
+    for flag, path, folder in (("-o", args.output, False), ("--inscatter", args.inscatter, False),
+                               ("--dump-stages", args.dump_stages, True)):
+        if path:
+            check_output(flag, path, folder)
     setup = load_scene(args.scene, args.unsupported_emitters,
                        **({"res": args.res} if args.res else {}))
     settings = settings_from_args(args, settings_in(setup.scene))

@@ -37,10 +37,17 @@ def write_exr(path, image, half: bool = False, **header) -> None:
     try:
         with OpenEXR.File(hdr, channels) as f:
             f.write(tmp)
+        os.chmod(tmp, 0o666 & ~_umask())        # mkstemp's 0600: an ordinary file's mode
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
             os.remove(tmp)
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
 
 
 def read_exr(path) -> np.ndarray:

@@ -84,6 +84,29 @@ def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     assert os.listdir(tmp_path) == []
 
 
+@pytest.mark.parametrize("where, message", [
+    ("parent", "{tmp}/afile is a file, not a folder"),
+    ("dump", "--dump-stages {tmp}/afile: is a file; expected a folder"),
+    ("folder", "-o {tmp}/adir: is a folder; expected a file"),
+])
+def test_outputs_are_checked_before_the_render(tmp_path, capsys, where, message):
+    """An output that cannot be written fails at once (exit 2) naming the path given, and
+    nothing is written (the EXR is not written before a bad --dump-stages fails)."""
+    (tmp_path / "afile").write_text("x")
+    (tmp_path / "adir").mkdir()
+    out = {"parent": tmp_path / "afile" / "o.exr", "dump": tmp_path / "o.exr",
+           "folder": tmp_path / "adir"}[where]
+    extra = ["--dump-stages", str(tmp_path / "afile")] if where == "dump" else []
+    if where == "folder":
+        out = tmp_path / "adir.exr"
+        (tmp_path / "adir.exr").mkdir()
+        message = "-o {tmp}/adir.exr: is a folder; expected a file"
+    assert main(["render", SCENE, "--res", "8", "-o", str(out), *extra]) == 2
+    assert message.format(tmp=tmp_path) in capsys.readouterr().err
+    assert sorted(os.listdir(tmp_path)) == sorted(["afile", "adir"] + (
+        ["adir.exr"] if where == "folder" else []))
+
+
 def test_boolean_settings_parse_false(tmp_path):
     """--resolve-edges false must give False (bool("false") is True)."""
     from epi_scatter.cli import _boolean

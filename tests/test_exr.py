@@ -38,3 +38,13 @@ def test_half_round_trip_within_half_precision(tmp_path):
     np.testing.assert_allclose(read_exr(p), img, rtol=2.0 ** -11)
     with pytest.raises(ValueError, match="half-float range"):
         write_exr(tmp_path / "big.exr", img * 1e4, half=True)
+
+
+def test_written_files_have_an_ordinary_mode(tmp_path):
+    """Not mkstemp's 0600: readable by the other users of a shared machine (umask applied)."""
+    import stat
+    path = tmp_path / "x.exr"
+    write_exr(path, np.zeros((2, 2, 3), np.float32))
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(os.stat(path).st_mode) == 0o666 & ~mask
