@@ -72,12 +72,14 @@ def cmd_render(args) -> int:
     from .scene import load_scene
     if not args.output.lower().endswith(".exr"):
         raise ValueError(f"-o {args.output}: the output must be an .exr file")
+    if args.res is not None and args.res < 1:
+        raise ValueError(f"--res {args.res}: must be >= 1 pixel")
     for flag, path, folder in (("-o", args.output, False), ("--inscatter", args.inscatter, False),
                                ("--dump-stages", args.dump_stages, True)):
         if path:
             check_output(flag, path, folder)
     setup = load_scene(args.scene, args.unsupported_emitters,
-                       **({"res": args.res} if args.res else {}))
+                       **({"res": args.res} if args.res is not None else {}))
     settings = settings_from_args(args, settings_in(setup.scene))
     result = render(setup, settings)
     write_exr(args.output, result.image)

@@ -84,6 +84,13 @@ def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     assert os.listdir(tmp_path) == []
 
 
+def test_res_0_is_refused(tmp_path, capsys):
+    """``--res 0`` is an error, not the scene's own size."""
+    assert main(["render", SCENE, "--res", "0", "-o", str(tmp_path / "o.exr")]) == 2
+    assert "--res 0: must be >= 1 pixel" in capsys.readouterr().err
+    assert os.listdir(tmp_path) == []
+
+
 @pytest.mark.parametrize("where, message", [
     ("parent", "{tmp}/afile is a file, not a folder"),
     ("dump", "--dump-stages {tmp}/afile: is a file; expected a folder"),
