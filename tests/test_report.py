@@ -377,7 +377,8 @@ def test_cli_report_and_demo(tmp_path, capsys):
     doc = json.loads((out / "results.json").read_text())
     assert doc["command"] == f"epi-scatter report --scenes no_such_scene -o {out}"
     assert "FAILED: no_such_scene" in capsys.readouterr().out
-    assert cli.main(["demo", "spot_window", "--res", "16", "--out", str(tmp_path / "demo")]) == 0
+    status = cli.main(["demo", "spot_window", "--res", "16", "--out", str(tmp_path / "demo")])
     assert f"report: {tmp_path / 'demo' / 'report' / 'index.html'}" in capsys.readouterr().out
     doc = json.loads((tmp_path / "demo" / "report" / "results.json").read_text())
     assert [e["status"] for e in doc["scenes"]] == ["ok"]
+    assert status == (0 if doc["scenes"][0]["pass"] else 1)     # 1: thresholds missed

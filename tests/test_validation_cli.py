@@ -27,8 +27,9 @@ def test_accuracy_at_another_resolution(tmp_path, capsys):
     """``accuracy --res``: the table at that size (the oracle rendered for it); --res 0 fails."""
     import json
     out = tmp_path / "acc"
-    assert main(["accuracy", "--res", "16", "--scenes", "shafts_point", "-o", str(out)]) == 0
+    status = main(["accuracy", "--res", "16", "--scenes", "shafts_point", "-o", str(out)])
     doc = json.loads((tmp_path / "acc.json").read_text())
+    assert status == (0 if all(r["pass"] for r in doc["rows"]) else 1)   # 1: one missed
     assert doc["command"] == "epi-scatter accuracy --res 16"
     assert [r["resolution"] for r in doc["rows"]] == ["16x16"]
     assert "--res 16" in (tmp_path / "acc.md").read_text()
@@ -38,9 +39,10 @@ def test_accuracy_at_another_resolution(tmp_path, capsys):
 
 
 def test_accuracy_and_demo_exit_1_when_a_scene_misses_its_thresholds(tmp_path, capsys):
-    """One slice over shafts_point's fan of thin shafts misses the thresholds: the table is
-    written, the scene named, and the exit status is 1 (0 only when every scene passes); the
-    same for ``demo``."""
+    """open_fog at its 256^2 passes: exit 0. One slice over shafts_point's fan of thin shafts
+    misses the thresholds: the table is written, the scene named, and the exit status is 1;
+    the same for ``demo``."""
+    assert main(["accuracy", "--scenes", "open_fog", "-o", str(tmp_path / "ok")]) == 0
     out = tmp_path / "acc"
     assert main(["accuracy", "--res", "16", "--scenes", "shafts_point", "--slices", "1",
                  "-o", str(out)]) == 1
