@@ -13,7 +13,7 @@ import pytest
 
 from conftest import (camera_dict, camera_directions, camera_local_directions, film_grid,
                       floor_dict, point_light, scene_dict, setup_of, sphere_dict, spot_light,
-                      to_np, to_vec3)
+                      to_np)
 from epi_scatter.depth import pixel_samples, trace_camera
 
 WIDTH, HEIGHT = 32, 24
