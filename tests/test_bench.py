@@ -138,3 +138,14 @@ def test_cli_forwards_to_bench(capsys):
     assert cli.main(["bench", "frame", "--scene", "no_such_scene"]) == 2
     assert "bench frame: error" in capsys.readouterr().err
 
+
+
+def test_floor_is_a_lower_bound_of_the_frame(tmp_path):
+    """``bench floor``: the frame and its floor (depth + one unshadowed table lookup per ray)
+    are both timed, and the frame, which does all the floor does and more, is not cheaper."""
+    out = tmp_path / "floor.json"
+    assert bench.main(["floor", "--scene", "shafts_point", "--res", "64", "--repeats", "3",
+                       "-o", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert doc["resolution"] == 64 and doc["ms"]["floor"] > 0
+    assert doc["frame_over_floor"] >= 1.0, doc

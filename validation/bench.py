@@ -5,6 +5,7 @@ bench ...`` forwards here) sweeps each method's quality knob on several scenes a
 ``bench.json``, ``bench.md`` and one ``<scene>.png`` (log-log time against relMSE) into the
 output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a few points).
 ``python -m validation.bench frame`` times warm renders of one frame (per stage);
+``python -m validation.bench floor`` a one-light frame against its floor (``floor_cost``);
 ``python -m validation.bench lights`` the cost of a scene's several lights against each alone,
 and of a textured spot against its untextured twin (``lights_cost``);
 ``python -m validation.bench plugin`` the cost of ``mi.render`` with the ``epipolar``
@@ -655,6 +656,51 @@ def plugin_overhead(scene: str = "shafts_point", res: int = 512, repeats: int = 
             "provenance": provenance()}
 
 
+def floor_cost(scene: str = "shafts_point", res: int = 512, repeats: int = 10) -> dict:
+    """Warm ms (medians of ``repeats`` rounds, the two in turns, Dr.Jit synchronised) of the
+    default frame of a one-light ``scene`` and of its floor: the depth stage (camera rays and
+    the shaded, shadowed surface) plus one unshadowed table lookup per camera ray over its
+    whole segment (``radiance.integrate`` without rectified map or trees: the closed form
+    ``G(u_max) - G(u_min)`` of every ray), on the same frame's slices and tables (built once,
+    outside the clock). ``frame / floor`` is what the visibility and everything else cost."""
+    import drjit as dr
+
+    from epi_scatter import Settings, load_scene, render
+    from epi_scatter.depth import trace_camera
+    from epi_scatter.epipolar import gamma_at, make_frame, screen_slices, view_angles
+    from epi_scatter.lowrank import build_tables
+    from epi_scatter.radiance import integrate
+    setup = load_scene(scene_path(scene), res=res)
+    cam, light, med, settings = setup.camera, setup.light, setup.medium, Settings()
+    sensor = setup.scene.sensors()[0]
+    frame = make_frame(cam.origin, light.position)
+    slices = screen_slices(frame, cam, sensor, None, settings.slice_spacing)
+    tables = build_tables(med.sigma_t, frame.D, med.g, slices.beta_range)
+
+    def floor():
+        t0 = time.perf_counter()
+        rays = trace_camera(setup)
+        beta, alpha = view_angles(frame, rays.direction)
+        ins = integrate(frame, slices, None, None, tables, med.sigma_s * light.intensity, beta,
+                        alpha, gamma_at(beta, rays.start, frame.D),
+                        gamma_at(beta, rays.depth, frame.D), skip_uniform=True)
+        dr.eval(ins.radiance, rays.surface)
+        dr.sync_thread()
+        return time.perf_counter() - t0
+
+    def whole():
+        t0 = time.perf_counter()
+        render(setup, settings)                 # synchronised before it returns
+        return time.perf_counter() - t0
+    times = {"frame": [], "floor": []}
+    for _ in range(repeats + 1):               # the first round compiles
+        times["frame"].append(whole())
+        times["floor"].append(floor())
+    ms = {k: 1e3 * float(np.median(v[1:])) for k, v in times.items()}
+    return {"scene": scene, "resolution": res, "repeats": repeats, "ms": ms,
+            "frame_over_floor": ms["frame"] / ms["floor"], "provenance": provenance()}
+
+
 def untextured_twin(light):
     """The spot light of a textured spot's emitter without its texture (position, axis, cone
     and intensity of the emitter), or None for other lights."""
@@ -731,6 +777,12 @@ def main(argv=None) -> int:
                    help="a new camera position per render (times include compiling)")
     p.add_argument("-o", "--output", help="also write the result as JSON here")
     add_settings_arguments(p)
+    p = sub.add_parser("floor", help="a one-light frame against its floor (depth + one "
+                                     "unshadowed table lookup per ray)")
+    p.add_argument("--scene", default="shafts_point")
+    p.add_argument("--res", type=int, default=512)
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("-o", "--output", help="also write the result as JSON here")
     p = sub.add_parser("lights", help="several lights against each alone; textured spots "
                                       "against their untextured twins")
     p.add_argument("--scenes", nargs="+", default=["two_lights", "gobo_spot"])
@@ -754,6 +806,13 @@ def main(argv=None) -> int:
         elif args.command == "report":
             with open(args.json) as f:
                 write_report(json.load(f), os.path.dirname(os.path.abspath(args.json)))
+        elif args.command == "floor":
+            out = floor_cost(args.scene, args.res, args.repeats)
+            print(f"{out['scene']} {out['resolution']}^2: frame {out['ms']['frame']:.1f} ms, "
+                  f"floor {out['ms']['floor']:.1f} ms, frame / floor "
+                  f"{out['frame_over_floor']:.2f}")
+            if args.output:
+                _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
         elif args.command == "lights":
             out = [lights_cost(sc, args.res, args.repeats, settings_from_args(args))
                    for sc in args.scenes]
