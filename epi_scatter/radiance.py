@@ -140,13 +140,19 @@ def short_segments(frame: Frame, tables: LowRankTables, light, scene, beta, alph
     acc = _zeros(tables.channels * tables.rank, dr.width(beta))
     step = (gamma_max - gamma_min) * (1.0 / SHORT_STEPS)
     for j in range(SHORT_STEPS):
-        g = gamma_min + (j + 0.5) * step
-        d = light_direction(frame, alpha, g)
-        lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d), g)
-        w = dr.select(lit, light.weight(d), 0.0)
+        lit, w = own_light_ray(frame, scene, light, beta, alpha, gamma_min + (j + 0.5) * step)
+        w = dr.select(lit, w, 0.0)
         acc = accumulate(accumulate(acc, gamma_min + (j + 1) * step, w, True),
                          gamma_min + j * step, -w, True)
     return acc
+
+
+def own_light_ray(frame: Frame, scene, light, beta, alpha, gamma, active=True):
+    """(lit, weight) of the view ray (beta, alpha)'s own light ray at ``gamma``: traced, lit
+    where the camera sees its first hit under an angle above beta; the light's weight of it."""
+    d = light_direction(frame, alpha, gamma)
+    lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), gamma)
+    return lit, light.weight(d)
 
 
 def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, run_start,
@@ -172,10 +178,8 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
 
     def visible(leaf, active):
         """The ray's own light ray at the centre of ``leaf``: whether it is lit, its weight."""
-        g = (mi.Float(leaf) + 0.5) * dg
-        d = light_direction(frame, alpha, g)
-        lit = beta < occluder_angle(frame, trace_distance(scene, frame.L, d, active), g)
-        return lit, light.weight(d)
+        return own_light_ray(frame, scene, light, beta, alpha, (mi.Float(leaf) + 0.5) * dg,
+                             active)
 
     def span(leaf):
         glo = dr.maximum(mi.Float(leaf) * dg, gamma_min)
