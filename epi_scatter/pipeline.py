@@ -236,16 +236,17 @@ def _near_clip(inscatter, start, medium):
 FLOAT32_EXP = 88.0   # exp beyond this overflows float32
 
 
-def _overflow(inscatter, start, medium, warnings) -> None:
-    """Name in ``warnings`` the rays whose factor ``exp(sigma_t start)`` (``_near_clip``)
-    overflowed float32, their in-scatter set to 0: the medium in front of where the rays start
-    (the near clip, a fog volume's entry) is so thick that the tables' kernel, which counts
-    it, underflows. Looked at only when ``sigma_t start`` can exceed ``FLOAT32_EXP``."""
+def _overflow(inscatter, clipped, start, medium, warnings) -> None:
+    """Name in ``warnings`` the rays whose factor ``exp(sigma_t start)`` overflowed float32 in
+    ``_near_clip`` (``clipped``: its result), their in-scatter set to 0: the medium in front
+    of where the rays start (the near clip, a fog volume's entry) is so thick that the tables'
+    kernel, which counts it, underflows. The factor is >= 1, so a positive ``inscatter``
+    clipped to 0 overflowed. Looked at only when ``sigma_t start`` can exceed
+    ``FLOAT32_EXP``."""
     depth = float(np.max(medium.sigma_t)) * float(dr.max(start)[0])
     if depth <= FLOAT32_EXP - 8:
         return
-    bad = (inscatter > 0) & ~dr.isfinite(dr.exp(dr.log(inscatter) + vec3(
-        medium.sigma_t, mi.Color3f) * start))
+    bad = (inscatter > 0) & (clipped == 0)
     lost = int(dr.count(bad[0] | bad[1] | bad[2])[0])
     if lost:
         warnings["near-clip overflow"] = (
@@ -311,7 +312,7 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
                                     depth_max)
                          for view in seen_from_inside(setup.volume, light).passes()])
     ins = _near_clip(p.inscatter, fog[0], med)
-    _overflow(p.inscatter, fog[0], med, p.warnings)
+    _overflow(p.inscatter, ins, fog[0], med, p.warnings)
     if n > 1 and settings.inscatter_refine > 1 and p.inscatter_of is not None:
         ins, p.parts["inscatter_refined"] = refine_cells(
             setup, ins, n, settings.inscatter_refine, nonplanar_pixels,
