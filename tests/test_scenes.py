@@ -385,6 +385,21 @@ def test_required_scene_properties(scenes):
     assert slide[0]["texture"]["filter_type"] == "nearest"          # hard edges
 
 
+def lit_by(scene, emitter, L, pts):
+    """(unoccluded, in_cone) of the points ``pts`` (N x 3) for the emitter at ``L``: a shadow
+    ray through ``scene`` (stopping 0.1 % short of the light), and the emitter's own value
+    there (``sample_direction``) above 0."""
+    to_l = L - pts
+    dist = np.linalg.norm(to_l, axis=1)
+    ray = mi.Ray3f(mi.Point3f(pts.T.astype(np.float32)),
+                   mi.Vector3f((to_l / dist[:, None]).T.astype(np.float32)),
+                   mi.Float((dist * 0.999).astype(np.float32)))
+    it = dr.zeros(mi.Interaction3f, len(pts))
+    it.p = mi.Point3f(pts.T.astype(np.float32))
+    _, spec = emitter.sample_direction(it, mi.Point2f(0.5, 0.5), True)
+    return ~np.array(scene.ray_test(ray)), np.array(spec)[0] > 0
+
+
 def test_two_lights_shafts_cross(scenes):
     """two_lights: some medium points seen by the camera are lit by both lights, some by one
     only, for each of them (the two sets of shafts overlap in the view), checked by shadow
@@ -401,17 +416,8 @@ def test_two_lights_shafts_cross(scenes):
                                          mi.Vector3f(d.T.astype(np.float32))))
     t_hit = np.array(dr.select(si.is_valid(), si.t, np.inf))
     visible = (ts[:, None] < t_hit[None, :]).ravel()
-    lit = []
-    for em, L in zip(sc.scene.emitters(), sc.light_positions()):
-        to_l = L - pts
-        dist = np.linalg.norm(to_l, axis=1)
-        ray = mi.Ray3f(mi.Point3f(pts.T.astype(np.float32)),
-                       mi.Vector3f((to_l / dist[:, None]).T.astype(np.float32)),
-                       mi.Float((dist * 0.999).astype(np.float32)))
-        it = dr.zeros(mi.Interaction3f, len(pts))
-        it.p = mi.Point3f(pts.T.astype(np.float32))
-        _, spec = em.sample_direction(it, mi.Point2f(0.5, 0.5), True)
-        lit.append(~np.array(sc.scene.ray_test(ray)) & (np.array(spec)[0] > 0) & visible)
+    lit = [np.logical_and(*lit_by(sc.scene, em, L, pts)) & visible
+           for em, L in zip(sc.scene.emitters(), sc.light_positions())]
     both = lit[0] & lit[1]
     assert both.sum() > 50 and (lit[0] & ~lit[1]).sum() > 50 and (lit[1] & ~lit[0]).sum() > 50
 
@@ -430,15 +436,7 @@ def test_fog_box_window_shafts_enter_the_box(scenes):
     (L,) = sc.light_positions()
 
     def lit(pts):
-        to_l = L - pts
-        dist = np.linalg.norm(to_l, axis=1)
-        ray = mi.Ray3f(mi.Point3f(pts.T.astype(np.float32)),
-                       mi.Vector3f((to_l / dist[:, None]).T.astype(np.float32)),
-                       mi.Float((dist * 0.999).astype(np.float32)))
-        it = dr.zeros(mi.Interaction3f, len(pts))
-        it.p = mi.Point3f(pts.T.astype(np.float32))
-        _, spec = em.sample_direction(it, mi.Point2f(0.5, 0.5), True)
-        return ~np.array(occluders.ray_test(ray)), np.array(spec)[0] > 0
+        return lit_by(occluders, em, L, pts)
 
     rng = np.random.default_rng(3)
     lo, hi = np.array(fb["lo"]), np.array(fb["hi"])
