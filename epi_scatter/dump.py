@@ -63,6 +63,12 @@ def _plot_tables(path, stages):
     plt.close(fig)
 
 
+def pass_prefixes(stages, name: str) -> list[str]:
+    """The key prefixes of the light passes that have the stage ``name``, sorted: "" for one
+    light, "<id>/" for each of several, and "<channel>/" within a coloured texture's."""
+    return sorted(k[:-len(name)] for k in stages if k == name or k.endswith("/" + name))
+
+
 def dump_stages(result, folder: str, slice_index: int | None = None) -> list[str]:
     """Write all of ``result``'s stages into ``folder`` (replaced whole, atomically); a light's
     stages of a scene with several (``"<id>/<name>"``) go to its subfolder. Returns the files,
@@ -86,14 +92,13 @@ def dump_stages(result, folder: str, slice_index: int | None = None) -> list[str
                 data = a.astype(np.float32)
                 write_exr(at(name + ".exr"), data)
                 _png(at(name + ".png"), data)
-        for key in (k for k in st if k.endswith("minmax_min")):
-            pre = key[:-len("minmax_min")]          # "" or "<light id>/" (and "<channel>/")
-            S = st[key].shape[0]
+        for pre in pass_prefixes(st, "minmax_min"):
+            S = st[pre + "minmax_min"].shape[0]
             i = S // 2 if slice_index is None else slice_index
             if not 0 <= i < S:
                 raise ValueError(f"--dot-slice {i} out of range: the render has {S} slices")
             with open(at(f"{pre}minmax_slice{i}.dot"), "w") as f:
-                f.write(tree_dot(st[key][i], st[pre + "minmax_max"][i]))
+                f.write(tree_dot(st[pre + "minmax_min"][i], st[pre + "minmax_max"][i]))
             tables = {k: st[pre + k] for k in ("lowrank_A", "lowrank_G", "singular_values")}
             _plot_tables(at(pre + "lowrank_tables.png"), tables)
             np.savez_compressed(at(pre + "lowrank.npz"), A=tables["lowrank_A"],

@@ -28,6 +28,7 @@ import subprocess
 import numpy as np
 
 from epi_scatter import Settings, load_scene, render
+from epi_scatter.dump import pass_prefixes
 from epi_scatter.exr import read_exr, write_exr
 from validation import metrics
 
@@ -129,10 +130,10 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
         stage = k.split("/")[-1]
         row["timings_ms"][stage] = row["timings_ms"].get(stage, 0.0) + 1e3 * float(
             np.median([r.timings[k] for r in timed]))
-    per_pass = lambda name: [v for k, v in result.stages.items()   # noqa: E731
-                             if k.split("/")[-1] == name]            # every light's, summed
-    row["slices"] = sum(int(a.shape[0]) for a in per_pass("alphas"))
-    row["mean_iterations"] = sum(float(it.mean()) for it in per_pass("iterations"))
+    st = result.stages                                                # every pass's, summed
+    row["slices"] = sum(int(st[p + "alphas"].shape[0]) for p in pass_prefixes(st, "alphas"))
+    row["mean_iterations"] = sum(float(st[p + "iterations"].mean())
+                                 for p in pass_prefixes(st, "iterations"))
     if out_dir:
         os.makedirs(out_dir, exist_ok=True)
         write_exr(os.path.join(out_dir, f"{stem}.exr"), result.image)

@@ -199,7 +199,7 @@ def choose_slice(stages) -> int:
 def stage_images(folder, prefix, result, image8) -> dict:
     """Stage figures of ``result`` as ``{name: file}`` (relative to ``folder``); ``image8``
     (8-bit RGB) underlies the slice grid."""
-    from epi_scatter.dump import _plot_tables
+    from epi_scatter.dump import _plot_tables, pass_prefixes
     st, out = result.stages, {}
 
     def name(key):
@@ -210,8 +210,7 @@ def stage_images(folder, prefix, result, image8) -> dict:
     _heatmap(name("depth"), depth, "depth (far clip where no surface)", "distance to the camera",
              norm=LogNorm())
     # one set per light pass: "" for one light, "<id>/" (and "<channel>/") for several
-    for pre in sorted({k[:-len("rectified")] for k in st if k.endswith("rectified")} or
-                      {k[:-len("shadow_map")] for k in st if k.endswith("shadow_map")}):
+    for pre in pass_prefixes(st, "rectified") or pass_prefixes(st, "shadow_map"):
         sub = {k[len(pre):]: st[k] for k in st if k.startswith(pre)}
         if "shadow_map" in sub:
             _shadow_map_figure(name(pre + "shadow_map"), sub["shadow_map"])
