@@ -5,7 +5,8 @@ they start at the near clip and end at the far clip, as volpath's do, and distan
 measured from the camera position. For a surface hit at ``t_s`` from the ray origin:
 ``L_surf = exp(-sigma_t t_s) * f_r cos * I w / d^2 * exp(-sigma_t d) * V`` with ``d`` the
 hit-light distance, ``w`` the light's weight (spot falloff, texture), ``V`` exact visibility
-(``scene.ray_test``), summed over the lights. With a fog volume (``volume``) ``t_s`` and ``d``
+(``scene.ray_test``), summed over the lights (the sun: ``E`` in place of ``I w / d^2``,
+``Light.incident``). With a fog volume (``volume``) ``t_s`` and ``d``
 are the lengths of the two paths inside it.
 """
 from __future__ import annotations
@@ -56,17 +57,12 @@ def _shade(setup: SceneSetup, ray, lights):
     if volume is not None:                  # only the part inside the volume attenuates
         t_s = ray_interval(volume, ray.o, ray.d, 0.0, t_s).length(0.0, t_s)
     for light in lights:
-        to_light = vec3(light.position, mi.Point3f) - si.p
-        dist = dr.norm(to_light)
-        wl = to_light / dist
-        visible = hit & ~setup.scene.ray_test(si.spawn_ray_to(vec3(light.position, mi.Point3f)),
-                                              True, hit)   # coherent: towards one point
+        wl, dist, shadow_ray, value = light.incident(si)
+        visible = hit & ~setup.scene.ray_test(shadow_ray, True, hit)   # coherent: one light
         f = si.bsdf().eval(mi.BSDFContext(), si, si.to_local(wl), hit)
         d_l = dist if volume is None else ray_interval(volume, si.p, wl, 0.0, dist).length(
             0.0, dist)
-        atten = dr.exp(-sig * (t_s + d_l))
-        surface += dr.select(visible, f * vec3(light.intensity, mi.Color3f) * light.weight(-wl)
-                             * atten / dr.square(dist), 0.0)
+        surface += dr.select(visible, f * value * dr.exp(-sig * (t_s + d_l)), 0.0)
     return hit, si.t, surface
 
 

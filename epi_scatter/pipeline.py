@@ -14,6 +14,7 @@ import numpy as np
 
 from .depth import nonplanar_pixels, ray_extent, refine_cells, trace_camera
 from .light_pass import LightPass, light_pass
+from .sun_pass import sun_pass
 from .lowrank import BLAS
 from .radiance import WALKERS
 from .scene import UNSUPPORTED_EMITTERS, SceneSetup, load_scene, vec3
@@ -308,7 +309,9 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
     cells where its in-scatter is not planar."""
     cam, n = setup.camera, settings.subpixels
     clock = _Clock()
-    p = _channel_passes([light_pass(setup, view, rays, fog, settings, cache, clock, near, far,
+    p = _channel_passes([sun_pass(setup, view, rays, fog, settings, cache, clock)
+                         if view.kind == "directional" else
+                         light_pass(setup, view, rays, fog, settings, cache, clock, near, far,
                                     depth_max)
                          for view in seen_from_inside(setup.volume, light).passes()])
     ins = _near_clip(p.inscatter, fog[0], med)

@@ -155,12 +155,14 @@ def own_light_ray(frame: Frame, scene, light, beta, alpha, gamma, active=True):
     return lit, light.weight(d)
 
 
-def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, run_start,
-                  run_length, beta, alpha, gamma_min, gamma_max, scene, light):
-    """Per ray, the change of the traversal's sums when every leaf of the runs
+def correct_edges(rect: Rectified, picks, run_start, run_length, beta, gamma_min, gamma_max,
+                  visible, accumulate, sums: int):
+    """Per ray, the change of the traversal's ``sums`` when every leaf of the runs
     ``[run_start, run_start + run_length)`` (where the blended slices disagree) takes the
     visibility of the ray's own light ray at the leaf centre instead of the blend:
-    ``sum_leaves delta (G(u_hi) - G(u_lo))``, ``delta = w_exact - w_blend``.
+    ``sum_leaves delta (F(hi) - F(lo))``, ``delta = w_exact - w_blend``, F the antiderivative
+    of ``accumulate`` (the tables' G for the point lights). ``visible(gamma, active)``: (lit,
+    weight) of the rays' own light ray at ``gamma`` (``own_light_ray``).
 
     One iteration per traced leaf: the light rays of every other leaf of a run (offsets 0, 2,
     4, ..., and its last leaf) are traced; the leaf between two traced ones takes their
@@ -176,10 +178,9 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
     size = int(dr.sum(2 * leaves)[0]) if N else 0
     records = [dr.empty(mi.Float, recurring(size)) for _ in range(2)]
 
-    def visible(leaf, active):
+    def at_leaf(leaf, active):
         """The ray's own light ray at the centre of ``leaf``: whether it is lit, its weight."""
-        return own_light_ray(frame, scene, light, beta, alpha, (mi.Float(leaf) + 0.5) * dg,
-                             active)
+        return visible((mi.Float(leaf) + 0.5) * dg, active)
 
     def span(leaf):
         glo = dr.maximum(mi.Float(leaf) * dg, gamma_min)
@@ -218,12 +219,12 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
             first += p
         x = dr.minimum(2 * k, length - 1)                # offset of the traced leaf
         glo, ghi, active = span(start + x)
-        lit, w = visible(start + x, active)
+        lit, w = at_leaf(start + x, active)
         mid = (k > 0) & (x == 2 * k)                     # a leaf between it and the last one
         m_glo, m_ghi, m_active = span(start + x - 1)
         m_active &= mid
         guess = known & (lit_prev == lit) & active
-        m_lit, m_w = visible(start + x - 1, m_active & ~guess)
+        m_lit, m_w = at_leaf(start + x - 1, m_active & ~guess)
         m_lit = dr.select(guess, lit, m_lit)
         state = (count, d_prev, hi_prev)
         m_delta = leaf_delta(start + x - 1, m_lit, m_w, m_active)
@@ -236,9 +237,7 @@ def correct_edges(frame: Frame, rect: Rectified, tables: LowRankTables, picks, r
              mi.Bool(false))
     _, count, d_prev, hi_prev, *_ = dr.while_loop(state, cond, body, label="correct_edges")
     dr.eval(count, d_prev, hi_prev, records)
-    accumulate = _accumulator(tables, beta)
-    acc = fold_records(_zeros(tables.channels * tables.rank, N), accumulate, records, base, count,
-                       "correct_edges_fold")
+    acc = fold_records(_zeros(sums, N), accumulate, records, base, count, "correct_edges_fold")
     return accumulate(acc, hi_prev, d_prev, d_prev != 0)
 
 
@@ -273,6 +272,18 @@ def halo(frame: Frame, beta, beta_min: float):
 
 def _zeros(count: int, width: int):
     return tuple(dr.zeros(mi.Float, width) for _ in range(count))
+
+
+def spread(values, idx, width: int) -> list:
+    """``values`` of the rays ``idx`` (a ``dr.compress``) at their places among ``width``
+    rays, 0 elsewhere (evaluated first: the scatters' target size is a literal)."""
+    dr.eval(values)
+    out = [dr.zeros(mi.Float, recurring(width)) for _ in values]
+    for dst, src in zip(out, values):
+        dr.scatter(dst, src, idx)
+    dr.eval(out)
+    at = dr.arange(mi.UInt32, width)
+    return [dr.gather(mi.Float, v, at) for v in out]
 
 
 def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMaxTree | None,
@@ -335,19 +346,14 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
             idx = dr.compress(walk.mixed > 0)
             resolved = dr.width(idx)
             if resolved:
-                sub = [dr.gather(mi.Float, v, idx) for v in (sb, sa, s0, s1)]
+                sb_, sa_, s0_, s1_ = (dr.gather(mi.Float, v, idx) for v in (sb, sa, s0, s1))
                 runs = [[dr.gather(mi.UInt32, v, idx) for v in vs]
                         for vs in (walk.run_start, walk.run_length)]
-                delta = correct_edges(frame, rect, tables, _picks(slices, sub[1], True), *runs,
-                                      *sub, scene, light)
-                dr.eval(delta)     # apart from the scatters (their target's size is a literal)
-                W = dr.width(sb)
-                spread = [dr.zeros(mi.Float, recurring(W)) for _ in delta]
-                for d, da in zip(spread, delta):
-                    dr.scatter(d, da, idx)
-                dr.eval(spread)
-                at = dr.arange(mi.UInt32, W)
-                part[0] = tuple(a + dr.gather(mi.Float, d, at) for a, d in zip(walk.acc, spread))
+                delta = correct_edges(
+                    rect, _picks(slices, sa_, True), *runs, sb_, s0_, s1_,
+                    lambda g, act: own_light_ray(frame, scene, light, sb_, sa_, g, act),
+                    _accumulator(tables, sb_), C * r)
+                part[0] = tuple(a + d for a, d in zip(walk.acc, spread(delta, idx, dr.width(sb))))
         if todo is None:
             acc, intervals, iterations, unfinished, mixed, lit_length = part
         else:
@@ -363,13 +369,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
             exact = short_segments(frame, tables, light, scene,
                                    *(dr.gather(mi.Float, v, idx) for v in
                                      (beta, alpha, gamma_min, gamma_max)))
-            dr.eval(exact)
-            spread = [dr.zeros(mi.Float, recurring(N)) for _ in exact]
-            for dst, src in zip(spread, exact):
-                dr.scatter(dst, src, idx)
-            at = dr.arange(mi.UInt32, N)
-            acc = tuple(dr.select(short, dr.gather(mi.Float, e, at), a)
-                        for a, e in zip(acc, spread))
+            acc = tuple(dr.select(short, e, a) for a, e in zip(acc, spread(exact, idx, N)))
             dr.eval(acc)
     return Inscatter(combine(frame, tables, sigma_s_I, beta, acc, beta_min), intervals,
                      iterations, unfinished, mixed, resolved,

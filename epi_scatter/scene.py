@@ -232,9 +232,10 @@ def extract(scene: mi.Scene, source: str = "<Scene>", ignore_unsupported: bool |
     camera = _camera(sensor, source)
     volume = bounded_fog(scene, source)
     lights, ignored = extract_lights(scene, source, ignore_unsupported)
-    check_lights(volume, lights, source)
     if volume is None:
-        return SceneSetup(scene, camera, lights, read_medium(scene.sensors()[0].get_medium(),
-                                                              source), source, ignored)
+        medium = read_medium(scene.sensors()[0].get_medium(), source)
+        check_lights(None, lights, source, medium is not None and np.any(medium.sigma_t > 0))
+        return SceneSetup(scene, camera, lights, medium, source, ignored)
+    check_lights(volume, lights, source)
     return SceneSetup(occluder_scene(scene, volume), camera, lights, volume.medium, source,
                       ignored, volume)

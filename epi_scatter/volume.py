@@ -267,9 +267,10 @@ class ShiningIn:
 
 
 def seen_from_inside(volume: FogVolume | None, light):
-    """``light`` as the fog inside ``volume`` receives it: itself when there is no volume or
-    the light is inside it, else ``ShiningIn``."""
-    if volume is None or volume.margin(light.position)[0] <= 0:
+    """``light`` as the fog inside ``volume`` receives it: itself when there is no volume, the
+    light is inside it or is the sun (``sun_pass`` follows its rays into the volume), else
+    ``ShiningIn``."""
+    if volume is None or light.position is None or volume.margin(light.position)[0] <= 0:
         return light
     return ShiningIn(light, volume, float(volume.medium.sigma_t[0]))
 
@@ -277,17 +278,27 @@ def seen_from_inside(volume: FogVolume | None, light):
 MAX_SHINING_IN = 60.0   # sigma_t r_in above which exp(sigma_t r_in) leaves float32's range
 
 
-def check_lights(volume: FogVolume | None, lights, source: str) -> None:
+def check_lights(volume: FogVolume | None, lights, source: str, fog: bool = True) -> None:
     """Refuse a light outside a fog volume of chromatic ``sigma_t`` (its per-channel
     attenuation into the volume is not one weight per light ray), or so far outside that the
-    weight ``exp(sigma_t r_in)`` (``ShiningIn``) may exceed ``exp(MAX_SHINING_IN)``."""
+    weight ``exp(sigma_t r_in)`` (``ShiningIn``) may exceed ``exp(MAX_SHINING_IN)``; and the
+    sun in a fog without a bound (volpath would attenuate it over a distance that depends on
+    the scene's size, ``2 max(R, |p - c|)``)."""
+    for light in lights:
+        if light.position is None and volume is None and fog:
+            raise SceneError(
+                f"{source}: emitter '{light.id}' is a directional light (the sun) and the fog "
+                "fills the whole scene (the sensor's medium): the sun would be extinguished "
+                "at infinity. Bound the fog: put the medium in the 'interior' of a closed "
+                "convex shape (cube, sphere or convex mesh) with a 'null' BSDF, clear of the "
+                "surfaces, and reference it from the sensor when the camera is inside")
     if volume is None:
         return
     box = volume.shape.bbox()
     corners = np.array([[(box.min, box.max)[k >> i & 1][i] for i in range(3)]
                         for k in range(8)], np.float64)
     for light in lights:
-        if volume.margin(light.position)[0] <= 0:
+        if light.position is None or volume.margin(light.position)[0] <= 0:
             continue
         if not volume.medium.grey:
             raise SceneError(f"{source}: emitter '{light.id}' lies outside the fog volume, "

@@ -68,15 +68,18 @@ def test_area_emitter(tmp_path, capsys):
         "is a AreaLight; supported: 'point', 'spot'")
 
 
-@pytest.mark.parametrize("emitter, kind", [
-    ('<emitter type="constant"/>', "ConstantBackgroundEmitter"),
-    ('<emitter type="directional"><vector name="direction" x="0" y="-1" z="0"/></emitter>',
-     "DirectionalEmitter"),
-])
-def test_environment_and_other_emitters(tmp_path, capsys, emitter, kind):
-    err = fails(tmp_path, capsys, scene_xml(emitters=emitter),
+def test_environment_emitter(tmp_path, capsys):
+    err = fails(tmp_path, capsys, scene_xml(emitters='<emitter type="constant"/>'),
                 "supported: 'point', 'spot'", "unsupported_emitters='ignore'")
-    assert "Emitter" in err or kind in err
+    assert "ConstantBackgroundEmitter" in err
+
+
+def test_sun_in_unbounded_fog(tmp_path, capsys):
+    """The sun in a fog that fills the scene: volpath would extinguish it over a distance set
+    by the scene's size; refused, saying how to bound the fog."""
+    fails(tmp_path, capsys, scene_xml(
+        emitters='<emitter type="directional"><vector name="direction" x="0" y="-1" z="0"/>'
+                 '</emitter>'), "directional light (the sun)", "Bound the fog", "'null' BSDF")
 
 
 def test_heterogeneous_medium(tmp_path, capsys):

@@ -55,7 +55,8 @@ def test_no_medium_is_surfaces_only():
     ({"light": {"type": "constant"}}, "emitter 'light' is a ConstantBackgroundEmitter; "
                                       "supported: 'point', 'spot'"),
     ({"light": {"type": "directional", "direction": [0, -1, 0]}},
-     "'light' is a DirectionalEmitter; supported: 'point', 'spot'"),
+     "'light' is a directional light .* the fog fills the whole scene .* Bound the fog"),
+    ({"light": {"type": "area"}}, "emitter 'light' is a .*; supported: .*'directional'"),
     ({"camera": {"type": "orthographic"}}, "only 'perspective' is supported"),
 ])
 def test_unsupported_content_is_named(over, message):

@@ -1,8 +1,10 @@
 """The lights a scene holds, one small module per kind (what differs between kinds: how the
 emitter is read, the weight of each light ray, whether the light reaches a region).
 
-Every light is a point-like source at ``position`` with radiant intensity ``intensity``
-(RGB, W/sr) times a weight per light-ray direction (``weight``: Dr.Jit, ``falloff``: numpy).
+Every light but the sun is a point-like source at ``position`` with radiant intensity
+``intensity`` (RGB, W/sr) times a weight per light-ray direction (``weight``: Dr.Jit,
+``falloff``: numpy); the sun (``DirectionalLight``) has an ``axis`` and its irradiance as
+``intensity``.
 """
 from __future__ import annotations
 
@@ -10,12 +12,14 @@ import mitsuba as mi
 import numpy as np
 
 from ..scene import SceneError
+from .directional import DirectionalLight
 from .point import PointLight
 from .spot import SpotLight
 from .textured import TexturedLight
 
-KINDS = {"PointLight": PointLight, "SpotLight": SpotLight, "Projector": TexturedLight}
-SUPPORTED = "'point', 'spot' (with or without a texture), 'projector'"
+KINDS = {"PointLight": PointLight, "SpotLight": SpotLight, "Projector": TexturedLight,
+         "DirectionalEmitter": DirectionalLight}
+SUPPORTED = "'point', 'spot' (with or without a texture), 'projector', 'directional'"
 Light = PointLight       # the base of every kind
 
 
@@ -56,9 +60,10 @@ def extract_lights(scene, source: str, ignore_unsupported: bool = False
         if not np.all(np.isfinite(light.intensity)) or np.any(light.intensity < 0):
             raise SceneError(f"{source}: emitter '{name}' intensity must be finite and >= 0, got "
                         f"{light.intensity}")
-        if not np.all(np.isfinite(light.position)):
-            raise SceneError(f"{source}: emitter '{name}' position must be finite, got "
-                        f"{light.position}")
+        for what in ("position", "axis"):
+            v = getattr(light, what, None)
+            if v is not None and not np.all(np.isfinite(v)):
+                raise SceneError(f"{source}: emitter '{name}' {what} must be finite, got {v}")
         lights.append(light)
     if not lights:
         raise SceneError(f"{source}: no emitter to render (found {len(emitters)}" + (
@@ -67,5 +72,5 @@ def extract_lights(scene, source: str, ignore_unsupported: bool = False
     return tuple(lights), tuple(ignored)
 
 
-__all__ = ["KINDS", "Light", "PointLight", "SpotLight", "TexturedLight", "extract_lights",
+__all__ = ["KINDS", "DirectionalLight", "Light", "PointLight", "SpotLight", "TexturedLight", "extract_lights",
            "light_ids"]

@@ -3,10 +3,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from ..scene import read_vector
+from ..scene import read_vector, vec3
 from .cone import cone_meets_hull
 
 
@@ -27,6 +28,15 @@ class PointLight:
     def falloff(self, cos_theta):
         """numpy twin of ``weight``, as a function of the cosine to an axis: 1."""
         return np.ones_like(np.asarray(cos_theta, dtype=np.float64))
+
+    def incident(self, si: mi.SurfaceInteraction3f):
+        """At surface points ``si``: (unit direction ``wl`` to the light, distance, shadow ray,
+        arriving radiant value ``I w(-wl) / d^2``)."""
+        at = vec3(self.position, mi.Point3f)
+        dist = dr.norm(at - si.p)
+        wl = (at - si.p) / dist
+        return (wl, dist, si.spawn_ray_to(at),
+                vec3(self.intensity, mi.Color3f) * self.weight(-wl) / dr.square(dist))
 
     def key(self) -> tuple:
         """What the light's shadow map depends on (``FrameCache``)."""

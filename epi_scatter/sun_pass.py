@@ -1,0 +1,290 @@
+"""The sun's in-scatter (a ``directional`` light in a bounded fog): the epipolar pass of a
+light at infinity, and its closed-form integral (docs/design.md §8).
+
+Axis ``a``: the unit vector towards the sun. The slices are the planes through the camera C
+that hold ``a`` (the epipole is the sun's vanishing point), so ``beta = angle(w, a)`` and
+``alpha`` are those of ``epipolar.view_angles``. In the plane of a view ray, a point at
+distance t lies on the sun ray at offset ``s = t sin(beta)`` from the axis line through C, at
+axial position ``p = t cos(beta)``. The sun ray ``(alpha, s)`` is the line
+``C + s e(alpha) + p a``; if the first occluder met from the sun lies at ``p_occ(s)``, the
+point is lit iff ``p > p_occ(s)``, that is iff ``beta < B(s) = atan2(s, p_occ(s))`` (+inf: no
+occluder). So the rectified map is ``B[slice, s_j]``, ``s_j = (j + 1/2) ds``, and the min-max
+trees and their walk are those of the point lights with ``s`` in the place of gamma; a view
+ray spans ``s in [t0 sin(beta), t1 sin(beta)]`` over its fog segment ``[t0, t1]``.
+
+Along a view ray the phase ``rho(cos beta)`` is constant, and
+
+    L_in = sigma_s E rho(cos beta) exp(-sigma_t t0) Int_lit exp(-sigma_t ((t - t0) + l(t))) dt
+
+with ``l(t)`` the length of the sun ray inside the (convex) fog volume from ``x(t)``. ``l`` is
+evaluated exactly at ``NODES + 1`` points evenly spaced over ``[t0, t1]`` and taken linear
+between them, where the integral is closed-form: on a part from ``t_k``, with slope ``m_k``
+of l, ``Int_0^x exp(-sigma_t (t_k - t0 + l_k)) exp(-c x) dx``, ``c = sigma_t (1 + m_k)``,
+``Int_0^x exp(-c y) dy = (1 - exp(-c x)) / c`` (``x`` as ``c -> 0``). A lit run adds
+``H(t_b) - H(t_a)`` of the antiderivative ``H``; no low-rank table is needed. ``exp(-sigma_t
+t0)`` is the camera attenuation from the camera, as for the other lights (``render``'s near
+clip factor takes it from the fog entry).
+"""
+from __future__ import annotations
+
+import math
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from .epipolar import Frame, screen_slices, sin_beta, view_angles
+from .light_pass import LightPass, _slice_gamma_limit
+from .lowrank import phase_hg
+from .minmax import build_tree, traverse
+from .rectify import Rectified
+from .radiance import (RECORD_RUNS, SHORT_LEAVES, SHORT_STEPS, _picks, _zeros, correct_edges,
+                       spread)
+from .scene import opaque, vec3
+from .volume import ray_interval
+
+NODES = 16        # parts of a view ray's fog segment over which l(t) is linear
+SERIES = 1e-3     # |c x| below which (1 - exp(-c x)) / c takes its series
+
+
+def sun_frame(camera_origin, axis) -> Frame:
+    """Epipolar frame of the sun: axis ``a`` towards it, ``D = inf`` (no light position)."""
+    a = np.asarray(axis, np.float64) / np.linalg.norm(axis)
+    e1, e2 = mi.scalar_rgb.coordinate_system(mi.ScalarVector3f(a))
+    return Frame(np.asarray(camera_origin, np.float64), None, math.inf, a,
+                 np.array(e1, np.float64), np.array(e2, np.float64))
+
+
+def top(scene: mi.Scene, frame: Frame) -> float:
+    """Axial position (along ``a`` from C) beyond every shape: where sun rays are started."""
+    box = scene.bbox()
+    corners = np.array([[(box.min, box.max)[k >> i & 1][i] for i in range(3)]
+                        for k in range(8)], np.float64)
+    return float(np.max((corners - frame.C) @ frame.a)) + 1.0 if scene.shapes() else 0.0
+
+
+def sun_rays(frame: Frame, slices, n: int, ds: float, p_top: float):
+    """(origins, offsets s) of the rectified sun rays, flattened ``[slice, j]``: the points
+    ``C + s_j e(alpha_i) + p_top a``, ``s_j = (j + 1/2) ds``; each is traced along ``-a``."""
+    idx = dr.arange(mi.UInt32, slices.count * n)
+    alpha = slices.alpha(idx // n)
+    s = (mi.Float(idx % n) + 0.5) * opaque(ds)
+    e = dr.cos(alpha) * vec3(frame.e1) + dr.sin(alpha) * vec3(frame.e2)
+    return vec3(frame.C + p_top * frame.a, mi.Point3f) + s * e, s
+
+
+def rectify_sun(scene: mi.Scene, frame: Frame, slices, n: int, ds: float,
+                s_limit: mi.Float | None = None):
+    """``B[slice, j] = atan2(s_j, p_occ)`` (+inf where the sun ray meets nothing), the sun
+    rays traced from beyond the scene along ``-a``; those whose cell starts beyond their
+    slice's ``s_limit`` are not traced (no view ray of the slice reaches them). Returns
+    (B, rays traced)."""
+    p_top = top(scene, frame)
+    o, s = sun_rays(frame, slices, n, ds, p_top)
+    active = mi.Bool(True)
+    if s_limit is not None:
+        active = s - opaque(0.5 * ds) < dr.gather(mi.Float, s_limit,
+                                                  dr.arange(mi.UInt32, dr.width(s)) // n)
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(o, vec3(-frame.a)), coherent=True,
+                                         active=active)
+    hit = pi.is_valid() & active
+    B = dr.select(hit, dr.atan2(s, opaque(p_top) - pi.t), dr.inf)
+    dr.eval(B)
+    traced = int(dr.count(active)[0]) if s_limit is not None else dr.width(s)
+    return Rectified(B, None, slices.count, n, ds, traced)
+
+
+def _e1(c, x):
+    """``Int_0^x exp(-c y) dy`` (series where ``|c x|`` is small)."""
+    cx = c * x
+    series = x * (1.0 - 0.5 * cx + cx * cx * (1.0 / 6.0))
+    return dr.select(dr.abs(cx) < SERIES, series, (1.0 - dr.exp(-cx)) / dr.select(cx == 0, 1.0, c))
+
+
+class SunPath:
+    """Per view ray ``origin + t w`` over its fog segment ``[t0, t1]``: ``l`` at the
+    ``NODES + 1`` nodes and the antiderivative ``H`` (per channel, from t0) there, node-major
+    (``k N + ray``); ``at`` gives ``H(t)`` anywhere in the segment (module docstring)."""
+
+    def __init__(self, volume, sigma_t, axis, origin, w, t0, t1):
+        N, K = dr.width(t0), NODES
+        self.N, self.t0, self.h = N, t0, (t1 - t0) * (1.0 / K)
+        self.sig = [opaque(float(v)) for v in sigma_t]
+        a = dr.zeros(mi.Vector3f, N) + vec3(axis)
+        at = dr.arange(mi.UInt32, N)
+        self.l, self.H = dr.zeros(mi.Float, N * (K + 1)), [dr.zeros(mi.Float, N * (K + 1))
+                                                          for _ in range(3)]
+        H, l_prev = [dr.zeros(mi.Float, N) for _ in range(3)], None
+        for k in range(K + 1):
+            x = vec3(origin, mi.Point3f) + (t0 + k * self.h) * w
+            chord = ray_interval(volume, x, a, -dr.inf, dr.inf)
+            l_k = dr.select(chord.hit, dr.maximum(chord.t_out, 0.0), 0.0)
+            if l_prev is not None:
+                H = [Hc + self._part(c, k - 1, l_prev, l_k, self.h, self.h)
+                     for c, Hc in enumerate(H)]
+            for buf, v in zip((self.l, *self.H), (l_k, *H)):
+                dr.scatter(buf, v, k * N + at)
+            l_prev = l_k
+        dr.eval(self.l, self.H)
+
+    def _part(self, c: int, k, l_k, l_next, x, h):
+        """``Int_{t_k}^{t_k + x} exp(-sigma_t ((t - t0) + l(t))) dt`` of channel ``c`` on part
+        ``k`` (``t_k = t0 + k h``; l from ``l_k`` to ``l_next`` over it)."""
+        sig = self.sig[c]
+        m = dr.select(h > 0, (l_next - l_k) / dr.select(h > 0, h, 1.0), 0.0)
+        return dr.exp(-sig * (k * h + l_k)) * _e1(sig * (1.0 + m), x)
+
+    def at(self, t, ray=None, active=True) -> list:
+        """``[H_r, H_g, H_b](t)`` of the rays ``ray`` (default: all, in order)."""
+        K, N = NODES, self.N
+        t0, h = (self.t0, self.h) if ray is None else (dr.gather(mi.Float, v, ray, active)
+                                                      for v in (self.t0, self.h))
+        ray = dr.arange(mi.UInt32, N) if ray is None else ray
+        u = (t - t0) / dr.select(h > 0, h, 1.0)
+        k = mi.UInt32(dr.clip(dr.floor(u), 0.0, K - 1.0))
+        l_k = dr.gather(mi.Float, self.l, k * N + ray, active)
+        l_next = dr.gather(mi.Float, self.l, (k + 1) * N + ray, active)
+        x = dr.maximum(t - t0 - mi.Float(k) * h, 0.0)
+        return [dr.gather(mi.Float, self.H[c], k * N + ray, active)
+                + self._part(c, mi.Float(k), l_k, l_next, x, h) for c in range(3)]
+
+
+def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direction, beta,
+                  alpha, t0, t1, interpolate: bool):
+    """Per view ray, ``[sum_c]`` of ``Int_lit exp(-sigma_t ((t - t0) + l(t))) dt`` over
+    ``[t0, t1]``: the tree walk over ``s = t sin(beta)`` (``minmax.traverse``), each lit run
+    adding ``H(t_b) - H(t_a)``; where the two blended slices disagree, the ray's own
+    visibility towards the sun decides (``radiance.correct_edges``); rays whose segment spans
+    fewer than ``SHORT_LEAVES`` leaves trace it at ``SHORT_STEPS`` midpoints instead. Without
+    a tree (nothing occludes) ``H(t1)``. Returns (sums, walk or None, short rays)."""
+    N = dr.width(beta)
+    sb = sin_beta(beta)
+    if tree is None:
+        return path.at(t1), None, 0
+    inv = 1.0 / dr.maximum(sb, 1e-30)
+    origin, axis = vec3(frame.C, mi.Point3f), vec3(frame.a)
+
+    def accumulator(ray, inv):
+        def accumulate(acc, s, coeff, active):
+            H = path.at(s * inv, ray, active)
+            return tuple(dr.select(active, dr.fma(coeff, h, a), a) for a, h in zip(acc, H))
+        return accumulate
+
+    walk = traverse(tree, rect, _picks(slices, alpha, interpolate), beta, t0 * sb, t1 * sb,
+                    _zeros(3, N), accumulator(None, inv), RECORD_RUNS if interpolate else 0)
+    acc = walk.acc
+    idx = dr.compress(walk.mixed > 0)
+    if interpolate and dr.width(idx):
+        b, a, w, c0, c1, inv_ = (dr.gather(type(v), v, idx)
+                                 for v in (beta, alpha, direction, t0, t1, inv))
+        runs = [[dr.gather(mi.UInt32, v, idx) for v in vs]
+                for vs in (walk.run_start, walk.run_length)]
+
+        def visible(s, active):
+            x = origin + (s * inv_) * w
+            return ~scene.ray_test(mi.Ray3f(x, dr.zeros(mi.Vector3f, dr.width(x)) + axis),
+                                   active), 1.0
+        delta = correct_edges(rect, _picks(slices, a, True), *runs, b, c0 * sin_beta(b),
+                              c1 * sin_beta(b), visible, accumulator(idx, inv_), 3)
+        acc = tuple(v + d for v, d in zip(acc, spread(delta, idx, N)))
+    short = (t1 > t0) & ((t1 - t0) * sb < opaque(SHORT_LEAVES * rect.dgamma))
+    idx = dr.compress(short)
+    if dr.width(idx):
+        exact = _short(scene, frame, path, idx, *(dr.gather(type(v), v, idx)
+                                                  for v in (direction, t0, t1)))
+        acc = tuple(dr.select(short, e, v) for v, e in zip(acc, spread(exact, idx, N)))
+    dr.eval(acc)
+    return list(acc), walk, dr.width(idx)
+
+
+def _short(scene, frame: Frame, path: SunPath, ray, w, t0, t1):
+    """``sum_j V_j (H(t_j+1) - H(t_j))`` over ``SHORT_STEPS`` equal parts of ``[t0, t1]`` of
+    the view rays ``ray`` (directions ``w``), ``V_j`` traced towards the sun from the part's
+    centre."""
+    a = dr.zeros(mi.Vector3f, dr.width(ray)) + vec3(frame.a)
+    step = (t1 - t0) * (1.0 / SHORT_STEPS)
+    acc = [dr.zeros(mi.Float, dr.width(ray)) for _ in range(3)]
+    prev = path.at(t0, ray)
+    for j in range(SHORT_STEPS):
+        x = vec3(frame.C, mi.Point3f) + (t0 + (j + 0.5) * step) * w
+        lit = ~scene.ray_test(mi.Ray3f(x, a))
+        nxt = path.at(t0 + (j + 1) * step, ray)
+        acc = [dr.select(lit, s + (hn - hp), s) for s, hn, hp in zip(acc, nxt, prev)]
+        prev = nxt
+    return acc
+
+
+def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
+    """The in-scatter of the sun ``light`` over the camera rays ``rays`` on their fog segments
+    ``fog = (t0, t1)`` (the module docstring); ``render`` checks that a fog volume bounds the
+    medium."""
+    cam, med = setup.camera, setup.medium
+    N = dr.width(rays.depth)
+    out = LightPass(dr.zeros(mi.Color3f, N))
+    if settings.skips and not np.any(light.intensity > 0):
+        out.skipped["light"] = "reaches no visible point: zero intensity"
+        return out
+    frame = sun_frame(cam.origin, light.axis)
+    slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
+                           settings.slice_spacing)
+    beta, alpha = view_angles(frame, rays.direction)
+    t0, t1 = fog
+    s1 = t1 * sin_beta(beta)
+    span = float(dr.max(dr.select(t1 > t0, s1, 0.0))[0])
+    n = settings.gamma_samples
+    ds = max(span, 1e-6) * (1 + 1e-4) / n
+    clock.lap("epipolar", beta, alpha)
+    rect = tree = None
+    if len(setup.scene.shapes()) or not settings.skips:
+        limit = _slice_gamma_limit(slices, alpha, s1) if settings.skips else None
+        rect = rectify_sun(setup.scene, frame, slices, n, ds, limit)
+        clock.lap("rectify", rect.B)
+        tree = build_tree(rect, leaves_only=settings.traversal == "scan")
+        clock.lap("minmax", tree.nodes)
+    else:
+        out.skipped["rectify"] = out.skipped["minmax"] = ("the scene has no shape: nothing "
+                                                          "occludes")
+    sigma_s_E = med.sigma_s * light.intensity
+
+    def inscatter_of(direction, start, depth):
+        b, a = view_angles(frame, direction)
+        return _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, b, a,
+                         start, depth, direction)[0]
+    radiance, walk, short = _radiance(frame, slices, rect, tree, setup, med, sigma_s_E,
+                                      settings, beta, alpha, t0, t1, rays.direction)
+    out.inscatter, out.inscatter_of = radiance, inscatter_of
+    clock.lap("radiance", radiance)
+    out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
+                              "(sun_pass): no table")
+    if short:
+        out.skipped["tree walk"] = (f"{short} of {N} rays: their segment spans fewer than "
+                                    f"{SHORT_LEAVES} leaves, visibility traced at "
+                                    f"{SHORT_STEPS} points")
+    out.per_ray.update(beta=beta, alpha=alpha, gamma_min=t0 * sin_beta(beta), gamma_max=s1,
+                       slice=slices.coordinate(alpha))
+    out.stages.update(alphas=slices.alphas)
+    if walk is not None:
+        out.per_ray.update(intervals=walk.lit_runs, iterations=walk.iterations,
+                           unfinished=~walk.finished)
+        S = slices.count
+        nodes = lambda: np.asarray(tree.nodes).reshape(S, 2 * n, 2)   # noqa: E731
+        out.stages.update(rectified=lambda: np.asarray(rect.B).reshape(S, n),
+                          minmax_min=lambda: nodes()[:, :, 0],
+                          minmax_max=lambda: nodes()[:, :, 1])
+    out.parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree)
+    return out
+
+
+def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, alpha, t0, t1,
+              direction):
+    """(in-scatter, walk, short rays) of view rays ``direction`` = (beta, alpha) on
+    ``[t0, t1]``: the module docstring's ``L_in``."""
+    path = SunPath(setup.volume, med.sigma_t, frame.a, frame.C, direction, t0, t1)
+    sums, walk, short = integrate_sun(frame, slices, rect, tree, setup.scene, path, direction,
+                                      beta, alpha, t0, t1,
+                                      settings.slice_interpolation == "linear")
+    rho = phase_hg(dr.cos(beta), med.g)
+    k = [float(v) for v in sigma_s_E]
+    radiance = mi.Color3f(*(dr.maximum(k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0)
+                                       * sums[c], 0.0) for c in range(3)))
+    return radiance, walk, short
