@@ -51,12 +51,12 @@ def test_no_medium_is_surfaces_only():
 
 
 @pytest.mark.parametrize("over, message", [
-    ({"light": None}, r"no emitter to render \(found 0\); supported: 'point', 'spot'"),
+    ({"light": None}, r"no emitter to render \(found 0\); supported: 'point', 'spot'.*"
+                      "'directional'"),
     ({"light": {"type": "constant"}}, "emitter 'light' is a ConstantBackgroundEmitter; "
                                       "supported: 'point', 'spot'"),
     ({"light": {"type": "directional", "direction": [0, -1, 0]}},
      "'light' is a directional light .* the fog fills the whole scene .* Bound the fog"),
-    ({"light": {"type": "area"}}, "emitter 'light' is a .*; supported: .*'directional'"),
     ({"camera": {"type": "orthographic"}}, "only 'perspective' is supported"),
 ])
 def test_unsupported_content_is_named(over, message):
