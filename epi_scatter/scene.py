@@ -171,6 +171,12 @@ def read_vector(x) -> np.ndarray:
     return np.repeat(a, 3) if a.size == 1 else a[:3]
 
 
+def corners(bbox) -> np.ndarray:
+    """The 8 corners (8 x 3, float64) of a Mitsuba bounding box."""
+    return np.array([[(bbox.min, bbox.max)[k >> i & 1][i] for i in range(3)]
+                     for k in range(8)], np.float64)
+
+
 def read_matrix(transform) -> np.ndarray:
     return np.asarray(transform.matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
 

@@ -1,7 +1,8 @@
 """Step 1b: shadow map from the light: radial distance to the first surface per texel.
 
 A point light gets a cube map (6 faces of ``res x res``); a spot light one frustum face around
-its axis covering the cone (a cube map when the cone is too wide for one face).
+its axis covering the cone (a cube map when the cone is too wide for one face); the sun an
+orthographic map (``SunMap``).
 Texel (i, j) of a face with frame (right, up, forward) and half-width ``tan_half`` looks along
 ``forward + tan_half * ((2 (i + 0.5) / res - 1) right + (2 (j + 0.5) / res - 1) up)``.
 """
@@ -14,7 +15,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .scene import vec3
+from .scene import corners, vec3
 
 MAX_SPOT_FACE_ANGLE = math.radians(75)   # wider cones use a cube map
 
@@ -96,3 +97,46 @@ def trace_distance(scene: mi.Scene, origin, d: mi.Vector3f, active=True,
     pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(origin, mi.Point3f), d),
                                          coherent=coherent, active=active)
     return dr.select(pi.is_valid(), pi.t, dr.inf)
+
+
+@dataclass
+class SunMap:
+    """Orthographic shadow map of the sun (axis ``a`` towards it): texel (i, j) is the sun ray
+    through ``(u0 + (i + 1/2) cell) e1 + (v0 + (j + 1/2) cell) e2`` (``e1, e2, a`` = ``axes``,
+    world coordinates), traced along ``-a`` from the axial position ``top`` beyond every
+    shape; ``distance[j, i]`` to its first hit (inf: none)."""
+    distance: mi.Float
+    axes: np.ndarray     # (3, 3) rows e1, e2, a
+    u0: float
+    v0: float
+    cell: float
+    res: int
+    top: float
+
+    def occluder(self, x: mi.Point3f) -> mi.Float:
+        """Axial position ``p = y . a`` of the first occluder met from the sun on the sun ray
+        through the points ``x`` (nearest texel; -inf where nothing is hit)."""
+        e1, e2, _ = (vec3(r) for r in self.axes)
+        i = mi.Int32(dr.floor((dr.dot(x, e1) - self.u0) / self.cell))
+        j = mi.Int32(dr.floor((dr.dot(x, e2) - self.v0) / self.cell))
+        inside = (i >= 0) & (i < self.res) & (j >= 0) & (j < self.res)
+        r = dr.gather(mi.Float, self.distance, mi.UInt32(j * self.res + i), inside)
+        return dr.select(inside & dr.isfinite(r), self.top - r, -dr.inf)
+
+
+def render_sun_map(scene: mi.Scene, axes: np.ndarray, res: int) -> SunMap:
+    """One sun ray per texel over the square that holds the scene's bounding box seen along
+    ``a`` (``axes``: rows e1, e2, a)."""
+    seen = corners(scene.bbox()) @ axes.T
+    lo, hi = seen.min(axis=0), seen.max(axis=0)
+    cell = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-6)) * (1 + 1e-4) / res
+    top = float(hi[2]) + 1.0
+    idx = dr.arange(mi.UInt32, res * res)
+    u = float(lo[0]) + (mi.Float(idx % res) + 0.5) * cell
+    v = float(lo[1]) + (mi.Float(idx // res) + 0.5) * cell
+    e1, e2, a = (vec3(r) for r in axes)
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(mi.Point3f(u * e1 + v * e2 + top * a), -a),
+                                         coherent=True)
+    distance = dr.select(pi.is_valid(), pi.t, dr.inf)
+    dr.eval(distance)
+    return SunMap(distance, axes, float(lo[0]), float(lo[1]), cell, res, top)

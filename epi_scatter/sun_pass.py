@@ -40,7 +40,8 @@ from .minmax import build_tree, traverse
 from .rectify import Rectified
 from .radiance import (RECORD_RUNS, SHORT_LEAVES, SHORT_STEPS, _picks, _zeros, correct_edges,
                        spread)
-from .scene import opaque, vec3
+from .scene import corners, opaque, vec3
+from .shadow_map import SunMap, render_sun_map
 from .volume import ray_interval
 
 NODES = 16        # parts of a view ray's fog segment over which l(t) is linear
@@ -57,10 +58,8 @@ def sun_frame(camera_origin, axis) -> Frame:
 
 def top(scene: mi.Scene, frame: Frame) -> float:
     """Axial position (along ``a`` from C) beyond every shape: where sun rays are started."""
-    box = scene.bbox()
-    corners = np.array([[(box.min, box.max)[k >> i & 1][i] for i in range(3)]
-                        for k in range(8)], np.float64)
-    return float(np.max((corners - frame.C) @ frame.a)) + 1.0 if scene.shapes() else 0.0
+    return float(np.max((corners(scene.bbox()) - frame.C) @ frame.a)) + 1.0 \
+        if scene.shapes() else 0.0
 
 
 def sun_rays(frame: Frame, slices, n: int, ds: float, p_top: float):
@@ -73,20 +72,27 @@ def sun_rays(frame: Frame, slices, n: int, ds: float, p_top: float):
     return vec3(frame.C + p_top * frame.a, mi.Point3f) + s * e, s
 
 
-def rectify_sun(scene: mi.Scene, frame: Frame, slices, n: int, ds: float,
-                s_limit: mi.Float | None = None):
+def rectify_sun(source, frame: Frame, slices, n: int, ds: float,
+                s_limit: mi.Float | None = None) -> Rectified:
     """``B[slice, j] = atan2(s_j, p_occ)`` (+inf where the sun ray meets nothing), the sun
-    rays traced from beyond the scene along ``-a``; those whose cell starts beyond their
-    slice's ``s_limit`` are not traced (no view ray of the slice reaches them). Returns
-    (B, rays traced)."""
-    p_top = top(scene, frame)
+    rays traced from beyond the scene along ``-a`` (``source`` the scene) or looked up in an
+    orthographic ``SunMap``; in the scene, those whose cell starts beyond their slice's
+    ``s_limit`` are not traced (no view ray of the slice reaches them)."""
+    if isinstance(source, SunMap):
+        p_top = 0.0
+        o, s = sun_rays(frame, slices, n, ds, p_top)
+        p_occ = source.occluder(o) - opaque(float(frame.C @ frame.a))
+        B = dr.select(dr.isfinite(p_occ), dr.atan2(s, p_occ), dr.inf)
+        dr.eval(B)
+        return Rectified(B, None, slices.count, n, ds, 0)
+    p_top = top(source, frame)
     o, s = sun_rays(frame, slices, n, ds, p_top)
     active = mi.Bool(True)
     if s_limit is not None:
         active = s - opaque(0.5 * ds) < dr.gather(mi.Float, s_limit,
                                                   dr.arange(mi.UInt32, dr.width(s)) // n)
-    pi = scene.ray_intersect_preliminary(mi.Ray3f(o, vec3(-frame.a)), coherent=True,
-                                         active=active)
+    pi = source.ray_intersect_preliminary(mi.Ray3f(o, vec3(-frame.a)), coherent=True,
+                                          active=active)
     hit = pi.is_valid() & active
     B = dr.select(hit, dr.atan2(s, opaque(p_top) - pi.t), dr.inf)
     dr.eval(B)
@@ -236,14 +242,29 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     clock.lap("epipolar", beta, alpha)
     rect = tree = None
     if len(setup.scene.shapes()) or not settings.skips:
-        limit = _slice_gamma_limit(slices, alpha, s1) if settings.skips else None
-        rect = rectify_sun(setup.scene, frame, slices, n, ds, limit)
+        source, limit = setup.scene, None
+        if settings.rectification == "resample":
+            axes = np.stack([frame.e1, frame.e2, frame.a])
+            res = settings.shadow_map_size
+            build = lambda: render_sun_map(setup.scene, axes, res)   # noqa: E731
+            source, hit = (build(), False) if cache is None else cache.get(
+                "shadow_map", (id(setup.scene), light.key(), res), build, keep=setup.scene,
+                slot=light.id)
+            if hit:
+                out.skipped["shadow_map"] = "reused from the frame cache (same light and geometry)"
+            clock.lap("shadow_map", source.distance)
+            out.stages["shadow_map"] = lambda: np.asarray(source.distance).reshape(1, res, res)
+        else:
+            out.skipped["shadow_map"] = "rectification='trace' traces the rectified sun rays"
+            if settings.skips:
+                limit = _slice_gamma_limit(slices, alpha, s1)
+        rect = rectify_sun(source, frame, slices, n, ds, limit)
         clock.lap("rectify", rect.B)
         tree = build_tree(rect, leaves_only=settings.traversal == "scan")
         clock.lap("minmax", tree.nodes)
     else:
-        out.skipped["rectify"] = out.skipped["minmax"] = ("the scene has no shape: nothing "
-                                                          "occludes")
+        out.skipped["shadow_map"] = out.skipped["rectify"] = out.skipped["minmax"] = (
+            "the scene has no shape: nothing occludes")
     sigma_s_E = med.sigma_s * light.intensity
 
     def inscatter_of(direction, start, depth):

@@ -25,7 +25,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .scene import Medium, SceneError, opaque, read_matrix, read_medium, vec3
+from .scene import Medium, SceneError, corners, opaque, read_matrix, read_medium, vec3
 
 TOLERANCE = 1e-5   # convexity, closure and the camera's distance to the boundary, relative
 
@@ -294,9 +294,7 @@ def check_lights(volume: FogVolume | None, lights, source: str, fog: bool = True
                 "surfaces, and reference it from the sensor when the camera is inside")
     if volume is None:
         return
-    box = volume.shape.bbox()
-    corners = np.array([[(box.min, box.max)[k >> i & 1][i] for i in range(3)]
-                        for k in range(8)], np.float64)
+    box = corners(volume.shape.bbox())
     for light in lights:
         if light.position is None or volume.margin(light.position)[0] <= 0:
             continue
@@ -304,7 +302,7 @@ def check_lights(volume: FogVolume | None, lights, source: str, fog: bool = True
             raise SceneError(f"{source}: emitter '{light.id}' lies outside the fog volume, "
                              f"whose sigma_t {volume.medium.sigma_t} is chromatic; supported: "
                              "lights inside a chromatic fog volume, or a grey one")
-        depth = float(volume.medium.sigma_t[0] * np.linalg.norm(corners - light.position,
+        depth = float(volume.medium.sigma_t[0] * np.linalg.norm(box - light.position,
                                                                  axis=1).max())
         if depth > MAX_SHINING_IN:
             raise SceneError(f"{source}: emitter '{light.id}': sigma_t x its distance to the "

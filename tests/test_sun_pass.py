@@ -186,3 +186,19 @@ def test_zero_irradiance_is_skipped():
     d["sun"]["irradiance"]["value"] = [0.0, 0.0, 0.0]
     r = epi_scatter.render(mi.load_dict(d, optimize=False))
     assert "zero intensity" in r.skipped["light"] and r.inscatter.max() == 0
+
+
+def test_resample_mode_matches_march():
+    """rectification='resample': B from the orthographic sun map (nearest texel); the map is
+    a stage and the frame cache reuses it for a second frame."""
+    from epi_scatter.pipeline import FrameCache
+    d = sun_scene()
+    setup = load(d)
+    ref = march(setup)
+    cache = FrameCache()
+    r = epi_scatter.render(setup, Settings(rectification="resample"), cache)
+    assert r.stages["shadow_map"].shape == (1, 1024, 1024)
+    assert relmse(ref, r.inscatter) < 1e-4, relmse(ref, r.inscatter)
+    again = epi_scatter.render(setup, Settings(rectification="resample"), cache)
+    assert "reused" in again.skipped["shadow_map"]
+    np.testing.assert_array_equal(again.inscatter, r.inscatter)
