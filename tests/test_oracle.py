@@ -733,3 +733,68 @@ def test_cli_compare_to(tmp_path, capsys):
     d = image_difference(np.array([1.0, 2.0, 0.0]), np.array([1.1, 2.0, 0.5]))
     assert d["max_rel"] == pytest.approx(0.1) and d["zero_mismatch"] == 1
     assert d["max_abs_over_p99"] == pytest.approx(0.5 / np.percentile([1.0, 2.0, 0.0], 99))
+
+
+def _occluder_in_fog_scene(res=24, camera_inside=False, light="spot"):
+    """A fog cube (null, sigma_t 0.35) holding a floor and a small diffuse cube; the light
+    (a spot or a point at (-5, 4, -1)) outside it; the camera inside or outside."""
+    from conftest import diffuse
+    origin = [0.5, 1.6, 0.5] if camera_inside else [0.5, 2.0, 6.0]
+    cam = {"type": "perspective", "fov": 60.0,
+           "to_world": T4().look_at(origin=origin, target=[-0.5, 0.8, -1.5], up=[0, 1, 0]),
+           "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+           "sampler": {"type": "independent"}}
+    if camera_inside:
+        cam["medium"] = {"type": "ref", "id": "fog"}
+    lamp = ({"type": "spot", "cutoff_angle": 30.0, "beam_width": 20.0,
+             "to_world": T4().look_at(origin=[-5, 4, -1], target=[0, 0.5, -1.5], up=[0, 1, 0])}
+            if light == "spot" else {"type": "point", "position": [-5.0, 4.0, -1.0]})
+    lamp["intensity"] = {"type": "rgb", "value": [200.0] * 3}
+    return {"type": "scene", "camera": cam, "lamp": lamp,
+            "fog": {"type": "homogeneous", "id": "fog", "sigma_t": 0.35, "albedo": 0.8,
+                    "phase": {"type": "isotropic"}},
+            "box": {"type": "cube", "to_world": T4().translate([0, 1.5, -1]).scale([3, 2.5, 3]),
+                    "bsdf": {"type": "null"}, "interior": {"type": "ref", "id": "fog"}},
+            "floor": {"type": "rectangle", "bsdf": diffuse(0.5),
+                      "to_world": T4().rotate([1, 0, 0], -90).scale(2.5)},
+            "small": {"type": "cube", "bsdf": diffuse(0.6),
+                      "to_world": T4().translate([-1, 0, -1.5]).scale([0.3, 1, 0.3])}}
+
+
+def test_the_renderers_setup_of_a_bounded_fog_is_refused():
+    """The renderer's setup of a bounded fog traces a copy of the scene without the null
+    boundary (and carries the fog as its medium): integrated as it is, the oracle filled all
+    space with fog, and with the light outside the bound its in-scatter came out 2.3x (camera
+    inside) and 4.9x (outside) too dark (sums 124 against 286 and 17.3 against 85.7 for
+    load_setup's and volpath's, 32x32, before the fix). It is refused now; a setup of a fog
+    filling the scene is read again from its Mitsuba scene (the same images), and
+    ``file_setup`` loads the scene file of a renderer's setup (the same images as load_setup)."""
+    from epi_scatter import load_scene
+    from validation.oracle import file_setup
+    for inside in (False, True):
+        with pytest.raises(OracleSceneError, match="bounded by a shape"):
+            render_oracle(load_scene(_occluder_in_fog_scene(4, inside)), steps=8)
+    d = simple_scene(res=6)
+    np.testing.assert_array_equal(render_oracle(load_scene(d), steps=32).full,
+                                  render_oracle(load_setup(d), steps=32).full)
+    path = str(SCENE_DIR / "fog_box_window.xml")
+    again = render_oracle(file_setup(load_scene(path, res=8)), steps=32)
+    np.testing.assert_array_equal(again.full, render_oracle(load_setup(path, res=8), steps=32).full)
+    assert again.inscatter.max() > 0
+    with pytest.raises(OracleSceneError, match="not a scene file"):
+        file_setup(load_scene(d))
+
+
+@pytest.mark.parametrize("camera_inside,light", [(False, "spot"), (True, "point")])
+def test_occluder_inside_the_fog_agrees_with_volpath(camera_inside, light):
+    """The fog cube holding a floor and a small cube, the light outside it (the scene of the
+    refused renderer setup above): antialiased oracle vs volpath (2048 spp, 32 chunks)."""
+    setup = load_setup(_occluder_in_fog_scene(24, camera_inside, light))
+    mean, var = _volpath(setup, 2048, 32)
+    img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
+    assert img.inscatter.max() > 0 and img.surface.max() > 0
+    r = compare(mean, var, img.full, light_core_mask(setup))
+    assert r["elements_tested"] > mean.size / 2, r        # the rest: black in both
+    assert r["ztest_pass_rate"] >= 0.98, r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r

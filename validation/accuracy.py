@@ -81,9 +81,10 @@ def oracle_images(setup, stem: str, antialiased: bool = False, compute: bool = T
         raise FileNotFoundError(f"no committed oracle reference {os.path.relpath(base, ROOT)}"
                                 f"{{full,inscatter}}.exr at {shape[1]}x{shape[0]} "
                                 "(make references, or compute it now)")
-    from validation.oracle import render_oracle
+    from validation.oracle import file_setup, render_oracle
     n = 4 if antialiased else 1
-    o = render_oracle(setup, steps=ORACLE_STEPS, subpixels=n, progress=True)
+    # the scene file itself: the renderer's setup of a bounded fog is a copy without the bound
+    o = render_oracle(file_setup(setup), steps=ORACLE_STEPS, subpixels=n, progress=True)
     return o.full, o.inscatter, f"oracle computed now ({ORACLE_STEPS} steps, {n}x{n} rays per pixel)"
 
 

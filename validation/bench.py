@@ -179,9 +179,10 @@ def _runner(setup, method: str, params: dict):
             return t, ins, img
         return run, run, extra
     if method == "volpath":
-        from epi_scatter.scene import load_scene
         from validation.ground_truth import blacken_surfaces, volpath_integrator
-        dark = load_scene(setup.source, res=setup.camera.width)
+        from validation.oracle import file_setup
+        # the scene file itself: the renderer's setup of a bounded fog is a copy without the bound
+        lit, dark = file_setup(setup), file_setup(setup)
         blacken_surfaces(dark.scene)
         integ = volpath_integrator()
         seed = [0]
@@ -195,17 +196,18 @@ def _runner(setup, method: str, params: dict):
 
         def run():
             seed[0] += 1
-            tf, full = one(setup.scene)
+            tf, full = one(lit.scene)
             ti, ins = one(dark.scene)
             return {"full": tf, "inscatter": ti}, ins, full
         return run, (run if params["spp"] <= 16 else
-                     lambda: (one(setup.scene, 16), one(dark.scene, 16))), extra
+                     lambda: (one(lit.scene, 16), one(dark.scene, 16))), extra
     if method == "oracle":
-        from validation.oracle import render_oracle
+        from validation.oracle import file_setup, render_oracle
+        oracle = file_setup(setup)             # as for volpath
 
         def run():
             t0 = time.perf_counter()
-            o = render_oracle(setup, steps=params["steps"])
+            o = render_oracle(oracle, steps=params["steps"])
             return {"total": time.perf_counter() - t0}, o.inscatter, o.full
         return run, run, extra
     raise ValueError(f"method {method!r}: supported: {', '.join(METHODS)}")

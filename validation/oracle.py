@@ -206,8 +206,8 @@ class OracleMedium:
 @dataclass(frozen=True)
 class OracleSetup:
     """What the oracle reads of a scene: ``scene`` (ray tracing, BSDFs, sensor rays and the
-    emitters), ``camera`` and ``medium``. Any object with these three attributes will do
-    (e.g. the renderer's own setup)."""
+    emitters), ``camera`` and ``medium``, made by ``load_setup`` (``oracle_setup`` reads
+    another reader's setup again from its Mitsuba scene)."""
     scene: object           # mi.Scene
     camera: OracleCamera
     medium: OracleMedium | None
@@ -310,10 +310,55 @@ def load_setup(scene, **params) -> OracleSetup:
                                   **{k: str(v) for k, v in params.items()})
         except Exception as exc:
             raise OracleSceneError(f"{source}: Mitsuba could not load the scene: {exc}") from exc
-    scene_lights(loaded, source)
-    fog_bounds(loaded, source)
-    return OracleSetup(loaded, _oracle_camera(loaded, source),
-                       _oracle_medium(loaded.sensors()[0], source), source)
+    return _setup_of(loaded, source)
+
+
+def _setup_of(scene, source) -> OracleSetup:
+    scene_lights(scene, source)
+    fog_bounds(scene, source)
+    return OracleSetup(scene, _oracle_camera(scene, source),
+                       _oracle_medium(scene.sensors()[0], source), source)
+
+
+def oracle_setup(setup) -> OracleSetup:
+    """What the oracle integrates for ``setup``: an ``OracleSetup`` as it is; another object
+    with a Mitsuba ``scene`` and a ``source`` (e.g. the renderer's ``SceneSetup`` of a fog that
+    fills the scene) read again from that scene, so that the fog, its bound, the camera and the
+    lights are the Mitsuba scene's own, never another reader's summary of them.
+
+    Raises ``OracleSceneError`` for an object whose fog is bounded by a shape (a ``volume``
+    that is not None): the renderer's ``scene`` is then a copy without the null boundary, in
+    which the oracle would see a fog filling all space or none at all (with a light outside
+    the bound it came out 2-5x too dark). Give the oracle ``load_setup`` of the scene, or
+    ``file_setup(setup)`` when it was loaded from a file."""
+    if isinstance(setup, OracleSetup):
+        return setup
+    source = str(getattr(setup, "source", "<Scene>"))
+    if getattr(setup, "volume", None) is not None:
+        raise OracleSceneError(
+            f"{source}: this setup's fog is bounded by a shape and its scene is a copy without "
+            "that null boundary, where the oracle would integrate another fog; give the oracle "
+            "validation.oracle.load_setup(<the scene file or dict>), or file_setup(setup)")
+    return _setup_of(setup.scene, source)
+
+
+def file_setup(setup) -> OracleSetup:
+    """``load_setup`` of the scene file that ``setup`` (e.g. the renderer's ``SceneSetup``)
+    was loaded from, ``setup.source``, at its film size and camera (checked; ``res`` is passed
+    only when the file's own size differs)."""
+    source = getattr(setup, "source", None)
+    if not isinstance(source, (str, os.PathLike)) or not os.path.isfile(source):
+        raise OracleSceneError(f"{source}: not a scene file; give the oracle "
+                               "validation.oracle.load_setup(<the scene file or dict>)")
+    size = (setup.camera.width, setup.camera.height)
+    out = load_setup(source)
+    if (out.camera.width, out.camera.height) != size:
+        out = load_setup(source, res=size[0])
+    if ((out.camera.width, out.camera.height) != size
+            or not np.allclose(out.camera.to_world, setup.camera.to_world, atol=1e-6)):
+        raise OracleSceneError(f"{source}: loaded again, its camera ({out.camera.width}x"
+                               f"{out.camera.height}) is not the setup's ({size[0]}x{size[1]})")
+    return out
 
 
 def emitted(light: OracleLight, p, time=None, wavelengths=None, active=True):
@@ -448,8 +493,10 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
     Fog bounded by a null shape (``fog_bounds``): rays are traced in the scene of the other
     shapes, the in-scatter is integrated over the inside part of each camera ray only and
     every path is attenuated over its inside parts only. ``shadows=False``: no light path is
-    occluded (the camera rays still end at their first surface)."""
-    source = getattr(setup, "source", "<Scene>")
+    occluded (the camera rays still end at their first surface). ``setup``: see
+    ``oracle_setup``."""
+    setup = oracle_setup(setup)
+    source = setup.source
     bounds = fog_bounds(setup.scene, source)
     scene, med = ((setup.scene, setup.medium) if bounds is None
                   else (bounds.occluders, bounds.medium))
@@ -606,6 +653,7 @@ def render_oracle(setup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
     """
     if halo not in ("point", "cell"):
         raise ValueError(f"halo must be 'point' or 'cell', got {halo!r}")
+    setup = oracle_setup(setup)
     n_surf = subpixels if surface_subpixels is None else surface_subpixels
     for name, val in (("steps", steps), ("subpixels", subpixels), ("refine", refine),
                       ("surface_subpixels", n_surf)):
