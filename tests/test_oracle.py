@@ -512,7 +512,6 @@ def test_two_lights_are_the_sum_of_each_alone():
 
 
 @pytest.mark.parametrize("emitter,cls", [
-    ({"type": "directional", "direction": [0, -1, 0]}, "DirectionalEmitter"),
     ({"type": "constant"}, "ConstantBackgroundEmitter"),
     (None, "AreaLight"),
 ])
@@ -795,6 +794,189 @@ def test_occluder_inside_the_fog_agrees_with_volpath(camera_inside, light):
     assert img.inscatter.max() > 0 and img.surface.max() > 0
     r = compare(mean, var, img.full, light_core_mask(setup))
     assert r["elements_tested"] > mean.size / 2, r        # the rest: black in both
+    assert r["ztest_pass_rate"] >= 0.98, r
+    bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
+    assert abs(bias) < max(1.0, 4 * sigma), r
+
+
+# --- the sun: a directional light in bounded fog --------------------------------------------------
+
+SUN = np.array([0.6, -1.0, 0.35]) / np.linalg.norm([0.6, -1.0, 0.35])   # the way it travels
+BALL_C, BALL_R = np.array([0.3, 1.3, 0.2]), 0.35
+
+
+def _sun(direction=SUN, irradiance=(3.0, 2.5, 2.0)):
+    return {"type": "directional", "direction": [float(v) for v in direction],
+            "irradiance": {"type": "rgb", "value": list(irradiance)}}
+
+
+def _sun_box_scene(res=4, sigma_t=0.4, camera=(0.5, 1.2, -7.0), sensor_medium=False):
+    """The fog box of ``_fog_box_scene`` (grey or RGB ``sigma_t``) lit by the sun alone, a
+    ball inside it (casting a shadow), the floor below it (outside the fog)."""
+    from conftest import sphere_dict
+    d = _fog_box_scene(res=res, camera=camera, sensor_medium=sensor_medium)
+    del d["lamp"]
+    sig = np.broadcast_to(np.asarray(sigma_t, float), 3)
+    d["fog"]["sigma_t"] = {"type": "rgb", "value": (sig / sig.max()).tolist()}
+    d["fog"]["scale"] = float(sig.max())
+    d["ball"] = sphere_dict(BALL_C.tolist(), BALL_R)
+    d["sun"] = _sun()
+    return d
+
+
+def _ball_hit(x, a):
+    """Distance along the rays from the points ``x`` (n, 3) towards the unit ``a`` to the
+    ball's surface (inf where they miss it; the points are outside it)."""
+    v = BALL_C - x
+    b = v @ a
+    disc = BALL_R ** 2 - (np.sum(v * v, 1) - b * b)
+    t = b - np.sqrt(np.maximum(disc, 0.0))
+    return np.where((disc >= 0) & (t > 0), t, np.inf)
+
+
+def _ball_shadow(x, a):
+    """True where the ray from the points ``x`` (n, 3) towards the unit ``a`` meets the ball."""
+    return np.isfinite(_ball_hit(x, a))
+
+
+def test_sun_direction_and_value_are_mitsubas():
+    """``direction`` and ``to_world`` (+z) give the way the light travels; Mitsuba's
+    ``sample_direction`` puts the sun at ``2 max(R, |x - c|)`` (R, c: the scene's bounding
+    sphere, R widened by RayEpsilon) with the irradiance as its value, as the oracle
+    assumes."""
+    from validation.oracle import sun_direction
+    e = mi.load_dict(_sun())
+    np.testing.assert_allclose(sun_direction(e), SUN, atol=1e-6)
+    look = T4().look_at(origin=[0, 0, 0], target=[0.0, -1.0, 1.0], up=[0, 1, 0])
+    e2 = mi.load_dict({"type": "directional", "to_world": look, "irradiance": 2.0})
+    np.testing.assert_allclose(sun_direction(e2), np.array([0, -1, 1]) / np.sqrt(2), atol=1e-6)
+    setup = load_setup(_sun_box_scene())
+    sun = scene_lights(setup.scene)[0]
+    assert sun.kind == "directional" and sun.position is None
+    bb = setup.scene.bbox()
+    c = (np.array(bb.min) + np.array(bb.max)) / 2
+    R = np.linalg.norm(np.array(bb.max) - c) * (1 + float(mi.math.RayEpsilon))
+    x = np.array([[0.0, 1.0, 0.0], c + [3 * R, 0.0, 0.0]])
+    ds, spec = emitted(sun, mi.Point3f(x.T.astype(np.float32)))
+    np.testing.assert_allclose(np.array(ds.dist), 2 * np.maximum(R, np.linalg.norm(x - c, axis=1)),
+                               rtol=1e-5)
+    np.testing.assert_allclose(np.array(ds.d).T[0], -SUN, atol=1e-6)   # one for all points
+    np.testing.assert_allclose(np.array(spec).T[0], [3.0, 2.5, 2.0], rtol=1e-6)
+
+
+@pytest.mark.parametrize("sigma_t", [0.4, (0.5, 0.3, 0.15)])
+def test_sun_inscatter_matches_brute_force(sigma_t):
+    """Camera rays from outside and inside the fog box, the ball's shadow across them, some
+    ending on the ball: the oracle (8192 midpoints) == a numpy midpoint sum of 2^20 points
+    over the inside part up to the ball,
+    ``sigma_s E rho(w . a) V exp(-sigma_t ((t - t_in) + l(x)))``, with the ball's shadow and
+    the sun ray's inside length ``l`` computed analytically (slab test, ray-sphere test)."""
+    setup = load_setup(_sun_box_scene(sigma_t=sigma_t))
+    sig_t = np.broadcast_to(np.asarray(sigma_t, float), 3)
+    sig_s, g, E = 0.8 * sig_t, 0.3, np.array([3.0, 2.5, 2.0])
+    a = -SUN
+    rays = [((-5.0, 1.3, 0.1), (1.0, 0.02, 0.03)), ((0.5, 1.2, -7.0), (-0.1, 0.01, 1.0)),
+            ((1.5, 1.9, -1.5), (-0.4, -0.25, 1.0)), ((-1.0, 0.6, 1.5), (0.6, 0.3, -0.8))]
+    shadowed = ends = 0
+    for o, d in rays:
+        o, d = np.array(o), np.array(d) / np.linalg.norm(d)
+        got, _ = _one_ray(setup, o, d, 50.0, steps=8192)
+        t_in, t_out = _slab(o, d, BOX_LO, BOX_HI)
+        t_out = min(t_out, float(_ball_hit(o[None], d)[0]))
+        ends += t_out < 50.0 and _ball_shadow(o[None], d)[0]
+        n = 1 << 20
+        t = t_in + (np.arange(n) + 0.5) * (t_out - t_in) / n
+        x = o + t[:, None] * d
+        _, l_sun = _slab(x, np.tile(a, (n, 1)), BOX_LO, BOX_HI)   # x inside: t_in = 0
+        vis = ~_ball_shadow(x, a)
+        shadowed += int(np.count_nonzero(~vis))
+        f = vis[:, None] * np.exp(-np.outer((t - t_in) + l_sun, sig_t))
+        want = sig_s * E * hg_phase(float(d @ a), g) * f.sum(0) * (t_out - t_in) / n
+        assert np.all(want > 0)
+        np.testing.assert_allclose(got, want, rtol=2e-4)
+    assert shadowed > 0 and 0 < ends < len(rays)
+
+
+def test_sun_surface_term_closed_form():
+    """Camera rays onto the floor (outside the box, lit through it, partly in the ball's
+    shadow): ``E (r / pi) (n . a) exp(-sigma_t (l_cam + l_sun)) V`` with the inside lengths
+    of both segments from the slab test and V from the ray-sphere test."""
+    setup = load_setup(_sun_box_scene(sigma_t=0.4))
+    E, a = np.array([3.0, 2.5, 2.0]), -SUN
+    rng = np.random.default_rng(3)
+    o = np.array([0.5, 3.0, -4.0])
+    foot = BALL_C + SUN * BALL_C[1] / -SUN[1]             # the centre of the ball's shadow
+    targets = [foot, foot + [0.2, 0.0, -0.1]] + [
+        np.array([rng.uniform(-2.5, 2.5), 0.0, rng.uniform(-2.5, 2.5)]) for _ in range(10)]
+    lit = dark = 0
+    for target in targets:
+        d = (target - o) / np.linalg.norm(target - o)
+        _, got = _one_ray(setup, o, d, 50.0, steps=8, surface=True)
+        t_hit = float(np.linalg.norm(target - o))
+        c0, c1 = _slab(o[None], d[None], BOX_LO, BOX_HI)
+        l_cam = float(np.clip(c1[0], 0, t_hit) - np.clip(c0[0], 0, t_hit))
+        s0, s1 = _slab(target[None], a[None], BOX_LO, BOX_HI)
+        l_sun = float(s1[0] - s0[0])
+        vis = not _ball_shadow(target[None], a)[0]
+        want = vis * E * 0.6 / np.pi * a[1] * np.exp(-0.4 * (l_cam + l_sun))
+        # rtol: the oracle finds the exit of a ray that enters the box by a second ray spawned
+        # at the entry, offset by (1 + max|p|) RayEpsilon ~ 3e-4 along its normal (measured
+        # here: exp(-sigma_t ...) 6e-5 low)
+        np.testing.assert_allclose(got, want, rtol=2e-4, atol=1e-9)
+        lit += bool(vis and l_sun > 0)
+        dark += not vis
+    assert lit and dark
+
+
+def test_sun_in_a_fog_that_fills_the_scene_is_refused():
+    """The sensor's medium and no bound: volpath would attenuate the sun over a length that
+    depends on the scene's size (``2 max(R, |x - c|)``); refused. Without any fog the sun
+    lights the surfaces (E f_r cos V)."""
+    d = simple_scene(res=4, light="point")
+    d["sun"] = _sun()
+    with pytest.raises(OracleSceneError, match="'sun' is a DirectionalEmitter in a fog that "
+                                               "fills the scene"):
+        load_setup(d)
+    del d["fog"], d["sensor"]["medium"]
+    img = render_oracle(load_setup(d), steps=8)
+    assert img.surface.max() > 0 and img.inscatter.max() == 0
+
+
+def test_suns_and_lamps_are_summed():
+    """Two suns, a spot and a point light: the images are the sums of each light alone."""
+    def scene(*keep):
+        d = _occluder_in_fog_scene(res=6, camera_inside=True, light="spot")
+        d["point"] = {"type": "point", "position": [0.5, 3.0, -1.0],
+                      "intensity": {"type": "rgb", "value": [4.0, 4.0, 4.0]}}
+        d["sun1"], d["sun2"] = _sun(), _sun((-0.3, -1.0, -0.5), (1.0, 1.5, 2.0))
+        for k in ("lamp", "point", "sun1", "sun2"):
+            if k not in keep:
+                del d[k]
+        return render_oracle(load_setup(d), steps=128)
+    every = scene("lamp", "point", "sun1", "sun2")
+    parts = [scene(k) for k in ("lamp", "point", "sun1", "sun2")]
+    for term in ("inscatter", "surface"):
+        total = sum(getattr(p, term).astype(np.float64) for p in parts)
+        assert min(getattr(p, term).max() for p in parts) > 0
+        np.testing.assert_allclose(getattr(every, term), total, rtol=1e-5,
+                                   atol=1e-7 * total.max())
+
+
+@pytest.mark.parametrize("camera_inside,lamp", [(False, False), (True, True)])
+def test_sun_agrees_with_volpath(camera_inside, lamp):
+    """The fog cube holding a floor and a small cube, lit by the sun (camera outside) or by
+    the sun and a point light outside the fog (camera inside): antialiased oracle vs volpath
+    (2048 spp, 32 chunks), Z-test and bias as validation.agreement does."""
+    d = _occluder_in_fog_scene(24, camera_inside, "point")
+    if not lamp:
+        del d["lamp"]
+    d["sun"] = _sun((0.8, -1.0, 0.3))
+    setup = load_setup(d)
+    mean, var = _volpath(setup, 2048, 32)
+    img = render_oracle(setup, steps=256, subpixels=4, surface_subpixels=16, refine=4)
+    assert img.inscatter.max() > 0 and img.surface.max() > 0
+    r = compare(mean, var, img.full, light_core_mask(setup))
+    assert r["elements_tested"] > mean.size / 2, r
     assert r["ztest_pass_rate"] >= 0.98, r
     bias, sigma = r["bias_percent_outside_core"], r["bias_percent_outside_core_sigma"]
     assert abs(bias) < max(1.0, 4 * sigma), r

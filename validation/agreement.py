@@ -15,7 +15,7 @@ compares the antialiased oracle image (``aa``: box-filter pixel average, see
     nearest light; positions read from the Mitsuba emitters, ``oracle.scene_lights``). There
     the in-scatter is singular (``1 / sin beta``), volpath's free-flight distance sampling
     rarely lands near the light, so the estimator is heavy-tailed and its sample variance is
-    not a usable error bar;
+    not a usable error bar (a directional light has no core: its in-scatter is bounded);
   - **zero-variance elements**: volpath's sample variance is exactly 0 (all chunks equal,
     usually all 0: no sample found light, e.g. outside a spot cone or at a dense medium's
     exp(-30) attenuation); a Z-test cannot judge them. The report gives the oracle's largest
@@ -147,7 +147,7 @@ REPORT_DIR = os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file
 def pixel_beta(setup) -> np.ndarray:
     """Angle (radians) between each pixel-centre camera ray and the direction to the nearest
     light (every point-like emitter of ``setup.scene``, see ``oracle.scene_lights``); +inf
-    everywhere for a scene without emitters."""
+    everywhere for a scene without them (a directional light has no core)."""
     W, H = setup.camera.width, setup.camera.height
     n = W * H
     ray = camera_rays(setup, np.arange(n), np.full(n, 0.5), np.full(n, 0.5))
@@ -156,6 +156,8 @@ def pixel_beta(setup) -> np.ndarray:
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
     beta = np.full(n, np.inf)
     for light in scene_lights(setup.scene):
+        if light.position is None:          # the sun: a bounded in-scatter, no core
+            continue
         to_l = light.position[None, :] - o
         to_l = to_l / np.linalg.norm(to_l, axis=1, keepdims=True)
         b = np.arctan2(np.linalg.norm(np.cross(d, to_l), axis=1), np.sum(d * to_l, 1))

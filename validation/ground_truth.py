@@ -3,7 +3,7 @@
 The integrator is built here, whatever the scene file says: ``volpath`` with ``max_depth = 2``
 (attenuated direct surface light + single scattering, nothing else). The scene is loaded by
 ``validation.oracle.load_setup`` (``optimize=False``; independent of the renderer's scene
-extraction: any number of point, spot and projector emitters); its film must use the ``box``
+extraction: any number of point, spot, projector and directional emitters); its film must use the ``box``
 filter and its sensor the fog medium (both checked).
 
 The ``spp`` samples per pixel are rendered in ``chunks`` independent renders of ``spp / chunks``

@@ -4,10 +4,11 @@ For every camera ray (Mitsuba's own sensor rays, so the near/far clip and the pi
 exactly those of volpath) the oracle computes
 
 * the **in-scatter**, summed over every emitter of the Mitsuba scene (``scene_lights``:
-  ``point``, ``spot`` with or without a ``texture``, ``projector``; any other kind is an error),
-  by quadrature in the angle ``gamma`` at that light (docs/design.md §1-§2) -- the change of variable
-  ``t -> gamma`` *is* equiangular sampling around each light, so the integrand is smooth and
-  bounded -- with ``steps`` midpoints over ``[0, gamma_max]``::
+  ``point``, ``spot`` with or without a ``texture``, ``projector``, ``directional``; any other
+  kind is an error), for the delta-position lights by quadrature in the angle ``gamma`` at
+  that light (docs/design.md §1-§2) -- the change of variable ``t -> gamma`` *is* equiangular
+  sampling around each light, so the integrand is smooth and bounded -- with ``steps``
+  midpoints over ``[0, gamma_max]``::
 
       L_in = sum_lights sigma_s / (D sin beta) * sum_j rho(beta + gamma_j)
                  exp(-sigma_t (t_j + d_j')) * V(x_j) * E(x_j) d_j^2 * dgamma
@@ -18,6 +19,20 @@ exactly those of volpath) the oracle computes
   ``x_j`` as Mitsuba itself computes it (``emitter.sample_direction``: intensity x spot falloff
   x texture / d^2, or the projector's ``pi scale E(uv) / (z^2 cos)``), so ``E d^2`` is the
   ``I w_spot`` of docs/design.md §2 with any texture included, never re-implemented here;
+* for a **directional** light (the sun; fog bounded by a shape only, see below) by a midpoint
+  quadrature in ``t`` with ``steps`` points over the camera ray's inside part
+  ``[t_in, t_out]`` (there is no light position to crowd the points around, and the integrand
+  is bounded)::
+
+      L_in = sigma_s rho(theta) * sum_j E V(x_j) exp(-sigma_t ((t_j - t_in) + l(x_j))) dt
+
+  ``cos(theta) = w . a`` with ``a`` the unit vector towards the sun, constant along the ray;
+  ``E`` the irradiance as Mitsuba's ``sample_direction`` returns it; ``V`` a ``ray_test``
+  towards the sun up to Mitsuba's own far point (``ds.dist = 2 max(R, |x - c|)``, R, c the
+  scene's bounding sphere: beyond every shape), where volpath's shadow ray ends too; ``l(x)``
+  the length of that ray inside the fog. A directional light in a fog that fills the scene
+  (the sensor's medium, no bound) is refused (``OracleSceneError``): volpath would attenuate
+  it over ``2 max(R, |x - c|)``, a figure of the scene's size;
 * the **surface** term of the first hit, per light: ``exp(-sigma_t t_s) * f_r cos * E(x_s) *
   exp(-sigma_t d (1 - eps)) * V`` with ``f_r cos`` from the Mitsuba BSDF and ``E`` from the
   emitter's ``sample_direction`` (exactly what volpath's emitter sampling evaluates).
@@ -163,8 +178,10 @@ def camera_rays(setup, pixels, ox, oy):
     return ray
 
 
-#: Mitsuba emitter classes the oracle integrates (delta-position lights), by their plugin name
-EMITTER_KINDS = {"PointLight": "point", "SpotLight": "spot", "Projector": "projector"}
+#: Mitsuba emitter classes the oracle integrates (delta-position lights and the sun), by their
+#: plugin name
+EMITTER_KINDS = {"PointLight": "point", "SpotLight": "spot", "Projector": "projector",
+                 "DirectionalEmitter": "directional"}
 
 
 class OracleSceneError(ValueError):
@@ -173,12 +190,14 @@ class OracleSceneError(ValueError):
 
 @dataclass(frozen=True)
 class OracleLight:
-    """One delta-position emitter of the Mitsuba scene: the emitter itself (its value at a
-    point is always Mitsuba's own ``sample_direction``), its kind and its position."""
+    """One emitter of the Mitsuba scene: the emitter itself (its value at a point is always
+    Mitsuba's own ``sample_direction``), its kind and its position (a delta-position light) or
+    the direction its light travels (``directional``: the sun, at no position)."""
     emitter: object         # mi.Emitter
-    kind: str               # "point", "spot" or "projector"
+    kind: str               # "point", "spot", "projector" or "directional"
     id: str
-    position: np.ndarray    # (3,) float64
+    position: np.ndarray | None          # (3,) float64; None for the sun
+    direction: np.ndarray | None = None  # (3,) float64 unit, the sun's only
 
 
 @dataclass(frozen=True)
@@ -231,18 +250,31 @@ def emitter_position(emitter) -> np.ndarray:
     return _matrix(p["to_world"])[:3, 3].copy()
 
 
+def sun_direction(emitter) -> np.ndarray:
+    """The unit direction in which a ``directional`` emitter's light travels, as Mitsuba's
+    ``sample_direction`` gives it (``-ds.d`` at any point; ``direction`` or ``to_world``'s
+    +z in the scene file)."""
+    ds, _ = emitter.sample_direction(dr.zeros(mi.Interaction3f, 1), mi.Point2f(0.5, 0.5), True)
+    d = -np.asarray(ds.d, dtype=np.float64).reshape(3)
+    return d / np.linalg.norm(d)
+
+
 def scene_lights(scene, source: str = "<Scene>") -> list[OracleLight]:
     """Every emitter of ``scene`` as an ``OracleLight``, in the scene's order.
 
     Raises ``OracleSceneError`` naming an emitter of another kind (area, envmap, constant,
-    directional, ...): the oracle integrates delta-position lights only."""
+    ...): the oracle integrates delta-position lights and directional ones (``sun_direction``)
+    only."""
     out = []
     for e in scene.emitters():
         kind = EMITTER_KINDS.get(e.class_name())
         if kind is None:
             raise OracleSceneError(
                 f"{source}: emitter '{e.id()}' is a {e.class_name()}; the oracle integrates "
-                "point, spot and projector emitters only")
+                "point, spot, projector and directional emitters only")
+        if kind == "directional":
+            out.append(OracleLight(e, kind, e.id(), None, sun_direction(e)))
+            continue
         pos = emitter_position(e)
         if not np.all(np.isfinite(pos)):
             raise OracleSceneError(f"{source}: emitter '{e.id()}' position must be finite, "
@@ -314,10 +346,26 @@ def load_setup(scene, **params) -> OracleSetup:
 
 
 def _setup_of(scene, source) -> OracleSetup:
-    scene_lights(scene, source)
-    fog_bounds(scene, source)
-    return OracleSetup(scene, _oracle_camera(scene, source),
-                       _oracle_medium(scene.sensors()[0], source), source)
+    lights = scene_lights(scene, source)
+    medium = _oracle_medium(scene.sensors()[0], source)
+    _check_sun(lights, fog_bounds(scene, source), medium, source)
+    return OracleSetup(scene, _oracle_camera(scene, source), medium, source)
+
+
+def _check_sun(lights, bounds, medium, source) -> None:
+    """A directional light in a fog that fills the scene (the sensor's medium, no bound) is
+    refused: that sun is extinguished at infinity, and Mitsuba's volpath attenuates it over
+    ``2 max(R, |x - c|)`` instead (R, c: the scene's bounding sphere), a figure of the scene's
+    size, not of the fog."""
+    if bounds is not None or medium is None:
+        return
+    for light in lights:
+        if light.kind == "directional":
+            raise OracleSceneError(
+                f"{source}: emitter '{light.id}' is a DirectionalEmitter in a fog that fills "
+                "the scene (the sensor's medium, no bound); bound the fog by a closed convex "
+                "shape with a null BSDF and the medium as its interior (the sensor references "
+                "it only when the camera is inside)")
 
 
 def oracle_setup(setup) -> OracleSetup:
@@ -501,6 +549,7 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
     scene, med = ((setup.scene, setup.medium) if bounds is None
                   else (bounds.occluders, bounds.medium))
     lights = _lights_of(setup) if lights is None else lights
+    _check_sun(lights, bounds, med, source)
     F64 = mi.Float64
     sig_t = [float(v) for v in med.sigma_t] if med is not None else [0.0, 0.0, 0.0]
     sig_s = [float(v) for v in med.sigma_s] if med is not None else [0.0, 0.0, 0.0]
@@ -520,7 +569,11 @@ def _trace(setup, ray, steps, want_surface=True, want_inscatter=True, shadow_eps
         if want_surface:
             s = _surface_one(occluders, ray, si, hit, light, sig_t, shadow_epsilon, cam)
             surface = [a + b for a, b in zip(surface, s)]
-        if want_inscatter and in_fog:
+        if want_inscatter and in_fog and light.kind == "directional":
+            s = _inscatter_sun(occluders, ray, light, steps, sig_t, sig_s, med.g,
+                               shadow_epsilon, cam)
+            inscatter = [a + b for a, b in zip(inscatter, s)]
+        elif want_inscatter and in_fog:
             s = _inscatter_one(occluders, ray, t_max, light, steps, sig_t, sig_s, med.g,
                                shadow_epsilon, halo_radius, cam)
             inscatter = [a + b for a, b in zip(inscatter, s)]
@@ -539,13 +592,19 @@ def _empty_scene():
 
 def _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon, cam=None):
     """``exp(-sigma_t (t_s + d (1 - eps))) f_r cos spec V`` of one light at the first hits
-    (``cam = (shell, t_in, t_out)``: only the inside parts of both segments attenuate)."""
+    (``cam = (shell, t_in, t_out)``: only the inside parts of both segments attenuate). The
+    sun's shadow ray goes where volpath's does, to Mitsuba's far point ``ds.p`` at
+    ``ds.dist = 2 max(R, |x - c|)``, beyond every shape."""
     F64, V3d = mi.Float64, mi.Vector3d
-    Lf = mi.Point3f(*[float(v) for v in light.position])
-    to_l = V3d(*[float(v) for v in light.position]) - V3d(si.p)
-    dist = dr.norm(to_l)
-    wo = to_l / dist
-    vis = hit & ~scene.ray_test(si.spawn_ray_to(Lf), hit)
+    if light.kind == "directional":
+        ds, _ = light.emitter.sample_direction(si, mi.Point2f(0.5, 0.5), hit)
+        target, wo, dist = ds.p, V3d(ds.d), F64(ds.dist)
+    else:
+        target = mi.Point3f(*[float(v) for v in light.position])
+        to_l = V3d(*[float(v) for v in light.position]) - V3d(si.p)
+        dist = dr.norm(to_l)
+        wo = to_l / dist
+    vis = hit & ~scene.ray_test(si.spawn_ray_to(target), hit)
     _, spec = light.emitter.sample_direction(si, mi.Point2f(0.5, 0.5), vis)
     f = si.bsdf(ray).eval(mi.BSDFContext(), si, si.to_local(mi.Vector3f(wo)), vis)
     if cam is None:
@@ -558,6 +617,17 @@ def _surface_one(scene, ray, si, hit, light, sig_t, shadow_epsilon, cam=None):
             for c in range(3)]
 
 
+def _step(j, acc, k, d2, spec, sig_t, tau):
+    """One quadrature point: ``(j + 1, acc_c + k d2 spec_c exp(-sigma_t,c tau))`` per channel
+    (one exponential for a grey fog)."""
+    F64 = mi.Float64
+    if sig_t[0] == sig_t[1] == sig_t[2]:
+        e = k * dr.exp(-sig_t[0] * tau) * d2
+        return (j + 1, *(a + e * F64(spec[c]) for c, a in enumerate(acc)))
+    return (j + 1, *(a + k * d2 * F64(spec[c]) * dr.exp(-sig_t[c] * tau)
+                     for c, a in enumerate(acc)))
+
+
 def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsilon,
                    halo_radius, cam=None):
     """Midpoint quadrature in the angle ``gamma`` at ``light`` (module docstring); with
@@ -567,7 +637,6 @@ def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsi
     Lp = [float(v) for v in light.position]
     L64 = V3d(*Lp)
     Lf = mi.Point3f(*Lp)
-    grey = sig_t[0] == sig_t[1] == sig_t[2]
     o = V3d(ray.o)
     w = dr.normalize(V3d(ray.d))
     ol = L64 - o
@@ -610,13 +679,7 @@ def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsi
         else:                                   # inside parts only
             a, b = _segment_inside(shell, xf, ds.d, F64(ds.dist) * (1.0 - shadow_epsilon))
             tau = (t - t_in) + (b - a)
-        if grey:
-            e = k * dr.exp(-sig_t[0] * tau) * d2
-            return (j + 1, a0 + e * F64(spec[0]), a1 + e * F64(spec[1]),
-                    a2 + e * F64(spec[2]))
-        return (j + 1, a0 + k * d2 * F64(spec[0]) * dr.exp(-sig_t[0] * tau),
-                a1 + k * d2 * F64(spec[1]) * dr.exp(-sig_t[1] * tau),
-                a2 + k * d2 * F64(spec[2]) * dr.exp(-sig_t[2] * tau))
+        return _step(j, (a0, a1, a2), k, d2, spec, sig_t, tau)
 
     zero = dr.zeros(F64, dr.width(D))
     state = (dr.zeros(mi.UInt32, dr.width(D)), zero, F64(zero), F64(zero))
@@ -627,6 +690,39 @@ def _inscatter_one(scene, ray, t_max, light, steps, sig_t, sig_s, g, shadow_epsi
         halo = dr.select(beta < halo_radius, 2.0 / halo_radius, halo)
     scale = dg * halo / D
     return [acc * sig_s[c] * scale for c, acc in enumerate((a0, a1, a2))]
+
+
+def _inscatter_sun(scene, ray, light, steps, sig_t, sig_s, g, shadow_epsilon, cam):
+    """Midpoint quadrature in ``t`` with ``steps`` points over the inside part
+    ``[t_in, t_out]`` of each camera ray (``cam = (shell, t_in, t_out)``) of a directional
+    light (module docstring): ``sigma_s rho(theta) E V(x) exp(-sigma_t ((t - t_in) + l(x)))``,
+    ``cos(theta) = w . a`` constant along the ray, ``l(x)`` the inside length of the sun ray
+    from ``x`` (towards Mitsuba's far point, ``ds.d``, over ``ds.dist (1 - eps)``). The
+    integrand is bounded (no light position to crowd the points around)."""
+    F64, V3d = mi.Float64, mi.Vector3d
+    shell, t_in, t_out = cam
+    o = V3d(ray.o)
+    w = dr.normalize(V3d(ray.d))
+    n_steps = dr.opaque(mi.UInt32, steps)
+    dt = (t_out - t_in) / F64(n_steps)
+    ray_time, ray_wav = ray.time, ray.wavelengths
+
+    def body(j, a0, a1, a2):
+        t = t_in + (F64(j) + 0.5) * dt
+        xf = mi.Point3f(o + w * t)
+        ds, spec = emitted(light, xf, ray_time, ray_wav)
+        vis = ~scene.ray_test(mi.Ray3f(xf, ds.d, ds.dist * (1.0 - SHADOW_SHORTEN), ray_time,
+                                       ray_wav))
+        a, b = _segment_inside(shell, xf, ds.d, F64(ds.dist) * (1.0 - shadow_epsilon))
+        tau = (t - t_in) + (b - a)
+        k = dr.select(vis, hg_phase(dr.dot(w, V3d(ds.d)), g), 0.0)
+        return _step(j, (a0, a1, a2), k, 1.0, spec, sig_t, tau)
+
+    zero = dr.zeros(F64, dr.width(t_in))
+    state = (dr.zeros(mi.UInt32, dr.width(t_in)), zero, F64(zero), F64(zero))
+    _, a0, a1, a2 = dr.while_loop(state, lambda j, *_: j < n_steps, body,
+                                  label="oracle_inscatter_sun")
+    return [acc * sig_s[c] * dt for c, acc in enumerate((a0, a1, a2))]
 
 
 def render_oracle(setup, steps: int = DEFAULT_STEPS, subpixels: int = 1,
