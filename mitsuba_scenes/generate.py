@@ -13,8 +13,10 @@ sensor's medium ``fog``). Walls, slats and bars are thin cubes, so both of their
 outward (Mitsuba's ``diffuse`` is one-sided).
 
 Lights: one or more emitters, each with an ``id``, of kind ``point``, ``spot`` (optionally with
-a ``texture``: Mitsuba's procedural ``checkerboard`` or a ``bitmap``) or ``projector`` (a
-``bitmap`` irradiance). The bitmaps are small PNGs in ``textures/``, written here too (pure
+a ``texture``: Mitsuba's procedural ``checkerboard`` or a ``bitmap``), ``projector`` (a
+``bitmap`` irradiance) or ``directional`` (the sun: ``direction``, the way its light travels,
+and ``irradiance``; only in a fog bounded by a box, ``fog_box``, which the camera may be
+inside). The bitmaps are small PNGs in ``textures/``, written here too (pure
 Python, ``write_png``: byte for byte reproducible).
 """
 from __future__ import annotations
@@ -134,7 +136,7 @@ class Scene:
     #: bitmaps the scene needs: file name (in TEXTURE_DIR) -> rows of (r, g, b) bytes
     bitmaps: dict = field(default_factory=dict)
     #: fog bounded by a box (corners lo, hi): a null-BSDF cube ``id="fog_box"`` whose interior
-    #: is the medium; the camera is outside it, so the sensor references no medium
+    #: is the medium; the sensor references the medium when the camera is inside it
     fog_box: tuple | None = None
 
     # ---- derived quantities ------------------------------------------------------------
@@ -149,26 +151,42 @@ class Scene:
 
     @property
     def light_position(self):
-        """The first light's position (the one ``D`` and ``epipole`` describe)."""
-        return tuple(self.all_lights[0]["position"])
+        """The first light's position (the one ``D`` and ``epipole`` describe); None for the
+        sun."""
+        p = self.all_lights[0].get("position")
+        return None if p is None else tuple(p)
 
     @property
-    def D(self) -> float:
-        return math.dist(self.cam_origin, self.light_position)
+    def D(self) -> float | None:
+        """The camera's distance to the first light (None: the sun, at no distance)."""
+        L = self.light_position
+        return None if L is None else math.dist(self.cam_origin, L)
+
+    @property
+    def camera_inside(self) -> bool:
+        """The camera is inside the fog box (then the sensor references the medium)."""
+        return self.fog_box is not None and all(
+            lo < c < hi for c, lo, hi in zip(self.cam_origin, *self.fog_box))
 
     @property
     def sigma_t_eff(self):
         return [s * self.scale for s in self.sigma_t]
 
-    def epipole(self, aspect: float = 1.0, position=None) -> str:
+    def epipole(self, aspect: float = 1.0, position=None, towards=None) -> str:
         """Where the light (default: the first) projects: ``on_screen``, ``off_screen`` or
-        ``behind_camera``."""
+        ``behind_camera``; ``towards``: the point at infinity in that direction instead (the
+        sun's epipole: towards the sun, ``-direction``; its anti-epipole: ``direction``)."""
         C, T = self.cam_origin, self.cam_target
-        L = self.light_position if position is None else tuple(position)
+        first = self.all_lights[0]
+        if towards is None and position is None and first["type"] == "directional":
+            towards = tuple(-x for x in first["direction"])
         fwd = _norm(_sub(T, C))
         right = _norm(_cross(fwd, self.cam_up))
         up = _cross(right, fwd)
-        d = _sub(L, C)
+        if towards is not None:
+            d = tuple(towards)
+        else:
+            d = _sub(self.light_position if position is None else tuple(position), C)
         z = _dot(d, fwd)
         if z <= 0:
             return "behind_camera"
@@ -213,7 +231,7 @@ class Scene:
                 f'            <lookat origin="{_v(self.cam_origin)}" target="{_v(self.cam_target)}" '
                 f'up="{_v(self.cam_up)}"/>',
                 "        </transform>"]
-        if self.fog_box is None:
+        if self.fog_box is None or self.camera_inside:
             out.append('        <ref id="fog" name="medium"/>')
         out += ['        <sampler type="independent">',
                 '            <integer name="sample_count" value="$spp"/>',
@@ -251,6 +269,8 @@ class Scene:
     def metadata(self) -> dict:
         st = self.sigma_t_eff
         D = self.D
+        if any(lt["type"] == "directional" for lt in self.all_lights):
+            assert self.fog_box is not None, f"{self.name}: the sun needs a bounded fog"
         return {
             "name": self.name,
             "description": self.description,
@@ -258,21 +278,28 @@ class Scene:
             "light": (self.all_lights[0]["type"] if len(self.all_lights) == 1
                       else [lt["type"] for lt in self.all_lights]),
             "lights": [self._light_meta(lt) for lt in self.all_lights],
-            "camera_light_distance": round(D, 6),
+            "camera_light_distance": None if D is None else round(D, 6),
             "sigma_t": [round(s, 6) for s in st],
             "albedo": [round(a, 6) for a in self.albedo],
             "phase": dict(self.phase),
-            "sigma_t_D": [round(s * D, 6) for s in st],
+            "sigma_t_D": None if D is None else [round(s * D, 6) for s in st],
             "epipole": self.epipole(),
             "fog_boundary": None if self.fog_box is None else {
                 "id": "fog_box", "type": "cube", "bsdf": "null",
                 "lo": list(self.fog_box[0]), "hi": list(self.fog_box[1]),
-                "camera_inside": False},
+                "camera_inside": self.camera_inside},
             "reference": {"resolution": [256, 256], "spp": None},
             "thresholds": dict(self.thresholds),
         }
 
     def _light_meta(self, lt) -> dict:
+        if lt["type"] == "directional":         # the sun: a direction, no position
+            d = _norm(lt["direction"])
+            return {"id": lt["id"], "type": lt["type"], "position": None,
+                    "direction": [round(x, 6) for x in d],
+                    "camera_light_distance": None, "sigma_t_D": None,
+                    "epipole": self.epipole(towards=tuple(-x for x in d)),
+                    "anti_epipole": self.epipole(towards=d), "texture": None}
         D = math.dist(self.cam_origin, lt["position"])
         tex = lt.get("texture")
         return {"id": lt["id"], "type": lt["type"],
@@ -322,8 +349,15 @@ def _texture_xml(tex, name: str, indent: str) -> list[str]:
 
 
 def _emitter_xml(lt: dict) -> list[str]:
-    """One ``point``, ``spot`` (optional ``texture``) or ``projector`` emitter with its id."""
+    """One ``point``, ``spot`` (optional ``texture``), ``projector`` or ``directional``
+    emitter with its id."""
     head = f'    <emitter type="{lt["type"]}" id="{lt["id"]}">'
+    if lt["type"] == "directional":
+        x, y, z = (_f(c) for c in lt["direction"])
+        return [head,
+                f'        <vector name="direction" x="{x}" y="{y}" z="{z}"/>',
+                f'        <rgb name="irradiance" value="{_v(lt["irradiance"])}"/>',
+                "    </emitter>"]
     if lt["type"] == "point":
         return [head,
                 f'        <point name="position" value="{_v(lt["position"])}"/>',
@@ -752,10 +786,111 @@ def fog_box_window() -> Scene:
         shapes=shapes, fog_box=(lo, hi))
 
 
+def sun_forest() -> Scene:
+    lo, hi = (-12.0, -0.6, -12.0), (12.0, 5.5, 12.0)
+    shapes = [floor(11.0, rgb=grey(0.45))]                     # 0.6 above the box's bottom
+    rng = random.Random(17)
+    trunks = []
+    while len(trunks) < 16:                                    # apart, none next to the camera
+        x, z = rng.uniform(-8.0, 8.0), rng.uniform(-10.0, 4.0)
+        if all(math.dist((x, z), t) > 2.0 for t in trunks) and math.dist((x, z), (0.5, 8.0)) > 5:
+            trunks.append((x, z))
+    for x, z in trunks:
+        shapes.append(cylinder((x, 0.0, z), (x, 4.0, z), rng.uniform(0.15, 0.28), (0.35, 0.28, 0.2)))
+    # the canopy, 1.0 inside the box's sides, 1.25 below its top: two crossed layers of leaf
+    # slabs 3.6 wide on a 4.6 pitch; the holes are where the gaps of both layers cross
+    leaf = (0.25, 0.4, 0.2)
+    for k in range(5):
+        c = -9.2 + 4.6 * k
+        shapes.append(box((-11.0, 4.0, c - 1.8), (11.0, 4.1, c + 1.8), leaf))      # along x
+        shapes.append(box((c - 1.8, 4.15, -11.0), (c + 1.8, 4.25, 11.0), leaf))    # along z
+    return Scene(
+        name="sun_forest",
+        description="Sun through a forest: 16 trunks (cylinders) under a canopy of two crossed "
+                    "layers of leaf slabs whose gaps cross in square holes; the camera stands "
+                    "inside the fog (a box that holds the whole forest, clear of every surface) "
+                    "and faces the sun, whose epipole is on screen behind the canopy: shafts "
+                    "through the holes, the trunks' shadows, the bright forest edge where the "
+                    "sun comes in under the canopy, forward scattering around the sun.",
+        stresses=["directional light (sun)", "epipole on screen", "camera inside a bounded fog",
+                  "forward HG around the epipole", "shafts through small holes"],
+        cam_origin=(0.5, 1.6, 8.0), cam_target=(1.4, 3.7, -2.0), fov=60.0,
+        light=None,
+        lights=[{"id": "sun", "type": "directional", "direction": (-0.2195, -0.5299, 0.8191),
+                 "irradiance": grey(3.0)}],
+        sigma_t=grey(1.0), scale=0.1, albedo=grey(0.9), phase={"type": "hg", "g": 0.5},
+        shapes=shapes, fog_box=(lo, hi))
+
+
+def sun_room() -> Scene:
+    X, H, Z, t = 4.0, 3.5, 4.0, 0.2                            # the room's inside, wall thickness
+    lo, hi = (-3.4, 0.6, -3.4), (3.4, 2.9, 3.4)                # the fog, 0.6 clear of the walls
+    wall = grey(0.7)
+    shapes = [floor(X + t, rgb=grey(0.5)),
+              box((-X - t, H, -Z - t), (X + t, H + t, Z + t), wall),           # ceiling
+              box((X, 0.0, -Z - t), (X + t, H, Z + t), wall),                  # the far walls
+              box((-X - t, 0.0, -Z - t), (X + t, H, -Z), wall),
+              box((-X - t, 0.0, Z), (X + t, H, Z + t), wall)]
+    # the sunny wall x in [-X - t, -X] with two windows, z in [-2.6, -0.6] and [0.6, 2.6],
+    # y in [1.0, 2.8], each split by a mullion and a transom
+    y0, y1 = 1.0, 2.8
+    shapes += [box((-X - t, 0.0, -Z), (-X, y0, Z), wall), box((-X - t, y1, -Z), (-X, H, Z), wall),
+               box((-X - t, y0, -Z), (-X, y1, -2.6), wall), box((-X - t, y0, -0.6), (-X, y1, 0.6), wall),
+               box((-X - t, y0, 2.6), (-X, y1, Z), wall)]
+    for zc in (-1.6, 1.6):
+        shapes += [box((-X - t, y0, zc - 0.05), (-X, y1, zc + 0.05), wall),
+                   box((-X - t, 1.85, zc - 1.0), (-X, 1.95, zc + 1.0), wall)]
+    return Scene(
+        name="sun_room",
+        description="Sun through the two windows (each with a mullion and a transom) of a room "
+                    "whose interior is the fog: a box 0.6 clear of the walls, floor and ceiling; "
+                    "the camera inside it looks across the eight beams to the lit patches on "
+                    "the floor.",
+        stresses=["directional light (sun)", "camera inside a bounded fog",
+                  "sun entering the fog inside a room", "sheets of light from window frames"],
+        cam_origin=(2.8, 1.9, 2.9), cam_target=(-1.5, 0.9, -0.8), fov=65.0,
+        light=None,
+        lights=[{"id": "sun", "type": "directional", "direction": (1.0, -0.75, 0.25),
+                 "irradiance": grey(4.0)}],
+        sigma_t=grey(1.0), scale=0.25, albedo=grey(0.9), phase={"type": "hg", "g": 0.3},
+        shapes=shapes, fog_box=(lo, hi))
+
+
+def sun_behind() -> Scene:
+    lo, hi = (-4.0, 0.6, -7.0), (4.0, 3.4, 1.0)
+    shapes = [floor(14.0, rgb=grey(0.5))]
+    # a pergola 0.5 above the box: slats along z, pitch 0.5, crossed by beams along x, on four
+    # posts beside the box (0.55 clear of its side faces)
+    y0, y1 = 3.9, 4.0
+    for i in range(17):
+        x = -4.0 + 0.5 * i
+        shapes.append(box((x - 0.07, y0, -7.5), (x + 0.07, y1, 5.0), grey(0.6)))
+    for z in (-6.0, -2.5, 1.0, 4.0):
+        shapes.append(box((-4.7, y1, z - 0.08), (4.7, y1 + 0.12, z + 0.08), grey(0.6)))
+    for x in (-4.65, 4.65):
+        for z in (-6.0, 4.0):
+            shapes.append(cylinder((x, 0.0, z), (x, y1 + 0.12, z), 0.1, grey(0.6)))
+    shapes.append(sphere((1.4, 1.7, -3.0), 0.5, (0.6, 0.45, 0.3)))           # in the fog
+    return Scene(
+        name="sun_behind",
+        description="Sun behind the camera through a pergola of slats above a fog box (camera "
+                    "outside it, in vacuum): sheets of light slant forward and down into the "
+                    "fog and converge on the anti-epipole, on screen below the view's centre; "
+                    "a ball in the fog casts a shadow shaft along them.",
+        stresses=["directional light (sun)", "sun behind the camera", "anti-epipole on screen",
+                  "camera outside a bounded fog", "sheets of light cut off by the box"],
+        cam_origin=(0.0, 2.2, 12.0), cam_target=(0.0, 1.5, -2.0), fov=55.0,
+        light=None,
+        lights=[{"id": "sun", "type": "directional", "direction": (0.12, -0.45, -1.0),
+                 "irradiance": grey(4.0)}],
+        sigma_t=grey(1.0), scale=0.2, albedo=grey(0.9), phase={"type": "isotropic"},
+        shapes=shapes, fog_box=(lo, hi))
+
+
 SCENES = {f.__name__: f for f in [shafts_point, spot_window, facing_light, light_behind, dense,
                                   thin_haze, chromatic_back, colonnade, open_fog, two_lights,
                                   gobo_spot, projector_slide, fog_box_inside,
-                                  fog_box_window]}
+                                  fog_box_window, sun_forest, sun_room, sun_behind]}
 
 
 def main(argv: list[str]) -> None:
@@ -763,7 +898,8 @@ def main(argv: list[str]) -> None:
     for n in names:
         s = SCENES[n]()
         s.write()
-        print(f"{n:16s} D={s.D:7.3f}  sigma_t*D={[round(x * s.D, 3) for x in s.sigma_t_eff]}  "
+        D = s.D or 0.0                        # the sun: no distance
+        print(f"{n:16s} D={D:7.3f}  sigma_t*D={[round(x * D, 3) for x in s.sigma_t_eff]}  "
               f"{'+'.join(lt['type'] for lt in s.all_lights):5s}  epipole={s.epipole()}  "
               f"shapes={len(s.shapes)}")
 

@@ -21,14 +21,17 @@ STEMS = [p.stem for p in SCENE_FILES]
 
 REQUIRED = ["shafts_point", "spot_window", "facing_light", "light_behind", "dense",
             "thin_haze", "chromatic_back", "colonnade", "open_fog", "two_lights", "gobo_spot",
-            "projector_slide", "fog_box_inside", "fog_box_window"]
+            "projector_slide", "fog_box_inside", "fog_box_window", "sun_forest", "sun_room",
+            "sun_behind"]
 META_KEYS = {"name", "description", "stresses", "light", "lights", "camera_light_distance",
              "sigma_t", "albedo", "phase", "sigma_t_D", "epipole", "fog_boundary", "reference",
              "thresholds"}
 LIGHT_KEYS = {"id", "type", "position", "camera_light_distance", "sigma_t_D", "epipole",
               "texture"}
+SUN_KEYS = LIGHT_KEYS | {"direction", "anti_epipole"}
 BUILTIN_SHAPES = {"rectangle", "cube", "sphere", "disk", "cylinder"}
-EMITTER_CLASS = {"point": "PointLight", "spot": "SpotLight", "projector": "Projector"}
+EMITTER_CLASS = {"point": "PointLight", "spot": "SpotLight", "projector": "Projector",
+                 "directional": "DirectionalEmitter"}
 #: the texture child of each emitter kind that may (spot) or must (projector) have one, and the
 #: texture plugins allowed there
 TEXTURE_SLOT = {"spot": ("texture", {"checkerboard", "bitmap"}),
@@ -53,12 +56,15 @@ class Loaded:
         self.medium = (self.sensor.get_medium() if not self.boundaries
                        else self.boundaries[0].interior_medium())
 
-    def light_positions(self) -> list[np.ndarray]:
-        """Every emitter's position: point ``position``, spot/projector ``to_world`` origin."""
+    def light_positions(self) -> list[np.ndarray | None]:
+        """Every emitter's position: point ``position``, spot/projector ``to_world`` origin;
+        None for a directional light (the sun)."""
         out = []
         for em in self.scene.emitters():
             p = mi.traverse(em)
-            if "position" in p:                           # point light
+            if em.class_name() == "DirectionalEmitter":
+                out.append(None)
+            elif "position" in p:                         # point light
                 out.append(np.array(p["position"], dtype=np.float64).ravel())
             else:
                 m = np.array(p["to_world"].matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
@@ -105,13 +111,15 @@ def test_xml_rules(scenes, stem):
     assert medium.findall("phase") == [] or medium.find("phase").get("type") in ("isotropic", "hg")
 
     # the fog fills all space (the sensor references it) or is bounded by one null cube
-    # ``fog_box`` with the medium as its interior (the camera outside: no sensor medium)
+    # ``fog_box`` with the medium as its interior (the sensor references it only when the
+    # camera is inside: ``camera_inside`` in the JSON, checked in test_metadata)
     bounds = [sh for sh in root.findall("shape") if sh.find("bsdf").get("type") == "null"]
     assert len(bounds) <= 1
     (sensor,) = root.findall("sensor")
     assert sensor.get("type") == "perspective"
+    inside = bool(bounds) and scenes[stem].meta["fog_boundary"]["camera_inside"]
     assert ([r.get("id") for r in sensor.findall("ref") if r.get("name") == "medium"]
-            == ([] if bounds else ["fog"]))
+            == ([] if bounds and not inside else ["fog"]))
     for sh in bounds:
         assert sh.get("type") == "cube" and sh.get("id") == "fog_box"
         assert [(r.get("name"), r.get("id")) for r in sh.findall("ref")] == [("interior", "fog")]
@@ -130,6 +138,11 @@ def test_xml_rules(scenes, stem):
         kind = em.get("type")
         assert kind in EMITTER_CLASS, f"emitter '{em.get('id')}' is a {kind}"
         textures = em.findall("texture")
+        if kind == "directional":              # the sun: a direction and an irradiance
+            assert textures == [] and bounds, "a sun needs a bounded fog"
+            assert [v.get("name") for v in em.findall("vector")] == ["direction"]
+            assert [v.get("name") for v in em.findall("rgb")] == ["irradiance"]
+            continue
         if kind == "point":
             assert textures == []
             continue
@@ -206,12 +219,13 @@ def _back_face_fraction(scene: mi.Scene, origin: np.ndarray, n: int = 512) -> fl
 def test_light_and_camera_outside_occluders(scenes, stem):
     sc = scenes[stem]
     occluders = sc.scene
-    if sc.boundaries:                     # the lights may be inside the fog box: test the rest
+    if sc.boundaries:           # the lights and the camera may be inside the fog box: the rest
         occluders = mi.load_dict({"type": "scene", **{
             f"s{k}": sh for k, sh in enumerate(sc.scene.shapes()) if sh not in sc.boundaries}})
     for pos in sc.light_positions():
-        assert _back_face_fraction(occluders, pos) < 0.5
-    assert _back_face_fraction(sc.scene, sc.camera_position()) < 0.5
+        if pos is not None:                 # the sun is nowhere
+            assert _back_face_fraction(occluders, pos) < 0.5
+    assert _back_face_fraction(occluders, sc.camera_position()) < 0.5   # it too may be in the fog
 
 
 # --------------------------------------------------------------------------------------------
@@ -245,8 +259,12 @@ def test_metadata(scenes, stem):
         assert "phase_function.g" not in mp
 
     for lm, em, L, kind in zip(meta["lights"], emitters, sc.light_positions(), kinds):
-        assert LIGHT_KEYS <= set(lm), f"missing keys {LIGHT_KEYS - set(lm)}"
+        keys = SUN_KEYS if kind == "directional" else LIGHT_KEYS
+        assert keys <= set(lm), f"missing keys {keys - set(lm)}"
         assert lm["id"] == em.id() and lm["type"] == kind
+        if kind == "directional":
+            _check_sun(sc, lm, em)
+            continue
         np.testing.assert_allclose(lm["position"], L, atol=1e-5)
         D = float(np.linalg.norm(L - C))
         assert abs(lm["camera_light_distance"] - D) < 1e-3
@@ -265,8 +283,9 @@ def test_metadata(scenes, stem):
         bb = sh.bbox()
         np.testing.assert_allclose([list(bb.min), list(bb.max)], [fb["lo"], fb["hi"]], atol=1e-5)
         C = sc.camera_position()
-        assert fb["camera_inside"] is False
-        assert not np.all((C > np.array(fb["lo"])) & (C < np.array(fb["hi"])))
+        inside = bool(np.all((C > np.array(fb["lo"])) & (C < np.array(fb["hi"]))))
+        assert fb["camera_inside"] is inside
+        assert (sc.sensor.get_medium() is not None) == inside
         # boundaries clear of every surface: no other shape's bbox within 0.5 of a face
         for other in sc.scene.shapes():
             if other is sh:
@@ -279,16 +298,20 @@ def test_metadata(scenes, stem):
                     overlaps = all(lo[k] < fb["hi"][k] and hi[k] > fb["lo"][k]
                                    for k in range(3) if k != axis)
                     assert not (crosses and overlaps), (other.id(), axis, face)
-        # the box's silhouette on screen: every corner in front of the camera, inside the frame
+        # the box's silhouette on screen (camera outside): every corner in front of the
+        # camera, inside the frame
         corners = np.array([[(fb["lo"], fb["hi"])[k >> i & 1][i] for i in range(3)]
                             for k in range(8)], np.float64)
-        for P in corners:
+        for P in corners if not inside else []:
             z, x, y = _image_coords(sc, P)
             assert z > 0 and abs(x) < 1 and abs(y) < 1, (P, x, y)
         # a light outside the box shines in: only through a grey fog (the renderer refuses a
         # chromatic one), from close enough that sigma_t times its distance to the far side of
         # the box stays far from float32's limit (epi_scatter.volume.MAX_SHINING_IN = 60)
         for lm in meta["lights"]:
+            if lm["type"] == "directional":          # the sun shines in from outside too
+                assert len(set(meta["sigma_t"])) == 1, "a sun needs a grey fog"
+                continue
             L = np.array(lm["position"])
             if np.all((np.array(fb["lo"]) < L) & (L < np.array(fb["hi"]))):
                 continue
@@ -316,12 +339,26 @@ def _image_coords(sc, P):
     return z, d @ right / np.linalg.norm(right) / z / t, d @ up / np.linalg.norm(up) / z / t
 
 
-def _epipole(sc, L) -> str:
-    """Epipole class of a light at ``L`` from the loaded camera (fov along x, square film)."""
-    z, x, y = _image_coords(sc, L)
+def _epipole(sc, L, towards=None) -> str:
+    """Epipole class of a light at ``L`` from the loaded camera (fov along x, square film), or
+    of the point at infinity in the direction ``towards``."""
+    z, x, y = _image_coords(sc, L if towards is None else sc.camera_position() + towards)
     if z <= 0:
         return "behind_camera"
     return "on_screen" if abs(x) < 1 and abs(y) < 1 else "off_screen"
+
+
+def _check_sun(sc, lm, em):
+    """A directional light's JSON entry: no position or distance, its ``direction`` the way
+    Mitsuba's light travels (``-ds.d`` of ``sample_direction``), the epipole (towards the sun)
+    and the anti-epipole (where its light goes) as the loaded camera sees them."""
+    assert lm["position"] is None and lm["camera_light_distance"] is None
+    assert lm["sigma_t_D"] is None and lm["texture"] is None
+    ds, _ = em.sample_direction(dr.zeros(mi.Interaction3f, 1), mi.Point2f(0.5, 0.5), True)
+    d = -np.array(ds.d, dtype=np.float64).reshape(3)
+    np.testing.assert_allclose(lm["direction"], d, atol=1e-5)
+    assert lm["epipole"] == _epipole(sc, None, -d)
+    assert lm["anti_epipole"] == _epipole(sc, None, d)
 
 
 def _check_texture(lm, em):
@@ -380,6 +417,16 @@ def test_required_scene_properties(scenes):
     assert not any(np.all(np.array(fw["fog_boundary"]["lo"]) < lt["position"])
                    and np.all(lt["position"] < np.array(fw["fog_boundary"]["hi"]))
                    for lt in fw["lights"])                    # the light outside the fog box
+    sf, sr, sb = m["sun_forest"], m["sun_room"], m["sun_behind"]
+    for sun in (sf, sr, sb):
+        assert sun["light"] == "directional" and sun["fog_boundary"]["type"] == "cube"
+    assert sf["epipole"] == "on_screen" and sf["fog_boundary"]["camera_inside"]
+    assert sf["phase"]["type"] == "hg" and sf["phase"]["g"] > 0      # forward, into the view
+    assert sum(sh.class_name() == "Cylinder" for sh in scenes["sun_forest"].scene.shapes()) >= 10
+    assert len(scenes["sun_forest"].scene.shapes()) <= 40         # cheap: a few dozen shapes
+    assert sr["fog_boundary"]["camera_inside"]
+    assert sb["epipole"] == "behind_camera" and sb["lights"][0]["anti_epipole"] == "on_screen"
+    assert not sb["fog_boundary"]["camera_inside"]
     slide = m["projector_slide"]["lights"]
     assert slide[0]["type"] == "projector" and slide[0]["texture"]["type"] == "bitmap"
     assert slide[0]["texture"]["filter_type"] == "nearest"          # hard edges
