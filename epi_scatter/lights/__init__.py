@@ -56,6 +56,7 @@ def extract_lights(scene, source: str, ignore_unsupported: bool = False
                                                 for k in params.keys())
         light = (TexturedLight.from_emitter(name, "spot" if kind is SpotLight else "projector",
                                             e, params) if textured
+                 else kind.from_params(name, params, scene.bbox()) if kind is DirectionalLight
                  else kind.from_params(name, params))
         if not np.all(np.isfinite(light.intensity)) or np.any(light.intensity < 0):
             raise SceneError(f"{source}: emitter '{name}' intensity must be finite and >= 0, got "
