@@ -42,7 +42,7 @@ from .radiance import (RECORD_RUNS, SHORT_LEAVES, SHORT_STEPS, _picks, _zeros, c
                        spread)
 from .scene import corners, opaque, vec3
 from .shadow_map import SunMap, render_sun_map
-from .volume import ray_interval
+from .volume import exit_length
 
 NODES = 16        # parts of a view ray's fog segment over which l(t) is linear
 SERIES = 1e-3     # |c x| below which (1 - exp(-c x)) / c takes its series
@@ -108,30 +108,26 @@ def _e1(c, x):
 
 
 class SunPath:
-    """Per view ray ``origin + t w`` over its fog segment ``[t0, t1]``: ``l`` at the
-    ``NODES + 1`` nodes and the antiderivative ``H`` (per channel, from t0) there, node-major
-    (``k N + ray``); ``at`` gives ``H(t)`` anywhere in the segment (module docstring)."""
+    """Per view ray ``origin + t w`` over its fog segment ``[t0, t1]``: ``l`` and the
+    antiderivative ``H`` (per channel, from t0) at the ``NODES + 1`` nodes, as packets
+    ``(l, H_r, H_g, H_b)`` at ``ray (NODES + 1) + k``; ``at`` gives ``H(t)`` anywhere in the
+    segment (module docstring)."""
 
     def __init__(self, volume, sigma_t, axis, origin, w, t0, t1):
-        N, K = dr.width(t0), NODES
-        self.N, self.t0, self.h = N, t0, (t1 - t0) * (1.0 / K)
+        K = NODES
+        self.t0, self.h = t0, (t1 - t0) * (1.0 / K)
         self.sig = [opaque(float(v)) for v in sigma_t]
-        a = dr.zeros(mi.Vector3f, N) + vec3(axis)
-        at = dr.arange(mi.UInt32, N)
-        self.l, self.H = dr.zeros(mi.Float, N * (K + 1)), [dr.zeros(mi.Float, N * (K + 1))
-                                                          for _ in range(3)]
-        H, l_prev = [dr.zeros(mi.Float, N) for _ in range(3)], None
+        H = [dr.zeros(mi.Float, dr.width(t0)) for _ in range(3)]
+        nodes, l_prev = [], None
         for k in range(K + 1):
-            x = vec3(origin, mi.Point3f) + (t0 + k * self.h) * w
-            chord = ray_interval(volume, x, a, -dr.inf, dr.inf)
-            l_k = dr.select(chord.hit, dr.maximum(chord.t_out, 0.0), 0.0)
+            l_k = exit_length(volume, vec3(origin, mi.Point3f) + (t0 + k * self.h) * w, axis)
             if l_prev is not None:
                 H = [Hc + self._part(c, k - 1, l_prev, l_k, self.h, self.h)
                      for c, Hc in enumerate(H)]
-            for buf, v in zip((self.l, *self.H), (l_k, *H)):
-                dr.scatter(buf, v, k * N + at)
+            nodes += [l_k, *H]
             l_prev = l_k
-        dr.eval(self.l, self.H)
+        self.packets = dr.ravel(mi.ArrayXf(*nodes))   # one launch: every node of every ray
+        dr.eval(self.packets)
 
     def _part(self, c: int, k, l_k, l_next, x, h):
         """``Int_{t_k}^{t_k + x} exp(-sigma_t ((t - t0) + l(t))) dt`` of channel ``c`` on part
@@ -142,17 +138,17 @@ class SunPath:
 
     def at(self, t, ray=None, active=True) -> list:
         """``[H_r, H_g, H_b](t)`` of the rays ``ray`` (default: all, in order)."""
-        K, N = NODES, self.N
+        K = NODES
         t0, h = (self.t0, self.h) if ray is None else (dr.gather(mi.Float, v, ray, active)
                                                       for v in (self.t0, self.h))
-        ray = dr.arange(mi.UInt32, N) if ray is None else ray
+        ray = dr.arange(mi.UInt32, dr.width(self.t0)) if ray is None else ray
         u = (t - t0) / dr.select(h > 0, h, 1.0)
         k = mi.UInt32(dr.clip(dr.floor(u), 0.0, K - 1.0))
-        l_k = dr.gather(mi.Float, self.l, k * N + ray, active)
-        l_next = dr.gather(mi.Float, self.l, (k + 1) * N + ray, active)
+        here = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k, active)
+        l_next = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k + 1, active)[0]
         x = dr.maximum(t - t0 - mi.Float(k) * h, 0.0)
-        return [dr.gather(mi.Float, self.H[c], k * N + ray, active)
-                + self._part(c, mi.Float(k), l_k, l_next, x, h) for c in range(3)]
+        return [here[1 + c] + self._part(c, mi.Float(k), here[0], l_next, x, h)
+                for c in range(3)]
 
 
 def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direction, beta,

@@ -222,6 +222,22 @@ def _planes(planes, o, d, t0, t1):
     return t0, t1
 
 
+def exit_length(volume: FogVolume, x: mi.Point3f, axis: np.ndarray) -> mi.Float:
+    """Length of the rays ``x + r axis`` (unit ``axis``, one for all) inside the volume from
+    points ``x`` inside it (>= 0): cube and meshes ``min (c - n.x) / (n.axis)`` over the face
+    planes that ``axis`` leaves through (``n.axis > 0``, unrolled: no loop, no gather); the
+    sphere its exit ``t_out``."""
+    if volume.kind == "sphere":
+        d = dr.zeros(mi.Vector3f, dr.width(x)) + vec3(axis)
+        return dr.maximum(_sphere(volume.to_world, x, d, -dr.inf, dr.inf)[1], 0.0)
+    out = mi.Float(dr.inf)
+    for nx, ny, nz, c in volume.planes:
+        cos = float(np.dot((nx, ny, nz), axis))
+        if cos > 0:
+            out = dr.minimum(out, (float(c) - dr.dot(vec3((nx, ny, nz)), x)) * (1.0 / cos))
+    return dr.maximum(out, 0.0)
+
+
 def light_entry(volume: FogVolume, position, d: mi.Vector3f) -> mi.Float:
     """``r_in``: distance from the light at ``position`` along unit ``d`` to where the light
     ray enters the volume (0 inside, inf where it misses)."""
