@@ -1,5 +1,5 @@
 """The sun's in-scatter (a ``directional`` light in a bounded fog): the epipolar pass of a
-light at infinity, and its closed-form integral (docs/design.md §8).
+light at infinity, and its closed-form integral (docs/design.md §3b).
 
 Axis ``a``: the unit vector towards the sun. The slices are the planes through the camera C
 that hold ``a`` (the epipole is the sun's vanishing point), so ``beta = angle(w, a)`` and
