@@ -11,6 +11,12 @@ surface (or far clip), each looking visibility up in the light's shadow map (nea
 
 Attenuation is counted from the ray origin (near clip), as volpath does; the surface term is
 the pipeline's (``depth.trace_camera``).
+
+The sun (``directional``, in a bounded fog) is marched uniformly in t over each ray's fog
+segment ``[t0, t1]`` (there is no light position to place samples around), visibility from
+its orthographic map (``shadow_map.SunMap``), the sun path ``l`` exact
+(``volume.exit_length``): ``L_in = sum_j sigma_s E rho(cos beta) exp(-sigma_t (t_j - t0 + l_j))
+V_j dt``.
 """
 from __future__ import annotations
 
@@ -24,7 +30,9 @@ from .depth import trace_camera
 from .epipolar import gamma_at, make_frame, view_angles
 from .lowrank import phase_hg
 from .scene import SceneSetup, load_scene, vec3
-from .shadow_map import render_shadow_map
+from .shadow_map import render_shadow_map, render_sun_map
+from .sun_pass import sun_frame
+from .volume import exit_length, fog_segment
 
 PLACEMENTS = ("equiangular", "uniform")
 SHADOW_BIAS = 1e-3   # relative: a sample is lit when the map's distance exceeds (1 - bias) d
@@ -76,6 +84,29 @@ def march(setup: SceneSetup, rays, smap, steps: int, placement: str = "equiangul
     return total * vec3(med.sigma_s * light.intensity, mi.Color3f)
 
 
+def march_sun(setup: SceneSetup, rays, smap, steps: int) -> mi.Color3f:
+    """In-scatter of the sun (``setup.light``, directional) by uniform marching over the fog
+    segment of each ray (module docstring)."""
+    light, med = setup.light, setup.medium
+    t0, t1 = fog_segment(setup.volume, setup.camera.origin, rays.direction, rays.start,
+                         rays.depth)
+    dt = (t1 - t0) / steps
+    a, C = vec3(light.axis), vec3(setup.camera.origin, mi.Point3f)
+    sig = vec3(med.sigma_t, mi.Color3f)
+    rho = phase_hg(dr.dot(rays.direction, a), med.g)
+
+    def body(j, total):
+        t = t0 + (mi.Float(j) + 0.5) * dt
+        x = C + t * rays.direction
+        lit = dr.dot(x, a) > smap.occluder(x)
+        f = dr.exp(-sig * (t - t0 + exit_length(setup.volume, x, light.axis)))
+        return j + 1, dr.select(lit, total + f * dt, total)
+
+    _, total = dr.while_loop((mi.UInt32(0), dr.zeros(mi.Color3f, dr.width(t0))),
+                             lambda j, total: j < steps, body, label="raymarch_sun")
+    return total * rho * vec3(med.sigma_s * light.intensity, mi.Color3f)
+
+
 def render_raymarch(scene, steps: int = 64, shadow_map_size: int = 1024,
                     placement: str = "equiangular"):
     """(image, inscatter, timings) of the ray-marching peer; images numpy HxWx3."""
@@ -85,11 +116,20 @@ def render_raymarch(scene, steps: int = 64, shadow_map_size: int = 1024,
     rays = trace_camera(setup)
     dr.sync_thread()
     timings["depth"], t = time.perf_counter() - t, time.perf_counter()
-    smap = render_shadow_map(setup.scene, setup.light, shadow_map_size)
+    sun = setup.light.kind == "directional"
+    if sun:                       # no light position: uniform in t whatever the placement
+        frame = sun_frame(cam.origin, setup.light.axis)
+        smap = render_sun_map(setup.scene, np.stack([frame.e1, frame.e2, frame.a]),
+                              shadow_map_size)
+    else:
+        smap = render_shadow_map(setup.scene, setup.light, shadow_map_size)
     dr.sync_thread()
     timings["shadow_map"], t = time.perf_counter() - t, time.perf_counter()
-    ins = march(setup, rays, smap, steps, placement) if setup.medium is not None else \
-        dr.zeros(mi.Color3f, dr.width(rays.depth))
+    if setup.medium is None:
+        ins = dr.zeros(mi.Color3f, dr.width(rays.depth))
+    else:
+        ins = march_sun(setup, rays, smap, steps) if sun else march(setup, rays, smap, steps,
+                                                                     placement)
     dr.eval(ins)
     dr.sync_thread()
     timings["march"] = time.perf_counter() - t

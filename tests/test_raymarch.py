@@ -51,3 +51,16 @@ def test_anisotropic_phase_matches_the_oracle(stem):
     ref = render_oracle(setup, steps=1024, subpixels=1)
     err = metrics.compute("relmse", ref.inscatter, render_raymarch(setup, 128, 1024)[1])
     assert err < 2e-3, err
+
+
+def test_sun_mode_converges_to_the_oracle():
+    """The sun: uniform steps over the fog segment, the orthographic sun map, exact sun path;
+    converges to the oracle (its own sun quadrature) on sun_room."""
+    from validation.oracle import load_setup as oracle_setup
+    path = str(SCENE_DIR / "sun_room.xml")
+    ref = render_oracle(oracle_setup(path, res=32), steps=2048)
+    setup = load_scene(path, res=32)
+    err = [metrics.compute("relmse", ref.inscatter, render_raymarch(setup, n, 1024)[1])
+           for n in (8, 64, 512)]
+    assert err[0] > err[1] > err[2], err
+    assert err[2] < 1e-3, err
