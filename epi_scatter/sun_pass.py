@@ -17,8 +17,9 @@ Along a view ray the phase ``rho(cos beta)`` is constant, and
     L_in = sigma_s E rho(cos beta) exp(-sigma_t t0) Int_lit exp(-sigma_t ((t - t0) + l(t))) dt
 
 with ``l(t)`` the length of the sun ray inside the (convex) fog volume from ``x(t)``. ``l`` is
-evaluated exactly at ``NODES + 1`` points evenly spaced over ``[t0, t1]`` and taken linear
-between them, where the integral is closed-form: on a part from ``t_k``, with slope ``m_k``
+evaluated exactly at ``K + 1`` points evenly spaced over ``[t0, t1]`` and taken linear
+between them (``sun_path``: K doubles from NODES while some part's midpoint is off by more
+than PATH_TOL in optical depth), where the integral is closed-form: on a part from ``t_k``, with slope ``m_k``
 of l, ``Int_0^x exp(-sigma_t (t_k - t0 + l_k)) exp(-c x) dx``, ``c = sigma_t (1 + m_k)``,
 ``Int_0^x exp(-c y) dy = (1 - exp(-c x)) / c`` (``x`` as ``c -> 0``). A lit run adds
 ``H(t_b) - H(t_a)`` of the antiderivative ``H``; no low-rank table is needed. ``exp(-sigma_t
@@ -44,7 +45,9 @@ from .scene import corners, opaque, vec3
 from .shadow_map import SunMap, render_sun_map
 from .volume import exit_length
 
-NODES = 16        # parts of a view ray's fog segment over which l(t) is linear
+NODES = 16        # parts of a view ray's fog segment over which l(t) is linear (at first)
+MAX_NODES = 256   # ... doubled up to this many while a part's midpoint is off by > PATH_TOL
+PATH_TOL = 0.01   # SunPath.error x a ray's in-scatter allowed, in the image's 99th percentiles
 SERIES = 1e-3     # |c x| below which (1 - exp(-c x)) / c takes its series
 
 
@@ -109,36 +112,46 @@ def _e1(c, x):
 
 class SunPath:
     """Per view ray ``origin + t w`` over its fog segment ``[t0, t1]``: ``l`` and the
-    antiderivative ``H`` (per channel, from t0) at the ``NODES + 1`` nodes, as packets
-    ``(l, H_r, H_g, H_b)`` at ``ray (NODES + 1) + k``; ``at`` gives ``H(t)`` anywhere in the
-    segment (module docstring)."""
+    antiderivative ``H`` (per channel, from t0) at the ``K + 1`` nodes, as packets
+    ``(l, H_r, H_g, H_b)`` at ``ray (K + 1) + k``; ``at`` gives ``H(t)`` anywhere in the
+    segment (module docstring). ``error``: per ray, ``sum_parts |I(two halves) - I|`` over
+    ``H(t1)`` (the channel of the largest sigma_t), I a part's integral with l linear over
+    it, the halves' with l exact at its midpoint too: the relative error that linear l may
+    cause, as halving the parts would see it."""
 
-    def __init__(self, volume, sigma_t, axis, origin, w, t0, t1):
-        K = NODES
+    def __init__(self, volume, sigma_t, axis, origin, w, t0, t1, nodes: int = NODES):
+        self.K = K = nodes
         self.t0, self.h = t0, (t1 - t0) * (1.0 / K)
         self.sig = [opaque(float(v)) for v in sigma_t]
         H = [dr.zeros(mi.Float, dr.width(t0)) for _ in range(3)]
-        nodes, l_prev = [], None
+        nodes, l_prev, err = [], None, dr.zeros(mi.Float, dr.width(t0))
+        at = lambda k: vec3(origin, mi.Point3f) + (t0 + k * self.h) * w   # noqa: E731
+        c_max = int(np.argmax(sigma_t))
         for k in range(K + 1):
-            l_k = exit_length(volume, vec3(origin, mi.Point3f) + (t0 + k * self.h) * w, axis)
+            l_k = exit_length(volume, at(k), axis)
             if l_prev is not None:
-                H = [Hc + self._part(c, k - 1, l_prev, l_k, self.h, self.h)
-                     for c, Hc in enumerate(H)]
+                h, start = self.h, (k - 1) * self.h
+                H = [Hc + self._part(c, start, l_prev, l_k, h, h) for c, Hc in enumerate(H)]
+                mid = exit_length(volume, at(k - 0.5), axis)     # the part in two halves
+                halves = (self._part(c_max, start, l_prev, mid, 0.5 * h, 0.5 * h)
+                          + self._part(c_max, start + 0.5 * h, mid, l_k, 0.5 * h, 0.5 * h))
+                err += dr.abs(halves - self._part(c_max, start, l_prev, l_k, h, h))
             nodes += [l_k, *H]
             l_prev = l_k
         self.packets = dr.ravel(mi.ArrayXf(*nodes))   # one launch: every node of every ray
-        dr.eval(self.packets)
+        self.error = err / dr.maximum(H[c_max], 1e-30)
+        dr.eval(self.packets, self.error)
 
-    def _part(self, c: int, k, l_k, l_next, x, h):
-        """``Int_{t_k}^{t_k + x} exp(-sigma_t ((t - t0) + l(t))) dt`` of channel ``c`` on part
-        ``k`` (``t_k = t0 + k h``; l from ``l_k`` to ``l_next`` over it)."""
+    def _part(self, c: int, start, l_a, l_b, x, h):
+        """``Int exp(-sigma_t ((t - t0) + l(t))) dt`` of channel ``c`` over the first ``x`` of
+        the part ``[t0 + start, t0 + start + h]``, l linear from ``l_a`` to ``l_b`` on it."""
         sig = self.sig[c]
-        m = dr.select(h > 0, (l_next - l_k) / dr.select(h > 0, h, 1.0), 0.0)
-        return dr.exp(-sig * (k * h + l_k)) * _e1(sig * (1.0 + m), x)
+        m = dr.select(h > 0, (l_b - l_a) / dr.select(h > 0, h, 1.0), 0.0)
+        return dr.exp(-sig * (start + l_a)) * _e1(sig * (1.0 + m), x)
 
     def at(self, t, ray=None, active=True) -> list:
         """``[H_r, H_g, H_b](t)`` of the rays ``ray`` (default: all, in order)."""
-        K = NODES
+        K = self.K
         t0, h = (self.t0, self.h) if ray is None else (dr.gather(mi.Float, v, ray, active)
                                                       for v in (self.t0, self.h))
         ray = dr.arange(mi.UInt32, dr.width(self.t0)) if ray is None else ray
@@ -147,8 +160,33 @@ class SunPath:
         here = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k, active)
         l_next = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k + 1, active)[0]
         x = dr.maximum(t - t0 - mi.Float(k) * h, 0.0)
-        return [here[1 + c] + self._part(c, mi.Float(k), here[0], l_next, x, h)
+        return [here[1 + c] + self._part(c, mi.Float(k) * h, here[0], l_next, x, h)
                 for c in range(3)]
+
+
+def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict) -> SunPath:
+    """The ``SunPath`` of the rays with NODES nodes, doubled up to MAX_NODES while some ray's
+    ``error``, times its unshadowed in-scatter ``u = rho exp(-sigma_t t0) H(t1)`` over the
+    99th percentile of u (the error metric's scale), exceeds PATH_TOL (a sun ray grazes a
+    face, the fog is dense); rays still over it are named in ``warnings["sun path"]``."""
+    K, c = NODES, int(np.argmax(sigma_t))
+    while True:
+        path = SunPath(volume, sigma_t, axis, origin, w, t0, t1, K)
+        u = rho * dr.exp(-float(sigma_t[c]) * t0) * path.at(t1)[c]
+        scale = float(np.percentile(np.asarray(u), 99)) or 1.0
+        bad = path.error * u > PATH_TOL * scale
+        over = dr.count(bad)[0]
+        if not over or K >= MAX_NODES:
+            break
+        K *= 2
+    if over:
+        warnings["sun path"] = (
+            f"{over} of {dr.width(t0)} rays: the sun's optical depth in the fog, linear "
+            f"between {K} nodes along each ray, may put their in-scatter off by up to "
+            f"{float(dr.max(dr.select(bad, path.error * u, 0.0))[0]) / scale:.3g} of the "
+            f"image's 99th percentile (> {PATH_TOL:g}; a sun ray grazing the volume's face, "
+            "a dense fog)")
+    return path
 
 
 def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direction, beta,
@@ -266,9 +304,10 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     def inscatter_of(direction, start, depth):
         b, a = view_angles(frame, direction)
         return _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, b, a,
-                         start, depth, direction)[0]
+                         start, depth, direction, out.warnings)[0]
     radiance, walk, short = _radiance(frame, slices, rect, tree, setup, med, sigma_s_E,
-                                      settings, beta, alpha, t0, t1, rays.direction)
+                                      settings, beta, alpha, t0, t1, rays.direction,
+                                      out.warnings)
     out.inscatter, out.inscatter_of = radiance, inscatter_of
     clock.lap("radiance", radiance)
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
@@ -293,14 +332,15 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
 
 
 def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, alpha, t0, t1,
-              direction):
+              direction, warnings):
     """(in-scatter, walk, short rays) of view rays ``direction`` = (beta, alpha) on
-    ``[t0, t1]``: the module docstring's ``L_in``."""
-    path = SunPath(setup.volume, med.sigma_t, frame.a, frame.C, direction, t0, t1)
+    ``[t0, t1]``: the module docstring's ``L_in``; ``warnings`` gets ``sun_path``'s."""
+    rho = phase_hg(dr.cos(beta), med.g)
+    path = sun_path(setup.volume, med.sigma_t, frame.a, frame.C, direction, t0, t1, rho,
+                    warnings)
     sums, walk, short = integrate_sun(frame, slices, rect, tree, setup.scene, path, direction,
                                       beta, alpha, t0, t1,
                                       settings.slice_interpolation == "linear")
-    rho = phase_hg(dr.cos(beta), med.g)
     k = [float(v) for v in sigma_s_E]
     radiance = mi.Color3f(*(dr.maximum(k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0)
                                        * sums[c], 0.0) for c in range(3)))

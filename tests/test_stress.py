@@ -511,3 +511,34 @@ def test_coloured_spot_facing_away_says_why_under_light():
         stress.Lamp("spot", (0.0, 0.9, 7.2), (0.1, 1.0, 9.0), 30.0, 40.0, "colour", 11, True)))
     rec = stress.check_case(case, steps=128)
     assert rec["ok"], rec
+
+
+# ------------------------------------------------------------------------------------------
+# The sun family (validation.stress.sun_case_from_unit): a directional light in a fog volume
+# ------------------------------------------------------------------------------------------
+def _sun_case(aim: str, seed: int = 3, camera_on_boundary: bool = False):
+    """A sun-family case of ``aim`` (stress.SUN_AIMS); one lamp besides the sun at most."""
+    u = np.random.default_rng(seed).random(stress.N_SUN_UNIT)
+    u[0] = 0.5                                         # the sun and one lamp
+    u[1] = 0.2                                         # a cube (the grazing aim needs one)
+    u[2] = 0.97 if camera_on_boundary else 0.1         # camera on the boundary / inside
+    u[17] = 0.9                                        # default settings
+    u[stress.N_LAMP_UNIT] = (stress.SUN_AIMS.index(aim) + 0.5) / len(stress.SUN_AIMS)
+    return stress.sun_case_from_unit(u)
+
+
+@pytest.mark.parametrize("aim", stress.SUN_AIMS)
+def test_sun_cases_fast(aim):
+    """One sun-family case per aim (the sun on the view axis, behind the camera, grazing a
+    face of the cube, parallel to the screen, ...), oracle 256 steps: every check of
+    ``check_case`` holds."""
+    case = _sun_case(aim)
+    assert case.lamps[0].kind == "sun" and case.lamps[0].aim == aim and case.fog == "cube"
+    rec = stress.check_case(case, steps=256)
+    assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}) -> {rec}"
+    assert rec["bound"] < math.inf and rec["relmse"] > 0, rec
+
+
+def test_sun_case_camera_on_the_boundary_is_refused():
+    rec = stress.check_case(_sun_case("sky", camera_on_boundary=True), steps=64)
+    assert rec["ok"] and rec["refused"] == "lies on the boundary", rec

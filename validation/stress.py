@@ -186,8 +186,9 @@ class Lamp:
     """One light of a ``LampCase`` (world units, degrees). ``texture``: spot: None,
     "checker" (random to_uv scale and colours), a small random "grey" or "colour" bitmap
     (nearest filter); projector: None (uniform), "grey" or "colour" bitmap; ``seed`` draws
-    it. ``away``: a spot behind the camera facing away from everything it sees."""
-    kind: str                   # "point", "spot", "projector"
+    it. ``away``: a spot behind the camera facing away from everything it sees. A sun:
+    ``target`` is its direction of travel, ``intensity`` its irradiance (W/m^2)."""
+    kind: str                   # "point", "spot", "projector", "sun" (``target``: its direction)
     position: tuple
     target: tuple               # spot, projector: the axis points at it
     intensity: float            # point, spot: W/sr (grey); projector: scale
@@ -195,6 +196,7 @@ class Lamp:
     texture: str | None = None
     seed: int = 0
     away: bool = False
+    aim: str | None = None      # the sun: how its direction was drawn (SUN_AIMS)
 
 
 @dataclass(frozen=True)
@@ -224,9 +226,9 @@ class LampCase:
 
     @property
     def distance(self) -> float:
-        """Camera to the farthest lamp."""
+        """Camera to the farthest lamp (the sun: the volume's diameter)."""
         return max(float(np.linalg.norm(np.subtract(lp.position, self.camera)))
-                   for lp in self.lamps)
+                   if lp.kind != "sun" else 2 * self.size for lp in self.lamps)
 
     def to_world(self) -> np.ndarray:
         """The fog volume's to_world (4 x 4): a unit cube or sphere moved, turned, scaled."""
@@ -349,6 +351,56 @@ def lamp_case_from_unit(u, max_samples: int = MAX_SAMPLES) -> LampCase:
                     *tuned)
 
 
+SUN_AIMS = ("sky", "view axis", "behind", "grazing", "screen-parallel", "any")
+N_SUN_UNIT = N_LAMP_UNIT + 5
+
+
+def _unit(v) -> np.ndarray:
+    v = np.asarray(v, np.float64)
+    return v / np.linalg.norm(v)
+
+
+def sun_case_from_unit(u, max_samples: int = MAX_SAMPLES) -> LampCase:
+    """The sun-family case at unit coordinates ``u`` (N_SUN_UNIT floats): the lamps case of
+    ``u[:N_LAMP_UNIT]`` in a fog volume (cube or sphere), its first lamp replaced by a sun of
+    irradiance 1 .. 10 whose direction ``u[N_LAMP_UNIT:]`` aims (SUN_AIMS, equally likely):
+    from the sky (elevation 5 .. 85 deg), along the view axis from in front (the epipole at
+    the image centre) or from behind the camera (the anti-epipole there), grazing a face of
+    the cube (within 1e-3 rad of its plane; a sphere: from the sky), parallel to the screen,
+    or any direction (below the floor too); the first three jittered by up to 1e-3 rad."""
+    u = [min(1.0, max(0.0, float(x))) for x in u]
+    base = list(u[:N_LAMP_UNIT])
+    base[1] = (1 + 2 * base[1]) / 3                  # a volume, never the scene's fog
+    case = lamp_case_from_unit(base, max_samples)
+    v = u[N_LAMP_UNIT:]
+    aim = SUN_AIMS[min(len(SUN_AIMS) - 1, int(len(SUN_AIMS) * v[0]))]
+    view = _unit(np.subtract(case.target, case.camera))
+    jitter = 1e-3 * (2 * np.array(v[2:5]) - 1)
+    if aim == "grazing" and case.fog == "cube":
+        m = case.to_world()[:3, :3]
+        normal = _unit(m[:, min(2, int(3 * v[1]))])
+        tangent = _unit(np.cross(normal, _unit_dir(v[2], v[3])))
+        axis = _unit(tangent + 1e-3 * (2 * v[4] - 1) * normal)
+    elif aim in ("sky", "grazing"):
+        axis = _unit_dir(v[1], 0.5 + (5 + 80 * v[2]) / 180)
+    elif aim == "view axis":
+        axis = _unit(view + jitter)
+    elif aim == "behind":
+        axis = _unit(-view + jitter)
+    elif aim == "screen-parallel":
+        axis = _unit(np.cross(view, _unit_dir(v[1], v[2])))
+    else:
+        axis = _unit_dir(v[1], v[2])
+    sun = Lamp("sun", (0.0, 0.0, 0.0), tuple(float(x) for x in -axis), 1 + 9 * v[3], 0.0,
+               aim=aim)
+    return replace(case, lamps=(sun, *case.lamps[1:]))
+
+
+def random_sun_case(rng: np.random.Generator) -> LampCase:
+    """A uniformly drawn sun-family case."""
+    return sun_case_from_unit(rng.random(N_SUN_UNIT))
+
+
 def random_lamp_case(rng: np.random.Generator) -> LampCase:
     """A uniformly drawn lamps-family case."""
     return lamp_case_from_unit(rng.random(N_LAMP_UNIT))
@@ -376,6 +428,9 @@ def _texture(name: str, seed: int) -> dict:
 
 def _lamp_dict(lamp: Lamp) -> dict:
     import mitsuba as mi
+    if lamp.kind == "sun":
+        return {"type": "directional", "direction": list(lamp.target),
+                "irradiance": _rgb(lamp.intensity)}
     if lamp.kind == "point":
         return {"type": "point", "position": list(lamp.position),
                 "intensity": _rgb(lamp.intensity)}
@@ -432,6 +487,7 @@ def unweighted(case: LampCase) -> LampCase:
     to be skipped left out), for ``unshadowed``."""
     skips = _expected_skips(case)
     return replace(case, lamps=tuple(
+        lp if lp.kind == "sun" else
         Lamp("point", lp.position, lp.position, tuple(peak_intensity(lp)), 0.0)
         for i, lp in enumerate(case.lamps) if f"lamp{i}" not in skips))
 
@@ -446,7 +502,8 @@ def refusal(case) -> str | None:
         return None
     if abs(case.margin(case.camera)) < 1e-6 * case.size:
         return "lies on the boundary"
-    outside = [lp.position for lp in case.lamps if case.margin(lp.position) > 0]
+    outside = [lp.position for lp in case.lamps
+               if lp.kind != "sun" and case.margin(lp.position) > 0]
     if outside and len(set(case.sigma_t)) > 1:
         return "is chromatic"
     m = case.to_world()
@@ -527,7 +584,7 @@ def coarse_reason(case) -> str:
     ``range_bound`` does not hold (spot and texture weights stay below ``peak_intensity``,
     which ``unweighted`` uses: it does)."""
     if isinstance(case, LampCase) and case.fog != "scene" and any(
-            case.margin(lp.position) > 0 for lp in case.lamps):
+            lp.kind != "sun" and case.margin(lp.position) > 0 for lp in case.lamps):
         return COARSE_WEIGHTS
     return COARSE
 
@@ -712,7 +769,8 @@ def _passes(r) -> list:
 
 
 def _positions(case) -> list:
-    return [case.light] if isinstance(case, Case) else [lp.position for lp in case.lamps]
+    return [case.light] if isinstance(case, Case) else [lp.position for lp in case.lamps
+                                                        if lp.kind != "sun"]
 
 
 def _expected_skips(case) -> dict:
@@ -751,7 +809,7 @@ def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024,
     return summarise(records, seed, family)
 
 
-FAMILIES = {"point": random_case, "lamps": random_lamp_case}
+FAMILIES = {"point": random_case, "lamps": random_lamp_case, "sun": random_sun_case}
 
 
 def _ratio(rec: dict) -> float:
