@@ -123,20 +123,23 @@ class SunPath:
         self.K = K = nodes
         self.t0, self.h = t0, (t1 - t0) * (1.0 / K)
         self.sig = [opaque(float(v)) for v in sigma_t]
-        H = [dr.zeros(mi.Float, dr.width(t0)) for _ in range(3)]
+        #: the channel whose integrals each channel reads (a grey fog: channel 0's)
+        self.alike = [int(np.flatnonzero(np.asarray(sigma_t) == v)[0]) for v in sigma_t]
+        c_max = self.alike[int(np.argmax(sigma_t))]
+        H = {c: dr.zeros(mi.Float, dr.width(t0)) for c in set(self.alike)}
         nodes, l_prev, err = [], None, dr.zeros(mi.Float, dr.width(t0))
         at = lambda k: vec3(origin, mi.Point3f) + (t0 + k * self.h) * w   # noqa: E731
-        c_max = int(np.argmax(sigma_t))
         for k in range(K + 1):
             l_k = exit_length(volume, at(k), axis)
             if l_prev is not None:
                 h, start = self.h, (k - 1) * self.h
-                H = [Hc + self._part(c, start, l_prev, l_k, h, h) for c, Hc in enumerate(H)]
+                parts = {c: self._part(c, start, l_prev, l_k, h, h) for c in H}
+                H = {c: H[c] + parts[c] for c in H}
                 mid = exit_length(volume, at(k - 0.5), axis)     # the part in two halves
                 halves = (self._part(c_max, start, l_prev, mid, 0.5 * h, 0.5 * h)
                           + self._part(c_max, start + 0.5 * h, mid, l_k, 0.5 * h, 0.5 * h))
-                err += dr.abs(halves - self._part(c_max, start, l_prev, l_k, h, h))
-            nodes += [l_k, *H]
+                err += dr.abs(halves - parts[c_max])
+            nodes += [l_k, *(H[c] for c in self.alike)]
             l_prev = l_k
         self.packets = dr.ravel(mi.ArrayXf(*nodes))   # one launch: every node of every ray
         self.error = err / dr.maximum(H[c_max], 1e-30)
@@ -160,8 +163,8 @@ class SunPath:
         here = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k, active)
         l_next = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k + 1, active)[0]
         x = dr.maximum(t - t0 - mi.Float(k) * h, 0.0)
-        return [here[1 + c] + self._part(c, mi.Float(k) * h, here[0], l_next, x, h)
-                for c in range(3)]
+        part = {c: self._part(c, mi.Float(k) * h, here[0], l_next, x, h) for c in set(self.alike)}
+        return [here[1 + c] + part[c] for c in self.alike]
 
 
 def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict) -> SunPath:
