@@ -100,7 +100,8 @@ def relmse(ref, test):
 @pytest.mark.parametrize("volume", ["cube", "sphere"])
 def test_antiderivative_matches_quadrature(volume):
     """``H(t)`` at random points of random segments against 20000 midpoints of the exact
-    integrand (l from ``ray_interval`` at each)."""
+    integrand (l from ``ray_interval`` at each): with 16 nodes within 5e-3; with 8, within
+    twice ``SunPath.error`` (the estimate that ``sun_path`` refines by)."""
     setup = load(sun_scene(volume))
     rng = np.random.default_rng(1)
     n = 64
@@ -111,10 +112,8 @@ def test_antiderivative_matches_quadrature(volume):
     seg = ray_interval(setup.volume, C, wv, 0.0, dr.inf)
     t0, t1 = seg.t_in, seg.t_out
     a = -np.asarray(SUN) / np.linalg.norm(SUN)
-    path = SunPath(setup.volume, setup.medium.sigma_t, a, C, wv, t0, t1)
-    f = rng.uniform(0, 1, n)
+    f = np.append(rng.uniform(0, 1, n - 1), 1.0)
     tq = t0 + mi.Float(f.astype(np.float32)) * (t1 - t0)
-    H = np.array(path.at(tq))
     ray, t, start, h = midpoints(t0, tq, 20000)
     x = vec3(C, mi.Point3f) + t * dr.gather(mi.Vector3f, wv, ray)
     l = sun_path(setup.volume, x, a)
@@ -124,7 +123,12 @@ def test_antiderivative_matches_quadrature(volume):
     # linear l between nodes: off by the kink x h / 4 on a part that holds a box edge, and
     # most on a sphere where the sun ray grazes it (l ~ sqrt there); 5e-3 is a third of the
     # per-pixel rms error that relMSE 2e-4 allows
-    np.testing.assert_allclose(H, ref, rtol=5e-3, atol=1e-6)
+    fine = SunPath(setup.volume, setup.medium.sigma_t, a, C, wv, t0, t1, 16)
+    np.testing.assert_allclose(np.array(fine.at(tq)), ref, rtol=5e-3, atol=1e-6)
+    coarse = SunPath(setup.volume, setup.medium.sigma_t, a, C, wv, t0, tq, 8)
+    actual = np.abs(np.array(coarse.at(tq))[0] / ref[0] - 1)
+    assert np.all(actual <= 2 * np.asarray(coarse.error) + 1e-4), (actual, coarse.error)
+    assert actual.max() > 1e-3                      # 8 nodes are visibly coarser
 
 
 def test_lit_test_matches_shadow_rays():
