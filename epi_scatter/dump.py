@@ -99,6 +99,7 @@ def dump_stages(result, folder: str, slice_index: int | None = None) -> list[str
                 raise ValueError(f"--dot-slice {i} out of range: the render has {S} slices")
             with open(at(f"{pre}minmax_slice{i}.dot"), "w") as f:
                 f.write(tree_dot(st[pre + "minmax_min"][i], st[pre + "minmax_max"][i]))
+        for pre in pass_prefixes(st, "lowrank_A"):     # the sun's passes have no tables
             tables = {k: st[pre + k] for k in ("lowrank_A", "lowrank_G", "singular_values")}
             _plot_tables(at(pre + "lowrank_tables.png"), tables)
             np.savez_compressed(at(pre + "lowrank.npz"), A=tables["lowrank_A"],

@@ -206,3 +206,15 @@ def test_resample_mode_matches_march():
     again = epi_scatter.render(setup, Settings(rectification="resample"), cache)
     assert "reused" in again.skipped["shadow_map"]
     np.testing.assert_array_equal(again.inscatter, r.inscatter)
+
+
+def test_stage_dump_and_report_figures(tmp_path):
+    """The sun's pass has a rectified map and trees but no tables: the stage dump and the
+    report's stage figures show what it has (a KeyError 'lowrank_A' before)."""
+    from epi_scatter.dump import dump_stages
+    from validation.report import stage_images
+    r = epi_scatter.render(mi.load_dict(sun_scene(res=16), optimize=False))
+    files = dump_stages(r, str(tmp_path / "stages"))
+    assert "rectified.exr" in files and not any("lowrank" in f for f in files)
+    figures = stage_images(str(tmp_path), "sun", r, np.zeros((16, 16, 3), np.uint8))
+    assert {"rectified", "minmax", "intervals"} <= figures.keys() and "tables" not in figures

@@ -218,7 +218,8 @@ def stage_images(folder, prefix, result, image8) -> dict:
             chosen = choose_slice(sub)
             _rectified_figure(name(pre + "rectified"), sub, chosen, image8)
             _minmax_figure(name(pre + "minmax"), sub, chosen)
-            _plot_tables(name(pre + "tables"), sub)
+            if "lowrank_A" in sub:              # the sun's passes have no tables
+                _plot_tables(name(pre + "tables"), sub)
             _intervals_figure(name(pre + "intervals"), sub)
     return out
 
