@@ -179,9 +179,10 @@ def _visibility(setup, light, settings, cache, clock, frame, slices, alpha, gamm
     return rect, tree, occluders
 
 
-def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped):
+def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped, warnings):
     """Low-rank tables of the light's kernel (``lowrank.build_tables``), attenuation-free
-    where the whole visible path is optically thin; returns (tables, sigma_t used)."""
+    where the whole visible path is optically thin, with a warning where the kernel grid does
+    not resolve the phase peak (``lowrank.peak_grid``); returns (tables, sigma_t used)."""
     skips, tol = settings.skips, settings.table_tolerance if settings.skips else 0.0
     sigma_t = med.sigma_t
     depth = np.max(sigma_t) * (2 * depth_max + frame.D)  # >= sigma_t (t + r)
@@ -200,6 +201,13 @@ def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skip
         skipped["lowrank"] = tables.exact
     elif tables.ranks != (settings.rank,) * tables.channels:
         skipped["rank"] = f"ranks {tables.ranks} of {settings.rank} (table_tolerance {tol:g})"
+    peak = tables.peak
+    if not peak.resolved:
+        warnings["phase peak"] = (
+            f"1 - |g| = {peak.width:.3g}: the kernel grid's cell at the peak is "
+            f"{peak.cell:.3g} rad of scattering angle, above {peak.limit:.3g} (kernel_grid "
+            f"{settings.kernel_grid[0]}x{settings.kernel_grid[1]}): the tables do not resolve "
+            "the phase function's peak, the in-scatter near it may be wrong")
     return tables, sigma_t
 
 
@@ -244,7 +252,8 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
                                             gamma_max, skipped)
     rect, tree, occluders = _visibility(setup, light, settings, cache, clock, frame, slices,
                                         alpha, gamma_max, n_gamma, gamma_range, out)
-    tables, sigma_t = _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped)
+    tables, sigma_t = _tables(settings, cache, light, med, frame, slices, u_range, depth_max,
+                              skipped, out.warnings)
     clock.lap("lowrank")
     beta_min = halo_floor(cam, settings.subpixels)
     sigma_s_I = med.sigma_s * light.intensity

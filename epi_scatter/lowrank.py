@@ -15,6 +15,14 @@ Skips (``build_tables`` arguments): ``u_range`` samples only the u range the vis
 need (``G`` then starts at ``u_min``); ``tolerance`` keeps, per channel, the smallest rank ``r_c <= rank`` that leaves every
 beta row of the kernel grid within that relative L2 error (``kept_rank``); an unattenuated isotropic kernel (sigma_t D = 0) is exactly rank 1,
 ``A = 1 / (4 pi)``, ``G(u) = u``, and needs no SVD.
+
+Phase peak (``peak_grid``, docs/design.md §2): HG with ``1 - |g|`` small concentrates rho within
+``s = max(1 - |g|, distance of the domain to the peak)`` of theta = 0 (g > 0: the corner
+beta = u = 0) or theta = pi (g < 0: beta = pi, u = 1). An axis whose uniform grid does not
+resolve the peak is warped (``Warp``: dense at the peak end; ``peak_grid`` says when); where rho
+varies by more than ``PEAK_CONTRAST`` over the domain, the grid holds cell integrals
+``k(beta_i, u_j) du_j`` and each beta row is normalised, so that the rank-r fit is relative per
+row (per pixel) instead of being spent on the bright rows alone.
 """
 from __future__ import annotations
 
@@ -30,6 +38,9 @@ from .epipolar import sin_beta
 from .scene import opaque
 
 BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
+PEAK_CONTRAST = 1e3   # rho's max / min over the domain above which grid rows are normalised
+PEAK_CELL = 0.5   # the u grid resolves the peak when its cell there is <= this x its scale
+PEAK_EPS = 0.25   # a warped axis is dense within this x s of the peak (theta)
 BLAS = ThreadpoolController()   # found once (``threadpool_limits`` searches per call: 0.6 ms)
 
 
@@ -66,22 +77,127 @@ def kernel(beta, u, sigma_t_D, g: float):
     return out if many else out[0]
 
 
-def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int):
+@dataclass(frozen=True)
+class Warp:
+    """Table coordinate ``x`` in [0, 1] of an axis value ``v`` in ``[lo, hi]``, dense at the
+    peak end (``hi`` when ``at_hi``, else ``lo``): with ``d = |v - end|``, ``span = hi - lo``,
+    ``x = (d / span + ln(1 + d / eps) / ln(1 + span / eps)) / 2`` (``1 - x`` at ``hi``). Half
+    the samples are spaced uniformly, half logarithmically: ``n`` samples are at most
+    ``2 span / n`` apart and ``2 eps ln(1 + span / eps) / n`` at the peak."""
+    lo: float
+    hi: float
+    eps: float
+    at_hi: bool
+
+    def coordinate(self, v):
+        """``x(v)`` (numpy)."""
+        span = self.hi - self.lo
+        d = np.maximum(self.hi - v if self.at_hi else v - self.lo, 0.0)
+        x = 0.5 * (d / span + np.log1p(d / self.eps) / math.log1p(span / self.eps))
+        return 1.0 - x if self.at_hi else x
+
+    def values(self, x) -> np.ndarray:
+        """``v(x)`` (numpy float64): the inverse, by bisection (x is increasing in d)."""
+        x = np.asarray(x, np.float64)
+        want = 1.0 - x if self.at_hi else x
+        a, b = np.zeros_like(want), np.full_like(want, self.hi - self.lo)
+        inner = Warp(0.0, self.hi - self.lo, self.eps, False)
+        for _ in range(64):            # to 2^-64 of the span: below float64
+            m = 0.5 * (a + b)
+            low = inner.coordinate(m) < want
+            a, b = np.where(low, m, a), np.where(low, b, m)
+        d = 0.5 * (a + b)
+        return self.hi - d if self.at_hi else self.lo + d
+
+    def index(self, v, n: int):
+        """``(n - 1) x(v)`` (Dr.Jit Float): the sample coordinate of ``v`` in an ``n``-sample
+        table, one log per lookup; the scalars are opaque (``scene.opaque``)."""
+        span = self.hi - self.lo
+        d = dr.maximum((opaque(self.hi) - v) if self.at_hi else (v - opaque(self.lo)), 0.0)
+        a, b = (opaque(0.5 * (n - 1) / span), opaque(0.5 * (n - 1) / math.log1p(span / self.eps)))
+        x = dr.fma(a, d, b * dr.log(dr.fma(d, opaque(1.0 / self.eps), 1.0)))
+        return (n - 1.0) - x if self.at_hi else x
+
+
+@dataclass(frozen=True)
+class PeakGrid:
+    """How the kernel grid meets the phase peak (``peak_grid``): the warps of the beta and u
+    axes (None: uniform), whether the rows are normalised, and the figures: ``width`` =
+    1 - |g|, ``scale`` s (rad of theta), ``cell`` the grid cell at the peak of the axis that
+    is nearer its ``limit`` (both rad of theta); ``resolved`` when ``cell <= limit``."""
+    beta: Warp | None = None
+    u: Warp | None = None
+    normalise: bool = False
+    width: float = 1.0
+    scale: float = math.pi
+    cell: float = 0.0
+    limit: float = math.pi
+
+    @property
+    def resolved(self) -> bool:
+        return self.cell <= self.limit
+
+
+def peak_grid(g: float, beta_range, u_range, grid) -> PeakGrid:
+    """The grid for HG ``g`` over ``beta_range`` x ``u_range`` (``grid`` = (K_beta, K_u)); see
+    the module docstring. theta = beta + u (pi - beta) runs over ``[theta_lo, theta_hi]``;
+    forward (g > 0) the peak side is beta_lo, u_lo (``s = max(1 - g, theta_lo)``, u scale
+    ``s / (pi - beta_lo)``), backward beta_hi, u_hi (``s = max(1 + g, pi - beta_hi)``, u scale
+    ``max(1 + g, (1 - u_hi) (pi - beta_lo)) / (pi - beta_lo)``). The u grid resolves the peak
+    when its cell there is at most ``PEAK_CELL`` x the u scale; the beta grid when its cell is
+    at most ``s`` (its rows only choose the basis: A is the kernel's projection at the table's
+    own, finer, betas). An axis that does not is warped, dense within ``PEAK_EPS`` x its scale
+    of the peak; ``cell`` and ``limit`` (theta) are those of the axis nearer its limit, on the
+    grid used."""
+    (b_lo, b_hi), (u_lo, u_hi), (kb, ku) = beta_range, u_range, grid
+    b_hi = min(b_hi, math.pi - BETA_EPS)
+    if g == 0 or b_hi <= b_lo:
+        return PeakGrid()
+    w, wide, forward = 1.0 - abs(g), math.pi - b_lo, g > 0
+    theta = (b_lo + u_lo * wide, b_hi + u_hi * (math.pi - b_hi))
+    rho = phase_hg(np.cos(np.array(theta)), g)
+    s = max(w, theta[0]) if forward else max(w, math.pi - b_hi)
+    s_u = (s if forward else max(w, (1.0 - u_hi) * wide)) / wide
+    warps, cells = [], []
+    for lo, hi, n, at, scale, limit, to_theta in (
+            (b_lo, b_hi, kb, 0.0, s, 1.0, 1.0), (u_lo, u_hi, ku, 0.5, s_u, PEAK_CELL, wide)):
+        x = (np.arange(n) + at) / (n - 1 + 2 * at)          # the grid, evenly in x
+        warp = None
+        if (hi - lo) / (n - 1 + 2 * at) > limit * scale:
+            warp = Warp(lo, hi, PEAK_EPS * scale, not forward)
+        v = lo + x * (hi - lo) if warp is None else warp.values(x)
+        warps.append(warp)
+        cells.append((to_theta * float(np.diff(v)[0 if forward else -1]),
+                      to_theta * limit * scale))
+    cell, limit = max(cells, key=lambda c: c[0] / c[1])
+    return PeakGrid(warps[0], warps[1], bool(max(rho) > PEAK_CONTRAST * min(rho)), w, s,
+                    cell, limit)
+
+
+def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
+                   warps=(None, None)):
     """The kernel (Float64, one launch: float32 loses sin(beta + gamma) near pi) on the SVD
     grid, ``beta_i`` from end to end and ``u_j`` at the ``grid[1]`` cell centres, and along the
     fine table axes: ``rows`` at ``fine`` betas x ``u_j``, ``cols`` at ``beta_i`` x ``fine`` u
-    from end to end. numpy ``(grid, rows, cols)``, each ``(C, n_beta, n_u)``."""
+    from end to end; evenly in the table coordinate of ``warps`` (beta, u; None: uniform).
+    numpy ``(grid, rows, cols)``, each ``(C, n_beta, n_u)``."""
     (b_lo, b_hi), (u_lo, u_hi), (kb, ku) = beta_range, u_range, grid
     shapes = ((kb, ku, 0.5), (fine, ku, 0.5), (kb, fine, 0.0))
     out, T = [], mi.Float64
     for nb, nu, at in shapes:
-        row = opaque(b_lo, T) + T(dr.arange(mi.UInt32, nb)) * opaque((b_hi - b_lo) / (nb - 1), T)
+        if warps[0] is None:
+            row = opaque(b_lo, T) + T(dr.arange(mi.UInt32, nb)) * opaque((b_hi - b_lo) / (nb - 1), T)
+        else:
+            row = T(warps[0].values(np.arange(nb) / (nb - 1)))
         row = dr.minimum(row, math.pi - BETA_EPS)
         row = (row, sin_beta(row))           # per beta row, read by its nu samples
         dr.eval(row)
         i = dr.arange(mi.UInt32, nb * nu)
         beta, sin_b = (dr.gather(T, v, i // nu) for v in row)
-        u = opaque(u_lo, T) + (T(i % nu) + at) * opaque((u_hi - u_lo) / (nu - 1 + 2 * at), T)
+        if warps[1] is None:
+            u = opaque(u_lo, T) + (T(i % nu) + at) * opaque((u_hi - u_lo) / (nu - 1 + 2 * at), T)
+        else:
+            u = dr.gather(T, T(warps[1].values((np.arange(nu) + at) / (nu - 1 + 2 * at))), i % nu)
         out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g, sin_b))
     dr.eval(out)
     return tuple(np.array([np.asarray(v, np.float64).reshape(nb, nu) for v in k])
@@ -100,6 +216,33 @@ class LowRankTables:
     u_min: float = 0.0         # the tables cover u in [u_min, u_max]
     u_max: float = 1.0
     exact: str | None = None   # why the tables are exact without an SVD (closed form), if so
+    peak: PeakGrid = PeakGrid()   # the axes' warps (then A, G sample them evenly in x)
+
+    def beta_samples(self) -> np.ndarray:
+        """The betas of A's samples (numpy)."""
+        n = self.A.shape[2]
+        if self.peak.beta is None:
+            return self.beta0 + np.arange(n) * self.dbeta
+        return self.peak.beta.values(np.arange(n) / (n - 1))
+
+    def u_samples(self) -> np.ndarray:
+        """The u of G's samples (numpy)."""
+        n = self.G.shape[2]
+        if self.peak.u is None:
+            return np.linspace(self.u_min, self.u_max, n)
+        return self.peak.u.values(np.arange(n) / (n - 1))
+
+    def beta_index(self, beta):
+        """Sample coordinate of ``beta`` in A (Dr.Jit Float, opaque scalars)."""
+        if self.peak.beta is None:
+            return (beta - opaque(self.beta0)) / opaque(self.dbeta)
+        return self.peak.beta.index(beta, self.A.shape[2])
+
+    def u_index(self, u):
+        """Sample coordinate of ``u`` in G (Dr.Jit Float, opaque scalars)."""
+        if self.peak.u is None:
+            return (u - opaque(self.u_min)) * opaque((self.G.shape[2] - 1) / (self.u_max - self.u_min))
+        return self.peak.u.index(u, self.G.shape[2])
 
     @property
     def channels(self) -> int:
@@ -139,26 +282,39 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
     dbeta = (b_hi - b_lo) / (fine - 1)
     sigma_t = np.asarray(sigma_t, np.float64)
     channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
-    u_f = np.linspace(u_min, u_max, fine)
+    peak = peak_grid(g, beta_range, (u_min, u_max), grid)
+    u_f = np.linspace(u_min, u_max, fine) if peak.u is None else \
+        peak.u.values(np.arange(fine) / (fine - 1))
     if g == 0 and np.all(channels * D == 0):
         A = np.full((1, 1, fine), 1.0 / (4.0 * math.pi))
         s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
         return LowRankTables(A, u_f[None, None, :].copy(), s, (1,), b_lo, dbeta, u_min, u_max,
                              "sigma_t D = 0 and isotropic phase: k = 1 / (4 pi)")
-    grid, rows, cols = kernel_samples(channels * D, g, beta_range, (u_min, u_max), grid, fine)
+    samples = kernel_samples(channels * D, g, beta_range, (u_min, u_max), grid, fine,
+                             (peak.beta, peak.u))
+    du = None
+    if peak.normalise:      # column weights: the grid's u cells (M_ij ~ Int_cell_j k du)
+        edges = np.linspace(u_min, u_max, ku + 1) if peak.u is None else \
+            peak.u.values(np.arange(ku + 1) / ku)
+        du = np.diff(edges)
     A, G, S, ranks = [], [], [], []
     for c in range(len(channels)):
-        M = grid[c]
+        M, rows, cols = (v[c] for v in samples)
+        if du is not None:      # M = R K C: rows of unit norm; A from K C, G from R K
+            rows = rows * du
+            M = M * du
+            rw = 1.0 / np.maximum(np.linalg.norm(M, axis=1), 1e-300)
+            M = M * rw[:, None]
         Um, s, Vt = np.linalg.svd(M, full_matrices=False)
         r = kept_rank(M, Um, s, Vt, rank, tolerance)
         s_kept = np.where(s[:r] > s[0] * 1e-12, s[:r], np.inf)   # drop null directions
         a = np.zeros((rank, fine))
-        a[:r] = (rows[c] @ Vt[:r].T).T
-        b = cols[c].T @ Um[:, :r] / s_kept
+        a[:r] = (rows @ Vt[:r].T).T
+        b = cols.T @ (Um[:, :r] if du is None else Um[:, :r] * rw[:, None]) / s_kept
         inc = 0.5 * (b[1:] + b[:-1]) * np.diff(u_f)[:, None]
         gm = np.zeros((rank, fine))
         gm[:r] = np.vstack([np.zeros((1, r)), np.cumsum(inc, axis=0)]).T
         A.append(a), G.append(gm), S.append(s), ranks.append(r)
     top = max(ranks)
     return LowRankTables(np.array(A)[:, :top], np.array(G)[:, :top], np.array(S), tuple(ranks),
-                         b_lo, dbeta, u_min, u_max)
+                         b_lo, dbeta, u_min, u_max, peak=peak)

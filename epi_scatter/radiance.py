@@ -100,11 +100,10 @@ def _accumulator(tables: LowRankTables, beta):
     for the kept ranks of each channel (``tables.ranks``)."""
     C, r = tables.channels, tables.rank
     G = _packed(tables.G)
-    cells = opaque((G[2] - 1) / (tables.u_max - tables.u_min))
-    u_min, inv_span = opaque(tables.u_min), 1.0 / dr.maximum(dr.pi - beta, 1e-7)
+    inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
 
     def accumulate(acc, gamma, coeff, active):
-        x = (gamma * inv_span - u_min) * cells
+        x = tables.u_index(gamma * inv_span)
         out = list(acc)
         for c in range(C):
             for q, g in enumerate(_lerp(G, c, tables.ranks[c], x, active)):
@@ -382,7 +381,7 @@ def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, su
     traversal's ``sum_intervals dG_m`` (flattened ``[channel, rank]``)."""
     C, r = tables.channels, tables.rank
     A = _packed(tables.A)
-    fb = (beta - opaque(tables.beta0)) / opaque(tables.dbeta)
+    fb = tables.beta_index(beta)
     total = [sum(a * sums[c * r + q] for q, a in enumerate(_lerp(A, c, tables.ranks[c], fb)))
              for c in range(C)]
     if C == 1:

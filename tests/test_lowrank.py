@@ -1,6 +1,7 @@
 """epi_scatter.lowrank: the kernel against the geometry of docs/design.md §1, the SVD tables' interval
 integrals against a fine numpy quadrature of the same kernel, channels and validation."""
 import math
+from pathlib import Path
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import drjit as dr
@@ -8,15 +9,18 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from epi_scatter.lowrank import build_tables, kept_rank, kernel, phase_hg
+import epi_scatter.lowrank as lowrank
+from epi_scatter import Settings, load_scene, render
+from epi_scatter.lowrank import PeakGrid, Warp, build_tables, kept_rank, kernel, peak_grid, phase_hg
 
 XG, WG = np.polynomial.legendre.leggauss(24)
 
 
-def quad_u(beta, ua, ub, sigma_t_D, g, panels=32):
-    """Brute force: Int_ua^ub k(beta, u) du, composite Gauss-Legendre (numpy, float64)."""
+def quad_u(beta, ua, ub, sigma_t_D, g, panels=32, edges=None):
+    """Brute force: Int_ua^ub k(beta, u) du, composite Gauss-Legendre (numpy, float64) on
+    ``panels`` even panels (or between ``edges``)."""
     total = np.zeros_like(beta)
-    edges = np.linspace(0, 1, panels + 1)
+    edges = np.linspace(0, 1, panels + 1) if edges is None else edges
     for a0, b0 in zip(edges[:-1], edges[1:]):
         a, b = np.clip(a0, ua, ub), np.clip(b0, ua, ub)
         u = 0.5 * (b - a)[:, None] * XG + 0.5 * (a + b)[:, None]
@@ -256,3 +260,105 @@ def test_unattenuated_isotropic_closed_form(rng):
                                rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(quad_u(beta, ua, ub, 0.0, 0.0), (ub - ua) / (4 * math.pi), rtol=1e-12)
     assert build_tables([0.0] * 3, 5.0, 0.3, (0.0, 1.0)).exact is None     # HG: the SVD
+
+
+# ------------------------------------------------------------------------------------------
+# Phase peak: warped u axis, rows normalised (peak_grid), against a dense direct quadrature
+# ------------------------------------------------------------------------------------------
+DENSE_EDGES = np.unique(np.concatenate([np.linspace(0, 1, 129), np.geomspace(1e-9, 1 / 128, 48),
+                                        1 - np.geomspace(1e-9, 1 / 128, 48)]))
+
+
+def dense_u(beta, ua, ub, sigma_t_D, g):
+    """Slow and obviously correct: Int_ua^ub k(beta, u) du by 24-point Gauss-Legendre on 128
+    even panels plus 48 geometric ones towards each end (down to 1e-9), where the HG peak
+    sits (agrees with 4x the panels to 1.3e-13 at g = 0.99)."""
+    return quad_u(beta, ua, ub, sigma_t_D, g, edges=DENSE_EDGES)
+
+
+def index_of(warp, lo, hi, n, v):
+    """Sample coordinate of ``v`` in an ``n``-sample table over [lo, hi], as radiance reads it
+    (``LowRankTables.beta_index`` / ``u_index``): linear in ``v``, or in the warp's x."""
+    return (v - lo) / (hi - lo) * (n - 1) if warp is None else warp.coordinate(v) * (n - 1)
+
+
+def lookup_integral(T, beta, ua, ub):
+    """``table_integral`` with the radiance stage's reads: linear in the sample coordinate."""
+    nb, nu = T.A.shape[2], T.G.shape[2]
+    hi = T.beta0 + (nb - 1) * T.dbeta
+    xb = index_of(T.peak.beta, T.beta0, hi, nb, beta)
+    xa, xe = (index_of(T.peak.u, T.u_min, T.u_max, nu, v) for v in (ua, ub))
+    at_b, at_u = np.arange(nb), np.arange(nu)
+    return sum(np.interp(xb, at_b, T.A[0, m]) * (np.interp(xe, at_u, T.G[0, m])
+                                                 - np.interp(xa, at_u, T.G[0, m]))
+               for m in range(T.rank))
+
+
+# forward_fog- and backward_fog-like: (sigma_t, D, g, beta_range)
+# (the wide ones: beta from the light to 1.5 (both axes warped), and from 0.5 to pi (u warped))
+PEAKS = {"forward": (0.1, 10.04, 0.99, (0.0, 0.6)),
+         "backward": (0.15, 4.08, -0.95, (math.pi - 0.7, math.pi)),
+         "forward_wide": (0.1, 10.04, 0.99, (0.0, 1.5)),
+         "backward_wide": (0.15, 4.08, -0.95, (0.5, math.pi))}
+# Measured (3000 intervals, a third from the camera, error relative to the whole ray's
+# integral), p99 and max; without the peak grid (uniform, unweighted) p99 and max:
+#   forward 0.0134 0.026 (6.9 7.2), backward 1.2e-3 2.2e-3 (0.017 0.023),
+#   forward_wide 0.0129 0.019 (9.2 9.3), backward_wide 0.0156 0.031 (0.43 0.62).
+PEAK_BOUNDS = {"forward": (0.02, 0.04, 1.0), "backward": (2e-3, 4e-3, 1e-2),
+               "forward_wide": (0.02, 0.03, 1.0), "backward_wide": (0.025, 0.05, 0.1)}
+
+
+def test_warp_inverts_and_matches_its_lookup():
+    for warp in (Warp(0.0, 1.0, 8e-4, False), Warp(0.3, 2.9, 0.01, True)):
+        x = np.linspace(0, 1, 257)
+        v = warp.values(x)
+        np.testing.assert_allclose(warp.coordinate(v), x, atol=1e-12)
+        assert np.all(np.diff(v) > 0) and v[0] == pytest.approx(warp.lo) and v[-1] == pytest.approx(warp.hi)
+        near = np.diff(v)[-1 if warp.at_hi else 0]          # dense at the peak end
+        assert near < 0.1 * (warp.hi - warp.lo) / 256
+        assert np.diff(v).max() <= 2 * (warp.hi - warp.lo) / 256 * (1 + 1e-9)
+        got = np.asarray(warp.index(mi.Float(v.astype(np.float32)), 1024))
+        np.testing.assert_allclose(got, 1023 * warp.coordinate(v.astype(np.float32)), atol=2e-3)
+
+
+def test_peak_grid_decisions():
+    """Small |g| keeps the uniform, unweighted grid (the images stay bitwise the same); a peak
+    narrower than the u cells warps u and normalises the rows; a kernel grid too small to
+    resolve the peak even warped says so."""
+    for g in (0.0, 0.6, -0.4):
+        plain = peak_grid(g, (0.0, 0.7), (0.0, 1.0), (64, 64))
+        assert (plain.beta, plain.u, plain.normalise, plain.resolved) == (None, None, False, True)
+    fwd = peak_grid(0.99, (0.0, 0.6), (0.0, 1.0), (64, 64))
+    assert fwd.u is not None and not fwd.u.at_hi and fwd.beta is None and fwd.normalise
+    assert fwd.resolved and fwd.width == pytest.approx(0.01)
+    back = peak_grid(-0.95, (math.pi - 0.7, math.pi), (0.0, 1.0), (64, 64))
+    assert back.normalise and back.resolved
+    wide = peak_grid(-0.95, (0.5, math.pi), (0.0, 1.0), (32, 64))    # beta cell 0.085 > 0.05
+    assert wide.u is not None and wide.u.at_hi and wide.beta is not None and wide.beta.at_hi
+    assert not peak_grid(0.99, (0.0, 0.6), (0.0, 1.0), (8, 8)).resolved
+
+
+@pytest.mark.parametrize("case", sorted(PEAKS))
+def test_peaked_tables_vs_dense_quadrature(rng, case, monkeypatch):
+    sigma_t, D, g, br = PEAKS[case]
+    n = 3000
+    beta = np.minimum(rng.uniform(*br, n), math.pi - 1e-6)
+    ua, ub = np.sort(rng.uniform(0, 1, (2, n)), axis=0)
+    ua[:n // 3] = 0.0                                       # from the camera: the peak
+    ref = dense_u(beta, ua, ub, sigma_t * D, g)
+    whole = dense_u(beta, np.zeros(n), np.ones(n), sigma_t * D, g)
+    p99, worst, plain_p99 = PEAK_BOUNDS[case]
+    err = np.abs(lookup_integral(build_tables([sigma_t] * 3, D, g, br), beta, ua, ub) - ref) / whole
+    assert np.percentile(err, 99) <= p99 and err.max() <= worst, (np.percentile(err, 99), err.max())
+    monkeypatch.setattr(lowrank, "peak_grid", lambda *a: PeakGrid())       # the plain grid
+    plain = np.abs(lookup_integral(build_tables([sigma_t] * 3, D, g, br), beta, ua, ub) - ref) / whole
+    assert np.percentile(plain, 99) >= plain_p99, np.percentile(plain, 99)
+
+
+def test_unresolved_peak_warns():
+    """forward_fog (g = 0.99) at 32^2: no warning at the default grid; an 8 x 8 grid cannot
+    resolve the 0.01 rad peak and the render says so, with the figures."""
+    setup = load_scene(str(Path(__file__).parents[1] / "mitsuba_scenes" / "forward_fog.xml"), res=32)
+    assert "phase peak" not in render(setup).warnings
+    text = render(setup, Settings(kernel_grid=(8, 8))).warnings["phase peak"]
+    assert "1 - |g| = 0.01" in text and "kernel_grid 8x8" in text
