@@ -25,7 +25,7 @@ import random
 import struct
 import sys
 import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -752,10 +752,49 @@ def fog_box_window() -> Scene:
         shapes=shapes, fog_box=(lo, hi))
 
 
+def forward_fog() -> Scene:
+    shapes = [floor(12.0, rgb=grey(0.5))]
+    # Blinds 1.2 in front of the light: horizontal slats along x, pitch 0.3. The camera-light
+    # axis crosses z = -3.8 at y = 2.404, 0.012 above a slat's top edge: that slat's shadow
+    # passes 0.1 below the camera (0.01 rad from the light, the width 1 - g of the forward
+    # peak), so the halo around the light's image is lit above and cut off below.
+    for k in range(-3, 4):
+        y = 2.352 + 0.3 * k
+        shapes.append(box((-1.6, y - 0.04, -3.825), (1.6, y + 0.04, -3.775), grey(0.6)))
+    shapes.append(sphere((-1.0, 1.4, -2.6), 0.3, grey(0.7)))        # a cone of shadow
+    return Scene(
+        name="forward_fog",
+        description="Strongly forward-scattering fog (HG g = 0.99, fog droplets): the camera "
+                    "looks toward a point light seen through blinds of horizontal slats 1.2 in "
+                    "front of it; the phase peak lights the view rays near the light's image, "
+                    "cut by the dark sheets of the slats' shadows; a sphere casts a shadow cone.",
+        stresses=["forward HG g = 0.99 (phase peak 0.01 rad wide)", "epipole on screen",
+                  "beta -> 0 halo", "shadow sheets through the light's image"],
+        cam_origin=(0.3, 1.7, 5.0), cam_target=(0.0, 2.3, -5.0), fov=50.0,
+        light={"type": "point", "position": (0.0, 2.5, -5.0), "intensity": grey(25.0)},
+        sigma_t=grey(1.0), scale=0.1, albedo=grey(0.9), phase={"type": "hg", "g": 0.99},
+        shapes=shapes)
+
+
+def backward_fog() -> Scene:
+    """``light_behind``'s geometry in strongly back-scattering fog: the phase peak (within
+    1 - |g| = 0.05 rad of theta = pi) is around the anti-epipole, where the fence's sheets of
+    light converge."""
+    return replace(
+        light_behind(), name="backward_fog",
+        description="Strongly back-scattering fog (HG g = -0.95) with the point light behind "
+                    "the camera (light_behind's geometry: a slatted fence behind the camera, "
+                    "pillars in front): the phase peak glows around the anti-epipole, where "
+                    "the sheets of light and the pillars' shadows converge.",
+        stresses=["back-scattering HG g = -0.95 (phase peak 0.05 rad wide)",
+                  "light behind the camera", "beta -> pi", "shadows pointing away"],
+        phase={"type": "hg", "g": -0.95})
+
+
 SCENES = {f.__name__: f for f in [shafts_point, spot_window, facing_light, light_behind, dense,
                                   thin_haze, chromatic_back, colonnade, open_fog, two_lights,
                                   gobo_spot, projector_slide, fog_box_inside,
-                                  fog_box_window]}
+                                  fog_box_window, forward_fog, backward_fog]}
 
 
 def main(argv: list[str]) -> None:
