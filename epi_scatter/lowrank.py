@@ -40,6 +40,7 @@ from .scene import opaque
 BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
 PEAK_CONTRAST = 1e3   # rho's max / min over the domain above which grid rows are normalised
 PEAK_CELL = 0.5   # the u grid resolves the peak when its cell there is <= this x its scale
+NEWTON_STEPS = 8   # Warp.values: Newton steps of the inverse (measured: to 2e-15 in x within 6)
 PEAK_EPS = 0.25   # a warped axis is dense within this x s of the peak (theta)
 BLAS = ThreadpoolController()   # found once (``threadpool_limits`` searches per call: 0.6 ms)
 
@@ -97,16 +98,17 @@ class Warp:
         return 1.0 - x if self.at_hi else x
 
     def values(self, x) -> np.ndarray:
-        """``v(x)`` (numpy float64): the inverse, by bisection (x is increasing in d)."""
+        """``v(x)`` (numpy float64): the inverse by Newton's method from ``d_0 = min(2 x span,
+        eps (exp(2 x L) - 1))``, above the root (each half of x alone reaches x there); x is
+        concave in d, so after the first step the iterates rise to the root."""
         x = np.asarray(x, np.float64)
         want = 1.0 - x if self.at_hi else x
-        a, b = np.zeros_like(want), np.full_like(want, self.hi - self.lo)
-        inner = Warp(0.0, self.hi - self.lo, self.eps, False)
-        for _ in range(64):            # to 2^-64 of the span: below float64
-            m = 0.5 * (a + b)
-            low = inner.coordinate(m) < want
-            a, b = np.where(low, m, a), np.where(low, b, m)
-        d = 0.5 * (a + b)
+        span, eps = self.hi - self.lo, self.eps
+        L = math.log1p(span / eps)
+        d = np.minimum(2 * want * span, eps * np.expm1(np.minimum(2 * want * L, 700.0)))
+        for _ in range(NEWTON_STEPS):
+            f = 0.5 * (d / span + np.log1p(d / eps) / L) - want
+            d = np.clip(d - f / (0.5 * (1.0 / span + 1.0 / ((eps + d) * L))), 0.0, span)
         return self.hi - d if self.at_hi else self.lo + d
 
     def index(self, v, n: int):

@@ -149,3 +149,15 @@ def test_floor_is_a_lower_bound_of_the_frame(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["resolution"] == 64 and doc["ms"]["floor"] > 0
     assert doc["frame_over_floor"] >= 1.0, doc
+
+
+def test_phase_times_the_scene_and_its_isotropic_twin(tmp_path):
+    """``bench phase``: forward_fog's HG frame and the same scene with g = 0, both timed in
+    the same run; the ratio is theirs."""
+    out = tmp_path / "phase.json"
+    assert bench.main(["phase", "--scenes", "forward_fog", "--res", "32", "--repeats", "1",
+                       "-o", str(out)]) == 0
+    (doc,) = json.loads(out.read_text())
+    assert doc["g"] == pytest.approx(0.99) and set(doc["total_ms"]) == {"g = 0.99", "g = 0"}
+    assert min(doc["total_ms"].values()) > 0
+    assert doc["ratio"] == pytest.approx(doc["total_ms"]["g = 0.99"] / doc["total_ms"]["g = 0"])

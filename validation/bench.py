@@ -8,6 +8,8 @@ output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a 
 ``python -m validation.bench floor`` a one-light frame against its floor (``floor_cost``);
 ``python -m validation.bench lights`` the cost of a scene's several lights against each alone,
 and of a textured spot against its untextured twin (``lights_cost``);
+``python -m validation.bench phase`` a strongly peaked HG scene against the same scene
+isotropic (``phase_cost``);
 ``python -m validation.bench plugin`` the cost of ``mi.render`` with the ``epipolar``
 integrator over ``render`` (``plugin_overhead``).
 
@@ -716,6 +718,36 @@ def untextured_twin(light):
                      cutoff, beam)
 
 
+def in_turns(variants: dict, settings, repeats: int) -> dict:
+    """Median warm ``Result.timings["total"]`` (ms; each stage Dr.Jit synchronised) of each
+    ``SceneSetup`` of ``variants``, rendered once per round in turns over ``repeats`` rounds
+    after one that compiles."""
+    from epi_scatter import render
+    times = {k: [] for k in variants}
+    for _ in range(repeats + 1):               # the first round compiles
+        for k, v in variants.items():
+            times[k].append(render(v, settings).timings["total"])
+    return {k: 1e3 * float(np.median(t[1:])) for k, t in times.items()}
+
+
+def phase_cost(scene: str, res: int = 512, repeats: int = 10, settings=None) -> dict:
+    """Warm total ms (``in_turns``) of ``scene``'s frame with its HG phase and with the same
+    scene isotropic (g = 0: the uniform kernel grid); ``ratio`` = HG / isotropic (issue 20's
+    cost criterion for the phase-peak grid: at most 1.5)."""
+    from dataclasses import replace
+
+    from epi_scatter import Settings, load_scene
+    settings = settings or Settings()
+    setup = load_scene(scene_path(scene), res=res)
+    g = setup.medium.g
+    ms = in_turns({f"g = {g:g}": setup, "g = 0": replace(setup, medium=replace(setup.medium, g=0.0))},
+                  settings, repeats)
+    return {"scene": scene, "resolution": res, "repeats": repeats, "g": g, "total_ms": ms,
+            "ratio": ms[f"g = {g:g}"] / ms["g = 0"],
+            "settings": {k: str(v) for k, v in vars(settings).items()},
+            "provenance": provenance()}
+
+
 def lights_cost(scene: str, res: int = 256, repeats: int = 7, settings=None) -> dict:
     """Warm total ms (median of ``repeats`` rounds, each variant once per round, in turns) of
     ``scene`` with all its lights, with each light alone (``SceneSetup.lights`` of one: its
@@ -723,7 +755,7 @@ def lights_cost(scene: str, res: int = 256, repeats: int = 7, settings=None) -> 
     ``untextured_twin``; ratios ``all / sum(alone)`` and ``textured / untextured``."""
     from dataclasses import replace
 
-    from epi_scatter import Settings, load_scene, render
+    from epi_scatter import Settings, load_scene
     settings = settings or Settings()
     setup = load_scene(scene_path(scene), res=res)
     variants = {"all": setup, **{f"alone {lt.id}": replace(setup, lights=(lt,))
@@ -731,11 +763,7 @@ def lights_cost(scene: str, res: int = 256, repeats: int = 7, settings=None) -> 
     twins = {lt.id: untextured_twin(lt) for lt in setup.lights}
     variants.update({f"untextured {k}": replace(setup, lights=(t,)) for k, t in twins.items()
                      if t is not None})
-    times = {k: [] for k in variants}
-    for _ in range(repeats + 1):               # the first round compiles
-        for k, v in variants.items():
-            times[k].append(render(v, settings).timings["total"])
-    ms = {k: 1e3 * float(np.median(t[1:])) for k, t in times.items()}
+    ms = in_turns(variants, settings, repeats)
     alone = sum(v for k, v in ms.items() if k.startswith("alone "))
     return {"scene": scene, "resolution": res, "repeats": repeats, "total_ms": ms,
             "all_over_sum_alone": ms["all"] / alone,
@@ -790,6 +818,13 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("-o", "--output", help="also write the results as JSON here")
     add_settings_arguments(p)
+    p = sub.add_parser("phase", help="a strongly peaked HG scene against the same scene "
+                                     "isotropic (the phase-peak grid's cost)")
+    p.add_argument("--scenes", nargs="+", default=["forward_fog", "backward_fog"])
+    p.add_argument("--res", type=int, default=512)
+    p.add_argument("--repeats", type=int, default=10)
+    p.add_argument("-o", "--output", help="also write the results as JSON here")
+    add_settings_arguments(p)
     p = sub.add_parser("plugin", help="mi.render with the epipolar integrator against render")
     p.add_argument("--scene", default="shafts_point")
     p.add_argument("--res", type=int, default=512)
@@ -822,6 +857,15 @@ def main(argv=None) -> int:
                       + f"; all / sum(alone) {doc['all_over_sum_alone']:.2f}" + "".join(
                           f"; {k} textured / untextured {r:.2f}"
                           for k, r in doc["textured_over_untextured"].items()))
+            if args.output:
+                _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
+        elif args.command == "phase":
+            out = [phase_cost(sc, args.res, args.repeats, settings_from_args(args))
+                   for sc in args.scenes]
+            for doc in out:
+                print(f"{doc['scene']} {doc['resolution']}^2: " + ", ".join(
+                    f"{k} {v:.1f} ms" for k, v in doc["total_ms"].items())
+                    + f"; ratio {doc['ratio']:.2f}")
             if args.output:
                 _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
         elif args.command == "plugin":
