@@ -811,20 +811,17 @@ def main(argv=None) -> int:
     p.add_argument("--res", type=int, default=512)
     p.add_argument("--repeats", type=int, default=10)
     p.add_argument("-o", "--output", help="also write the result as JSON here")
-    p = sub.add_parser("lights", help="several lights against each alone; textured spots "
-                                      "against their untextured twins")
-    p.add_argument("--scenes", nargs="+", default=["two_lights", "gobo_spot"])
-    p.add_argument("--res", type=int, default=256)
-    p.add_argument("--repeats", type=int, default=7)
-    p.add_argument("-o", "--output", help="also write the results as JSON here")
-    add_settings_arguments(p)
-    p = sub.add_parser("phase", help="a strongly peaked HG scene against the same scene "
-                                     "isotropic (the phase-peak grid's cost)")
-    p.add_argument("--scenes", nargs="+", default=["forward_fog", "backward_fog"])
-    p.add_argument("--res", type=int, default=512)
-    p.add_argument("--repeats", type=int, default=10)
-    p.add_argument("-o", "--output", help="also write the results as JSON here")
-    add_settings_arguments(p)
+    for name, what, scenes, res, repeats in (
+            ("lights", "several lights against each alone; textured spots against their "
+             "untextured twins", ["two_lights", "gobo_spot"], 256, 7),
+            ("phase", "a strongly peaked HG scene against the same scene isotropic (the "
+             "phase-peak grid's cost)", ["forward_fog", "backward_fog"], 512, 10)):
+        p = sub.add_parser(name, help=what)
+        p.add_argument("--scenes", nargs="+", default=scenes)
+        p.add_argument("--res", type=int, default=res)
+        p.add_argument("--repeats", type=int, default=repeats)
+        p.add_argument("-o", "--output", help="also write the results as JSON here")
+        add_settings_arguments(p)
     p = sub.add_parser("plugin", help="mi.render with the epipolar integrator against render")
     p.add_argument("--scene", default="shafts_point")
     p.add_argument("--res", type=int, default=512)
