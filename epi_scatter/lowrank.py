@@ -26,6 +26,7 @@ row (per pixel) instead of being spent on the bright rows alone.
 """
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -111,6 +112,14 @@ class Warp:
             d = np.clip(d - f / (0.5 * (1.0 / span + 1.0 / ((eps + d) * L))), 0.0, span)
         return self.hi - d if self.at_hi else self.lo + d
 
+    @functools.lru_cache(maxsize=32)
+    def samples(self, n: int, at: float = 0.0) -> np.ndarray:
+        """``v`` at ``x = (j + at) / (n - 1 + 2 at)``, j < n: end to end (``at = 0``) or at
+        the centres of n cells (0.5); computed once per warp (read-only)."""
+        v = self.values((np.arange(n) + at) / (n - 1 + 2 * at))
+        v.flags.writeable = False
+        return v
+
     def index(self, v, n: int):
         """``(n - 1) x(v)`` (Dr.Jit Float): the sample coordinate of ``v`` in an ``n``-sample
         table, one log per lookup; the scalars are opaque (``scene.opaque``)."""
@@ -167,7 +176,7 @@ def peak_grid(g: float, beta_range, u_range, grid) -> PeakGrid:
         warp = None
         if (hi - lo) / (n - 1 + 2 * at) > limit * scale:
             warp = Warp(lo, hi, PEAK_EPS * scale, not forward)
-        v = lo + x * (hi - lo) if warp is None else warp.values(x)
+        v = lo + x * (hi - lo) if warp is None else warp.samples(n, at)
         warps.append(warp)
         cells.append((to_theta * float(np.diff(v)[0 if forward else -1]),
                       to_theta * limit * scale))
@@ -190,7 +199,7 @@ def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
         if warps[0] is None:
             row = opaque(b_lo, T) + T(dr.arange(mi.UInt32, nb)) * opaque((b_hi - b_lo) / (nb - 1), T)
         else:
-            row = T(warps[0].values(np.arange(nb) / (nb - 1)))
+            row = T(warps[0].samples(nb))
         row = dr.minimum(row, math.pi - BETA_EPS)
         row = (row, sin_beta(row))           # per beta row, read by its nu samples
         dr.eval(row)
@@ -199,7 +208,7 @@ def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
         if warps[1] is None:
             u = opaque(u_lo, T) + (T(i % nu) + at) * opaque((u_hi - u_lo) / (nu - 1 + 2 * at), T)
         else:
-            u = dr.gather(T, T(warps[1].values((np.arange(nu) + at) / (nu - 1 + 2 * at))), i % nu)
+            u = dr.gather(T, T(warps[1].samples(nu, at)), i % nu)
         out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g, sin_b))
     dr.eval(out)
     return tuple(np.array([np.asarray(v, np.float64).reshape(nb, nu) for v in k])
@@ -225,14 +234,14 @@ class LowRankTables:
         n = self.A.shape[2]
         if self.peak.beta is None:
             return self.beta0 + np.arange(n) * self.dbeta
-        return self.peak.beta.values(np.arange(n) / (n - 1))
+        return self.peak.beta.samples(n)
 
     def u_samples(self) -> np.ndarray:
         """The u of G's samples (numpy)."""
         n = self.G.shape[2]
         if self.peak.u is None:
             return np.linspace(self.u_min, self.u_max, n)
-        return self.peak.u.values(np.arange(n) / (n - 1))
+        return self.peak.u.samples(n)
 
     def beta_index(self, beta):
         """Sample coordinate of ``beta`` in A (Dr.Jit Float, opaque scalars)."""
@@ -286,7 +295,7 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
     channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
     peak = peak_grid(g, beta_range, (u_min, u_max), grid)
     u_f = np.linspace(u_min, u_max, fine) if peak.u is None else \
-        peak.u.values(np.arange(fine) / (fine - 1))
+        peak.u.samples(fine)
     if g == 0 and np.all(channels * D == 0):
         A = np.full((1, 1, fine), 1.0 / (4.0 * math.pi))
         s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
@@ -297,7 +306,7 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
     du = None
     if peak.normalise:      # column weights: the grid's u cells (M_ij ~ Int_cell_j k du)
         edges = np.linspace(u_min, u_max, ku + 1) if peak.u is None else \
-            peak.u.values(np.arange(ku + 1) / ku)
+            peak.u.samples(ku + 1)
         du = np.diff(edges)
     A, G, S, ranks = [], [], [], []
     for c in range(len(channels)):
