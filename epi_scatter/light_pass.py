@@ -14,7 +14,7 @@ import numpy as np
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
-from .lowrank import build_tables
+from .lowrank import PEAK_ROW_ERROR, build_tables
 from .minmax import build_tree, corrupt_slices
 from .radiance import inscatter_at_light, integrate
 from .rectify import COARSE, rectify
@@ -201,13 +201,18 @@ def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skip
         skipped["lowrank"] = tables.exact
     elif tables.ranks != (settings.rank,) * tables.channels:
         skipped["rank"] = f"ranks {tables.ranks} of {settings.rank} (table_tolerance {tol:g})"
-    peak = tables.peak
+    peak, error = tables.peak, max(tables.row_error, default=0.0)
     if not peak.resolved:
         warnings["phase peak"] = (
             f"1 - |g| = {peak.width:.3g}: the kernel grid's cell at the peak is "
             f"{peak.cell:.3g} rad of scattering angle, above {peak.limit:.3g} (kernel_grid "
             f"{settings.kernel_grid[0]}x{settings.kernel_grid[1]}): the tables do not resolve "
             "the phase function's peak, the in-scatter near it may be wrong")
+    elif peak.normalise and error > PEAK_ROW_ERROR:
+        warnings["phase peak"] = (
+            f"1 - |g| = {peak.width:.3g}: the rank-{tables.rank} tables leave a relative error "
+            f"of {error:.2g} on a row of the kernel grid, above {PEAK_ROW_ERROR:g}: the "
+            "in-scatter may be wrong (a higher rank resolves the peak)")
     return tables, sigma_t
 
 

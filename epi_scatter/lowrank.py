@@ -41,6 +41,11 @@ from .scene import opaque
 BETA_EPS = 1e-6   # radians kept away from beta = pi, where k is the 0/0 limit
 PEAK_CONTRAST = 1e3   # rho's max / min over the domain above which grid rows are normalised
 PEAK_CELL = 0.5   # the u grid resolves the peak when its cell there is <= this x its scale
+PEAK_ROW_ERROR = 0.1   # largest row error of a normalised grid's rank-r fit taken as good;
+                       # `epi-scatter accuracy --scenes forward_fog backward_fog --rank r`:
+                       # within both thresholds forward_fog r = 4 (row error 0.065),
+                       # backward_fog r = 3, 4 (0.040, 0.0094); over FLIP 0.02 forward_fog
+                       # r = 3 (0.18, FLIP 0.029), backward_fog r = 2 (0.17, FLIP 0.035)
 NEWTON_STEPS = 8   # Warp.values: Newton steps of the inverse (measured: to 2e-15 in x within 6)
 PEAK_EPS = 0.25   # a warped axis is dense within this x s of the peak (theta)
 BLAS = ThreadpoolController()   # found once (``threadpool_limits`` searches per call: 0.6 ms)
@@ -228,6 +233,7 @@ class LowRankTables:
     u_max: float = 1.0
     exact: str | None = None   # why the tables are exact without an SVD (closed form), if so
     peak: PeakGrid = PeakGrid()   # the axes' warps (then A, G sample them evenly in x)
+    row_error: tuple = ()      # per channel: max_i |M_i - (U_r S_r V_r^T)_i| / |M_i| of the grid
 
     def beta_samples(self) -> np.ndarray:
         """The betas of A's samples (numpy)."""
@@ -308,7 +314,7 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
         edges = np.linspace(u_min, u_max, ku + 1) if peak.u is None else \
             peak.u.samples(ku + 1)
         du = np.diff(edges)
-    A, G, S, ranks = [], [], [], []
+    A, G, S, ranks, errors = [], [], [], [], []
     for c in range(len(channels)):
         M, rows, cols = (v[c] for v in samples)
         if du is not None:      # M = R K C: rows of unit norm; A from K C, G from R K
@@ -318,6 +324,9 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
             M = M * rw[:, None]
         Um, s, Vt = np.linalg.svd(M, full_matrices=False)
         r = kept_rank(M, Um, s, Vt, rank, tolerance)
+        fit = (Um[:, :r] * s[:r]) @ Vt[:r]
+        errors.append(float(np.max(np.linalg.norm(M - fit, axis=1)
+                                   / np.maximum(np.linalg.norm(M, axis=1), 1e-300))))
         s_kept = np.where(s[:r] > s[0] * 1e-12, s[:r], np.inf)   # drop null directions
         a = np.zeros((rank, fine))
         a[:r] = (rows @ Vt[:r].T).T
@@ -328,4 +337,4 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
         A.append(a), G.append(gm), S.append(s), ranks.append(r)
     top = max(ranks)
     return LowRankTables(np.array(A)[:, :top], np.array(G)[:, :top], np.array(S), tuple(ranks),
-                         b_lo, dbeta, u_min, u_max, peak=peak)
+                         b_lo, dbeta, u_min, u_max, peak=peak, row_error=tuple(errors))

@@ -356,9 +356,13 @@ def test_peaked_tables_vs_dense_quadrature(rng, case, monkeypatch):
 
 
 def test_unresolved_peak_warns():
-    """forward_fog (g = 0.99) at 32^2: no warning at the default grid; an 8 x 8 grid cannot
-    resolve the 0.01 rad peak and the render says so, with the figures."""
+    """forward_fog (g = 0.99) at 32^2: no warning at the defaults; an 8 x 8 grid cannot
+    resolve the 0.01 rad peak, and rank 3 leaves a row error of 0.18 (at 256^2 its FLIP is
+    0.029, above 0.02): the render says so, with the figures."""
     setup = load_scene(str(Path(__file__).parents[1] / "mitsuba_scenes" / "forward_fog.xml"), res=32)
-    assert "phase peak" not in render(setup).warnings
+    ok = render(setup)
+    assert "phase peak" not in ok.warnings and max(ok.parts["lowrank"].row_error) < 0.1
     text = render(setup, Settings(kernel_grid=(8, 8))).warnings["phase peak"]
     assert "1 - |g| = 0.01" in text and "kernel_grid 8x8" in text
+    text = render(setup, Settings(rank=3)).warnings["phase peak"]
+    assert "rank-3 tables leave a relative error of 0.18" in text
