@@ -223,8 +223,9 @@ def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
 @dataclass
 class LowRankTables:
     """Tables for ``C`` channels and rank ``r`` (numpy float64)."""
-    A: np.ndarray              # (C, r, n_beta): A_m(beta) on beta0 + i * dbeta
-    G: np.ndarray              # (C, r, n_u): G_m(u) on u = u_min + (u_max - u_min) j / (n_u - 1)
+    A: np.ndarray              # (C, r, n_beta): A_m(beta) on beta0 + i * dbeta (peak.beta: evenly in its x)
+    G: np.ndarray              # (C, r, n_u): G_m(u), u = u_min + (u_max - u_min) j / (n_u - 1)
+                               # (peak.u: evenly in its x)
     singular_values: np.ndarray  # (C, K) all singular values of the grid, descending
     ranks: tuple               # kept rank per channel (A, G are zero beyond it)
     beta0: float
@@ -234,20 +235,6 @@ class LowRankTables:
     exact: str | None = None   # why the tables are exact without an SVD (closed form), if so
     peak: PeakGrid = PeakGrid()   # the axes' warps (then A, G sample them evenly in x)
     row_error: tuple = ()      # per channel: max_i |M_i - (U_r S_r V_r^T)_i| / |M_i| of the grid
-
-    def beta_samples(self) -> np.ndarray:
-        """The betas of A's samples (numpy)."""
-        n = self.A.shape[2]
-        if self.peak.beta is None:
-            return self.beta0 + np.arange(n) * self.dbeta
-        return self.peak.beta.samples(n)
-
-    def u_samples(self) -> np.ndarray:
-        """The u of G's samples (numpy)."""
-        n = self.G.shape[2]
-        if self.peak.u is None:
-            return np.linspace(self.u_min, self.u_max, n)
-        return self.peak.u.samples(n)
 
     def beta_index(self, beta):
         """Sample coordinate of ``beta`` in A (Dr.Jit Float, opaque scalars)."""
@@ -300,8 +287,7 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
     sigma_t = np.asarray(sigma_t, np.float64)
     channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
     peak = peak_grid(g, beta_range, (u_min, u_max), grid)
-    u_f = np.linspace(u_min, u_max, fine) if peak.u is None else \
-        peak.u.samples(fine)
+    u_f = np.linspace(u_min, u_max, fine) if peak.u is None else peak.u.samples(fine)
     if g == 0 and np.all(channels * D == 0):
         A = np.full((1, 1, fine), 1.0 / (4.0 * math.pi))
         s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
@@ -311,9 +297,8 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
                              (peak.beta, peak.u))
     du = None
     if peak.normalise:      # column weights: the grid's u cells (M_ij ~ Int_cell_j k du)
-        edges = np.linspace(u_min, u_max, ku + 1) if peak.u is None else \
-            peak.u.samples(ku + 1)
-        du = np.diff(edges)
+        du = np.diff(np.linspace(u_min, u_max, ku + 1) if peak.u is None
+                     else peak.u.samples(ku + 1))
     A, G, S, ranks, errors = [], [], [], [], []
     for c in range(len(channels)):
         M, rows, cols = (v[c] for v in samples)
