@@ -103,21 +103,23 @@ def rectify_sun(source, frame: Frame, slices, n: int, ds: float,
     return Rectified(B, None, slices.count, n, ds, traced)
 
 
-def _e1(c, x):
-    """``Int_0^x exp(-c y) dy`` (series where ``|c x|`` is small)."""
+def _decay(c, x):
+    """(``Int_0^x exp(-c y) dy``, ``exp(-c x)``): ``(1 - exp(-c x)) / c``, its series where
+    ``|c x|`` is small."""
     cx = c * x
+    decay = dr.exp(-cx)
     series = x * (1.0 - 0.5 * cx + cx * cx * (1.0 / 6.0))
-    return dr.select(dr.abs(cx) < SERIES, series, (1.0 - dr.exp(-cx)) / dr.select(cx == 0, 1.0, c))
+    return dr.select(dr.abs(cx) < SERIES, series, (1.0 - decay) / dr.select(cx == 0, 1.0, c)), decay
 
 
 class SunPath:
     """Per view ray ``origin + t w`` over its fog segment ``[t0, t1]``: ``l`` and the
     antiderivative ``H`` (per channel, from t0) at the ``K + 1`` nodes, as packets
     ``(l, H_r, H_g, H_b)`` at ``ray (K + 1) + k``; ``at`` gives ``H(t)`` anywhere in the
-    segment (module docstring). ``error``: per ray, ``sum_parts |I(two halves) - I|`` over
-    ``H(t1)`` (the channel of the largest sigma_t), I a part's integral with l linear over
-    it, the halves' with l exact at its midpoint too: the relative error that linear l may
-    cause, as halving the parts would see it."""
+    segment (module docstring). ``error``: per ray, ``sum_pairs |I_2h - I_h| / 3`` over
+    ``H(t1)`` (the channel of the largest sigma_t), ``I_2h`` the integral over two
+    neighbouring parts with l linear across both, ``I_h`` theirs (Richardson's estimate of
+    the error of linear l at spacing h): the relative error that linear l may cause."""
 
     def __init__(self, volume, sigma_t, axis, origin, w, t0, t1, nodes: int = NODES):
         self.K = K = nodes
@@ -126,21 +128,27 @@ class SunPath:
         #: the channel whose integrals each channel reads (a grey fog: channel 0's)
         self.alike = [int(np.flatnonzero(np.asarray(sigma_t) == v)[0]) for v in sigma_t]
         c_max = self.alike[int(np.argmax(sigma_t))]
-        H = {c: dr.zeros(mi.Float, dr.width(t0)) for c in set(self.alike)}
-        nodes, l_prev, err = [], None, dr.zeros(mi.Float, dr.width(t0))
         at = lambda k: vec3(origin, mi.Point3f) + (t0 + k * self.h) * w   # noqa: E731
-        for k in range(K + 1):
-            l_k = exit_length(volume, at(k), axis)
-            if l_prev is not None:
-                h, start = self.h, (k - 1) * self.h
-                parts = {c: self._part(c, start, l_prev, l_k, h, h) for c in H}
-                H = {c: H[c] + parts[c] for c in H}
-                mid = exit_length(volume, at(k - 0.5), axis)     # the part in two halves
-                halves = (self._part(c_max, start, l_prev, mid, 0.5 * h, 0.5 * h)
-                          + self._part(c_max, start + 0.5 * h, mid, l_k, 0.5 * h, 0.5 * h))
-                err += dr.abs(halves - parts[c_max])
-            nodes += [l_k, *(H[c] for c in self.alike)]
-            l_prev = l_k
+        h = self.h
+        inv_h = dr.select(h > 0, 1.0 / dr.select(h > 0, h, 1.0), 0.0)
+        l = [exit_length(volume, at(0), axis)]
+        E = {c: dr.exp(-self.sig[c] * l[0]) for c in set(self.alike)}   # exp(-sig (t - t0 + l))
+        H = {c: dr.zeros(mi.Float, dr.width(t0)) for c in E}
+        nodes, err, E_pair, part_prev = [l[0], *(H[c] for c in self.alike)], 0.0, E[c_max], None
+        for k in range(1, K + 1):
+            l.append(exit_length(volume, at(k), axis))
+            m = (l[k] - l[k - 1]) * inv_h
+            part = {}
+            for c in E:                        # E at node k from node k-1's: one exp a part
+                e1, decay = _decay(self.sig[c] * (1.0 + m), h)
+                part[c], E[c] = E[c] * e1, E[c] * decay
+                H[c] = H[c] + part[c]
+            if k % 2 == 0:                     # Richardson on pairs: one part of 2h against two
+                e1, _ = _decay(self.sig[c_max] * (1.0 + (l[k] - l[k - 2]) * 0.5 * inv_h), 2 * h)
+                err += dr.abs(E_pair * e1 - part_prev - part[c_max]) * (1.0 / 3.0)
+                E_pair = E[c_max]
+            part_prev = part[c_max]
+            nodes += [l[k], *(H[c] for c in self.alike)]
         self.packets = dr.ravel(mi.ArrayXf(*nodes))   # one launch: every node of every ray
         self.error = err / dr.maximum(H[c_max], 1e-30)
         dr.eval(self.packets, self.error)
@@ -150,7 +158,7 @@ class SunPath:
         the part ``[t0 + start, t0 + start + h]``, l linear from ``l_a`` to ``l_b`` on it."""
         sig = self.sig[c]
         m = dr.select(h > 0, (l_b - l_a) / dr.select(h > 0, h, 1.0), 0.0)
-        return dr.exp(-sig * (start + l_a)) * _e1(sig * (1.0 + m), x)
+        return dr.exp(-sig * (start + l_a)) * _decay(sig * (1.0 + m), x)[0]
 
     def at(self, t, ray=None, active=True) -> list:
         """``[H_r, H_g, H_b](t)`` of the rays ``ray`` (default: all, in order)."""
