@@ -796,7 +796,8 @@ def sun_forest() -> Scene:
         if all(math.dist((x, z), t) > 2.0 for t in trunks) and math.dist((x, z), (0.5, 8.0)) > 5:
             trunks.append((x, z))
     for x, z in trunks:
-        shapes.append(cylinder((x, 0.0, z), (x, 4.0, z), rng.uniform(0.15, 0.28), (0.35, 0.28, 0.2)))
+        shapes.append(cylinder((x, 0.0, z), (x, 4.05, z), rng.uniform(0.15, 0.28),   # into the
+                               (0.35, 0.28, 0.2)))                     # canopy: no seam
     # the canopy, 1.0 inside the box's sides, 1.25 below its top: two crossed layers of leaf
     # slabs 3.6 wide on a 4.6 pitch; the holes are where the gaps of both layers cross
     leaf = (0.25, 0.4, 0.2)

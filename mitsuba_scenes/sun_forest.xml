@@ -62,7 +62,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="0.351743, 0, 1.29367"/>
-        <point name="p1" value="0.351743, 4, 1.29367"/>
+        <point name="p1" value="0.351743, 4.05, 1.29367"/>
         <float name="radius" value="0.185425"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -70,7 +70,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="7.36792, 0, -5.94524"/>
-        <point name="p1" value="7.36792, 4, -5.94524"/>
+        <point name="p1" value="7.36792, 4.05, -5.94524"/>
         <float name="radius" value="0.232303"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -78,7 +78,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="4.25772, 0, -0.140922"/>
-        <point name="p1" value="4.25772, 4, -0.140922"/>
+        <point name="p1" value="4.25772, 4.05, -0.140922"/>
         <float name="radius" value="0.244768"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -86,7 +86,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="2.58213, 0, -8.45773"/>
-        <point name="p1" value="2.58213, 4, -8.45773"/>
+        <point name="p1" value="2.58213, 4.05, -8.45773"/>
         <float name="radius" value="0.190272"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -94,7 +94,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="-7.56901, 0, -4.6216"/>
-        <point name="p1" value="-7.56901, 4, -4.6216"/>
+        <point name="p1" value="-7.56901, 4.05, -4.6216"/>
         <float name="radius" value="0.159754"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -102,7 +102,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="3.94232, 0, -6.46663"/>
-        <point name="p1" value="3.94232, 4, -6.46663"/>
+        <point name="p1" value="3.94232, 4.05, -6.46663"/>
         <float name="radius" value="0.278283"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -110,7 +110,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="0.0256427, 0, -5.55591"/>
-        <point name="p1" value="0.0256427, 4, -5.55591"/>
+        <point name="p1" value="0.0256427, 4.05, -5.55591"/>
         <float name="radius" value="0.268305"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -118,7 +118,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="5.54124, 0, 3.23271"/>
-        <point name="p1" value="5.54124, 4, 3.23271"/>
+        <point name="p1" value="5.54124, 4.05, 3.23271"/>
         <float name="radius" value="0.152686"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -126,7 +126,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="-7.00492, 0, 1.37653"/>
-        <point name="p1" value="-7.00492, 4, 1.37653"/>
+        <point name="p1" value="-7.00492, 4.05, 1.37653"/>
         <float name="radius" value="0.223344"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -134,7 +134,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="6.00506, 0, -7.88718"/>
-        <point name="p1" value="6.00506, 4, -7.88718"/>
+        <point name="p1" value="6.00506, 4.05, -7.88718"/>
         <float name="radius" value="0.23918"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -142,7 +142,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="3.2891, 0, -2.17551"/>
-        <point name="p1" value="3.2891, 4, -2.17551"/>
+        <point name="p1" value="3.2891, 4.05, -2.17551"/>
         <float name="radius" value="0.202392"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -150,7 +150,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="-2.32573, 0, 3.43307"/>
-        <point name="p1" value="-2.32573, 4, 3.43307"/>
+        <point name="p1" value="-2.32573, 4.05, 3.43307"/>
         <float name="radius" value="0.245113"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -158,7 +158,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="-2.00274, 0, 0.841249"/>
-        <point name="p1" value="-2.00274, 4, 0.841249"/>
+        <point name="p1" value="-2.00274, 4.05, 0.841249"/>
         <float name="radius" value="0.274776"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -166,7 +166,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="-4.91604, 0, -1.54545"/>
-        <point name="p1" value="-4.91604, 4, -1.54545"/>
+        <point name="p1" value="-4.91604, 4.05, -1.54545"/>
         <float name="radius" value="0.226719"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -174,7 +174,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="0.888743, 0, -2.25127"/>
-        <point name="p1" value="0.888743, 4, -2.25127"/>
+        <point name="p1" value="0.888743, 4.05, -2.25127"/>
         <float name="radius" value="0.200905"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>
@@ -182,7 +182,7 @@
     </shape>
     <shape type="cylinder">
         <point name="p0" value="-2.43194, 0, -3.45978"/>
-        <point name="p1" value="-2.43194, 4, -3.45978"/>
+        <point name="p1" value="-2.43194, 4.05, -3.45978"/>
         <float name="radius" value="0.175434"/>
         <bsdf type="diffuse">
             <rgb name="reflectance" value="0.35, 0.28, 0.2"/>

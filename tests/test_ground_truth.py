@@ -208,7 +208,8 @@ def test_crop_and_integrator(scene_file, tmp_path):
 
 
 @pytest.mark.parametrize("stem,min_elements", [("fog_box_inside", 2000),
-                                               ("fog_box_window", 300)])
+                                               ("fog_box_window", 300), ("sun_forest", 200),
+                                               ("sun_room", 300), ("sun_behind", 700)])
 def test_null_fog_boundary_alone_changes_nothing(stem, min_elements):
     """The bounded-fog scenes (the fog bounded by a null cube; fog_box_inside: the light
     inside it, fog_box_window: a spot outside shining in through a window) with sigma_t -> 0
@@ -217,9 +218,15 @@ def test_null_fog_boundary_alone_changes_nothing(stem, min_elements):
     the boundary shape (a boundary too close to a wall does change volpath's image:
     docs/design.md §4). fog_box_window's lit floor and window reveals are ~120 of the 1024
     pixels (the rest is black in both: zero variance, not tested), hence its smaller
-    ``min_elements``."""
+    ``min_elements``; sun_room's lit floor patches likewise. The sun scenes (a directional
+    light; sun_forest and sun_room with the camera inside the fog, whose sensor then
+    references the medium in the scene without the boundary too, at the same 1e-9). A flat
+    surface in constant sunlight gives every volpath sample of a pixel the same value but for
+    float32 rounding: a relative standard error of ~5e-9 against differences of ~2e-7 from
+    the float64 oracle (sun_room, medians), so the variances are floored at float32 rounding
+    (``agreement.rounded_variance``, which ``compare`` applies too)."""
     import xml.etree.ElementTree as ET
-    from validation.agreement import compare, light_core_mask
+    from validation.agreement import compare, light_core_mask, rounded_variance
     from validation.oracle import load_setup, render_oracle
 
     path = os.path.join(gt.SCENE_DIR, f"{stem}.xml")
@@ -231,6 +238,10 @@ def test_null_fog_boundary_alone_changes_nothing(stem, min_elements):
     root = ET.parse(path).getroot()
     root.remove(next(sh for sh in root.findall("shape") if sh.get("id") == "fog_box"))
     bare = mi.load_string(ET.tostring(root, encoding="unicode"), res=str(res), optimize=False)
+    bare_params = mi.traverse(bare)
+    if "fog.scale" in bare_params:                # the camera inside: the sensor's medium
+        bare_params["fog.scale"] = 1e-9
+        bare_params.update()
 
     def volpath(scene):
         ims = np.array([np.array(mi.render(scene, integrator=gt.volpath_integrator(),
@@ -252,7 +263,8 @@ def test_null_fog_boundary_alone_changes_nothing(stem, min_elements):
         assert r["ztest_pass_rate"] >= 0.98, r
         assert abs(r["bias_percent"]) < max(0.5, 4 * r["bias_percent_sigma"]), r
     with np.errstate(divide="ignore", invalid="ignore"):
-        z = np.where(v_box + v_bare > 0, (m_box - m_bare) / np.sqrt(v_box + v_bare), 0.0)
+        v = rounded_variance(m_box, v_box) + rounded_variance(m_bare, v_bare)
+        z = np.where(v > 0, (m_box - m_bare) / np.sqrt(v), 0.0)
     print(f"with vs without the boundary: |z| > 3 for {np.mean(np.abs(z) > 3):.4f} of the elements")
     assert np.mean(np.abs(z) > 3) < 0.02
 

@@ -54,6 +54,9 @@ BLOCK = 8
 RINGS = ((0, 4), (4, 8), (8, 16), (16, 32), (32, 64), (64, math.inf))
 #: a scene passes when every variant's Z-test pass rate reaches this
 PASS_RATE_MIN = 0.99
+#: relative precision of a single-precision render, the floor of volpath's standard error
+#: (``rounded_variance``)
+F32_REL = 1e-6
 #: explanations printed under the report (what was found while building it)
 NOTES = (
     "## Notes",
@@ -183,14 +186,25 @@ def block_means(img, b: int, reduce="mean"):
     return x.sum((1, 3)) if reduce == "sum" else x.mean((1, 3))
 
 
+def rounded_variance(mean, var):
+    """``var + (F32_REL mean)^2``: volpath's variance of the mean with the floor of float32
+    rounding. A pixel whose samples all take the same value but for rounding (a flat surface
+    in constant sunlight, camera in vacuum) has a sample variance of ~1e-16 of its value,
+    against differences of ~2e-7 from the float64 oracle (measured in sun_room and
+    sun_behind), where a Z-test would judge the rounding. Black pixels keep variance 0."""
+    mean = np.asarray(mean, np.float64)
+    return np.asarray(var, np.float64) + (F32_REL * mean) ** 2
+
+
 def compare(ref_mean, ref_var, test, core, beta_px=None, block=BLOCK) -> dict:
-    """Z-test and bias of ``test`` against a Monte Carlo reference (mean, variance of mean).
+    """Z-test and bias of ``test`` against a Monte Carlo reference (mean, variance of mean;
+    floored at float32 rounding, ``rounded_variance``).
 
     ``beta_px``: the pixels' angular distance to the light in pixel widths (for the failure
     rates by distance in ``rings``); ``block``: edge of the blocks of the block-level Z-test.
     """
     ref_mean = np.asarray(ref_mean, np.float64)
-    ref_var = np.asarray(ref_var, np.float64)
+    ref_var = rounded_variance(ref_mean, ref_var)
     test = np.asarray(test, np.float64)
     core3 = np.broadcast_to(core[..., None], ref_mean.shape)
     zero_var = (ref_var == 0) & ~core3

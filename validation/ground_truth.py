@@ -77,10 +77,13 @@ REFERENCE_CHUNKS = 32
 #:   beams and next to the light (few volpath events per pixel, skewed chunk means, mean z > 0
 #:   there): 16x the samples over the whole frame (as the crop (0, 0, 256): a render with
 #:   the same integrator and no crop would take the reference's file names).
+#: sun_room: beams from two windows in a dark room, few volpath events per pixel; its per-pixel
+#:   failures cluster left of the centre (near the windows): 32x the samples in that window.
 REFERENCE_DIAGNOSTICS = {
     "chromatic_back": {"volpathmis": ("volpathmis", 2048, None)},
     "dense": {"crop32x": ("volpath", 65536, (96, 96, 64))},
     "gobo_spot": {"frame16x": ("volpath", 32768, (0, 0, 256))},
+    "sun_room": {"crop32x": ("volpath", 65536, (0, 96, 64))},
     "thin_haze": {"crop32x": ("volpath", 65536, (96, 96, 64)),
                   "light32x": ("volpath", 65536, (95, 0, 64))},   # the window around the light
 }
