@@ -138,6 +138,24 @@ NOTES = (
     "pixel at an edge, as in gobo_spot); the bias is zero within its noise. The boundary "
     "alone, at sigma_t -> 0, changes nothing in volpath here either "
     "(`test_null_fog_boundary_alone_changes_nothing` takes both bounded-fog scenes).",
+    "- **the sun** (sun_forest, sun_room, sun_behind: a `directional` emitter in fog bounded "
+    "by a null cube; the camera inside the fog in sun_forest and sun_room, outside in "
+    "sun_behind): the oracle integrates the sun along t over the inside part of each camera "
+    "ray, takes the irradiance and the far end of the shadow rays (`2 max(R, |x - c|)`) from "
+    "the emitter's own `sample_direction` and attenuates over the sun ray's inside length. A "
+    "sunlit flat surface seen through vacuum gives every volpath sample of a pixel the same "
+    "value but for float32 rounding (relative standard error ~5e-9 against ~2e-7 differences "
+    "from the float64 oracle), so a variance above 0 is floored at `(1e-6 mean)^2` "
+    "(`rounded_variance`; no other scene's row changes). sun_behind's full image still has "
+    "a few pixels on the slats' edges with |z| in the hundreds (std z 113): none of "
+    "volpath's 2048 "
+    "samples hit a sliver of a few 0.1 % of the pixel that the oracle integrates (a 4096-spp "
+    "render of one of them lies between the two); its zero-variance elements are mostly "
+    "that sunlit floor (zero-var max 1.0: not judged). sun_room's beams in a dark room leave few "
+    "volpath events per pixel (median relative s.e. 0.13 in-scatter; failures mostly z > 0, "
+    "clustered left of the centre, near the windows): follow-up 32x the samples there. With "
+    "sigma_t -> 0 the boundary alone changes nothing in volpath in the sun scenes either "
+    "(`test_null_fog_boundary_alone_changes_nothing`).",
     "- **zero-variance elements** (spot_window, thin_haze, a few in dense) are mostly pixels "
     "outside the spot cone, black in volpath and in the oracle; the large `zero-var max` "
     "values of thin_haze are pixels next to the light with no volpath event at 2048 spp, "
@@ -187,13 +205,14 @@ def block_means(img, b: int, reduce="mean"):
 
 
 def rounded_variance(mean, var):
-    """``var + (F32_REL mean)^2``: volpath's variance of the mean with the floor of float32
-    rounding. A pixel whose samples all take the same value but for rounding (a flat surface
-    in constant sunlight, camera in vacuum) has a sample variance of ~1e-16 of its value,
-    against differences of ~2e-7 from the float64 oracle (measured in sun_room and
-    sun_behind), where a Z-test would judge the rounding. Black pixels keep variance 0."""
-    mean = np.asarray(mean, np.float64)
-    return np.asarray(var, np.float64) + (F32_REL * mean) ** 2
+    """``var + (F32_REL mean)^2`` where ``var > 0``: volpath's variance of the mean with the
+    floor of float32 rounding. A pixel whose samples all take the same value but for rounding
+    (a flat surface in constant sunlight, camera in vacuum) has a sample variance of ~1e-16 of
+    its value, against differences of ~2e-7 from the float64 oracle (measured in sun_room and
+    sun_behind), where a Z-test would judge the rounding. A variance of exactly 0 stays 0 (no
+    sample varied: not judged, see ``compare``)."""
+    mean, var = np.asarray(mean, np.float64), np.asarray(var, np.float64)
+    return np.where(var > 0, var + (F32_REL * mean) ** 2, 0.0)
 
 
 def compare(ref_mean, ref_var, test, core, beta_px=None, block=BLOCK) -> dict:
