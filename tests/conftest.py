@@ -17,28 +17,6 @@ SCENE_DIR = Path(__file__).resolve().parent.parent / "mitsuba_scenes"
 SCENE_STEMS = sorted(p.stem for p in SCENE_DIR.glob("*.xml"))
 
 
-def _renderer_refusal(stem: str) -> str | None:
-    """Why the renderer refuses a bundled scene with a ``directional`` emitter (the sun scenes
-    of issue 17, whose ground truth came before the renderer's sun mode), or None when it
-    takes the scene; any other refusal is left to the test to fail on."""
-    from epi_scatter.scene import SceneError
-    if 'type="directional"' not in (SCENE_DIR / f"{stem}.xml").read_text():
-        return None
-    try:
-        load_scene(str(SCENE_DIR / f"{stem}.xml"), res=8)
-    except SceneError as exc:
-        if "DirectionalEmitter" in str(exc):
-            return f"the renderer refuses the sun (issue 17, its renderer side): {exc}"
-        raise
-    return None
-
-
-#: SCENE_STEMS for the tests that render every bundled scene: a sun scene is skipped (with the
-#: renderer's error as the reason) while the renderer refuses directional emitters
-RENDERED_STEMS = [s if (why := _renderer_refusal(s)) is None
-                  else pytest.param(s, marks=pytest.mark.skip(reason=why)) for s in SCENE_STEMS]
-
-
 # ------------------------------------------------------------------------------------------
 # Scene dicts
 # ------------------------------------------------------------------------------------------

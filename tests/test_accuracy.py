@@ -4,7 +4,7 @@ its thresholds, and within ``DRIFT`` of the committed record ``reports/accuracy.
 drift below the thresholds fails too); the check is shown to bite on broken settings."""
 import pytest
 
-from conftest import RENDERED_STEMS
+from conftest import SCENE_STEMS
 from epi_scatter import Settings
 from validation import accuracy
 from validation.accuracy import DRIFT, recorded, regressions
@@ -15,7 +15,7 @@ def compare_scene(stem, settings=None):
     return accuracy.compare_scene(stem, settings, repeats=0, measures=("relmse", "flip"))
 
 
-@pytest.mark.parametrize("stem", RENDERED_STEMS)
+@pytest.mark.parametrize("stem", SCENE_STEMS)
 def test_bundled_scene_within_thresholds_and_its_record(stem):
     record = recorded(stem)
     assert record is not None, f"{stem}: no row in reports/accuracy.json (epi-scatter accuracy)"

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import epi_scatter
-from conftest import SCENE_DIR, RENDERED_STEMS, camera_dict, floor_dict, point_light, sphere_dict
+from conftest import SCENE_DIR, SCENE_STEMS, camera_dict, floor_dict, point_light, sphere_dict
 from epi_scatter import SceneError, Settings
 from epi_scatter.cli import main
 from epi_scatter.exr import read_exr
@@ -45,7 +45,7 @@ def two_lamps(**integrator):
             "ball": sphere_dict((0, 0.6, 0), 0.5)}
 
 
-@pytest.mark.parametrize("stem", RENDERED_STEMS)
+@pytest.mark.parametrize("stem", SCENE_STEMS)
 def test_every_scene_renders_bitwise_through_mi_render(stem, tmp_path):
     """The XML line, Mitsuba's defaults (mesh merging on): ``render``'s image, bitwise."""
     scene = mi.load_file(str(scene_file(tmp_path, stem, '<integrator type="epipolar"/>')),

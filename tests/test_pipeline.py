@@ -9,7 +9,7 @@ import mitsuba as mi
 import numpy as np
 import pytest
 
-from conftest import (SCENE_DIR, RENDERED_STEMS, camera_dict, floor_dict, point_light, scene_dict,
+from conftest import (SCENE_DIR, SCENE_STEMS, camera_dict, floor_dict, point_light, scene_dict,
                       setup_of, sphere_dict)
 from epi_scatter import FrameCache, Settings, render
 from epi_scatter.scene import load_scene
@@ -132,7 +132,7 @@ STAGES = ("rectified", "minmax_min", "minmax_max", "alphas", "lowrank_A", "lowra
 TIMINGS = ("depth", "epipolar", "rectify", "minmax", "lowrank", "radiance", "total")
 
 
-@pytest.mark.parametrize("stem", RENDERED_STEMS)
+@pytest.mark.parametrize("stem", SCENE_STEMS)
 def test_render_every_scene(small_setup, stem):
     """Every bundled scene: finite non-negative images, image = surface + in-scatter (the sum
     of the lights' parts), and each light's stages (per colour channel for a coloured
