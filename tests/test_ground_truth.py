@@ -66,7 +66,7 @@ def test_mean_and_variance_of_the_mean(scene_file, tmp_path):
     assert read_exr_header(out / "tiny_full_mean.exr")["spp"] == "64"
     with open(out / "tiny_full.json") as f:
         assert json.load(f) == meta
-    assert not os.path.exists(out / "tiny_full.partial.npz")
+    assert not os.path.exists(out / "tiny_full.partial")
 
 
 def test_resume_gives_the_same_result(scene_file, tmp_path):
@@ -74,7 +74,7 @@ def test_resume_gives_the_same_result(scene_file, tmp_path):
     gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(a), progress=False)
     assert gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(b), progress=False,
                                   max_chunks=3) is None
-    assert os.path.exists(b / "tiny_full.partial.npz")
+    assert os.path.exists(b / "tiny_full.partial")
     assert not os.path.exists(b / "tiny_full_mean.exr")
     meta = gt.render_ground_truth(scene_file, 64, 4, "full", 8, str(b), progress=False)
     assert meta["seeds"] == [0, 1, 2, 3]

@@ -223,9 +223,11 @@ def measure(spec: dict) -> dict:
     from epi_scatter.exr import read_exr
     from validation import metrics
     method, params = spec["method"], spec["params"]
+    if spec.get("threads"):
+        dr.set_thread_count(spec["threads"])
     setup = load_scene(scene_path(spec["scene"]), res=spec["res"])
     row = {"scene": spec["scene"], "res": spec["res"], "method": method,
-           "knob": knob(method, params), "params": params}
+           "knob": knob(method, params), "params": params, "threads": dr.thread_count()}
     if method == "baseline":                   # only the scene: the process's own memory
         row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         return row
@@ -484,8 +486,15 @@ def markdown(doc) -> str:
           f"{prov['commit']}, {prov['cores']} cores; the machine was shared with other jobs, so "
           "times are medians of warm runs and ratios come from the same run). Method, timing, "
           "memory and reference: `validation/bench.py`'s docstring. Time = whole frame "
-          "(every stage the method needs, shadow maps included).", "",
-          "## Peer time / our time at equal in-scatter relMSE", "",
+          "(every stage the method needs, shadow maps included).", ""]
+    if "cluster" in doc:
+        c = doc["cluster"]
+        ls += [f"On Dask ({c['what']}): each scene's points on one worker, with that worker's "
+               "share of its cores; times are comparable within a scene, not with a run in "
+               "one process" + (f". Split over workers (a worker left; their ratios mix "
+                                f"machines): {', '.join(c['split'])}" if c["split"] else "")
+               + ".", ""]
+    ls += ["## Peer time / our time at equal in-scatter relMSE", "",
           "| scene | peer | at 1e-4 | at 1e-3 |", "|---|---|---|---|"]
     for s, terms in doc["ratios"].items():
         for m, lv in terms["inscatter"].items():
@@ -548,9 +557,25 @@ def _uncommitted() -> list[str]:
     return [ln[3:] for ln in out.splitlines()]
 
 
+def point_task(spec: dict) -> dict:
+    """``run_point(spec)`` with this process's Dr.Jit thread count (on a cluster worker: its
+    share of the cores, ``validation.cluster``) passed to the child as ``threads``."""
+    import drjit as dr
+    return run_point(dict(spec, threads=dr.thread_count()))
+
+
 def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench"),
-          config: dict | None = None, progress: bool = True) -> dict:
-    """Run the sweep of ``MODES[mode]`` (or ``config``) and write bench.json/.md and PNGs."""
+          config: dict | None = None, progress: bool = True, cluster=None) -> dict:
+    """Run the sweep of ``MODES[mode]`` (or ``config``) and write bench.json/.md and PNGs.
+
+    One task per point (``point_task``), in this process or on ``cluster`` (a
+    ``validation.cluster.Connection``). There, every point of one scene (ours and each peer,
+    and the scene's baseline) is placed on one worker, and the scaling points on one, so that
+    the times that a ratio divides come from one machine and thread count; each row names
+    its ``worker``, and ``doc["cluster"]["split"]`` lists a scene whose points ran on more
+    than one (a worker that left: its ratios mix machines). Times on a cluster are those of a
+    worker's share of its cores, not comparable with a run in this process."""
+    from validation.cluster import completed
     if config is None and mode not in MODES:
         raise ValueError(f"mode {mode!r}: supported: {', '.join(MODES)}")
     cfg = config or MODES[mode]
@@ -559,30 +584,35 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
     for m, _ in cfg["points"]:
         if m not in METHODS:
             raise ValueError(f"method {m!r}: supported: {', '.join(METHODS)}")
-    from tqdm import tqdm
     t_start = time.perf_counter()
-    rows, baselines, scaling = [], [], []
-    with tempfile.TemporaryDirectory() as cache:
+    sc = cfg["scaling"]
+    specs = [("resolution", r, {}) for r in sc["res"]]
+    specs += [("slices", sc["slice_res"], {"slice_spacing": v}) for v in sc["slice_spacing"]]
+    if cluster:      # the oracle cache must be where the workers read: in the output folder
+        os.makedirs(output, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=output if cluster else None) as cache:
         jobs = [(s, m, p) for s in cfg["scenes"] for m, p in cfg["points"]]
         # interleaved (fixed seed): a stretch of load from other jobs hits every method alike
         jobs = [jobs[i] for i in np.random.default_rng(1).permutation(len(jobs))]
         refs = {s: references(s, cfg["res"], cache) for s in cfg["scenes"]}
-        for s in cfg["scenes"]:
-            baselines.append(run_point({"scene": s, "res": cfg["res"], "method": "baseline",
-                                        "params": {}}))
-        for s, m, p in tqdm(jobs, desc="bench points", disable=not progress):
-            rows.append(run_point({"scene": s, "res": cfg["res"], "method": m, "params": p,
-                                   "repeats": cfg["repeats"], "references": refs[s]}))
+        tasks = [({"scene": s, "res": cfg["res"], "method": "baseline", "params": {}}, s)
+                 for s in cfg["scenes"]]
+        tasks += [({"scene": s, "res": cfg["res"], "method": m, "params": p,
+                    "repeats": cfg["repeats"], "references": refs[s]}, s) for s, m, p in jobs]
+        tasks += [({"scene": sc["scene"], "res": res, "method": OURS, "params": p,
+                    "repeats": sc["repeats"]}, "scaling") for _, res, p in specs]
+        done = [None] * len(tasks)
+        for i, row, worker in completed(
+                point_task, [t for t, _ in tasks], cluster, desc="bench points", unit="point",
+                labels=[f"bench point {t['scene']} {t['method']} {t['params']}" for t, _ in tasks],
+                progress=progress, groups=[g for _, g in tasks]):
+            done[i] = dict(row, worker=worker) if cluster else row
+    n = len(cfg["scenes"])
+    baselines, rows = done[:n], done[n:n + len(jobs)]
+    scaling = [dict(r, sweep=key) for r, (key, _, _) in zip(done[n + len(jobs):], specs)]
     order = {(s, m, json.dumps(p)): i for i, (s, (m, p)) in enumerate(
         (s, pt) for s in cfg["scenes"] for pt in cfg["points"])}
     rows.sort(key=lambda r: order[(r["scene"], r["method"], json.dumps(r["params"]))])
-    sc = cfg["scaling"]
-    specs = [("resolution", r, {}) for r in sc["res"]]
-    specs += [("slices", sc["slice_res"], {"slice_spacing": v}) for v in sc["slice_spacing"]]
-    for key, res, p in tqdm(specs, desc="scaling", disable=not progress):
-        r = run_point({"scene": sc["scene"], "res": res, "method": OURS, "params": p,
-                       "repeats": sc["repeats"]})
-        scaling.append(dict(r, sweep=key))
     doc = {"mode": mode if config is None else "custom",
            "command": f"python -m validation.bench sweep --mode {mode} -o "
                       f"{os.path.relpath(output, ROOT)}",
@@ -592,6 +622,14 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
            "ratios": ratios(rows, cfg["scenes"]), "scaling": scaling,
            "scaling_summary": scaling_summary(scaling),
            "seconds": round(time.perf_counter() - t_start, 1)}
+    if cluster:
+        groups = {}
+        for r, (_, g) in zip(done, tasks):
+            groups.setdefault(g, set()).add(r["worker"])
+        doc["command"] += f" --cluster {cluster.spec.text}"
+        doc["cluster"] = {"what": cluster.describe(),
+                          "workers": {g: sorted(w) for g, w in groups.items()},
+                          "split": sorted(g for g, w in groups.items() if len(w) > 1)}
     _atomic(os.path.join(output, "bench.json"), lambda p: _write(p, json.dumps(doc, indent=1)))
     write_report(doc, output)
     return doc
@@ -797,6 +835,9 @@ def main(argv=None) -> int:
     p.add_argument("--mode", default="full", choices=sorted(MODES))
     p.add_argument("-o", "--output", default=os.path.join(ROOT, "reports", "bench"),
                    help="output folder (bench.json, bench.md, <scene>.png)")
+    from validation.cluster import HELP as CLUSTER_HELP
+    p.add_argument("--cluster", help=CLUSTER_HELP + " (one task per point, a scene's points "
+                   "on one worker)")
     p = sub.add_parser("report", help="rewrite bench.md and the PNGs from a sweep's bench.json")
     p.add_argument("json", help="bench.json of a sweep (outputs go next to it)")
     p = sub.add_parser("frame", help="warm stage times of one frame")
@@ -875,7 +916,9 @@ def main(argv=None) -> int:
             if args.output:
                 _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
         elif args.command == "sweep":
-            doc = sweep(args.mode, os.path.abspath(args.output))
+            from validation.cluster import connect
+            with connect(args.cluster) as cluster:
+                doc = sweep(args.mode, os.path.abspath(args.output), cluster=cluster)
             _print_ratios(doc)
             print(f"wrote {args.output}/bench.json, bench.md, *.png ({doc['seconds']:.0f} s)")
         else:

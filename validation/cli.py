@@ -49,8 +49,10 @@ def cmd_stress(args) -> int:
         raise ValueError(f"--cases {args.cases}: must be >= 1")
     args.output = args.output or ("reports/stress_summary" if args.family == "point"
                                   else f"reports/stress_{args.family}")
-    summary = stress.run(args.cases, args.seed, progress=True, steps=args.steps,
-                         family=args.family)
+    from validation.cluster import connect
+    with connect(args.cluster) as cluster:
+        summary = stress.run(args.cases, args.seed, progress=True, steps=args.steps,
+                             family=args.family, cluster=cluster)
     cmd = (f"epi-scatter stress --family {args.family} --cases {args.cases} --seed {args.seed} "
            f"--steps {args.steps} -o {args.output}")
     files = stress.write_summary(summary, args.output, cmd)
@@ -104,6 +106,8 @@ def main(argv=None) -> int:
                         "(lamp_case_from_unit)")
     p.add_argument("-o", "--output", help="path without extension (default "
                    "reports/stress_summary; lamps: reports/stress_lamps)")
+    from validation.cluster import HELP as CLUSTER_HELP
+    p.add_argument("--cluster", help=CLUSTER_HELP + " (one task per case)")
     p.set_defaults(func=cmd_stress)
     for name, (module, what) in FORWARD.items():       # listed here, run by main directly
         sub.add_parser(name, help=f"{what} (python -m {module})", add_help=False)

@@ -20,16 +20,19 @@ error).
 
 Outputs in ``--out DIR``: ``<stem>_<variant>_mean.exr``, ``<stem>_<variant>_variance.exr``
 (float32 RGB, ZIP) and ``<stem>_<variant>.json`` (settings, seeds, seconds, versions, scene
-file hash, noise summary). While rendering, the accumulated state is kept in
-``<stem>_<variant>.partial.npz`` (rewritten atomically after every chunk); rerunning with the
-same settings continues from it, with different settings it stops with an error. A finished
-render with the same settings is not redone.
+file hash, noise summary). While rendering, each finished chunk is written (atomically, by
+the process that gathers it) to ``<stem>_<variant>.partial/chunk_<k>.npz`` next to the
+settings (``settings.json``); rerunning with the same settings renders only the missing
+chunks, with different settings it stops with an error. The chunks are summed in seed order
+when all are there, so a render split over runs, or over the workers of ``--cluster``
+(``validation.cluster``), is the same bit for bit. A finished render with the same settings
+is not redone.
 
 Command line::
 
     python -m validation.ground_truth SCENE.xml --spp 2048 --chunks 32 --variant full \\
         --res 256 --out out/gt
-    python -m validation.ground_truth --all [--scenes STEM ...]
+    python -m validation.ground_truth --all [--scenes STEM ...] [--cluster local:2]
 
 ``--all`` (re)builds the committed references of every scene of ``mitsuba_scenes/`` into
 ``validation/references/<stem>/``: volpath ``full`` and ``inscatter`` (``REFERENCE_SPP`` spp in
@@ -45,6 +48,7 @@ import argparse
 import hashlib
 import json
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -55,6 +59,7 @@ import mitsuba as mi
 import numpy as np
 
 from epi_scatter.exr import read_exr, write_exr
+from validation.cluster import HELP as CLUSTER_HELP, ClusterError, completed, connect
 from validation.oracle import OracleSceneError, load_setup
 
 VARIANTS = ("full", "inscatter")
@@ -171,7 +176,7 @@ def render_tag(stem, variant, integrator="volpath", crop=None) -> str:
 def output_paths(out_dir, stem, variant, integrator="volpath", crop=None) -> dict:
     base = os.path.join(out_dir, render_tag(stem, variant, integrator, crop))
     return {"mean": base + "_mean.exr", "variance": base + "_variance.exr",
-            "json": base + ".json", "partial": base + ".partial.npz"}
+            "json": base + ".json", "partial": base + ".partial"}
 
 
 # ------------------------------------------------------------------------------------------------
@@ -256,74 +261,111 @@ def _atomic_json(path, obj):
             os.remove(tmp)
 
 
-def _load_partial(path, settings):
-    with np.load(path, allow_pickle=False) as z:
-        saved = json.loads(str(z["settings"]))
-        if saved != settings:
-            diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
-                    if saved.get(k) != settings.get(k)}
-            raise GroundTruthError(
-                f"{path} holds a render with other settings ({'; '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in sorted(diff.items()))}); "
-                "rerun with the saved settings to continue it, or delete the file to start over")
-        return {k: z[k] for k in ("sum", "sumsq", "chunk_mean_rgb", "seconds", "done")}
+def chunk_path(partial_dir, k) -> str:
+    return os.path.join(partial_dir, f"chunk_{k:05d}.npz")
+
+
+def _open_partial(folder, settings) -> list[int]:
+    """The chunk indices already in ``folder`` (created with ``settings.json`` if absent);
+    ``GroundTruthError`` if it holds a render with other settings."""
+    path = os.path.join(folder, "settings.json")
+    if not os.path.isfile(path):
+        os.makedirs(folder, exist_ok=True)
+        _atomic_json(path, settings)
+        return []
+    with open(path) as f:
+        saved = json.load(f)
+    if saved != settings:
+        diff = {k: (saved.get(k), settings.get(k)) for k in set(saved) | set(settings)
+                if saved.get(k) != settings.get(k)}
+        raise GroundTruthError(
+            f"{folder} holds a render with other settings ({'; '.join(f'{k}: saved {a!r}, now {b!r}' for k, (a, b) in sorted(diff.items()))}); "
+            "rerun with the saved settings to continue it, or delete the folder to start over")
+    return [k for k in range(settings["chunks"]) if os.path.isfile(chunk_path(folder, k))]
+
+
+_SETUP: dict = {}     # this process's last prepared scene: {"key": ..., "setup", "integrator"}
+
+
+def _prepared(task: dict):
+    """``(setup, integrator)`` of ``task`` (``validate_request``), kept for the next chunk of
+    the same render; the scene file must hash to ``task["scene_sha256"]``."""
+    key = tuple((k, str(task[k])) for k in ("scene", "scene_sha256", "spp", "chunks",
+                                             "variant", "res", "integrator", "crop"))
+    if _SETUP.get("key") != key:
+        _SETUP.clear()
+        setup = validate_request(task["scene"], task["spp"], task["chunks"], task["variant"],
+                                 task["res"], task["integrator"], task["crop"])
+        if file_sha256(task["scene"]) != task["scene_sha256"]:
+            raise GroundTruthError(f"{task['scene']}: the file here differs from the one the "
+                                   "run was planned with (sha256); every worker must see the "
+                                   "same scene files")
+        _SETUP.update(key=key, setup=setup, integrator=volpath_integrator(task["integrator"]))
+    return _SETUP["setup"], _SETUP["integrator"]
+
+
+def render_chunk(task: dict) -> dict:
+    """One chunk: ``mi.render`` of ``task`` (scene path and hash, spp, chunks, variant, res,
+    integrator, crop) at ``spp / chunks`` samples with ``seed``; {"image": float32 HxWx3,
+    "seconds": its render time}."""
+    setup, integ = _prepared(task)
+    t0 = time.perf_counter()
+    img = mi.render(setup.scene, integrator=integ, spp=task["spp"] // task["chunks"],
+                    seed=task["seed"])
+    image = np.array(img, dtype=np.float32)[..., :3]
+    return {"image": image, "seconds": time.perf_counter() - t0}
 
 
 def render_ground_truth(scene_path, spp: int, chunks: int, variant: str = "full",
                         res: int = 256, out_dir: str = ".", progress: bool = True,
                         force: bool = False, max_chunks: int | None = None,
-                        integrator: str = "volpath", crop=None) -> dict | None:
+                        integrator: str = "volpath", crop=None, cluster=None) -> dict | None:
     """Render (or continue, or reuse) one volpath ground truth; return its metadata dict.
 
-    ``max_chunks``: render at most that many chunks in this call; if the render is then not
-    finished, return ``None`` (the state stays in the ``.partial.npz``, a later call continues).
+    One task per missing chunk (``render_chunk``), in this process or on ``cluster`` (a
+    ``validation.cluster.Connection``); each chunk is written to ``<tag>.partial/`` as soon
+    as it is back, and the chunks are summed in seed order at the end, so the result is the
+    same bit for bit however and wherever they were rendered. ``max_chunks``: render at most
+    that many chunks in this call; if the render is then not finished, return ``None`` (a
+    later call continues).
     """
     scene_path = os.fspath(scene_path)
-    setup = validate_request(scene_path, spp, chunks, variant, res, integrator, crop)
+    task = {"scene": scene_path, "spp": spp, "chunks": chunks, "variant": variant, "res": res,
+            "integrator": integrator, "crop": None if crop is None else [int(v) for v in crop],
+            "scene_sha256": file_sha256(scene_path) if os.path.isfile(scene_path) else None}
+    _prepared(task)                      # the request is checked here, before any task runs
     settings = _settings(scene_path, spp, chunks, variant, res, integrator, crop)
     os.makedirs(out_dir, exist_ok=True)
     paths = output_paths(out_dir, stem_of(scene_path), variant, integrator, crop)
-    h = w = res if crop is None else int(crop[2])
     if not force and all(os.path.isfile(paths[k]) for k in ("mean", "variance", "json")):
         with open(paths["json"]) as f:
             meta = json.load(f)
         if meta.get("settings") == settings:
             return meta
-    if os.path.isfile(paths["partial"]):
-        state = _load_partial(paths["partial"], settings)
-    else:
-        state = {"sum": np.zeros((h, w, 3)), "sumsq": np.zeros((h, w, 3)),
-                 "chunk_mean_rgb": np.zeros((chunks, 3)), "seconds": np.float64(0.0),
-                 "done": np.int64(0)}
-    integ = volpath_integrator(integrator)
-    spc = spp // chunks
-    done = int(state["done"])
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=chunks, initial=done, unit="chunk",
-                   desc=f"{integrator} {stem_of(scene_path)} {variant}")
-    stop = chunks if max_chunks is None else min(chunks, done + max_chunks)
-    for k in range(done, stop):
-        t0 = time.perf_counter()
-        img = mi.render(setup.scene, integrator=integ, spp=spc, seed=k)
-        arr = np.array(img, dtype=np.float64)[..., :3]
-        dt = time.perf_counter() - t0
-        state["sum"] += arr
-        state["sumsq"] += arr * arr
-        state["chunk_mean_rgb"][k] = arr.reshape(-1, 3).mean(0)
-        state["seconds"] = np.float64(state["seconds"] + dt)
-        state["done"] = np.int64(k + 1)
-        _atomic_savez(paths["partial"], settings=np.array(json.dumps(settings)), **state)
-        if bar is not None:
-            bar.update()
-    if bar is not None:
-        bar.close()
-    if int(state["done"]) < chunks:
+    done = _open_partial(paths["partial"], settings)
+    todo = [k for k in range(chunks) if k not in done][:max_chunks]
+    tasks = [dict(task, seed=k) for k in todo]
+    for i, out, _ in completed(render_chunk, tasks, cluster,
+                               labels=[f"{scene_path} {variant} chunk {k}" for k in todo],
+                               desc=f"{integrator} {stem_of(scene_path)} {variant}",
+                               unit="chunk", progress=progress):
+        _atomic_savez(chunk_path(paths["partial"], todo[i]), **out)
+    if len(done) + len(todo) < chunks:
         return None
-    mean, var = finish(state["sum"], state["sumsq"], chunks)
+    h = w = res if crop is None else int(crop[2])
+    s, sq = np.zeros((h, w, 3)), np.zeros((h, w, 3))
+    chunk_mean_rgb, seconds = np.zeros((chunks, 3)), 0.0
+    for k in range(chunks):                          # in seed order: the same sums every time
+        with np.load(chunk_path(paths["partial"], k)) as z:
+            arr = z["image"].astype(np.float64)
+            seconds += float(z["seconds"])
+        s += arr
+        sq += arr * arr
+        chunk_mean_rgb[k] = arr.reshape(-1, 3).mean(0)
+    mean, var = finish(s, sq, chunks)
     meta = {"settings": settings, "seeds": list(range(chunks)),
-            "seconds": round(float(state["seconds"]), 3),
-            "chunk_mean_rgb": np.round(state["chunk_mean_rgb"], 9).tolist(),
+            "seconds": round(seconds, 3),
+            "chunk_mean_rgb": np.round(chunk_mean_rgb, 9).tolist(),
             "noise": noise_summary(mean, var),
             "files": {k: os.path.basename(paths[k]) for k in ("mean", "variance")}}
     header = {"stem": stem_of(scene_path), "variant": variant, "spp": spp, "chunks": chunks,
@@ -331,7 +373,7 @@ def render_ground_truth(scene_path, spp: int, chunks: int, variant: str = "full"
     write_exr(paths["mean"], mean, quantity="mean", **header)
     write_exr(paths["variance"], var, quantity="variance of the mean", **header)
     _atomic_json(paths["json"], meta)
-    os.remove(paths["partial"])
+    shutil.rmtree(paths["partial"])
     return meta
 
 
@@ -377,7 +419,7 @@ def oracle_path(out_dir, stem, kind, term) -> str:
 
 def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res=REFERENCE_RES,
                      progress=True, force=False, out_root=REFERENCE_ROOT,
-                     scene_dir=SCENE_DIR) -> None:
+                     scene_dir=SCENE_DIR, cluster=None) -> None:
     """Render volpath (full, inscatter) and the oracles of ``stems`` (default: all scenes).
 
     Layout of ``out_root/<stem>/``: ``<stem>_{full,inscatter}_{mean,variance}.exr`` and
@@ -385,6 +427,7 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
     (oracle, ``REFERENCE_ORACLES``), the follow-up renders of ``REFERENCE_DIAGNOSTICS``
     (``render_tag`` names, e.g. ``dense_full_crop96_96_64_mean.exr``) and ``<stem>.json``
     (everything: scene hash, volpath metadata, diagnostics, oracle settings and timings).
+    ``cluster``: the volpath chunks on it (``render_ground_truth``); the oracles here.
     """
     from validation.oracle import mitsuba_shadow_epsilon, render_oracle
 
@@ -402,13 +445,14 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
         if os.path.isfile(index_path):
             with open(index_path) as f:
                 index = json.load(f)
-        volpath = {v: render_ground_truth(path, spp, chunks, v, res, out, progress, force)
-                   for v in VARIANTS}
+        volpath = {v: render_ground_truth(path, spp, chunks, v, res, out, progress, force,
+                                          cluster=cluster) for v in VARIANTS}
         diagnostics = {}
         for name, (integ, d_spp, crop) in REFERENCE_DIAGNOSTICS.get(stem, {}).items():
             diagnostics[name] = {v: render_ground_truth(path, d_spp, chunks, v, res, out,
                                                         progress, force, integrator=integ,
-                                                        crop=crop) for v in VARIANTS}
+                                                        crop=crop, cluster=cluster)
+                                    for v in VARIANTS}
         sha = file_sha256(path)
         oracles = {}
         for kind, kw in REFERENCE_ORACLES:
@@ -459,25 +503,31 @@ def main(argv=None) -> int:
     ap.add_argument("--max-chunks", type=int, help="render at most this many chunks now "
                     "(the rest later: the state is kept in the .partial.npz)")
     ap.add_argument("--scenes", nargs="*", help="with --all: only these stems")
+    ap.add_argument("--cluster", help=CLUSTER_HELP + " (one task per chunk)")
     args = ap.parse_args(argv)
-    try:
-        if args.all:
-            if args.scene:
-                ap.error("give either SCENE or --all, not both")
-            kw = {k: getattr(args, k) for k in ("spp", "chunks") if getattr(args, k) is not None}
-            build_references(stems=args.scenes, res=args.res, progress=not args.quiet,
-                             force=args.force, out_root=args.out or REFERENCE_ROOT, **kw)
-            return 0
+    if args.all and args.scene:
+        ap.error("give either SCENE or --all, not both")
+    if not args.all:
         if not args.scene:
             ap.error("SCENE is required (or --all)")
         for name in ("spp", "chunks", "out"):
             if getattr(args, name) is None:
                 ap.error(f"--{name} is required")
-        meta = render_ground_truth(args.scene, args.spp, args.chunks, args.variant, args.res,
-                                   args.out, progress=not args.quiet, force=args.force,
-                                   max_chunks=args.max_chunks, integrator=args.integrator,
-                                   crop=args.crop)
-    except GroundTruthError as exc:
+    try:
+        with connect(args.cluster) as cluster:
+            if args.all:
+                kw = {k: getattr(args, k) for k in ("spp", "chunks")
+                      if getattr(args, k) is not None}
+                build_references(stems=args.scenes, res=args.res, progress=not args.quiet,
+                                 force=args.force, out_root=args.out or REFERENCE_ROOT,
+                                 cluster=cluster, **kw)
+                return 0
+            meta = render_ground_truth(args.scene, args.spp, args.chunks, args.variant,
+                                       args.res, args.out, progress=not args.quiet,
+                                       force=args.force, max_chunks=args.max_chunks,
+                                       integrator=args.integrator, crop=args.crop,
+                                       cluster=cluster)
+    except (GroundTruthError, ClusterError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if meta is None:

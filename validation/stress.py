@@ -782,30 +782,31 @@ def _expected_skips(case) -> dict:
             for i, lp in enumerate(case.lamps) if lp.intensity == 0 or lp.away}
 
 
+def recorded(task: tuple) -> dict:
+    """``check_case(*task)`` (``task`` = (case, steps)); an exception is a failure of the
+    case, recorded with its error."""
+    case, steps = task
+    try:
+        return check_case(case, steps)
+    except Exception as exc:
+        return {"case": asdict(case), "ok": False, "failures": ["exception"],
+                "error": f"{type(exc).__name__}: {exc}", "relmse": math.inf}
+
+
 def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024,
-        family: str = "point") -> dict:
-    """Check ``cases`` random cases of ``family`` (FAMILIES; seed ``seed``); the summary
-    ``write_summary`` records."""
+        family: str = "point", cluster=None) -> dict:
+    """Check ``cases`` random cases of ``family`` (FAMILIES; seed ``seed``), one task each
+    (``recorded``), in this process or on ``cluster`` (a ``validation.cluster.Connection``:
+    the same records but for their ``seconds``); the summary ``write_summary`` records."""
+    from validation.cluster import completed
     draw = FAMILIES[family]
     rng = np.random.default_rng(seed)
-    records = []
-    bar = None
-    if progress:
-        from tqdm import tqdm
-        bar = tqdm(total=cases, desc="stress cases", unit="case")
-    for _ in range(cases):
-        case = draw(rng)
-        try:
-            rec = check_case(case, steps)
-        except Exception as exc:              # an error is a failure of the case, recorded
-            rec = {"case": asdict(case), "ok": False, "failures": ["exception"],
-                   "error": f"{type(exc).__name__}: {exc}", "relmse": math.inf}
-        records.append(rec)
-        if bar is not None:
-            bar.update(1)
-            bar.set_postfix(failed=sum(not r["ok"] for r in records))
-    if bar is not None:
-        bar.close()
+    drawn = [draw(rng) for _ in range(cases)]
+    records = [None] * cases
+    for i, rec, _ in completed(recorded, [(c, steps) for c in drawn], cluster,
+                               labels=[f"stress case {i}" for i in range(cases)],
+                               desc="stress cases", unit="case", progress=progress):
+        records[i] = rec
     return summarise(records, seed, family)
 
 
