@@ -206,3 +206,10 @@ def test_workers_of_another_environment_are_refused(tmp_path):
     msg = str(err.value)
     assert "other project code" in msg and "no Mitsuba on this worker" in msg and "dask worker" in msg
     assert msg.count("tcp://") == 2
+
+
+def test_bad_cluster_flag_is_a_clear_error(scene, tmp_path, capsys):
+    assert gt.main([scene, "--spp", "4", "--chunks", "2", "--res", "16", "--out",
+                    str(tmp_path), "--cluster", "local:0"]) == 2
+    assert "--cluster 'local:0'" in capsys.readouterr().err
+    assert not any(tmp_path.iterdir())

@@ -489,11 +489,9 @@ def markdown(doc) -> str:
           "(every stage the method needs, shadow maps included).", ""]
     if "cluster" in doc:
         c = doc["cluster"]
-        ls += [f"On Dask ({c['what']}): each scene's points on one worker, with that worker's "
-               "share of its cores; times are comparable within a scene, not with a run in "
-               "one process" + (f". Split over workers (a worker left; their ratios mix "
-                                f"machines): {', '.join(c['split'])}" if c["split"] else "")
-               + ".", ""]
+        ls += [f"On Dask ({c['what']}): each scene's points in one task on one worker, with "
+               "that worker's share of its cores; times are comparable within a scene, not "
+               "with a run in one process.", ""]
     ls += ["## Peer time / our time at equal in-scatter relMSE", "",
           "| scene | peer | at 1e-4 | at 1e-3 |", "|---|---|---|---|"]
     for s, terms in doc["ratios"].items():
@@ -557,24 +555,28 @@ def _uncommitted() -> list[str]:
     return [ln[3:] for ln in out.splitlines()]
 
 
-def point_task(spec: dict) -> dict:
-    """``run_point(spec)`` with this process's Dr.Jit thread count (on a cluster worker: its
-    share of the cores, ``validation.cluster``) passed to the child as ``threads``."""
+def scene_points(task: dict) -> list[dict]:
+    """The rows of ``task["specs"]`` (one scene's points, or the scaling points) in order, in
+    this process: each point in its own child (``run_point``) with this process's Dr.Jit
+    thread count as ``threads`` (on a cluster worker: its share of the cores)."""
     import drjit as dr
-    return run_point(dict(spec, threads=dr.thread_count()))
+    from tqdm import tqdm
+    return [run_point(dict(spec, threads=dr.thread_count()))
+            for spec in tqdm(task["specs"], desc=task["name"], unit="point", leave=False,
+                             disable=not task["progress"])]
 
 
 def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench"),
           config: dict | None = None, progress: bool = True, cluster=None) -> dict:
     """Run the sweep of ``MODES[mode]`` (or ``config``) and write bench.json/.md and PNGs.
 
-    One task per point (``point_task``), in this process or on ``cluster`` (a
-    ``validation.cluster.Connection``). There, every point of one scene (ours and each peer,
-    and the scene's baseline) is placed on one worker, and the scaling points on one, so that
-    the times that a ratio divides come from one machine and thread count; each row names
-    its ``worker``, and ``doc["cluster"]["split"]`` lists a scene whose points ran on more
-    than one (a worker that left: its ratios mix machines). Times on a cluster are those of a
-    worker's share of its cores, not comparable with a run in this process."""
+    One task per scene (``scene_points``: its baseline, ours and every peer, in the shuffled
+    order) and one for the scaling points, in this process or on ``cluster`` (a
+    ``validation.cluster.Connection``): the times that a ratio divides then come from one
+    worker, one machine and thread count. (A task per point cannot be kept on one worker:
+    Dask's work stealing moves tasks with loose worker restrictions, and strict ones would
+    wait forever for a worker that died.) Each row names its ``worker``; times on a cluster
+    are those of a worker's share of its cores, not comparable with a run in one process."""
     from validation.cluster import completed
     if config is None and mode not in MODES:
         raise ValueError(f"mode {mode!r}: supported: {', '.join(MODES)}")
@@ -595,21 +597,21 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
         # interleaved (fixed seed): a stretch of load from other jobs hits every method alike
         jobs = [jobs[i] for i in np.random.default_rng(1).permutation(len(jobs))]
         refs = {s: references(s, cfg["res"], cache) for s in cfg["scenes"]}
-        tasks = [({"scene": s, "res": cfg["res"], "method": "baseline", "params": {}}, s)
-                 for s in cfg["scenes"]]
-        tasks += [({"scene": s, "res": cfg["res"], "method": m, "params": p,
-                    "repeats": cfg["repeats"], "references": refs[s]}, s) for s, m, p in jobs]
-        tasks += [({"scene": sc["scene"], "res": res, "method": OURS, "params": p,
-                    "repeats": sc["repeats"]}, "scaling") for _, res, p in specs]
+        tasks = [{"name": s, "progress": progress and not cluster, "specs": [
+            {"scene": s, "res": cfg["res"], "method": "baseline", "params": {}}] + [
+            {"scene": s, "res": cfg["res"], "method": m, "params": p, "repeats": cfg["repeats"],
+             "references": refs[s]} for js, m, p in jobs if js == s]} for s in cfg["scenes"]]
+        tasks.append({"name": "scaling", "progress": progress and not cluster, "specs": [
+            {"scene": sc["scene"], "res": res, "method": OURS, "params": p,
+             "repeats": sc["repeats"]} for _, res, p in specs]})
         done = [None] * len(tasks)
-        for i, row, worker in completed(
-                point_task, [t for t, _ in tasks], cluster, desc="bench points", unit="point",
-                labels=[f"bench point {t['scene']} {t['method']} {t['params']}" for t, _ in tasks],
-                progress=progress, groups=[g for _, g in tasks]):
-            done[i] = dict(row, worker=worker) if cluster else row
-    n = len(cfg["scenes"])
-    baselines, rows = done[:n], done[n:n + len(jobs)]
-    scaling = [dict(r, sweep=key) for r, (key, _, _) in zip(done[n + len(jobs):], specs)]
+        for i, out, worker in completed(scene_points, tasks, cluster, desc="bench scenes",
+                                        unit="scene", progress=progress,
+                                        labels=[f"bench {t['name']}" for t in tasks]):
+            done[i] = [dict(r, worker=worker) for r in out] if cluster else out
+    baselines = [d[0] for d in done[:-1]]
+    rows = [r for d in done[:-1] for r in d[1:]]
+    scaling = [dict(r, sweep=key) for r, (key, _, _) in zip(done[-1], specs)]
     order = {(s, m, json.dumps(p)): i for i, (s, (m, p)) in enumerate(
         (s, pt) for s in cfg["scenes"] for pt in cfg["points"])}
     rows.sort(key=lambda r: order[(r["scene"], r["method"], json.dumps(r["params"]))])
@@ -623,13 +625,9 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
            "scaling_summary": scaling_summary(scaling),
            "seconds": round(time.perf_counter() - t_start, 1)}
     if cluster:
-        groups = {}
-        for r, (_, g) in zip(done, tasks):
-            groups.setdefault(g, set()).add(r["worker"])
         doc["command"] += f" --cluster {cluster.spec.text}"
         doc["cluster"] = {"what": cluster.describe(),
-                          "workers": {g: sorted(w) for g, w in groups.items()},
-                          "split": sorted(g for g, w in groups.items() if len(w) > 1)}
+                          "workers": {t["name"]: d[0]["worker"] for t, d in zip(tasks, done)}}
     _atomic(os.path.join(output, "bench.json"), lambda p: _write(p, json.dumps(doc, indent=1)))
     write_report(doc, output)
     return doc
@@ -836,8 +834,8 @@ def main(argv=None) -> int:
     p.add_argument("-o", "--output", default=os.path.join(ROOT, "reports", "bench"),
                    help="output folder (bench.json, bench.md, <scene>.png)")
     from validation.cluster import HELP as CLUSTER_HELP
-    p.add_argument("--cluster", help=CLUSTER_HELP + " (one task per point, a scene's points "
-                   "on one worker)")
+    p.add_argument("--cluster", help=CLUSTER_HELP + " (one task per scene: its points on one "
+                   "worker)")
     p = sub.add_parser("report", help="rewrite bench.md and the PNGs from a sweep's bench.json")
     p.add_argument("json", help="bench.json of a sweep (outputs go next to it)")
     p = sub.add_parser("frame", help="warm stage times of one frame")

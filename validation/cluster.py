@@ -231,14 +231,11 @@ def _execute(fn, task, expected: dict, counts: dict):
 
 
 def completed(fn, tasks: list, conn: Connection | None = None, labels: list | None = None,
-              desc: str = "tasks", unit: str = "task", progress: bool = True,
-              groups: list | None = None):
+              desc: str = "tasks", unit: str = "task", progress: bool = True):
     """Yield ``(index, fn(tasks[index]), worker)`` for every task as it finishes.
 
     ``conn`` None: in this process, in order (worker ``LOCAL``), exceptions as raised.
-    Otherwise one Dask task per element; ``labels[i]`` names task i in a ``TaskFailed``;
-    ``groups[i]``: tasks of one group are placed on one worker (round robin over the workers
-    at submission; another worker only if that one leaves: the caller sees it in ``worker``).
+    Otherwise one Dask task per element; ``labels[i]`` names task i in a ``TaskFailed``.
     Leaving the loop early cancels the tasks not yet finished.
     """
     from tqdm import tqdm
@@ -255,19 +252,12 @@ def completed(fn, tasks: list, conn: Connection | None = None, labels: list | No
         counts = {}
         for w in workers:
             counts[urlsplit(w).hostname] = counts.get(urlsplit(w).hostname, 0) + 1
-        place = {}
-        if groups is not None:
-            order = workers
-            for g in dict.fromkeys(groups):
-                place[g] = order[len(place) % len(order)]
         expected = environment()
         run = uuid.uuid4().hex[:8]
         futures = {}
         for i, task in enumerate(tasks):
-            where = ({"workers": [place[groups[i]]], "allow_other_workers": True}
-                     if groups is not None else {})
             f = client.submit(_execute, fn, task, expected, counts, pure=False,
-                              key=f"{desc.replace(' ', '_')}-{run}-{i}", **where)
+                              key=f"{desc.replace(' ', '_')}-{run}-{i}")
             futures[f] = i
         try:
             for f in as_completed(list(futures)):
