@@ -213,3 +213,20 @@ def test_bad_cluster_flag_is_a_clear_error(scene, tmp_path, capsys):
                     str(tmp_path), "--cluster", "local:0"]) == 2
     assert "--cluster 'local:0'" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_measure_gives_the_model(conn):
+    """``validation.cluster measure`` at toy sizes: both runs identical, every figure of the
+    model there (the committed run: reports/cluster.md)."""
+    doc = cl.measure(["open_fog"], res=8, noop=20, reference_res=8, conn=conn)
+    assert doc["identical"] and doc["serial_s"] > 0 and doc["cluster_s"] > 0
+    assert doc["model"]["tasks"] == doc["model"]["renders"] * 32 > 0
+    assert 0 < doc["overhead_per_task_s"] < 1 and doc["result_bytes"]["res"] > 8 * 8 * 12
+    md = cl.markdown(dict(doc, cluster_start_s=1.0), "cmd")
+    assert "Choosing the chunk size" in md and "identical bit for bit" in md
+
+
+def test_chunks_for():
+    assert cl.chunks_for(55.0, 2048, 100, 0.0094) == 32      # 64 chunks: 0.86 s < 0.94 s
+    assert cl.chunks_for(55.0, 2048, 100, 0.001) == 64       # the largest divisor <= 100
+    assert cl.chunks_for(55.0, 2048, 4, 0.001) == 32         # never under 32

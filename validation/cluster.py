@@ -22,6 +22,7 @@ a deterministic error would only repeat), and the tasks not yet finished are can
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import platform
@@ -271,3 +272,213 @@ def completed(fn, tasks: list, conn: Connection | None = None, labels: list | No
                 yield i, value, worker
         finally:
             client.cancel([f for f in futures if not f.done()])
+
+
+# ------------------------------------------------------------------------------------------------
+# Measurement: serial against a LocalCluster, and the scaling model (reports/cluster.md)
+# ------------------------------------------------------------------------------------------------
+
+NET_KB_PER_S = 125e3             # 1 Gbit/s, the network assumed for the chunk-size rule
+
+
+def _noop(x):
+    return x
+
+
+def _bytes(obj) -> int:
+    """Pickled size (what Dask moves for a task's arguments or its result, less framing)."""
+    import cloudpickle
+    return len(cloudpickle.dumps(obj))
+
+
+def _set_model(renders: list, oracle_s: float, workers: int, overhead_s: float) -> float:
+    """Wall seconds of ``build_references`` on ``workers``: each render's K chunks of
+    ``seconds / K`` run ``ceil(K / workers)`` rounds, renders one after another, K tasks of
+    scheduler overhead each; the oracles here, serial."""
+    return oracle_s + sum(-(-k // workers) * s / k + k * overhead_s for s, k in renders)
+
+
+def measure(stems, res: int = 64, workers: int = 2, noop: int = 500,
+            reference_res: int = 256, conn: Connection | None = None) -> dict:
+    """Volpath references of ``stems`` (variant full, committed spp and chunks) at ``res``:
+    wall seconds in this process and on ``local:workers`` (cluster start apart), results
+    compared bit for bit; per-task overhead from ``noop`` no-op tasks; bytes per task; one
+    chunk at ``REFERENCE_RES``; the model of the whole set from the committed references'
+    own render times (``validation/references/*/<stem>.json``); ``reference_res``: the size
+    of the one chunk timed (the references' 256); ``conn``: use this cluster instead of
+    starting ``local:workers`` (no start time then)."""
+    import glob
+    import json
+    import tempfile
+    import time
+    import numpy as np
+    from validation import ground_truth as gt
+    spp, chunks = gt.REFERENCE_SPP, gt.REFERENCE_CHUNKS
+    paths = [os.path.join(gt.SCENE_DIR, s + ".xml") for s in stems]
+    doc = {"scenes": list(stems), "res": res, "spp": spp, "chunks": chunks, "workers": workers,
+           "cores": cores(), "noop": noop}
+    with tempfile.TemporaryDirectory() as tmp:
+        def run(folder, conn=None):
+            t0 = time.perf_counter()
+            metas = [gt.render_ground_truth(p, spp, chunks, "full", res, folder, False,
+                                            cluster=conn) for p in paths]
+            return time.perf_counter() - t0, metas
+        serial_s, serial = run(os.path.join(tmp, "serial"))
+        own, t0 = conn is None, time.perf_counter()
+        with (connect(ClusterSpec("local", workers=workers)) if own
+              else contextlib.nullcontext(conn)) as conn:
+            start_s = round(time.perf_counter() - t0, 2) if own else None
+            spread_s, spread = run(os.path.join(tmp, "cluster"), conn)
+            t0 = time.perf_counter()
+            for _ in completed(_noop, list(range(noop)), conn, progress=False):
+                pass
+            overhead_s = (time.perf_counter() - t0) / noop
+            t0 = time.perf_counter()
+            conn.client.gather(conn.client.map(_noop, range(noop), pure=False))
+            dask_overhead_s = (time.perf_counter() - t0) / noop
+        same = all(np.array_equal(a, b) for s in stems for a, b in zip(
+            gt.load_ground_truth(os.path.join(tmp, "serial"), s, "full")[:2],
+            gt.load_ground_truth(os.path.join(tmp, "cluster"), s, "full")[:2]))
+        task = {"scene": paths[0], "scene_sha256": gt.file_sha256(paths[0]), "spp": spp,
+                "chunks": chunks, "variant": "full", "res": reference_res,
+                "integrator": "volpath", "crop": None, "seed": 0}
+        gt.render_chunk(task)                         # compiles the kernels
+        big = gt.render_chunk(dict(task, seed=1))
+    doc.update(
+        serial_s=round(serial_s, 2), cluster_s=round(spread_s, 2),
+        cluster_start_s=start_s, identical=same,
+        speedup=round(serial_s / spread_s, 3),
+        chunk_s={"serial": round(sum(m["seconds"] for m in serial) / chunks / len(stems), 4),
+                 "cluster": round(sum(m["seconds"] for m in spread) / chunks / len(stems), 4)},
+        overhead_per_task_s=round(overhead_s, 5), dask_overhead_per_task_s=round(dask_overhead_s, 5),
+        task_bytes=_bytes((_execute, task, environment(), {"127.0.0.1": workers})),
+        result_bytes={"res": _bytes({"image": np.zeros((res, res, 3), np.float32),
+                                     "seconds": 0.0}), "reference_res": _bytes(big)},
+        reference_res=reference_res,
+        reference_chunk_s=round(big["seconds"], 3))
+    renders, oracle_s = [], 0.0
+    for index in sorted(glob.glob(os.path.join(gt.REFERENCE_ROOT, "*", "*.json"))):
+        stem = os.path.basename(os.path.dirname(index))
+        if os.path.basename(index) != stem + ".json":
+            continue
+        with open(index) as f:
+            ref = json.load(f)
+        metas = list(ref["volpath"].values()) + [m for d in ref["diagnostics"].values()
+                                                 for m in d.values()]
+        renders += [(m["seconds"], m["settings"]["chunks"]) for m in metas]
+        oracle_s += sum(o["seconds"] for o in ref["oracle"].values())
+    doc["model"] = {
+        "renders": len(renders), "tasks": sum(k for _, k in renders),
+        "volpath_s": round(sum(s for s, _ in renders), 1), "oracle_s": round(oracle_s, 1),
+        "wall_s": {str(w): round(_set_model(renders, oracle_s, w, overhead_s), 1)
+                   for w in (1, 2, 10, 100)},
+        "volpath_wall_s": {str(w): round(_set_model(renders, 0.0, w, overhead_s), 1)
+                           for w in (1, 2, 10, 100)}}
+    return doc
+
+
+def markdown(doc: dict, command: str) -> str:
+    """reports/cluster.md of ``measure``'s ``doc``."""
+    m = doc["model"]
+    kb = doc["result_bytes"]["reference_res"] / 1e3
+    per = m["volpath_s"] / m["tasks"]
+    c = doc["overhead_per_task_s"] + kb / NET_KB_PER_S
+    mean_s = m["volpath_s"] / m["renders"]
+    k100 = chunks_for(mean_s, doc["spp"], 100, c)
+    return "\n".join([
+        "# References on Dask: serial against a LocalCluster, and the scaling model", "",
+        f"Command: `{command}`", "",
+        f"Measured once on this {doc['cores']}-core machine, **shared with other sessions** "
+        "(their load is in every figure). A **subset** of the reference set: "
+        f"{', '.join(doc['scenes'])}, variant full, at {doc['res']}x{doc['res']} with the "
+        f"committed {doc['spp']} spp in {doc['chunks']} chunks (the whole set at 256x256 is "
+        f"{m['volpath_s'] / 60:.0f} min of volpath and {m['oracle_s'] / 60:.0f} min of oracle "
+        "here, by the committed references' own times: too long for a shared machine).", "",
+        "| | wall s |", "|---|---|",
+        f"| serial, in one process ({doc['cores']} Dr.Jit threads) | {doc['serial_s']} |",
+        f"| `--cluster local:{doc['workers']}` (1 thread per worker), renders | "
+        f"{doc['cluster_s']} |",
+        f"| its LocalCluster start | {doc['cluster_start_s']} |", "",
+        f"Speed-up {doc['speedup']:.2f}x; the images are "
+        + ("identical bit for bit" if doc["identical"] else "**not** identical") + ". "
+        f"Time per chunk: {doc['chunk_s']['serial']} s serial, {doc['chunk_s']['cluster']} s "
+        "on a worker (each render's own clock).", "",
+        "## Scaling model", "",
+        f"- tasks: one per chunk; the whole set is {m['renders']} volpath renders (full, "
+        f"inscatter, the follow-up renders), {m['tasks']} tasks",
+        f"- task size: {doc['reference_chunk_s']} s for one chunk of {doc['spp'] // doc['chunks']} "
+        f"spp at {doc['reference_res']}x{doc['reference_res']} ({doc['scenes'][0]}, this "
+        f"process, all cores); the committed set averages {per:.1f} s per chunk",
+        f"- bytes per task: {doc['task_bytes']} B to the worker (function reference, scene path "
+        "and settings, the expected environment), "
+        f"{doc['result_bytes']['reference_res']} B back at {doc['reference_res']}^2 "
+        f"({doc['result_bytes']['res']} B at {doc['res']}^2): the float32 image, 12 B per pixel",
+        f"- scheduler overhead per task: {1e3 * doc['overhead_per_task_s']:.2f} ms ({doc['noop']} "
+        "no-op tasks through the same path as a chunk, `completed`: submitted at once, "
+        "gathered one by one); Dask alone (`client.map` + `gather` of the same no-op): "
+        f"{1e3 * doc['dask_overhead_per_task_s']:.2f} ms",
+        "- the set's wall time on W workers (each render's chunks in ceil(K/W) rounds, renders "
+        "one after another as `--all` does, the oracles in the client): "
+        + ", ".join(f"W={w}: {s / 60:.1f} min" for w, s in m["wall_s"].items())
+        + "; the volpath part alone: "
+        + ", ".join(f"W={w}: {s / 60:.1f} min" for w, s in m["volpath_wall_s"].items()), "",
+        f"With 100 workers the volpath part falls to about one chunk per render, and the "
+        f"oracles ({m['oracle_s'] / 60:.0f} min, still in one process) are nearly all that is "
+        "left: they are the next thing to distribute. With 32 chunks per render, 68 of 100 "
+        "workers idle; at this render size more chunks are not the cure (below), several "
+        "renders at once are.", "",
+        "## Choosing the chunk size", "",
+        f"A chunk costs its work t = S / K (S: the render's seconds, K: chunks) plus c = "
+        f"{1e3 * doc['overhead_per_task_s']:.1f} ms of scheduling and its {kb:.0f} kB at the "
+        f"network's rate ({1e3 * kb / NET_KB_PER_S:.1f} ms at an assumed 1 Gbit/s): c = "
+        f"{1e3 * c:.1f} ms. Rule: K is the largest divisor of spp with K <= W (one round: "
+        "wall time S / K) whose chunks stay at t >= 100 c (overhead under 1 %), and K >= 32 "
+        "(the variance of the mean is estimated from the K chunk means; the committed "
+        f"choice). For the set's mean render (S = {mean_s:.0f} s at 256^2, {doc['spp']} spp) "
+        f"on W = 100 that gives K = {k100} ({mean_s / k100:.2f} s per chunk): K = 64 would "
+        f"give {mean_s / 64:.2f} s, under 100 c = {100 * c:.2f} s. A render then occupies "
+        f"{k100} workers; filling 100 needs several renders at once, which `--all` does not "
+        "do yet (it renders one after another). Another K gives other seeds per chunk: a "
+        "different, equally valid estimate, bitwise the same only for the same spp and "
+        "chunks.", ""])
+
+
+def chunks_for(seconds: float, spp: int, workers: int, cost_s: float, least: int = 32) -> int:
+    """The largest divisor K of ``spp`` with ``least <= K <= max(least, workers)`` and
+    ``seconds / K >= 100 cost_s`` (else ``least``): see reports/cluster.md."""
+    fit = [k for k in range(least, max(least, workers) + 1)
+           if spp % k == 0 and seconds / k >= 100 * cost_s]
+    return max(fit, default=least)
+
+
+def main(argv=None) -> int:
+    import argparse
+    import json
+    ap = argparse.ArgumentParser(prog="python -m validation.cluster", description=__doc__.split(
+        "\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("measure", help="references serial against local:N; the scaling model")
+    p.add_argument("--scenes", nargs="+", default=["shafts_point", "spot_window", "two_lights"])
+    p.add_argument("--res", type=int, default=64)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--noop", type=int, default=500, help="no-op tasks for the overhead")
+    p.add_argument("--reference-res", type=int, default=256, help="size of the one chunk "
+                   "timed at the references' resolution (default 256)")
+    p.add_argument("-o", "--output", default="reports/cluster", help="path without extension")
+    args = ap.parse_args(argv)
+    command = "python -m validation.cluster " + " ".join(argv if argv is not None else
+                                                          __import__("sys").argv[1:])
+    from validation import cluster      # this file runs as __main__: tasks need the module's
+    doc = dict(cluster.measure(args.scenes, args.res, args.workers, args.noop,
+                               args.reference_res), command=command)   # own functions
+    with open(args.output + ".md", "w") as f:
+        f.write(cluster.markdown(doc, command) + "\n")
+    with open(args.output + ".json", "w") as f:
+        json.dump(doc, f, indent=1)
+    print(f"wrote {args.output}.json, .md: serial {doc['serial_s']} s, local:{args.workers} "
+          f"{doc['cluster_s']} s, identical: {doc['identical']}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
