@@ -402,7 +402,10 @@ def markdown(doc: dict, command: str) -> str:
         f"Speed-up {doc['speedup']:.2f}x; the images are "
         + ("identical bit for bit" if doc["identical"] else "**not** identical") + ". "
         f"Time per chunk: {doc['chunk_s']['serial']} s serial, {doc['chunk_s']['cluster']} s "
-        "on a worker (each render's own clock).", "",
+        "on a worker (each render's own clock). The workers share the cores that the serial "
+        "run already uses through Dr.Jit's thread pool, so one machine gains nothing: "
+        "`local:N` checks a set-up, and helps only where one process does not use all cores; "
+        "the gain is in more machines (below).", "",
         "## Scaling model", "",
         f"- tasks: one per chunk; the whole set is {m['renders']} volpath renders (full, "
         f"inscatter, the follow-up renders), {m['tasks']} tasks",
@@ -417,8 +420,9 @@ def markdown(doc: dict, command: str) -> str:
         "no-op tasks through the same path as a chunk, `completed`: submitted at once, "
         "gathered one by one); Dask alone (`client.map` + `gather` of the same no-op): "
         f"{1e3 * doc['dask_overhead_per_task_s']:.2f} ms",
-        "- the set's wall time on W workers (each render's chunks in ceil(K/W) rounds, renders "
-        "one after another as `--all` does, the oracles in the client): "
+        "- the set's wall time on W workers, each as fast per chunk as this machine in one "
+        "process (one worker per machine), each render's chunks in ceil(K/W) rounds, renders "
+        "one after another as `--all` does, the oracles in the client: "
         + ", ".join(f"W={w}: {s / 60:.1f} min" for w, s in m["wall_s"].items())
         + "; the volpath part alone: "
         + ", ".join(f"W={w}: {s / 60:.1f} min" for w, s in m["volpath_wall_s"].items()), "",
