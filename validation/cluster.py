@@ -175,7 +175,11 @@ class connect:
     def __enter__(self) -> Connection | None:
         if self.spec is None:
             return None
-        from distributed import Client, LocalCluster
+        try:
+            from distributed import Client, LocalCluster
+        except ImportError as exc:
+            raise ClusterError(f"--cluster needs Dask distributed ({exc}): pip install -e "
+                               "'.[cluster]'") from exc
         try:
             if self.spec.kind == "local":
                 self._cluster = LocalCluster(n_workers=self.spec.workers, threads_per_worker=1,
