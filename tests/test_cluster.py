@@ -2,6 +2,7 @@
 a killed worker survived, a worker of another environment refused, a failing task named once.
 
 One LocalCluster of 2 worker processes serves the module (started and closed here)."""
+import gc
 import json
 import os
 import shutil
@@ -32,6 +33,7 @@ SPP, CHUNKS, RES = 32768, 16, 16    # 2048 spp per chunk: ~0.1 s of one core
 def conn():
     with cl.connect("local:2") as c:
         yield c
+    gc.collect()     # what the closed cluster leaves warns here, not in a later module's test
 
 
 @pytest.fixture(scope="module")
