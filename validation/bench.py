@@ -223,9 +223,11 @@ def measure(spec: dict) -> dict:
     from epi_scatter.exr import read_exr
     from validation import metrics
     method, params = spec["method"], spec["params"]
+    if spec.get("threads"):
+        dr.set_thread_count(spec["threads"])
     setup = load_scene(scene_path(spec["scene"]), res=spec["res"])
     row = {"scene": spec["scene"], "res": spec["res"], "method": method,
-           "knob": knob(method, params), "params": params}
+           "knob": knob(method, params), "params": params, "threads": dr.thread_count()}
     if method == "baseline":                   # only the scene: the process's own memory
         row["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         return row
@@ -484,8 +486,13 @@ def markdown(doc) -> str:
           f"{prov['commit']}, {prov['cores']} cores; the machine was shared with other jobs, so "
           "times are medians of warm runs and ratios come from the same run). Method, timing, "
           "memory and reference: `validation/bench.py`'s docstring. Time = whole frame "
-          "(every stage the method needs, shadow maps included).", "",
-          "## Peer time / our time at equal in-scatter relMSE", "",
+          "(every stage the method needs, shadow maps included).", ""]
+    if "cluster" in doc:
+        c = doc["cluster"]
+        ls += [f"On Dask ({c['what']}): each scene's points in one task on one worker, with "
+               "that worker's share of its cores; times are comparable within a scene, not "
+               "with a run in one process.", ""]
+    ls += ["## Peer time / our time at equal in-scatter relMSE", "",
           "| scene | peer | at 1e-4 | at 1e-3 |", "|---|---|---|---|"]
     for s, terms in doc["ratios"].items():
         for m, lv in terms["inscatter"].items():
@@ -548,9 +555,29 @@ def _uncommitted() -> list[str]:
     return [ln[3:] for ln in out.splitlines()]
 
 
+def scene_points(task: dict) -> list[dict]:
+    """The rows of ``task["specs"]`` (one scene's points, or the scaling points) in order, in
+    this process: each point in its own child (``run_point``) with this process's Dr.Jit
+    thread count as ``threads`` (on a cluster worker: its share of the cores)."""
+    import drjit as dr
+    from tqdm import tqdm
+    return [run_point(dict(spec, threads=dr.thread_count()))
+            for spec in tqdm(task["specs"], desc=task["name"], unit="point", leave=False,
+                             disable=not task["progress"])]
+
+
 def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench"),
-          config: dict | None = None, progress: bool = True) -> dict:
-    """Run the sweep of ``MODES[mode]`` (or ``config``) and write bench.json/.md and PNGs."""
+          config: dict | None = None, progress: bool = True, cluster=None) -> dict:
+    """Run the sweep of ``MODES[mode]`` (or ``config``) and write bench.json/.md and PNGs.
+
+    One task per scene (``scene_points``: its baseline, ours and every peer, in the shuffled
+    order) and one for the scaling points, in this process or on ``cluster`` (a
+    ``validation.cluster.Connection``): the times that a ratio divides then come from one
+    worker, one machine and thread count. (A task per point cannot be kept on one worker:
+    Dask's work stealing moves tasks with loose worker restrictions, and strict ones would
+    wait forever for a worker that died.) Each row names its ``worker``; times on a cluster
+    are those of a worker's share of its cores, not comparable with a run in one process."""
+    from validation.cluster import completed
     if config is None and mode not in MODES:
         raise ValueError(f"mode {mode!r}: supported: {', '.join(MODES)}")
     cfg = config or MODES[mode]
@@ -559,30 +586,35 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
     for m, _ in cfg["points"]:
         if m not in METHODS:
             raise ValueError(f"method {m!r}: supported: {', '.join(METHODS)}")
-    from tqdm import tqdm
     t_start = time.perf_counter()
-    rows, baselines, scaling = [], [], []
-    with tempfile.TemporaryDirectory() as cache:
+    sc = cfg["scaling"]
+    specs = [("resolution", r, {}) for r in sc["res"]]
+    specs += [("slices", sc["slice_res"], {"slice_spacing": v}) for v in sc["slice_spacing"]]
+    if cluster:      # the oracle cache must be where the workers read: in the output folder
+        os.makedirs(output, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=output if cluster else None) as cache:
         jobs = [(s, m, p) for s in cfg["scenes"] for m, p in cfg["points"]]
         # interleaved (fixed seed): a stretch of load from other jobs hits every method alike
         jobs = [jobs[i] for i in np.random.default_rng(1).permutation(len(jobs))]
         refs = {s: references(s, cfg["res"], cache) for s in cfg["scenes"]}
-        for s in cfg["scenes"]:
-            baselines.append(run_point({"scene": s, "res": cfg["res"], "method": "baseline",
-                                        "params": {}}))
-        for s, m, p in tqdm(jobs, desc="bench points", disable=not progress):
-            rows.append(run_point({"scene": s, "res": cfg["res"], "method": m, "params": p,
-                                   "repeats": cfg["repeats"], "references": refs[s]}))
+        tasks = [{"name": s, "progress": progress and not cluster, "specs": [
+            {"scene": s, "res": cfg["res"], "method": "baseline", "params": {}}] + [
+            {"scene": s, "res": cfg["res"], "method": m, "params": p, "repeats": cfg["repeats"],
+             "references": refs[s]} for js, m, p in jobs if js == s]} for s in cfg["scenes"]]
+        tasks.append({"name": "scaling", "progress": progress and not cluster, "specs": [
+            {"scene": sc["scene"], "res": res, "method": OURS, "params": p,
+             "repeats": sc["repeats"]} for _, res, p in specs]})
+        done = [None] * len(tasks)
+        for i, out, worker in completed(scene_points, tasks, cluster, desc="bench scenes",
+                                        unit="scene", progress=progress,
+                                        labels=[f"bench {t['name']}" for t in tasks]):
+            done[i] = [dict(r, worker=worker) for r in out] if cluster else out
+    baselines = [d[0] for d in done[:-1]]
+    rows = [r for d in done[:-1] for r in d[1:]]
+    scaling = [dict(r, sweep=key) for r, (key, _, _) in zip(done[-1], specs)]
     order = {(s, m, json.dumps(p)): i for i, (s, (m, p)) in enumerate(
         (s, pt) for s in cfg["scenes"] for pt in cfg["points"])}
     rows.sort(key=lambda r: order[(r["scene"], r["method"], json.dumps(r["params"]))])
-    sc = cfg["scaling"]
-    specs = [("resolution", r, {}) for r in sc["res"]]
-    specs += [("slices", sc["slice_res"], {"slice_spacing": v}) for v in sc["slice_spacing"]]
-    for key, res, p in tqdm(specs, desc="scaling", disable=not progress):
-        r = run_point({"scene": sc["scene"], "res": res, "method": OURS, "params": p,
-                       "repeats": sc["repeats"]})
-        scaling.append(dict(r, sweep=key))
     doc = {"mode": mode if config is None else "custom",
            "command": f"python -m validation.bench sweep --mode {mode} -o "
                       f"{os.path.relpath(output, ROOT)}",
@@ -592,6 +624,10 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
            "ratios": ratios(rows, cfg["scenes"]), "scaling": scaling,
            "scaling_summary": scaling_summary(scaling),
            "seconds": round(time.perf_counter() - t_start, 1)}
+    if cluster:
+        doc["command"] += f" --cluster {cluster.spec.text}"
+        doc["cluster"] = {"what": cluster.describe(),
+                          "workers": {t["name"]: d[0]["worker"] for t, d in zip(tasks, done)}}
     _atomic(os.path.join(output, "bench.json"), lambda p: _write(p, json.dumps(doc, indent=1)))
     write_report(doc, output)
     return doc
@@ -797,6 +833,9 @@ def main(argv=None) -> int:
     p.add_argument("--mode", default="full", choices=sorted(MODES))
     p.add_argument("-o", "--output", default=os.path.join(ROOT, "reports", "bench"),
                    help="output folder (bench.json, bench.md, <scene>.png)")
+    from validation.cluster import HELP as CLUSTER_HELP
+    p.add_argument("--cluster", help=CLUSTER_HELP + " (one task per scene: its points on one "
+                   "worker)")
     p = sub.add_parser("report", help="rewrite bench.md and the PNGs from a sweep's bench.json")
     p.add_argument("json", help="bench.json of a sweep (outputs go next to it)")
     p = sub.add_parser("frame", help="warm stage times of one frame")
@@ -875,7 +914,9 @@ def main(argv=None) -> int:
             if args.output:
                 _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
         elif args.command == "sweep":
-            doc = sweep(args.mode, os.path.abspath(args.output))
+            from validation.cluster import connect
+            with connect(args.cluster) as cluster:
+                doc = sweep(args.mode, os.path.abspath(args.output), cluster=cluster)
             _print_ratios(doc)
             print(f"wrote {args.output}/bench.json, bench.md, *.png ({doc['seconds']:.0f} s)")
         else:
