@@ -157,7 +157,10 @@ def test_render_every_scene(small_setup, stem):
         for pre in passes:
             st = {k[len(pre):]: lr.stages[k] for k in lr.stages if k.startswith(pre)}
             assert ("minmax" in lr.skipped or pre + "minmax" in lr.skipped) == bool(tree_free)
-            missing = [k for k in STAGES if k not in st and k not in tree_free
+            tables = set() if light.kind != "directional" else {   # the sun: closed form
+                "lowrank_A", "lowrank_G", "singular_values"}
+            assert not tables or "tables" not in st and "closed form" in lr.skipped["lowrank"]
+            missing = [k for k in STAGES if k not in st and k not in tree_free | tables
                        and k not in ("depth", "surface")]       # the camera pass's
             assert not missing, missing
             for k in PER_RAY[2:]:
