@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import os
 import sys
 
@@ -62,16 +63,39 @@ def check_output(flag: str, path: str, folder: bool = False) -> None:
         raise ValueError(f"{flag} {path}: the folder {parent} is not writable")
 
 
+IMAGE_FORMATS = (".exr", ".png")
+
+
+def write_image(path: str, image, exposure: float = 0.0) -> None:
+    """``image`` (linear HxWx3) to ``path``: .exr linear (``exr.write_exr``), .png 8-bit sRGB
+    at ``exposure`` stops (``tonemap.srgb8``)."""
+    from .exr import write_exr
+    from .tonemap import png_bytes
+    if path.lower().endswith(".png"):
+        data = png_bytes(image, exposure)
+        with open(path, "wb") as f:
+            f.write(data)
+    else:
+        write_exr(path, image)
+
+
 def cmd_render(args) -> int:
     """Render with the settings of the scene's epipolar integrator (if any), which the
     command line's flags override."""
     from .dump import dump_stages
-    from .exr import write_exr
     from .integrator import settings_in
     from .pipeline import render
     from .scene import load_scene
-    if not args.output.lower().endswith(".exr"):
-        raise ValueError(f"-o {args.output}: the output must be an .exr file")
+    for flag, path in (("-o", args.output), ("--inscatter", args.inscatter)):
+        if path and not path.lower().endswith(IMAGE_FORMATS):
+            raise ValueError(f"{flag} {path}: the output must be an .exr file (linear) or a "
+                             ".png file (sRGB, --exposure)")
+    if not math.isfinite(args.exposure):
+        raise ValueError(f"--exposure {args.exposure}: must be a finite number of stops")
+    if args.exposure and not any(p and p.lower().endswith(".png")
+                                 for p in (args.output, args.inscatter)):
+        raise ValueError(f"--exposure {args.exposure}: applies to .png outputs only (an .exr "
+                         "stays linear)")
     if args.res is not None and args.res < 1:
         raise ValueError(f"--res {args.res}: must be >= 1 pixel")
     for flag, path, folder in (("-o", args.output, False), ("--inscatter", args.inscatter, False),
@@ -82,9 +106,9 @@ def cmd_render(args) -> int:
                        **({"res": args.res} if args.res is not None else {}))
     settings = settings_from_args(args, settings_in(setup.scene))
     result = render(setup, settings)
-    write_exr(args.output, result.image)
-    if args.inscatter:
-        write_exr(args.inscatter, result.inscatter)
+    for path, image in ((args.output, result.image), (args.inscatter, result.inscatter)):
+        if path:
+            write_image(path, image, args.exposure)
     print(f"wrote {args.output}")
     if args.dump_stages:
         files = dump_stages(result, args.dump_stages, args.dot_slice)
@@ -108,8 +132,11 @@ def parser(prog: str = "python -m epi_scatter.cli", description: str = __doc__):
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("render", help="render a scene with the epipolar algorithm")
     p.add_argument("scene", help="Mitsuba XML scene file")
-    p.add_argument("-o", "--output", required=True, help="output EXR (full image)")
-    p.add_argument("--inscatter", help="also write the in-scatter-only EXR here")
+    p.add_argument("-o", "--output", required=True,
+                   help="output image: .exr (linear) or .png (8-bit sRGB, as mi.util.write_bitmap)")
+    p.add_argument("--inscatter", help="also write the in-scatter alone here (.exr or .png)")
+    p.add_argument("--exposure", type=float, default=0.0, metavar="STOPS",
+                   help="PNG outputs: scale by 2^STOPS before the sRGB curve (default 0)")
     p.add_argument("--res", type=int, help="override the scene's $res default")
     p.add_argument("--dump-stages", metavar="DIR", help="write every stage into DIR")
     p.add_argument("--dot-slice", type=int, help="slice whose min-max tree goes to .dot")

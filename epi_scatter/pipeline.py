@@ -160,6 +160,12 @@ class Result:
     warnings: dict = field(default_factory=dict)
     lights: dict = field(default_factory=dict)
 
+    def _repr_png_(self) -> bytes:
+        """``image`` as a PNG, how Jupyter shows a Result: ``tonemap.png_bytes`` at exposure
+        0, the pixels that ``epi-scatter render -o out.png`` writes."""
+        from .tonemap import png_bytes
+        return png_bytes(self.image)
+
 
 class FrameCache:
     """Stage results reused across frames (pass the same object to ``render``).

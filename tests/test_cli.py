@@ -6,6 +6,7 @@ import pathlib
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 import epi_scatter
@@ -25,6 +26,25 @@ def test_render_writes_exr_and_stages(tmp_path, capsys):
     dot = [f for f in files if f.endswith(".dot")]
     assert len(dot) == 1 and "digraph" in (stages / dot[0]).read_text()
     assert "time per stage" in capsys.readouterr().out
+
+
+def test_png_is_srgb_at_the_exposure_exr_linear(tmp_path):
+    """``-o x.png``: Mitsuba's 8-bit sRGB of the linear image (the EXR of the same render)
+    times 2^exposure, the pixels of ``mi.util.write_bitmap``; ordinary file permissions."""
+    import mitsuba as mi
+    exr, png, ins = tmp_path / "o.exr", tmp_path / "o.png", tmp_path / "ins.png"
+    args = ["render", SCENE, "--res", "12"]
+    assert main(args + ["-o", str(exr)]) == 0
+    assert main(args + ["-o", str(png), "--inscatter", str(ins), "--exposure", "-1.5"]) == 0
+    linear = read_exr(exr)
+    mi.util.write_bitmap(str(tmp_path / "ref.png"), linear * 2 ** -1.5, write_async=False)
+    got = np.array(mi.Bitmap(str(png)))
+    assert got.dtype == np.uint8 and got.shape == (12, 12, 3) and got.max() > 0
+    np.testing.assert_array_equal(got, np.array(mi.Bitmap(str(tmp_path / "ref.png"))))
+    assert np.array(mi.Bitmap(str(ins))).shape == (12, 12, 3)
+    mask = os.umask(0)
+    os.umask(mask)
+    assert all(os.stat(p).st_mode & 0o777 == 0o666 & ~mask for p in (exr, png, ins))
 
 
 TWO_LAMPS = """<scene version="3.0.0">
@@ -75,12 +95,17 @@ def test_unsupported_emitters_ignored_on_request(tmp_path, capsys):
     (["render", SCENE, "-o", "{out}", "--rectification", "magic"], "supported: trace, resample"),
     (["render", SCENE, "-o", "{out}", "--kernel-grid", "big"], "expected e.g. 64x64"),
     (["render", SCENE, "-o", "{out}", "--rectify-step", "3"], "Settings.rectify_step=3"),
-    (["render", SCENE, "-o", "{out}.png"], "must be an .exr file"),
+    (["render", SCENE, "-o", "{out}.jpg"], "-o {out}.jpg: the output must be an .exr file "
+                                           "(linear) or a .png file (sRGB, --exposure)"),
+    (["render", SCENE, "-o", "{out}", "--inscatter", "{out}.tif"], "--inscatter {out}.tif: "),
+    (["render", SCENE, "-o", "{out}", "--exposure", "1"], "--exposure 1.0: applies to .png "
+                                                         "outputs only"),
+    (["render", SCENE, "-o", "{out}.png", "--exposure", "nan"], "must be a finite number"),
 ])
 def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     out = str(tmp_path / "o.exr")
     assert main([a.replace("{out}", out) for a in args] + ["--res", "8"]) == 2
-    assert message in capsys.readouterr().err
+    assert message.replace("{out}", out) in capsys.readouterr().err
     assert os.listdir(tmp_path) == []
 
 
