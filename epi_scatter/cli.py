@@ -137,7 +137,8 @@ def parser(prog: str = "python -m epi_scatter.cli", description: str = __doc__):
     p.add_argument("--inscatter", help="also write the in-scatter alone here (.exr or .png)")
     p.add_argument("--exposure", type=float, default=0.0, metavar="STOPS",
                    help="PNG outputs: scale by 2^STOPS before the sRGB curve (default 0)")
-    p.add_argument("--res", type=int, help="override the scene's $res default")
+    p.add_argument("--res", type=int, help="the scene's $res; a film without $res becomes "
+                   "RES pixels wide, its height in proportion")
     p.add_argument("--dump-stages", metavar="DIR", help="write every stage into DIR")
     p.add_argument("--dot-slice", type=int, help="slice whose min-max tree goes to .dot")
     add_settings_arguments(p)

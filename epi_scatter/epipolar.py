@@ -171,24 +171,6 @@ def _film_border_directions(sensor, samples_per_edge: int) -> np.ndarray:
                             np.concatenate([z, s, o, s[::-1]]))
 
 
-def _film_position(camera, direction):
-    """Pixel offsets from the film centre of the image of ``direction`` (and whether it is in
-    front of the camera); None when the direction is parallel to the film."""
-    local = np.linalg.inv(camera.to_world[:3, :3]) @ direction
-    if abs(local[2]) < 1e-12:
-        return None
-    tx = math.tan(math.radians(camera.fov_x) / 2)
-    ty = tx * camera.height / camera.width
-    return (local[0] / local[2] / tx * camera.width / 2,
-            local[1] / local[2] / ty * camera.height / 2, local[2] > 0)
-
-
-def _on_screen(camera, direction) -> bool:
-    """Whether world ``direction`` lies inside the (centred) perspective frustum."""
-    p = _film_position(camera, direction)
-    return p is not None and p[2] and abs(p[0]) <= camera.width / 2 and abs(p[1]) <= camera.height / 2
-
-
 MAX_AUTO_SLICES = 8192
 GRADIENT_GRID = 9      # film points per axis (with the border) where |grad alpha| is measured
 DENSITY_BINS = 256     # auto slices: bins of the arc, each with its own slice spacing, and
@@ -240,7 +222,7 @@ def screen_slices(frame: Frame, camera, sensor, count: int | None, spacing: floa
     d = _film_border_directions(sensor, max(64, 2 * max(camera.width, camera.height)))
     beta = np.arccos(np.clip(d @ frame.a, -1, 1))
     alpha = np.arctan2(d @ frame.e2, d @ frame.e1)
-    epi, anti = _on_screen(camera, frame.a), _on_screen(camera, -frame.a)
+    epi, anti = camera.on_film(frame.a), camera.on_film(-frame.a)
     margin = 1e-3
     beta_lo = 0.0 if epi else max(0.0, beta.min() - margin)
     beta_hi = math.pi if anti else min(math.pi, beta.max() + margin)

@@ -66,10 +66,10 @@ def _row_map(beta, b: float, eps: float):
 
 def sample_grid(slices: Slices, camera, spacing: float) -> SampleGrid:
     """Rows over the slices' beta range (at least 2; up to ``pi - BETA_GAP``, as view angles),
-    ``spacing`` pixels apart (``spacing * fov_x / width`` radians) far from the light,
+    ``spacing`` pixels apart (``spacing * camera.pixel_angle`` radians) far from the light,
     ``spacing / (1 + 4 HALO_ROWS)`` at it."""
     lo, hi = float(slices.beta_range[0]), min(float(slices.beta_range[1]), math.pi - BETA_GAP)
-    step = spacing * math.radians(camera.fov_x) / camera.width
+    step = spacing * camera.pixel_angle
     b, eps = HALO_ROWS * step, step / 4.0
     f = lambda x: _row_map(x, b, eps)               # noqa: E731
     rows = max(2, math.ceil((f(hi) - f(lo)) / step) + 1)

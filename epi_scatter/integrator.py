@@ -114,7 +114,8 @@ def developed(film: mi.Film, image: np.ndarray, channels) -> mi.TensorXf:
     base = film.prepare([name for name, _ in channels]) - len(channels)   # R G B (A) W
     planes = [image, np.ones((*image.shape[:2], base - 3), np.float32),
               *(a[..., None] for _, a in channels)]
-    film.put_block(mi.ImageBlock(mi.TensorXf(np.concatenate(planes, axis=2))))
+    film.put_block(mi.ImageBlock(mi.TensorXf(np.concatenate(planes, axis=2)),
+                                 offset=film.crop_offset()))     # the film's crop window
     return film.develop()
 
 

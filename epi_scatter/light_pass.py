@@ -72,9 +72,8 @@ def frustum_vertices(camera, depth_max: float) -> np.ndarray:
     """Apex and far corners (5 x 3, world) of the camera's pyramid cut at camera-space
     ``z = depth_max``: it holds every visible point (distance <= depth_max implies z <=
     depth_max)."""
-    tx = math.tan(math.radians(camera.fov_x) / 2)
-    ty = tx * camera.height / camera.width
-    local = np.array([[sx * tx, sy * ty, 1.0] for sx in (-1, 1) for sy in (-1, 1)])
+    x0, x1, y0, y1 = camera.window
+    local = np.array([[x, y, 1.0] for x in (x0, x1) for y in (y0, y1)])
     far = camera.origin + depth_max * local @ camera.to_world[:3, :3].T
     return np.vstack([camera.origin, far])
 
@@ -208,7 +207,7 @@ def halo_floor(camera, k: int) -> float:
     1/sin(beta). Pixel-centre rays are point samples: exact down to 1e-6 rad. Supersampled
     rays (k x k cells a pixel) estimate the cell average: within half a cell radius p of the
     light, 1/beta takes its cell average 2/p."""
-    return 0.25 * math.radians(camera.fov_x) / camera.width / k if k > 1 else 1e-6
+    return 0.25 * camera.pixel_angle / k if k > 1 else 1e-6
 
 
 def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far: float,

@@ -11,6 +11,7 @@ kinds may be ignored on request (``load_scene(..., unsupported_emitters="ignore"
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -25,12 +26,29 @@ class SceneError(ValueError):
 
 @dataclass(frozen=True)
 class Camera:
-    """Perspective camera. ``to_world`` is 4x4 (camera looks along its local +z)."""
+    """Perspective camera. ``to_world`` is 4x4 (camera looks along its local +z).
+
+    ``width`` x ``height``: the pixels rendered, the film's crop window (the whole film
+    without one). ``window`` = (x0, x1, y0, y1): camera-space ``x/z`` at the window's left
+    and right edges (film u = 0, 1) and ``y/z`` at its top and bottom (v = 0, 1), from the
+    sensor's own rays, so a crop window, ``fov_axis`` and a principal point offset are as
+    Mitsuba has them. ``fov_x``: the whole film's horizontal field of view."""
     origin: np.ndarray      # (3,) world units
     to_world: np.ndarray    # (4, 4)
     fov_x: float            # degrees
     width: int
     height: int
+    window: tuple = None    # (x0, x1, y0, y1), tangents of the rendered window's edges
+    pixel_angle: float = None   # radians per pixel: radians(fov_x) / the whole film's width
+
+    def on_film(self, direction) -> bool:
+        """Whether world ``direction`` points through the rendered window (in front)."""
+        local = np.linalg.inv(self.to_world[:3, :3]) @ np.asarray(direction, np.float64)
+        if local[2] < 1e-12 * np.linalg.norm(local):
+            return False
+        x0, x1, y0, y1 = self.window
+        x, y = local[0] / local[2], local[1] / local[2]
+        return bool(min(x0, x1) <= x <= max(x0, x1) and min(y0, y1) <= y <= max(y0, y1))
 
 
 @dataclass(frozen=True)
@@ -85,7 +103,8 @@ def load_scene(scene, unsupported_emitters: str | None = "error", sensor=0, **pa
     "ignore" (left out, named in ``SceneSetup.ignored``) or None (the setting of the scene's
     epipolar integrator, else "error"). ``sensor``: the camera, a sensor index or a
     ``mitsuba.Sensor`` (``extract``). ``params`` replace the XML's ``<default>`` values (e.g.
-    ``res=64``).
+    ``res=64``); a ``res`` that the file does not use (no ``$res``) resizes its films instead:
+    ``res`` pixels wide, the height in proportion (``_resized``).
     """
     if unsupported_emitters not in (*UNSUPPORTED_EMITTERS, None):
         raise ValueError(f"unsupported_emitters={unsupported_emitters!r}: supported: "
@@ -104,11 +123,46 @@ def load_scene(scene, unsupported_emitters: str | None = "error", sensor=0, **pa
     path = os.fspath(scene)
     if not os.path.isfile(path):
         raise SceneError(f"scene file not found: {path}")
+    params = {k: str(v) for k, v in params.items()}
     try:
-        loaded = mi.load_file(path, optimize=False, **{k: str(v) for k, v in params.items()})
+        try:
+            loaded = mi.load_file(path, optimize=False, **params)
+        except RuntimeError as exc:
+            if "res" not in params or "unused parameters" not in str(exc) or \
+                    f"$res={params['res']}" not in str(exc):
+                raise
+            loaded = _resized(path, params)
+    except SceneError:
+        raise
     except Exception as exc:
         raise SceneError(f"{path}: Mitsuba could not load the scene: {exc}") from exc
     return extract(loaded, path, ignore, sensor)
+
+
+def _resized(path: str, params: dict) -> mi.Scene:
+    """The scene file ``path``, whose films do not use ``$res``, loaded (``optimize=False``)
+    with every film resized to ``res`` pixels wide and the height that keeps its aspect
+    (rounded, at least 1); a film with a crop window is refused (its window would not fit)."""
+    import mitsuba.parser as parser
+    res = int(params.pop("res"))
+    config = parser.ParserConfig(mi.variant())
+    config.merge_meshes = config.merge_equivalent = False
+    state = parser.parse_file(config, path, **params)
+    for node in state.nodes:
+        if node.type == mi.ObjectType.Film:
+            film = node.props
+            if any(k.startswith("crop_") for k in film.keys()):
+                raise SceneError(f"{path}: res={res}: the film has a crop window and does not "
+                                 "use $res; set its size in the file")
+            w, h = int(film.get("width", 768)), int(film.get("height", 576))   # hdrfilm's
+            film["width"], film["height"] = res, max(1, round(res * h / w))
+    parser.transform_all(config, state)
+    saved = mi.FileResolver(mi.file_resolver())
+    mi.file_resolver().prepend(os.path.dirname(os.path.abspath(path)))   # as load_file does
+    try:
+        return parser.instantiate(config, state)
+    finally:
+        mi.set_file_resolver(saved)
 
 
 def _check_dict(d: dict, where: str = "scene dict") -> None:
@@ -175,13 +229,34 @@ def read_matrix(transform) -> np.ndarray:
     return np.asarray(transform.matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
 
 
+SENSOR_REFUSED = {
+    "ThinLensCamera": "'thinlens' (depth of field) is not supported: its rays leave the whole "
+                      "aperture, and the epipolar slices need one centre of projection; a "
+                      "pinhole render would silently lose the defocus. Use type 'perspective' "
+                      "with the same fov, to_world and film (the image in focus)",
+    "OrthographicCamera": "'orthographic' is not supported: its rays are parallel, and the "
+                          "epipolar slices need one centre of projection; use type "
+                          "'perspective' (a distant camera with a small fov comes close)"}
+
+
 def _camera(s, source) -> Camera:
-    if s.class_name() != "PerspectiveCamera":
-        raise SceneError(f"{source}: sensor is a {s.class_name()}; only 'perspective' is supported")
+    """The perspective ``Camera`` of sensor ``s``: its film's crop window, its field of view
+    and window (``Camera``) from Mitsuba's own rays through the window's corners."""
+    kind = s.class_name()
+    if kind != "PerspectiveCamera":
+        raise SceneError(f"{source}: sensor is a {kind}; " + SENSOR_REFUSED.get(
+            kind, "only 'perspective' is supported"))
     m = read_matrix(s.world_transform())
-    w, h = (int(v) for v in s.film().size())
-    return Camera(origin=m[:3, 3].copy(), to_world=m, fov_x=float(mi.traverse(s)["x_fov"][0]),
-                  width=w, height=h)
+    film = s.film()
+    w, h = (int(v) for v in film.crop_size())
+    ray, _ = s.sample_ray(0.0, 0.0, mi.Point2f(mi.Float(0.0, 1.0), mi.Float(0.0, 1.0)),
+                          mi.Point2f(0.5))
+    local = np.linalg.inv(m[:3, :3]) @ np.array(ray.d, np.float64)      # 3 x 2 corners
+    x, y = local[0] / local[2], local[1] / local[2]
+    fov_x = float(mi.traverse(s)["x_fov"][0])
+    return Camera(origin=m[:3, 3].copy(), to_world=m, fov_x=fov_x, width=w, height=h,
+                  window=(float(x[0]), float(x[1]), float(y[0]), float(y[1])),
+                  pixel_angle=math.radians(fov_x) / int(film.size()[0]))
 
 
 def read_medium(med, source, what: str = "the camera's medium") -> Medium | None:

@@ -109,6 +109,15 @@ def test_bad_input_is_clear_and_writes_nothing(tmp_path, capsys, args, message):
     assert os.listdir(tmp_path) == []
 
 
+def test_res_resizes_a_film_without_res(tmp_path):
+    """``--res`` on a film of fixed size (no ``$res``): RES wide, the height in proportion."""
+    scene = tmp_path / "fixed.xml"
+    scene.write_text(TWO_LAMPS.format(extra="").replace('"height" value="16"',
+                                                        '"height" value="12"'))
+    assert main(["render", str(scene), "--res", "8", "-o", str(tmp_path / "o.exr")]) == 0
+    assert read_exr(tmp_path / "o.exr").shape == (6, 8, 3)
+
+
 def test_res_0_is_refused(tmp_path, capsys):
     """``--res 0`` is an error, not the scene's own size."""
     assert main(["render", SCENE, "--res", "0", "-o", str(tmp_path / "o.exr")]) == 2

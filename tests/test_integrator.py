@@ -138,13 +138,16 @@ def test_write_bitmap_reads_back_equal(tmp_path):
     assert np.asarray(mi.Bitmap(str(tmp_path / "o.png"))).shape == (16, 20, 3)
 
 
-def test_aovs_through_any_film():
+@pytest.mark.parametrize("crop", [{}, {"crop_offset_x": 3, "crop_offset_y": 5,
+                                         "crop_width": 11, "crop_height": 7}])
+def test_aovs_through_any_film(crop):
     """With AOVs, the film develops the values: a gaussian filter changes nothing, an rgba
-    film adds alpha 1."""
+    film adds alpha 1, a crop window renders the window (``render`` of the same film)."""
     d = two_lamps(aovs="d:depth")
-    d["camera"]["film"].update(pixel_format="rgba", rfilter={"type": "gaussian"})
+    d["camera"]["film"].update(pixel_format="rgba", rfilter={"type": "gaussian"}, **crop)
     image = np.asarray(mi.render(mi.load_dict(d)))
-    r = epi_scatter.render(two_lamps())
+    r = epi_scatter.render({**d, "integrator": {"type": "epipolar"}})
+    assert image.shape == (crop.get("crop_height", 16), crop.get("crop_width", 20), 5)
     np.testing.assert_array_equal(image[..., :3], r.image)
     assert np.all(image[..., 3] == 1)
     np.testing.assert_array_equal(image[..., 4], r.stages["depth"])

@@ -56,7 +56,6 @@ def test_no_medium_is_surfaces_only():
                                       "supported: 'point', 'spot'"),
     ({"light": {"type": "directional", "direction": [0, -1, 0]}},
      "'light' is a DirectionalEmitter; supported: 'point', 'spot'"),
-    ({"camera": {"type": "orthographic"}}, "only 'perspective' is supported"),
 ])
 def test_unsupported_content_is_named(over, message):
     with pytest.raises(SceneError, match=message):
@@ -153,3 +152,106 @@ def test_divide_matches_integer_division(d):
     q, r = divide(mi.UInt32(big), d, int(big.max()) + 1)
     assert np.array_equal(to_np(q), big // d) and np.array_equal(to_np(r), big % d)
     assert float(to_np(opaque(0.25))[0]) == 0.25
+
+
+# ------------------------------------------------------------------------------------------
+# Cameras and films as Mitsuba has them, against the oracle (Mitsuba's own sensor rays)
+# ------------------------------------------------------------------------------------------
+def _lit_sphere(film, **camera):
+    """A point light on screen above a sphere (a shadow shaft to the floor), fog; the camera's
+    film and perspective properties from the arguments."""
+    from conftest import camera_dict, floor_dict, point_light, sphere_dict
+    cam = camera_dict((0.3, 1.4, 5), (0, 0.8, 0), fov=50, sigma_t=0.15)
+    cam["film"].update(film)
+    cam.update(camera)
+    return {"type": "scene", "camera": cam, "light": point_light((0.4, 2.6, -0.5), 12.0),
+            "floor": floor_dict(), "ball": sphere_dict((0.2, 1.3, -0.3), 0.45)}
+
+
+WIDE = {"width": 40, "height": 24}
+CROP = {"crop_offset_x": 22, "crop_offset_y": 3, "crop_width": 15, "crop_height": 19}
+
+
+@pytest.mark.parametrize("film, camera", [
+    (WIDE, {}), ({"width": 20, "height": 36}, {}),
+    *[(WIDE, {"fov_axis": a}) for a in ("x", "y", "diagonal", "smaller", "larger")],
+    ({**WIDE, **CROP}, {}), ({**WIDE, **CROP}, {"principal_point_offset_x": 0.2,
+                                               "principal_point_offset_y": -0.1}),
+], ids=["wide", "tall", "fov_x", "fov_y", "fov_diagonal", "fov_smaller", "fov_larger", "crop",
+        "crop_offset_centre"])
+def test_films_and_fov_axes_match_the_oracle(film, camera):
+    """Non-square films, every ``fov_axis``, a ``crop_*`` window (alone and with a principal
+    point offset): the image has Mitsuba's size (``mi.render``'s) and is within the usual
+    thresholds of the oracle, which traces Mitsuba's own sensor rays. A crop window is the
+    oracle of the whole film cut to the window (the oracle renders whole films)."""
+    from epi_scatter import render
+    from validation import metrics, oracle
+    d = _lit_sphere(film, **camera)
+    ours = render(d).image
+    whole = _lit_sphere({k: v for k, v in film.items() if not k.startswith("crop")}, **camera)
+    ref = oracle.render_oracle(oracle.load_setup(whole)).full
+    if "crop_width" in film:
+        x, y = film["crop_offset_x"], film["crop_offset_y"]
+        ref = ref[y:y + film["crop_height"], x:x + film["crop_width"]]
+    volpath = mi.render(mi.load_dict({**d, "integrator": {"type": "volpath", "max_depth": 2}}),
+                        spp=1)
+    assert ours.shape == volpath.shape == ref.shape
+    assert metrics.relmse(ref, ours) <= 2e-4 and metrics.flip(ref, ours) <= 0.02
+
+
+def test_fov_axis_sets_the_window():
+    """``Camera.window`` is the tangent of half the fov along the axis ``fov_axis`` names."""
+    t = math.tan(math.radians(25))
+    for axis, (wx, wy) in {"x": (t, t * 24 / 40), "y": (t * 40 / 24, t),
+                           "smaller": (t * 40 / 24, t), "larger": (t, t * 24 / 40)}.items():
+        x0, x1, y0, y1 = load_scene(_lit_sphere(WIDE, fov_axis=axis)).camera.window
+        np.testing.assert_allclose([abs(x1 - x0) / 2, abs(y1 - y0) / 2], [wx, wy], rtol=1e-5)
+
+
+@pytest.mark.parametrize("sensor, message", [
+    ({"type": "thinlens", "aperture_radius": 0.05, "focus_distance": 5},
+     "sensor is a ThinLensCamera; 'thinlens' \\(depth of field\\) is not supported: .* one "
+     "centre of projection; .* Use type 'perspective' with the same fov, to_world and film"),
+    ({"type": "orthographic"}, "sensor is a OrthographicCamera; 'orthographic' is not "
+                               "supported: its rays are parallel"),
+    ({"type": "radiancemeter"}, "sensor is a RadianceMeter; only 'perspective' is supported"),
+])
+def test_other_sensors_are_refused_with_the_reason(sensor, message):
+    d = _lit_sphere(WIDE)
+    d["camera"] = {**{k: d["camera"][k] for k in ("to_world", "film", "medium")}, **sensor}
+    if sensor["type"] == "radiancemeter":
+        d["camera"] = {"type": "radiancemeter", "origin": [0, 1, 5], "direction": [0, 0, -1],
+                       "film": {"type": "hdrfilm", "width": 1, "height": 1}}
+    with pytest.raises(SceneError, match=message):
+        load_scene(d)
+
+
+def _fixed_film(tmp_path, name, width, height, film_extra=""):
+    """projector_slide (a relative texture path) with a film of its own size, no $res."""
+    from conftest import SCENE_DIR
+    if not (tmp_path / "textures").exists():
+        (tmp_path / "textures").symlink_to(SCENE_DIR / "textures")
+    text = (SCENE_DIR / "projector_slide.xml").read_text()
+    text = text.replace('<integer name="width" value="$res"/>',
+                        f'<integer name="width" value="{width}"/>{film_extra}')
+    path = tmp_path / name
+    path.write_text(text.replace('<integer name="height" value="$res"/>',
+                                 f'<integer name="height" value="{height}"/>'))
+    return path
+
+
+def test_res_resizes_a_film_without_res(tmp_path):
+    """``res`` on a file whose film does not use ``$res``: the film becomes ``res`` wide, the
+    height in proportion; the same image as the file written at that size (textures found
+    next to the file)."""
+    from epi_scatter import render
+    s = load_scene(_fixed_film(tmp_path, "fixed.xml", 60, 40), res=30)
+    assert (s.camera.width, s.camera.height) == (30, 20)
+    want = render(load_scene(_fixed_film(tmp_path, "small.xml", 30, 20))).image
+    np.testing.assert_array_equal(render(s).image, want)
+    crop = _fixed_film(tmp_path, "crop.xml", 60, 40, '<integer name="crop_width" value="9"/>')
+    with pytest.raises(SceneError, match="crop.xml: res=30: the film has a crop window and "
+                                         "does not use \\$res; set its size in the file"):
+        load_scene(crop, res=30)
+    with pytest.raises(SceneError, match=r"Found unused parameters:\s+- \$spp_typo=4"):
+        load_scene(_fixed_film(tmp_path, "fixed.xml", 60, 40), res=30, spp_typo=4)
