@@ -223,3 +223,19 @@ def test_cli_names_another_integrator(tmp_path, capsys):
     assert main(["render", str(path), "--res", "16", "-o", str(tmp_path / "o.exr")]) == 0
     assert ("warning, integrator: the scene's integrator is volpath with max_depth 8: it also "
             "renders multiple scattering") in capsys.readouterr().err
+
+
+def test_scene_from_outside_switches_by_its_integrator_line():
+    """Mitsuba's Cornell box (mitsuba_scenes/external/cbox_fog.xml, a fog and a spot light
+    added): the file's volpath line renders what the algorithm does (no warning), the
+    epipolar line renders through ``mi.render`` bitwise as ``render``, within the usual
+    thresholds of the oracle (``check.py``; at 64^2 here, 256^2 in reports/)."""
+    import importlib.util
+    path = SCENE_DIR / "external" / "check.py"
+    spec = importlib.util.spec_from_file_location("external_check", path)
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    row = check.check(res=64)
+    assert row["integrator_in_file"] == "VolumetricPathIntegrator"
+    assert row["integrator_warning"] is None and row["mi_render_equals_render"]
+    assert row["pass"], row
