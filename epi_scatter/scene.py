@@ -229,14 +229,14 @@ def read_matrix(transform) -> np.ndarray:
     return np.asarray(transform.matrix, dtype=np.float64).reshape(-1, 4, 4)[0]
 
 
-SENSOR_REFUSED = {
-    "ThinLensCamera": "'thinlens' (depth of field) is not supported: its rays leave the whole "
-                      "aperture, and the epipolar slices need one centre of projection; a "
-                      "pinhole render would silently lose the defocus. Use type 'perspective' "
-                      "with the same fov, to_world and film (the image in focus)",
-    "OrthographicCamera": "'orthographic' is not supported: its rays are parallel, and the "
-                          "epipolar slices need one centre of projection; use type "
-                          "'perspective' (a distant camera with a small fov comes close)"}
+SENSOR_REFUSED = {   # why, by class name
+    "ThinLensCamera": "a 'thinlens' (depth of field) sends its rays from the whole aperture, "
+                      "and the epipolar slices need one centre of projection; a pinhole "
+                      "render would silently lose the defocus. Use 'perspective' with the "
+                      "same fov, to_world and film (the image in focus)",
+    "OrthographicCamera": "an 'orthographic' camera's rays are parallel, and the epipolar "
+                          "slices need one centre of projection; a distant 'perspective' "
+                          "camera with a small fov comes close"}
 
 
 def _camera(s, source) -> Camera:
@@ -244,8 +244,9 @@ def _camera(s, source) -> Camera:
     and window (``Camera``) from Mitsuba's own rays through the window's corners."""
     kind = s.class_name()
     if kind != "PerspectiveCamera":
-        raise SceneError(f"{source}: sensor is a {kind}; " + SENSOR_REFUSED.get(
-            kind, "only 'perspective' is supported"))
+        why = SENSOR_REFUSED.get(kind)
+        raise SceneError(f"{source}: sensor is a {kind}; only 'perspective' is supported"
+                         + (f": {why}" if why else ""))
     m = read_matrix(s.world_transform())
     film = s.film()
     w, h = (int(v) for v in film.crop_size())

@@ -121,8 +121,7 @@ THINLENS = ('<float name="fov" value="45"/><float name="aperture_radius" value="
 def test_unsupported_camera(tmp_path, capsys, camera, kind):
     xml = scene_xml(camera=camera).replace('<float name="fov" value="45"/>', "" if camera ==
                                            "orthographic" else THINLENS)
-    fails(tmp_path, capsys, xml, f"scene.xml: sensor is a {kind}; '{camera}'",
-          "is not supported", "one centre of projection")
+    fails(tmp_path, capsys, xml, f"scene.xml: sensor is a {kind}; only 'perspective' is supported")
 
 
 @pytest.mark.parametrize("args, message", [

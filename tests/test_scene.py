@@ -56,6 +56,7 @@ def test_no_medium_is_surfaces_only():
                                       "supported: 'point', 'spot'"),
     ({"light": {"type": "directional", "direction": [0, -1, 0]}},
      "'light' is a DirectionalEmitter; supported: 'point', 'spot'"),
+    ({"camera": {"type": "orthographic"}}, "only 'perspective' is supported"),
 ])
 def test_unsupported_content_is_named(over, message):
     with pytest.raises(SceneError, match=message):
@@ -210,10 +211,11 @@ def test_fov_axis_sets_the_window():
 
 @pytest.mark.parametrize("sensor, message", [
     ({"type": "thinlens", "aperture_radius": 0.05, "focus_distance": 5},
-     "sensor is a ThinLensCamera; 'thinlens' \\(depth of field\\) is not supported: .* one "
-     "centre of projection; .* Use type 'perspective' with the same fov, to_world and film"),
-    ({"type": "orthographic"}, "sensor is a OrthographicCamera; 'orthographic' is not "
-                               "supported: its rays are parallel"),
+     "sensor is a ThinLensCamera; only 'perspective' is supported: a 'thinlens' \\(depth of "
+     "field\\) .* one centre of projection; .* Use 'perspective' with the same fov, to_world "
+     "and film"),
+    ({"type": "orthographic"}, "sensor is a OrthographicCamera; only 'perspective' is "
+                               "supported: an 'orthographic' camera's rays are parallel"),
     ({"type": "radiancemeter"}, "sensor is a RadianceMeter; only 'perspective' is supported"),
 ])
 def test_other_sensors_are_refused_with_the_reason(sensor, message):
