@@ -138,13 +138,16 @@ def test_write_bitmap_reads_back_equal(tmp_path):
     assert np.asarray(mi.Bitmap(str(tmp_path / "o.png"))).shape == (16, 20, 3)
 
 
-def test_aovs_through_any_film():
+@pytest.mark.parametrize("crop", [{}, {"crop_offset_x": 3, "crop_offset_y": 5,
+                                         "crop_width": 11, "crop_height": 7}])
+def test_aovs_through_any_film(crop):
     """With AOVs, the film develops the values: a gaussian filter changes nothing, an rgba
-    film adds alpha 1."""
+    film adds alpha 1, a crop window renders the window (``render`` of the same film)."""
     d = two_lamps(aovs="d:depth")
-    d["camera"]["film"].update(pixel_format="rgba", rfilter={"type": "gaussian"})
+    d["camera"]["film"].update(pixel_format="rgba", rfilter={"type": "gaussian"}, **crop)
     image = np.asarray(mi.render(mi.load_dict(d)))
-    r = epi_scatter.render(two_lamps())
+    r = epi_scatter.render({**d, "integrator": {"type": "epipolar"}})
+    assert image.shape == (crop.get("crop_height", 16), crop.get("crop_width", 20), 5)
     np.testing.assert_array_equal(image[..., :3], r.image)
     assert np.all(image[..., 3] == 1)
     np.testing.assert_array_equal(image[..., 4], r.stages["depth"])
@@ -220,3 +223,19 @@ def test_cli_names_another_integrator(tmp_path, capsys):
     assert main(["render", str(path), "--res", "16", "-o", str(tmp_path / "o.exr")]) == 0
     assert ("warning, integrator: the scene's integrator is volpath with max_depth 8: it also "
             "renders multiple scattering") in capsys.readouterr().err
+
+
+def test_scene_from_outside_switches_by_its_integrator_line():
+    """Mitsuba's Cornell box (mitsuba_scenes/external/cbox_fog.xml, a fog and a spot light
+    added): the file's volpath line renders what the algorithm does (no warning), the
+    epipolar line renders through ``mi.render`` bitwise as ``render``, within the usual
+    thresholds of the oracle (``check.py``; at 64^2 here, 256^2 in reports/)."""
+    import importlib.util
+    path = SCENE_DIR / "external" / "check.py"
+    spec = importlib.util.spec_from_file_location("external_check", path)
+    check = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(check)
+    row = check.check(res=64)
+    assert row["integrator_in_file"] == "VolumetricPathIntegrator"
+    assert row["integrator_warning"] is None and row["mi_render_equals_render"]
+    assert row["pass"], row
