@@ -784,7 +784,8 @@ def test_the_renderers_setup_of_a_bounded_fog_is_refused():
         file_setup(load_scene(d))
 
 
-@pytest.mark.parametrize("camera_inside,light", [(False, "spot"), (True, "point")])
+@pytest.mark.parametrize("camera_inside,light", [
+    pytest.param(False, "spot", marks=pytest.mark.slow), (True, "point")])
 def test_occluder_inside_the_fog_agrees_with_volpath(camera_inside, light):
     """The fog cube holding a floor and a small cube, the light outside it (the scene of the
     refused renderer setup above): antialiased oracle vs volpath (2048 spp, 32 chunks)."""
@@ -962,7 +963,8 @@ def test_suns_and_lamps_are_summed():
                                    atol=1e-7 * total.max())
 
 
-@pytest.mark.parametrize("camera_inside,lamp", [(False, False), (True, True)])
+@pytest.mark.parametrize("camera_inside,lamp", [
+    pytest.param(False, False, marks=pytest.mark.slow), (True, True)])
 def test_sun_agrees_with_volpath(camera_inside, lamp):
     """The fog cube holding a floor and a small cube, lit by the sun (camera outside) or by
     the sun and a point light outside the fog (camera inside): antialiased oracle vs volpath
