@@ -527,7 +527,9 @@ def _sun_case(aim: str, seed: int = 3, camera_on_boundary: bool = False):
     return stress.sun_case_from_unit(u)
 
 
-@pytest.mark.parametrize("aim", stress.SUN_AIMS)
+@pytest.mark.parametrize("aim", [a if a in ("view axis", "behind", "grazing", "screen-parallel")
+                                 else pytest.param(a, marks=pytest.mark.slow)   # 5 minutes
+                                 for a in stress.SUN_AIMS])
 def test_sun_cases_fast(aim):
     """One sun-family case per aim (the sun on the view axis, behind the camera, grazing a
     face of the cube, parallel to the screen, ...), oracle 256 steps: every check of
