@@ -161,3 +161,12 @@ def test_phase_times_the_scene_and_its_isotropic_twin(tmp_path):
     assert doc["g"] == pytest.approx(0.99) and set(doc["total_ms"]) == {"g = 0.99", "g = 0"}
     assert min(doc["total_ms"].values()) > 0
     assert doc["ratio"] == pytest.approx(doc["total_ms"]["g = 0.99"] / doc["total_ms"]["g = 0"])
+
+
+def test_sun_times_the_scene_and_shafts_point(tmp_path):
+    """``bench sun``: sun_forest's frame and shafts_point's, in the same run."""
+    out = tmp_path / "sun.json"
+    assert bench.main(["sun", "--res", "32", "--repeats", "1", "-o", str(out)]) == 0
+    (doc,) = json.loads(out.read_text())
+    assert set(doc["total_ms"]) == {"sun_forest", "shafts_point"} and min(doc["total_ms"].values()) > 0
+    assert doc["ratio"] == pytest.approx(doc["total_ms"]["sun_forest"] / doc["total_ms"]["shafts_point"])

@@ -8,6 +8,7 @@ output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a 
 ``python -m validation.bench floor`` a one-light frame against its floor (``floor_cost``);
 ``python -m validation.bench lights`` the cost of a scene's several lights against each alone,
 and of a textured spot against its untextured twin (``lights_cost``);
+``python -m validation.bench sun`` a sun scene's frame against shafts_point's (``sun_cost``);
 ``python -m validation.bench phase`` a strongly peaked HG scene against the same scene
 isotropic (``phase_cost``);
 ``python -m validation.bench plugin`` the cost of ``mi.render`` with the ``epipolar``
@@ -786,6 +787,22 @@ def phase_cost(scene: str, res: int = 512, repeats: int = 10, settings=None) -> 
             "provenance": provenance()}
 
 
+SUN_PEER = "shafts_point"   # issue 17: the sun forest's frame no slower than this one's
+
+
+def sun_cost(scene: str, res: int = 512, repeats: int = 10, settings=None) -> dict:
+    """Warm total ms (``in_turns``) of ``scene``'s frame and of SUN_PEER's at the same size;
+    ``ratio`` = scene / SUN_PEER (issue 17's criterion for sun_forest: at most 1)."""
+    from epi_scatter import Settings, load_scene
+    settings = settings or Settings()
+    ms = in_turns({sc: load_scene(scene_path(sc), res=res) for sc in (scene, SUN_PEER)},
+                  settings, repeats)
+    return {"scene": scene, "resolution": res, "repeats": repeats, "total_ms": ms,
+            "ratio": ms[scene] / ms[SUN_PEER],
+            "settings": {k: str(v) for k, v in vars(settings).items()},
+            "provenance": provenance()}
+
+
 def lights_cost(scene: str, res: int = 256, repeats: int = 7, settings=None) -> dict:
     """Warm total ms (median of ``repeats`` rounds, each variant once per round, in turns) of
     ``scene`` with all its lights, with each light alone (``SceneSetup.lights`` of one: its
@@ -856,7 +873,8 @@ def main(argv=None) -> int:
             ("lights", "several lights against each alone; textured spots against their "
              "untextured twins", ["two_lights", "gobo_spot"], 256, 7),
             ("phase", "a strongly peaked HG scene against the same scene isotropic (the "
-             "phase-peak grid's cost)", ["forward_fog", "backward_fog"], 512, 10)):
+             "phase-peak grid's cost)", ["forward_fog", "backward_fog"], 512, 10),
+            ("sun", f"a sun scene's frame against {SUN_PEER}'s", ["sun_forest"], 512, 10)):
         p = sub.add_parser(name, help=what)
         p.add_argument("--scenes", nargs="+", default=scenes)
         p.add_argument("--res", type=int, default=res)
@@ -897,8 +915,9 @@ def main(argv=None) -> int:
                           for k, r in doc["textured_over_untextured"].items()))
             if args.output:
                 _atomic(args.output, lambda p: _write(p, json.dumps(out, indent=2)))
-        elif args.command == "phase":
-            out = [phase_cost(sc, args.res, args.repeats, settings_from_args(args))
+        elif args.command in ("phase", "sun"):
+            cost = phase_cost if args.command == "phase" else sun_cost
+            out = [cost(sc, args.res, args.repeats, settings_from_args(args))
                    for sc in args.scenes]
             for doc in out:
                 print(f"{doc['scene']} {doc['resolution']}^2: " + ", ".join(
