@@ -208,8 +208,9 @@ def test_crop_and_integrator(scene_file, tmp_path):
 
 
 @pytest.mark.parametrize("stem,min_elements", [
-    ("fog_box_inside", 2000), ("fog_box_window", 300),
-    pytest.param("sun_room", 300, marks=pytest.mark.slow),       # slow: the suite's 5 minutes
+    ("fog_box_inside", 2000),
+    pytest.param("fog_box_window", 300, marks=pytest.mark.slow),  # slow: the suite's 5 minutes
+    pytest.param("sun_room", 300, marks=pytest.mark.slow),
     pytest.param("sun_behind", 700, marks=pytest.mark.slow),
     pytest.param("sun_forest", None, marks=pytest.mark.slow)])
 def test_null_fog_boundary_alone_changes_nothing(stem, min_elements):

@@ -550,7 +550,8 @@ def test_light_core_covers_every_light():
     assert np.all(np.isinf(pixel_beta(load_setup({"type": "scene", "camera": _fog_camera()}))))
 
 
-@pytest.mark.parametrize("which", [("point", "spot"), ("projector",)])
+@pytest.mark.parametrize("which", [pytest.param(("point", "spot"), marks=pytest.mark.slow),
+                                   ("projector",)])                    # slow: 5 minutes
 def test_textured_lights_agree_with_volpath(which):
     """24x24: a point light plus a checkerboard spot, and a projector with a nearest-filtered
     bitmap (hard texel edges): antialiased oracle vs volpath (2048 spp, 32 chunks)."""
@@ -963,8 +964,8 @@ def test_suns_and_lamps_are_summed():
                                    atol=1e-7 * total.max())
 
 
-@pytest.mark.parametrize("camera_inside,lamp", [
-    pytest.param(False, False, marks=pytest.mark.slow), (True, True)])
+@pytest.mark.slow    # the suite's 5 minutes; the sun scenes' agreement: reports/oracle_agreement
+@pytest.mark.parametrize("camera_inside,lamp", [(False, False), (True, True)])
 def test_sun_agrees_with_volpath(camera_inside, lamp):
     """The fog cube holding a floor and a small cube, lit by the sun (camera outside) or by
     the sun and a point light outside the fog (camera inside): antialiased oracle vs volpath

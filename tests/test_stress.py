@@ -527,7 +527,7 @@ def _sun_case(aim: str, seed: int = 3, camera_on_boundary: bool = False):
     return stress.sun_case_from_unit(u)
 
 
-@pytest.mark.parametrize("aim", [a if a in ("view axis", "behind", "grazing", "screen-parallel")
+@pytest.mark.parametrize("aim", [a if a in ("view axis", "behind", "grazing")
                                  else pytest.param(a, marks=pytest.mark.slow)   # 5 minutes
                                  for a in stress.SUN_AIMS])
 def test_sun_cases_fast(aim):

@@ -171,6 +171,7 @@ def volpath(cam_at, sensor_medium, albedo=0.9):
                               integrator=mi.load_dict({"type": "volpath", "max_depth": 2})))
 
 
+@pytest.mark.slow    # a fact of volpath's (12 s), not of the code here: the suite's 5 minutes
 def test_volpath_takes_the_camera_medium_from_the_sensor():
     """Why the sensor's medium must be the interior inside and absent outside: inside without
     it, volpath gathers no in-scatter (the albedo changes nothing) though light is still
