@@ -64,6 +64,7 @@ def check_output(flag: str, path: str, folder: bool = False) -> None:
 
 
 IMAGE_FORMATS = (".exr", ".png")
+STRICT_EXIT = 3   # render --strict: the result carries warnings
 
 
 def write_image(path: str, image, exposure: float = 0.0) -> None:
@@ -114,7 +115,7 @@ def cmd_render(args) -> int:
         files = dump_stages(result, args.dump_stages, args.dot_slice)
         print(f"wrote {len(files)} stage files to {args.dump_stages}")
     _print_timings(result)
-    return 0
+    return STRICT_EXIT if args.strict and result.warnings else 0
 
 
 def _print_timings(result) -> None:
@@ -141,6 +142,9 @@ def parser(prog: str = "python -m epi_scatter.cli", description: str = __doc__):
                    "RES pixels wide, its height in proportion")
     p.add_argument("--dump-stages", metavar="DIR", help="write every stage into DIR")
     p.add_argument("--dot-slice", type=int, help="slice whose min-max tree goes to .dot")
+    p.add_argument("--strict", action="store_true",
+                   help=f"exit {STRICT_EXIT} when the render warns that it may be outside the "
+                        "validated accuracy (the image is still written)")
     add_settings_arguments(p)
     p.set_defaults(func=cmd_render)
     return ap, sub

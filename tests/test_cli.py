@@ -86,6 +86,12 @@ def test_unsupported_emitters_ignored_on_request(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "warning, ignored emitters: 'sky' (ConstantBackgroundEmitter) not rendered" in err
     assert out.exists()
+    strict = tmp_path / "strict.exr"        # --strict: a warning is exit 3, the image written
+    assert main(["render", str(scene), "-o", str(strict), "--unsupported-emitters", "ignore",
+                 "--strict"]) == 3
+    assert "warning, ignored emitters" in capsys.readouterr().err and strict.exists()
+    scene.write_text(TWO_LAMPS.format(extra=""))     # no warning: --strict changes nothing
+    assert main(["render", str(scene), "-o", str(strict), "--strict"]) == 0
 
 
 @pytest.mark.parametrize("args, message", [
