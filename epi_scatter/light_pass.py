@@ -159,23 +159,31 @@ def _visibility(setup, light, settings, cache, clock, frame, slices, alpha, gamm
             "one planar primitive")
     tree = build_tree(rect, leaves_only=settings.traversal == "scan")
     clock.lap("minmax", tree.nodes)
-    if settings.validate != "off":    # the trees are built here: checked on request
-        check = settings.validate == "trees" and settings.traversal == "tree"
-        bad = corrupt_slices(rect, tree if check else None)
-        n_bad = int(dr.count(bad)[0])      # the rays are looked at only if one is bad
-        corrupt = dr.zeros(mi.Bool, dr.width(alpha))
-        if n_bad:
-            i0, i1 = _ray_slices(slices, alpha)
-            corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
-        clock.lap("validate", corrupt)
-        out.per_ray["corrupt"] = corrupt
-        if n_bad and dr.any(corrupt)[0]:
-            out.warnings["corrupt stage data"] = (
-                f"{int(dr.count(corrupt)[0])} rays read one of {n_bad} "
-                "slices whose rectified map or tree holds invalid values (NaN, out of "
-                "[0, pi], or a node that is not the min/max below it): their in-scatter "
-                "is unreliable (stages['corrupt'])")
+    check_stage_data(settings, rect, tree, slices, alpha, clock, out)
     return rect, tree, occluders
+
+
+def check_stage_data(settings, rect, tree, slices, alpha, clock, out: LightPass) -> None:
+    """``Settings.validate``: the rays ``alpha`` that read a slice whose rectified map (or,
+    with "trees", tree) holds invalid values (``minmax.corrupt_slices``) in
+    ``out.per_ray["corrupt"]``, and named in ``out.warnings`` when there are any."""
+    if settings.validate == "off":
+        return
+    check = settings.validate == "trees" and settings.traversal == "tree"
+    bad = corrupt_slices(rect, tree if check else None)
+    n_bad = int(dr.count(bad)[0])      # the rays are looked at only if one is bad
+    corrupt = dr.zeros(mi.Bool, dr.width(alpha))
+    if n_bad:
+        i0, i1 = _ray_slices(slices, alpha)
+        corrupt = dr.gather(mi.Bool, bad, i0) | dr.gather(mi.Bool, bad, i1)
+    clock.lap("validate", corrupt)
+    out.per_ray["corrupt"] = corrupt
+    if n_bad and dr.any(corrupt)[0]:
+        out.warnings["corrupt stage data"] = (
+            f"{int(dr.count(corrupt)[0])} rays read one of {n_bad} "
+            "slices whose rectified map or tree holds invalid values (NaN, out of "
+            "[0, pi], or a node that is not the min/max below it): their in-scatter "
+            "is unreliable (stages['corrupt'])")
 
 
 def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped, warnings):

@@ -18,9 +18,9 @@ Along a view ray the phase ``rho(cos beta)`` is constant, and
 
 with ``l(t)`` the length of the sun ray inside the (convex) fog volume from ``x(t)``. ``l`` is
 evaluated exactly at ``K + 1`` points evenly spaced over ``[t0, t1]`` and taken linear
-between them (``sun_path``: K doubles from NODES while some part's midpoint is off by more
-than PATH_TOL in optical depth), where the integral is closed-form: on a part from ``t_k``, with slope ``m_k``
-of l, ``Int_0^x exp(-sigma_t (t_k - t0 + l_k)) exp(-c x) dx``, ``c = sigma_t (1 + m_k)``,
+between them (``sun_path``: K doubles from NODES while Richardson's estimate of that error
+exceeds PATH_TOL), where the integral is closed-form: on a part from ``t_k``, with slope
+``m_k`` of l, ``Int_0^x exp(-sigma_t (t_k - t0 + l_k)) exp(-c x) dx``, ``c = sigma_t (1 + m_k)``,
 ``Int_0^x exp(-c y) dy = (1 - exp(-c x)) / c`` (``x`` as ``c -> 0``). A lit run adds
 ``H(t_b) - H(t_a)`` of the antiderivative ``H``; no low-rank table is needed. ``exp(-sigma_t
 t0)`` is the camera attenuation from the camera, as for the other lights (``render``'s near
@@ -35,12 +35,12 @@ import mitsuba as mi
 import numpy as np
 
 from .epipolar import Frame, screen_slices, sin_beta, view_angles
-from .light_pass import LightPass, _slice_gamma_limit
+from .light_pass import LightPass, _slice_gamma_limit, check_stage_data
 from .lowrank import phase_hg
-from .minmax import build_tree, traverse
+from .minmax import build_tree
 from .rectify import Rectified
-from .radiance import (RECORD_RUNS, SHORT_LEAVES, SHORT_STEPS, _picks, _zeros, correct_edges,
-                       spread)
+from .radiance import (RECORD_RUNS, SHORT_LEAVES, SHORT_STEPS, WALKERS, _picks, _zeros,
+                       correct_edges, spread)
 from .scene import corners, opaque, vec3
 from .shadow_map import SunMap, render_sun_map
 from .volume import exit_length
@@ -109,7 +109,8 @@ def _decay(c, x):
     cx = c * x
     decay = dr.exp(-cx)
     series = x * (1.0 - 0.5 * cx + cx * cx * (1.0 / 6.0))
-    return dr.select(dr.abs(cx) < SERIES, series, (1.0 - decay) / dr.select(cx == 0, 1.0, c)), decay
+    exact = (1.0 - decay) / dr.select(cx == 0, 1.0, c)
+    return dr.select(dr.abs(cx) < SERIES, series, exact), decay
 
 
 class SunPath:
@@ -201,11 +202,12 @@ def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict) -> S
 
 
 def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direction, beta,
-                  alpha, t0, t1, interpolate: bool):
+                  alpha, t0, t1, settings):
     """Per view ray, ``[sum_c]`` of ``Int_lit exp(-sigma_t ((t - t0) + l(t))) dt`` over
-    ``[t0, t1]``: the tree walk over ``s = t sin(beta)`` (``minmax.traverse``), each lit run
-    adding ``H(t_b) - H(t_a)``; where the two blended slices disagree, the ray's own
-    visibility towards the sun decides (``radiance.correct_edges``); rays whose segment spans
+    ``[t0, t1]``: the walk (``radiance.WALKERS[settings.traversal]``) over ``s = t
+    sin(beta)``, each lit run adding ``H(t_b) - H(t_a)``; where the two blended slices
+    disagree, the ray's own visibility towards the sun decides (``radiance.correct_edges``,
+    with ``Settings.resolve_edges``); rays whose segment spans
     fewer than ``SHORT_LEAVES`` leaves trace it at ``SHORT_STEPS`` midpoints instead. Without
     a tree (nothing occludes) ``H(t1)``. Returns (sums, walk or None, short rays)."""
     N = dr.width(beta)
@@ -221,11 +223,14 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
             return tuple(dr.select(active, dr.fma(coeff, h, a), a) for a, h in zip(acc, H))
         return accumulate
 
-    walk = traverse(tree, rect, _picks(slices, alpha, interpolate), beta, t0 * sb, t1 * sb,
-                    _zeros(3, N), accumulator(None, inv), RECORD_RUNS if interpolate else 0)
+    interpolate = settings.slice_interpolation == "linear"
+    resolve = interpolate and settings.resolve_edges
+    walk = WALKERS[settings.traversal](tree, rect, _picks(slices, alpha, interpolate), beta,
+                                       t0 * sb, t1 * sb, _zeros(3, N), accumulator(None, inv),
+                                       RECORD_RUNS if resolve else 0)
     acc = walk.acc
     idx = dr.compress(walk.mixed > 0)
-    if interpolate and dr.width(idx):
+    if resolve and dr.width(idx):
         b, a, w, c0, c1, inv_ = (dr.gather(type(v), v, idx)
                                  for v in (beta, alpha, direction, t0, t1, inv))
         runs = [[dr.gather(mi.UInt32, v, idx) for v in vs]
@@ -307,6 +312,7 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
         clock.lap("rectify", rect.B)
         tree = build_tree(rect, leaves_only=settings.traversal == "scan")
         clock.lap("minmax", tree.nodes)
+        check_stage_data(settings, rect, tree, slices, alpha, clock, out)
     else:
         out.skipped["shadow_map"] = out.skipped["rectify"] = out.skipped["minmax"] = (
             "the scene has no shape: nothing occludes")
@@ -350,8 +356,7 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     path = sun_path(setup.volume, med.sigma_t, frame.a, frame.C, direction, t0, t1, rho,
                     warnings)
     sums, walk, short = integrate_sun(frame, slices, rect, tree, setup.scene, path, direction,
-                                      beta, alpha, t0, t1,
-                                      settings.slice_interpolation == "linear")
+                                      beta, alpha, t0, t1, settings)
     k = [float(v) for v in sigma_s_E]
     radiance = mi.Color3f(*(dr.maximum(k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0)
                                        * sums[c], 0.0) for c in range(3)))

@@ -218,3 +218,19 @@ def test_stage_dump_and_report_figures(tmp_path):
     assert "rectified.exr" in files and not any("lowrank" in f for f in files)
     figures = stage_images(str(tmp_path), "sun", r, np.zeros((16, 16, 3), np.uint8))
     assert {"rectified", "minmax", "intervals"} <= figures.keys() and "tables" not in figures
+
+
+def test_settings_reach_the_sun_pass():
+    """``traversal="scan"`` walks the leaves (the trees' roots are not built: the tree walk
+    would read garbage) and gives the tree's image; ``resolve_edges=False`` blends the edges
+    (no own-ray tracing); ``validate`` marks the rays on corrupt slices (none here)."""
+    d = sun_scene()
+    setup = load(d)
+    tree = epi_scatter.render(setup)
+    scan = epi_scatter.render(setup, Settings(traversal="scan"))
+    np.testing.assert_allclose(scan.inscatter, tree.inscatter, rtol=1e-4, atol=1e-7)
+    assert scan.stages["iterations"].max() > tree.stages["iterations"].max()
+    blend = epi_scatter.render(setup, Settings(resolve_edges=False))
+    ref = march(setup)
+    assert relmse(ref, tree.inscatter) < relmse(ref, blend.inscatter)
+    assert not tree.stages["corrupt"].any() and "corrupt stage data" not in tree.warnings
