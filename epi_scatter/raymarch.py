@@ -31,7 +31,6 @@ from .epipolar import gamma_at, make_frame, view_angles
 from .lowrank import phase_hg
 from .scene import SceneSetup, load_scene, vec3
 from .shadow_map import render_shadow_map, render_sun_map
-from .sun_pass import sun_frame
 from .volume import exit_length, fog_segment
 
 PLACEMENTS = ("equiangular", "uniform")
@@ -118,9 +117,7 @@ def render_raymarch(scene, steps: int = 64, shadow_map_size: int = 1024,
     timings["depth"], t = time.perf_counter() - t, time.perf_counter()
     sun = setup.light.kind == "directional"
     if sun:                       # no light position: uniform in t whatever the placement
-        frame = sun_frame(cam.origin, setup.light.axis)
-        smap = render_sun_map(setup.scene, np.stack([frame.e1, frame.e2, frame.a]),
-                              shadow_map_size)
+        smap = render_sun_map(setup.scene, setup.light.axis, shadow_map_size)
     else:
         smap = render_shadow_map(setup.scene, setup.light, shadow_map_size)
     dr.sync_thread()

@@ -124,9 +124,13 @@ class SunMap:
         return dr.select(inside & dr.isfinite(r), self.top - r, -dr.inf)
 
 
-def render_sun_map(scene: mi.Scene, axes: np.ndarray, res: int) -> SunMap:
+def render_sun_map(scene: mi.Scene, axis, res: int) -> SunMap:
     """One sun ray per texel over the square that holds the scene's bounding box seen along
-    ``a`` (``axes``: rows e1, e2, a)."""
+    the unit ``axis`` towards the sun (``a``; ``e1, e2`` Mitsuba's ``coordinate_system(a)``,
+    as in ``sun_pass.sun_frame``)."""
+    a = np.asarray(axis, np.float64)
+    axes = np.stack([a, *(np.array(e, np.float64) for e in
+                          mi.scalar_rgb.coordinate_system(mi.ScalarVector3f(a)))])[[1, 2, 0]]
     seen = corners(scene.bbox()) @ axes.T
     lo, hi = seen.min(axis=0), seen.max(axis=0)
     cell = float(max(hi[0] - lo[0], hi[1] - lo[1], 1e-6)) * (1 + 1e-4) / res

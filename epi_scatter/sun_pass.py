@@ -294,9 +294,8 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     if len(setup.scene.shapes()) or not settings.skips:
         source, limit = setup.scene, None
         if settings.rectification == "resample":
-            axes = np.stack([frame.e1, frame.e2, frame.a])
             res = settings.shadow_map_size
-            build = lambda: render_sun_map(setup.scene, axes, res)   # noqa: E731
+            build = lambda: render_sun_map(setup.scene, frame.a, res)   # noqa: E731
             source, hit = (build(), False) if cache is None else cache.get(
                 "shadow_map", (id(setup.scene), light.key(), res), build, keep=setup.scene,
                 slot=light.id)

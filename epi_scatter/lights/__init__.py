@@ -73,5 +73,5 @@ def extract_lights(scene, source: str, ignore_unsupported: bool = False
     return tuple(lights), tuple(ignored)
 
 
-__all__ = ["KINDS", "DirectionalLight", "Light", "PointLight", "SpotLight", "TexturedLight", "extract_lights",
-           "light_ids"]
+__all__ = ["KINDS", "DirectionalLight", "Light", "PointLight", "SpotLight", "TexturedLight",
+           "extract_lights", "light_ids"]

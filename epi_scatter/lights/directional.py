@@ -15,7 +15,6 @@ from ..scene import read_matrix, read_vector, vec3
 RAY_EPSILON = float(dr.epsilon(mi.Float)) * 1500   # Mitsuba's math::RayEpsilon (float32)
 
 
-
 @dataclass(frozen=True)
 class DirectionalLight:
     """A light at infinity: every point receives ``E`` from ``axis`` unless shadowed."""
