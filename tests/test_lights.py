@@ -140,6 +140,69 @@ def test_textured_spot_weight_is_intensity_falloff_texture(rng):
     np.testing.assert_allclose(w[inside], want[inside], rtol=2e-3, atol=1e-5)
 
 
+def test_snap_vs_numpy_rounding(rng):
+    """``snap`` against numpy: x = m 2^e (m in [0.5, 1)) becomes round-half-up(m 2^13) 2^-13
+    2^e, SNAP_BITS = 12 mantissa bits and the implicit one; Float and Color3f alike."""
+    import mitsuba as mi
+
+    from epi_scatter.lights.textured import SNAP_BITS, snap
+    x = np.concatenate([rng.uniform(0, 2, 3000), 10.0 ** rng.uniform(-6, 6, 3000),
+                        [0.0, 1.0, 900.0, 2.0 ** -20, np.nextafter(np.float32(2), 0),
+                         1 + 2.0 ** -13, 1 + 3 * 2.0 ** -14]]).astype(np.float32)
+    m, e = np.frexp(x.astype(np.float64))
+    want = np.ldexp(np.floor(m * 2.0 ** (SNAP_BITS + 1) + 0.5) * 2.0 ** -(SNAP_BITS + 1), e)
+    got = to_np(snap(mi.Float(x)))
+    np.testing.assert_array_equal(got, want.astype(np.float32))
+    assert np.all(np.abs(got - x) <= 2.0 ** -(SNAP_BITS + 1) * x)
+    c = rng.uniform(0, 50, (500, 3)).astype(np.float32)
+    np.testing.assert_array_equal(to_np(snap(mi.Color3f(*(mi.Float(v) for v in c.T)))),
+                                  to_np(snap(mi.Float(c.T.ravel()))).reshape(3, -1).T)
+
+
+def test_textured_weight_is_one_value_per_texel(rng):
+    """Light rays through one checker cell inside the beam width: Mitsuba's spec at L + d
+    differs between them in its last bits (the rounded L + d); the light's weight is one
+    value there, within 2^-13 of each of them."""
+    import mitsuba as mi
+    T = mi.ScalarTransform4f
+    light = _textured(dict(spot_light((0.3, 5.2, -0.6), (0, 0, 0), 900.0, cutoff=30.0,
+                                      beam=26.0, up=(0, 0, 1)),
+                           texture={"type": "checkerboard", "to_uv": T().scale([4, 4, 1])}))
+    m = light.emitter.world_transform().matrix.numpy().reshape(-1, 4, 4)[0][:3, :3]
+    frame = m / np.linalg.norm(m, axis=0)
+    t = math.tan(math.radians(30))
+    for cell in ((0.5625, 0.5625), (0.4375, 0.5625), (0.6875, 0.3125)):   # cell centres
+        uv = np.asarray(cell) + rng.uniform(-0.06, 0.06, (2000, 2))   # within the 1/8 cell
+        local = np.column_stack([(2 * uv - 1) * t, np.ones(len(uv))])
+        local /= np.linalg.norm(local, axis=1, keepdims=True)
+        d = local @ frame.T
+        w = to_np(light.weight(to_vec3(d)))
+        it = mi.Interaction3f()
+        it.p = mi.Point3f(*(mi.Float((light.position[k] + d[:, k]).astype(np.float32))
+                            for k in range(3)))
+        raw = to_np(mi.Color3f(light.emitter.sample_direction(it, mi.Point2f(0.5), True)[1]))
+        assert np.unique(w[:, 0]).size == 1 and np.all(w == w[0, 0])
+        assert np.unique(raw[:, 0]).size > 1 or raw[0, 0] == 0      # what snap removes
+        np.testing.assert_allclose(w, raw, rtol=2.0 ** -13, atol=0)
+
+
+def test_snapped_gobo_renders_as_the_unsnapped_with_fewer_nodes(monkeypatch):
+    """gobo_spot at 24^2: with ``snap`` the walk takes one texel's nodes whole (mean nodes
+    visited per ray down by more than a third) and the in-scatter is the unsnapped one's to
+    within snap's rounding (2^-13 of the weights)."""
+    from conftest import SCENE_DIR
+    from epi_scatter import Settings, render
+    from epi_scatter.lights import textured
+    setup = load_scene(str(SCENE_DIR / "gobo_spot.xml"), res=24)
+    snapped = render(setup, Settings())
+    monkeypatch.setattr(textured, "snap", lambda x: x)
+    raw = render(load_scene(str(SCENE_DIR / "gobo_spot.xml"), res=24), Settings())
+    a, b = snapped.inscatter, raw.inscatter
+    assert b.max() > 0
+    np.testing.assert_allclose(a, b, rtol=0, atol=2e-4 * b.max())
+    assert snapped.stages["iterations"].mean() < 0.67 * raw.stages["iterations"].mean()
+
+
 def test_projector_weight_and_cone(rng):
     """A projector: I(d) = pi scale E(uv) / cos^3 (irradiance pi scale E on the plane z = 1);
     a constant E makes a grey light whose lit cone is the frustum's half-diagonal; a coloured

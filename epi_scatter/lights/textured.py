@@ -4,6 +4,12 @@ direction ``d`` is evaluated by the emitter itself, ``sample_direction`` from th
 ``L + d`` (spec = I(d) / 1^2): texture lookup and filtering, falloff, scale and the projector's
 ``pi E(uv) / cos^3`` exactly as Mitsuba defines them. ``I(d)`` is the weight of the light ray
 ``d``, constant along it, so it belongs with the light ray in the rectified map.
+
+The spec comes back divided by Mitsuba's float32 ``|L + d - L|^2``, which is 1 only to a few
+ulps (``L + d`` is rounded): one texel's light rays would differ in their last bits (900 came
+back as 899.9996 ... 900.0004), every leaf would be a change of weight and the min-max walk
+would descend to each. ``I(d)`` is therefore rounded to ``SNAP_BITS`` mantissa bits (relative
+error <= 2^-(SNAP_BITS + 1), 1.2e-4), which makes one texel one value.
 """
 from __future__ import annotations
 
@@ -19,6 +25,17 @@ from .point import PointLight
 
 SCAN = 256   # directions per angle of the scan that bounds the lit cone and tells grey from colour
 GREY_TOL = 1e-6   # relative: channels closer than this everywhere make a grey texture
+SNAP_BITS = 12    # mantissa bits of float32 (of 23) that I(d) keeps
+
+
+def snap(x):
+    """``x`` (mi.Float or mi.Color3f, finite, >= 0) rounded to ``SNAP_BITS`` mantissa bits,
+    to nearest (ties up): the bit pattern plus half the dropped unit, the dropped bits
+    cleared (a carry into the exponent gives the next power of two)."""
+    drop = 23 - SNAP_BITS
+    bits = dr.reinterpret_array(mi.UInt32 if isinstance(x, mi.Float) else mi.Array3u, x)
+    bits = (bits + (1 << (drop - 1))) & (0xFFFFFFFF ^ ((1 << drop) - 1))
+    return dr.reinterpret_array(type(x), bits)
 
 
 @dataclass(frozen=True)
@@ -36,10 +53,10 @@ class TexturedLight(PointLight):
     weight_edges = True
 
     def weight(self, direction: mi.Vector3f):
-        """I(d) (mi.Color3f; its ``channel`` as mi.Float for a channel view)."""
+        """I(d), ``snap``ped (mi.Color3f; its ``channel`` as mi.Float for a channel view)."""
         it = dr.zeros(mi.Interaction3f, dr.width(direction))
         it.p = vec3(self.position, mi.Point3f) + direction
-        spec = mi.Color3f(self.emitter.sample_direction(it, mi.Point2f(0.5), True)[1])
+        spec = snap(mi.Color3f(self.emitter.sample_direction(it, mi.Point2f(0.5), True)[1]))
         return spec if self.channel is None else spec[self.channel]
 
     def falloff(self, cos_theta):
