@@ -204,8 +204,8 @@ def test_snapped_gobo_renders_as_the_unsnapped_with_fewer_nodes(monkeypatch):
 
 
 def test_projector_weight_and_cone(rng):
-    """A projector: I(d) = pi scale E(uv) / cos^3 (irradiance pi scale E on the plane z = 1);
-    a constant E makes a grey light whose lit cone is the frustum's half-diagonal; a coloured
+    """A projector: I(d) = pi scale E(uv) / cos^3 (irradiance pi scale E on the plane z = 1),
+    to within snap's rounding (2^-13); a constant E makes a grey light whose lit cone is the frustum's half-diagonal; a coloured
     bitmap gives one pass per channel, each weighing by its channel."""
     import mitsuba as mi
     look = mi.ScalarTransform4f().look_at(origin=[0, 3, 0], target=[0, 0, 0], up=[0, 0, 1])
@@ -217,7 +217,7 @@ def test_projector_weight_and_cone(rng):
     w = to_np(light.weight(to_vec3(d)))
     lit = np.all(np.abs(local[:, :2] / local[:, 2:]) < math.tan(math.radians(20)) * 0.99, 1)
     np.testing.assert_allclose(w[lit], (2 * math.pi / local[lit, 2] ** 3)[:, None] * np.ones(3),
-                               rtol=1e-4)
+                               rtol=1e-5 + 2.0 ** -13)          # float32 and snap's rounding
     assert np.all(w[np.any(np.abs(local[:, :2] / local[:, 2:]) > 0.37, 1)] == 0)
     bitmap = mi.Bitmap(rng.random((4, 8, 3)).astype(np.float32))
     colour = _textured({"type": "projector", "fov": 40, "to_world": look,
