@@ -107,10 +107,13 @@ def traverse(tree: MinMaxTree, rect: Rectified, slices, beta, gamma_min, gamma_m
     ``coeff * F(gamma)``; it is called once per change of w (after the loop, or per visited
     node, masked: see ``_walk``) and once at the end.
     A node is taken whole when it is uniform (``min > beta``: lit, ``max <= beta``: shadowed)
-    in every slice, else its children are visited. Leaves of taken nodes where the slices
-    disagree are counted, and the first ``record_runs`` maximal runs of them (consecutive
-    leaves) are returned, so that a caller can correct them. Each node is visited at most
-    once: the loop stops within ``2 n`` iterations even for corrupt trees.
+    in every slice, else its children are visited; for a light whose weight has edges, a node
+    of at most ``LEAF_SCAN`` leaves whose visibility is uniform and whose weight alone varies
+    is walked leaf by leaf instead (a texture's smooth parts and a falloff ramp change w at
+    every leaf: the same changes without visiting the inner nodes). Leaves of taken nodes
+    where the slices disagree are counted, and the first ``record_runs`` maximal runs of them
+    (consecutive leaves) are returned, so that a caller can correct them. Each node is visited
+    at most once: the loop stops within ``2 n`` iterations even for corrupt trees.
     """
     def advance(k, beyond, descend):
         up = k >> dr.tzcnt(~k)                   # climb while k is a right child
@@ -152,6 +155,8 @@ def fold_records(acc, accumulate, records, base, count, label: str):
     return dr.while_loop((start, acc), lambda t, acc: t < count, body, label=label)[1]
 
 
+LEAF_SCAN = 8   # weight-edge lights: nodes of at most this many leaves whose visibility is
+                # uniform but whose weight varies are walked leaf by leaf (``traverse``)
 CHANGE_SLOTS = 32          # changes of w recorded per ray during a walk, folded after it
 CHANGE_RECORDS = 1 << 25   # records (8 bytes each) per walk at most: fewer slots for more rays
 
@@ -168,6 +173,7 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
     n, dg, K = tree.n_leaves, opaque(rect.dgamma), record_runs
     bases = [(mi.UInt32(i) * (2 * n), mi.UInt32(i) * n, w) for i, w in slices]
     has_weight = tree.weights is not None
+    leaf_scan = has_weight and rect.weight_edges and LEAF_SCAN > 1
     bound = 2 * n
     width = dr.width(beta)
     ray = dr.arange(mi.UInt32, width)
@@ -180,11 +186,11 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
         at = [dr.empty(mi.Float, width * slots) for _ in range(2)] if slots else None
 
         def cond(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, acc,
-                 changes):
+                 changes, scan_last):
             return (k != 0) & (it < bound)
 
         def body(k, w_prev, end, runs, it, mixed, n_mix, last, starts, lengths, lit_len, acc,
-                 changes):
+                 changes, scan_last):
             level = 31 - mi.UInt32(dr.lzcnt(k))
             span = mi.UInt32(n) >> level
             lo = (k - (mi.UInt32(1) << level)) * span
@@ -194,7 +200,7 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             before = ghi <= gamma_min                # wholly in front of the near clip
             leaf = span == 1
             uniform, all_lit, all_dark = mi.Bool(True), mi.Bool(True), mi.Bool(True)
-            w, first, differ = mi.Float(0.0), None, mi.Bool(False)
+            w, first, differ, seen = mi.Float(0.0), None, mi.Bool(False), mi.Bool(True)
             for base, row, weight in bases:
                 bmin, bmax = dr.gather(mi.Array2f, tree.nodes, base + k)
                 lit = bmin > beta
@@ -210,6 +216,7 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
                         differ |= dr.abs(lw - first) > WEIGHT_EDGE * dr.maximum(lw, first)
                 else:
                     w += dr.select(lit, weight, 0.0)
+                seen &= (bmin > beta) | dark         # visibility uniform, weights may vary
                 uniform &= lit | dark
                 all_lit &= lit
                 all_dark &= dark
@@ -235,20 +242,25 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
             runs += mi.UInt32(change & (w_prev == 0))
             w_prev = dr.select(take, w, w_prev)
             end = dr.select(take, ghi, end)
-            k = advance(k, beyond, live & ~take)
-            return (k, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths, lit_len,
-                    acc, changes)
+            nxt = advance(k, beyond, live & ~take)
+            if leaf_scan:                # a small node whose weight alone varies: leaf by leaf
+                start = live & ~take & seen & (span <= LEAF_SCAN)
+                nxt = dr.select(beyond, 0, dr.select(start, k * span, dr.select(
+                    leaf & (k < scan_last), k + 1, nxt)))
+                scan_last = dr.select(start, (k + 1) * span - 1, scan_last)
+            return (nxt, w_prev, end, runs, it + 1, mixed, n_mix, last, starts, lengths,
+                    lit_len, acc, changes, scan_last)
 
         state = (mi.UInt32(k0), zf(), zf(), zu(), zu(), zu(), zu(),
                  dr.full(mi.UInt32, 0xFFFFFFFF, width), [zu() for _ in range(K)],
-                 [zu() for _ in range(K)], zf(), acc, zu())
+                 [zu() for _ in range(K)], zf(), acc, zu(), zu())
         out = dr.while_loop(state, cond, body, label=label)
         dr.eval(out, at)
         return out, at
 
     slots = 0 if has_weight else min(CHANGE_SLOTS, CHANGE_RECORDS // max(width, 1))
     (k, w_prev, end, runs, it, mixed, n_mix, _, starts, lengths, lit_len, folded,
-     changes), at = run(slots, gamma_max, acc)
+     changes, _), at = run(slots, gamma_max, acc)
     if slots:
         count = dr.minimum(changes, slots)
         folded = fold_records(acc, accumulate, at, ray * slots, count, label + "_fold")

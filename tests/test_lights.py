@@ -205,8 +205,9 @@ def test_snapped_gobo_renders_as_the_unsnapped_with_fewer_nodes(monkeypatch):
 
 def test_projector_weight_and_cone(rng):
     """A projector: I(d) = pi scale E(uv) / cos^3 (irradiance pi scale E on the plane z = 1),
-    to within snap's rounding (2^-13); a constant E makes a grey light whose lit cone is the frustum's half-diagonal; a coloured
-    bitmap gives one pass per channel, each weighing by its channel."""
+    to within snap's rounding (2^-13); a constant E makes a grey light whose lit cone is the
+    frustum's half-diagonal; a coloured bitmap gives one pass per channel, each weighing by
+    its channel."""
     import mitsuba as mi
     look = mi.ScalarTransform4f().look_at(origin=[0, 3, 0], target=[0, 0, 0], up=[0, 0, 1])
     light = _textured({"type": "projector", "fov": 40, "scale": 2.0, "to_world": look})

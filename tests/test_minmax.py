@@ -1,6 +1,7 @@
 """epi_scatter.minmax: node min/max against a numpy per-node reduction, and the traversal's lit
 intervals against a brute-force numpy scan of the leaves (lit iff B > beta), on random trees."""
 import math
+from dataclasses import replace
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import drjit as dr
@@ -302,6 +303,56 @@ def test_traverse_weights_vs_brute_force(rng, two, pattern):
     picks = [(sl, 1.0 - f), ((sl + 1) % S, f)] if two else [(sl, np.ones(lanes))]
     ref, runs, it = check_against_brute_force(tree, rect, B, W, picks, beta, gmin, gmax, n)
     assert np.any(ref[0] > 0)
+
+
+@pytest.mark.parametrize("two", [False, True])
+def test_traverse_leaf_scan_is_the_tree_walk_in_fewer_nodes(rng, monkeypatch, two):
+    """Weight-edge lights walk small nodes of uniform visibility and varying weight leaf by
+    leaf (``LEAF_SCAN``): the sums and lit runs of the walk without it (``LEAF_SCAN = 1``),
+    bitwise, the brute force's sums, no more disagreeing leaves on the same rays, and fewer
+    nodes visited. Weights: ramps (a change at every leaf) and texel runs, 0 outside."""
+    from epi_scatter import minmax
+    S, n, lanes, gr = 4, 256, 3000, 2.5
+    B = random_B(rng, S, n)
+    W = np.ones((S, n))
+    for s in range(S):
+        cuts = np.sort(rng.integers(0, n, 8))
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            W[s, a:b] = rng.choice([0.0, 0.3, 0.7, 1.9])
+        for _ in range(3):
+            a = int(rng.integers(0, n - 40))
+            W[s, a:a + 40] *= np.linspace(0.05, 1.0, 40)
+    B = np.where(W == 0, -np.inf, B)
+    rect = replace(make_rect(B, W, gr), weight_edges=True)
+    tree = build_tree(rect)
+    sl, beta, gmin, gmax = random_lanes(rng, S, lanes, gr)
+    f = rng.uniform(size=lanes) if two else np.zeros(lanes)
+    picks = [(sl, 1.0 - f), ((sl + 1) % S, f)] if two else [(sl, np.ones(lanes))]
+    got = {}
+    for scan_span in (1, 8):
+        monkeypatch.setattr(minmax, "LEAF_SCAN", scan_span)
+        acc = tuple(dr.zeros(mi.Float, lanes) for _ in PROBES)
+
+        def accumulate(acc, gamma, coeff, active):
+            return tuple(dr.select(active, v + coeff * F(gamma), v)
+                         for v, (_, _, F) in zip(acc, PROBES))
+        f32 = lambda x: mi.Float(np.asarray(x, np.float32))  # noqa: E731
+        walk = traverse(tree, rect, [(mi.UInt32(s.astype(np.uint32)), f32(w)) for s, w in picks],
+                        f32(beta), f32(gmin), f32(gmax), acc, accumulate, 4)
+        assert np.all(to_np(walk.finished))
+        got[scan_span] = ([to_np(v) for v in walk.acc], to_np(walk.lit_runs), to_np(walk.mixed),
+                          to_np(walk.iterations))
+    (acc1, runs1, mixed1, it1), (acc8, runs8, mixed8, it8) = got[1], got[8]
+    for a, b in zip(acc1 + [runs1], acc8 + [runs8]):
+        assert np.array_equal(a, b)
+    # disagreeing leaves: node-granular in the tree walk (a node across gamma_min counts
+    # whole), the scanned leaves outside the segment are not taken
+    assert np.all(mixed8 <= mixed1) and (mixed1.sum() > 0) == two
+    r32 = lambda x: np.asarray(x, np.float32).astype(np.float64)  # noqa: E731
+    ref = brute_traverse(r32(B), r32(W), np.float32(rect.dgamma), [(s, r32(w)) for s, w in picks],
+                         r32(beta), r32(gmin), r32(gmax))[0]
+    np.testing.assert_allclose(np.stack(acc8), ref, atol=1e-4)
+    assert it8.sum() < 0.9 * it1.sum()
 
 
 def test_traverse_all_lit_and_all_shadowed():
