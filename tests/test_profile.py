@@ -1,0 +1,57 @@
+import json
+
+import drjit as dr
+import mitsuba as mi
+import numpy as np
+
+from epi_scatter import pipeline
+from validation import profile
+
+
+def test_a_window_holds_its_stage_launches_and_waits():
+    """A stage lap closes a window holding the kernels launched and the waiting calls made
+    since the last one; the instrumentation is gone afterwards."""
+    rec = profile._Recorder()
+    eval_before, flag_before = dr.eval, dr.flag(dr.JitFlag.KernelHistory)
+    with profile._instrumented(rec):
+        clock = pipeline._Clock()
+        x = dr.arange(mi.Float, 1000) * 2.0 + 1.0
+        clock.lap("first", x)
+        y = np.asarray(x * 3.0)             # a numpy transfer: one wait, one kernel
+        assert dr.max(mi.Float(y))[0] == 5997.0
+        rec.close("second")
+    first, second = rec.windows
+    assert first["stage"] == "first" and first["launches"].get("JIT", 0) >= 1
+    assert first["wait_calls"] >= 2                     # the lap's dr.eval and dr.sync_thread
+    assert second["wait_calls"] >= 2 and second["launches"].get("JIT", 0) >= 1
+    for w in rec.windows:
+        assert 0 <= w["waits"] <= w["wall"] and w["device"] >= 0 and w["codegen"] >= 0
+    assert dr.eval is eval_before and pipeline._Clock.lap.__name__ == "lap"
+    assert dr.flag(dr.JitFlag.KernelHistory) == flag_before
+
+
+def test_profile_of_a_tiny_frame_adds_up(tmp_path):
+    """The profile of an 8-pixel-wide frame: every stage the render clocks has a window, the
+    windows' fields add up to the totals, and the JSON and Markdown are written."""
+    out = tmp_path / "profile_8"
+    assert profile.main(["shafts_point", "--res", "8", "--repeats", "2", "-o", str(out)]) == 0
+    doc = json.loads((tmp_path / "profile_8.json").read_text())
+    stages, total = doc["stages"], doc["total"]
+    assert {"depth", "rectify", "minmax", "radiance", profile.TAIL} <= set(stages)
+    for k in ("wall_ms", "python_ms", "waits_ms", "launches_total", "wait_calls"):
+        assert np.isclose(sum(s[k] for s in stages.values()), total[k])
+    assert np.isclose(total["python_ms"] + total["waits_ms"], total["wall_ms"])
+    assert total["wall_ms"] <= doc["instrumented_wall_ms"]["min"]
+    assert total["launches_total"] > 10 and total["device_ms"] > 0
+    assert doc["hot_functions"] and all(0 < r["share"] <= 1 for r in doc["hot_functions"])
+    text = (tmp_path / "profile_8.md").read_text()
+    assert all(f"| {name} |" in text for name in stages)
+
+
+def test_bad_input_is_an_error_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "p"
+    assert profile.main(["no_such_scene", "-o", str(out)]) == 2
+    assert "no_such_scene" in capsys.readouterr().err
+    assert profile.main(["shafts_point", "--repeats", "0", "-o", str(out)]) == 2
+    assert "repeats" in capsys.readouterr().err
+    assert not list(tmp_path.iterdir())

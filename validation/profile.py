@@ -1,0 +1,269 @@
+"""Where a warm frame's time goes: ``python -m validation.profile shafts_point --res 16 -o
+reports/profile_16`` writes ``profile_16.json`` and ``profile_16.md``.
+
+After two untimed renders (compiling what the frame needs), three passes over ``repeats``
+warm renders of the same frame (``render(setup, settings)``, one light's or several):
+
+* **wall**: plain renders, the frame as a caller sees it (median ms).
+* **instrumented**: the same renders with Dr.Jit's kernel history on and the host waits timed.
+  Each frame is cut into the windows that end at the pipeline's stage laps
+  (``pipeline._Clock.lap``, which evaluates and synchronises the stage; a window holds what
+  ran since the previous lap of any pass, the time outside the stage clocks included) and a
+  ``tail`` after the last lap (the images copied to numpy, the result assembled). Per window:
+  ``wall`` ms; ``launches`` by kernel type (``dr.kernel_history``); ``device`` = their summed
+  ``execution_time``; ``codegen`` = the summed time Dr.Jit took to generate and look up each
+  JIT kernel (``codegen_time``, paid on every launch even when the kernel is cached);
+  ``compile`` = the backend's compile time of kernels not found in the cache (``misses``);
+  ``waits`` = the time spent inside the calls that make the host wait for the device
+  (``dr.eval``, ``dr.sync_thread``, the reductions ``dr.max/min/sum/count/any/all``,
+  ``dr.compress``, and ``np.asarray``/``np.array`` of a Dr.Jit array: the count in
+  ``wait_calls``; the kernels such a call launches run inside it); ``python`` = wall - waits:
+  Python and Dr.Jit tracing outside those calls (kernels launched by an implicit read, such as
+  indexing an unevaluated array, are counted here). The windows reported are those of the
+  fastest instrumented frame (the one least disturbed by other work on the machine; its
+  windows add up to its wall time), with the median and minimum of the instrumented walls.
+* **cProfile**: the Python functions with the largest own time (``tottime``, which holds the
+  Dr.Jit calls made from them: nanobind functions are not profiled on their own), as shares
+  of the profiled frames' total (cProfile slows Python down: shares only).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import cProfile
+import functools
+import json
+import os
+import pstats
+import sys
+import time
+from collections import Counter
+
+import numpy as np
+
+from epi_scatter.cli import add_settings_arguments, settings_from_args
+from validation.accuracy import ROOT, provenance, scene_path
+
+WAIT_CALLS = ("eval", "sync_thread", "max", "min", "sum", "count", "any", "all", "compress")
+TOP_FUNCTIONS = 15
+TAIL = "tail"
+
+
+class _Recorder:
+    """Kernel history and host waits, cut into stage windows (see module docstring)."""
+
+    def __init__(self):
+        self.windows, self._open = [], self._fresh()
+
+    @staticmethod
+    def _fresh():
+        return {"waits": 0.0, "wait_calls": 0, "t0": time.perf_counter()}
+
+    def waited(self, seconds: float):
+        self._open["waits"] += seconds
+        self._open["wait_calls"] += 1
+
+    def close(self, name: str):
+        import drjit as dr
+        w, now = self._open, time.perf_counter()
+        kernels = dr.kernel_history()
+        jit = [k for k in kernels if k["type"] == dr.KernelType.JIT]
+        self.windows.append({
+            "stage": name, "wall": now - w.pop("t0"), **w,
+            "launches": dict(Counter(k["type"].name for k in kernels)),
+            "device": 1e-3 * sum(k.get("execution_time", 0.0) for k in kernels),
+            "codegen": 1e-3 * sum(k.get("codegen_time", 0.0) for k in jit),
+            "compile": 1e-3 * sum(k.get("backend_time", 0.0) for k in jit if not k["cache_hit"]),
+            "misses": sum(1 for k in jit if not k["cache_hit"])})
+        self._open = self._fresh()
+
+
+@contextlib.contextmanager
+def _instrumented(recorder: _Recorder):
+    """Kernel history on, the waiting calls timed and each stage lap closing a window, for
+    the duration; everything restored after."""
+    import drjit as dr
+
+    from epi_scatter import pipeline
+
+    def timed(f, only_drjit=False):
+        @functools.wraps(f)
+        def call(*args, **kwargs):
+            if only_drjit and not (args and dr.is_array_v(args[0])):
+                return f(*args, **kwargs)
+            t = time.perf_counter()
+            try:
+                return f(*args, **kwargs)
+            finally:
+                recorder.waited(time.perf_counter() - t)
+        return call
+
+    lap = pipeline._Clock.lap
+
+    def closing_lap(clock, name, *values):
+        lap(clock, name, *values)
+        recorder.close(name)
+
+    saved = [(dr, n, getattr(dr, n)) for n in WAIT_CALLS] + \
+        [(np, n, getattr(np, n)) for n in ("asarray", "array")] + \
+        [(pipeline._Clock, "lap", lap)]
+    flag = dr.flag(dr.JitFlag.KernelHistory)
+    try:
+        for owner, name, f in saved[:-1]:
+            setattr(owner, name, timed(f, only_drjit=owner is np))
+        pipeline._Clock.lap = closing_lap
+        dr.set_flag(dr.JitFlag.KernelHistory, True)
+        dr.kernel_history()                          # drop what came before
+        yield
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, flag)
+        for owner, name, f in saved:
+            setattr(owner, name, f)
+
+
+def _frame_windows(render_once) -> tuple[list, float]:
+    """(windows, wall seconds) of one instrumented render."""
+    rec = _Recorder()
+    with _instrumented(rec):
+        t0 = time.perf_counter()
+        rec._open["t0"] = t0
+        render_once()
+        rec.close(TAIL)
+        return rec.windows, time.perf_counter() - t0
+
+
+FIELDS = ("wall", "python", "waits", "device", "codegen", "compile")
+
+
+def _summarise(windows: list) -> dict:
+    """Per stage of one frame's windows (in their order; a stage met twice, e.g. once per
+    light, summed) each field in ms, launches and calls, and their totals."""
+    out = {}
+    for w in windows:
+        a = out.setdefault(w["stage"], {**{f"{k}_ms": 0.0 for k in FIELDS},
+                                        "launches": Counter(), "wait_calls": 0, "misses": 0})
+        for k in FIELDS:
+            a[f"{k}_ms"] += 1e3 * (w["wall"] - w["waits"] if k == "python" else w[k])
+        a["launches"].update(w["launches"])
+        a["wait_calls"] += w["wait_calls"]
+        a["misses"] += w["misses"]
+    for a in out.values():
+        a["launches"] = dict(sorted(a["launches"].items()))
+        a["launches_total"] = sum(a["launches"].values())
+    total = {k: sum(s[k] for s in out.values())
+             for k in [f"{f}_ms" for f in FIELDS] + ["launches_total", "wait_calls", "misses"]}
+    return {"stages": out, "total": total}
+
+
+def _hot_functions(render_once, frames: int) -> list:
+    """The ``TOP_FUNCTIONS`` functions of largest own time over ``frames`` renders under
+    cProfile: name, calls per frame, share of the profiled total."""
+    prof = cProfile.Profile()
+    prof.enable()
+    for _ in range(frames):
+        render_once()
+    prof.disable()
+    stats = pstats.Stats(prof).stats
+    total = sum(v[2] for v in stats.values())
+    rows = sorted(stats.items(), key=lambda kv: -kv[1][2])[:TOP_FUNCTIONS]
+    return [{"function": f"{os.path.relpath(f, ROOT) if f.startswith(ROOT) else f}:{line}"
+                         f"({name})",
+             "calls_per_frame": v[1] / frames, "share": v[2] / total}
+            for (f, line, name), v in rows]
+
+
+def profile(scene: str = "shafts_point", res: int = 16, repeats: int = 20,
+            settings=None) -> dict:
+    """The module docstring's three passes over ``scene`` at ``res`` (film width; its
+    height in proportion), ``repeats`` frames each."""
+    if repeats < 1:
+        raise ValueError(f"repeats={repeats}: must be >= 1")
+    from epi_scatter import Settings, load_scene, render
+    setup = load_scene(scene_path(scene), res=res)
+    settings = settings or Settings()
+    render_once = functools.partial(render, setup, settings)
+    render_once()
+    render_once()                                     # warm: compiled, caches filled
+    walls = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        render_once()
+        walls.append(time.perf_counter() - t)
+    frames, inst = [], []
+    for _ in range(repeats):
+        windows, wall = _frame_windows(render_once)
+        frames.append(windows)
+        inst.append(wall)
+    fastest = int(np.argmin(inst))
+    return {"scene": scene, "resolution": res, "pixels": setup.camera.width * setup.camera.height,
+            "repeats": repeats, "wall_ms": 1e3 * float(np.median(walls)),
+            "wall_min_ms": 1e3 * float(np.min(walls)),
+            "instrumented_wall_ms": {"median": 1e3 * float(np.median(inst)),
+                                     "min": 1e3 * float(inst[fastest])},
+            **_summarise(frames[fastest]),
+            "hot_functions": _hot_functions(render_once, max(1, min(repeats, 5))),
+            "settings": {k: str(v) for k, v in vars(settings).items()},
+            "provenance": provenance()}
+
+
+def markdown(doc) -> str:
+    """The profile as a Markdown report."""
+    t = doc["total"]
+    ls = [f"# Profile of a warm frame: {doc['scene']} at {doc['resolution']} px "
+          f"({doc['pixels']} pixels)", "",
+          f"Medians of {doc['repeats']} frames, `python -m validation.profile {doc['scene']} "
+          f"--res {doc['resolution']} --repeats {doc['repeats']}` (commit "
+          f"{doc['provenance']['commit']}, {doc['provenance']['cores']} cores; the machine may "
+          "have been shared: read the shares, not the milliseconds). Fields: "
+          "`validation/profile.py`'s docstring.", "",
+          f"Frame {doc['wall_ms']:.2f} ms plain (median; fastest {doc['wall_min_ms']:.2f} ms), "
+          f"{doc['instrumented_wall_ms']['median']:.2f} ms instrumented (median). The fastest "
+          f"instrumented frame, {doc['instrumented_wall_ms']['min']:.2f} ms: Python and tracing "
+          f"{t['python_ms']:.2f} ms, host waits "
+          f"{t['waits_ms']:.2f} ms ({t['wait_calls']:.0f} calls), holding device "
+          f"{t['device_ms']:.2f} ms and codegen {t['codegen_ms']:.2f} ms of "
+          f"{t['launches_total']:.0f} launches; {t['misses']:.0f} kernels compiled "
+          f"({t['compile_ms']:.2f} ms).", "",
+          "| stage | wall ms | python ms | waits ms | wait calls | device ms | codegen ms | "
+          "launches | compiled |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, s in list(doc["stages"].items()) + [("**total**", None)]:
+        s = s or {**t, "launches": {}}
+        kinds = ", ".join(f"{k} {v:.0f}" for k, v in s["launches"].items())
+        ls.append(f"| {name} | {s['wall_ms']:.2f} | {s['python_ms']:.2f} | {s['waits_ms']:.2f} "
+                  f"| {s['wait_calls']:.0f} | {s['device_ms']:.2f} | {s['codegen_ms']:.2f} | "
+                  f"{s['launches_total']:.0f}{f' ({kinds})' if kinds else ''} | "
+                  f"{s['misses']:.0f} |")
+    ls += ["", "Largest own time under cProfile (share of the profiled frames):", "",
+           "| function | calls per frame | share |", "|---|---|---|"]
+    ls += [f"| `{r['function']}` | {r['calls_per_frame']:.0f} | {r['share']:.1%} |"
+           for r in doc["hot_functions"]]
+    return "\n".join(ls) + "\n"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m validation.profile",
+                                 description=__doc__.split("\n\n")[0])
+    ap.add_argument("scene", nargs="?", default="shafts_point",
+                    help="scene stem of mitsuba_scenes/ or a path")
+    ap.add_argument("--res", type=int, default=16, help="film width in pixels")
+    ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("-o", "--output", help="write OUTPUT.json and OUTPUT.md")
+    add_settings_arguments(ap)
+    args = ap.parse_args(argv)
+    import epi_scatter  # noqa: F401  (selects LLVM and the variant)
+    from validation.bench import _atomic, _write
+    try:
+        doc = profile(args.scene, args.res, args.repeats, settings_from_args(args))
+    except (ValueError, FileNotFoundError, RuntimeError) as exc:
+        print(f"profile: error: {exc}", file=sys.stderr)
+        return 2
+    text = markdown(doc)
+    print(text, end="")
+    if args.output:
+        _atomic(args.output + ".json", lambda p: _write(p, json.dumps(doc, indent=1)))
+        _atomic(args.output + ".md", lambda p: _write(p, text))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
