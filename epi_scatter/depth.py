@@ -11,6 +11,8 @@ are the lengths of the two paths inside it.
 """
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 from dataclasses import dataclass
 
@@ -18,7 +20,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .scene import SceneSetup, vec3
+from .lights import DirectionalLight, PointLight, SpotLight, TexturedLight
+from .scene import SceneSetup, opaque, vec3
 from .volume import ray_interval
 
 
@@ -45,11 +48,11 @@ def pixel_samples(width: int, height: int, subpixels: int = 1) -> mi.Point2f:
     return mi.Point2f(x / width, y / height)
 
 
-def _shade(setup: SceneSetup, ray, lights):
-    """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface
-    term, summed over ``lights``."""
-    med, volume = setup.medium, setup.volume
-    si = setup.scene.ray_intersect(ray, +mi.RayFlags.All, True)   # coherent: pixel order
+def _shade(scene: mi.Scene, med, volume, ray, lights):
+    """(hit, t, surface) of camera rays in ``scene`` through the medium ``med`` (filling the
+    fog ``volume``, or the scene where it is None): the module docstring's attenuated,
+    shadowed surface term, summed over ``lights``."""
+    si = scene.ray_intersect(ray, +mi.RayFlags.All, True)   # coherent: pixel order
     hit = si.is_valid()
     sig = vec3(med.sigma_t if med is not None else np.zeros(3), mi.Color3f)
     surface = dr.zeros(mi.Color3f, dr.width(hit))
@@ -58,7 +61,7 @@ def _shade(setup: SceneSetup, ray, lights):
         t_s = ray_interval(volume, ray.o, ray.d, 0.0, t_s).length(0.0, t_s)
     for light in lights:
         wl, dist, shadow_ray, value = light.incident(si)
-        visible = hit & ~setup.scene.ray_test(shadow_ray, True, hit)   # coherent: one light
+        visible = hit & ~scene.ray_test(shadow_ray, True, hit)   # coherent: one light
         f = si.bsdf().eval(mi.BSDFContext(), si, si.to_local(wl), hit)
         d_l = dist if volume is None else ray_interval(volume, si.p, wl, 0.0, dist).length(
             0.0, dist)
@@ -151,14 +154,71 @@ def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refin
     """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed on a finer
     grid (``refine_cells``). Returns (surface, number of refined pixels)."""
     return refine_cells(setup, surface, subpixels, refine, edge_pixels,
-                        lambda ray: _shade(setup, ray, lights)[2])
+                        lambda ray: _shade(setup.scene, setup.medium, setup.volume, ray,
+                                           lights)[2])
 
 
-def ray_extent(setup: SceneSetup, ray, hit, t):
-    """(start, depth) of camera rays: distances from the camera to the ray origin (the near
-    clip) and to the first hit (or the far clip)."""
-    start = dr.norm(ray.o - vec3(setup.camera.origin, mi.Point3f))
+def ray_extent(origin: mi.Point3f, ray, hit, t):
+    """(start, depth) of camera rays: distances from the camera at ``origin`` to the ray
+    origin (the near clip) and to the first hit (or the far clip)."""
+    start = dr.norm(ray.o - origin)
     return start, start + dr.select(hit, t, ray.maxt)
+
+
+def constants_key(x):
+    """A hashable key of the values ``x`` holds, by value: dataclasses field by field,
+    tuples and lists item by item, numpy arrays by dtype, shape and bytes, numbers, strings
+    and None as themselves, any other object (a Mitsuba shape, emitter) by ``id``."""
+    if dataclasses.is_dataclass(x) and not isinstance(x, type):
+        return (type(x).__name__, *(constants_key(getattr(x, f.name))
+                                    for f in dataclasses.fields(x)))
+    if isinstance(x, (tuple, list)):
+        return tuple(constants_key(v) for v in x)
+    if isinstance(x, np.ndarray):
+        return (x.dtype.str, x.shape, x.tobytes())
+    if x is None or isinstance(x, (bool, int, float, str)):
+        return x
+    return ("id", id(x))
+
+
+FROZEN_KEPT = 16     # frozen camera passes kept (one per set of constants)
+_FROZEN = {}
+#: the lights whose ``incident`` copies nothing from the host (numpy) to Dr.Jit: a frozen
+#: function cannot record such a copy (Dr.Jit aborts the process), nor can the fog volume's
+#: ``ray_interval``, so scenes with other lights or a fog volume are traced plainly, as is a
+#: scene without shapes (the BSDF call then has no instance among the inputs to record)
+FREEZABLE = (PointLight, SpotLight, TexturedLight, DirectionalLight)
+
+
+def first_pass(setup: SceneSetup, ray, lights):
+    """(start, depth, surface) of the camera rays ``ray``: ``_shade`` and ``ray_extent``.
+    With shapes, no fog volume and ``FREEZABLE`` lights, by a frozen function
+    (``dr.freeze``) whose inputs are the Mitsuba scene (every Dr.Jit value its shapes and
+    BSDFs hold), the rays and the camera position, so that a still or moving camera replays
+    the recorded kernels instead of tracing them again. What it holds as constants (the
+    lights, the medium, the number of rays) keys the frozen function (``constants_key``):
+    other constants, another one. Its kernels are those of the plain trace: the same values,
+    bitwise."""
+    med, volume = setup.medium, setup.volume
+    origin = mi.Point3f(*(opaque(c) for c in setup.camera.origin))
+
+    def shaded(scene, o, d, maxt, origin):
+        rays = mi.Ray3f(o, d)
+        rays.maxt = maxt
+        hit, t, surface = _shade(scene, med, volume, rays, lights)
+        return (*ray_extent(origin, rays, hit, t), surface)
+    if (volume is not None or not setup.scene.shapes()
+            or not all(type(light) in FREEZABLE for light in lights)):
+        return shaded(setup.scene, ray.o, ray.d, ray.maxt, origin)
+    key = constants_key((lights, med, dr.width(ray.d)))
+    frozen = _FROZEN.get(key)
+    if frozen is None:
+        if len(_FROZEN) >= FROZEN_KEPT:
+            _FROZEN.clear()
+        frozen = _FROZEN[key] = dr.freeze(shaded, limit=4, warn_after=1 << 30)
+    o, d, maxt = mi.Point3f(ray.o), mi.Vector3f(ray.d), mi.Float(ray.maxt)
+    dr.eval(o, d, maxt)
+    return frozen(setup.scene, o, d, maxt, origin)
 
 
 def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,
@@ -171,8 +231,7 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,
     sensor = setup.scene.sensors()[0]
     ray, _ = sensor.sample_ray(0.0, 0.0, pixel_samples(cam.width, cam.height, subpixels),
                                mi.Point2f(0.5))
-    hit, t, surface = _shade(setup, ray, lights)
-    start, depth = ray_extent(setup, ray, hit, t)
+    start, depth, surface = first_pass(setup, ray, lights)
     refined = 0
     if subpixels > 1 and surface_refine > 1:
         dr.eval(surface)

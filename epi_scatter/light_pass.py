@@ -254,8 +254,12 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
                                       f"{AT_LIGHT} x near clip): integrated along each view ray")
         return out
-    slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
-                           settings.slice_spacing)
+    sensor = setup.scene.sensors()[0]
+    build = lambda: screen_slices(frame, cam, sensor, settings.slices,  # noqa: E731
+                                  settings.slice_spacing)
+    key = (cam.to_world.tobytes(), cam.window, cam.width, cam.height,
+           tuple(np.ravel(light.position).tolist()), settings.slices, settings.slice_spacing)
+    slices = build() if cache is None else cache.get("slices", key, build, slot=light.id)[0]
     beta, alpha = view_angles(frame, rays.direction)
     gamma_min = gamma_at(beta, fog[0], frame.D)
     gamma_max = gamma_at(beta, fog[1], frame.D)

@@ -174,21 +174,27 @@ class FrameCache:
     The light's shadow map (resample mode) does not depend on the camera: it is keyed by the
     Mitsuba scene object, the light and the map size, so it stays valid while that scene's
     geometry is not edited (call ``clear`` after editing it; moving the sensor is fine).
-    The low-rank tables are keyed by everything they are built from (medium, D, beta and u
-    ranges, table settings). One entry per stage and light; ``hits`` counts the reuses per
-    stage.
+    The low-rank tables and the slices are keyed by everything they are built from (tables:
+    medium, D, beta and u ranges, table settings; slices: the camera's pose, window and
+    pixels, the light's position, the slice settings). One entry per stage and light;
+    ``hits`` counts the reuses per stage. ``stages``: the stages kept (None: all; the others
+    are built on every call). ``announce``: whether ``get`` says that a value was reused (the
+    passes then name it in ``Result.skipped``); False: it says built, as for a cache of values
+    that only their inputs determine, whose reuse changes nothing the Result holds.
     """
 
-    def __init__(self):
-        self._entries, self.hits = {}, {}
+    def __init__(self, stages=None, announce: bool = True):
+        self._entries, self.hits, self.stages, self.announce = {}, {}, stages, announce
 
     def get(self, stage: str, key, build, keep=None, slot=None):
         """(value, reused) of ``stage`` for ``key``, built by ``build()`` when absent; one
         entry per stage and ``slot`` (a light's id). ``keep`` is held with the entry (an object
         whose ``id`` is part of ``key`` must outlive it)."""
+        if self.stages is not None and stage not in self.stages:
+            return build(), False
         if (stage, slot, key) in self._entries:
             self.hits[stage] = self.hits.get(stage, 0) + 1
-            return self._entries[stage, slot, key][0], True
+            return self._entries[stage, slot, key][0], self.announce
         value = build()
         self._entries = {k: v for k, v in self._entries.items() if k[:2] != (stage, slot)}
         self._entries[stage, slot, key] = (value, keep)
@@ -196,6 +202,12 @@ class FrameCache:
 
     def clear(self):
         self._entries.clear()
+
+
+#: a render without a FrameCache reuses the stages keyed by all they are built from (a still
+#: scene rendered again rebuilds neither, and its Result is the same; the shadow map, keyed
+#: by the scene object, is not kept: its geometry may have been edited in between)
+KEYED_BY_INPUTS = FrameCache(stages=("lowrank", "slices"), announce=False)
 
 
 class _Clock:
@@ -273,7 +285,8 @@ def _fine_inscatter(setup: SceneSetup, ray, inscatter_of, medium):
     depth edge runs through a pixel, as the antialiased oracle refines it);
     ``inscatter_of(direction, start, depth)``: the in-scatter of camera rays."""
     pi = setup.scene.ray_intersect_preliminary(ray, coherent=True)
-    fog = _fog(setup, ray.d, *ray_extent(setup, ray, pi.is_valid(), pi.t))
+    fog = _fog(setup, ray.d, *ray_extent(vec3(setup.camera.origin, mi.Point3f), ray,
+                                         pi.is_valid(), pi.t))
     return _near_clip(inscatter_of(ray.d, *fog), fog[0], medium)
 
 
@@ -340,7 +353,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     the camera pass, one ``light_pass`` per light, their sum.
 
     ``settings``: None takes those of the scene's epipolar integrator, else the defaults.
-    ``cache``: a FrameCache shared by the frames of a sequence (shadow map and tables reuse).
+    ``cache``: a FrameCache shared by the frames of a sequence (shadow map, tables and slices
+    reuse); None: ``KEYED_BY_INPUTS`` (tables and slices).
     ``sensor``: index or ``mitsuba.Sensor`` of the camera (not for a SceneSetup, which has
     its own)."""
     from .integrator import difference, settings_in   # the plugin module imports this one
@@ -372,7 +386,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         for light in setup.lights:
             lights[light.id], ins = _light_result(setup, settings, light, rays, fog, med, near,
                                                   far, depth_max,
-                                                  cache if settings.skips else None)
+                                                  (cache or KEYED_BY_INPUTS)
+                                                  if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \

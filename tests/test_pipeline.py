@@ -466,8 +466,30 @@ def test_frame_cache_reuses_the_shadow_map_for_a_moving_camera():
     np.testing.assert_array_equal(second.image, render(moved, settings).image)
     assert not np.array_equal(second.image, first.image)
     third = render(moved, settings, cache)                # same camera: the tables too
-    assert cache.hits == {"shadow_map": 2, "lowrank": 1}
+    assert cache.hits == {"shadow_map": 2, "lowrank": 1, "slices": 1}
     np.testing.assert_array_equal(third.image, second.image)
+
+
+def test_a_render_without_a_cache_reuses_the_tables_and_slices_silently():
+    """Without a FrameCache the tables and slices of a still frame are reused
+    (``KEYED_BY_INPUTS``): the second Result is the first (image bitwise, skips alike); a
+    moved camera builds its own slices."""
+    from epi_scatter.pipeline import KEYED_BY_INPUTS
+    setup = _room(width=16)
+    first = render(setup)
+    hits = dict(KEYED_BY_INPUTS.hits)
+    second = render(setup)
+    assert {k: KEYED_BY_INPUTS.hits.get(k, 0) - hits.get(k, 0) for k in ("lowrank", "slices")} \
+        == {"lowrank": 1, "slices": 1}
+    np.testing.assert_array_equal(second.image, first.image)
+    assert second.skipped == first.skipped and second.warnings == first.warnings
+    params = mi.traverse(setup.scene)
+    key = next(k for k in params.keys() if k.endswith("to_world") and "camera" in k)
+    params[key] = mi.ScalarTransform4f().look_at(origin=[0.4, 0.2, 2.4], target=[0, 0, 4], up=[0, 1, 0])
+    params.update()
+    hits = dict(KEYED_BY_INPUTS.hits)
+    render(load_scene(setup.scene))
+    assert KEYED_BY_INPUTS.hits.get("slices", 0) == hits.get("slices", 0)
 
 
 def test_skips_disabled_runs_every_stage():
