@@ -636,7 +636,9 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
 
 def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
           settings=None, moving: bool = False) -> dict:
-    """Median/min/max ms per stage of ``repeats`` warm renders of ``scene`` at ``res``^2.
+    """Median/min/max ms per stage of ``repeats`` warm renders of ``scene`` at ``res``^2;
+    ``total``: their sum (``Result.timings``), ``wall``: the whole ``render`` call (also what
+    runs between the stages' clocks: the images copied to numpy, the Result assembled).
 
     ``moving``: each render sees the scene from a new camera position on the 10-degree orbit
     of ``validation.skips`` (random, so that no kernel cache has seen its constants): the
@@ -650,8 +652,9 @@ def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
     runs = []
     for _ in range(repeats):                  # keep the timings only: a Result holds ~100 MB
         view = move(rng.uniform(0, SEQUENCE_FRAMES - 1)) if moving else setup
+        t0 = time.perf_counter()
         result = render(view, settings)
-        runs.append(result.timings)
+        runs.append({**result.timings, "wall": time.perf_counter() - t0})
     stats = {k: {"median": 1e3 * float(np.median([t[k] for t in runs])),
                  "min": 1e3 * float(min(t[k] for t in runs)),
                  "max": 1e3 * float(max(t[k] for t in runs))} for k in runs[0]}

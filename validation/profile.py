@@ -2,7 +2,8 @@
 reports/profile_16`` writes ``profile_16.json`` and ``profile_16.md``.
 
 After two untimed renders (compiling what the frame needs), three passes over ``repeats``
-warm renders of the same frame (``render(setup, settings)``, one light's or several):
+warm renders of the same frame (``render(setup, settings)``, one light's or several; with
+``--moving`` each from a new camera position, so that what a new view compiles is counted):
 
 * **wall**: plain renders, the frame as a caller sees it (median ms).
 * **instrumented**: the same renders with Dr.Jit's kernel history on and the host waits timed.
@@ -13,7 +14,9 @@ warm renders of the same frame (``render(setup, settings)``, one light's or seve
   ``wall`` ms; ``launches`` by kernel type (``dr.kernel_history``); ``device`` = their summed
   ``execution_time``; ``codegen`` = the summed time Dr.Jit took to generate and look up each
   JIT kernel (``codegen_time``, paid on every launch even when the kernel is cached);
-  ``compile`` = the backend's compile time of kernels not found in the cache (``misses``);
+  ``compile`` = the backend's compile time of kernels not found in the cache (``misses``;
+  ``disk``: those loaded from Dr.Jit's kernel cache on disk, not compiled, their loading time
+  not in the history);
   ``waits`` = the time spent inside the calls that make the host wait for the device
   (``dr.eval``, ``dr.sync_thread``, the reductions ``dr.max/min/sum/count/any/all``,
   ``dr.compress``, and ``np.asarray``/``np.array`` of a Dr.Jit array: the count in
@@ -74,7 +77,8 @@ class _Recorder:
             "device": 1e-3 * sum(k.get("execution_time", 0.0) for k in kernels),
             "codegen": 1e-3 * sum(k.get("codegen_time", 0.0) for k in jit),
             "compile": 1e-3 * sum(k.get("backend_time", 0.0) for k in jit if not k["cache_hit"]),
-            "misses": sum(1 for k in jit if not k["cache_hit"])})
+            "misses": sum(1 for k in jit if not k["cache_hit"]),
+            "disk": sum(1 for k in jit if k["cache_disk"])})
         self._open = self._fresh()
 
 
@@ -133,6 +137,7 @@ def _frame_windows(render_once) -> tuple[list, float]:
 
 
 FIELDS = ("wall", "python", "waits", "device", "codegen", "compile")
+COUNTS = ("wait_calls", "misses", "disk")
 
 
 def _summarise(windows: list) -> dict:
@@ -141,28 +146,30 @@ def _summarise(windows: list) -> dict:
     out = {}
     for w in windows:
         a = out.setdefault(w["stage"], {**{f"{k}_ms": 0.0 for k in FIELDS},
-                                        "launches": Counter(), "wait_calls": 0, "misses": 0})
+                                        "launches": Counter(), **{k: 0 for k in COUNTS}})
         for k in FIELDS:
             a[f"{k}_ms"] += 1e3 * (w["wall"] - w["waits"] if k == "python" else w[k])
         a["launches"].update(w["launches"])
-        a["wait_calls"] += w["wait_calls"]
-        a["misses"] += w["misses"]
+        for k in COUNTS:
+            a[k] += w[k]
     for a in out.values():
         a["launches"] = dict(sorted(a["launches"].items()))
         a["launches_total"] = sum(a["launches"].values())
     total = {k: sum(s[k] for s in out.values())
-             for k in [f"{f}_ms" for f in FIELDS] + ["launches_total", "wait_calls", "misses"]}
+             for k in [f"{f}_ms" for f in FIELDS] + ["launches_total", *COUNTS]}
     return {"stages": out, "total": total}
 
 
-def _hot_functions(render_once, frames: int) -> list:
+def _hot_functions(render_once, frames: int, next_view) -> list:
     """The ``TOP_FUNCTIONS`` functions of largest own time over ``frames`` renders under
-    cProfile: name, calls per frame, share of the profiled total."""
+    cProfile (``next_view()`` before each, outside the profile): name, calls per frame, share
+    of the profiled total."""
     prof = cProfile.Profile()
-    prof.enable()
     for _ in range(frames):
+        next_view()
+        prof.enable()
         render_once()
-    prof.disable()
+        prof.disable()
     stats = pstats.Stats(prof).stats
     total = sum(v[2] for v in stats.values())
     rows = sorted(stats.items(), key=lambda kv: -kv[1][2])[:TOP_FUNCTIONS]
@@ -173,24 +180,37 @@ def _hot_functions(render_once, frames: int) -> list:
 
 
 def profile(scene: str = "shafts_point", res: int = 16, repeats: int = 20,
-            settings=None) -> dict:
+            settings=None, moving: bool = False) -> dict:
     """The module docstring's three passes over ``scene`` at ``res`` (film width; its
-    height in proportion), ``repeats`` frames each."""
+    height in proportion), ``repeats`` frames each; ``moving``: each frame from a new camera
+    position (random, on the orbit of ``validation.skips``, as ``bench frame --moving``; the
+    new scene setup made outside the clock)."""
     if repeats < 1:
         raise ValueError(f"repeats={repeats}: must be >= 1")
     from epi_scatter import Settings, load_scene, render
+    from validation.skips import SEQUENCE_FRAMES, orbiter
     setup = load_scene(scene_path(scene), res=res)
     settings = settings or Settings()
-    render_once = functools.partial(render, setup, settings)
+    move, rng = orbiter(setup), np.random.default_rng()
+    views = []
+
+    def render_once():
+        return render(views.pop() if views else setup, settings)
+
+    def next_view():
+        if moving:
+            views.append(move(rng.uniform(0, SEQUENCE_FRAMES - 1)))
     render_once()
     render_once()                                     # warm: compiled, caches filled
     walls = []
     for _ in range(repeats):
+        next_view()
         t = time.perf_counter()
         render_once()
         walls.append(time.perf_counter() - t)
     frames, inst = [], []
     for _ in range(repeats):
+        next_view()
         windows, wall = _frame_windows(render_once)
         frames.append(windows)
         inst.append(wall)
@@ -201,7 +221,8 @@ def profile(scene: str = "shafts_point", res: int = 16, repeats: int = 20,
             "instrumented_wall_ms": {"median": 1e3 * float(np.median(inst)),
                                      "min": 1e3 * float(inst[fastest])},
             **_summarise(frames[fastest]),
-            "hot_functions": _hot_functions(render_once, max(1, min(repeats, 5))),
+            "moving": moving,
+            "hot_functions": _hot_functions(render_once, max(1, min(repeats, 5)), next_view),
             "settings": {k: str(v) for k, v in vars(settings).items()},
             "provenance": provenance()}
 
@@ -209,10 +230,11 @@ def profile(scene: str = "shafts_point", res: int = 16, repeats: int = 20,
 def markdown(doc) -> str:
     """The profile as a Markdown report."""
     t = doc["total"]
+    moving = " --moving" if doc["moving"] else ""
     ls = [f"# Profile of a warm frame: {doc['scene']} at {doc['resolution']} px "
-          f"({doc['pixels']} pixels)", "",
+          f"({doc['pixels']} pixels){', camera moving' if moving else ''}", "",
           f"Medians of {doc['repeats']} frames, `python -m validation.profile {doc['scene']} "
-          f"--res {doc['resolution']} --repeats {doc['repeats']}` (commit "
+          f"--res {doc['resolution']} --repeats {doc['repeats']}{moving}` (commit "
           f"{doc['provenance']['commit']}, {doc['provenance']['cores']} cores; the machine may "
           "have been shared: read the shares, not the milliseconds). Fields: "
           "`validation/profile.py`'s docstring.", "",
@@ -223,16 +245,16 @@ def markdown(doc) -> str:
           f"{t['waits_ms']:.2f} ms ({t['wait_calls']:.0f} calls), holding device "
           f"{t['device_ms']:.2f} ms and codegen {t['codegen_ms']:.2f} ms of "
           f"{t['launches_total']:.0f} launches; {t['misses']:.0f} kernels compiled "
-          f"({t['compile_ms']:.2f} ms).", "",
+          f"({t['compile_ms']:.2f} ms), {t['disk']:.0f} loaded from the disk cache.", "",
           "| stage | wall ms | python ms | waits ms | wait calls | device ms | codegen ms | "
-          "launches | compiled |", "|---|---|---|---|---|---|---|---|---|"]
+          "launches | compiled | from disk |", "|---|---|---|---|---|---|---|---|---|---|"]
     for name, s in list(doc["stages"].items()) + [("**total**", None)]:
         s = s or {**t, "launches": {}}
         kinds = ", ".join(f"{k} {v:.0f}" for k, v in s["launches"].items())
         ls.append(f"| {name} | {s['wall_ms']:.2f} | {s['python_ms']:.2f} | {s['waits_ms']:.2f} "
                   f"| {s['wait_calls']:.0f} | {s['device_ms']:.2f} | {s['codegen_ms']:.2f} | "
                   f"{s['launches_total']:.0f}{f' ({kinds})' if kinds else ''} | "
-                  f"{s['misses']:.0f} |")
+                  f"{s['misses']:.0f} | {s['disk']:.0f} |")
     ls += ["", "Largest own time under cProfile (share of the profiled frames):", "",
            "| function | calls per frame | share |", "|---|---|---|"]
     ls += [f"| `{r['function']}` | {r['calls_per_frame']:.0f} | {r['share']:.1%} |"
@@ -247,13 +269,15 @@ def main(argv=None) -> int:
                     help="scene stem of mitsuba_scenes/ or a path")
     ap.add_argument("--res", type=int, default=16, help="film width in pixels")
     ap.add_argument("--repeats", type=int, default=20)
+    ap.add_argument("--moving", action="store_true",
+                    help="each frame from a new camera position (compiling included)")
     ap.add_argument("-o", "--output", help="write OUTPUT.json and OUTPUT.md")
     add_settings_arguments(ap)
     args = ap.parse_args(argv)
     import epi_scatter  # noqa: F401  (selects LLVM and the variant)
     from validation.bench import _atomic, _write
     try:
-        doc = profile(args.scene, args.res, args.repeats, settings_from_args(args))
+        doc = profile(args.scene, args.res, args.repeats, settings_from_args(args), args.moving)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
         print(f"profile: error: {exc}", file=sys.stderr)
         return 2
