@@ -365,8 +365,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     clock = _Clock()
     rays = trace_camera(setup, n, settings.surface_refine)
     clock.lap("depth", rays.depth, rays.surface)
-    sensor = mi.traverse(setup.scene.sensors()[0])
-    near, far = float(sensor["near_clip"]), float(sensor["far_clip"])
+    sensor = setup.scene.sensors()[0]
+    near, far = float(sensor.near_clip()), float(sensor.far_clip())
     skipped, warnings, lights = {}, {}, {}
     if setup.ignored:
         warnings["ignored emitters"] = (
