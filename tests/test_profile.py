@@ -55,3 +55,15 @@ def test_bad_input_is_an_error_and_writes_nothing(tmp_path, capsys):
     assert profile.main(["shafts_point", "--repeats", "0", "-o", str(out)]) == 2
     assert "repeats" in capsys.readouterr().err
     assert not list(tmp_path.iterdir())
+
+
+def test_compare_names_the_images_that_differ(tmp_path, capsys):
+    a, b = tmp_path / "a.npz", tmp_path / "b.npz"
+    img = np.zeros((2, 2, 3), np.float32)
+    np.savez(a, x=img, y=img, z=img)
+    np.savez(b, x=img, y=img + np.float32(1e-7), w=img)
+    assert profile.differing(str(a), str(b)) == [("w", None), ("y", np.float32(1e-7)),
+                                                 ("z", None)]
+    assert profile.main(["--compare", str(a), str(b)]) == 1
+    assert "3 images differ" in capsys.readouterr().out
+    assert profile.main(["--compare", str(a), str(a)]) == 0

@@ -1,5 +1,6 @@
 """Where a warm frame's time goes: ``python -m validation.profile shafts_point --res 16 -o
-reports/profile_16`` writes ``profile_16.json`` and ``profile_16.md``.
+reports/profile_16`` writes ``profile_16.json`` and ``profile_16.md``; ``--images OUT.npz``
+and ``--compare A.npz B.npz``: the bitwise check of two versions' images (``images``).
 
 After two untimed renders (compiling what the frame needs), three passes over ``repeats``
 warm renders of the same frame (``render(setup, settings)``, one light's or several; with
@@ -227,6 +228,41 @@ def profile(scene: str = "shafts_point", res: int = 16, repeats: int = 20,
             "provenance": provenance()}
 
 
+#: (scene, width) rendered by ``images``: point, spot, two lights, gobo, sun and fog
+#: volume, no shape, HG fog
+IMAGE_SCENES = (("shafts_point", 32), ("spot_window", 48), ("two_lights", 40),
+                ("gobo_spot", 32), ("colonnade", 64), ("sun_forest", 32), ("open_fog", 32),
+                ("forward_fog", 40))
+
+
+def images(path: str) -> int:
+    """Render each of ``IMAGE_SCENES`` with one and 2 x 2 rays per pixel, twice each (the
+    second render warm: caches and frozen functions replayed), into the npz ``path``; to
+    compare the images of two versions of the code bitwise (``--compare``). The version is
+    the ``epi_scatter`` imported; in a checkout of another one, ``PYTHONPATH=. python -c
+    'import runpy, sys; sys.argv[1:] = ["--images", "old.npz"]; runpy.run_path(
+    "THIS/validation/profile.py", run_name="__main__")'`` (run as a script, this file's
+    name would hide the standard ``profile``). Returns the number of images."""
+    from epi_scatter import Settings, load_scene, render
+    out = {}
+    for stem, res in IMAGE_SCENES:
+        for sub in (1, 2):
+            setup = load_scene(scene_path(stem), res=res)
+            for k in range(2):
+                out[f"{stem}_{res}_{sub}_{k}"] = render(setup, Settings(subpixels=sub)).image
+    np.savez(path, **out)
+    return len(out)
+
+
+def differing(a: str, b: str) -> list:
+    """The names of the images that differ (or are in one npz only) between ``a`` and
+    ``b``, with the largest absolute difference."""
+    with np.load(a) as x, np.load(b) as y:
+        return [(k, float(np.abs(x[k] - y[k]).max()) if k in x and k in y else None)
+                for k in sorted(set(x) | set(y))
+                if k not in x or k not in y or not np.array_equal(x[k], y[k])]
+
+
 def markdown(doc) -> str:
     """The profile as a Markdown report."""
     t = doc["total"]
@@ -272,10 +308,21 @@ def main(argv=None) -> int:
     ap.add_argument("--moving", action="store_true",
                     help="each frame from a new camera position (compiling included)")
     ap.add_argument("-o", "--output", help="write OUTPUT.json and OUTPUT.md")
+    ap.add_argument("--images", metavar="OUT.npz",
+                    help="instead: render the IMAGE_SCENES into OUT.npz (``images``)")
+    ap.add_argument("--compare", nargs=2, metavar="NPZ",
+                    help="instead: compare two --images files bitwise (exit 1 if any differs)")
     add_settings_arguments(ap)
     args = ap.parse_args(argv)
     import epi_scatter  # noqa: F401  (selects LLVM and the variant)
     from validation.bench import _atomic, _write
+    if args.compare:
+        bad = differing(*args.compare)
+        print(f"{len(bad)} images differ" + "".join(f"\n  {k}: {d}" for k, d in bad))
+        return 1 if bad else 0
+    if args.images:
+        print(f"{images(args.images)} images written to {args.images}")
+        return 0
     try:
         doc = profile(args.scene, args.res, args.repeats, settings_from_args(args), args.moving)
     except (ValueError, FileNotFoundError, RuntimeError) as exc:
