@@ -12,7 +12,6 @@ are the lengths of the two paths inside it.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 from dataclasses import dataclass
 

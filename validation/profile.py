@@ -23,9 +23,10 @@ warm renders of the same frame (``render(setup, settings)``, one light's or seve
   ``dr.compress``, and ``np.asarray``/``np.array`` of a Dr.Jit array: the count in
   ``wait_calls``; the kernels such a call launches run inside it); ``python`` = wall - waits:
   Python and Dr.Jit tracing outside those calls (kernels launched by an implicit read, such as
-  indexing an unevaluated array, are counted here). The windows reported are those of the
-  fastest instrumented frame (the one least disturbed by other work on the machine; its
-  windows add up to its wall time), with the median and minimum of the instrumented walls.
+  indexing an unevaluated array, are counted here). Each stage's row is its window in the
+  frame where that stage was fastest (the least disturbed by other work on a shared
+  machine; within a row python + waits = wall), the totals their sums: a lower envelope of
+  the frame, reported with the median and minimum of the instrumented frames' walls.
 * **cProfile**: the Python functions with the largest own time (``tottime``, which holds the
   Dr.Jit calls made from them: nanobind functions are not profiled on their own), as shares
   of the profiled frames' total (cProfile slows Python down: shares only).
@@ -141,9 +142,9 @@ FIELDS = ("wall", "python", "waits", "device", "codegen", "compile")
 COUNTS = ("wait_calls", "misses", "disk")
 
 
-def _summarise(windows: list) -> dict:
+def _stages(windows: list) -> dict:
     """Per stage of one frame's windows (in their order; a stage met twice, e.g. once per
-    light, summed) each field in ms, launches and calls, and their totals."""
+    light, summed): each field in ms, launches by type and the counts."""
     out = {}
     for w in windows:
         a = out.setdefault(w["stage"], {**{f"{k}_ms": 0.0 for k in FIELDS},
@@ -156,6 +157,15 @@ def _summarise(windows: list) -> dict:
     for a in out.values():
         a["launches"] = dict(sorted(a["launches"].items()))
         a["launches_total"] = sum(a["launches"].values())
+    return out
+
+
+def _summarise(frames: list) -> dict:
+    """Per stage (in the first frame's order) its row from the frame where it was fastest,
+    and the totals of those rows."""
+    per = [_stages(w) for w in frames]
+    out = {name: min((p[name] for p in per if name in p), key=lambda r: r["wall_ms"])
+           for name in per[0]}
     total = {k: sum(s[k] for s in out.values())
              for k in [f"{f}_ms" for f in FIELDS] + ["launches_total", *COUNTS]}
     return {"stages": out, "total": total}
@@ -215,13 +225,12 @@ def profile(scene: str = "shafts_point", res: int = 16, repeats: int = 20,
         windows, wall = _frame_windows(render_once)
         frames.append(windows)
         inst.append(wall)
-    fastest = int(np.argmin(inst))
     return {"scene": scene, "resolution": res, "pixels": setup.camera.width * setup.camera.height,
             "repeats": repeats, "wall_ms": 1e3 * float(np.median(walls)),
             "wall_min_ms": 1e3 * float(np.min(walls)),
             "instrumented_wall_ms": {"median": 1e3 * float(np.median(inst)),
-                                     "min": 1e3 * float(inst[fastest])},
-            **_summarise(frames[fastest]),
+                                     "min": 1e3 * float(np.min(inst))},
+            **_summarise(frames),
             "moving": moving,
             "hot_functions": _hot_functions(render_once, max(1, min(repeats, 5)), next_view),
             "settings": {k: str(v) for k, v in vars(settings).items()},
@@ -269,14 +278,15 @@ def markdown(doc) -> str:
     moving = " --moving" if doc["moving"] else ""
     ls = [f"# Profile of a warm frame: {doc['scene']} at {doc['resolution']} px "
           f"({doc['pixels']} pixels){', camera moving' if moving else ''}", "",
-          f"Medians of {doc['repeats']} frames, `python -m validation.profile {doc['scene']} "
+          f"{doc['repeats']} frames, `python -m validation.profile {doc['scene']} "
           f"--res {doc['resolution']} --repeats {doc['repeats']}{moving}` (commit "
           f"{doc['provenance']['commit']}, {doc['provenance']['cores']} cores; the machine may "
           "have been shared: read the shares, not the milliseconds). Fields: "
           "`validation/profile.py`'s docstring.", "",
           f"Frame {doc['wall_ms']:.2f} ms plain (median; fastest {doc['wall_min_ms']:.2f} ms), "
-          f"{doc['instrumented_wall_ms']['median']:.2f} ms instrumented (median). The fastest "
-          f"instrumented frame, {doc['instrumented_wall_ms']['min']:.2f} ms: Python and tracing "
+          f"{doc['instrumented_wall_ms']['median']:.2f} ms instrumented (median; fastest "
+          f"{doc['instrumented_wall_ms']['min']:.2f} ms). Each stage at its fastest, summed: "
+          f"{t['wall_ms']:.2f} ms, of which Python and tracing "
           f"{t['python_ms']:.2f} ms, host waits "
           f"{t['waits_ms']:.2f} ms ({t['wait_calls']:.0f} calls), holding device "
           f"{t['device_ms']:.2f} ms and codegen {t['codegen_ms']:.2f} ms of "
