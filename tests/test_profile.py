@@ -67,3 +67,20 @@ def test_compare_names_the_images_that_differ(tmp_path, capsys):
     assert profile.main(["--compare", str(a), str(b)]) == 1
     assert "3 images differ" in capsys.readouterr().out
     assert profile.main(["--compare", str(a), str(a)]) == 0
+
+
+def test_ab_summary_reads_the_rounds(tmp_path):
+    """``--ab-summary``: per command the median over rounds of the before and after files,
+    and after / before."""
+    def frame(ms):
+        return {"stages_ms": {"total": {"median": ms}}}
+    for i, (b, a) in enumerate(((10.0, 6.0), (12.0, 5.0), (30.0, 7.0)), 1):
+        for cmd in profile.AB_COMMANDS:
+            for name, v in (("before", b), ("after", a)):
+                doc = {"frame_over_floor": v} if cmd == "floor512" else frame(v)
+                (tmp_path / f"{name}_{cmd}_{i}.json").write_text(json.dumps(doc))
+    out = profile.ab_summary(str(tmp_path))
+    assert out["f16"]["before"] == {"median": 12.0, "min": 10.0, "rounds": 3}
+    assert out["floor512"]["after_over_before"] == 6.0 / 12.0
+    assert "| frame 16^2, still | 12.00 | 10.00 | 6.00 | 5.00 | 0.50 |" in \
+        (tmp_path / "summary.md").read_text()

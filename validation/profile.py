@@ -272,6 +272,49 @@ def differing(a: str, b: str) -> list:
                 if k not in x or k not in y or not np.array_equal(x[k], y[k])]
 
 
+AB_COMMANDS = {"f16": "frame 16^2, still", "f16m": "frame 16^2, camera moving",
+               "floor512": "frame / floor 512^2", "f512m": "frame 512^2, camera moving"}
+
+
+def ab_summary(folder: str) -> dict:
+    """``scripts/fixed_cost_ab.sh``'s JSON files in ``folder`` summarised: per command and
+    checkout the median over rounds of each round's median ms (``total`` of the stages;
+    for the floor: frame / floor) and its minimum over rounds; after / before of the
+    medians. Writes ``summary.json`` and ``summary.md`` there."""
+    import glob
+    out = {}
+    for cmd, what in AB_COMMANDS.items():
+        row = {"what": what}
+        for name in ("before", "after"):
+            vals = []
+            for f in sorted(glob.glob(os.path.join(folder, f"{name}_{cmd}_*.json"))):
+                with open(f) as fh:
+                    d = json.load(fh)
+                vals.append(d["frame_over_floor"] if cmd == "floor512"
+                            else d["stages_ms"]["total"]["median"])
+            if not vals:
+                raise FileNotFoundError(f"{folder}: no {name}_{cmd}_*.json")
+            row[name] = {"median": float(np.median(vals)), "min": float(np.min(vals)),
+                         "rounds": len(vals)}
+        row["after_over_before"] = row["after"]["median"] / row["before"]["median"]
+        out[cmd] = row
+    ls = ["# Fixed cost of a frame, before and after (one sitting, rounds alternating)", "",
+          f"`scripts/fixed_cost_ab.sh` on shafts_point; {out['f16']['before']['rounds']} rounds."
+          " Milliseconds are per-round medians (the stages' total), then their median and "
+          "minimum over the rounds; the floor row is frame / floor. The machine was shared "
+          f"and loaded (load averages per round in `load.txt`): read the ratios.", "",
+          "| measure | before median | before min | after median | after min | after / before |",
+          "|---|---|---|---|---|---|"]
+    for row in out.values():
+        b, a = row["before"], row["after"]
+        ls.append(f"| {row['what']} | {b['median']:.2f} | {b['min']:.2f} | {a['median']:.2f} | "
+                  f"{a['min']:.2f} | {row['after_over_before']:.2f} |")
+    from validation.bench import _atomic, _write
+    _atomic(os.path.join(folder, "summary.json"), lambda p: _write(p, json.dumps(out, indent=1)))
+    _atomic(os.path.join(folder, "summary.md"), lambda p: _write(p, "\n".join(ls) + "\n"))
+    return out
+
+
 def markdown(doc) -> str:
     """The profile as a Markdown report."""
     t = doc["total"]
@@ -322,6 +365,8 @@ def main(argv=None) -> int:
                     help="instead: render the IMAGE_SCENES into OUT.npz (``images``)")
     ap.add_argument("--compare", nargs=2, metavar="NPZ",
                     help="instead: compare two --images files bitwise (exit 1 if any differs)")
+    ap.add_argument("--ab-summary", metavar="DIR",
+                    help="instead: summarise scripts/fixed_cost_ab.sh's files in DIR")
     add_settings_arguments(ap)
     args = ap.parse_args(argv)
     import epi_scatter  # noqa: F401  (selects LLVM and the variant)
@@ -330,6 +375,10 @@ def main(argv=None) -> int:
         bad = differing(*args.compare)
         print(f"{len(bad)} images differ" + "".join(f"\n  {k}: {d}" for k, d in bad))
         return 1 if bad else 0
+    if args.ab_summary:
+        ab_summary(args.ab_summary)
+        print(open(os.path.join(args.ab_summary, "summary.md")).read(), end="")
+        return 0
     if args.images:
         print(f"{images(args.images)} images written to {args.images}")
         return 0
