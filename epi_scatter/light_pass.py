@@ -11,6 +11,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import envelope
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
@@ -304,6 +305,10 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         ins = integrate_rays(beta, alpha, gamma_min, gamma_max)
     out.inscatter, out.inscatter_of = ins.radiance, inscatter_of
     clock.lap("radiance", ins.radiance, ins.intervals, ins.iterations)
+    out.warnings.update(envelope.check(frame, tables, sigma_s_I, rays.direction, beta,
+                                       gamma_min, gamma_max, beta_min, med.sigma_t, med.g,
+                                       *fog))
+    clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (
             f"{int(dr.count(ins.sampled)[0])} of {dr.width(beta)} rays interpolated from "

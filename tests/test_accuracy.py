@@ -1,7 +1,8 @@
 """validation.accuracy: the regression check of the default test run. Every bundled scene at
 the committed references' 256^2 with default settings against its pixel-centre oracle: within
 its thresholds, and within ``DRIFT`` of the committed record ``reports/accuracy.json`` (slow
-drift below the thresholds fails too); the check is shown to bite on broken settings."""
+drift below the thresholds fails too), without a warning (``Result.warnings``: the defaults
+are inside the validated envelope); the check is shown to bite on broken settings."""
 import pytest
 
 from conftest import SCENE_STEMS
@@ -22,6 +23,7 @@ def test_bundled_scene_within_thresholds_and_its_record(stem):
     row = compare_scene(stem)
     assert row["resolution"] == "256x256"
     assert not regressions(row, record), regressions(row, record)
+    assert row["warnings"] == [], row["warnings"]     # within the envelope: no warning
 
 
 def test_the_check_bites():

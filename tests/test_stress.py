@@ -225,7 +225,7 @@ def _check_case(case, steps):
     rerun = f"rerun: stress.check_case(stress.{case!r}, steps={steps}) -> {rec}"
     assert rec["finite"] and rec["non_negative"], rerun
     assert rec["max_iterations"] <= rec["iteration_bound"] and rec["unfinished"] == 0, rerun
-    assert rec["relmse"] <= rec["bound"], rerun
+    assert not stress.over_bound(rec) or rec["warnings"], rerun    # within, or it says so
 
 
 def _check(placement, u, steps=128, max_samples=FAST_SAMPLES):
@@ -255,6 +255,53 @@ def test_random_cases_fast(case):
     >= 0, walks within 2n, in-scatter floored relMSE within stress.error_bound. A failure
     prints the whole case and the line that reruns it."""
     _check_case(case, steps=128)
+
+
+DEFAULT_FAST = 3               # defaults-family cases of the default run (seed FAST_SEED)
+
+
+def _default_cases():
+    """DEFAULT_FAST defaults-family cases (``Settings()``), placements in turn, images 8 .. 14
+    pixels a side, none labelled by known_failure."""
+    rng, cases = np.random.default_rng(FAST_SEED), []
+    while len(cases) < DEFAULT_FAST:
+        u = rng.random(stress.N_UNIT)
+        u[9:11] *= 0.25
+        c = stress.default_case_from_unit(stress.PLACEMENTS[len(cases)], u)
+        if stress.known_failure(c) is None:
+            cases.append(c)
+    return cases
+
+
+@pytest.mark.parametrize("case", _default_cases(), ids=lambda c: c.placement)
+def test_default_settings_cases_fast(case):
+    """Random scenes at ``Settings()`` (the defaults family): within the README's promise,
+    in-scatter floored relMSE <= 2e-4, or warned (the committed run of 100:
+    reports/stress_defaults)."""
+    assert stress.settings_of(case) == Settings()
+    rec = stress.check_case(case, steps=256)
+    assert rec["bound"] == stress.DEFAULTS_BOUND and rec["reason"] == stress.DEFAULTS, rec
+    assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}, steps=256) -> {rec}"
+
+
+def test_verdicts_are_counted():
+    """``summarise`` counts each checked case: within its bound, over and warned, over and
+    silent (a failure), warned but within (a false alarm); refusals and exceptions apart."""
+    def rec(relmse, warnings, reason="resolved settings"):
+        r = {"case": {}, "reason": reason, "bound": 0.01, "relmse": relmse,
+             "warnings": warnings}
+        r["failures"] = ["error"] if stress.over_bound(r) and not warnings else []
+        r["ok"] = not r["failures"]
+        return r
+    records = [rec(0.001, []), rec(0.001, []), rec(0.5, ["table error"]), rec(math.nan, []),
+               rec(0.002, ["lamp/table error", "phase peak"]),
+               {"case": {}, "ok": True, "failures": [], "refused": "move it closer",
+                "warnings": [], "relmse": 0.0}]
+    s = stress.summarise(records, 0)
+    assert s["verdicts"] == {"within": 2, "warned": 1, "silent": 1, "false alarm": 1}
+    assert s["warning_keys"] == {"table error": 2, "phase peak": 1}
+    assert s["failed"] == 1
+    assert [c["verdict"] for c in s["warned_cases"]] == ["warned", "false alarm"]
 
 
 def test_floored_relmse():

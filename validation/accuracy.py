@@ -125,6 +125,7 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
                 "ztest_pass_rate", mean, img, reference_variance=var))
             row[term]["volpath_bias_percent"] = float(metrics.compute("bias_percent", mean, img))
     row["pass"] = bool(ok)
+    row["warnings"] = sorted(result.warnings)
     timed = runs[1:] or runs           # repeats = 0: the one (compiling) render
     row["timings_ms"] = {}
     for k in result.timings:           # each stage over the lights ("<id>/<stage>")

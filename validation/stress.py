@@ -55,6 +55,7 @@ class Case:
     height: int
     occluder: bool
     rectification: str
+    defaults: bool = False      # rendered with ``Settings()`` (the defaults family)
 
     @property
     def distance(self) -> float:
@@ -128,6 +129,27 @@ def random_case(rng: np.random.Generator) -> Case:
     return case_from_unit(PLACEMENTS[rng.integers(len(PLACEMENTS))], rng.random(N_UNIT))
 
 
+DEFAULT_SIZES = (8, 32)         # the defaults family's image sides (pixels)
+
+
+def default_case_from_unit(placement: str, u) -> Case:
+    """The defaults-family case at ``u`` (N_UNIT floats): the scene of ``case_from_unit``
+    (placement, light, medium, occluder), an image of DEFAULT_SIZES a side (``u[9]``,
+    ``u[10]``), rendered with ``Settings()``: none of the drawn slices, gamma samples, rank,
+    rectification or map size (``settings_of``)."""
+    c = case_from_unit(placement, u)
+    lo, hi = DEFAULT_SIZES
+    side = [lo + min(hi - lo, int((hi - lo + 1) * min(1.0, max(0.0, float(x)))))
+            for x in (u[9], u[10])]
+    return replace(c, slices=None, gamma_samples=1024, rank=4, rectification="trace",
+                   width=side[0], height=side[1], defaults=True)
+
+
+def random_default_case(rng: np.random.Generator) -> Case:
+    """A uniformly drawn defaults-family case."""
+    return default_case_from_unit(PLACEMENTS[rng.integers(len(PLACEMENTS))], rng.random(N_UNIT))
+
+
 def scene_of(case) -> dict:
     """The case's Mitsuba scene dict: camera in the medium, the point light, a floor at y = -1
     and (``occluder``) a sphere between them (a ``LampCase``: ``_lamp_scene``)."""
@@ -162,7 +184,11 @@ def _scene(origin, target, width, height, occluder, medium) -> dict:
 
 
 def settings_of(case: Case):
+    """The case's settings: ``Settings()`` for the defaults family, else the drawn ones (the
+    resample mode's shadow map at 64^2)."""
     from epi_scatter.pipeline import Settings
+    if getattr(case, "defaults", False):
+        return Settings()
     return Settings(slices=case.slices, gamma_samples=case.gamma_samples, rank=case.rank,
                     rectification=case.rectification, shadow_map_size=64)
 
@@ -548,6 +574,10 @@ COARSE_CELLS = 8                # fewer gamma cells than this over a visible seg
 COARSE = "coarse visibility: only 0 <= ours <= 1.1 x unshadowed is guaranteed"
 
 
+DEFAULTS = "default settings: the README's promise (in-scatter relMSE <= 2e-4)"
+DEFAULTS_BOUND = 2e-4
+
+
 def error_bound(case: Case) -> tuple[float, str]:
     """In-scatter (floored) relMSE bound against the oracle and its reason.
 
@@ -562,11 +592,11 @@ def error_bound(case: Case) -> tuple[float, str]:
     signal itself, <= 1 (measured 0.13 at sigma_t D = 47, 5e-6 at rank 4). Rank 2..3:
     kernel approximation, <= 0.1. Otherwise 0.01.
     """
+    if getattr(case, "defaults", False):
+        return DEFAULTS_BOUND, DEFAULTS
     if (case.gamma_samples < 64 or (case.slices or 16) < 16 or case.rectification == "resample"
             or SHAPES_SIZE / case.distance * case.gamma_samples / math.pi < COARSE_CELLS):
         return math.inf, coarse_reason(case)
-    if abs(case.g) > 0.9:
-        return 3.0, "|g| > 0.9: phase peak narrower than the 64^2 kernel grid"
     if case.rank == 1:
         return 1.0, "rank 1: a separable kernel"
     if case.rank < 4:
@@ -674,8 +704,9 @@ def check_case(case, steps: int = 1024) -> dict:
         if expected is None or expected not in str(exc):
             raise
         rec.update(refused=expected, error=str(exc), failures=[], ok=True, relmse=0.0,
-                   seconds=time.perf_counter() - t0)
+                   warnings=[], seconds=time.perf_counter() - t0)
         return rec
+    rec["warnings"] = sorted(r.warnings)
     rec["finite"] = bool(np.all(np.isfinite(r.image)))
     rec["non_negative"] = bool(np.all(r.image >= 0))
     walks = [(int(lr.stages[p + "iterations"].max()), 2 * lr.stages[p + "rectified"].shape[1])
@@ -703,7 +734,7 @@ def check_case(case, steps: int = 1024) -> dict:
         if span.size:
             rec["gamma_cells"] = min(rec["gamma_cells"],
                                      float(span.min() / lr.parts[p + "rectified"].dgamma))
-    if rec["gamma_cells"] < COARSE_CELLS:
+    if rec["gamma_cells"] < COARSE_CELLS and not getattr(case, "defaults", False):
         rec["bound"], rec["reason"] = math.inf, coarse_reason(case)
     if keep.any() and rec["finite"]:
         rec["relmse_raw"] = metrics.compute("relmse", ref[keep], r.inscatter[keep])
@@ -732,7 +763,7 @@ def check_case(case, steps: int = 1024) -> dict:
         ("not refused", expected is not None),
         ("non-finite", not rec["finite"]), ("negative", not rec["non_negative"]),
         ("iterations", rec["max_iterations"] > rec["iteration_bound"]),
-        ("unfinished", rec["unfinished"] > 0), ("error", not rec["relmse"] <= rec["bound"]),
+        ("unfinished", rec["unfinished"] > 0), ("error", over_bound(rec) and not rec["warnings"]),
         ("parts", not rec["parts_error"] <= PARTS_TOL), ("skip", not skips_ok)) if bad]
     rec["failures"], rec["ok"] = fails, not fails
     rec["seconds"] = time.perf_counter() - t0
@@ -740,6 +771,24 @@ def check_case(case, steps: int = 1024) -> dict:
 
 
 PARTS_TOL = 1e-6                # the lights' parts summed, relative to the in-scatter's maximum
+
+
+def over_bound(rec: dict) -> bool:
+    """The case's error is over its bound (a NaN too). Such a case fails (``"error"``) only
+    when its render does not warn (``rec["warnings"]``): a render may be wrong where it says
+    so (issue 20), never silently."""
+    return not rec["relmse"] <= rec["bound"]
+
+
+def verdict(rec: dict) -> str | None:
+    """Where a checked case falls: "within" its bound and silent, "false alarm" (within but
+    warned), "warned" (over and warned), "silent" (over without a warning: must not happen);
+    None for a refusal or an exception."""
+    if "reason" not in rec:
+        return None
+    if over_bound(rec):
+        return "warned" if rec["warnings"] else "silent"
+    return "false alarm" if rec["warnings"] else "within"
 
 
 def unshadowed(case, rays, steps: int) -> tuple:
@@ -810,12 +859,16 @@ def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024,
     return summarise(records, seed, family)
 
 
-FAMILIES = {"point": random_case, "lamps": random_lamp_case, "sun": random_sun_case}
+FAMILIES = {"point": random_case, "lamps": random_lamp_case, "sun": random_sun_case,
+            "defaults": random_default_case}
 
 
 def _ratio(rec: dict) -> float:
     """Error / bound (0 / 0 = 0)."""
     return rec["relmse"] / rec["bound"] if rec["bound"] > 0 else (0.0 if rec["relmse"] == 0 else math.inf)
+
+
+VERDICTS = ("within", "warned", "silent", "false alarm")   # ``verdict``'s classes
 
 
 def summarise(records: list, seed: int, family: str = "point") -> dict:
@@ -835,11 +888,22 @@ def summarise(records: list, seed: int, family: str = "point") -> dict:
             cls.update(worst_ratio=_ratio(rec), bound=rec["bound"], worst_relmse=rec["relmse"],
                        worst_relmse_raw=rec.get("relmse_raw", rec["relmse"]), worst_case=rec["case"])
     worst = max(checked, key=_ratio, default=None)
+    verdicts = {v: 0 for v in VERDICTS}
+    warned_keys = {}
+    for rec in checked:
+        verdicts[verdict(rec)] += 1
+        for k in rec["warnings"]:
+            k = k.split("/")[-1]
+            warned_keys[k] = warned_keys.get(k, 0) + 1
     refused = {}
     for rec in records:
         if "refused" in rec:
             refused[rec["refused"]] = refused.get(rec["refused"], 0) + 1
     return {"cases": len(records), "seed": seed, "family": family, "refused": refused,
+            "verdicts": verdicts, "warning_keys": warned_keys,
+            "warned_cases": [{k: r.get(k) for k in ("case", "relmse", "bound", "reason",
+                                                    "warnings")} | {"verdict": verdict(r)}
+                             for r in checked if r["warnings"]],
             "failures": [r for r in records if not r["ok"]],
             "failed": sum(not r["ok"] for r in records),
             "known_failures": sum(r.get("known_failure") is not None and not r["ok"]
@@ -897,6 +961,7 @@ def write_summary(summary: dict, base: str, command: str = "") -> list[str]:
               f"value): {summary['core_pixels']}; other pixels where the oracle is not finite: "
               f"{summary['oracle_nonfinite_pixels']}",
               f"- wall time {summary['seconds']:.0f} s", "",
+              *_verdict_lines(summary), "",
               "In-scatter relMSE floored at the unshadowed scale (`stress.floored_relmse`); "
               "raw: `metrics.relmse` against the reference's own scale.", "",
               "| bound class | cases | failed | worst relMSE / its bound | floored | raw | its case |",
@@ -915,10 +980,33 @@ def write_summary(summary: dict, base: str, command: str = "") -> list[str]:
                          f" (raw {f.get('relmse_raw', math.nan):.3g}, bound "
                          f"{f.get('bound', math.nan):.3g}) {f.get('error', '')}; "
                          + ", ".join(f"{k}={_fmt(v)}" for k, v in f["case"].items()))
+    if summary.get("warned_cases"):
+        lines += ["", "## Warned cases", ""]
+        for f in summary["warned_cases"]:
+            lines.append(f"- {f['verdict']}: relMSE {f['relmse']:.3g} (bound {f['bound']:.3g}, "
+                         f"{f['reason']}); {', '.join(f['warnings'])}; "
+                         + ", ".join(f"{k}={_fmt(v)}" for k, v in f["case"].items()))
     for extra in summary.get("notes", []):
         lines += ["", extra]
     _atomic_write(base + ".md", "\n".join(lines) + "\n")
     return [base + ".json", base + ".md"]
+
+
+def _verdict_lines(summary: dict) -> list:
+    """The Markdown lines of the warnings' counts (``verdict``)."""
+    v = summary.get("verdicts")
+    if v is None:
+        return []
+    warned = v["warned"] + v["false alarm"]
+    keys = ", ".join(f"{k} {n}" for k, n in sorted(summary["warning_keys"].items())) or "none"
+    return ["Every render knows when it may be wrong (issue 20): each checked case's render "
+            "warnings (`Result.warnings`) against its bound.", "",
+            "| within bound, no warning | over bound, warned | over bound, no warning "
+            "(must be 0) | warned but within bound (false alarms) |", "|---|---|---|---|",
+            f"| {v['within']} | {v['warned']} | {v['silent']} | {v['false alarm']} "
+            f"({v['false alarm'] / warned:.0%} of the {warned} warned) |" if warned else
+            f"| {v['within']} | {v['warned']} | {v['silent']} | 0 (none warned) |", "",
+            f"Cases warned, by warning: {keys}."]
 
 
 def _fmt(v):
