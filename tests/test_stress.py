@@ -294,7 +294,7 @@ def test_verdicts_are_counted():
         r["ok"] = not r["failures"]
         return r
     records = [rec(0.001, []), rec(0.001, []), rec(0.5, ["table error"]), rec(math.nan, []),
-               rec(0.002, ["lamp/table error", "phase peak"]),
+               rec(0.002, ["lamp/table error", "spot/table error", "phase peak"]),
                {"case": {}, "ok": True, "failures": [], "refused": "move it closer",
                 "warnings": [], "relmse": 0.0}]
     s = stress.summarise(records, 0)

@@ -1,6 +1,6 @@
 """Stress cases (issue 6): random placements, media and settings, each rendered and checked.
 
-Two families of cases share the checks, records and summaries. The point family (``Case``):
+Four families of cases share the checks, records and summaries. The point family (``Case``):
 one point light in fog filling the scene. A case is a point of the unit cube
 ``[0, 1]^N_UNIT`` plus a light placement (``PLACEMENTS``); ``case_from_unit`` maps it to a
 scene and settings, so that the random long mode (numpy) and the property-based tests
@@ -9,15 +9,21 @@ samples, 1x1 images) draw from the same space. The lamps family (``LampCase``,
 ``lamp_case_from_unit``): 1 to 3 point, spot (plain, checkerboard, grey or colour bitmap) and
 projector (uniform or bitmap) lights, the fog filling the scene or inside a null-boundary
 cube or sphere with the camera and the lights inside, outside or within 1e-3 of its
-boundary, default settings but for 1 case in 5. ``check_case`` renders a case and checks:
+boundary, default settings but for 1 case in 5. The sun family (``sun_case_from_unit``): a
+directional light among them. The defaults family (``default_case_from_unit``): the point
+family's scenes at ``Settings()``, bound: the README's promise. ``check_case`` renders a case
+and checks:
 the image is finite and >= 0, every tree walk ended within its bound (``2 n`` nodes, n the
 gamma samples used), and the in-scatter relMSE against the oracle (physical light paths,
 ``shadow_epsilon = 0``), floored at the unshadowed scale (``floored_relmse``, ``unshadowed``),
 is within ``error_bound(case)``; the lights' parts
 sum to the in-scatter, a skipped light's part is 0 and a light that cannot reach a visible
 point is skipped with its reason; a case the renderer refuses by design (``refusal``) must
-raise that ``SceneError``, counted as a refusal. ``run`` checks many cases of a family and
-``write_summary`` records them (JSON + Markdown) under ``reports/``.
+raise that ``SceneError``, counted as a refusal. Each case records its render's warnings
+(``Result.warnings``): a case over its bound fails only when its render does not warn
+(``verdict``: within, over and warned, over and silent, warned but within = a false alarm).
+``run`` checks many cases of a family and ``write_summary`` records them (JSON + Markdown)
+under ``reports/``.
 """
 from __future__ import annotations
 
@@ -585,12 +591,20 @@ def error_bound(case: Case) -> tuple[float, str]:
     SHAPES_SIZE across, spanning < COARSE_CELLS gamma cells of ~pi / gamma_samples seen from
     the light; also, in ``check_case``, a visible segment spanning < COARSE_CELLS cells): V of
     whole leaves or slices may be anything in [0, 1] near edges, so only the range is
-    guaranteed: returns ``math.inf`` here and ``check_case`` uses ``range_bound``. (Far lights,
-    D ~ 1e3: relMSE 0.011 .. 0.021 at 128 .. 256 gamma samples, 7e-5 at 4096.)
-    |g| > 0.9: the phase peak is narrower than the 64^2 kernel grid (relMSE 2.1 measured at
-    g = -0.99, tests/test_stress.py): <= 3. Rank 1: a separable kernel, no better than the
-    signal itself, <= 1 (measured 0.13 at sigma_t D = 47, 5e-6 at rank 4). Rank 2..3:
-    kernel approximation, <= 0.1. Otherwise 0.01.
+    guaranteed: returns ``math.inf`` here and ``check_case`` uses ``range_bound``
+    (derivation: ``range_bound``). (Far lights, D ~ 1e3: relMSE 0.011 .. 0.021 at 128 .. 256
+    gamma samples, 7e-5 at 4096.)
+    The others, measured by ``epi-scatter stress --cases 1000 --seed 0 --steps 256`` (the
+    worst case of each class without the ``known_failure`` label, reports/stress_summary.md):
+    rank 1, a separable kernel: <= 1, by derivation: the best rank-1 fit of the kernel grid
+    (Eckart-Young) leaves each row an error no larger than the row, so the error is at most the
+    signal (measured worst 0.132 of 10 cases, sigma_t D = 47). Rank 2..3: <= 0.1 (measured
+    worst 0.0128 of 23). Otherwise ("resolved settings": rank >= 4, >= 64 gamma samples, >= 16
+    slices, trace) <= 0.01 (measured worst 3.7e-4 of 146, g = 0.94). The former class "|g| >
+    0.9: <= 3" is gone: ``lowrank.peak_grid`` resolves the peak, and such cases fall in the
+    classes of their settings (no case of the run is over its bound without a warning).
+    The defaults family (``Case.defaults``): ``DEFAULTS_BOUND``, the README's promise, whatever
+    the visibility (``check_case`` does not call such a case coarse).
     """
     if getattr(case, "defaults", False):
         return DEFAULTS_BOUND, DEFAULTS
@@ -688,8 +702,9 @@ def check_case(case, steps: int = 1024) -> dict:
     floored at the unshadowed scale, ``floored_relmse``; checked against ``bound``),
     ``unshadowed_scale``, ``weighted_share`` (its P99 with the lamps' weights against
     without, ``unshadowed``), ``bound``, ``reason``, ``parts_error`` (the lights' parts summed
-    against the in-scatter, relative to its maximum), ``skipped`` (lamp id: why), ``ok``,
-    ``failures`` (what failed), ``seconds``. A case that ``refusal`` expects the renderer to
+    against the in-scatter, relative to its maximum), ``skipped`` (lamp id: why),
+    ``warnings`` (the keys of ``Result.warnings``), ``ok``, ``failures`` (what failed; "error":
+    over the bound without a warning), ``seconds``. A case that ``refusal`` expects the renderer to
     refuse records ``refused`` (the SceneError) instead, and fails if it renders."""
     from validation import metrics
     from validation.oracle import load_setup, render_oracle
@@ -892,8 +907,7 @@ def summarise(records: list, seed: int, family: str = "point") -> dict:
     warned_keys = {}
     for rec in checked:
         verdicts[verdict(rec)] += 1
-        for k in rec["warnings"]:
-            k = k.split("/")[-1]
+        for k in {k.split("/")[-1] for k in rec["warnings"]}:     # per case, any light's
             warned_keys[k] = warned_keys.get(k, 0) + 1
     refused = {}
     for rec in records:
