@@ -72,9 +72,9 @@ def unshadowed(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> np.ndarray:
     # a node on the light (a ray through it) is inf, as the in-scatter there
     with np.errstate(under="ignore", over="ignore", divide="ignore", invalid="ignore"):
         f = phase_hg(np.einsum("rpkc,rc->rpk", v, w) / r, g) / r ** 2 * 0.5 * (hi - lo) * wts
-        out = [s * np.sum(f * np.exp(-st * (t + r)), axis=(1, 2))
-               for s, st in zip(sigma_s_I, sigma_t)]
-    return np.array(out)
+        path = t + r
+        sums = {st: np.sum(f * np.exp(-st * path), axis=(1, 2)) for st in set(sigma_t)}
+    return np.array([s * sums[st] for s, st in zip(sigma_s_I, sigma_t)])
 
 
 def table_relmse(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t,
