@@ -16,10 +16,13 @@ Along a view ray the phase ``rho(cos beta)`` is constant, and
 
     L_in = sigma_s E rho(cos beta) exp(-sigma_t t0) Int_lit exp(-sigma_t ((t - t0) + l(t))) dt
 
-with ``l(t)`` the length of the sun ray inside the (convex) fog volume from ``x(t)``. ``l`` is
-evaluated exactly at ``K + 1`` points evenly spaced over ``[t0, t1]`` and taken linear
-between them (``sun_path``: K doubles from NODES while Richardson's estimate of that error
-exceeds PATH_TOL), where the integral is closed-form: on a part from ``t_k``, with slope
+with ``l(t)`` the length of the sun ray inside the (convex) fog volume from ``x(t)``. In a box
+(a cube, or a mesh whose sun rays leave through at most EXACT_FACES faces) ``l`` is the least
+of the faces' lines in t, so linear between the points where two cross: those are the
+nodes, and the integral is exact. Otherwise (a sphere) ``l`` is evaluated exactly at
+``K + 1`` points evenly spaced over ``[t0, t1]`` and taken linear between them
+(``sun_path``: K doubles from NODES while Richardson's estimate of that error exceeds
+PATH_TOL). Linear ``l`` makes the integral closed-form: on a part from ``t_k``, with slope
 ``m_k`` of l, ``Int_0^x exp(-sigma_t (t_k - t0 + l_k)) exp(-c x) dx``, ``c = sigma_t (1 + m_k)``,
 ``Int_0^x exp(-c y) dy = (1 - exp(-c x)) / c`` (``x`` as ``c -> 0``). A lit run adds
 ``H(t_b) - H(t_a)`` of the antiderivative ``H``; no low-rank table is needed. ``exp(-sigma_t
@@ -28,6 +31,7 @@ clip factor takes it from the fog entry).
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import drjit as dr
@@ -113,38 +117,91 @@ def _decay(c, x):
     return dr.select(dr.abs(cx) < SERIES, series, exact), decay
 
 
+EXACT_FACES = 3   # a planar volume whose sun rays leave through at most this many faces (a
+                  # box): l is exact between the kinks of its exit faces (``exit_faces``)
+
+
+def exit_faces(volume, axis) -> list | None:
+    """``[(n, c, n.a)]`` of the face planes of a cube or mesh volume (inside: ``n.x <= c``) that
+    the sun rays leave through (``n.a > 0``): ``l(x) = min (c - n.x) / (n.a)`` over them
+    (``volume.exit_length``); None for a sphere or more than EXACT_FACES of them."""
+    if volume.kind == "sphere":
+        return None
+    faces = [(np.asarray(p[:3], np.float64), float(p[3]), float(np.dot(p[:3], axis)))
+             for p in volume.planes]
+    faces = [f for f in faces if f[2] > 0]
+    return faces if len(faces) <= EXACT_FACES else None
+
+
+def _kinks(faces, origin, w, t0, t1) -> tuple:
+    """Along the view rays ``origin + t w``, ``l`` of ``exit_faces`` is the least of the lines
+    ``l_f(t) = A_f + B_f t``, ``A_f = (c - n.origin) / (n.a)``, ``B_f = -(n.w) / (n.a)``: linear
+    between the points where two of them cross. Returns (lines, nodes): the nodes ``t0 <=
+    ... <= t1`` (the crossings clipped to the segment, sorted)."""
+    lines = [(opaque((c - float(n @ origin)) / cos), dr.dot(vec3(n), w) * (-1.0 / cos))
+             for n, c, cos in faces]
+    cross = []
+    for i in range(len(lines)):
+        for j in range(i + 1, len(lines)):
+            (a0, b0), (a1, b1) = lines[i], lines[j]
+            db = b0 - b1
+            t = (a1 - a0) / dr.select(db == 0, 1.0, db)
+            cross.append(dr.clip(dr.select(db == 0, t1, t), t0, t1))
+    for i in range(len(cross)):                 # a sorting network (at most 3 values)
+        for j in range(len(cross) - 1 - i):
+            lo, hi = dr.minimum(cross[j], cross[j + 1]), dr.maximum(cross[j], cross[j + 1])
+            cross[j], cross[j + 1] = lo, hi
+    return lines, [t0, *cross, t1]
+
+
 class SunPath:
     """Per view ray ``origin + t w`` over its fog segment ``[t0, t1]``: ``l`` and the
     antiderivative ``H`` (per channel, from t0) at the ``K + 1`` nodes, as packets
     ``(l, H_r, H_g, H_b)`` at ``ray (K + 1) + k``; ``at`` gives ``H(t)`` anywhere in the
-    segment (module docstring). ``error``: per ray, ``sum_pairs |I_2h - I_h| / 3`` over
-    ``H(t1)`` (the channel of the largest sigma_t), ``I_2h`` the integral over two
-    neighbouring parts with l linear across both, ``I_h`` theirs (Richardson's estimate of
-    the error of linear l at spacing h): the relative error that linear l may cause."""
+    segment (module docstring). The nodes: the kinks of l (``exact``: a volume of
+    ``exit_faces``; l linear between them, ``error`` 0), else ``nodes`` parts of equal length.
+    ``error``: per ray, ``sum_pairs |I_2h - I_h| / 3`` over ``H(t1)`` (the channel of the
+    largest sigma_t), ``I_2h`` the integral over two neighbouring parts with l linear across
+    both, ``I_h`` theirs (Richardson's estimate of the error of linear l at spacing h): the
+    relative error that linear l may cause."""
 
     def __init__(self, volume, sigma_t, axis, origin, w, t0, t1, nodes: int = NODES):
-        self.K = K = nodes
-        self.t0, self.h = t0, (t1 - t0) * (1.0 / K)
+        faces = exit_faces(volume, axis)
+        self.exact = faces is not None
+        self.t0 = t0
         self.sig = [opaque(float(v)) for v in sigma_t]
         #: the channel whose integrals each channel reads (a grey fog: channel 0's)
         self.alike = [int(np.flatnonzero(np.asarray(sigma_t) == v)[0]) for v in sigma_t]
         c_max = self.alike[int(np.argmax(sigma_t))]
-        at = lambda k: vec3(origin, mi.Point3f) + (t0 + k * self.h) * w   # noqa: E731
-        h = self.h
-        inv_h = dr.select(h > 0, 1.0 / dr.select(h > 0, h, 1.0), 0.0)
-        l = [exit_length(volume, at(0), axis)]
+        if self.exact:
+            lines, taus = _kinks(faces, origin, w, t0, t1)
+            self.ends = dr.ravel(mi.Array4f(*(taus[1:] + [t1] * (5 - len(taus)))))
+
+            def exit_at(k):
+                return dr.maximum(functools.reduce(dr.minimum, [a + b * taus[k]
+                                                                for a, b in lines]), 0.0)
+        else:
+            self.h = h = (t1 - t0) * (1.0 / nodes)
+            taus = [t0 + k * h for k in range(nodes + 1)]
+
+            def exit_at(k):
+                return exit_length(volume, vec3(origin, mi.Point3f) + taus[k] * w, axis)
+        self.K = K = len(taus) - 1
+        l = [exit_at(0)]
         E = {c: dr.exp(-self.sig[c] * l[0]) for c in set(self.alike)}   # exp(-sig (t - t0 + l))
         H = {c: dr.zeros(mi.Float, dr.width(t0)) for c in E}
         nodes, err, E_pair, part_prev = [l[0], *(H[c] for c in self.alike)], 0.0, E[c_max], None
         for k in range(1, K + 1):
-            l.append(exit_length(volume, at(k), axis))
+            l.append(exit_at(k))
+            hk = taus[k] - taus[k - 1] if self.exact else h
+            inv_h = dr.select(hk > 0, 1.0 / dr.select(hk > 0, hk, 1.0), 0.0)
             m = (l[k] - l[k - 1]) * inv_h
             part = {}
             for c in E:                        # E at node k from node k-1's: one exp a part
-                e1, decay = _decay(self.sig[c] * (1.0 + m), h)
+                e1, decay = _decay(self.sig[c] * (1.0 + m), hk)
                 part[c], E[c] = E[c] * e1, E[c] * decay
                 H[c] = H[c] + part[c]
-            if k % 2 == 0:                     # Richardson on pairs: one part of 2h against two
+            if not self.exact and k % 2 == 0:  # Richardson on pairs: one part of 2h against two
                 e1, _ = _decay(self.sig[c_max] * (1.0 + (l[k] - l[k - 2]) * 0.5 * inv_h), 2 * h)
                 err += dr.abs(E_pair * e1 - part_prev - part[c_max]) * (1.0 / 3.0)
                 E_pair = E[c_max]
@@ -152,7 +209,7 @@ class SunPath:
             nodes += [l[k], *(H[c] for c in self.alike)]
         self.packets = dr.ravel(mi.ArrayXf(*nodes))   # one launch: every node of every ray
         self.error = err / dr.maximum(H[c_max], 1e-30)
-        dr.eval(self.packets, self.error)
+        dr.eval(self.packets, self.error, *([self.ends] if self.exact else []))
 
     def _part(self, c: int, start, l_a, l_b, x, h):
         """``Int exp(-sigma_t ((t - t0) + l(t))) dt`` of channel ``c`` over the first ``x`` of
@@ -161,29 +218,44 @@ class SunPath:
         m = dr.select(h > 0, (l_b - l_a) / dr.select(h > 0, h, 1.0), 0.0)
         return dr.exp(-sig * (start + l_a)) * _decay(sig * (1.0 + m), x)[0]
 
+    def _locate(self, t, t0, ray, active):
+        """(part k, its start from t0, its length) of the points ``t`` of the rays ``ray``."""
+        K = self.K
+        if not self.exact:
+            h = self.h if ray is None else dr.gather(mi.Float, self.h, ray, active)
+            k = mi.UInt32(dr.clip(dr.floor((t - t0) / dr.select(h > 0, h, 1.0)), 0.0, K - 1.0))
+            return k, mi.Float(k) * h, h
+        ends = dr.gather(mi.Array4f, self.ends, ray, active)    # nodes 1 .. K (t1 padded)
+        k, start, end = mi.UInt32(0), t0, ends[0]
+        for j in range(1, K):                   # past node j: part j
+            past = t >= ends[j - 1]
+            k = dr.select(past, j, k)
+            start, end = dr.select(past, ends[j - 1], start), dr.select(past, ends[j], end)
+        return k, start - t0, end - start
+
     def at(self, t, ray=None, active=True) -> list:
         """``[H_r, H_g, H_b](t)`` of the rays ``ray`` (default: all, in order)."""
         K = self.K
-        t0, h = (self.t0, self.h) if ray is None else (dr.gather(mi.Float, v, ray, active)
-                                                      for v in (self.t0, self.h))
+        t0 = self.t0 if ray is None else dr.gather(mi.Float, self.t0, ray, active)
         ray = dr.arange(mi.UInt32, dr.width(self.t0)) if ray is None else ray
-        u = (t - t0) / dr.select(h > 0, h, 1.0)
-        k = mi.UInt32(dr.clip(dr.floor(u), 0.0, K - 1.0))
+        k, start, h = self._locate(t, t0, ray, active)
         here = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k, active)
         l_next = dr.gather(mi.Array4f, self.packets, ray * (K + 1) + k + 1, active)[0]
-        x = dr.maximum(t - t0 - mi.Float(k) * h, 0.0)
-        part = {c: self._part(c, mi.Float(k) * h, here[0], l_next, x, h) for c in set(self.alike)}
+        x = dr.maximum(t - t0 - start, 0.0)
+        part = {c: self._part(c, start, here[0], l_next, x, h) for c in set(self.alike)}
         return [here[1 + c] + part[c] for c in self.alike]
 
 
 def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict) -> SunPath:
     """The ``SunPath`` of the rays with NODES nodes, doubled up to MAX_NODES while some ray's
-    ``error``, times its unshadowed in-scatter ``u = rho exp(-sigma_t t0) H(t1)`` over the
+    ``error`` (0 where ``exact``), times its unshadowed in-scatter ``u = rho exp(-sigma_t t0) H(t1)`` over the
     99th percentile of u (the error metric's scale), exceeds PATH_TOL (a sun ray grazes a
     face, the fog is dense); rays still over it are named in ``warnings["sun path"]``."""
     K, c = NODES, int(np.argmax(sigma_t))
     while True:
         path = SunPath(volume, sigma_t, axis, origin, w, t0, t1, K)
+        if path.exact:                  # l exact: nothing to refine
+            return path
         u = rho * dr.exp(-float(sigma_t[c]) * t0) * path.at(t1)[c]
         scale = float(np.percentile(np.asarray(u), 99)) or 1.0
         bad = path.error * u > PATH_TOL * scale
@@ -315,12 +387,12 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     else:
         out.skipped["shadow_map"] = out.skipped["rectify"] = out.skipped["minmax"] = (
             "the scene has no shape: nothing occludes")
-    sigma_s_E = med.sigma_s * light.intensity
+    sigma_s_E, warnings = med.sigma_s * light.intensity, out.warnings
 
-    def inscatter_of(direction, start, depth):
+    def inscatter_of(direction, start, depth):      # not holding ``out``: no cycle
         b, a = view_angles(frame, direction)
         return _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, b, a,
-                         start, depth, direction, out.warnings)[0]
+                         start, depth, direction, warnings)[0]
     radiance, walk, short = _radiance(frame, slices, rect, tree, setup, med, sigma_s_E,
                                       settings, beta, alpha, t0, t1, rays.direction,
                                       out.warnings)

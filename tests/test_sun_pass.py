@@ -100,8 +100,9 @@ def relmse(ref, test):
 @pytest.mark.parametrize("volume", ["cube", "sphere"])
 def test_antiderivative_matches_quadrature(volume):
     """``H(t)`` at random points of random segments against 20000 midpoints of the exact
-    integrand (l from ``ray_interval`` at each): with 16 nodes within 5e-3; with 8, within
-    twice ``SunPath.error`` (the estimate that ``sun_path`` refines by)."""
+    integrand (l from ``ray_interval`` at each). A cube: nodes at the kinks of l
+    (``SunPath.exact``), within 2e-5 (float32). A sphere: with 16 nodes within 5e-3; with 8,
+    within twice ``SunPath.error`` (the estimate that ``sun_path`` refines by)."""
     setup = load(sun_scene(volume))
     rng = np.random.default_rng(1)
     n = 64
@@ -120,10 +121,14 @@ def test_antiderivative_matches_quadrature(volume):
     ref = np.array([np.asarray(dr.block_reduce(
         dr.ReduceOp.Add, dr.exp(-float(sig) * (t - start + l)) * h, 20000))
         for sig in setup.medium.sigma_t])
-    # linear l between nodes: off by the kink x h / 4 on a part that holds a box edge, and
-    # most on a sphere where the sun ray grazes it (l ~ sqrt there); 5e-3 is a third of the
-    # per-pixel rms error that relMSE 2e-4 allows
     fine = SunPath(setup.volume, setup.medium.sigma_t, a, C, wv, t0, t1, 16)
+    assert fine.exact == (volume == "cube")
+    if fine.exact:
+        np.testing.assert_allclose(np.array(fine.at(tq)), ref, rtol=2e-5, atol=1e-7)
+        assert not np.any(np.asarray(fine.error))
+        return
+    # linear l between nodes: most off on a sphere where the sun ray grazes it (l ~ sqrt
+    # there); 5e-3 is a third of the per-pixel rms error that relMSE 2e-4 allows
     np.testing.assert_allclose(np.array(fine.at(tq)), ref, rtol=5e-3, atol=1e-6)
     coarse = SunPath(setup.volume, setup.medium.sigma_t, a, C, wv, t0, tq, 8)
     actual = np.abs(np.array(coarse.at(tq))[0] / ref[0] - 1)
@@ -234,3 +239,21 @@ def test_settings_reach_the_sun_pass():
     ref = march(setup)
     assert relmse(ref, tree.inscatter) < relmse(ref, blend.inscatter)
     assert not tree.stages["corrupt"].any() and "corrupt stage data" not in tree.warnings
+
+
+def test_result_freed_without_the_cycle_collector():
+    """The sun's pass leaves no reference cycle: a dropped Result frees its stage arrays at
+    once (a cycle held every frame's arrays until Python's cycle collector ran, so that each
+    new frame allocated fresh memory)."""
+    import gc
+    import weakref
+    setup = load(sun_scene())
+    gc.collect()
+    gc.disable()
+    try:
+        r = epi_scatter.render(setup, Settings())
+        kept = [weakref.ref(r.parts[k]) for k in ("rectified", "minmax", "slices")]
+        del r
+        assert [k() for k in kept] == [None] * 3
+    finally:
+        gc.enable()
