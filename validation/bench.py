@@ -3,7 +3,9 @@
 ``python -m validation.bench sweep --mode full -o reports/bench`` (``make bench``; ``epi-scatter
 bench ...`` forwards here) sweeps each method's quality knob on several scenes and writes
 ``bench.json``, ``bench.md`` and one ``<scene>.png`` (log-log time against relMSE) into the
-output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a few points).
+output folder. ``--mode quick`` is the CI-sized smoke run (64x64, two scenes, a few points);
+``--mode sun`` the sun scenes against the directional ray marcher (uniform in t: the sun has no
+position for equiangular steps), ``-o reports/bench_sun``.
 ``python -m validation.bench frame`` times warm renders of one frame (per stage);
 ``python -m validation.bench floor`` a one-light frame against its floor (``floor_cost``);
 ``python -m validation.bench lights`` the cost of a scene's several lights against each alone,
@@ -116,6 +118,21 @@ MODES = {
             [1, 4, 16, 64, 256], [64, 256]),
         "scaling": {"scene": "shafts_point", "res": [256, 512, 1024], "repeats": 5,
                     "slice_res": 512, "slice_spacing": [2.0, 1.0, 0.5]},
+    },
+    "sun": {        # issue 17: ours against the directional (uniform) ray marcher
+        "scenes": ["sun_forest", "sun_room", "sun_behind"],
+        "res": 256, "repeats": 3,
+        "points": _points(
+            [{"slice_spacing": s, "gamma_samples": g} for s, g in (
+                (8.0, 64), (4.0, 128), (4.0, 256), (2.0, 512), (1.0, 1024), (1.0, 2048),
+                (0.5, 2048), (1.0, 4096))] + [{}, {"gamma_samples": 2048},
+                                              {"gamma_samples": 4096}],
+            [], [],
+            [(8, 256), (16, 512), (32, 512), (64, 1024), (128, 1024), (256, 2048),
+             (512, 2048), (1024, 2048), (2048, 4096)], [], []),
+        "targets": {"raymarch uniform": (1.0, 1.0)},   # the sun's marcher is uniform in t
+        "scaling": {"scene": "sun_forest", "res": [256, 512], "repeats": 3,
+                    "slice_res": 256, "slice_spacing": [2.0, 1.0]},
     },
     "quick": {
         "scenes": ["shafts_point", "facing_light"],
@@ -451,11 +468,11 @@ def _fmt_ratio(r) -> str:
 
 
 def target_lines(doc) -> list[str]:
-    """Each target of ``TARGETS`` (in-scatter, both levels) and of the frame time: met, missed
-    (by how much), or undecided (out of range and no bound that decides it)."""
+    """Each target of the mode's ``targets`` (default ``TARGETS``; in-scatter, both levels):
+    met, missed (by how much), or undecided (out of range and no bound that decides it)."""
     out = []
     for s, terms in doc["ratios"].items():
-        for peer, (need, thin) in TARGETS.items():
+        for peer, (need, thin) in doc["config"].get("targets", TARGETS).items():
             goal = thin if s in THIN_SHAFTS else need
             for lv, r in terms["inscatter"].get(peer, {}).items():
                 b = r.get("bound") or {}
