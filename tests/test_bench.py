@@ -170,3 +170,20 @@ def test_sun_times_the_scene_and_shafts_point(tmp_path):
     (doc,) = json.loads(out.read_text())
     assert set(doc["total_ms"]) == {"sun_forest", "shafts_point"} and min(doc["total_ms"].values()) > 0
     assert doc["ratio"] == pytest.approx(doc["total_ms"]["sun_forest"] / doc["total_ms"]["shafts_point"])
+
+
+def test_a_mode_sets_its_own_targets():
+    """``target_lines`` judges the peers of the mode's ``targets`` (the sun mode: the uniform
+    marcher, the sun's only one) and defaults to ``TARGETS``; a bound below the target does
+    not decide it."""
+    met = {"ratio": 2.0, "status": "interpolated"}
+    low = {"ratio": None, "status": "out of range",
+           "bound": {"ratio_at_least": 0.5, "why": "ours is below the level"}}
+    terms = {"inscatter": {"raymarch uniform": {"0.0001": met, "0.001": low},
+                           "raymarch equiangular": {"0.0001": met, "0.001": met}}}
+    doc = {"ratios": {"sun_room": terms}, "config": bench.MODES["sun"]}
+    lines = bench.target_lines(doc)
+    assert len(lines) == 2 and all("raymarch uniform" in ln for ln in lines)
+    assert lines[0].endswith("| met |") and "undecided" in lines[1]
+    default = bench.target_lines({"ratios": {"sun_room": terms}, "config": {}})
+    assert [ln.split(" | ")[1] for ln in default] == ["raymarch equiangular"] * 2
