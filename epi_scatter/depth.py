@@ -11,7 +11,6 @@ are the lengths of the two paths inside it.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -19,8 +18,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .lights import DirectionalLight, PointLight, SpotLight, TexturedLight
-from .scene import SceneSetup, opaque, vec3
+from .scene import SceneSetup, vec3
 from .volume import ray_interval
 
 
@@ -164,60 +162,10 @@ def ray_extent(origin: mi.Point3f, ray, hit, t):
     return start, start + dr.select(hit, t, ray.maxt)
 
 
-def constants_key(x):
-    """A hashable key of the values ``x`` holds, by value: dataclasses field by field,
-    tuples and lists item by item, numpy arrays by dtype, shape and bytes, numbers, strings
-    and None as themselves, any other object (a Mitsuba shape, emitter) by ``id``."""
-    if dataclasses.is_dataclass(x) and not isinstance(x, type):
-        return (type(x).__name__, *(constants_key(getattr(x, f.name))
-                                    for f in dataclasses.fields(x)))
-    if isinstance(x, (tuple, list)):
-        return tuple(constants_key(v) for v in x)
-    if isinstance(x, np.ndarray):
-        return (x.dtype.str, x.shape, x.tobytes())
-    if x is None or isinstance(x, (bool, int, float, str)):
-        return x
-    return ("id", id(x))
-
-
-FROZEN_KEPT = 16     # frozen camera passes kept (one per set of constants)
-_FROZEN = {}
-#: the lights whose ``incident`` copies nothing from the host (numpy) to Dr.Jit: a frozen
-#: function cannot record such a copy (Dr.Jit aborts the process), nor can the fog volume's
-#: ``ray_interval``, so scenes with other lights or a fog volume are traced plainly, as is a
-#: scene without shapes (the BSDF call then has no instance among the inputs to record)
-FREEZABLE = (PointLight, SpotLight, TexturedLight, DirectionalLight)
-
-
 def first_pass(setup: SceneSetup, ray, lights):
-    """(start, depth, surface) of the camera rays ``ray``: ``_shade`` and ``ray_extent``.
-    With shapes, no fog volume and ``FREEZABLE`` lights, by a frozen function
-    (``dr.freeze``) whose inputs are the Mitsuba scene (every Dr.Jit value its shapes and
-    BSDFs hold), the rays and the camera position, so that a still or moving camera replays
-    the recorded kernels instead of tracing them again. What it holds as constants (the
-    lights, the medium, the number of rays) keys the frozen function (``constants_key``):
-    other constants, another one. Its kernels are those of the plain trace: the same values,
-    bitwise."""
-    med, volume = setup.medium, setup.volume
-    origin = mi.Point3f(*(opaque(c) for c in setup.camera.origin))
-
-    def shaded(scene, o, d, maxt, origin):
-        rays = mi.Ray3f(o, d)
-        rays.maxt = maxt
-        hit, t, surface = _shade(scene, med, volume, rays, lights)
-        return (*ray_extent(origin, rays, hit, t), surface)
-    if (volume is not None or not setup.scene.shapes()
-            or not all(type(light) in FREEZABLE for light in lights)):
-        return shaded(setup.scene, ray.o, ray.d, ray.maxt, origin)
-    key = constants_key((lights, med, dr.width(ray.d)))
-    frozen = _FROZEN.get(key)
-    if frozen is None:
-        if len(_FROZEN) >= FROZEN_KEPT:
-            _FROZEN.clear()
-        frozen = _FROZEN[key] = dr.freeze(shaded, limit=4, warn_after=1 << 30)
-    o, d, maxt = mi.Point3f(ray.o), mi.Vector3f(ray.d), mi.Float(ray.maxt)
-    dr.eval(o, d, maxt)
-    return frozen(setup.scene, o, d, maxt, origin)
+    """(start, depth, surface) of the camera rays ``ray``: ``_shade`` and ``ray_extent``."""
+    hit, t, surface = _shade(setup.scene, setup.medium, setup.volume, ray, lights)
+    return (*ray_extent(vec3(setup.camera.origin, mi.Point3f), ray, hit, t), surface)
 
 
 def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,

@@ -183,12 +183,9 @@ def opaque(x, cls=None):
     kernel reads it instead of holding it as a literal, so that the next frame (another camera,
     light or slice layout) reuses the compiled kernel instead of compiling it again (about
     50 ms each here). The same value is made opaque once (each is a copy to the device) and
-    handed out as a new reference; inside a frozen function (``dr.freeze``), which may only
-    read the values it made or was given, a new one each call."""
+    handed out as a new reference."""
     cls = cls or mi.Float
     x = int(x) if dr.is_integral_v(cls) else float(x)
-    if dr.flag(dr.JitFlag.FreezingScope):
-        return dr.opaque(cls, x)
     key = (cls, x.hex() if isinstance(x, float) else x)
     v = _OPAQUE.get(key)
     if v is None:

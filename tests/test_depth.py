@@ -8,7 +8,6 @@ from pathlib import Path
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import drjit as dr
-import mitsuba as mi
 import numpy as np
 import pytest
 
@@ -205,40 +204,3 @@ def test_surface_refinement_at_edges():
     assert err[~changed].max() <= 0.02, err[~changed].max()        # the refinement tolerance
     assert np.abs(got - fine).sum() < 0.01 * np.abs(before - fine).sum()
     assert trace_camera(setup, 1, surface_refine=m).refined == 0       # pixel centres: no grid
-
-
-def _plain(setup):
-    """The camera pass traced plainly (no frozen function): (start, depth, surface)."""
-    from epi_scatter.depth import _shade, ray_extent
-    from epi_scatter.scene import vec3
-    ray, _ = setup.scene.sensors()[0].sample_ray(
-        0.0, 0.0, pixel_samples(setup.camera.width, setup.camera.height), mi.Point2f(0.5))
-    hit, t, surface = _shade(setup.scene, setup.medium, setup.volume, ray, setup.lights)
-    return (*ray_extent(vec3(setup.camera.origin, mi.Point3f), ray, hit, t), surface)
-
-
-def test_frozen_first_pass_is_the_plain_trace_for_a_moving_camera():
-    """``first_pass`` replays one recording for every camera position of an orbit (the
-    camera position and the rays are inputs) and gives the plain trace's values bitwise."""
-    from validation.skips import orbiter
-    from epi_scatter import depth
-    move = orbiter(_scene("spot"))
-    for frame in (0.0, 4.5, 9.0, 4.5):
-        setup = move(frame)
-        rays = trace_camera(setup)
-        for got, want in zip((rays.start, rays.depth, rays.surface), _plain(setup)):
-            np.testing.assert_array_equal(to_np(got), to_np(want))
-    key = depth.constants_key((setup.lights, setup.medium, WIDTH * HEIGHT))
-    assert depth._FROZEN[key].n_recordings == 1
-
-
-def test_frozen_first_pass_follows_its_constants():
-    """Another value of a constant (the light's intensity, doubled) is another frozen
-    function, not the old recording: the surface term doubles exactly."""
-    import dataclasses
-    setup = _scene()
-    brighter = dataclasses.replace(setup, lights=tuple(
-        dataclasses.replace(lt, intensity=2 * lt.intensity) for lt in setup.lights))
-    a, b = to_np(trace_camera(setup).surface), to_np(trace_camera(brighter).surface)
-    assert a.max() > 0
-    np.testing.assert_array_equal(b, 2 * a)
