@@ -60,9 +60,11 @@ def unshadowed(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> np.ndarray:
     t_max = np.minimum(t1 - t0, 1e30)
     tc = np.clip(np.einsum("ij,ij->i", L - o, w), 0.0, t_max)
     b = np.maximum(np.linalg.norm(L - (o + tc[:, None] * w), axis=1), 1e-12)
+    # panels wider than every ray's segment fall on its ends (zero width): left out
+    panels = PANELS[PANELS < 4.0 * np.max(t_max / b)]
     ends = np.concatenate([np.zeros((len(w), 1)), t_max[:, None], tc[:, None],
-                           tc[:, None] - b[:, None] * PANELS,
-                           tc[:, None] + b[:, None] * PANELS], axis=1)
+                           tc[:, None] - b[:, None] * panels,
+                           tc[:, None] + b[:, None] * panels], axis=1)
     ends = np.sort(np.clip(ends, 0.0, t_max[:, None]), axis=1)
     lo, hi = ends[:, :-1, None], ends[:, 1:, None]
     x, wts = NODES
