@@ -14,7 +14,7 @@ import numpy as np
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
-from .lowrank import PEAK_ROW_ERROR, build_tables
+from .lowrank import PEAK_ROW_ERROR, Start, build_tables
 from .minmax import build_tree, corrupt_slices
 from .radiance import inscatter_at_light, integrate
 from .rectify import COARSE, rectify
@@ -23,16 +23,23 @@ from .shadow_map import render_shadow_map
 U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
 SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
 AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
+START_DEPTH = 0.5   # sigma_t x (least start) above which the tables' rows start at the rays' start
+START_ERROR = 0.01  # estimated relative in-scatter error (table error x the rest of exp(sigma_t
+                    # start)) above which the render warns: the per-pixel error of relMSE 1e-4
 
 
 @dataclass
 class LightPass:
     """What one light's pass leaves: ``inscatter`` per camera ray (Dr.Jit colours, before the
-    near-clip factor), ``inscatter_of(direction, start, depth)`` for further camera rays (None
-    when the light adds nothing), and its per-ray tensors, stage tensors and objects, skips
-    and warnings (the keys of ``Result``)."""
+    near-clip factor ``exp(sigma_t (start - offset))``: ``offset`` the distance from the camera
+    at which the pass already counts the view attenuation, per ray, ``offset_of(direction,
+    start)`` that of further rays; 0 / None: from the camera), ``inscatter_of(direction,
+    start, depth)`` for further camera rays (None when the light adds nothing), and its
+    per-ray tensors, stage tensors and objects, skips and warnings (the keys of ``Result``)."""
     inscatter: mi.Color3f
     inscatter_of: object = None
+    offset: object = 0.0
+    offset_of: object = None
     per_ray: dict = field(default_factory=dict)
     stages: dict = field(default_factory=dict)
     parts: dict = field(default_factory=dict)
@@ -186,10 +193,60 @@ def check_stage_data(settings, rect, tree, slices, alpha, clock, out: LightPass)
             "is unreliable (stages['corrupt'])")
 
 
-def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped, warnings):
-    """Low-rank tables of the light's kernel (``lowrank.build_tables``), attenuation-free
-    where the whole visible path is optically thin, with a warning where the kernel grid does
-    not resolve the phase peak (``lowrank.peak_grid``); returns (tables, sigma_t used)."""
+def volume_distance(volume, point) -> float:
+    """A lower bound of the distance from ``point`` to the convex fog ``volume`` (0 inside):
+    a cube or mesh, the largest signed distance to a face plane; a sphere (an ellipsoid
+    ``M x + c``, ``|x| <= 1``), ``(|x_p| - 1)`` times the smallest singular value of M."""
+    if volume.kind == "sphere":
+        m = volume.to_world[:3, :3]
+        local = np.linalg.solve(m, np.asarray(point, np.float64) - volume.to_world[:3, 3])
+        return max(0.0, (float(np.linalg.norm(local)) - 1.0) * float(np.linalg.svd(m)[1][-1]))
+    return max(0.0, float(np.max(volume.planes[:, :3] @ point - volume.planes[:, 3])))
+
+
+def table_start(setup, frame, near: float, sigma_t, u_max: float) -> Start | None:
+    """The tables' ``lowrank.Start`` (their rows from the rays' start, normalised there) when
+    the least start, ``max(near, the camera's distance to the fog volume)``, is more than
+    ``START_DEPTH`` optical depths into the medium, else None (the factor ``exp(sigma_t
+    start)`` stays close to 1)."""
+    cam, vol = setup.camera, setup.volume
+    floor = 0.0 if vol is None or vol.camera_inside else volume_distance(vol, cam.origin)
+    if float(np.max(sigma_t)) * max(near, floor) <= START_DEPTH:
+        return None
+    f = cam.to_world[:3, :3] @ np.array([0.0, 0.0, 1.0])
+    f /= np.linalg.norm(f)
+    forward = 2.0 * math.atan2(np.linalg.norm(f - frame.a), np.linalg.norm(f + frame.a))
+    return Start(near, forward, floor, frame.D, u_max)
+
+
+def _start_warning(start, settings, tables, sigma_t, beta, fog, warnings) -> None:
+    """Name in ``warnings`` an estimated relative error above ``START_ERROR``: the tables'
+    (``max(row_error, table_tolerance)``) times ``exp(sigma_t (start - s(beta)))``, the part
+    of the near-clip factor that the rows, normalised at ``s(beta)``, leave (``Start``: rays
+    at one beta off the plane of the light axis and the view axis start beyond the near
+    clip's bound, rays entering a fog volume beyond its nearest point). An upper estimate:
+    the tables' error where the kernel is small is often far below it (in 2 of the 4
+    near-clip stress cases of tests/test_pipeline.py it warns of 1.6 and 7e7, and the
+    in-scatter is within its stress bound)."""
+    rest = dr.select(fog[1] > fog[0], fog[0] - start.distance(beta), 0.0)
+    depth = float(np.max(sigma_t)) * float(dr.max(rest)[0])
+    error = max(max(tables.row_error, default=0.0), settings.table_tolerance)
+    amplified = error * math.exp(min(depth, 700.0))
+    if amplified > START_ERROR:
+        warnings["near-clip amplification"] = (
+            f"rays start up to {depth:.3g} optical depths beyond where the tables' rows start "
+            f"(the near clip, {start.near:g}, in the plane of the light and the view axis, or "
+            f"the fog volume's nearest point, {start.floor:.4g}): the table error "
+            f"{error:.2g} times exp({depth:.3g}) = {amplified:.2g} of their in-scatter may "
+            "be wrong")
+
+
+def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped, warnings,
+            start=None):
+    """Low-rank tables of the light's kernel (``lowrank.build_tables``; rows from the rays'
+    start with ``start``), attenuation-free where the whole visible path is optically thin,
+    with a warning where the kernel grid does not resolve the phase peak
+    (``lowrank.peak_grid``); returns (tables, sigma_t used)."""
     skips, tol = settings.skips, settings.table_tolerance if settings.skips else 0.0
     sigma_t = med.sigma_t
     depth = np.max(sigma_t) * (2 * depth_max + frame.D)  # >= sigma_t (t + r)
@@ -198,7 +255,7 @@ def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skip
         skipped["attenuation"] = (f"sigma_t (t + r) <= {depth:.2g} <= table_tolerance "
                                   f"{tol:g}: attenuation-free closed form")
     args = (tuple(sigma_t), frame.D, med.g, slices.beta_range, settings.kernel_grid,
-            settings.rank, settings.table_samples, tol, u_range)
+            settings.rank, settings.table_samples, tol, u_range, start)
     build = lambda: build_tables(*args)   # noqa: E731
     tables, hit = (build(), False) if cache is None else cache.get("lowrank", args, build,
                                                                   slot=light.id)
@@ -247,9 +304,10 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if unlit is not None:
         skipped["light"] = f"reaches no visible point: {unlit}"
         return out
-    if frame.D <= AT_LIGHT * near:
+    if frame.D <= AT_LIGHT * near:    # attenuation counted from the rays' start
         out.inscatter_of = functools.partial(inscatter_at_light, light, med)
         out.inscatter = out.inscatter_of(rays.direction, *fog)
+        out.offset, out.offset_of = fog[0], lambda direction, start: start
         clock.lap("radiance", out.inscatter)
         skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
                                       f"{AT_LIGHT} x near clip): integrated along each view ray")
@@ -264,8 +322,9 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
                                             gamma_max, skipped)
     rect, tree, occluders = _visibility(setup, light, settings, cache, clock, frame, slices,
                                         alpha, gamma_max, n_gamma, gamma_range, out)
+    start = table_start(setup, frame, near, med.sigma_t, u_range[1])
     tables, sigma_t = _tables(settings, cache, light, med, frame, slices, u_range, depth_max,
-                              skipped, out.warnings)
+                              skipped, out.warnings, start)
     clock.lap("lowrank")
     beta_min = halo_floor(cam, settings.subpixels)
     sigma_s_I = med.sigma_s * light.intensity
@@ -288,6 +347,9 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if light.weight_edges:       # a texture's edges cross the slices: no interpolation
         skipped["epipolar sampling"] = ("not used: the light's weight has edges (a texture, "
                                         "a fog volume's silhouette) that samples would blur")
+    elif start is not None:
+        skipped["epipolar sampling"] = ("not used: the tables' rows start at the rays' start "
+                                        "(lowrank.Start), which samples' blends do not follow")
     elif skips and settings.sample_spacing > 0 and tree is not None:
         grid = sample_grid(slices, cam, settings.sample_spacing)
         corners = ray_corners(grid, slices, beta, alpha)
@@ -303,6 +365,10 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if ins is None:
         ins = integrate_rays(beta, alpha, gamma_min, gamma_max)
     out.inscatter, out.inscatter_of = ins.radiance, inscatter_of
+    if start is not None:
+        out.offset = start.distance(beta)
+        out.offset_of = lambda direction, t0: start.distance(view_angles(frame, direction)[0])
+        _start_warning(start, settings, tables, med.sigma_t, beta, fog, out.warnings)
     clock.lap("radiance", ins.radiance, ins.intervals, ins.iterations)
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import drjit as dr
 import mitsuba as mi
@@ -48,6 +48,8 @@ PEAK_ROW_ERROR = 0.1   # largest row error of a normalised grid's rank-r fit tak
                        # r = 3 (0.18, FLIP 0.029), backward_fog r = 2 (0.17, FLIP 0.035)
 NEWTON_STEPS = 8   # Warp.values: Newton steps of the inverse (measured: to 2e-15 in x within 6)
 PEAK_EPS = 0.25   # a warped axis is dense within this x s of the peak (theta)
+KERNEL_FLOOR = 1e-250   # a grid below this is 0: LAPACK fails on subnormal grids, and the
+                        # in-scatter (kernel x sigma_s I / (D sin beta)) is 0 in float32
 BLAS = ThreadpoolController()   # found once (``threadpool_limits`` searches per call: 0.6 ms)
 
 
@@ -58,17 +60,69 @@ def phase_hg(cos_theta, g: float):
     return (1 - g * g) / (4 * math.pi * (1 + g * g - 2 * g * cos_theta) ** 1.5)
 
 
-def kernel_terms(beta, gamma, sigma_t_D, g: float, sin_b=None) -> list:
+def kernel_terms(beta, gamma, sigma_t_D, g: float, sin_b=None, shift=None) -> list:
     """Per channel ``sigma_t D`` (Dr.Jit, any float type): ``rho(theta) exp(-sigma_t D geo)``,
-    ``theta = beta + gamma``, ``geo = (sin beta + sin gamma) / sin theta``; ``geo`` is +inf for
-    points at infinity (``sin theta <= 0``, ``exp(...) = 0``: the limit 1 when ``sigma_t = 0``)
-    and 1 at beta = gamma = 0; ``sin beta`` is ``epipolar.sin_beta`` (``sin_b``, when given)."""
+    ``theta = beta + gamma``, ``geo = (sin beta + sin gamma) / sin theta`` (``(t + d_l) /
+    D``); ``geo`` is +inf for points at infinity (``sin theta <= 0``, ``exp(...) = 0``: the
+    limit 1 when ``sigma_t = 0``) and 1 at beta = gamma = 0; ``sin beta`` is
+    ``epipolar.sin_beta`` (``sin_b``, when given). ``shift = (s / D, d_l(s) / D)``
+    (``Start.row``): ``geo`` becomes ``max(geo - s / D, d_l(s) / D)``, the view attenuation
+    counted from ``s``; the max changes no point at ``t >= s`` (``d_l(s) <= t - s + d_l(t)``)
+    and keeps a row whose visible part is shorter than its span (``Start.row``'s floor) at
+    its value at ``s``."""
     theta = beta + gamma
     s = dr.sin(theta)
     geo = dr.select(s > 0, ((sin_beta(beta) if sin_b is None else sin_b) + dr.sin(gamma)) / s,
                     dr.select(theta < 1.0, 1.0, dr.inf))
+    if shift is not None:
+        geo = dr.maximum(geo - shift[0], shift[1])
     rho = phase_hg(dr.cos(theta), g)
     return [rho if st == 0 else rho * dr.exp(opaque(-st, type(geo)) * geo) for st in sigma_t_D]
+
+
+@dataclass(frozen=True)
+class Start:
+    """Where the tables' rows start (docs/design.md §2, "Rows from the rays' start"): a lower
+    bound ``s(beta)`` (world units) of the distance from the camera at which every view ray at
+    angle beta from the light axis starts, ``s = max(near / cos(beta - beta_f), floor)``.
+    Mitsuba's camera rays ``w`` start on the near-clip plane, at ``near / (w . f)``, and the
+    angle between ``w`` and the camera's forward axis ``f`` is at least ``|beta - beta_f|``
+    (``beta_f`` = ``forward``, the angle between ``f`` and the light axis), so ``s`` bounds it,
+    exactly for the rays in the plane of ``f`` and the light axis (every ray when the light is
+    on that axis); ``floor`` bounds a fog volume's entry (the camera's distance to it; 0
+    inside). Row beta covers ``u`` in ``[u_s(beta), u_max]``, ``u_s = gamma(beta, s) / (pi -
+    beta)``, read in ``v = (u - u_s) / (u_max - u_s)``, and holds ``k exp(sigma_t s)``: the view
+    attenuation counted from ``s`` instead of the camera, so that the table error is relative
+    to what the rows' visible parts hold; the render multiplies by ``exp(sigma_t (start -
+    s))`` (``pipeline._near_clip``), not by ``exp(sigma_t start)``."""
+    near: float
+    forward: float
+    floor: float
+    D: float
+    u_max: float = 1.0
+
+    def distance(self, beta):
+        """``s(beta)`` (Dr.Jit, any float type; opaque scalars)."""
+        T = type(beta)
+        c = dr.maximum(dr.cos(beta - opaque(self.forward, T)), 1e-6)
+        return dr.maximum(opaque(self.near, T) / c, opaque(self.floor, T))
+
+    def row(self, beta):
+        """``(u_s(beta), u_max - u_s(beta))`` of the rows (Dr.Jit, any float type); the span is
+        at least ``1e-6 u_max`` (a row with no visible ray, and beta = 0 with the light
+        nearer than s, where every visible point has u = 1)."""
+        T, t = type(beta), self.distance(beta)      # epipolar.gamma_at, in beta's type
+        gamma = dr.atan2(t * sin_beta(beta), (opaque(self.D, T) - t)
+                         + 2.0 * t * dr.square(dr.sin(0.5 * beta)))
+        u_s = gamma / dr.maximum(dr.pi - beta, 1e-7)
+        span = dr.maximum(opaque(self.u_max, T) - u_s, 1e-6 * self.u_max)
+        return opaque(self.u_max, T) - span, span
+
+    def shift(self, beta):
+        """``(s / D, d_l(s) / D)`` of ``kernel_terms`` (Dr.Jit, any float type), ``d_l(s) =
+        |s w - D a|`` the distance from the light to the rays' start."""
+        r = self.distance(beta) * (1.0 / self.D)
+        return r, dr.sqrt(dr.maximum(dr.fma(r, r - 2.0 * dr.cos(beta), 1.0), 0.0))
 
 
 def kernel(beta, u, sigma_t_D, g: float):
@@ -191,12 +245,13 @@ def peak_grid(g: float, beta_range, u_range, grid) -> PeakGrid:
 
 
 def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
-                   warps=(None, None)):
+                   warps=(None, None), start: Start | None = None):
     """The kernel (Float64, one launch: float32 loses sin(beta + gamma) near pi) on the SVD
     grid, ``beta_i`` from end to end and ``u_j`` at the ``grid[1]`` cell centres, and along the
     fine table axes: ``rows`` at ``fine`` betas x ``u_j``, ``cols`` at ``beta_i`` x ``fine`` u
     from end to end; evenly in the table coordinate of ``warps`` (beta, u; None: uniform).
-    numpy ``(grid, rows, cols)``, each ``(C, n_beta, n_u)``."""
+    With ``start``, ``u_range`` is (0, 1) in each row's ``v`` and the kernel is normalised at
+    ``s(beta)`` (``Start``). numpy ``(grid, rows, cols)``, each ``(C, n_beta, n_u)``."""
     (b_lo, b_hi), (u_lo, u_hi), (kb, ku) = beta_range, u_range, grid
     shapes = ((kb, ku, 0.5), (fine, ku, 0.5), (kb, fine, 0.0))
     out, T = [], mi.Float64
@@ -206,15 +261,19 @@ def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
         else:
             row = T(warps[0].samples(nb))
         row = dr.minimum(row, math.pi - BETA_EPS)
-        row = (row, sin_beta(row))           # per beta row, read by its nu samples
-        dr.eval(row)
+        row = (row, sin_beta(row)) + (() if start is None else (*start.row(row),
+                                                                *start.shift(row)))
+        dr.eval(row)                         # per beta row, read by its nu samples
         i = dr.arange(mi.UInt32, nb * nu)
-        beta, sin_b = (dr.gather(T, v, i // nu) for v in row)
+        beta, sin_b, *ends = (dr.gather(T, v, i // nu) for v in row)
         if warps[1] is None:
             u = opaque(u_lo, T) + (T(i % nu) + at) * opaque((u_hi - u_lo) / (nu - 1 + 2 * at), T)
         else:
             u = dr.gather(T, T(warps[1].samples(nu, at)), i % nu)
-        out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g, sin_b))
+        if ends:                             # v in the row's [u_s, u_max]
+            u = dr.fma(u, ends[1], ends[0])
+        out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g, sin_b,
+                                ends[2:] if ends else None))
     dr.eval(out)
     return tuple(np.array([np.asarray(v, np.float64).reshape(nb, nu) for v in k])
                  for k, (nb, nu, _) in zip(out, shapes))
@@ -235,6 +294,7 @@ class LowRankTables:
     exact: str | None = None   # why the tables are exact without an SVD (closed form), if so
     peak: PeakGrid = PeakGrid()   # the axes' warps (then A, G sample them evenly in x)
     row_error: tuple = ()      # per channel: max_i |M_i - (U_r S_r V_r^T)_i| / |M_i| of the grid
+    start: Start | None = None   # rows from the rays' start (then G samples each row's v)
 
     def beta_index(self, beta):
         """Sample coordinate of ``beta`` in A (Dr.Jit Float, opaque scalars)."""
@@ -242,11 +302,20 @@ class LowRankTables:
             return (beta - opaque(self.beta0)) / opaque(self.dbeta)
         return self.peak.beta.index(beta, self.A.shape[2])
 
-    def u_index(self, u):
-        """Sample coordinate of ``u`` in G (Dr.Jit Float, opaque scalars)."""
+    def u_index(self, u, beta=None):
+        """Sample coordinate of ``u`` in G (Dr.Jit Float, opaque scalars); with ``start``, of
+        ``v = (u - u_s(beta)) / span(beta)`` in row ``beta``'s G."""
+        if self.start is not None:
+            u_s, span = self.start.row(beta)
+            u = (u - u_s) / span
         if self.peak.u is None:
             return (u - opaque(self.u_min)) * opaque((self.G.shape[2] - 1) / (self.u_max - self.u_min))
         return self.peak.u.index(u, self.G.shape[2])
+
+    def span(self, beta):
+        """``du / dv`` of row ``beta`` (``Start.row``; 1 without ``start``): the factor of
+        ``A . dG`` in the integral over u."""
+        return 1.0 if self.start is None else self.start.row(beta)[1]
 
     @property
     def channels(self) -> int:
@@ -273,9 +342,12 @@ def kept_rank(M: np.ndarray, U: np.ndarray, s: np.ndarray, Vt: np.ndarray, rank:
 
 @BLAS.wrap(limits=1, user_api="blas")   # threads on 64x64 only fight Dr.Jit's pool
 def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: int = 4,
-                 fine=1024, tolerance: float = 0.0, u_range=(0.0, 1.0)) -> LowRankTables:
+                 fine=1024, tolerance: float = 0.0, u_range=(0.0, 1.0),
+                 start: Start | None = None) -> LowRankTables:
     """SVD tables over ``beta_range`` x ``u_range`` for each distinct channel of ``sigma_t``
-    (see module; ``tolerance = 0`` keeps ``rank`` in every channel)."""
+    (see module; ``tolerance = 0`` keeps ``rank`` in every channel); with ``start`` (its
+    ``u_max`` that of ``u_range``), each row over its own ``[u_s(beta), u_max]``, normalised
+    at ``s(beta)`` (``Start``)."""
     kb, ku = grid
     if not 1 <= rank <= min(kb, ku):
         raise ValueError(f"rank must be in 1..{min(kb, ku)} (the kernel grid size), got {rank}")
@@ -287,14 +359,19 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
     sigma_t = np.asarray(sigma_t, np.float64)
     channels = sigma_t[:1] if np.all(sigma_t == sigma_t[0]) else sigma_t
     peak = peak_grid(g, beta_range, (u_min, u_max), grid)
+    if start is not None:   # the axis is v in [0, 1]: a warp keeps its end and relative density
+        u_min, u_max = 0.0, 1.0
+        if peak.u is not None:
+            w = peak.u
+            peak = replace(peak, u=Warp(0.0, 1.0, min(1.0, w.eps / (w.hi - w.lo)), w.at_hi))
     u_f = np.linspace(u_min, u_max, fine) if peak.u is None else peak.u.samples(fine)
-    if g == 0 and np.all(channels * D == 0):
+    if g == 0 and np.all(channels * D == 0) and start is None:
         A = np.full((1, 1, fine), 1.0 / (4.0 * math.pi))
         s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
         return LowRankTables(A, u_f[None, None, :].copy(), s, (1,), b_lo, dbeta, u_min, u_max,
                              "sigma_t D = 0 and isotropic phase: k = 1 / (4 pi)")
     samples = kernel_samples(channels * D, g, beta_range, (u_min, u_max), grid, fine,
-                             (peak.beta, peak.u))
+                             (peak.beta, peak.u), start)
     du = None
     if peak.normalise:      # column weights: the grid's u cells (M_ij ~ Int_cell_j k du)
         du = np.diff(np.linspace(u_min, u_max, ku + 1) if peak.u is None
@@ -307,6 +384,10 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
             M = M * du
             rw = 1.0 / np.maximum(np.linalg.norm(M, axis=1), 1e-300)
             M = M * rw[:, None]
+        if not np.max(np.abs(M)) > KERNEL_FLOOR:     # the kernel underflows: k = 0
+            A.append(np.zeros((rank, fine))), G.append(np.zeros((rank, fine)))
+            S.append(np.zeros(min(kb, ku))), ranks.append(1), errors.append(0.0)
+            continue
         Um, s, Vt = np.linalg.svd(M, full_matrices=False)
         r = kept_rank(M, Um, s, Vt, rank, tolerance)
         fit = (Um[:, :r] * s[:r]) @ Vt[:r]
@@ -322,4 +403,5 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
         A.append(a), G.append(gm), S.append(s), ranks.append(r)
     top = max(ranks)
     return LowRankTables(np.array(A)[:, :top], np.array(G)[:, :top], np.array(S), tuple(ranks),
-                         b_lo, dbeta, u_min, u_max, peak=peak, row_error=tuple(errors))
+                         b_lo, dbeta, u_min, u_max, peak=peak, row_error=tuple(errors),
+                         start=start)

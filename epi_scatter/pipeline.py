@@ -232,10 +232,12 @@ def _pixels(values, cam, n) -> np.ndarray:
 
 def _near_clip(inscatter, start, medium):
     """Mitsuba's camera rays start at the near clip, and enter a fog volume where they meet
-    it (``start``, from the camera: the start of ``volume.fog_segment``): the medium in front
-    neither scatters (gamma_min) nor attenuates, as in volpath, so the in-scatter is
-    multiplied by ``exp(sigma_t start)``. In log space: that factor overflows float32 beyond
-    88 optical depths, and 0 * inf would be NaN where the in-scatter underflowed."""
+    it: the medium in front neither scatters (gamma_min) nor attenuates, as in volpath, so
+    the in-scatter, attenuated from ``offset`` on (``LightPass.offset``: 0, the camera, or
+    where its tables' rows start, ``lowrank.Start``), is multiplied by ``exp(sigma_t
+    start)``, ``start`` = (the start of ``volume.fog_segment``) - offset. In log space: that
+    factor overflows float32 beyond 88 optical depths, and 0 * inf would be NaN where the
+    in-scatter underflowed."""
     out = dr.exp(dr.log(inscatter) + vec3(medium.sigma_t, mi.Color3f) * start)
     return dr.select((inscatter > 0) & dr.isfinite(out), out, 0.0)   # overflow: ``_overflow``
 
@@ -268,13 +270,14 @@ def _fog(setup: SceneSetup, direction, start, depth):
     return fog_segment(setup.volume, setup.camera.origin, direction, start, depth)
 
 
-def _fine_inscatter(setup: SceneSetup, ray, inscatter_of, medium):
+def _fine_inscatter(setup: SceneSetup, ray, p: LightPass, medium):
     """In-scatter of the camera rays ``ray`` (``refine_cells``' fine grid, where a shaft or
-    depth edge runs through a pixel, as the antialiased oracle refines it);
-    ``inscatter_of(direction, start, depth)``: the in-scatter of camera rays."""
+    depth edge runs through a pixel, as the antialiased oracle refines it), from the pass
+    ``p``'s ``inscatter_of`` and ``offset_of``."""
     pi = setup.scene.ray_intersect_preliminary(ray, coherent=True)
     fog = _fog(setup, ray.d, *ray_extent(setup, ray, pi.is_valid(), pi.t))
-    return _near_clip(inscatter_of(ray.d, *fog), fog[0], medium)
+    offset = 0.0 if p.offset_of is None else p.offset_of(ray.d, fog[0])
+    return _near_clip(p.inscatter_of(ray.d, *fog), fog[0] - offset, medium)
 
 
 def _merged(own: dict, lights: dict) -> dict:
@@ -293,7 +296,8 @@ def _channel_passes(passes: list) -> LightPass:
     has alike (the light reaches no visible point, ...) also under its own name."""
     if len(passes) == 1:
         return passes[0]
-    out = LightPass(sum((p.inscatter for p in passes[1:]), passes[0].inscatter))
+    out = LightPass(sum((p.inscatter for p in passes[1:]), passes[0].inscatter),
+                    offset=passes[0].offset, offset_of=passes[0].offset_of)  # one geometry
     if all(p.inscatter_of is not None for p in passes):
         def inscatter_of(*rays):
             return sum((p.inscatter_of(*rays) for p in passes[1:]), passes[0].inscatter_of(*rays))
@@ -320,12 +324,12 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
                          light_pass(setup, view, rays, fog, settings, cache, clock, near, far,
                                     depth_max)
                          for view in seen_from_inside(setup.volume, light).passes()])
-    ins = _near_clip(p.inscatter, fog[0], med)
-    _overflow(p.inscatter, ins, fog[0], med, p.warnings)
+    ins = _near_clip(p.inscatter, fog[0] - p.offset, med)
+    _overflow(p.inscatter, ins, fog[0] - p.offset, med, p.warnings)
     if n > 1 and settings.inscatter_refine > 1 and p.inscatter_of is not None:
         ins, p.parts["inscatter_refined"] = refine_cells(
             setup, ins, n, settings.inscatter_refine, nonplanar_pixels,
-            lambda ray: _fine_inscatter(setup, ray, p.inscatter_of, med))
+            lambda ray: _fine_inscatter(setup, ray, p, med))
         clock.lap("refine", ins)
     stages = Stages({**p.stages, **{k: (lambda v=v: _per_ray(v, cam, n))
                                     for k, v in p.per_ray.items()}})

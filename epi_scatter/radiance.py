@@ -76,7 +76,9 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
     """In-scatter when the camera sits at the light (D -> 0, where the epipolar frame has no
     axis): every view ray is a light ray and lit up to its own hit, the light scatters back
     (theta = pi), so ``L_in = sigma_s I w(dir) rho(pi) Int_t0^t1 exp(-2 sigma_t t) / t^2 dt``,
-    integrated by Gauss-Legendre in ``s = log t`` (a smooth integrand)."""
+    integrated by Gauss-Legendre in ``s = log t`` (a smooth integrand). Returned times
+    ``exp(sigma_t t0)`` (the view attenuation counted from the ray's start, ``LightPass.offset``
+    = t0), which keeps it in float32's range however thick the medium in front."""
     x, wts = np.polynomial.legendre.leggauss(AT_LIGHT_NODES)
     s0, s1 = dr.log(t_start), dr.log(t_end)
     half, mid = 0.5 * (s1 - s0), 0.5 * (s1 + s0)
@@ -84,7 +86,7 @@ def inscatter_at_light(light, medium, direction, t_start, t_end):
     total = dr.zeros(mi.Color3f, dr.width(t_start))
     for xi, wi in zip(x, wts):
         t = dr.exp(mid + half * float(xi))
-        total += float(wi) * dr.exp(-2.0 * sig * t) / t          # e^{-2 sigma t} / t^2 * dt/ds
+        total += float(wi) * dr.exp(-sig * (2.0 * t - t_start)) / t   # e^{-2 sigma t} / t^2 dt/ds
     return total * half * phase_hg(-1.0, medium.g) * light.weight(direction) * vec3(
         medium.sigma_s * light.intensity, mi.Color3f)
 
@@ -97,13 +99,13 @@ WALKERS = {"tree": traverse, "scan": scan}   # Settings.traversal: min-max trees
 
 def _accumulator(tables: LowRankTables, beta):
     """``accumulate(acc, gamma, coeff, active)``: acc_m += coeff * G_m(gamma / (pi - beta)),
-    for the kept ranks of each channel (``tables.ranks``)."""
+    for the kept ranks of each channel (``tables.ranks``; G of row beta with ``tables.start``)."""
     C, r = tables.channels, tables.rank
     G = _packed(tables.G)
     inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
 
     def accumulate(acc, gamma, coeff, active):
-        x = tables.u_index(gamma * inv_span)
+        x = tables.u_index(gamma * inv_span, beta)
         out = list(acc)
         for c in range(C):
             for q, g in enumerate(_lerp(G, c, tables.ranks[c], x, active)):
@@ -377,14 +379,20 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
 
 def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, sums,
             beta_min: float) -> mi.Color3f:
-    """``L_in = max(0, sigma_s I h(beta) sum_m A_m(beta) sums_m)`` per channel, ``sums`` the
-    traversal's ``sum_intervals dG_m`` (flattened ``[channel, rank]``)."""
-    C, r = tables.channels, tables.rank
-    A = _packed(tables.A)
-    fb = tables.beta_index(beta)
-    total = [sum(a * sums[c * r + q] for q, a in enumerate(_lerp(A, c, tables.ranks[c], fb)))
-             for c in range(C)]
-    if C == 1:
+    """``L_in = max(0, sigma_s I h(beta) span(beta) sum_m A_m(beta) sums_m)`` per channel,
+    ``sums`` the traversal's ``sum_intervals dG_m`` (flattened ``[channel, rank]``), ``span``
+    the row's ``du / dv`` (``LowRankTables.span``: 1 unless the rows start at the rays'
+    start)."""
+    total = _table_sums(tables, beta, sums)
+    if tables.channels == 1:
         total = total * 3
-    k = mi.Color3f(*total) * halo(frame, beta, beta_min)
+    k = mi.Color3f(*total) * (halo(frame, beta, beta_min) * tables.span(beta))
     return dr.maximum(k * vec3(sigma_s_I, mi.Color3f), 0.0)
+
+
+def _table_sums(tables: LowRankTables, beta, sums) -> list:
+    """Per channel ``sum_m A_m(beta) sums_m`` (``sums`` flattened ``[channel, rank]``)."""
+    r, A, fb = tables.rank, _packed(tables.A), tables.beta_index(beta)
+    return [sum(a * sums[c * r + q] for q, a in enumerate(_lerp(A, c, tables.ranks[c], fb)))
+            for c in range(tables.channels)]
+

@@ -832,14 +832,57 @@ def test_fog_volume_vs_brute_force(case):
     np.testing.assert_allclose(r.surface[robust], srf[robust], rtol=1e-4, atol=1e-7)
 
 
-def test_an_overflowing_near_clip_factor_is_zeroed_and_named():
+def test_a_medium_thousand_optical_depths_thick_before_the_near_clip_stays_finite():
     """A light 3e-4 from the camera in a medium of sigma_t 7.7e4 (the stress case that gave an
-    inf pixel): rays starting 970 optical depths into the medium, exp(sigma_t start)
-    overflows float32; the image stays finite and the warning names the count and figure."""
+    inf pixel, then a zeroed one with a "near-clip overflow" warning): rays start 770 optical
+    depths into the medium; the tables' rows start at the near clip (``lowrank.Start``), the
+    kernel there underflows float64 (``lowrank.KERNEL_FLOOR``), and the in-scatter is the
+    oracle's, 0 in float32; rays 194 optical depths beyond the rows' start are named."""
     from validation import stress
+    from validation.oracle import load_setup, render_oracle
     case = stress.Case("close", (1.344e-4, -8.73e-5, 5.9996758), 76666.79, 0.0439, 0.546, 15,
                        4096, 16, 10, 15, False, "trace")
     r = render(load_scene(stress.scene_of(case)), stress.settings_of(case))
+    ref = render_oracle(load_setup(stress.scene_of(case)), steps=64, shadow_epsilon=0.0)
     assert np.all(np.isfinite(r.image))
-    assert "optical depths into the medium" in r.warnings["near-clip overflow"]
+    assert np.array_equal(r.inscatter, ref.inscatter.astype(np.float32))
+    assert "optical depths beyond" in r.warnings["near-clip amplification"]
     assert not render(fog_setup()).warnings
+
+
+NEAR_CASES = {   # seed-0 stress cases (``stress.random_case``) of the near-clip class
+    "inside, 3e69": ((-1.6541e-4, 1.9457e-4, 5.9995199), 5777.875, 0.6235, -0.3534, 1271, 128,
+                     16, 16, 13, False, "resample"),
+    "inside, 1.8e19": ((-2.35814e-3, -4.90737e-3, 6.00055957), 4229.141, 0.8259, 0.6396, 10, 4,
+                       10, 1, 5, True, "trace"),
+    "inside, 2.6e4": ((-8.2802e-5, 1.59122e-3, 5.99992325), 3501.753, 0.7116, 0.6813, 281, 32,
+                      10, 10, 15, False, "trace"),
+    "outside, 0.16": ((1.713844e-2, 1.671453e-2, 6.01333888), 865.197, 0.4655, -0.1196, 22, 512,
+                      2, 1, 11, False, "trace"),
+}
+
+
+@pytest.mark.parametrize("name", NEAR_CASES)
+def test_near_clip_stress_cases_within_their_bound(name):
+    """The light inside the near-clip sphere (D = 5.4e-4 .. 5.4e-3, sigma_t near = 35 .. 58) and
+    just outside it (D = 0.024, sigma_t near = 8.7): relMSE against the oracle 3e69, 1.8e19,
+    2.6e4 and 0.16 when the render multiplied the tables by exp(sigma_t start) (reports/
+    stress_summary.md before the rows started at the near clip); now within each case's bound
+    (two of them warn, "near-clip amplification": an upper estimate)."""
+    from validation import stress
+    case = stress.Case("close", *NEAR_CASES[name])
+    rec = stress.check_case(case, steps=256)
+    assert rec["ok"] and rec["relmse"] <= rec["bound"], rec
+
+
+def test_a_near_clip_start_off_the_light_plane_is_named():
+    """A 1 x 4 image (fov 50 deg across its one column: rays up to 54 deg off the view axis)
+    with the light 9e-3 from the camera, 38 deg off the view axis, sigma_t near = 36: the rays
+    at one beta start up to 24 optical depths apart, which rows normalised at ``Start``'s
+    bound cannot follow (relMSE 2.9e6): the warning names it with its figure."""
+    from validation import stress
+    case = stress.Case("close", (5.31462e-3, 1.67794e-3, 5.9929613), 3552.951, 0.9684, -0.8629,
+                       556, 16, 14, 1, 4, True, "trace")
+    r = render(load_scene(stress.scene_of(case)), stress.settings_of(case))
+    assert "optical depths beyond where the tables' rows start" in r.warnings[
+        "near-clip amplification"]
