@@ -26,6 +26,7 @@ AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera
 START_DEPTH = 0.5   # sigma_t x (least start) above which the tables' rows start at the rays' start
 START_ERROR = 0.01  # estimated relative in-scatter error (table error x the rest of exp(sigma_t
                     # start)) above which the render warns: the per-pixel error of relMSE 1e-4
+TABLE_ERROR = 1e-3  # the tables' nominal error (Settings' default table_tolerance), relative
 
 
 @dataclass
@@ -219,25 +220,23 @@ def table_start(setup, frame, near: float, sigma_t, u_max: float) -> Start | Non
     return Start(near, forward, floor, frame.D, u_max)
 
 
-def _start_warning(start, settings, tables, sigma_t, beta, fog, warnings) -> None:
+def _start_warning(start, settings, sigma_t, beta, fog, warnings) -> None:
     """Name in ``warnings`` an estimated relative error above ``START_ERROR``: the tables'
-    (``max(row_error, table_tolerance)``) times ``exp(sigma_t (start - s(beta)))``, the part
-    of the near-clip factor that the rows, normalised at ``s(beta)``, leave (``Start``: rays
-    at one beta off the plane of the light axis and the view axis start beyond the near
-    clip's bound, rays entering a fog volume beyond its nearest point). An upper estimate:
-    the tables' error where the kernel is small is often far below it (in 2 of the 4
-    near-clip stress cases of tests/test_pipeline.py it warns of 1.6 and 7e7, and the
-    in-scatter is within its stress bound)."""
+    nominal error (``max(table_tolerance, TABLE_ERROR)``) times ``exp(sigma_t (start -
+    s(beta)))``, the part of the near-clip factor that the rows, normalised at ``s(beta)``,
+    leave (``Start``: rays at one beta off the plane of the light axis and the view axis
+    start beyond the near clip's bound, rays entering a fog volume beyond its nearest point).
+    An upper estimate: the tables' error where the kernel is small is often far below it."""
     rest = dr.select(fog[1] > fog[0], fog[0] - start.distance(beta), 0.0)
     depth = float(np.max(sigma_t)) * float(dr.max(rest)[0])
-    error = max(max(tables.row_error, default=0.0), settings.table_tolerance)
+    error = max(settings.table_tolerance, TABLE_ERROR)
     amplified = error * math.exp(min(depth, 700.0))
     if amplified > START_ERROR:
         warnings["near-clip amplification"] = (
             f"rays start up to {depth:.3g} optical depths beyond where the tables' rows start "
             f"(the near clip, {start.near:g}, in the plane of the light and the view axis, or "
-            f"the fog volume's nearest point, {start.floor:.4g}): the table error "
-            f"{error:.2g} times exp({depth:.3g}) = {amplified:.2g} of their in-scatter may "
+            f"the fog volume's nearest point, {start.floor:.4g}): the tables' error "
+            f"({error:.2g}) times exp({depth:.3g}) = {amplified:.2g} of their in-scatter may "
             "be wrong")
 
 
@@ -368,7 +367,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if start is not None:
         out.offset = start.distance(beta)
         out.offset_of = lambda direction, t0: start.distance(view_angles(frame, direction)[0])
-        _start_warning(start, settings, tables, med.sigma_t, beta, fog, out.warnings)
+        _start_warning(start, settings, med.sigma_t, beta, fog, out.warnings)
     clock.lap("radiance", ins.radiance, ins.intervals, ins.iterations)
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -366,3 +366,54 @@ def test_unresolved_peak_warns():
     assert "1 - |g| = 0.01" in text and "kernel_grid 8x8" in text
     text = render(setup, Settings(rank=3)).warnings["phase peak"]
     assert "rank-3 tables leave a relative error of 0.18" in text
+
+
+def visible_integral(beta, t0, t1, sigma_t, D, g, s):
+    """``Int_t0^t1 rho(theta) exp(-sigma_t (t - s + d_l)) D sin(beta) / d_l^2 dt`` (= the
+    normalised kernel's ``Int dgamma``, numpy float64): Gauss-Legendre on panels graded
+    geometrically from t0 (the attenuation length 1 / sigma_t), in the obvious geometry."""
+    edges = np.unique(np.concatenate([[t0, t1], t0 + np.geomspace(1e-3, 1e3, 61) / sigma_t]))
+    edges = edges[(edges >= t0) & (edges <= t1)]
+    x, w = np.polynomial.legendre.leggauss(16)
+    lo, hi = edges[:-1, None], edges[1:, None]
+    t = 0.5 * (hi - lo) * x + 0.5 * (hi + lo)
+    p = t[..., None] * np.array([math.sin(beta), 0.0, math.cos(beta)]) - [0.0, 0.0, D]
+    d_l = np.linalg.norm(p, axis=-1)
+    cos_theta = -(p @ [math.sin(beta), 0.0, math.cos(beta)]) / d_l     # view dir . to light
+    f = phase_hg(cos_theta, g) * np.exp(-sigma_t * (t - s + d_l)) * D * math.sin(beta) / d_l ** 2
+    return float(np.sum(0.5 * (hi - lo) * w * f))
+
+
+# (light distance D, sigma_t): inside the near-clip sphere (0.01) and just outside it
+NEAR = {"inside": (0.004, 2000.0), "outside": (0.02, 800.0)}
+
+
+@pytest.mark.parametrize("where", NEAR)
+def test_rows_from_the_rays_start_vs_quadrature(where):
+    """``Start``: tables normalised at s(beta) = near / cos(beta - beta_f), each row over the
+    visible [u_s(beta), 1]; a ray at beta from s (or beyond it) to its end: the tables'
+    integral (the radiance stage's lookups: ``u_index(u, beta)``, ``span``) against
+    ``visible_integral``, relative to the ray's own integral, within 2e-3 (measured: 2.4e-4
+    inside, 3.2e-4 outside)."""
+    D, sigma_t = NEAR[where]
+    g, near, forward = 0.4, 0.01, 0.2
+    br = (0.05, 0.6)
+    start = lowrank.Start(near, forward, 0.0, D, 1.0)
+    T = build_tables([sigma_t] * 3, D, g, br, rank=6, tolerance=1e-4, start=start)
+    errs = []
+    for beta in np.linspace(0.08, 0.58, 7):
+        s = near / math.cos(beta - forward)
+        for t0, t1 in ((s, s + 3 / sigma_t), (s, 50.0), (s + 1 / sigma_t, s + 4 / sigma_t)):
+            ref = visible_integral(beta, t0, t1, sigma_t, D, g, s)
+            b = mi.Float([beta, beta])
+            gam = np.array([math.atan2(t * math.sin(beta), D - t * math.cos(beta))
+                            for t in (t0, t1)])
+            x = np.asarray(T.u_index(mi.Float(gam / (math.pi - beta)), b), np.float64)
+            xb = float(np.asarray(T.beta_index(mi.Float(beta)))[0])
+            at = np.arange(T.G.shape[2])
+            got = (math.pi - beta) * float(np.asarray(T.span(mi.Float(beta)))[0]) * sum(
+                np.interp(xb, np.arange(T.A.shape[2]), T.A[0, m])
+                * (np.interp(x[1], at, T.G[0, m]) - np.interp(x[0], at, T.G[0, m]))
+                for m in range(T.rank))
+            errs.append(abs(got - ref) / ref)
+    assert max(errs) < 2e-3, max(errs)
