@@ -7,8 +7,8 @@ triangular domain ``gamma < pi - beta`` a square; the naive (beta, gamma) domain
 
 A ``K_beta x K_u`` grid is factored, ``M = U S V^T``, and rank r kept. The 1D tables are the
 exact projections of the kernel on the kept singular vectors, sampled finely:
-``A_m(beta) = sum_j k(beta, u_j) V_jm`` and ``G_m(u) = (1/s_m) Int_0^u sum_i U_im k(beta_i, u') du'``,
-so that ``Int_ga^gb k dgamma ~ (pi - beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))``.
+``A_m(beta) = sum_j k(beta, u_j) V_jm`` and ``G_m(u) = (1/s_m) Int_0^u sum_i U_im k(beta_i, u') du'``
+(trapezoid rule; the last cell before u = 1 by ``last_cell``), so that ``Int_ga^gb k dgamma ~ (pi - beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))``.
 Per colour channel when sigma_t is chromatic; one channel for a grey medium.
 
 Skips (``build_tables`` arguments): ``u_range`` samples only the u range the visible points
@@ -245,17 +245,21 @@ def peak_grid(g: float, beta_range, u_range, grid) -> PeakGrid:
 
 
 def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
-                   warps=(None, None), start: Start | None = None):
+                   warps=(None, None), start: Start | None = None, last=None):
     """The kernel (Float64, one launch: float32 loses sin(beta + gamma) near pi) on the SVD
     grid, ``beta_i`` from end to end and ``u_j`` at the ``grid[1]`` cell centres, and along the
     fine table axes: ``rows`` at ``fine`` betas x ``u_j``, ``cols`` at ``beta_i`` x ``fine`` u
     from end to end; evenly in the table coordinate of ``warps`` (beta, u; None: uniform).
     With ``start``, ``u_range`` is (0, 1) in each row's ``v`` and the kernel is normalised at
-    ``s(beta)`` (``Start``). numpy ``(grid, rows, cols)``, each ``(C, n_beta, n_u)``."""
+    ``s(beta)`` (``Start``). ``last``: table coordinates (numpy) at which the ``beta_i`` are
+    sampled too (``last_cell``), a fourth array. numpy ``(grid, rows, cols[, last])``, each
+    ``(C, n_beta, n_u)``."""
     (b_lo, b_hi), (u_lo, u_hi), (kb, ku) = beta_range, u_range, grid
-    shapes = ((kb, ku, 0.5), (fine, ku, 0.5), (kb, fine, 0.0))
+    shapes = [(kb, ku, 0.5, None), (fine, ku, 0.5, None), (kb, fine, 0.0, None)]
+    if last is not None:
+        shapes.append((kb, len(last), 0.0, last))
     out, T = [], mi.Float64
-    for nb, nu, at in shapes:
+    for nb, nu, at, nodes in shapes:
         if warps[0] is None:
             row = opaque(b_lo, T) + T(dr.arange(mi.UInt32, nb)) * opaque((b_hi - b_lo) / (nb - 1), T)
         else:
@@ -266,17 +270,35 @@ def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
         dr.eval(row)                         # per beta row, read by its nu samples
         i = dr.arange(mi.UInt32, nb * nu)
         beta, sin_b, *ends = (dr.gather(T, v, i // nu) for v in row)
-        if warps[1] is None:
+        if nodes is None and warps[1] is None:
             u = opaque(u_lo, T) + (T(i % nu) + at) * opaque((u_hi - u_lo) / (nu - 1 + 2 * at), T)
         else:
-            u = dr.gather(T, T(warps[1].samples(nu, at)), i % nu)
+            u = dr.gather(T, T(warps[1].samples(nu, at) if nodes is None else nodes), i % nu)
         if ends:                             # v in the row's [u_s, u_max]
             u = dr.fma(u, ends[1], ends[0])
         out.append(kernel_terms(beta, u * (dr.pi - beta), sigma_t_D, g, sin_b,
                                 ends[2:] if ends else None))
     dr.eval(out)
     return tuple(np.array([np.asarray(v, np.float64).reshape(nb, nu) for v in k])
-                 for k, (nb, nu, _) in zip(out, shapes))
+                 for k, (nb, nu, _, _) in zip(out, shapes))
+
+
+LAST_CELL_PANELS = 40   # geometric panels of G's last cell, toward the point at infinity
+
+
+def last_cell(lo: float):
+    """(nodes, weights) of a quadrature of ``Int_lo^1 f(u) du`` for a kernel with a boundary
+    layer at u = 1 (the point at infinity, where ``k -> 0`` for sigma_t > 0 as ``exp(-a / (1 -
+    u))``, ``a ~ 2 sigma_t D sin(beta) / (pi - beta)``, however small): in ``x = 1 - u``,
+    4-point Gauss-Legendre on the panels ``[h 2^-(k+1), h 2^-k]``, k < LAST_CELL_PANELS, and
+    ``[0, h 2^-LAST_CELL_PANELS]``, ``h = 1 - lo``. The trapezoid rule took the cell as linear
+    between ``k(lo)`` and the limit 0 and lost half of it where the layer is thinner than the
+    cell (sky rays at sigma_t -> 0: 1e-3 of their in-scatter with 1024 samples)."""
+    h = 1.0 - lo
+    edges = np.concatenate([[0.0], h * 2.0 ** -np.arange(LAST_CELL_PANELS, -1, -1)])
+    x, w = np.polynomial.legendre.leggauss(4)
+    a, b = edges[:-1, None], edges[1:, None]
+    return (1.0 - (0.5 * (b - a) * x + 0.5 * (b + a))).ravel(), (0.5 * (b - a) * w).ravel()
 
 
 @dataclass
@@ -370,15 +392,18 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
         s = np.full((1, 1), math.sqrt(kb * ku) / (4.0 * math.pi))   # the constant grid's one
         return LowRankTables(A, u_f[None, None, :].copy(), s, (1,), b_lo, dbeta, u_min, u_max,
                              "sigma_t D = 0 and isotropic phase: k = 1 / (4 pi)")
+    nodes = None     # the point at infinity in range: G's last cell by ``last_cell``
+    if (u_max if start is None else start.u_max) == 1.0:
+        nodes, weights = last_cell(float(u_f[-2]))
     samples = kernel_samples(channels * D, g, beta_range, (u_min, u_max), grid, fine,
-                             (peak.beta, peak.u), start)
+                             (peak.beta, peak.u), start, nodes)
     du = None
     if peak.normalise:      # column weights: the grid's u cells (M_ij ~ Int_cell_j k du)
         du = np.diff(np.linspace(u_min, u_max, ku + 1) if peak.u is None
                      else peak.u.samples(ku + 1))
     A, G, S, ranks, errors = [], [], [], [], []
     for c in range(len(channels)):
-        M, rows, cols = (v[c] for v in samples)
+        M, rows, cols, *tail = (v[c] for v in samples)
         if du is not None:      # M = R K C: rows of unit norm; A from K C, G from R K
             rows = rows * du
             M = M * du
@@ -396,8 +421,11 @@ def build_tables(sigma_t, D: float, g: float, beta_range, grid=(64, 64), rank: i
         s_kept = np.where(s[:r] > s[0] * 1e-12, s[:r], np.inf)   # drop null directions
         a = np.zeros((rank, fine))
         a[:r] = (rows @ Vt[:r].T).T
-        b = cols.T @ (Um[:, :r] if du is None else Um[:, :r] * rw[:, None]) / s_kept
+        proj = (Um[:, :r] if du is None else Um[:, :r] * rw[:, None]) / s_kept
+        b = cols.T @ proj
         inc = 0.5 * (b[1:] + b[:-1]) * np.diff(u_f)[:, None]
+        if tail:            # Int over the last cell of each beta_i's kernel, projected
+            inc[-1] = (tail[0] @ weights) @ proj
         gm = np.zeros((rank, fine))
         gm[:r] = np.vstack([np.zeros((1, r)), np.cumsum(inc, axis=0)]).T
         A.append(a), G.append(gm), S.append(s), ranks.append(r)

@@ -417,3 +417,30 @@ def test_rows_from_the_rays_start_vs_quadrature(where):
                 for m in range(T.rank))
             errs.append(abs(got - ref) / ref)
     assert max(errs) < 2e-3, max(errs)
+
+
+# sigma_t D: bound on the tables' error of a sky ray's integral (from u = 0 and 0.5 to 1)
+SKY = {6e-7: 3e-5, 1e-3: 1e-4, 0.1: 2e-4}
+
+
+@pytest.mark.parametrize("sigma_t_D", SKY)
+def test_sky_rays_keep_the_last_cell(sigma_t_D):
+    """Rays to infinity (u -> 1) in clear fog: the kernel stays near rho until ``1 - u ~
+    sigma_t D`` and is 0 at u = 1 (its limit for sigma_t > 0), a boundary layer thinner than
+    G's last cell. Tables (``lowrank.last_cell``) against Gauss-Legendre on panels graded
+    geometrically towards u = 1, g = 0.3, relative error within ``SKY``. Measured, max over
+    the two starts: 2.1e-5, 6.5e-5, 1.3e-4; with the last cell by the trapezoid rule, which
+    lost half of it: 9.4e-4, 3.1e-4, 1.3e-4 (at sigma_t D = 0.1 the layer spans several
+    cells: the tables' own error)."""
+    D, g = 5.0, 0.3
+    T = build_tables([sigma_t_D / D] * 3, D, g, (0.2, 2.5))
+    assert T.u_max == 1.0
+    beta = np.linspace(0.25, 2.45, 9)
+    edges = np.unique(np.concatenate([np.linspace(0.0, 0.5, 9),
+                                      1.0 - 0.5 * 2.0 ** -np.arange(0, 60), [1.0]]))
+    err = 0.0
+    for ua in (0.0, 0.5):
+        lo, hi = np.full_like(beta, ua), np.ones_like(beta)
+        ref = quad_u(beta, lo, hi, sigma_t_D, g, edges=edges)
+        err = max(err, float(np.max(np.abs(table_integral(T, 0, beta, lo, hi) - ref) / ref)))
+    assert err <= SKY[sigma_t_D], err

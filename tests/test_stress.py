@@ -82,9 +82,10 @@ def test_sigma_t_zero_and_its_limit():
     """sigma_t = 0: nothing scatters (sigma_s = albedo sigma_t = 0): the in-scatter is skipped
     and says so, the image is the unattenuated surface term. sigma_t = 1e-7 (albedo 1,
     sigma_t D = 6e-7, far clip 1e30): the closed form ``sigma_s I (pi - beta) / (4 pi D sin beta)``
-    on every (sky) pixel. Measured ratio to it 1 - 1.06e-3 .. 1 - 4e-4: the cumulative table
-    G(u) loses half of its last cell (1/1023), where the kernel is taken as its limit 0 at u = 1
-    although it stays ~1/(4 pi) up to 1 - u ~ sigma_t D (a trapezoid rule; reported)."""
+    on every (sky) pixel. Measured ratio to it 1 - 5.7e-4 .. 1 - 1.2e-5; 1 - 1.06e-3 .. 1 - 4e-4
+    when the cumulative table G(u) lost half of its last cell (1/1023), the kernel taken as
+    linear down to its limit 0 at u = 1 although it stays ~1/(4 pi) up to 1 - u ~ sigma_t D
+    (now ``lowrank.last_cell``)."""
     r0 = render(_scene(sigma_t=0.0))
     assert "inscatter" in r0.skipped and np.all(r0.inscatter == 0)
     assert np.array_equal(r0.image, r0.surface) and r0.surface.max() > 0
@@ -94,7 +95,7 @@ def test_sigma_t_zero_and_its_limit():
     D = setup.camera_light_distance
     want = 1e-7 * 10.0 * (math.pi - beta) / (4 * math.pi * D * np.sin(beta))
     rel = np.abs(r.inscatter[..., 0] / want - 1)
-    assert rel.max() <= 1.5e-3, rel.max()
+    assert rel.max() <= 1e-3, rel.max()
 
 
 @pytest.mark.parametrize("g, settings, bound", [
