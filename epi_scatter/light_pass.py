@@ -14,9 +14,9 @@ import numpy as np
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
-from .lowrank import PEAK_ROW_ERROR, Start, build_tables
+from .lowrank import PEAK_ROW_ERROR, Start, build_tables, kernel_terms
 from .minmax import build_tree, corrupt_slices
-from .radiance import inscatter_at_light, integrate
+from .radiance import inscatter_at_light, integrate, segment_integrals
 from .rectify import COARSE, rectify
 from .shadow_map import render_shadow_map
 
@@ -24,9 +24,8 @@ U_TRIM = 0.01     # table u range: an end moves to the visible range when that d
 SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
 AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
 START_DEPTH = 0.5   # sigma_t x (least start) above which the tables' rows start at the rays' start
-START_ERROR = 0.01  # estimated relative in-scatter error (table error x the rest of exp(sigma_t
-                    # start)) above which the render warns: the per-pixel error of relMSE 1e-4
-TABLE_ERROR = 1e-3  # the tables' nominal error (Settings' default table_tolerance), relative
+START_RELMSE = 1e-4   # measured relMSE of the tables' unshadowed in-scatter above which a
+                      # render with a Start warns (half of the README's 2e-4)
 
 
 @dataclass
@@ -220,24 +219,60 @@ def table_start(setup, frame, near: float, sigma_t, u_max: float) -> Start | Non
     return Start(near, forward, floor, frame.D, u_max)
 
 
-def _start_warning(start, settings, sigma_t, beta, fog, warnings) -> None:
-    """Name in ``warnings`` an estimated relative error above ``START_ERROR``: the tables'
-    nominal error (``max(table_tolerance, TABLE_ERROR)``) times ``exp(sigma_t (start -
-    s(beta)))``, the part of the near-clip factor that the rows, normalised at ``s(beta)``,
-    leave (``Start``: rays at one beta off the plane of the light axis and the view axis
-    start beyond the near clip's bound, rays entering a fog volume beyond its nearest point).
-    An upper estimate: the tables' error where the kernel is small is often far below it."""
-    rest = dr.select(fog[1] > fog[0], fog[0] - start.distance(beta), 0.0)
-    depth = float(np.max(sigma_t)) * float(dr.max(rest)[0])
-    error = max(settings.table_tolerance, TABLE_ERROR)
-    amplified = error * math.exp(min(depth, 700.0))
-    if amplified > START_ERROR:
+CHECK_RAYS = 4096   # rays whose tables' segment integral is checked (``_start_check``)
+CHECK_PANELS = 20   # geometric panels from each end of a checked segment (4 nodes each)
+
+
+def _start_check(start, frame, tables, sigma_t, g: float, beta, fog, gamma_min, gamma_max,
+                 beta_min: float, warnings) -> None:
+    """Measure the tables' error where their rows start at ``Start``'s bound (rays off the
+    plane of the light axis and the view axis start beyond it, rays entering a fog volume
+    beyond its nearest point: what a row holds before a ray's start is error for that ray),
+    and name it in ``warnings`` where it exceeds ``START_RELMSE``. On up to CHECK_RAYS rays
+    (every k-th), the unshadowed segment integral of the tables
+    (``radiance.segment_integrals``) against Gauss-Legendre in gamma of the normalised kernel
+    (``lowrank.kernel_terms``), 4 nodes on each of CHECK_PANELS panels graded geometrically
+    towards both ends of the segment (a thin attenuation layer at the start, a peak at the
+    point at infinity); both times ``exp(sigma_t (start - s(beta))) / sin(beta)`` (the rest of
+    ``combine`` is common). Figure: ``mean(e^2 / (r^2 + 0.01))`` over the checked rays, ``e``
+    and ``r`` the error and the reference over the reference's P99 (``metrics.relmse``'s
+    form: the unshadowed in-scatter's relMSE from the tables alone)."""
+    n = dr.width(beta)
+    idx = dr.arange(mi.UInt32, 0, n, max(1, -(-n // CHECK_RAYS)))
+    b, g0, g1, t0, t1 = (dr.gather(mi.Float, v, idx) for v in (beta, gamma_min, gamma_max,
+                                                                 *fog))
+    got = segment_integrals(tables, b, g0, g1)
+    x, w = np.polynomial.legendre.leggauss(4)
+    edges = 0.5 * 2.0 ** -np.arange(CHECK_PANELS, -1, -1)
+    edges = np.concatenate([[0.0], edges, 1.0 - edges[::-1][1:], [1.0]])
+    lo, hi = edges[:-1, None], edges[1:, None]
+    nodes, weights = (0.5 * (hi - lo) * x + 0.5 * (hi + lo)).ravel(), (0.5 * (hi - lo) * w).ravel()
+    shift, span = start.shift(b), g1 - g0
+    ref = [mi.Float(0.0) for _ in got]
+    for xq, wq in zip(nodes, weights):
+        k = kernel_terms(b, dr.fma(span, float(xq), g0), [st * frame.D for st in sigma_t[:len(got)]],
+                         g, shift=shift)
+        ref = [r + float(wq) * span * kv for r, kv in zip(ref, k)]
+    rest = np.asarray(t0 - start.distance(b), np.float64)
+    ok = np.asarray((t1 > t0) & (g1 > g0), bool)
+    halo = 1.0 / np.sin(np.maximum(np.asarray(b, np.float64), beta_min))
+    worst = 0.0
+    for c, (a, r) in enumerate(zip(got, ref)):
+        f = halo * np.exp(np.minimum(float(sigma_t[c]) * rest, 700.0))
+        e = (np.abs(np.asarray(a, np.float64) - np.asarray(r, np.float64)) * f)[ok]
+        r = (np.asarray(r, np.float64) * f)[ok]
+        if r.size == 0:
+            continue
+        scale = float(np.percentile(r, 99)) or float(np.max(r)) or 1.0
+        worst = max(worst, float(np.mean((e / scale) ** 2 / ((r / scale) ** 2 + 0.01))))
+    if worst > START_RELMSE:
         warnings["near-clip amplification"] = (
-            f"rays start up to {depth:.3g} optical depths beyond where the tables' rows start "
-            f"(the near clip, {start.near:g}, in the plane of the light and the view axis, or "
-            f"the fog volume's nearest point, {start.floor:.4g}): the tables' error "
-            f"({error:.2g}) times exp({depth:.3g}) = {amplified:.2g} of their in-scatter may "
-            "be wrong")
+            f"the tables' unshadowed in-scatter has relMSE {worst:.2g} (above {START_RELMSE:g}; "
+            f"measured on {dr.width(idx)} rays against a quadrature): their rows start at the "
+            f"near clip, {start.near:g}, in the plane of the light and the view axis, or at the "
+            f"fog volume's nearest point, {start.floor:.4g}, and rays start up to "
+            f"{float(np.max(sigma_t)) * float(np.max(rest, initial=0.0)):.3g} optical depths "
+            "beyond")
 
 
 def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped, warnings,
@@ -367,7 +402,8 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if start is not None:
         out.offset = start.distance(beta)
         out.offset_of = lambda direction, t0: start.distance(view_angles(frame, direction)[0])
-        _start_warning(start, settings, med.sigma_t, beta, fog, out.warnings)
+        _start_check(start, frame, tables, sigma_t, med.g, beta, fog, gamma_min, gamma_max,
+                     beta_min, out.warnings)
     clock.lap("radiance", ins.radiance, ins.intervals, ins.iterations)
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -837,7 +837,8 @@ def test_a_medium_thousand_optical_depths_thick_before_the_near_clip_stays_finit
     inf pixel, then a zeroed one with a "near-clip overflow" warning): rays start 770 optical
     depths into the medium; the tables' rows start at the near clip (``lowrank.Start``), the
     kernel there underflows float64 (``lowrank.KERNEL_FLOOR``), and the in-scatter is the
-    oracle's, 0 in float32; rays 194 optical depths beyond the rows' start are named."""
+    oracle's, 0 in float32, and the tables' check (``light_pass._start_check``) finds nothing
+    to warn of."""
     from validation import stress
     from validation.oracle import load_setup, render_oracle
     case = stress.Case("close", (1.344e-4, -8.73e-5, 5.9996758), 76666.79, 0.0439, 0.546, 15,
@@ -845,8 +846,7 @@ def test_a_medium_thousand_optical_depths_thick_before_the_near_clip_stays_finit
     r = render(load_scene(stress.scene_of(case)), stress.settings_of(case))
     ref = render_oracle(load_setup(stress.scene_of(case)), steps=64, shadow_epsilon=0.0)
     assert np.all(np.isfinite(r.image))
-    assert np.array_equal(r.inscatter, ref.inscatter.astype(np.float32))
-    assert "optical depths beyond" in r.warnings["near-clip amplification"]
+    assert np.array_equal(r.inscatter, ref.inscatter.astype(np.float32)) and not r.warnings
     assert not render(fog_setup()).warnings
 
 
@@ -867,22 +867,26 @@ def test_near_clip_stress_cases_within_their_bound(name):
     """The light inside the near-clip sphere (D = 5.4e-4 .. 5.4e-3, sigma_t near = 35 .. 58) and
     just outside it (D = 0.024, sigma_t near = 8.7): relMSE against the oracle 3e69, 1.8e19,
     2.6e4 and 0.16 when the render multiplied the tables by exp(sigma_t start) (reports/
-    stress_summary.md before the rows started at the near clip); now within each case's bound
-    (two of them warn, "near-clip amplification": an upper estimate)."""
+    stress_summary.md before the rows started at the near clip); now within each case's bound.
+    The tables' check (``light_pass._start_check``) warns only of the rank-2 case: its tables
+    measure relMSE 2.1e-3 (above 1e-4; its stress bound, rank 2..3, is 0.1)."""
     from validation import stress
     case = stress.Case("close", *NEAR_CASES[name])
     rec = stress.check_case(case, steps=256)
     assert rec["ok"] and rec["relmse"] <= rec["bound"], rec
+    warnings = render(load_scene(stress.scene_of(case)), stress.settings_of(case)).warnings
+    assert set(warnings) == ({"near-clip amplification"} if case.rank == 2 else set()), warnings
 
 
 def test_a_near_clip_start_off_the_light_plane_is_named():
     """A 1 x 4 image (fov 50 deg across its one column: rays up to 54 deg off the view axis)
     with the light 9e-3 from the camera, 38 deg off the view axis, sigma_t near = 36: the rays
     at one beta start up to 24 optical depths apart, which rows normalised at ``Start``'s
-    bound cannot follow (relMSE 2.9e6): the warning names it with its figure."""
+    bound cannot follow (relMSE 2.9e6 against the oracle): the warning names it with its
+    figure, the tables' measured relMSE (3e6)."""
     from validation import stress
     case = stress.Case("close", (5.31462e-3, 1.67794e-3, 5.9929613), 3552.951, 0.9684, -0.8629,
                        556, 16, 14, 1, 4, True, "trace")
     r = render(load_scene(stress.scene_of(case)), stress.settings_of(case))
-    assert "optical depths beyond where the tables' rows start" in r.warnings[
-        "near-clip amplification"]
+    warning = r.warnings["near-clip amplification"]
+    assert "relMSE" in warning and float(warning.split("relMSE ")[1].split()[0]) > 1e5

@@ -4,6 +4,7 @@ map (the same visibility model: nearest slice, or the linear blend of the two ne
 import math
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
+import mitsuba as mi
 import numpy as np
 import pytest
 
@@ -216,3 +217,26 @@ def test_a_light_hidden_behind_a_wall_on_the_view_axis_leaks_nothing():
     near[12:20, 12:20] = True                      # within ~4 pixels of the light's image
     assert np.all(ref[near] == 0) and scale > 0
     assert np.abs(ours[near] - ref[near]).max() <= 1e-3 * scale, np.abs(ours[near]).max() / scale
+
+
+def test_camera_at_the_light_in_a_thick_medium():
+    """``inscatter_at_light`` counts the attenuation from each ray's start t0 (times
+    exp(sigma_t t0), which the render's near-clip factor then leaves at 1): at sigma_t t0 = 50
+    the integrand exp(-2 sigma_t t) underflowed float32 (e^-100) when counted from the camera.
+    Against Gauss-Legendre in t on panels graded from t0 (numpy float64): within 1e-4."""
+    from epi_scatter.lights.point import PointLight
+    from epi_scatter.radiance import inscatter_at_light
+    from epi_scatter.scene import Medium
+    from validation.oracle import hg_phase
+    sigma, g, t0, t1 = 5000.0, 0.4, 0.01, 2.0
+    med = Medium(np.full(3, sigma), np.full(3, 0.5), g)
+    light = PointLight("lamp", np.zeros(3), np.full(3, 3.0))
+    got = np.asarray(inscatter_at_light(light, med, mi.Vector3f(0.0, 0.0, 1.0), mi.Float(t0),
+                                        mi.Float(t1)))[:, 0]
+    x, w = np.polynomial.legendre.leggauss(16)
+    edges = t0 + np.concatenate([[0.0], np.geomspace(1e-3, 1e3, 61) / sigma])
+    lo, hi = edges[:-1, None], np.minimum(edges[1:, None], t1)
+    t = 0.5 * (hi - lo) * x + 0.5 * (hi + lo)
+    ref = 0.5 * 3.0 * sigma * float(hg_phase(np.array(-1.0), g)) * float(np.sum(
+        0.5 * (hi - lo) * w * np.exp(-sigma * (2 * t - t0)) / t ** 2))
+    assert np.allclose(got, ref, rtol=1e-4, atol=0), (got, ref)
