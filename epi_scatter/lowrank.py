@@ -258,16 +258,18 @@ def kernel_samples(sigma_t_D, g: float, beta_range, u_range, grid, fine: int,
     shapes = [(kb, ku, 0.5, None), (fine, ku, 0.5, None), (kb, fine, 0.0, None)]
     if last is not None:
         shapes.append((kb, len(last), 0.0, last))
-    out, T = [], mi.Float64
+    out, T, rows = [], mi.Float64, {}
     for nb, nu, at, nodes in shapes:
-        if warps[0] is None:
-            row = opaque(b_lo, T) + T(dr.arange(mi.UInt32, nb)) * opaque((b_hi - b_lo) / (nb - 1), T)
-        else:
-            row = T(warps[0].samples(nb))
-        row = dr.minimum(row, math.pi - BETA_EPS)
-        row = (row, sin_beta(row)) + (() if start is None else (*start.row(row),
-                                                                *start.shift(row)))
-        dr.eval(row)                         # per beta row, read by its nu samples
+        if nb not in rows:                   # per beta row, read by its nu samples
+            if warps[0] is None:
+                row = opaque(b_lo, T) + T(dr.arange(mi.UInt32, nb)) * opaque((b_hi - b_lo) / (nb - 1), T)
+            else:
+                row = T(warps[0].samples(nb))
+            row = dr.minimum(row, math.pi - BETA_EPS)
+            rows[nb] = (row, sin_beta(row)) + (() if start is None else (*start.row(row),
+                                                                         *start.shift(row)))
+            dr.eval(rows[nb])
+        row = rows[nb]
         i = dr.arange(mi.UInt32, nb * nu)
         beta, sin_b, *ends = (dr.gather(T, v, i // nu) for v in row)
         if nodes is None and warps[1] is None:
