@@ -228,8 +228,9 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
     value = (at.radiance[0] + at.radiance[1] + at.radiance[2]) / halo(frame, samples.beta,
                                                                         beta_min)
     sigma_t_D = [float(v) * frame.D for v in sigma_t]
+    shift = None if tables.start is None else tables.start.shift(samples.beta)   # as the tables
     rates = [sum(float(w) * k for w, k in
-                 zip(sigma_s_I, kernel_terms(samples.beta, end, sigma_t_D, g)))
+                 zip(sigma_s_I, kernel_terms(samples.beta, end, sigma_t_D, g, shift=shift)))
              for end in (samples.gamma_min, samples.gamma_max)]
     sums, unfinished, intervals, valid = interpolate(
         samples, at, value, rates, corners, beta, gamma_min, gamma_max, tolerance)

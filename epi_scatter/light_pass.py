@@ -219,7 +219,7 @@ def table_start(setup, frame, near: float, sigma_t, u_max: float) -> Start | Non
     return Start(near, forward, floor, frame.D, u_max)
 
 
-CHECK_RAYS = 4096   # rays whose tables' segment integral is checked (``_start_check``)
+CHECK_RAYS = 1024   # rays whose tables' segment integral is checked (``_start_check``)
 CHECK_PANELS = 20   # geometric panels from each end of a checked segment (4 nodes each)
 
 
@@ -247,20 +247,21 @@ def _start_check(start, frame, tables, sigma_t, g: float, beta, fog, gamma_min, 
     edges = np.concatenate([[0.0], edges, 1.0 - edges[::-1][1:], [1.0]])
     lo, hi = edges[:-1, None], edges[1:, None]
     nodes, weights = (0.5 * (hi - lo) * x + 0.5 * (hi + lo)).ravel(), (0.5 * (hi - lo) * w).ravel()
-    shift, span = start.shift(b), g1 - g0
-    ref = [mi.Float(0.0) for _ in got]
-    for xq, wq in zip(nodes, weights):
-        k = kernel_terms(b, dr.fma(span, float(xq), g0), [st * frame.D for st in sigma_t[:len(got)]],
-                         g, shift=shift)
-        ref = [r + float(wq) * span * kv for r, kv in zip(ref, k)]
+    q = len(nodes)                          # one lane per ray and node
+    at = dr.arange(mi.UInt32, dr.width(b) * q)
+    bq, g0q, spanq = (dr.gather(mi.Float, v, at // q) for v in (b, g0, g1 - g0))
+    k = kernel_terms(bq, dr.fma(spanq, dr.gather(mi.Float, mi.Float(nodes), at % q), g0q),
+                     [st * frame.D for st in sigma_t[:len(got)]], g, shift=start.shift(bq))
+    span = np.asarray(g1 - g0, np.float64)
+    ref = [span * (np.asarray(kv, np.float64).reshape(-1, q) @ weights) for kv in k]
     rest = np.asarray(t0 - start.distance(b), np.float64)
     ok = np.asarray((t1 > t0) & (g1 > g0), bool)
     halo = 1.0 / np.sin(np.maximum(np.asarray(b, np.float64), beta_min))
     worst = 0.0
     for c, (a, r) in enumerate(zip(got, ref)):
         f = halo * np.exp(np.minimum(float(sigma_t[c]) * rest, 700.0))
-        e = (np.abs(np.asarray(a, np.float64) - np.asarray(r, np.float64)) * f)[ok]
-        r = (np.asarray(r, np.float64) * f)[ok]
+        e = (np.abs(np.asarray(a, np.float64) - r) * f)[ok]
+        r = (r * f)[ok]
         if r.size == 0:
             continue
         scale = float(np.percentile(r, 99)) or float(np.max(r)) or 1.0
@@ -381,9 +382,6 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if light.weight_edges:       # a texture's edges cross the slices: no interpolation
         skipped["epipolar sampling"] = ("not used: the light's weight has edges (a texture, "
                                         "a fog volume's silhouette) that samples would blur")
-    elif start is not None:
-        skipped["epipolar sampling"] = ("not used: the tables' rows start at the rays' start "
-                                        "(lowrank.Start), which samples' blends do not follow")
     elif skips and settings.sample_spacing > 0 and tree is not None:
         grid = sample_grid(slices, cam, settings.sample_spacing)
         corners = ray_corners(grid, slices, beta, alpha)

@@ -326,11 +326,12 @@ class LowRankTables:
             return (beta - opaque(self.beta0)) / opaque(self.dbeta)
         return self.peak.beta.index(beta, self.A.shape[2])
 
-    def u_index(self, u, beta=None):
+    def u_index(self, u, beta=None, row=None):
         """Sample coordinate of ``u`` in G (Dr.Jit Float, opaque scalars); with ``start``, of
-        ``v = (u - u_s(beta)) / span(beta)`` in row ``beta``'s G."""
+        ``v = (u - u_s(beta)) / span(beta)`` in row ``beta``'s G (``row``: ``Start.row(beta)``
+        when computed already)."""
         if self.start is not None:
-            u_s, span = self.start.row(beta)
+            u_s, span = self.start.row(beta) if row is None else row
             u = (u - u_s) / span
         if self.peak.u is None:
             return (u - opaque(self.u_min)) * opaque((self.G.shape[2] - 1) / (self.u_max - self.u_min))

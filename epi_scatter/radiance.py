@@ -103,9 +103,10 @@ def _accumulator(tables: LowRankTables, beta):
     C, r = tables.channels, tables.rank
     G = _packed(tables.G)
     inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
+    row = None if tables.start is None else tables.start.row(beta)   # once, not per read
 
     def accumulate(acc, gamma, coeff, active):
-        x = tables.u_index(gamma * inv_span, beta)
+        x = tables.u_index(gamma * inv_span, beta, row)
         out = list(acc)
         for c in range(C):
             for q, g in enumerate(_lerp(G, c, tables.ranks[c], x, active)):
