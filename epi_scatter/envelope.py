@@ -6,7 +6,7 @@ the passes' own ("phase peak", "sun path", "corrupt stage data", "near-clip over
 
 Table error (``table_error``). The low-rank tables stand for the visibility-free kernel
 integral of each ray, ``L_u = sigma_s I Int_t0^t1 rho(theta) / r^2 exp(-sigma_t (t - t0 +
-r)) dt`` (the near-clip factor ``exp(sigma_t t0)`` included, as the image has it). On every
+r)) dt`` (the near-clip factor ``exp(sigma_t (t0 - offset))`` included, as the image has it; ``offset`` where the rows start at ``lowrank.Start``). On every
 k-th camera ray (``SAMPLE_RAYS`` at most) the render's closed form, ``sigma_s I h(beta)
 sum_m A_m(beta) (G_m(u_b) - G_m(u_a))`` read from the float32 tables as the radiance stage
 reads them (``radiance.combine``), is compared with ``L_u`` by a float64 Gauss-Legendre
@@ -80,10 +80,13 @@ def unshadowed(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> np.ndarray:
 
 
 def table_relmse(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t,
-                 g: float, t0, t1) -> float:
+                 g: float, t0, t1, offset=0.0) -> float:
     """The table-error figure of the module docstring over every k-th camera ray: directions
     ``w``, ``beta``, ``[gamma_min, gamma_max]``, camera distances ``[t0, t1]`` in the medium
-    (Dr.Jit), for a pass with ``tables`` and ``sigma_s_I``, ``sigma_t`` (RGB), HG ``g``."""
+    (Dr.Jit), for a pass with ``tables`` and ``sigma_s_I``, ``sigma_t`` (RGB), HG ``g``, whose
+    tables count the view attenuation from ``offset`` (``LightPass.offset``: 0, or per ray
+    where their rows start at ``lowrank.Start``), so the image's factor is
+    ``exp(sigma_t (t0 - offset))``."""
     from .radiance import _accumulator, _zeros, combine
     n = dr.width(beta)
     if n == 0 or tables.exact:
@@ -91,6 +94,7 @@ def table_relmse(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_m
     idx = dr.arange(mi.UInt32, 0, n, -(-n // SAMPLE_RAYS))
     b, g0, g1, s0, s1 = (dr.gather(mi.Float, v, idx) for v in
                          (beta, gamma_min, gamma_max, t0, t1))
+    off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
     seen = (g1 > g0) & (b > CORE) & (b < dr.pi - CORE)
     C, r, N = tables.channels, tables.rank, dr.width(idx)
     acc = _accumulator(tables, b)
@@ -101,8 +105,9 @@ def table_relmse(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_m
         return 0.0
     sig = np.broadcast_to(np.asarray(sigma_t, np.float64), 3)
     start, end = (np.asarray(v, np.float64)[keep] for v in (s0, s1))
+    counted = start - np.broadcast_to(np.asarray(off, np.float64), keep.shape)[keep]
     with np.errstate(over="ignore", invalid="ignore"):
-        ours = np.asarray(ours, np.float64).reshape(3, -1)[:, keep] * np.exp(sig[:, None] * start)
+        ours = np.asarray(ours, np.float64).reshape(3, -1)[:, keep] * np.exp(sig[:, None] * counted)
     dirs = np.asarray(dr.gather(mi.Vector3f, w, idx), np.float64).reshape(3, -1).T[keep]
     ref = unshadowed(frame.C, frame.L, dirs, start, end,
                      np.broadcast_to(np.asarray(sigma_s_I, np.float64), 3), sig, g)
@@ -122,8 +127,8 @@ def table_error(frame, tables, *args) -> str | None:
 
 
 def check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t, g,
-          t0, t1) -> dict:
+          t0, t1, offset=0.0) -> dict:
     """The warnings of a light pass's conditions (name: message), for ``LightPass.warnings``."""
     found = {"table error": table_error(frame, tables, sigma_s_I, w, beta, gamma_min,
-                                        gamma_max, beta_min, sigma_t, g, t0, t1)}
+                                        gamma_max, beta_min, sigma_t, g, t0, t1, offset)}
     return {k: v for k, v in found.items() if v is not None}

@@ -15,9 +15,9 @@ from . import envelope
 from .epipolar import gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
-from .lowrank import PEAK_ROW_ERROR, Start, build_tables, kernel_terms
+from .lowrank import PEAK_ROW_ERROR, Start, build_tables
 from .minmax import build_tree, corrupt_slices
-from .radiance import inscatter_at_light, integrate, segment_integrals
+from .radiance import inscatter_at_light, integrate
 from .rectify import COARSE, rectify
 from .shadow_map import render_shadow_map
 
@@ -25,8 +25,6 @@ U_TRIM = 0.01     # table u range: an end moves to the visible range when that d
 SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
 AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
 START_DEPTH = 0.5   # sigma_t x (least start) above which the tables' rows start at the rays' start
-START_RELMSE = 1e-4   # measured relMSE of the tables' unshadowed in-scatter above which a
-                      # render with a Start warns (half of the README's 2e-4)
 
 
 @dataclass
@@ -220,63 +218,6 @@ def table_start(setup, frame, near: float, sigma_t, u_max: float) -> Start | Non
     return Start(near, forward, floor, frame.D, u_max)
 
 
-CHECK_RAYS = 1024   # rays whose tables' segment integral is checked (``_start_check``)
-CHECK_PANELS = 20   # geometric panels from each end of a checked segment (4 nodes each)
-
-
-def _start_check(start, frame, tables, sigma_t, g: float, beta, fog, gamma_min, gamma_max,
-                 beta_min: float, warnings) -> None:
-    """Measure the tables' error where their rows start at ``Start``'s bound (rays off the
-    plane of the light axis and the view axis start beyond it, rays entering a fog volume
-    beyond its nearest point: what a row holds before a ray's start is error for that ray),
-    and name it in ``warnings`` where it exceeds ``START_RELMSE``. On up to CHECK_RAYS rays
-    (every k-th), the unshadowed segment integral of the tables
-    (``radiance.segment_integrals``) against Gauss-Legendre in gamma of the normalised kernel
-    (``lowrank.kernel_terms``), 4 nodes on each of CHECK_PANELS panels graded geometrically
-    towards both ends of the segment (a thin attenuation layer at the start, a peak at the
-    point at infinity); both times ``exp(sigma_t (start - s(beta))) / sin(beta)`` (the rest of
-    ``combine`` is common). Figure: ``mean(e^2 / (r^2 + 0.01))`` over the checked rays, ``e``
-    and ``r`` the error and the reference over the reference's P99 (``metrics.relmse``'s
-    form: the unshadowed in-scatter's relMSE from the tables alone)."""
-    n = dr.width(beta)
-    idx = dr.arange(mi.UInt32, 0, n, max(1, -(-n // CHECK_RAYS)))
-    b, g0, g1, t0, t1 = (dr.gather(mi.Float, v, idx) for v in (beta, gamma_min, gamma_max,
-                                                                 *fog))
-    got = segment_integrals(tables, b, g0, g1)
-    x, w = np.polynomial.legendre.leggauss(4)
-    edges = 0.5 * 2.0 ** -np.arange(CHECK_PANELS, -1, -1)
-    edges = np.concatenate([[0.0], edges, 1.0 - edges[::-1][1:], [1.0]])
-    lo, hi = edges[:-1, None], edges[1:, None]
-    nodes, weights = (0.5 * (hi - lo) * x + 0.5 * (hi + lo)).ravel(), (0.5 * (hi - lo) * w).ravel()
-    q = len(nodes)                          # one lane per ray and node
-    at = dr.arange(mi.UInt32, dr.width(b) * q)
-    bq, g0q, spanq = (dr.gather(mi.Float, v, at // q) for v in (b, g0, g1 - g0))
-    k = kernel_terms(bq, dr.fma(spanq, dr.gather(mi.Float, mi.Float(nodes), at % q), g0q),
-                     [st * frame.D for st in sigma_t[:len(got)]], g, shift=start.shift(bq))
-    span = np.asarray(g1 - g0, np.float64)
-    ref = [span * (np.asarray(kv, np.float64).reshape(-1, q) @ weights) for kv in k]
-    rest = np.asarray(t0 - start.distance(b), np.float64)
-    ok = np.asarray((t1 > t0) & (g1 > g0), bool)
-    halo = 1.0 / np.sin(np.maximum(np.asarray(b, np.float64), beta_min))
-    worst = 0.0
-    for c, (a, r) in enumerate(zip(got, ref)):
-        f = halo * np.exp(np.minimum(float(sigma_t[c]) * rest, 700.0))
-        e = (np.abs(np.asarray(a, np.float64) - r) * f)[ok]
-        r = (r * f)[ok]
-        if r.size == 0:
-            continue
-        scale = float(np.percentile(r, 99)) or float(np.max(r)) or 1.0
-        worst = max(worst, float(np.mean((e / scale) ** 2 / ((r / scale) ** 2 + 0.01))))
-    if worst > START_RELMSE:
-        warnings["near-clip amplification"] = (
-            f"the tables' unshadowed in-scatter has relMSE {worst:.2g} (above {START_RELMSE:g}; "
-            f"measured on {dr.width(idx)} rays against a quadrature): their rows start at the "
-            f"near clip, {start.near:g}, in the plane of the light and the view axis, or at the "
-            f"fog volume's nearest point, {start.floor:.4g}, and rays start up to "
-            f"{float(np.max(sigma_t)) * float(np.max(rest, initial=0.0)):.3g} optical depths "
-            "beyond")
-
-
 def _tables(settings, cache, light, med, frame, slices, u_range, depth_max, skipped, warnings,
             start=None):
     """Low-rank tables of the light's kernel (``lowrank.build_tables``; rows from the rays'
@@ -405,12 +346,10 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if start is not None:
         out.offset = start.distance(beta)
         out.offset_of = lambda direction, t0: start.distance(view_angles(frame, direction)[0])
-        _start_check(start, frame, tables, sigma_t, med.g, beta, fog, gamma_min, gamma_max,
-                     beta_min, out.warnings)
     clock.lap("radiance", ins.radiance, ins.intervals, ins.iterations)
     out.warnings.update(envelope.check(frame, tables, sigma_s_I, rays.direction, beta,
                                        gamma_min, gamma_max, beta_min, med.sigma_t, med.g,
-                                       *fog))
+                                       *fog, out.offset))
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -396,15 +396,3 @@ def _table_sums(tables: LowRankTables, beta, sums) -> list:
     r, A, fb = tables.rank, _packed(tables.A), tables.beta_index(beta)
     return [sum(a * sums[c * r + q] for q, a in enumerate(_lerp(A, c, tables.ranks[c], fb)))
             for c in range(tables.channels)]
-
-
-
-def segment_integrals(tables: LowRankTables, beta, gamma_min, gamma_max) -> list:
-    """Per channel, the tables' ``Int_gamma_min^gamma_max k dgamma`` of each ray, unshadowed:
-    ``(pi - beta) span(beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))`` (``combine`` without the
-    light, the medium and ``1 / (D sin beta)``)."""
-    acc = _accumulator(tables, beta)
-    sums = acc(acc(_zeros(tables.channels * tables.rank, dr.width(beta)), gamma_max, 1.0, True),
-               gamma_min, -1.0, True)
-    scale = (dr.pi - beta) * tables.span(beta)
-    return [v * scale for v in _table_sums(tables, beta, sums)]

@@ -61,12 +61,11 @@ def _floored_against_oracle(result, setup):
 
 @pytest.mark.parametrize("sigma_t, near_clip, light, settings", [
     (1.0, None, (0.8, 1.2, 0.0), Settings(rank=1)),            # a separable kernel
-    (200.0, 0.05, (0.0, 0.01, 5.99), Settings()),              # 10 optical depths in front
 ])
 def test_table_error_bites(sigma_t, near_clip, light, settings):
     """Settings or a medium outside the envelope warn, naming a figure that is the image's
-    relMSE against the oracle within 5 % (measured: rank 1 0.0083; the light inside the near
-    clip, sigma_t near = 10: 0.23); thin fog at the defaults does not warn."""
+    relMSE against the oracle within 5 % (a separable kernel; the near-clip cases that still
+    warn are in tests/test_pipeline.py); thin fog at the defaults does not warn."""
     setup = _fog(sigma_t, near_clip=near_clip, light=light)
     r = render(setup, settings)
     assert "table error" in r.warnings, r.warnings
@@ -76,3 +75,14 @@ def test_table_error_bites(sigma_t, near_clip, light, settings):
     assert named == pytest.approx(want, rel=0.05)
     quiet = render(_fog(1.0, light=light), Settings())
     assert "table error" not in quiet.warnings, quiet.warnings
+
+
+def test_a_thick_medium_in_front_of_the_near_clip_is_quiet_and_right():
+    """sigma_t near = 10 at the defaults: the tables' rows start at the near clip
+    (``lowrank.Start``), so nothing amplifies their error: no warning, and the image is within
+    the README's 2e-4 of the oracle (it was 0.23, and warned, when the render multiplied the
+    tables by exp(sigma_t start))."""
+    setup = _fog(200.0, near_clip=0.05, light=(0.0, 0.01, 5.99))
+    r = render(setup, Settings())
+    assert "table error" not in r.warnings, r.warnings
+    assert _floored_against_oracle(r, setup) <= envelope.TABLE_RELMSE

@@ -859,7 +859,7 @@ def test_a_medium_thousand_optical_depths_thick_before_the_near_clip_stays_finit
     inf pixel, then a zeroed one with a "near-clip overflow" warning): rays start 770 optical
     depths into the medium; the tables' rows start at the near clip (``lowrank.Start``), the
     kernel there underflows float64 (``lowrank.KERNEL_FLOOR``), and the in-scatter is the
-    oracle's, 0 in float32, and the tables' check (``light_pass._start_check``) finds nothing
+    oracle's, 0 in float32, and the tables' check (``envelope.table_error``) finds nothing
     to warn of."""
     from validation import stress
     from validation.oracle import load_setup, render_oracle
@@ -890,14 +890,14 @@ def test_near_clip_stress_cases_within_their_bound(name):
     just outside it (D = 0.024, sigma_t near = 8.7): relMSE against the oracle 3e69, 1.8e19,
     2.6e4 and 0.16 when the render multiplied the tables by exp(sigma_t start) (reports/
     stress_summary.md before the rows started at the near clip); now within each case's bound.
-    The tables' check (``light_pass._start_check``) warns only of the rank-2 case: its tables
-    measure relMSE 2.1e-3 (above 1e-4; its stress bound, rank 2..3, is 0.1)."""
+    The tables' check (``envelope.table_error``) warns only of the rank-2 case: its tables
+    measure relMSE 2.1e-3 (above 2e-4; its stress bound, rank 2..3, is 0.1)."""
     from validation import stress
     case = stress.Case("close", *NEAR_CASES[name])
     rec = stress.check_case(case, steps=256)
     assert rec["ok"] and rec["relmse"] <= rec["bound"], rec
     warnings = render(load_scene(stress.scene_of(case)), stress.settings_of(case)).warnings
-    assert set(warnings) == ({"near-clip amplification"} if case.rank == 2 else set()), warnings
+    assert set(warnings) == ({"table error"} if case.rank == 2 else set()), warnings
 
 
 def test_a_near_clip_start_off_the_light_plane_is_named():
@@ -905,10 +905,10 @@ def test_a_near_clip_start_off_the_light_plane_is_named():
     with the light 9e-3 from the camera, 38 deg off the view axis, sigma_t near = 36: the rays
     at one beta start up to 24 optical depths apart, which rows normalised at ``Start``'s
     bound cannot follow (relMSE 2.9e6 against the oracle): the warning names it with its
-    figure, the tables' measured relMSE (3e6)."""
+    figure, the tables' measured relMSE (``envelope.table_error``)."""
     from validation import stress
     case = stress.Case("close", (5.31462e-3, 1.67794e-3, 5.9929613), 3552.951, 0.9684, -0.8629,
                        556, 16, 14, 1, 4, True, "trace")
     r = render(load_scene(stress.scene_of(case)), stress.settings_of(case))
-    warning = r.warnings["near-clip amplification"]
-    assert "relMSE" in warning and float(warning.split("relMSE ")[1].split()[0]) > 1e5
+    warning = r.warnings["table error"]
+    assert "relMSE" in warning and float(warning.split("relMSE of ")[1].split()[0]) > 1e5

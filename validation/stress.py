@@ -558,14 +558,18 @@ def known_failure(case) -> str | None:
     any other, its failures counted apart), or None.
 
     sigma_t near > 1 (camera rays start at the near clip, ``start >= near``): the render
-    multiplies the in-scatter by exp(sigma_t start) (volpath's rays start there), which
-    amplifies the tables' error, relative to the kernel's peak over the whole segment
+    multiplied the in-scatter by exp(sigma_t start) (volpath's rays start there), which
+    amplified the tables' error, relative to the kernel's peak over the whole segment
     camera-light, by that factor. Found by this suite with the light inside the near-clip
     sphere (relMSE 0.06 .. 1e94) and just outside it (D = 0.013 .. 0.042: relMSE 0.06 .. 1e3).
     sigma_t entry > 1: the same factor where the camera rays enter a fog volume from outside,
     ``start >= entry`` (the camera's distance to the volume, ``LampCase.margin``). Found by
     the lamps family: a point light inside a sphere of sigma_t 13.4, the camera 2.45 outside
-    (relMSE 1.07; 2.9e-4 at 1.0 outside, 1e-7 at 0.05).
+    (relMSE 1.07; 2.9e-4 at 1.0 outside, 1e-7 at 0.05). Since the tables' rows start at the
+    rays' start (``lowrank.Start``: the factor is exp(sigma_t (start - s(beta))), s the rows'
+    start), what is left of the class is rays that start well beyond s (a wide image column,
+    a fog volume's entry far from its nearest point), which ``envelope.table_error`` measures
+    and names; the label stays while seed 0 has such a failure (reports/stress_summary.md).
     """
     if np.max(case.sigma_t) * NEAR_CLIP > 1.0:
         return "sigma_t near > 1: table error x exp(sigma_t start)"
