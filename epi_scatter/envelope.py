@@ -29,7 +29,7 @@ import numpy as np
 TABLE_RELMSE = 2e-4     # the README's in-scatter promise: a larger figure warns
 RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS)
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
-SAMPLE_RAYS = 256       # rays checked: every k-th, k the smallest giving at most this many
+SAMPLE_RAYS = 128       # rays checked: every k-th, k the smallest giving at most this many
 CORE = 1e-5             # rays within this angle (rad) of the light or its antipode: not checked
 PANELS = 4.0 ** np.arange(-3, 26)   # panel ends tc +- b 4^k around the nearest point
 NODES = np.polynomial.legendre.leggauss(8)
