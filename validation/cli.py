@@ -103,9 +103,11 @@ def main(argv=None) -> int:
                    help="point: one point light in fog filling the scene (validation.stress."
                         "case_from_unit); lamps: 1..3 point, spot, textured and projector lights, "
                         "fog filling the scene or inside a null cube or sphere "
-                        "(lamp_case_from_unit)")
+                        "(lamp_case_from_unit); sun: a directional light in a fog volume "
+                        "(sun_case_from_unit); defaults: the point family's scenes at "
+                        "Settings() defaults, bound the README's 2e-4")
     p.add_argument("-o", "--output", help="path without extension (default "
-                   "reports/stress_summary; lamps: reports/stress_lamps)")
+                   "reports/stress_summary; other families: reports/stress_FAMILY)")
     from validation.cluster import HELP as CLUSTER_HELP
     p.add_argument("--cluster", help=CLUSTER_HELP + " (one task per case)")
     p.set_defaults(func=cmd_stress)
