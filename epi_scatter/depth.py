@@ -45,11 +45,11 @@ def pixel_samples(width: int, height: int, subpixels: int = 1) -> mi.Point2f:
     return mi.Point2f(x / width, y / height)
 
 
-def _shade(scene: mi.Scene, med, volume, ray, lights):
-    """(hit, t, surface) of camera rays in ``scene`` through the medium ``med`` (filling the
-    fog ``volume``, or the scene where it is None): the module docstring's attenuated,
-    shadowed surface term, summed over ``lights``."""
-    si = scene.ray_intersect(ray, +mi.RayFlags.All, True)   # coherent: pixel order
+def _shade(setup: SceneSetup, ray, lights):
+    """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface
+    term, summed over ``lights``."""
+    med, volume = setup.medium, setup.volume
+    si = setup.scene.ray_intersect(ray, +mi.RayFlags.All, True)   # coherent: pixel order
     hit = si.is_valid()
     sig = vec3(med.sigma_t if med is not None else np.zeros(3), mi.Color3f)
     surface = dr.zeros(mi.Color3f, dr.width(hit))
@@ -58,7 +58,7 @@ def _shade(scene: mi.Scene, med, volume, ray, lights):
         t_s = ray_interval(volume, ray.o, ray.d, 0.0, t_s).length(0.0, t_s)
     for light in lights:
         wl, dist, shadow_ray, value = light.incident(si)
-        visible = hit & ~scene.ray_test(shadow_ray, True, hit)   # coherent: one light
+        visible = hit & ~setup.scene.ray_test(shadow_ray, True, hit)   # coherent: one light
         f = si.bsdf().eval(mi.BSDFContext(), si, si.to_local(wl), hit)
         d_l = dist if volume is None else ray_interval(volume, si.p, wl, 0.0, dist).length(
             0.0, dist)
@@ -151,21 +151,14 @@ def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refin
     """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed on a finer
     grid (``refine_cells``). Returns (surface, number of refined pixels)."""
     return refine_cells(setup, surface, subpixels, refine, edge_pixels,
-                        lambda ray: _shade(setup.scene, setup.medium, setup.volume, ray,
-                                           lights)[2])
+                        lambda ray: _shade(setup, ray, lights)[2])
 
 
-def ray_extent(origin: mi.Point3f, ray, hit, t):
-    """(start, depth) of camera rays: distances from the camera at ``origin`` to the ray
-    origin (the near clip) and to the first hit (or the far clip)."""
-    start = dr.norm(ray.o - origin)
+def ray_extent(setup: SceneSetup, ray, hit, t):
+    """(start, depth) of camera rays: distances from the camera to the ray origin (the near
+    clip) and to the first hit (or the far clip)."""
+    start = dr.norm(ray.o - vec3(setup.camera.origin, mi.Point3f))
     return start, start + dr.select(hit, t, ray.maxt)
-
-
-def first_pass(setup: SceneSetup, ray, lights):
-    """(start, depth, surface) of the camera rays ``ray``: ``_shade`` and ``ray_extent``."""
-    hit, t, surface = _shade(setup.scene, setup.medium, setup.volume, ray, lights)
-    return (*ray_extent(vec3(setup.camera.origin, mi.Point3f), ray, hit, t), surface)
 
 
 def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,
@@ -178,7 +171,8 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,
     sensor = setup.scene.sensors()[0]
     ray, _ = sensor.sample_ray(0.0, 0.0, pixel_samples(cam.width, cam.height, subpixels),
                                mi.Point2f(0.5))
-    start, depth, surface = first_pass(setup, ray, lights)
+    hit, t, surface = _shade(setup, ray, lights)
+    start, depth = ray_extent(setup, ray, hit, t)
     refined = 0
     if subpixels > 1 and surface_refine > 1:
         dr.eval(surface)

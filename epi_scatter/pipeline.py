@@ -287,8 +287,7 @@ def _fine_inscatter(setup: SceneSetup, ray, p: LightPass, medium):
     depth edge runs through a pixel, as the antialiased oracle refines it), from the pass
     ``p``'s ``inscatter_of`` and ``offset_of``."""
     pi = setup.scene.ray_intersect_preliminary(ray, coherent=True)
-    fog = _fog(setup, ray.d, *ray_extent(vec3(setup.camera.origin, mi.Point3f), ray,
-                                         pi.is_valid(), pi.t))
+    fog = _fog(setup, ray.d, *ray_extent(setup, ray, pi.is_valid(), pi.t))
     offset = 0.0 if p.offset_of is None else p.offset_of(ray.d, fog[0])
     return _near_clip(p.inscatter_of(ray.d, *fog), fog[0] - offset, medium)
 
