@@ -192,24 +192,13 @@ def check_stage_data(settings, rect, tree, slices, alpha, clock, out: LightPass)
             "is unreliable (stages['corrupt'])")
 
 
-def volume_distance(volume, point) -> float:
-    """A lower bound of the distance from ``point`` to the convex fog ``volume`` (0 inside):
-    a cube or mesh, the largest signed distance to a face plane; a sphere (an ellipsoid
-    ``M x + c``, ``|x| <= 1``), ``(|x_p| - 1)`` times the smallest singular value of M."""
-    if volume.kind == "sphere":
-        m = volume.to_world[:3, :3]
-        local = np.linalg.solve(m, np.asarray(point, np.float64) - volume.to_world[:3, 3])
-        return max(0.0, (float(np.linalg.norm(local)) - 1.0) * float(np.linalg.svd(m)[1][-1]))
-    return max(0.0, float(np.max(volume.planes[:, :3] @ point - volume.planes[:, 3])))
-
-
 def table_start(setup, frame, near: float, sigma_t, u_max: float) -> Start | None:
     """The tables' ``lowrank.Start`` (their rows from the rays' start, normalised there) when
     the least start, ``max(near, the camera's distance to the fog volume)``, is more than
     ``START_DEPTH`` optical depths into the medium, else None (the factor ``exp(sigma_t
     start)`` stays close to 1)."""
     cam, vol = setup.camera, setup.volume
-    floor = 0.0 if vol is None or vol.camera_inside else volume_distance(vol, cam.origin)
+    floor = 0.0 if vol is None or vol.camera_inside else vol.distance(cam.origin)
     if float(np.max(sigma_t)) * max(near, floor) <= START_DEPTH:
         return None
     f = cam.to_world[:3, :3] @ np.array([0.0, 0.0, 1.0])

@@ -49,6 +49,13 @@ class FogVolume:
             return np.linalg.norm(local, axis=1) - 1.0
         return np.max(p @ self.planes[:, :3].T - self.planes[:, 3], axis=1)
 
+    def distance(self, point) -> float:
+        """A lower bound of the distance (world units) from ``point`` to the volume, 0 inside:
+        ``margin``, times the smallest singular value of the sphere's transform (an ellipsoid
+        ``M x + c``, ``|x| <= 1``)."""
+        scale = float(np.linalg.svd(self.to_world[:3, :3])[1][-1]) if self.kind == "sphere" else 1.0
+        return max(0.0, float(self.margin(point)[0]) * scale)
+
 
 @dataclass
 class Interval:
