@@ -18,12 +18,13 @@ from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sample
 from .lowrank import PEAK_ROW_ERROR, Start, build_tables
 from .minmax import build_tree, corrupt_slices
 from .radiance import inscatter_at_light, integrate
-from .rectify import COARSE, rectify
+from .rectify import COARSE, rectify, shapes_gamma
 from .shadow_map import render_shadow_map
 
 U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
 SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
 AT_LIGHT = 0.01   # camera-light distance, in near clips, below which the camera is "at the light"
+MIN_SHARE = 8     # the rectified map's needed range holds at least 1 / MIN_SHARE of its samples
 START_DEPTH = 0.5   # sigma_t x (least start) above which the tables' rows start at the rays' start
 
 
@@ -46,12 +47,20 @@ class LightPass:
     warnings: dict = field(default_factory=dict)
 
 
-def _gamma_samples(settings, gamma_need: float, gamma_full: float, skips: bool):
-    """(samples, range): the default spacing ``gamma_full / gamma_samples``, over the smallest
-    power-of-two number of samples that reaches ``gamma_need`` (everything when not skipping)."""
-    n, dg = settings.gamma_samples, gamma_full / settings.gamma_samples
-    if skips and gamma_need < gamma_full:
-        n = min(n, max(2, 1 << max(0, math.ceil(math.log2(max(gamma_need / dg, 1.0))))))
+def _gamma_samples(settings, gamma_need: float, gamma_full: float, skips: bool,
+                   gamma_open: float = math.inf):
+    """(samples, range) of the rectified map. It must reach ``need = min(gamma_need,
+    gamma_open)``: beyond ``gamma_open`` every light ray misses every shape
+    (``rectify.shapes_gamma``; the walk takes the rays' parts beyond the map as lit). Spacing
+    ``min(gamma_full, MIN_SHARE need) / gamma_samples``: the default, or finer where the
+    needed range would hold fewer than 1 / MIN_SHARE of the samples (a far light: the whole
+    scene within a few default cells), over the smallest power-of-two number of samples that
+    reaches ``need`` (all ``gamma_samples`` when not skipping)."""
+    n = settings.gamma_samples
+    need = min(gamma_need, gamma_open)
+    dg = (min(gamma_full, MIN_SHARE * need) if need > 0 else gamma_full) / n
+    if skips and need < n * dg:
+        n = min(n, max(2, 1 << max(0, math.ceil(math.log2(max(need / dg, 1.0))))))
     return n, n * dg
 
 
@@ -95,22 +104,28 @@ def unlit_reason(light, camera, depth_max: float) -> str | None:
     return None
 
 
-def _ranges(settings, frame, slices, beta, gamma_min, gamma_max, skipped):
-    """(n_gamma, gamma_range, u_range, gamma_need) of the screen's coverage: gamma and u only
-    as far as the farthest visible point."""
+def _ranges(settings, frame, slices, beta, gamma_min, gamma_max, gamma_open, skipped):
+    """(n_gamma, gamma_range, u_range) of the screen's coverage: gamma and u only as far as
+    the farthest visible point (gamma up to ``gamma_open`` only: ``_gamma_samples``)."""
     skips = settings.skips
     gamma_full = math.pi - slices.beta_range[0]
     span = dr.maximum(dr.pi - beta, 1e-7)
     ends = (dr.max(gamma_max), dr.min(gamma_min / span), dr.max(gamma_max / span))
     gamma_need, u_lo, u_hi = (float(v[0]) for v in ends)   # one wait
-    n_gamma, gamma_range = _gamma_samples(settings, gamma_need, gamma_full, skips)
+    n_gamma, gamma_range = _gamma_samples(settings, gamma_need, gamma_full, skips, gamma_open)
     u_range = (0.0, 1.0)
     if skips:   # u = gamma / (pi - beta) of the visible segments, 1e-4 margin
         lo = u_lo * (1 - 1e-4) - 1e-6
         hi = u_hi * (1 + 1e-4) + 1e-6
         u_range = (lo if lo >= U_TRIM else 0.0, hi if hi <= 1 - U_TRIM else 1.0)
-    if n_gamma < settings.gamma_samples:
-        skipped["gamma samples"] = (f"{n_gamma} of {settings.gamma_samples}: the farthest "
+    if gamma_open < gamma_need:
+        skipped["gamma samples"] = (
+            f"{n_gamma} of {settings.gamma_samples}, {gamma_range / n_gamma:.3g} rad apart, up "
+            f"to gamma {gamma_range:.4g} rad: beyond {gamma_open:.4g} every light ray misses "
+            "every shape (the rays' parts beyond are lit)")
+    elif n_gamma < settings.gamma_samples:
+        skipped["gamma samples"] = (f"{n_gamma} of {settings.gamma_samples}, "
+                                    f"{gamma_range / n_gamma:.3g} rad apart: the farthest "
                                     f"visible point is at gamma {gamma_need:.4f} rad")
     if u_range != (0.0, 1.0):
         skipped["table range"] = ("u = gamma / (pi - beta) only over the visible "
@@ -119,9 +134,10 @@ def _ranges(settings, frame, slices, beta, gamma_min, gamma_max, skipped):
 
 
 def _visibility(setup, light, settings, cache, clock, frame, slices, alpha, gamma_max,
-                n_gamma, gamma_range, out: LightPass):
+                n_gamma, gamma_range, gamma_open, out: LightPass):
     """(rect, tree, occluders): the rectified map and its min-max trees (None, None where
-    nothing occludes a point light), with the checks of ``Settings.validate``."""
+    nothing occludes a point light), with the checks of ``Settings.validate``; beyond
+    ``gamma_open`` every light ray misses every shape."""
     skips, skipped = settings.skips, out.skipped
     occluders = not (skips and len(setup.scene.shapes()) == 0)
     if not occluders:
@@ -150,7 +166,8 @@ def _visibility(setup, light, settings, cache, clock, frame, slices, alpha, gamm
     limit = _slice_gamma_limit(slices, alpha, gamma_max) if skips and source is setup.scene \
         else None
     step = settings.rectify_step if skips else 1
-    rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit, step)
+    rect = rectify(frame, slices, n_gamma, gamma_range, light, source, limit, step,
+                   gamma_open)
     clock.lap("rectify", rect.B)
     if limit is not None:     # read once the stage is done: the message needs no wait
         untraced = 1.0 - float(np.mean(np.minimum(np.asarray(limit) / gamma_range, 1)))
@@ -288,10 +305,12 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     gamma_min = gamma_at(beta, fog[0], frame.D)
     gamma_max = gamma_at(beta, fog[1], frame.D)
     clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
+    gamma_open = math.inf if light.weighted else shapes_gamma(setup.scene, frame)
     n_gamma, gamma_range, u_range = _ranges(settings, frame, slices, beta, gamma_min,
-                                            gamma_max, skipped)
+                                            gamma_max, gamma_open, skipped)
     rect, tree, occluders = _visibility(setup, light, settings, cache, clock, frame, slices,
-                                        alpha, gamma_max, n_gamma, gamma_range, out)
+                                        alpha, gamma_max, n_gamma, gamma_range, gamma_open,
+                                        out)
     start = table_start(setup, frame, near, med.sigma_t, u_range[1])
     tables, sigma_t = _tables(settings, cache, light, med, frame, slices, u_range, depth_max,
                               skipped, out.warnings, start)

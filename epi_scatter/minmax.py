@@ -268,6 +268,15 @@ def _walk(tree, rect, slices, beta, gamma_min, gamma_max, acc, accumulate, recor
         if dr.any(over)[0]:                      # again, folding in the loop (the others: empty)
             again = run(0, dr.select(over, gamma_max, gamma_min), acc)[0][11]
             folded = tuple(dr.select(over, a, f) for a, f in zip(again, folded))
+    if rect.open_end:            # beyond the map every light ray misses every shape: w = 1
+        top = mi.Float(n) * dg
+        tail = gamma_max > top
+        start = dr.maximum(gamma_min, top)
+        joined = end == start                    # the walk ended at the map's end
+        folded = accumulate(folded, start, dr.select(joined, w_prev, 0.0) - 1.0, tail)
+        lit_len += dr.select(tail, gamma_max - start, 0.0)
+        end = dr.select(tail, gamma_max, end)
+        w_prev = dr.select(tail, 1.0, w_prev)
     acc = accumulate(folded, end, w_prev, w_prev != 0)
     walk = Walk(acc, runs, it, k == 0, mixed, n_mix, starts, lengths, lit_len)
     dr.eval(walk)                # one launch: the loop would otherwise rerun for each output

@@ -54,6 +54,7 @@ class Rectified:
     dgamma: float              # radians per gamma sample
     traced: int = 0            # light rays traced (trace mode)
     weight_edges: bool = False  # the weight has edges (a texture), not only a smooth falloff
+    open_end: bool = False     # every light ray beyond the map misses every shape: lit
 
 
 def _ray(frame: Frame, slices: Slices, dgamma: float, row, j):
@@ -84,6 +85,25 @@ def _of_kind(scene: mi.Scene, kinds) -> mi.Bool:
 def _shape_slice(shapes: int, count: int):
     """(shape m, slice i) of the pairs ``m * count + i`` (``scene.divide``)."""
     return divide(dr.arange(mi.UInt32, shapes * count), count, shapes * count)
+
+
+def shapes_gamma(scene: mi.Scene, frame: Frame) -> float:
+    """The largest gamma at which a light ray can meet a shape: the largest angle at L
+    between the camera and a corner of the scene's bounding box (grown by 1e-5 of its
+    diagonal). Below pi / 2 the box lies in the cone of that half-angle about L -> C (the cone
+    is convex and holds the corners); else, or with L in the box or no shape, pi."""
+    box = scene.bbox()
+    if not scene.shapes() or not box.valid():
+        return math.pi
+    lo, hi = (np.asarray(v, np.float64) for v in (box.min, box.max))
+    grow = 1e-5 * np.linalg.norm(hi - lo) + 1e-6
+    lo, hi = lo - grow, hi + grow
+    if np.all((frame.L >= lo) & (frame.L <= hi)):
+        return math.pi
+    p = np.array([[(lo, hi)[k >> i & 1][i] for i in range(3)] for k in range(8)]) - frame.L
+    cos = (p @ -frame.a) / np.linalg.norm(p, axis=1)
+    gamma = float(np.arccos(np.clip(cos, -1.0, 1.0)).max())
+    return gamma if gamma < 0.5 * math.pi else math.pi
 
 
 def shape_gammas(scene: mi.Scene, frame: Frame, slices: Slices):
@@ -305,13 +325,16 @@ def occluder_angle(frame: Frame, r, gamma):
 
 def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, light,
             source: mi.Scene | ShadowMap | None, gamma_limit: mi.Float | None = None,
-            step: int = 1) -> Rectified:
+            step: int = 1, gamma_open: float = math.inf) -> Rectified:
     """B (and the spot weight) for every slice and gamma sample, from ``source``.
 
     ``source`` is the scene (mode "trace"), a ShadowMap (mode "resample") or None (no occluder).
     ``gamma_limit`` (per slice, radians): samples whose cell starts beyond it are not traced
     (``B = +inf``); no view ray of the slice reaches them. ``step`` (trace mode): every
     ``step``-th light ray traced, chords between (``trace_adaptive``); 1: every one traced.
+    ``gamma_open`` (``shapes_gamma``, an unweighted light): light rays beyond it miss every
+    shape; the map is ``open_end`` (its walks take the rays' parts beyond it as lit) when its
+    range reaches it.
     """
     d, gamma = light_rays(frame, slices, n_gamma, gamma_range)
     traced = 0
@@ -335,4 +358,4 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
     else:
         dr.eval(B)
     return Rectified(B, weight, slices.count, n_gamma, gamma_range / n_gamma, traced,
-                     light.weight_edges)
+                     light.weight_edges, gamma_open <= gamma_range)

@@ -389,6 +389,25 @@ def test_skip_gamma_samples_beyond_the_farthest_visible_point():
     assert "gamma samples" not in shafts and "table range" not in shafts   # sky: u reaches 1
 
 
+def test_gamma_samples_spacing_and_open_end():
+    """``light_pass._gamma_samples``: the default spacing where the needed range holds at
+    least 1 / MIN_SHARE of the samples (a visible range of 0.34 of 0.98: 64 of 128 at 0.98 /
+    128, as ``test_skip_gamma_samples_beyond_the_farthest_visible_point`` renders it), finer
+    below (a far light: 1 / MIN_SHARE of the samples over it), and only up to ``gamma_open``
+    where the light rays beyond it miss every shape."""
+    from epi_scatter.light_pass import MIN_SHARE, _gamma_samples
+    s = Settings(gamma_samples=128)
+    m = 128 // MIN_SHARE
+    assert _gamma_samples(s, 0.34, 0.98, True) == (64, 64 * 0.98 / 128)
+    assert _gamma_samples(s, 0.34, 0.98, False) == (128, 0.98)
+    n, top = _gamma_samples(s, 0.004, 0.98, True)
+    assert n == m and top == pytest.approx(0.004)
+    assert _gamma_samples(s, 0.004, 0.98, False) == (128, pytest.approx(0.004 * MIN_SHARE))
+    assert _gamma_samples(s, 1.5, 3.0, True, gamma_open=0.004) == (m, pytest.approx(0.004))
+    assert (_gamma_samples(s, 0.003, 0.98, True, gamma_open=0.004)
+            == _gamma_samples(s, 0.003, 0.98, True))
+
+
 def _scene(stem):
     return str(SCENE_DIR / f"{stem}.xml")
 

@@ -10,7 +10,7 @@ import pytest
 from conftest import (camera_dict, diffuse, floor_dict, point_light, scene_dict, setup_of,
                       to_np, trace_numpy_rays)
 from epi_scatter.epipolar import make_frame, screen_slices
-from epi_scatter.rectify import light_rays, rectify, shape_gammas
+from epi_scatter.rectify import light_rays, rectify, shape_gammas, shapes_gamma
 from epi_scatter.shadow_map import render_shadow_map
 
 N_SLICES, N_GAMMA = 64, 128
@@ -135,6 +135,30 @@ def test_shape_gammas_bound_the_light_rays_that_meet_each_box(rng):
     assert np.all(lo[1] == 0) and np.all(hi[1] == np.float32(math.pi))   # the box around L
     assert len(excess) > 4 * sl.count
     assert np.median(excess) <= 4 * gamma[0] and np.max(excess) <= 0.01
+
+
+@pytest.mark.parametrize("distance", [8.0, 40.0, 3000.0])
+def test_shapes_gamma_bounds_every_light_ray_that_meets_a_shape(rng, distance):
+    """Brute force: 20000 light rays from a light ``distance`` away at angles from L -> C
+    beyond ``shapes_gamma`` (up to 1.5 x it) all miss every shape; at angles below it some
+    hit; a light inside the scene's box gives pi."""
+    room = _boxes_room(rng)
+    cam = np.array([0.0, 1.5, 4.0])
+    for _ in range(3):
+        u = rng.normal(size=3)
+        L = np.array([0.0, 1.5, 0.0]) + distance * u / np.linalg.norm(u)
+        f = make_frame(cam, L)
+        g = shapes_gamma(room.scene, f)
+        assert 0 < g < 0.5 * math.pi
+        n = 20000
+        ang = g * rng.uniform(0.0, 1.5, n)
+        phi = rng.uniform(0, 2 * math.pi, n)
+        d = (-np.cos(ang)[:, None] * f.a + np.sin(ang)[:, None]
+             * (np.cos(phi)[:, None] * f.e1 + np.sin(phi)[:, None] * f.e2))
+        hit = np.isfinite(trace_numpy_rays(room.scene, L, d))
+        assert not np.any(hit & (ang > g * (1 + 1e-6)))
+        assert np.any(hit)
+    assert shapes_gamma(room.scene, make_frame(cam, (0.0, 1.0, 0.0))) == math.pi
 
 
 def test_adaptive_trace_takes_long_chords_only_where_free(rng):

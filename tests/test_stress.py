@@ -285,6 +285,21 @@ def test_default_settings_cases_fast(case):
     assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}, steps=256) -> {rec}"
 
 
+def test_far_light_with_sky_rays():
+    """A light 8800 away (sigma_t D = 45), rays to the far clip 1e4 (the committed defaults
+    run's silent failure before the fix): the shapes lie within 3e-3 rad of the light, which
+    the default spacing (3e-3) gave one cell; now half the samples cover them and the rays
+    beyond take the last sample's light (``light_pass._gamma_samples``). The oracle needs
+    more than 256 steps here (``converged_reference``: at 256 it is 4e-3 off); against the
+    converged one the render is within the README's 2e-4."""
+    case = stress.Case("far", (496.36073494265895, -4946.543008108038, 7270.1194844260635),
+                       0.005173976533963417, 0.12740300904890633, -0.8443454474453486, None,
+                       1024, 4, 20, 12, True, "trace", True)
+    rec = stress.check_case(case, steps=256)
+    assert rec["ok"] and rec["relmse"] <= stress.DEFAULTS_BOUND / 10, rec
+    assert rec["oracle_steps"] >= 2048 and rec["oracle_change"] <= stress.REF_CHANGE
+
+
 def test_verdicts_are_counted():
     """``summarise`` counts each checked case: within its bound, over and warned, over and
     silent (a failure), warned but within (a false alarm); refusals and exceptions apart."""

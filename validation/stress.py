@@ -711,7 +711,7 @@ def check_case(case, steps: int = 1024) -> dict:
     over the bound without a warning), ``seconds``. A case that ``refusal`` expects the renderer to
     refuse records ``refused`` (the SceneError) instead, and fails if it renders."""
     from validation import metrics
-    from validation.oracle import load_setup, render_oracle
+    from validation.oracle import load_setup
     from epi_scatter.pipeline import render
     from epi_scatter.scene import SceneError, load_scene
     t0 = time.perf_counter()
@@ -741,8 +741,12 @@ def check_case(case, steps: int = 1024) -> dict:
         cos_b = w @ to_light / max(np.linalg.norm(to_light), 1e-300)
         core |= (np.abs(cos_b) > math.cos(CORE)).reshape(core.shape)
     rec["core_pixels"] = int(core.sum())
-    oracle = load_setup(scene_of(case))
-    ref = render_oracle(oracle, steps=steps, shadow_epsilon=0.0).inscatter
+    free, peak = unshadowed(case, r.parts["rays"], steps)
+    tol = settings_of(case).table_tolerance
+    lit = ~core & np.all(np.isfinite(free) & np.isfinite(peak), axis=-1)
+    ref, rec["oracle_steps"], rec["oracle_change"] = converged_reference(
+        load_setup(scene_of(case)), steps, ~core,
+        max(_scale(free[lit]), tol * _scale(peak[lit])) if lit.any() else 0.0)
     keep = ~core & np.all(np.isfinite(ref), axis=-1)
     rec["oracle_nonfinite"] = int(np.sum(~np.all(np.isfinite(ref), axis=-1) & ~core))
     rec["bound"], rec["reason"] = error_bound(case)
@@ -757,9 +761,7 @@ def check_case(case, steps: int = 1024) -> dict:
         rec["bound"], rec["reason"] = math.inf, coarse_reason(case)
     if keep.any() and rec["finite"]:
         rec["relmse_raw"] = metrics.compute("relmse", ref[keep], r.inscatter[keep])
-        free, peak = unshadowed(case, r.parts["rays"], steps)
-        rec["unshadowed_scale"] = max(_scale(free[keep]), settings_of(case).table_tolerance
-                                      * _scale(peak[keep]))
+        rec["unshadowed_scale"] = max(_scale(free[keep]), tol * _scale(peak[keep]))
         rec["weighted_share"] = _scale(free[keep]) / (_scale(peak[keep]) or 1.0)
         rec["relmse"] = floored_relmse(ref[keep], r.inscatter[keep], rec["unshadowed_scale"])
         if rec["reason"] == COARSE:
@@ -783,10 +785,38 @@ def check_case(case, steps: int = 1024) -> dict:
         ("non-finite", not rec["finite"]), ("negative", not rec["non_negative"]),
         ("iterations", rec["max_iterations"] > rec["iteration_bound"]),
         ("unfinished", rec["unfinished"] > 0), ("error", over_bound(rec) and not rec["warnings"]),
+        ("reference", not rec["oracle_change"] <= REF_CHANGE),
         ("parts", not rec["parts_error"] <= PARTS_TOL), ("skip", not skips_ok)) if bad]
     rec["failures"], rec["ok"] = fails, not fails
     rec["seconds"] = time.perf_counter() - t0
     return rec
+
+
+REF_CHANGE = 1e-5               # the oracle's steps double until its in-scatter changes less
+REF_DOUBLINGS = 7               # (relMSE) than this, 1/20 of the README's 2e-4, at most this often
+
+
+def converged_reference(oracle, steps: int, keep: np.ndarray, floor: float) -> tuple:
+    """(in-scatter, steps, change): the oracle's in-scatter (``shadow_epsilon = 0``) at
+    ``steps`` x 2^k, k the first of 1 .. REF_DOUBLINGS whose relMSE against k - 1 over the
+    finite pixels of ``keep``, floored as the check floors it (``floored_relmse``, scale at
+    least ``floor``: the unshadowed one), is at most REF_CHANGE (change: that figure; the
+    last one where it never is). A reference is only a judge where it has converged: the oracle's quadrature
+    in gamma spreads its points over the whole segment, which for a far light and rays to
+    the far clip puts the scene's shadows within a step or two (such a case moved by 4e-3
+    from 256 to 2048 steps)."""
+    from validation.oracle import render_oracle
+    ref = render_oracle(oracle, steps=steps, shadow_epsilon=0.0).inscatter
+    change = math.inf
+    for _ in range(REF_DOUBLINGS):
+        steps *= 2
+        finer = render_oracle(oracle, steps=steps, shadow_epsilon=0.0).inscatter
+        ok = keep & np.all(np.isfinite(ref) & np.isfinite(finer), axis=-1)
+        change = floored_relmse(finer[ok], ref[ok], floor) if ok.any() else 0.0
+        ref = finer
+        if change <= REF_CHANGE:
+            break
+    return ref, steps, float(change)
 
 
 PARTS_TOL = 1e-6                # the lights' parts summed, relative to the in-scatter's maximum
