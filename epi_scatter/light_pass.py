@@ -305,9 +305,17 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     gamma_min = gamma_at(beta, fog[0], frame.D)
     gamma_max = gamma_at(beta, fog[1], frame.D)
     clock.lap("epipolar", beta, alpha, gamma_min, gamma_max)
-    gamma_open = math.inf if light.weighted else shapes_gamma(setup.scene, frame)
+    shapes = shapes_gamma(setup.scene, frame)
+    gamma_open = math.inf if light.weighted else shapes
     n_gamma, gamma_range, u_range = _ranges(settings, frame, slices, beta, gamma_min,
                                             gamma_max, gamma_open, skipped)
+    cells = shapes * n_gamma / gamma_range     # >= gamma_samples / MIN_SHARE if unweighted
+    if cells < settings.gamma_samples / MIN_SHARE:
+        out.warnings["coarse visibility"] = (
+            f"the shapes span {cells:.3g} cells of the rectified map, seen from the light "
+            f"(fewer than {settings.gamma_samples / MIN_SHARE:.4g}): a far light with a cone "
+            "or a texture, whose map must also cover the rays beyond the shapes; shadows may "
+            "be misplaced by up to a cell")
     rect, tree, occluders = _visibility(setup, light, settings, cache, clock, frame, slices,
                                         alpha, gamma_max, n_gamma, gamma_range, gamma_open,
                                         out)

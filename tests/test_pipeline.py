@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from conftest import (SCENE_DIR, SCENE_STEMS, camera_dict, floor_dict, point_light, scene_dict,
-                      setup_of, sphere_dict)
+                      setup_of, sphere_dict, spot_light)
 from epi_scatter import FrameCache, Settings, render
 from epi_scatter.scene import load_scene
 
@@ -406,6 +406,31 @@ def test_gamma_samples_spacing_and_open_end():
     assert _gamma_samples(s, 1.5, 3.0, True, gamma_open=0.004) == (m, pytest.approx(0.004))
     assert (_gamma_samples(s, 0.003, 0.98, True, gamma_open=0.004)
             == _gamma_samples(s, 0.003, 0.98, True))
+
+
+@pytest.mark.parametrize("kind", ["point", "spot"])
+def test_far_light_resolved_or_warned(kind):
+    """A light 3700 away, below the floor's plane (sigma_t D = 34), its light reaching the fog
+    past the floor's edge, half the rays to the far clip: the point light's map spans only
+    the shapes (``rectify.shapes_gamma``) and is within 1e-5 of the converged oracle, no
+    warning. A spot there (3 degree cone) must cover the rays beyond the shapes (its weight
+    varies there), the shapes span 1.5 cells: it warns "coarse visibility" with the figure,
+    and rightly (relMSE 8e-4)."""
+    from validation import stress
+    from validation.oracle import load_setup
+    L = (3110.0, -2082.0, 165.8)
+    light = point_light(L, 5e6) if kind == "point" else spot_light(L, (0, 0, 0), 5e6, 3.0, 2.0)
+    d = scene_dict(camera_dict((0.0, 0.0, 6.0), (0.0, 0.3, 0.0), fov=50, width=12, height=12,
+                               sigma_t=0.009, albedo=0.8), light,
+                   floor=floor_dict(5.0, -1.0), ball=sphere_dict((0.3, 0.2, 0.5), 0.4))
+    r = render(setup_of(d))
+    ref = stress.converged_reference(load_setup(d), 256, np.ones((12, 12), bool), 0.0)[0]
+    err = stress.floored_relmse(ref, r.inscatter, 0.0)
+    if kind == "point":
+        assert not r.warnings and err <= 1e-5, (r.warnings, err)
+    else:
+        assert set(r.warnings) == {"coarse visibility"} and "1.5" in r.warnings[
+            "coarse visibility"] and err > 2e-4, (r.warnings, err)
 
 
 def _scene(stem):
