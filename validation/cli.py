@@ -98,7 +98,9 @@ def main(argv=None) -> int:
     p = sub.add_parser("stress", help="random stress cases, checked; summary JSON + MD")
     p.add_argument("--cases", type=int, default=1000)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--steps", type=int, default=1024, help="oracle quadrature steps")
+    p.add_argument("--steps", type=int, default=1024,
+                   help="oracle quadrature steps to start from (doubled until the reference "
+                   "converges: stress.converged_reference)")
     p.add_argument("--family", choices=list(stress.FAMILIES), default="point",
                    help="point: one point light in fog filling the scene (validation.stress."
                         "case_from_unit); lamps: 1..3 point, spot, textured and projector lights, "
