@@ -302,7 +302,8 @@ def test_far_light_with_sky_rays():
 
 def test_verdicts_are_counted():
     """``summarise`` counts each checked case: within its bound, over and warned, over and
-    silent (a failure), warned but within (a false alarm); refusals and exceptions apart."""
+    silent (a failure), warned within a looser class bound but over the promise (2e-4),
+    warned but within both (a false alarm); refusals and exceptions apart."""
     def rec(relmse, warnings, reason="resolved settings"):
         r = {"case": {}, "reason": reason, "bound": 0.01, "relmse": relmse,
              "warnings": warnings}
@@ -311,13 +312,16 @@ def test_verdicts_are_counted():
         return r
     records = [rec(0.001, []), rec(0.001, []), rec(0.5, ["table error"]), rec(math.nan, []),
                rec(0.002, ["lamp/table error", "spot/table error", "phase peak"]),
+               rec(1e-4, ["table error"]),
                {"case": {}, "ok": True, "failures": [], "refused": "move it closer",
                 "warnings": [], "relmse": 0.0}]
     s = stress.summarise(records, 0)
-    assert s["verdicts"] == {"within": 2, "warned": 1, "silent": 1, "false alarm": 1}
-    assert s["warning_keys"] == {"table error": 2, "phase peak": 1}
+    assert s["verdicts"] == {"within": 2, "warned": 1, "silent": 1, "warned, looser bound": 1,
+                             "false alarm": 1}
+    assert s["warning_keys"] == {"table error": 3, "phase peak": 1}
     assert s["failed"] == 1
-    assert [c["verdict"] for c in s["warned_cases"]] == ["warned", "false alarm"]
+    assert [c["verdict"] for c in s["warned_cases"]] == ["warned", "warned, looser bound",
+                                                         "false alarm"]
 
 
 def test_floored_relmse():

@@ -21,7 +21,8 @@ sum to the in-scatter, a skipped light's part is 0 and a light that cannot reach
 point is skipped with its reason; a case the renderer refuses by design (``refusal``) must
 raise that ``SceneError``, counted as a refusal. Each case records its render's warnings
 (``Result.warnings``): a case over its bound fails only when its render does not warn
-(``verdict``: within, over and warned, over and silent, warned but within = a false alarm).
+(``verdict``: within, over and warned, over and silent, warned within a looser class bound,
+warned but within the bound and the promise = a false alarm).
 ``run`` checks many cases of a family and ``write_summary`` records them (JSON + Markdown)
 under ``reports/``.
 """
@@ -830,14 +831,19 @@ def over_bound(rec: dict) -> bool:
 
 
 def verdict(rec: dict) -> str | None:
-    """Where a checked case falls: "within" its bound and silent, "false alarm" (within but
-    warned), "warned" (over and warned), "silent" (over without a warning: must not happen);
-    None for a refusal or an exception."""
+    """Where a checked case falls: "within" its bound and silent, "warned" (over and warned),
+    "silent" (over without a warning: must not happen), and, within its bound but warned,
+    "false alarm" where it is within the promise the warnings speak of too (WARNED_LEVEL),
+    "warned, looser bound" where only a drawn setting's looser class bound holds it (the
+    warning said rightly that the image is outside the promise); None for a refusal or an
+    exception."""
     if "reason" not in rec:
         return None
     if over_bound(rec):
         return "warned" if rec["warnings"] else "silent"
-    return "false alarm" if rec["warnings"] else "within"
+    if not rec["warnings"]:
+        return "within"
+    return "false alarm" if rec["relmse"] <= WARNED_LEVEL else "warned, looser bound"
 
 
 def unshadowed(case, rays, steps: int) -> tuple:
@@ -917,7 +923,8 @@ def _ratio(rec: dict) -> float:
     return rec["relmse"] / rec["bound"] if rec["bound"] > 0 else (0.0 if rec["relmse"] == 0 else math.inf)
 
 
-VERDICTS = ("within", "warned", "silent", "false alarm")   # ``verdict``'s classes
+VERDICTS = ("within", "warned", "silent", "warned, looser bound", "false alarm")  # ``verdict``'s
+WARNED_LEVEL = DEFAULTS_BOUND   # the render's warnings speak of the README's promise (its 2e-4)
 
 
 def summarise(records: list, seed: int, family: str = "point") -> dict:
@@ -1045,16 +1052,20 @@ def _verdict_lines(summary: dict) -> list:
     v = summary.get("verdicts")
     if v is None:
         return []
-    warned = v["warned"] + v["false alarm"]
+    looser = v.get("warned, looser bound", 0)
+    warned = v["warned"] + looser + v["false alarm"]
     keys = ", ".join(f"{k} {n}" for k, n in sorted(summary["warning_keys"].items())) or "none"
+    share = f" ({v['false alarm'] / warned:.0%} of the {warned} warned)" if warned else ""
     return ["Every render knows when it may be wrong (issue 20): each checked case's render "
-            "warnings (`Result.warnings`) against its bound.", "",
+            "warnings (`Result.warnings`) against its bound. A warning speaks of the README's "
+            f"promise (relMSE {WARNED_LEVEL:g}): a warned case within its bound is a false "
+            "alarm where its error is within that too, else it was warned rightly of an image "
+            "that only a drawn setting's looser class bound holds.", "",
             "| within bound, no warning | over bound, warned | over bound, no warning "
-            "(must be 0) | warned but within bound (false alarms) |", "|---|---|---|---|",
-            f"| {v['within']} | {v['warned']} | {v['silent']} | {v['false alarm']} "
-            f"({v['false alarm'] / warned:.0%} of the {warned} warned) |" if warned else
-            f"| {v['within']} | {v['warned']} | {v['silent']} | 0 (none warned) |", "",
-            f"Cases warned, by warning: {keys}."]
+            "(must be 0) | within a looser bound, warned | false alarms (within bound and "
+            f"{WARNED_LEVEL:g}, warned) |", "|---|---|---|---|---|",
+            f"| {v['within']} | {v['warned']} | {v['silent']} | {looser} | "
+            f"{v['false alarm']}{share} |", "", f"Cases warned, by warning: {keys}."]
 
 
 def _fmt(v):
