@@ -171,6 +171,7 @@ def _film_border_directions(sensor, samples_per_edge: int) -> np.ndarray:
                             np.concatenate([z, s, o, s[::-1]]))
 
 
+MIN_FILM = 256         # auto slices: spaced as on a film at least this many pixels across
 MAX_AUTO_SLICES = 8192
 GRADIENT_GRID = 9      # film points per axis (with the border) where |grad alpha| is measured
 DENSITY_BINS = 256     # auto slices: bins of the arc, each with its own slice spacing, and
@@ -180,7 +181,10 @@ BIN_SLICES = 8         # at least this many slices per bin (as many as evenly sp
 def auto_slices(frame: Frame, camera, sensor, alpha0: float, width: float, full_circle: bool,
                 spacing: float):
     """(count, knots) of ``Slices`` such that neighbours are at most ``spacing`` pixels apart
-    anywhere on screen: in bin k of ``DENSITY_BINS`` over the arc, ``F' = 1 / (spacing min
+    anywhere on screen, pixels of a film at least ``MIN_FILM`` across (a smaller film keeps
+    the angular spacing of that one: a shadow narrower than the slices' spacing falls between
+    them whatever the image size; 15 x 22 pixels at 2 px let one through, relMSE 2.6e-4, see
+    docs/design.md §1): in bin k of ``DENSITY_BINS`` over the arc, ``F' = 1 / (spacing min
     |grad alpha|)`` slices per radian, the gradient (radians per pixel) measured by central
     differences at film points of the bin (one per pixel along the border, where it is
     smallest along an epipolar line, and a grid inside); the largest of the bin and its neighbours
@@ -192,7 +196,8 @@ def auto_slices(frame: Frame, camera, sensor, alpha0: float, width: float, full_
     gu, gv = (a.ravel() for a in np.meshgrid(g, g))
     u = np.concatenate([edge, np.ones(n), edge, np.zeros(n), gu])
     v = np.concatenate([np.zeros(n), edge, np.ones(n), edge, gv])
-    du, dv = 1.0 / camera.width, 1.0 / camera.height          # one pixel
+    px = max(1.0, MIN_FILM / max(camera.width, camera.height))   # pixels of a MIN_FILM film
+    du, dv = 1.0 / (px * camera.width), 1.0 / (px * camera.height)  # one such pixel
     pts = [(u, v), (u + du, v), (u - du, v), (u, v + dv), (u, v - dv)]
     d = _film_directions(sensor, *(np.concatenate(c) for c in zip(*pts)))
     a = np.arctan2(d @ frame.e2, d @ frame.e1).reshape(5, -1)

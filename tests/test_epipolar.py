@@ -253,18 +253,24 @@ def test_slices_index_wraps_float32_trap(n):
 
 def test_auto_slices_grow_with_resolution(scene_path):
     """Halving the spacing or doubling the resolution at most doubles the count (plus rounding);
-    at least 1.6x (measured 1.76-1.83x: finer bins follow the screen's needs more closely)."""
+    at least 1.6x (measured 1.76-1.83x: finer bins follow the screen's needs more closely).
+    Below ``MIN_FILM`` pixels across the slices keep the angular spacing of a MIN_FILM film
+    (a shadow narrower than the slices' spacing falls between them whatever the image size):
+    16 and 32 pixels give the count of MIN_FILM within 10 %."""
+    from epi_scatter.epipolar import MIN_FILM
     from epi_scatter.scene import load_scene
-    counts = []
-    for res in (16, 32, 64):
+    counts = {}
+    for res in (16, 32, MIN_FILM, 2 * MIN_FILM, 4 * MIN_FILM):
         s = load_scene(scene_path("open_fog"), res=res)
         f = make_frame(s.camera.origin, s.light.position)
-        counts.append(screen_slices(f, s.camera, s.scene.sensors()[0], None).count)
-        if res == 32:
+        counts[res] = screen_slices(f, s.camera, s.scene.sensors()[0], None).count
+        if res == 2 * MIN_FILM:
             fine = screen_slices(f, s.camera, s.scene.sensors()[0], None, spacing=0.5).count
-            assert 1.6 * counts[-1] <= fine <= 2 * counts[-1] + 2
-    assert counts[0] < counts[1] < counts[2]
-    assert 1.6 * counts[1] <= counts[2] <= 2 * counts[1] + 2
+            assert 1.6 * counts[res] <= fine <= 2 * counts[res] + 2
+    for res in (MIN_FILM, 2 * MIN_FILM):
+        assert 1.6 * counts[res] <= counts[2 * res] <= 2 * counts[res] + 2
+    for res in (16, 32):
+        assert abs(counts[res] - counts[MIN_FILM]) <= 0.1 * counts[MIN_FILM]
 
 
 def _slice_density(setup, spacing):
@@ -290,6 +296,13 @@ def _min_slice_density(setup, spacing):
     return float(density.min()), sl
 
 
+def _needed(cam):
+    """Slices per pixel that ``auto_slices`` must place at spacing 1: one, or more on a film
+    under MIN_FILM pixels across (the angular spacing of a MIN_FILM film)."""
+    from epi_scatter.epipolar import MIN_FILM
+    return max(1.0, MIN_FILM / max(cam.width, cam.height))
+
+
 @pytest.mark.parametrize("uv,fov", [((0.5, 0.5), 50), ((0.9, 0.2), 50), ((1.4, 0.5), 50),
                                     ((0.95, 0.1), 120), ((0.5, 1.5), 120)])
 def test_auto_slices_spacing_guarantee(uv, fov):
@@ -303,15 +316,18 @@ def test_auto_slices_spacing_guarantee(uv, fov):
 
 @pytest.mark.parametrize("uv", [(0.5, 0.5), (0.9, 0.2), (1.4, 0.5), (3.0, 3.0)])
 def test_auto_slices_not_wasteful(uv):
-    """Measured least density (slices per pixel where they are sparsest): 1.03-1.05 at 40x24;
-    along the border, where each slice needs its spacing, the median density at 64x64 is
-    1.09-1.18 (even slices with the same least density: 1.19-1.47)."""
+    """Measured least density (slices per pixel where they are sparsest, over those needed:
+    ``_needed``): 1.01-1.03 at 40x24; along the border, where each slice needs its spacing,
+    the median density at 64x64 is 1.03-1.07 (before MIN_FILM, at one slice per pixel:
+    1.03-1.05 and 1.09-1.18; even slices with the same least density: 1.19-1.47)."""
     cam = _base_camera()
     L = cam.origin + 6.0 * film_point_direction(cam, *uv)
     density, sl = _min_slice_density(_setup_with_light(L), spacing=1.0)
+    density /= _needed(cam)
     assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"
-    d, sl = _slice_density(_setup_with_light(L, width=64, height=64), spacing=1.0)
-    ring = np.concatenate([d[0], d[-1], d[:, 0], d[:, -1]])
+    big = _setup_with_light(L, width=64, height=64)
+    d, sl = _slice_density(big, spacing=1.0)
+    ring = np.concatenate([d[0], d[-1], d[:, 0], d[:, -1]]) / _needed(big.camera)
     assert np.median(ring) <= 1.25, f"median {np.median(ring):.2f} slices per pixel on the border"
 
 
@@ -319,6 +335,7 @@ def test_auto_slices_not_wasteful(uv):
 def test_auto_slices_light_beside_the_camera(z):
     setup = _setup_with_light([5.0, 1.0, z], origin=(0, 1, 4), target=(0, 1, 0))
     density, sl = _min_slice_density(setup, spacing=1.0)
+    density /= _needed(setup.camera)
     assert density <= 3.0, f"{density:.1f}x more slices than needed ({sl.count})"
 
 

@@ -443,9 +443,10 @@ def test_skip_tree_walk_where_the_roots_are_uniform():
     The other rays walk the same nodes, but for a node that straddles gamma_max where the
     skips leave B = +inf beyond the slice's farthest visible point ("rectified rays"): it may
     then be mixed where the traced map is uniform, or the reverse (measured: 1 ray of 1024,
-    2 more iterations)."""
+    2 more iterations, with 64 slices; the auto count at 32 px, the slices of a MIN_FILM
+    film, gives each slice fewer rays, so more nodes straddle its farthest point: 4 %)."""
     setup = load_scene(_scene("shafts_point"), res=32)
-    on, off = _both(setup, gamma_samples=256)
+    on, off = _both(setup, gamma_samples=256, slices=64)
     skipped = on.stages["iterations"] == 0
     assert 0 < skipped.sum() < skipped.size
     assert str(int(skipped.sum())) in on.skipped["tree walk"]
