@@ -113,45 +113,82 @@ def nonplanar_pixels(values: np.ndarray):
     return np.nonzero(flag)
 
 
-def fine_rays(setup: SceneSetup, py, px, subpixels: int, refine: int):
-    """Camera rays of a ``refine x refine`` grid of cell centres inside each of the n x n
-    sub-pixel cells of the pixels (py, px): per pixel, per cell, per fine position."""
-    cam, n, m = setup.camera, subpixels, refine
-    k = np.arange(n * n * m * m)
-    sub, fine = k // (m * m), k % (m * m)
-    ox = ((sub % n) + ((fine % m) + 0.5) / m) / n
-    oy = ((sub // n) + ((fine // m) + 0.5) / m) / n
-    x = (px[:, None] + ox[None, :]).ravel() / cam.width
-    y = (py[:, None] + oy[None, :]).ravel() / cam.height
+def lattice_generator(count: int) -> int:
+    """Generator ``g`` of the rank-1 lattice ``(j, j g mod count)`` of ``count`` points: the
+    integer coprime to ``count`` nearest to ``count / phi`` (phi the golden ratio; for a
+    Fibonacci ``count``, the previous Fibonacci number: the Fibonacci lattice)."""
+    target = count * 2 / (1 + math.sqrt(5))
+    return min((g for g in range(1, count + 1) if math.gcd(g, count) == 1),
+               key=lambda g: (abs(g - target), g))
+
+
+def fine_offsets(subpixels: int, refine: int, latin: bool = False) -> np.ndarray:
+    """(n^2 m^2, 2) positions in the unit pixel, ``m^2`` per sub-pixel cell (cells row-major):
+    the centres of the cell's ``m x m`` grid, or (``latin``) a rank-1 lattice of ``N = m^2``
+    points in cell ``(cx, cy)``, point ``j`` at ``((j + (cy + 1/2)/n) / N,
+    ((j g mod N) + (cx + 1/2)/n) / N)`` of the cell (``g``: ``lattice_generator``), shifted by
+    the cell's index so that the pixel's ``K = n^2 N`` points project onto the ``K``
+    midpoints of both axes: an edge along a pixel row or column (a sliver thinner than a
+    grid square) is integrated to within ``1/(2K)`` of its jump, against ``1/(2nm)`` on the
+    grid."""
+    n, m, N = subpixels, refine, refine * refine
+    cell, j = np.divmod(np.arange(n * n * N), N)
+    cy, cx = np.divmod(cell, n)
+    if latin:
+        u, v = (j + (cy + 0.5) / n) / N, ((j * lattice_generator(N)) % N + (cx + 0.5) / n) / N
+    else:
+        u, v = (j % m + 0.5) / m, (j // m + 0.5) / m
+    return np.column_stack([(cx + u) / n, (cy + v) / n])
+
+
+def fine_rays(setup: SceneSetup, py, px, offsets: np.ndarray):
+    """Camera rays through the points ``offsets`` (``fine_offsets``) of each pixel (py, px),
+    pixel-major."""
+    cam = setup.camera
+    x = (px[:, None] + offsets[None, :, 0]).ravel() / cam.width
+    y = (py[:, None] + offsets[None, :, 1]).ravel() / cam.height
     return setup.scene.sensors()[0].sample_ray(
         0.0, 0.0, mi.Point2f(mi.Float(x.astype(np.float32)), mi.Float(y.astype(np.float32))),
         mi.Point2f(0.5))[0]
 
 
 def refine_cells(setup: SceneSetup, values: mi.Color3f, subpixels: int, refine: int, pick,
-                 fine_values):
+                 fine_values, latin: bool = False):
     """``values`` of n x n sub-pixel rays (Dr.Jit colours, pixel-major), with the pixels that
-    ``pick`` selects (from them as H x W x n^2 x 3; ``edge_pixels``, ``nonplanar_pixels``)
-    recomputed as the mean of a ``refine x refine`` grid inside each sub-pixel cell, whose
-    colours ``fine_values(rays)`` gives for their ``fine_rays``. Returns (values, number of
-    refined pixels)."""
+    ``pick`` selects (from them as H x W x n^2 x 3; ``surface_pixels``, ``nonplanar_pixels``)
+    recomputed as the mean of the ``refine^2`` points of each sub-pixel cell
+    (``fine_offsets``, on the grid or ``latin``), whose colours ``fine_values(rays)`` gives for
+    their ``fine_rays``. Returns (values, number of refined pixels)."""
     cam, n, m = setup.camera, subpixels, refine
     s = np.asarray(values, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
     py, px = pick(s)
     if py.size == 0:
         return values, 0
-    fine = np.asarray(fine_values(fine_rays(setup, py, px, n, m)), np.float64).T
+    fine = np.asarray(fine_values(fine_rays(setup, py, px, fine_offsets(n, m, latin))),
+                      np.float64).T
     s[py, px] = fine.reshape(py.size, n * n, m * m, 3).mean(axis=2)
     flat = s.reshape(-1, 3).astype(np.float32)
     return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
 
 
+def surface_pixels(values: np.ndarray):
+    """(py, px) of the pixels whose surface term is refined: ``edge_pixels`` (sub-samples that
+    differ) and ``nonplanar_pixels`` (whose neighbour test also finds an edge that passes
+    between the sub-samples, e.g. a lit face seen edge-on, thinner than a cell, that no
+    sub-sample of the pixel or of its neighbours hits)."""
+    flag = np.zeros(values.shape[:2], bool)
+    flag[edge_pixels(values)] = True
+    flag[nonplanar_pixels(values)] = True
+    return np.nonzero(flag)
+
+
 def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int,
                    lights):
-    """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed on a finer
-    grid (``refine_cells``). Returns (surface, number of refined pixels)."""
-    return refine_cells(setup, surface, subpixels, refine, edge_pixels,
-                        lambda ray: _shade(setup, ray, lights)[2])
+    """Surface term of n x n sub-pixel rays, with the ``surface_pixels`` recomputed on
+    ``refine^2`` latin points per cell (``refine_cells``: faces seen edge-on leave lit slivers
+    along pixel rows and columns, thinner than the grid's squares). Returns (surface, number of refined pixels)."""
+    return refine_cells(setup, surface, subpixels, refine, surface_pixels,
+                        lambda ray: _shade(setup, ray, lights)[2], latin=True)
 
 
 def ray_extent(setup: SceneSetup, ray, hit, t):
@@ -165,7 +202,7 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,
                  lights=None) -> CameraRays:
     """Camera rays, their depth and the surface term of ``lights`` (default: the scene's) (see
     module docstring); with ``subpixels > 1`` and ``surface_refine > 1`` the surface term of
-    edge pixels is refined (``refine_surface``)."""
+    ``surface_pixels`` is refined (``refine_surface``)."""
     lights = setup.lights if lights is None else lights
     cam = setup.camera
     sensor = setup.scene.sensors()[0]

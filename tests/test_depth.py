@@ -8,13 +8,15 @@ from pathlib import Path
 
 import epi_scatter  # noqa: F401  (selects LLVM before drjit/mitsuba)
 import drjit as dr
+import mitsuba as mi
 import numpy as np
 import pytest
 
 from conftest import (camera_dict, camera_directions, camera_local_directions, film_grid,
                       floor_dict, point_light, scene_dict, setup_of, sphere_dict, spot_light,
                       to_np)
-from epi_scatter.depth import pixel_samples, trace_camera
+from epi_scatter.depth import (edge_pixels, fine_offsets, lattice_generator, nonplanar_pixels,
+                               pixel_samples, refine_cells, surface_pixels, trace_camera)
 
 WIDTH, HEIGHT = 32, 24
 HALF = 3.0                                  # floor |x|, |z| <= HALF at y = 0
@@ -46,11 +48,12 @@ def _sphere_hit(o, d, c, r):
     return t, np.abs(disc)
 
 
-def brute_force(setup):
-    """numpy depth (from the camera), surface radiance (N, 3) and a per-pixel 'robust' mask
-    (away from silhouettes, the floor's edge and shadow boundaries)."""
+def brute_force(setup, u=None, v=None):
+    """numpy depth (from the camera), surface radiance (N, 3) and a per-ray 'robust' mask
+    (away from silhouettes, the floor's edge and shadow boundaries) of the rays through film
+    positions (u, v) (default: the pixel centres)."""
     cam, light = setup.camera, setup.light
-    u, v = film_grid(WIDTH, HEIGHT)
+    u, v = film_grid(WIDTH, HEIGHT) if u is None else (u, v)
     d = camera_directions(cam, u, v)
     dz = camera_local_directions(cam, u, v)[:, 2]
     C = cam.origin
@@ -184,23 +187,94 @@ def test_camera_rays_outlive_the_scene():
     assert proc.returncode == 0, f"exit {proc.returncode}: {proc.stderr[-500:]}"
 
 
+def _fine_film(py, px, n, m, latin):
+    """Film positions (u, v) of ``fine_offsets(n, m, latin)`` in the pixels (py, px),
+    pixel-major."""
+    off = fine_offsets(n, m, latin)
+    return ((px[:, None] + off[None, :, 0]).ravel() / WIDTH,
+            (py[:, None] + off[None, :, 1]).ravel() / HEIGHT)
+
+
+@pytest.mark.parametrize("n, m", [(2, 4), (4, 4), (3, 2), (4, 1)])
+def test_fine_offsets_fill_each_cell_and_both_axes(n, m):
+    """m^2 points in each sub-pixel cell, listed cell by cell: the centres of its m x m grid,
+    or latin points whose K = n^2 m^2 in the pixel project onto the K midpoints (i + 1/2) / K
+    of both axes."""
+    K = n * n * m * m
+    cell, k = np.divmod(np.arange(K), m * m)
+    square = np.stack([cell % n * m + k % m, cell // n * m + k // m], axis=1)
+    grid, latin = fine_offsets(n, m), fine_offsets(n, m, latin=True)
+    np.testing.assert_allclose(grid, (square + 0.5) / (n * m), atol=1e-12)
+    np.testing.assert_array_equal(np.floor(latin * n), np.stack([cell % n, cell // n], axis=1))
+    for axis in (0, 1):
+        np.testing.assert_allclose(np.sort(latin[:, axis]), (np.arange(K) + 0.5) / K, atol=1e-12)
+
+
+def test_lattice_generator():
+    """Fibonacci counts give the Fibonacci lattice (the previous Fibonacci number); every count
+    a generator coprime to it, near count / phi."""
+    assert [lattice_generator(c) for c in (5, 8, 13, 21, 34)] == [3, 5, 8, 13, 21]
+    for c in (1, 4, 9, 16, 25, 64):
+        g = lattice_generator(c)
+        assert math.gcd(g, c) == 1 and abs(g - c / 1.6180339887) < 2
+
+
+def test_refine_cells_averages_the_fine_points():
+    """``refine_cells`` replaces the picked pixels' cells by the means of ``fine_values`` at
+    ``fine_offsets`` (latin): here a colour that is a smooth function of the ray direction,
+    against numpy at those film positions; every other pixel keeps its values."""
+    setup = _scene()
+    n, m = 2, 3
+    coarse = trace_camera(setup, n)
+    py, px = np.array([0, 5, 23]), np.array([7, 0, 31])
+    f = lambda d: np.stack([d[:, 0] ** 2, 1 + d[:, 1], np.exp(d[:, 2])], axis=1)
+    got, count = refine_cells(
+        setup, coarse.surface, n, m, lambda s: (py, px),
+        lambda ray: mi.Color3f(*(lambda d: (d.x ** 2, 1 + d.y, dr.exp(d.z)))(ray.d)), latin=True)
+    assert count == 3
+    got = to_np(got).reshape(HEIGHT, WIDTH, n * n, 3)
+    want = f(camera_directions(setup.camera, *_fine_film(py, px, n, m, True)))
+    np.testing.assert_allclose(got[py, px], want.reshape(3, n * n, m * m, 3).mean(axis=2),
+                               rtol=2e-6)
+    keep = np.ones((HEIGHT, WIDTH), bool)
+    keep[py, px] = False
+    np.testing.assert_array_equal(got[keep], to_np(coarse.surface).reshape(
+        HEIGHT, WIDTH, n * n, 3)[keep])
+
+
 def test_surface_refinement_at_edges():
-    """2 x 2 sub-pixels refined 4 x 4: the refined pixels hold exactly the mean of the 8 x 8 grid
-    of cell centres (the brute force: every pixel on that grid); the others stay within the
-    refinement tolerance of it (measured here: 2.5e-4 of the pixel; the summed error against
-    the 8 x 8 grid falls to 1.5e-3 of the unrefined one's)."""
+    """2 x 2 sub-pixels refined with 4^2 points per cell: the ``surface_pixels`` hold the mean
+    of the brute force at their latin ``fine_offsets``, the others keep their 2 x 2 mean; against a
+    16 x 16 grid per pixel (numpy) the summed error falls to under 20 % of the unrefined one's
+    (measured: 13.5 %; an 8 x 8 grid in the same pixels: 11.5 %, the rest is the 16 x 16
+    grid's own error at the sphere's and the shadow's curved edges) and no unrefined pixel is
+    off by more than the refinement tolerance. The picked pixels are the union of
+    ``edge_pixels`` and ``nonplanar_pixels``."""
     setup = _scene()
     n, m = 2, 4
     coarse = trace_camera(setup, n)
     rays = trace_camera(setup, n, surface_refine=m)
-    fine = to_np(trace_camera(setup, n * m).surface).reshape(HEIGHT, WIDTH, -1, 3).mean(axis=2)
-    got = to_np(rays.surface).reshape(HEIGHT, WIDTH, -1, 3).mean(axis=2)
-    before = to_np(coarse.surface).reshape(HEIGHT, WIDTH, -1, 3).mean(axis=2)
-    changed = np.any(got != before, axis=-1)
-    assert 0 < rays.refined < WIDTH * HEIGHT and changed.sum() <= rays.refined
-    np.testing.assert_allclose(got[changed], fine[changed], rtol=1e-5, atol=1e-7)
+    before = to_np(coarse.surface).reshape(HEIGHT, WIDTH, n * n, 3)
+    got = to_np(rays.surface).reshape(HEIGHT, WIDTH, n * n, 3).mean(axis=2)
+    py, px = surface_pixels(before)
+    union = np.zeros((HEIGHT, WIDTH), int)
+    union[edge_pixels(before)] = 1
+    union[nonplanar_pixels(before)] = 1
+    assert sorted(zip(py, px)) == sorted(zip(*np.nonzero(union)))
+    assert rays.refined == py.size and 0 < py.size < WIDTH * HEIGHT
+    *_, L, robust, _, _ = brute_force(setup, *_fine_film(py, px, n, m, True))
+    ok = robust.reshape(py.size, -1).all(axis=1)               # every fine ray away from edges
+    assert ok.mean() > 0.5
+    np.testing.assert_allclose(got[py[ok], px[ok]], L.reshape(py.size, -1, 3).mean(axis=1)[ok],
+                               rtol=2e-4, atol=1e-7)
+    refined = np.zeros((HEIGHT, WIDTH), bool)
+    refined[py, px] = True
+    before = before.mean(axis=2)
+    np.testing.assert_array_equal(got[~refined], before[~refined])
+    fine = brute_force(setup, *film_grid(WIDTH, HEIGHT, 16))[3].reshape(
+        HEIGHT, WIDTH, -1, 3).mean(axis=2)
     floor = 1e-3 * np.percentile(fine.mean(-1), 99)
     err = np.abs(got - fine).max(-1) / np.maximum(fine.mean(-1), floor)
-    assert err[~changed].max() <= 0.02, err[~changed].max()        # the refinement tolerance
-    assert np.abs(got - fine).sum() < 0.01 * np.abs(before - fine).sum()
+    assert err[~refined].max() <= 0.02, err[~refined].max()        # the refinement tolerance
+    assert np.abs(got - fine).sum() < 0.2 * np.abs(before - fine).sum()
     assert trace_camera(setup, 1, surface_refine=m).refined == 0       # pixel centres: no grid
