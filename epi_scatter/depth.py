@@ -186,7 +186,8 @@ def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refin
                    lights):
     """Surface term of n x n sub-pixel rays, with the ``surface_pixels`` recomputed on
     ``refine^2`` latin points per cell (``refine_cells``: faces seen edge-on leave lit slivers
-    along pixel rows and columns, thinner than the grid's squares). Returns (surface, number of refined pixels)."""
+    along pixel rows and columns, thinner than the grid's squares). Returns (surface, number
+    of refined pixels)."""
     return refine_cells(setup, surface, subpixels, refine, surface_pixels,
                         lambda ray: _shade(setup, ray, lights)[2], latin=True)
 

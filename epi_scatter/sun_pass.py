@@ -246,18 +246,21 @@ class SunPath:
         return [here[1 + c] + part[c] for c in self.alike]
 
 
-def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict) -> SunPath:
+def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict,
+             width: int | None = None) -> SunPath:
     """The ``SunPath`` of the rays with NODES nodes, doubled up to MAX_NODES while some ray's
-    ``error`` (0 where ``exact``), times its unshadowed in-scatter ``u = rho exp(-sigma_t t0) H(t1)`` over the
-    99th percentile of u (the error metric's scale), exceeds PATH_TOL (a sun ray grazes a
-    face, the fog is dense); rays still over it are named in ``warnings["sun path"]``."""
+    ``error`` (0 where ``exact``), times its unshadowed in-scatter ``u = rho exp(-sigma_t t0)
+    H(t1)`` over the 99th percentile of u (the error metric's scale; over ``width`` rays, the
+    ones not given with u = 0: the image's), exceeds PATH_TOL (a sun ray grazes a face, the
+    fog is dense); rays still over it are named in ``warnings["sun path"]``."""
     K, c = NODES, int(np.argmax(sigma_t))
+    width = dr.width(t0) if width is None else width
     while True:
         path = SunPath(volume, sigma_t, axis, origin, w, t0, t1, K)
         if path.exact:                  # l exact: nothing to refine
             return path
-        u = rho * dr.exp(-float(sigma_t[c]) * t0) * path.at(t1)[c]
-        scale = float(np.percentile(np.asarray(u), 99)) or 1.0
+        u = np.asarray(rho * dr.exp(-float(sigma_t[c]) * t0) * path.at(t1)[c])
+        scale = float(np.percentile(np.pad(u, (0, width - u.size)), 99)) or 1.0
         bad = path.error * u > PATH_TOL * scale
         over = dr.count(bad)[0]
         if not over or K >= MAX_NODES:
@@ -265,7 +268,7 @@ def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict) -> S
         K *= 2
     if over:
         warnings["sun path"] = (
-            f"{over} of {dr.width(t0)} rays: the sun's optical depth in the fog, linear "
+            f"{over} of {width} rays: the sun's optical depth in the fog, linear "
             f"between {K} nodes along each ray, may put their in-scatter off by up to "
             f"{float(dr.max(dr.select(bad, path.error * u, 0.0))[0]) / scale:.3g} of the "
             f"image's 99th percentile (> {PATH_TOL:g}; a sun ray grazing the volume's face, "
@@ -328,18 +331,21 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
 def _short(scene, frame: Frame, path: SunPath, ray, w, t0, t1):
     """``sum_j V_j (H(t_j+1) - H(t_j))`` over ``SHORT_STEPS`` equal parts of ``[t0, t1]`` of
     the view rays ``ray`` (directions ``w``), ``V_j`` traced towards the sun from the part's
-    centre."""
-    a = dr.zeros(mi.Vector3f, dr.width(ray)) + vec3(frame.a)
-    step = (t1 - t0) * (1.0 / SHORT_STEPS)
-    acc = [dr.zeros(mi.Float, dr.width(ray)) for _ in range(3)]
-    prev = path.at(t0, ray)
-    for j in range(SHORT_STEPS):
-        x = vec3(frame.C, mi.Point3f) + (t0 + (j + 0.5) * step) * w
-        lit = ~scene.ray_test(mi.Ray3f(x, a))
-        nxt = path.at(t0 + (j + 1) * step, ray)
-        acc = [dr.select(lit, s + (hn - hp), s) for s, hn, hp in zip(acc, nxt, prev)]
-        prev = nxt
-    return acc
+    centre; in one launch of ``SHORT_STEPS + 1`` lanes a ray, lane ``k`` the node ``t_k`` and
+    the part after it: the sum is ``sum_k (V_(k-1) - V_k) H(t_k)`` (``V_-1 = V_K = 0``)."""
+    K = SHORT_STEPS
+    lane = dr.arange(mi.UInt32, dr.width(ray) * (K + 1))
+    r, k = lane // (K + 1), lane % (K + 1)
+    w_, t0_, t1_ = (dr.gather(type(v), v, r) for v in (w, t0, t1))
+    step = (t1_ - t0_) * (1.0 / K)
+    part = k < K
+    x = vec3(frame.C, mi.Point3f) + (t0_ + (mi.Float(k) + 0.5) * step) * w_
+    lit = mi.Float(part & ~scene.ray_test(mi.Ray3f(x, dr.zeros(mi.Vector3f, dr.width(x))
+                                                     + vec3(frame.a)), part))
+    dr.eval(lit)
+    before = dr.gather(mi.Float, lit, lane - 1, k > 0)            # 0 at k = 0
+    H = path.at(t0_ + mi.Float(k) * step, dr.gather(mi.UInt32, ray, r))
+    return [dr.block_sum((before - lit) * h, K + 1) for h in H]
 
 
 def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
@@ -393,9 +399,9 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
         b, a = view_angles(frame, direction)
         return _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, b, a,
                          start, depth, direction, warnings)[0]
-    radiance, walk, short = _radiance(frame, slices, rect, tree, setup, med, sigma_s_E,
-                                      settings, beta, alpha, t0, t1, rays.direction,
-                                      out.warnings)
+    radiance, walked, short = _radiance(frame, slices, rect, tree, setup, med, sigma_s_E,
+                                        settings, beta, alpha, t0, t1, rays.direction,
+                                        out.warnings)
     out.inscatter, out.inscatter_of = radiance, inscatter_of
     clock.lap("radiance", radiance)
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
@@ -407,9 +413,8 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     out.per_ray.update(beta=beta, alpha=alpha, gamma_min=t0 * sin_beta(beta), gamma_max=s1,
                        slice=slices.coordinate(alpha))
     out.stages.update(alphas=slices.alphas)
-    if walk is not None:
-        out.per_ray.update(intervals=walk.lit_runs, iterations=walk.iterations,
-                           unfinished=~walk.finished)
+    if walked is not None:
+        out.per_ray.update(walked)
         S = slices.count
         nodes = lambda: np.asarray(tree.nodes).reshape(S, 2 * n, 2)   # noqa: E731
         out.stages.update(rectified=lambda: np.asarray(rect.B).reshape(S, n),
@@ -419,16 +424,40 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     return out
 
 
+FOGLESS_SHARE = 0.125   # rays outside the fog at least this share: the others are compacted
+
+
 def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, alpha, t0, t1,
               direction, warnings):
-    """(in-scatter, walk, short rays) of view rays ``direction`` = (beta, alpha) on
-    ``[t0, t1]``: the module docstring's ``L_in``; ``warnings`` gets ``sun_path``'s."""
+    """(in-scatter, walk figures or None, short rays) of view rays ``direction`` = (beta,
+    alpha) on ``[t0, t1]``: the module docstring's ``L_in``; ``warnings`` gets
+    ``sun_path``'s. Walk figures: per ray ``intervals`` (lit runs), ``iterations``,
+    ``unfinished``. With ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss the
+    fog (``t1 <= t0``: no in-scatter, 0 in every figure), only the others are integrated
+    (gathered, then scattered back: the same values)."""
+    N = dr.width(beta)
+    fog = t1 > t0
+    idx = None
+    if settings.skips and dr.count(fog)[0] <= (1 - FOGLESS_SHARE) * N:
+        idx = dr.compress(fog)
+        if not dr.width(idx):
+            return dr.zeros(mi.Color3f, N), None, 0
+        beta, alpha, t0, t1 = (dr.gather(mi.Float, v, idx) for v in (beta, alpha, t0, t1))
+        direction = dr.gather(mi.Vector3f, direction, idx)
     rho = phase_hg(dr.cos(beta), med.g)
     path = sun_path(setup.volume, med.sigma_t, frame.a, frame.C, direction, t0, t1, rho,
-                    warnings)
+                    warnings, N)
     sums, walk, short = integrate_sun(frame, slices, rect, tree, setup.scene, path, direction,
                                       beta, alpha, t0, t1, settings)
     k = [float(v) for v in sigma_s_E]
-    radiance = mi.Color3f(*(dr.maximum(k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0)
-                                       * sums[c], 0.0) for c in range(3)))
-    return radiance, walk, short
+    radiance = [dr.maximum(k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0) * sums[c],
+                           0.0) for c in range(3)]
+    figures = None if walk is None else [mi.Float(walk.lit_runs), mi.Float(walk.iterations),
+                                         mi.Float(~walk.finished)]
+    if idx is not None:             # back among all N rays (counts exact in float32)
+        radiance = spread(radiance, idx, N)
+        figures = None if figures is None else spread(figures, idx, N)
+    if figures is not None:
+        figures = dict(intervals=mi.UInt32(figures[0]), iterations=mi.UInt32(figures[1]),
+                       unfinished=figures[2] > 0.5)
+    return mi.Color3f(*radiance), figures, short

@@ -257,3 +257,49 @@ def test_result_freed_without_the_cycle_collector():
         assert [k() for k in kept] == [None] * 3
     finally:
         gc.enable()
+
+
+def test_rays_outside_the_fog_are_not_integrated(monkeypatch):
+    """Camera outside the fog box, far enough that many rays miss it: the pass integrates the
+    rays that meet the fog only (``FOGLESS_SHARE``) and gives the image and per-ray figures of
+    integrating every ray; the rays that miss it are not walked (0 iterations, not the root's
+    1)."""
+    import epi_scatter.sun_pass as sp
+    setup = load(sun_scene(inside=False, origin=(0, 2.5, 24), target=(0, 2.0, 0)))
+    got = epi_scatter.render(setup)
+    t0, t1 = (got.stages[k] for k in ("gamma_min", "gamma_max"))
+    fogless = ~(t1 > t0)
+    assert sp.FOGLESS_SHARE <= fogless.mean() < 0.9
+    monkeypatch.setattr(sp, "FOGLESS_SHARE", 2.0)           # never compacted
+    every = epi_scatter.render(setup)
+    np.testing.assert_allclose(got.inscatter, every.inscatter, rtol=1e-6, atol=1e-9)
+    for k in ("intervals", "iterations", "unfinished"):       # not walked: none
+        np.testing.assert_array_equal(got.stages[k][~fogless], every.stages[k][~fogless])
+        assert not got.stages[k][fogless].any()
+    assert got.inscatter[fogless].max() == 0
+
+
+def test_short_segments_match_a_loop():
+    """``_short`` (one launch, the telescoped sum) against its loop: per part, the shadow ray
+    from the part's centre and ``H`` at both ends."""
+    import epi_scatter.sun_pass as sp
+    setup = load(sun_scene())
+    rays = trace_camera(setup)
+    t0, t1 = _fog(setup, rays.direction, rays.start, rays.depth)
+    frame = sun_frame(setup.camera.origin, setup.lights[0].axis)
+    path = SunPath(setup.volume, setup.medium.sigma_t, frame.a, frame.C, rays.direction, t0, t1)
+    ta, tb = t0 + (t1 - t0) * 0.5, t0 + (t1 - t0) * 0.7     # segments inside the path's
+    ray = dr.arange(mi.UInt32, dr.width(t0))
+    got = np.array([np.asarray(v) for v in sp._short(setup.scene, frame, path, ray,
+                                                      rays.direction, ta, tb)])
+    a = dr.zeros(mi.Vector3f, dr.width(t0)) + vec3(frame.a)
+    step = (tb - ta) / sp.SHORT_STEPS
+    want = np.zeros_like(got)
+    for j in range(sp.SHORT_STEPS):
+        x = vec3(frame.C, mi.Point3f) + (ta + (j + 0.5) * step) * rays.direction
+        lit = np.asarray(~setup.scene.ray_test(mi.Ray3f(x, a)))
+        lo, hi = path.at(ta + j * step), path.at(ta + (j + 1) * step)
+        want += lit * np.array([np.asarray(h) - np.asarray(l) for l, h in zip(lo, hi)])
+    whole = np.array([np.asarray(h) - np.asarray(l) for l, h in zip(path.at(ta), path.at(tb))])
+    assert (want > 0.99 * whole).any() and (want < 0.01 * whole).any()   # lit, shadowed
+    np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * want.max())
