@@ -113,32 +113,24 @@ def nonplanar_pixels(values: np.ndarray):
     return np.nonzero(flag)
 
 
-def lattice_generator(count: int) -> int:
-    """Generator ``g`` of the rank-1 lattice ``(j, j g mod count)`` of ``count`` points: the
-    integer coprime to ``count`` nearest to ``count / phi`` (phi the golden ratio; for a
-    Fibonacci ``count``, the previous Fibonacci number: the Fibonacci lattice)."""
-    target = count * 2 / (1 + math.sqrt(5))
-    return min((g for g in range(1, count + 1) if math.gcd(g, count) == 1),
-               key=lambda g: (abs(g - target), g))
-
-
 def fine_offsets(subpixels: int, refine: int, latin: bool = False) -> np.ndarray:
-    """(n^2 m^2, 2) positions in the unit pixel, ``m^2`` per sub-pixel cell (cells row-major):
-    the centres of the cell's ``m x m`` grid, or (``latin``) a rank-1 lattice of ``N = m^2``
-    points in cell ``(cx, cy)``, point ``j`` at ``((j + (cy + 1/2)/n) / N,
-    ((j g mod N) + (cx + 1/2)/n) / N)`` of the cell (``g``: ``lattice_generator``), shifted by
-    the cell's index so that the pixel's ``K = n^2 N`` points project onto the ``K``
-    midpoints of both axes: an edge along a pixel row or column (a sliver thinner than a
+    """Positions in the unit pixel, (count, 2): ``m^2`` per sub-pixel cell (cells row-major),
+    the centres of the cell's ``m x m`` grid; or (``latin``) the pixel's Fibonacci lattice of
+    ``K = F_k`` points, the least Fibonacci number >= ``n^2 m^2``, point ``j`` at
+    ``((j + 1/2) / K, ((j F_(k-1) mod K) + 1/2) / K)``. The lattice's points project onto the
+    ``K`` midpoints of both axes: an edge along a pixel row or column (a sliver thinner than a
     grid square) is integrated to within ``1/(2K)`` of its jump, against ``1/(2nm)`` on the
     grid."""
-    n, m, N = subpixels, refine, refine * refine
-    cell, j = np.divmod(np.arange(n * n * N), N)
-    cy, cx = np.divmod(cell, n)
+    n, m = subpixels, refine
     if latin:
-        u, v = (j + (cy + 0.5) / n) / N, ((j * lattice_generator(N)) % N + (cx + 0.5) / n) / N
-    else:
-        u, v = (j % m + 0.5) / m, (j // m + 0.5) / m
-    return np.column_stack([(cx + u) / n, (cy + v) / n])
+        g, K = 1, 2
+        while K < n * n * m * m:
+            g, K = K, g + K
+        j = np.arange(K)
+        return np.column_stack([(j + 0.5) / K, ((j * g) % K + 0.5) / K])
+    cell, j = np.divmod(np.arange(n * n * m * m), m * m)
+    cy, cx = np.divmod(cell, n)
+    return np.column_stack([(cx + (j % m + 0.5) / m) / n, (cy + (j // m + 0.5) / m) / n])
 
 
 def fine_rays(setup: SceneSetup, py, px, offsets: np.ndarray):
@@ -156,17 +148,17 @@ def refine_cells(setup: SceneSetup, values: mi.Color3f, subpixels: int, refine: 
                  fine_values, latin: bool = False):
     """``values`` of n x n sub-pixel rays (Dr.Jit colours, pixel-major), with the pixels that
     ``pick`` selects (from them as H x W x n^2 x 3; ``surface_pixels``, ``nonplanar_pixels``)
-    recomputed as the mean of the ``refine^2`` points of each sub-pixel cell
-    (``fine_offsets``, on the grid or ``latin``), whose colours ``fine_values(rays)`` gives for
-    their ``fine_rays``. Returns (values, number of refined pixels)."""
+    recomputed from the colours ``fine_values(rays)`` of their ``fine_rays`` through the
+    ``fine_offsets``: each cell the mean of its ``refine^2`` grid points, or (``latin``) every
+    cell the mean of the pixel's lattice. Returns (values, number of refined pixels)."""
     cam, n, m = setup.camera, subpixels, refine
     s = np.asarray(values, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
     py, px = pick(s)
     if py.size == 0:
         return values, 0
-    fine = np.asarray(fine_values(fine_rays(setup, py, px, fine_offsets(n, m, latin))),
-                      np.float64).T
-    s[py, px] = fine.reshape(py.size, n * n, m * m, 3).mean(axis=2)
+    off = fine_offsets(n, m, latin)
+    fine = np.asarray(fine_values(fine_rays(setup, py, px, off)), np.float64).T
+    s[py, px] = fine.reshape(py.size, 1 if latin else n * n, -1, 3).mean(axis=2)
     flat = s.reshape(-1, 3).astype(np.float32)
     return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
 
@@ -184,10 +176,11 @@ def surface_pixels(values: np.ndarray):
 
 def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int,
                    lights):
-    """Surface term of n x n sub-pixel rays, with the ``surface_pixels`` recomputed on
-    ``refine^2`` latin points per cell (``refine_cells``: faces seen edge-on leave lit slivers
-    along pixel rows and columns, thinner than the grid's squares). Returns (surface, number
-    of refined pixels)."""
+    """Surface term of n x n sub-pixel rays, with the ``surface_pixels`` recomputed on the
+    pixel's Fibonacci lattice of at least ``n^2 refine^2`` points (``refine_cells``, latin:
+    faces seen edge-on leave lit slivers along pixel rows and columns, thinner than a grid
+    square), every cell set to the pixel's mean. Returns (surface, number of refined
+    pixels)."""
     return refine_cells(setup, surface, subpixels, refine, surface_pixels,
                         lambda ray: _shade(setup, ray, lights)[2], latin=True)
 

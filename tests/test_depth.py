@@ -15,7 +15,7 @@ import pytest
 from conftest import (camera_dict, camera_directions, camera_local_directions, film_grid,
                       floor_dict, point_light, scene_dict, setup_of, sphere_dict, spot_light,
                       to_np)
-from epi_scatter.depth import (edge_pixels, fine_offsets, lattice_generator, nonplanar_pixels,
+from epi_scatter.depth import (edge_pixels, fine_offsets, nonplanar_pixels,
                                pixel_samples, refine_cells, surface_pixels, trace_camera)
 
 WIDTH, HEIGHT = 32, 24
@@ -195,61 +195,59 @@ def _fine_film(py, px, n, m, latin):
             (py[:, None] + off[None, :, 1]).ravel() / HEIGHT)
 
 
-@pytest.mark.parametrize("n, m", [(2, 4), (4, 4), (3, 2), (4, 1)])
-def test_fine_offsets_fill_each_cell_and_both_axes(n, m):
-    """m^2 points in each sub-pixel cell, listed cell by cell: the centres of its m x m grid,
-    or latin points whose K = n^2 m^2 in the pixel project onto the K midpoints (i + 1/2) / K
-    of both axes."""
-    K = n * n * m * m
-    cell, k = np.divmod(np.arange(K), m * m)
+@pytest.mark.parametrize("n, m, K", [(2, 4, 89), (4, 4, 377), (3, 2, 55), (2, 1, 5)])
+def test_fine_offsets_grid_and_lattice(n, m, K):
+    """The grid: m^2 points per sub-pixel cell, listed cell by cell, the centres of its m x m
+    grid. The lattice: K points, the least Fibonacci number >= n^2 m^2, projecting onto the K
+    midpoints (i + 1/2) / K of both axes, spread nearly as a square grid of K points (on the
+    torus no two closer than 0.9 / sqrt(K); measured 0.93 - 1.0)."""
+    cell, k = np.divmod(np.arange(n * n * m * m), m * m)
     square = np.stack([cell % n * m + k % m, cell // n * m + k // m], axis=1)
-    grid, latin = fine_offsets(n, m), fine_offsets(n, m, latin=True)
-    np.testing.assert_allclose(grid, (square + 0.5) / (n * m), atol=1e-12)
-    np.testing.assert_array_equal(np.floor(latin * n), np.stack([cell % n, cell // n], axis=1))
+    np.testing.assert_allclose(fine_offsets(n, m), (square + 0.5) / (n * m), atol=1e-12)
+    latin = fine_offsets(n, m, latin=True)
+    assert latin.shape == (K, 2)
     for axis in (0, 1):
         np.testing.assert_allclose(np.sort(latin[:, axis]), (np.arange(K) + 0.5) / K, atol=1e-12)
-
-
-def test_lattice_generator():
-    """Fibonacci counts give the Fibonacci lattice (the previous Fibonacci number); every count
-    a generator coprime to it, near count / phi."""
-    assert [lattice_generator(c) for c in (5, 8, 13, 21, 34)] == [3, 5, 8, 13, 21]
-    for c in (1, 4, 9, 16, 25, 64):
-        g = lattice_generator(c)
-        assert math.gcd(g, c) == 1 and abs(g - c / 1.6180339887) < 2
+    d = latin[:, None] - latin[None]
+    d -= np.round(d)                                   # on the torus
+    dist = np.hypot(d[..., 0], d[..., 1]) + np.eye(K)
+    assert dist.min() >= 0.9 / math.sqrt(K)
 
 
 def test_refine_cells_averages_the_fine_points():
     """``refine_cells`` replaces the picked pixels' cells by the means of ``fine_values`` at
-    ``fine_offsets`` (latin): here a colour that is a smooth function of the ray direction,
-    against numpy at those film positions; every other pixel keeps its values."""
+    ``fine_offsets``, on the grid (each cell its own) and latin (every cell the pixel's): here
+    a colour that is a smooth function of the ray direction, against numpy at those film
+    positions; every other pixel keeps its values."""
     setup = _scene()
     n, m = 2, 3
     coarse = trace_camera(setup, n)
+    before = to_np(coarse.surface).reshape(HEIGHT, WIDTH, n * n, 3)
     py, px = np.array([0, 5, 23]), np.array([7, 0, 31])
     f = lambda d: np.stack([d[:, 0] ** 2, 1 + d[:, 1], np.exp(d[:, 2])], axis=1)
-    got, count = refine_cells(
-        setup, coarse.surface, n, m, lambda s: (py, px),
-        lambda ray: mi.Color3f(*(lambda d: (d.x ** 2, 1 + d.y, dr.exp(d.z)))(ray.d)), latin=True)
-    assert count == 3
-    got = to_np(got).reshape(HEIGHT, WIDTH, n * n, 3)
-    want = f(camera_directions(setup.camera, *_fine_film(py, px, n, m, True)))
-    np.testing.assert_allclose(got[py, px], want.reshape(3, n * n, m * m, 3).mean(axis=2),
-                               rtol=2e-6)
     keep = np.ones((HEIGHT, WIDTH), bool)
     keep[py, px] = False
-    np.testing.assert_array_equal(got[keep], to_np(coarse.surface).reshape(
-        HEIGHT, WIDTH, n * n, 3)[keep])
+    for latin, cells in ((False, n * n), (True, 1)):
+        got, count = refine_cells(
+            setup, coarse.surface, n, m, lambda s: (py, px),
+            lambda ray: mi.Color3f(*(lambda d: (d.x ** 2, 1 + d.y, dr.exp(d.z)))(ray.d)),
+            latin=latin)
+        assert count == 3
+        got = to_np(got).reshape(HEIGHT, WIDTH, n * n, 3)
+        want = f(camera_directions(setup.camera, *_fine_film(py, px, n, m, latin)))
+        want = want.reshape(3, cells, -1, 3).mean(axis=2)
+        np.testing.assert_allclose(got[py, px], np.broadcast_to(want, (3, n * n, 3)), rtol=2e-6)
+        np.testing.assert_array_equal(got[keep], before[keep])
 
 
 def test_surface_refinement_at_edges():
-    """2 x 2 sub-pixels refined with 4^2 points per cell: the ``surface_pixels`` hold the mean
-    of the brute force at their latin ``fine_offsets``, the others keep their 2 x 2 mean; against a
-    16 x 16 grid per pixel (numpy) the summed error falls to under 20 % of the unrefined one's
-    (measured: 13.5 %; an 8 x 8 grid in the same pixels: 11.5 %, the rest is the 16 x 16
-    grid's own error at the sphere's and the shadow's curved edges) and no unrefined pixel is
-    off by more than the refinement tolerance. The picked pixels are the union of
-    ``edge_pixels`` and ``nonplanar_pixels``."""
+    """2 x 2 sub-pixels refined with m = 4: the ``surface_pixels`` hold the mean of the brute
+    force at the 89 points of their Fibonacci lattice (``fine_offsets``, latin), the others
+    keep their 2 x 2 mean; against a 16 x 16 grid per pixel (numpy) the summed error falls to
+    under 20 % of the unrefined one's (measured: 11.3 %; the 8 x 8 grid in the same pixels:
+    11.5 %, the rest is the 16 x 16 grid's own error at the sphere's and the shadow's curved
+    edges) and no unrefined pixel is off by more than the refinement tolerance. The picked
+    pixels are the union of ``edge_pixels`` and ``nonplanar_pixels``."""
     setup = _scene()
     n, m = 2, 4
     coarse = trace_camera(setup, n)
