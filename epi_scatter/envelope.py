@@ -1,30 +1,42 @@
 """The validated envelope: conditions under which a render may be outside the accuracy the
-project promises (README: in-scatter relMSE <= 2e-4 at the default settings), each a small
-function of a pass's stage results that returns a warning (naming the figure) or None.
-``light_pass`` calls ``check`` with one line; the warnings land in ``Result.warnings`` next to
-the passes' own ("phase peak", "sun path", "corrupt stage data", "near-clip overflow").
+project promises (README: in-scatter relMSE <= 2e-4 at the default settings), each naming its
+figure in ``Result.warnings`` next to the passes' own ("phase peak", "sun path", "corrupt
+stage data", "near-clip overflow"). ``light_pass`` records each pass's ``table_check`` (one
+line), ``pipeline.render`` warns of the image's ``table_error`` (one line).
 
-Table error (``table_error``). The low-rank tables stand for the visibility-free kernel
-integral of each ray, ``L_u = sigma_s I Int_t0^t1 rho(theta) / r^2 exp(-sigma_t (t - t0 +
-r)) dt`` (the near-clip factor ``exp(sigma_t (t0 - offset))`` included, as the image has it; ``offset`` where the rows start at ``lowrank.Start``). On every
-k-th camera ray (``SAMPLE_RAYS`` at most) the render's closed form, ``sigma_s I h(beta)
-sum_m A_m(beta) (G_m(u_b) - G_m(u_a))`` read from the float32 tables as the radiance stage
-reads them (``radiance.combine``), is compared with ``L_u`` by a float64 Gauss-Legendre
-quadrature in t (``unshadowed``: panels graded geometrically around the point nearest the
-light); the figure is their floored relMSE ``mean((ours - L_u)^2 / (L_u^2 + eps S^2))``, S
-the 99th percentile of ``L_u``, eps = ``RELMSE_EPS`` (the validation's metric). It measures
-every error of the tables alike: the rank, the grid against the phase peak, a kernel that
-underflows float32 or loses its digits in ``G(u_b) - G(u_a)`` where the medium in front of
-the rays' start is thick (the factor ``exp(sigma_t t0)`` amplifies the tables' error
-relative to the bright part of their row). It does not see visibility (the occluders). Rays
-within ``CORE`` of the light (where the halo is clamped, ``light_pass.halo_floor``) or of
-its antipode are left out, as the validation leaves them out.
+Table error. The low-rank tables stand for the visibility-free kernel integral of each ray,
+``L_u = sigma_s I Int_t0^t1 w rho(theta) / r^2 exp(-sigma_t (t - t0 + r)) dt`` (w the
+light's weight of the light ray through the point, 1 for a point light; the near-clip factor
+``exp(sigma_t (t0 - offset))`` included, as the image has it; ``offset`` where the rows start
+at ``lowrank.Start``). On every k-th camera ray (``SAMPLE_RAYS`` at most) the render's closed
+form, ``sigma_s I h(beta) sum_m A_m(beta) sum_pieces w (G_m(u_b) - G_m(u_a))`` read from the
+float32 tables as the radiance stage reads them (``radiance.combine``), is compared with
+``L_u`` by a float64 Gauss-Legendre quadrature in t (``unshadowed``: panels graded
+geometrically around the point nearest the light; a weighted light: ``weighted_values``).
+The figure (``table_relmse``) is the floored relMSE ``mean((ours - L_u)^2 / (L_u^2 + eps
+S^2))`` of the passes summed, i.e. of the image's in-scatter, S the 99th percentile of
+``L_u`` (at least ``table_tolerance`` x that of the weighted lights' unweighted kernel,
+``TableCheck.floor``, as the stress suite floors it), eps = ``RELMSE_EPS`` (the validation's
+metric). It measures every error of the tables alike: the rank, the grid against the phase
+peak, a kernel that underflows float32 or loses its digits in ``G(u_b) - G(u_a)`` where the
+medium in front of the rays' start is thick (the factor ``exp(sigma_t t0)`` amplifies the
+tables' error relative to the bright part of their row), a light's cone or texture that
+lights only a dim stretch of the rows in dense fog (the tables' error relative to what is lit
+is then far above their error over the whole row). It does not see visibility (the
+occluders). Rays within ``CORE`` of a light (where the halo is clamped,
+``light_pass.halo_floor``) or of its antipode are left out, as the validation leaves them out.
+Lights without tables (the sun, a camera at the light) are not in the figure.
 """
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import drjit as dr
 import mitsuba as mi
 import numpy as np
+
+from .minmax import fold_records
+from .scene import opaque
 
 TABLE_RELMSE = 2e-4     # the README's in-scatter promise: a larger figure warns
 RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS)
@@ -33,16 +45,18 @@ SAMPLE_RAYS = 128       # rays checked: every k-th, k the smallest giving at mos
 CORE = 1e-5             # rays within this angle (rad) of the light or its antipode: not checked
 PANELS = 4.0 ** np.arange(-3, 26)   # panel ends tc +- b 4^k around the nearest point
 NODES = np.polynomial.legendre.leggauss(8)
+WEIGHT_CUTS = 16        # weighted lights: each checked ray cut in this many parts of gamma
 
 
-def floored_relmse(ours: np.ndarray, ref: np.ndarray) -> float:
-    """``mean((ours - ref)^2 / (ref^2 + eps S^2))``, S the P99 of |ref| (else its maximum); 0
-    where S is below float32's normal range (the image is 0 there, whatever the tables); a
-    non-finite ``ours`` counts as infinite, a non-finite ``ref`` (a ray through the light)
-    not at all."""
+def floored_relmse(ours: np.ndarray, ref: np.ndarray, floor: float = 0.0) -> float:
+    """``mean((ours - ref)^2 / (ref^2 + eps S^2))``, S the larger of ``floor`` and the P99 of
+    |ref| (else its maximum); 0 where S is below float32's normal range (the image is 0 there,
+    whatever the tables); a non-finite ``ours`` counts as infinite, a non-finite ``ref`` (a
+    ray through the light) not at all."""
     known = np.isfinite(ref)
     ours, ref = ours[known], ref[known]
     S = float(np.percentile(np.abs(ref), 99) or np.abs(ref).max()) if ref.size else 0.0
+    S = max(S, floor)
     if S < FLOAT32_TINY:
         return 0.0
     with np.errstate(over="ignore", invalid="ignore"):
@@ -50,12 +64,11 @@ def floored_relmse(ours: np.ndarray, ref: np.ndarray) -> float:
     return float(np.mean(np.where(np.isfinite(q), q, np.inf)))
 
 
-def unshadowed(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> np.ndarray:
-    """``L_u`` of the module docstring (3 x n, float64) for rays from ``C`` along ``w`` (n x 3)
-    over ``[t0, t1]`` (t1 may be inf), a point light at ``L``: 8-point Gauss-Legendre on
-    panels ``[0, t1 - t0]`` cut at the point nearest the light, ``tc``, and at
-    ``tc +- b 4^k`` (b its distance to the light; ``PANELS``)."""
-    from .lowrank import phase_hg
+def _panels(C, L, w, t0, t1, cuts=None):
+    """(o, ends) of ``unshadowed``'s quadrature: the rays' origins ``C + t0 w`` (n x 3) and
+    their panel ends (n x E, sorted, in ``[0, t_max]``, ``t_max = min(t1 - t0, 1e30)``): 0,
+    t_max, the point nearest the light ``tc``, ``tc +- b 4^k`` (b its distance to the light;
+    ``PANELS``) and ``cuts`` (n x P distances from the origin), if given."""
     o = C + t0[:, None] * w
     t_max = np.minimum(t1 - t0, 1e30)
     tc = np.clip(np.einsum("ij,ij->i", L - o, w), 0.0, t_max)
@@ -64,71 +77,193 @@ def unshadowed(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> np.ndarray:
     panels = PANELS[PANELS < 4.0 * np.max(t_max / b)]
     ends = np.concatenate([np.zeros((len(w), 1)), t_max[:, None], tc[:, None],
                            tc[:, None] - b[:, None] * panels,
-                           tc[:, None] + b[:, None] * panels], axis=1)
-    ends = np.sort(np.clip(ends, 0.0, t_max[:, None]), axis=1)
+                           tc[:, None] + b[:, None] * panels]
+                          + ([] if cuts is None else [cuts]), axis=1)
+    return o, np.sort(np.clip(ends, 0.0, t_max[:, None]), axis=1)
+
+
+def _panel_integrals(o, L, w, ends, sigma_s_I, sigma_t, g: float) -> np.ndarray:
+    """``L_u`` over each panel ``[ends_k, ends_k+1]`` of the rays from ``o`` along ``w``
+    (3 x n x (E - 1), float64): 8-point Gauss-Legendre in t, the light at distance
+    ``r = sqrt(b^2 + (p - t)^2)`` and ``cos(theta) = (p - t) / r`` from the node at t (p the
+    ray's point nearest the light, b its distance to it)."""
+    from .lowrank import phase_hg
+    p = np.einsum("ij,ij->i", L - o, w)[:, None, None]
+    b2 = np.sum((L - o - p[:, :, 0] * w) ** 2, axis=1)[:, None, None]
     lo, hi = ends[:, :-1, None], ends[:, 1:, None]
     x, wts = NODES
     t = 0.5 * (hi - lo) * x + 0.5 * (hi + lo)                       # (rays, panels, nodes)
-    v = L - (o[:, None, None, :] + t[..., None] * w[:, None, None, :])
-    r = np.maximum(np.linalg.norm(v, axis=-1), 1e-300)
+    r = np.maximum(np.sqrt(b2 + (p - t) ** 2), 1e-300)
     # a node on the light (a ray through it) is inf, as the in-scatter there
     with np.errstate(under="ignore", over="ignore", divide="ignore", invalid="ignore"):
-        f = phase_hg(np.einsum("rpkc,rc->rpk", v, w) / r, g) / r ** 2 * 0.5 * (hi - lo) * wts
+        f = phase_hg((p - t) / r, g) / r ** 2 * 0.5 * (hi - lo) * wts
         path = t + r
-        sums = {st: np.sum(f * np.exp(-st * path), axis=(1, 2)) for st in set(sigma_t)}
+        sums = {st: np.sum(f * np.exp(-st * path), axis=2) for st in set(sigma_t)}
     return np.array([s * sums[st] for s, st in zip(sigma_s_I, sigma_t)])
 
 
-def table_relmse(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t,
-                 g: float, t0, t1, offset=0.0) -> float:
-    """The table-error figure of the module docstring over every k-th camera ray: directions
-    ``w``, ``beta``, ``[gamma_min, gamma_max]``, camera distances ``[t0, t1]`` in the medium
-    (Dr.Jit), for a pass with ``tables`` and ``sigma_s_I``, ``sigma_t`` (RGB), HG ``g``, whose
-    tables count the view attenuation from ``offset`` (``LightPass.offset``: 0, or per ray
-    where their rows start at ``lowrank.Start``), so the image's factor is
-    ``exp(sigma_t (t0 - offset))``."""
-    from .radiance import _accumulator, _zeros, combine
+def unshadowed(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> np.ndarray:
+    """``L_u`` of the module docstring (3 x n, float64) for rays from ``C`` along ``w`` (n x 3)
+    over ``[t0, t1]`` (t1 may be inf), a point light at ``L``: 8-point Gauss-Legendre on
+    panels ``[0, t1 - t0]`` cut at the point nearest the light, ``tc``, and at
+    ``tc +- b 4^k`` (b its distance to the light; ``PANELS``)."""
+    o, ends = _panels(C, L, w, t0, t1)
+    return _panel_integrals(o, L, w, ends, sigma_s_I, sigma_t, g).sum(axis=2)
+
+
+class TableCheck(NamedTuple):
+    """One pass's tables against the quadrature on the checked camera rays (every k-th, at
+    most SAMPLE_RAYS): ``ours`` and ``ref`` (3 x N, float64, 0 on a ray without a segment in
+    the medium), ``core`` (N: within CORE of the pass's light or its antipode, where the
+    figure leaves the ray out), ``floor`` (3 x N: ``Weights.tolerance`` x the in-scatter
+    the tables approximate, unweighted at the light's largest weight; 0 for a light of
+    weight 1, whose ``ref`` is that in-scatter)."""
+    ours: np.ndarray
+    ref: np.ndarray
+    core: np.ndarray
+    floor: np.ndarray
+
+
+class Weights(NamedTuple):
+    """A pass whose light weighs its light rays (a spot's falloff, a texture, a light shining
+    into a fog volume): its rectified map (``rect.weight``), slices, the slice angle of every
+    camera ray, linear slice interpolation or not, and ``Settings.table_tolerance`` (the
+    tables' nominal error relative to the unweighted kernel: ``TableCheck.floor``)."""
+    rect: object
+    slices: object
+    alpha: object
+    interpolate: bool
+    tolerance: float
+
+
+def _upload(x, cls=mi.Float):
+    """numpy ``x`` as an evaluated Dr.Jit array in Dr.Jit's own memory, for a kernel that
+    reads it per lane: an array made from numpy memory is read in place, and whether that
+    memory is 64-byte aligned (by chance) is part of the kernel, so each case compiled its
+    own (~25 ms); only this copy comes in both kinds (two small kernels, compiled once)."""
+    v = cls(np.ascontiguousarray(x).ravel()) + opaque(0, cls)
+    dr.eval(v)
+    return v
+
+
+def _gamma(beta, t, D: float) -> np.ndarray:
+    """numpy float64 twin of ``epipolar.gamma_at`` (finite t)."""
+    return np.arctan2(t * np.sin(beta), (D - t) + 2.0 * t * np.sin(0.5 * beta) ** 2)
+
+
+def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t,
+                g: float, t0, t1, offset=0.0, weights=None) -> TableCheck | None:
+    """The tables of a pass against ``L_u`` over every k-th camera ray (k the smallest giving
+    at most SAMPLE_RAYS): directions ``w``, ``beta``, ``[gamma_min, gamma_max]``, camera
+    distances ``[t0, t1]`` in the medium (Dr.Jit), for a pass with ``tables`` and
+    ``sigma_s_I``, ``sigma_t`` (RGB), HG ``g``, whose tables count the view attenuation from
+    ``offset`` (``LightPass.offset``: 0, or per ray where their rows start at
+    ``lowrank.Start``), so the image's factor is ``exp(sigma_t (t0 - offset))``. A light whose
+    weight is 1: ``sigma_s I h(beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))`` against
+    ``unshadowed``. A light that weighs its light rays (``weights``, ``Weights``):
+    ``weighted_values``. None where the tables are exact (a closed form)."""
+    from .radiance import _accumulator, _picks, _zeros, combine
     n = dr.width(beta)
     if n == 0 or tables.exact:
-        return 0.0
+        return None
     idx = dr.arange(mi.UInt32, 0, n, -(-n // SAMPLE_RAYS))
     b, g0, g1, s0, s1 = (dr.gather(mi.Float, v, idx) for v in
                          (beta, gamma_min, gamma_max, t0, t1))
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
-    seen = (g1 > g0) & (b > CORE) & (b < dr.pi - CORE)
-    C, r, N = tables.channels, tables.rank, dr.width(idx)
-    acc = _accumulator(tables, b)
-    ours = combine(frame, tables, np.broadcast_to(sigma_s_I, 3), b,
-                   acc(acc(_zeros(C * r, N), g1, 1.0, seen), g0, -1.0, seen), beta_min)
-    keep = np.asarray(seen, bool)
+    inner = (b > CORE) & (b < dr.pi - CORE)
+    seen = (g1 > g0) & inner
+    dr.eval(b, g0, g1, s0, s1, off, inner, seen)
+    keep, core = np.asarray(seen, bool), ~np.asarray(inner, bool)
+    out = TableCheck(*np.zeros((2, 3, len(keep))), core, np.zeros((3, len(keep))))
     if not keep.any():
-        return 0.0
-    sig = np.broadcast_to(np.asarray(sigma_t, np.float64), 3)
-    start, end = (np.asarray(v, np.float64)[keep] for v in (s0, s1))
-    counted = start - np.broadcast_to(np.asarray(off, np.float64), keep.shape)[keep]
-    with np.errstate(over="ignore", invalid="ignore"):
-        ours = np.asarray(ours, np.float64).reshape(3, -1)[:, keep] * np.exp(sig[:, None] * counted)
+        return out
+    bk, ga, gb, start, end = (np.asarray(v, np.float64)[keep] for v in (b, g0, g1, s0, s1))
     dirs = np.asarray(dr.gather(mi.Vector3f, w, idx), np.float64).reshape(3, -1).T[keep]
-    ref = unshadowed(frame.C, frame.L, dirs, start, end,
-                     np.broadcast_to(np.asarray(sigma_s_I, np.float64), 3), sig, g)
-    return floored_relmse(ours, ref)
+    sig = np.broadcast_to(np.asarray(sigma_t, np.float64), 3)
+    s_I = np.broadcast_to(np.asarray(sigma_s_I, np.float64), 3)
+    acc = _accumulator(tables, b)
+    sums = _zeros(tables.channels * tables.rank, len(keep))
+    if weights is None:
+        sums = acc(acc(sums, g1, 1.0, seen), g0, -1.0, seen)
+        ref = unshadowed(frame.C, frame.L, dirs, start, end, s_I, sig, g)
+    else:
+        picks = _picks(weights.slices, dr.gather(mi.Float, weights.alpha, idx),
+                       weights.interpolate)
+        peak = dr.max(weights.rect.weight)
+        dr.eval(picks, peak)
+        picks = [(np.asarray(i, np.int64)[keep], np.asarray(f, np.float64)[keep])
+                 for i, f in picks]
+        gamma, coeff, ref, free = weighted_values(frame, weights.rect, picks, s_I, sig, g, dirs,
+                                                  bk, ga, gb, start, end)
+        out.floor[:, keep] = weights.tolerance * float(peak[0]) * free
+        E = coeff.shape[1]
+        records = np.zeros((2, len(keep), E))     # the rays not seen: coefficients 0
+        records[:, keep] = gamma, coeff
+        sums = fold_records(sums, acc, tuple(mi.Float(v.ravel()) for v in records),
+                            dr.arange(mi.UInt32, len(keep)) * opaque(E, mi.UInt32),
+                            opaque(E, mi.UInt32), "table_check")
+    ours = np.asarray(combine(frame, tables, s_I, b, sums, beta_min), np.float64).reshape(3, -1)
+    with np.errstate(over="ignore", invalid="ignore"):
+        out.ours[:, keep] = ours[:, keep] * np.exp(
+            sig[:, None] * (start - np.broadcast_to(np.asarray(off, np.float64), keep.shape)[keep]))
+    out.ref[:, keep] = ref
+    return out
 
 
-def table_error(frame, tables, *args) -> str | None:
-    """The "table error" warning when ``table_relmse(frame, tables, *args)`` exceeds
-    ``TABLE_RELMSE``."""
-    fig = table_relmse(frame, tables, *args)
+def weighted_values(frame, rect, picks, sigma_s_I, sigma_t, g: float, w, beta, gamma_min,
+                    gamma_max, t0, t1) -> tuple:
+    """(gamma, coeff, ref, free) of ``table_check`` for a light that weighs its light rays, on
+    rays ``w`` (n x 3) at ``beta`` from ``t0`` to ``t1`` (numpy), ``picks`` their slices and
+    blend weights (``radiance._picks``, numpy): the weight selects a part of each row (a cone
+    that lights only a dim stretch of the rays in dense fog), where the tables' error relative
+    to what is lit can be far above their error over the whole row. Each ray's panels
+    (``_panels``, cut also at WEIGHT_CUTS - 1 angles evenly in gamma) take the weight ``w_k``
+    of the rectified map's leaf at their middle (``rect.weight``), blended between the ray's
+    slices as the radiance stage blends them; the tables' ``sum_k w_k (G(u_k+1) - G(u_k))`` is
+    ``sum_e coeff_e G(gamma_e)`` over the ends (n x E: ``coeff_e = w_e-1 - w_e``, ``w_-1 = w_E
+    = 0``), against ``ref = sum_k w_k L_u,k`` (``_panel_integrals``); ``free = sum_k
+    L_u,k``, the unweighted kernel's."""
+    gam = gamma_min[:, None] + (gamma_max - gamma_min)[:, None] * (
+        np.arange(1, WEIGHT_CUTS) / WEIGHT_CUTS)
+    with np.errstate(divide="ignore"):       # t(gamma) = D sin(gamma) / sin(beta + gamma)
+        cuts = frame.D * np.sin(gam) / np.sin(beta[:, None] + gam) - t0[:, None]
+    o, ends = _panels(frame.C, frame.L, w, t0, t1, np.nan_to_num(cuts, posinf=1e30))
+    n, E = ends.shape
+    with np.errstate(invalid="ignore"):
+        gamma = _gamma(beta[:, None], t0[:, None] + ends, frame.D)
+        mid = _gamma(beta[:, None], t0[:, None] + 0.5 * (ends[:, :-1] + ends[:, 1:]), frame.D)
+    gamma[:, 0], gamma[:, -1] = gamma_min, gamma_max     # the ray's own, as the radiance stage
+    leaf = np.clip(np.nan_to_num(mid / rect.dgamma, nan=rect.n_gamma), 0,
+                   rect.n_gamma - 1).astype(np.int64)     # NaN: a sky ray's far panel
+    wk = sum(f[:, None] * np.asarray(dr.gather(mi.Float, rect.weight, _upload(
+        i[:, None] * rect.n_gamma + leaf, mi.UInt32)), np.float64).reshape(n, E - 1)
+        for i, f in picks)
+    parts = _panel_integrals(o, frame.L, w, ends, sigma_s_I, sigma_t, g)
+    return (gamma, -np.diff(np.pad(wk, ((0, 0), (1, 1))), axis=1), np.sum(parts * wk, axis=2),
+            np.sum(parts, axis=2))
+
+
+def table_relmse(checks) -> float:
+    """The table-error figure of the module docstring: the floored relMSE of the passes'
+    ``TableCheck``s summed (the image's lights and channels; the rays in any pass's core left
+    out), its scale S at least the P99 of their ``floor``s summed."""
+    if not checks:
+        return 0.0
+    keep = ~np.any([c.core for c in checks], axis=0)
+    ours, ref, floor = (sum(getattr(c, k) for c in checks)[:, keep] for k in ("ours", "ref",
+                                                                             "floor"))
+    return floored_relmse(ours, ref, float(np.percentile(floor, 99)) if floor.size else 0.0)
+
+
+def table_error(checks) -> dict:
+    """``{"table error": message}`` when ``table_relmse(checks)`` exceeds ``TABLE_RELMSE``,
+    else {}."""
+    fig = table_relmse(checks)
     if fig <= TABLE_RELMSE:
-        return None
-    return (f"the rank-{tables.rank} tables' unshadowed in-scatter has a relMSE of {fig:.2g} "
-            f"against a quadrature of the kernel on sampled rays, above {TABLE_RELMSE:g}: the "
-            "image may be wrong (a thick medium in front of where the rays start amplifies "
-            "the tables' error; a higher rank or kernel_grid lowers it)")
-
-
-def check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t, g,
-          t0, t1, offset=0.0) -> dict:
-    """The warnings of a light pass's conditions (name: message), for ``LightPass.warnings``."""
-    found = {"table error": table_error(frame, tables, sigma_s_I, w, beta, gamma_min,
-                                        gamma_max, beta_min, sigma_t, g, t0, t1, offset)}
-    return {k: v for k, v in found.items() if v is not None}
+        return {}
+    return {"table error": (
+        f"the tables' unshadowed in-scatter has a relMSE of {fig:.2g} against a quadrature of "
+        f"the kernel on sampled rays, above {TABLE_RELMSE:g}: the image may be wrong (a thick "
+        "medium in front of where the rays start amplifies the tables' error, and so does a "
+        "light's cone or texture that lights only a dim part of the rays; a higher rank or "
+        "kernel_grid lowers it)")}

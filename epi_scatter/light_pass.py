@@ -336,9 +336,11 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         out.offset = start.distance(beta)
         out.offset_of = lambda direction, t0: start.distance(view_angles(frame, direction)[0])
     clock.lap("radiance", ins.radiance, ins.intervals, ins.iterations)
-    out.warnings.update(envelope.check(frame, tables, sigma_s_I, rays.direction, beta,
-                                       gamma_min, gamma_max, beta_min, med.sigma_t, med.g,
-                                       *fog, out.offset))
+    out.parts["table check"] = envelope.table_check(
+        frame, tables, sigma_s_I, rays.direction, beta, gamma_min, gamma_max, beta_min,
+        med.sigma_t, med.g, *fog, out.offset, None if rect is None or rect.weight is None
+        else envelope.Weights(rect, slices, alpha, settings.slice_interpolation == "linear",
+                              settings.table_tolerance))
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -12,6 +12,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import envelope
 from .depth import nonplanar_pixels, ray_extent, refine_cells, trace_camera
 from .light_pass import LightPass, light_pass
 from .sun_pass import sun_pass
@@ -392,6 +393,9 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                                                   (cache or KEYED_BY_INPUTS)
                                                   if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
+    warnings.update(envelope.table_error([c for lr in lights.values()
+                                          for k, c in lr.parts.items()
+                                          if k.endswith("table check") and c is not None]))
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
         _pixels(inscatter, cam, n)

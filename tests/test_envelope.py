@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from conftest import camera_dict, point_light, scene_dict, setup_of
+from conftest import camera_dict, floor_dict, point_light, scene_dict, setup_of, spot_light
 from epi_scatter import Settings, envelope, render
 from validation.oracle import inscatter_brute_force, render_oracle
 
@@ -86,3 +86,88 @@ def test_a_thick_medium_in_front_of_the_near_clip_is_quiet_and_right():
     r = render(setup, Settings())
     assert "table error" not in r.warnings, r.warnings
     assert _floored_against_oracle(r, setup) <= envelope.TABLE_RELMSE
+
+
+def _dense_spot(res=10):
+    """A spot in fog of sigma_t 4 whose cone lights the rays only far from the camera, 4 to
+    6 optical depths in: a dim stretch of each table row (a seed-0 lamps stress case's lamp,
+    made grey)."""
+    cam = camera_dict((1.45, 0.82, 7.35), (0, 0, 0), fov=50, width=res, height=res,
+                      sigma_t=4.0, albedo=0.65, g=-0.3)
+    return setup_of(scene_dict(cam, spot_light((2.35, 0.94, 3.14), (0.76, 0.98, 0.5), 26.0,
+                                               44.0, 30.8), floor=floor_dict(5.0, -1.0)))
+
+
+def test_weighted_table_error_bites():
+    """The rank-4 tables are right over each whole row but not over the dim part that the
+    spot's cone lights: the warning names a figure (the tables under the light's weights)
+    that is the image's relMSE against the oracle within 5 %; at rank 16 the image is within
+    the README's 2e-4 and the render silent. (Measured over the unweighted rows, the figure
+    was below 2e-4 here: 3 seed-0 lamps stress cases were over their bound silently.)"""
+    setup = _dense_spot()
+    r = render(setup, Settings())
+    named = float(r.warnings["table error"].split("relMSE of ")[1].split()[0])
+    want = _floored_against_oracle(r, setup)
+    assert want > 3 * envelope.TABLE_RELMSE
+    assert named == pytest.approx(want, rel=0.05)
+    fine = render(setup, Settings(rank=16))
+    assert not fine.warnings and _floored_against_oracle(fine, setup) <= envelope.TABLE_RELMSE
+
+
+def _pass_parts(result):
+    """(frame, tables, rect, slices, per-ray stages, rays) of a one-light render's pass."""
+    lr = next(iter(result.lights.values()))
+    return (lr.parts["frame"], lr.parts["lowrank"], lr.parts["rectified"], lr.parts["slices"],
+            lr.stages, result.parts["rays"])
+
+
+def test_uniform_weights_are_the_unweighted_check():
+    """``weighted_values`` (panels cut evenly in gamma, weights per panel, the tables folded
+    over every panel end) with every light ray of weight c is c times the unweighted check
+    (two table reads, ``unshadowed``): the same tables and integral by another path (the
+    quadratures on their two sets of panels agree to 1e-6, the tables' sums to 1e-5 of the
+    image's scale in float32)."""
+    import drjit as dr
+    import mitsuba as mi
+    from epi_scatter.rectify import Rectified
+    r = render(_dense_spot(), Settings(rank=2))
+    frame, tables, rect, slices, st, rays = _pass_parts(r)
+    per_ray = [mi.Float(np.ravel(st[k]).astype(np.float32)) for k in
+               ("beta", "alpha", "gamma_min", "gamma_max")]
+    beta, alpha, g0, g1 = per_ray
+    fog = (rays.start, rays.depth)
+    sig_s_I = 4.0 * 0.65 * 26.0
+    args = (frame, tables, sig_s_I, rays.direction, beta, g0, g1, 1e-6, (4.0,) * 3, -0.3, *fog)
+    plain = envelope.table_check(*args)
+    c = 0.375                          # exact in float32, as the map holds it
+    flat = Rectified(rect.B, dr.full(mi.Float, c, dr.width(rect.B)), rect.n_slices,
+                     rect.n_gamma, rect.dgamma)
+    weighted = envelope.table_check(*args, weights=envelope.Weights(flat, slices, alpha, True,
+                                                                   1e-3))
+    assert np.array_equal(plain.core, weighted.core) and plain.ref.max() > 0
+    np.testing.assert_allclose(weighted.ref, c * plain.ref, rtol=1e-6, atol=0)
+    S = np.percentile(plain.ours, 99)
+    np.testing.assert_allclose(weighted.ours, c * plain.ours, rtol=0, atol=1e-5 * S)
+    np.testing.assert_allclose(weighted.floor, 1e-3 * c * plain.ref, rtol=1e-6)
+
+
+def test_the_figure_is_the_image_s():
+    """``table_relmse`` sums the passes (lights, channels) before the floored relMSE: a dim
+    light whose tables are 50 % off alone is a small part of the image; a ray within CORE of
+    any light is left out; ``floor`` raises the scale."""
+    ref = np.ones((3, 4))
+    bright = envelope.TableCheck(ref * 100, ref * 100, np.zeros(4, bool), np.zeros((3, 4)))
+    dim = envelope.TableCheck(ref * 0.5, ref, np.zeros(4, bool), np.zeros((3, 4)))
+    assert envelope.table_relmse([dim]) > 0.2 > envelope.TABLE_RELMSE
+    assert envelope.table_relmse([bright, dim]) == pytest.approx(
+        envelope.floored_relmse(ref * 100.5, ref * 101), rel=1e-12)
+    assert envelope.table_error([bright, dim]) == {} and envelope.table_error([dim])
+    core = dim._replace(ours=np.where([0, 0, 0, 1], 1e9, 0.5) * ref,
+                        core=np.array([0, 0, 0, 1], bool))
+    assert envelope.table_relmse([bright, core]) == pytest.approx(
+        envelope.floored_relmse(ref[:, :3] * 100.5, ref[:, :3] * 101), rel=1e-12)
+    floored = dim._replace(floor=ref * 1e3)
+    want = envelope.floored_relmse(ref * 0.5, ref, 1e3)
+    assert envelope.table_relmse([floored]) == pytest.approx(want, rel=1e-12)
+    assert want < envelope.TABLE_RELMSE
+    assert envelope.table_relmse([]) == 0.0
