@@ -151,6 +151,24 @@ def _gamma(beta, t, D: float) -> np.ndarray:
     return np.arctan2(t * np.sin(beta), (D - t) + 2.0 * t * np.sin(0.5 * beta) ** 2)
 
 
+def checked_rays(n: int) -> mi.UInt32:
+    """Every k-th of ``n`` camera rays, k the smallest giving at most SAMPLE_RAYS."""
+    return dr.arange(mi.UInt32, 0, n, -(-n // SAMPLE_RAYS))
+
+
+def light_checks(parts: dict, inscatter) -> list:
+    """The ``TableCheck``s of one light's passes (``parts[...table check]``); for a light
+    without tables (the sun, a camera at the light, exact tables) its in-scatter on the
+    checked rays (``inscatter``: Dr.Jit, per camera ray, as the image has it) as both
+    ``ours`` and ``ref``: no error of the tables, but part of the image's scale."""
+    found = [c for k, c in parts.items() if k.endswith("table check") and c is not None]
+    if found:
+        return found
+    own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter))),
+                     np.float64).reshape(3, -1)
+    return [TableCheck(own, own, np.zeros(own.shape[1], bool), np.zeros_like(own))]
+
+
 def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t,
                 g: float, t0, t1, offset=0.0, weights=None) -> TableCheck | None:
     """The tables of a pass against ``L_u`` over every k-th camera ray (k the smallest giving
@@ -166,7 +184,7 @@ def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_mi
     n = dr.width(beta)
     if n == 0 or tables.exact:
         return None
-    idx = dr.arange(mi.UInt32, 0, n, -(-n // SAMPLE_RAYS))
+    idx = checked_rays(n)
     b, g0, g1, s0, s1 = (dr.gather(mi.Float, v, idx) for v in
                          (beta, gamma_min, gamma_max, t0, t1))
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)

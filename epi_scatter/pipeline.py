@@ -387,15 +387,15 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         skipped["inscatter"] = "no view ray meets the fog volume"
     else:
         depth_max = float(dr.max(fog[1])[0])
+        checks = []      # each light's tables against their quadrature (envelope)
         for light in setup.lights:
             lights[light.id], ins = _light_result(setup, settings, light, rays, fog, med, near,
                                                   far, depth_max,
                                                   (cache or KEYED_BY_INPUTS)
                                                   if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
-    warnings.update(envelope.table_error([c for lr in lights.values()
-                                          for k, c in lr.parts.items()
-                                          if k.endswith("table check") and c is not None]))
+            checks += envelope.light_checks(lights[light.id].parts, ins)
+        warnings.update(envelope.table_error(checks))
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
         _pixels(inscatter, cam, n)

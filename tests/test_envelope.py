@@ -171,3 +171,17 @@ def test_the_figure_is_the_image_s():
     assert envelope.table_relmse([floored]) == pytest.approx(want, rel=1e-12)
     assert want < envelope.TABLE_RELMSE
     assert envelope.table_relmse([]) == 0.0
+
+
+def test_a_light_without_tables_counts_in_the_scale():
+    """``light_checks``: a light's passes' checks where it has tables; else (the sun, a camera
+    at the light, exact tables) its in-scatter on the checked rays (every k-th of 300: 3rd)
+    as both ours and ref, so that a bright sun keeps a dim lamp's table error in proportion."""
+    import mitsuba as mi
+    ins = mi.Color3f(*(mi.Float(np.arange(300, dtype=np.float32) + c) for c in (0, 1, 2)))
+    own, = envelope.light_checks({"frame": None, "table check": None}, ins)
+    want = np.arange(0, 300, 3)[None, :] + np.arange(3)[:, None]
+    assert np.array_equal(own.ours, want) and np.array_equal(own.ref, want)
+    assert not own.core.any() and not own.floor.any()
+    tc = envelope.TableCheck(*np.zeros((2, 3, 100)), np.zeros(100, bool), np.zeros((3, 100)))
+    assert envelope.light_checks({"r/table check": tc, "g/table check": tc}, ins) == [tc, tc]

@@ -550,6 +550,28 @@ def test_lamp_cases_slow(u):
     assert rec["ok"], f"rerun: stress.check_case(stress.{case!r}, steps=512) -> {rec}"
 
 
+def test_spots_lighting_a_dim_part_of_dense_fog_warn():
+    """A seed-0 lamps case (``epi-scatter stress --family lamps --cases 100 --seed 0``) that
+    was over its bound without a warning: two grey-textured spots in fog of sigma_t 4.8, the
+    camera 4.8 away, whose cones light only a dim part of the tables' rows (relMSE 0.011,
+    bound 0.01); the tables' check under the lights' weights (``envelope.weighted_values``)
+    names it."""
+    L = stress.Lamp
+    case = stress.LampCase(
+        (L("spot", (-1.7078053669787252, 0.8924095577423832, -2.570345396703808),
+           (0.9428452264690033, 2.406476314672351, 1.2501850677835544), 21.66362239146552,
+           42.88267354849738, "grey", 1137816137),
+         L("spot", (0.6272549020435658, 0.7844201055027407, 3.564204214622115),
+           (1.1156329192343915, 1.6761316314767862, 0.5592261476958258), 13.519343708729053,
+           31.538755179658153, "grey", 2124727929)),
+        "scene", (1.3945435270403088, 1.1189288703356604, 4.76482454542862), (0.0, 0.0, 0.0),
+        (0.02967965545893997, 2.1541535683181534, -0.006108647067384065), 1.474529760176752,
+        0.0, (4.765245837617255,) * 3, 0.4078574541594441, 0.01257218854916213, 9, 22, True)
+    rec = stress.check_case(case, steps=256)
+    assert stress.over_bound(rec) and rec["warnings"] == ["table error"], rec
+    assert stress.verdict(rec) == "warned" and rec["ok"], rec
+
+
 def test_coloured_spot_facing_away_says_why_under_light():
     """A spot with a coloured bitmap facing away from the view: skipped, part 0, and the
     reason under ``skipped["light"]`` as for a grey texture (found by the lamps family: it was
