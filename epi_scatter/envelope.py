@@ -39,6 +39,9 @@ from .minmax import fold_records
 from .scene import opaque
 
 TABLE_RELMSE = 2e-4     # the README's in-scatter promise: a larger figure warns
+PASS_RELMSE = 1.0       # a pass's own figure above this (its tables' error above its own
+                        # in-scatter: they do not stand for its light, and the sampled rays do
+                        # not bound the others) warns, however small its part of the image
 RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS)
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 SAMPLE_RAYS = 128       # rays checked: every k-th, k the smallest giving at most this many
@@ -274,14 +277,21 @@ def table_relmse(checks) -> float:
 
 
 def table_error(checks) -> dict:
-    """``{"table error": message}`` when ``table_relmse(checks)`` exceeds ``TABLE_RELMSE``,
-    else {}."""
+    """``{"table error": message}`` when ``table_relmse(checks)``, the image's figure,
+    exceeds ``TABLE_RELMSE``, or one pass's own figure (``table_relmse([check])``) exceeds
+    ``PASS_RELMSE``; else {}."""
     fig = table_relmse(checks)
-    if fig <= TABLE_RELMSE:
+    own = max((table_relmse([c]) for c in checks), default=0.0) if len(checks) > 1 else fig
+    if fig <= TABLE_RELMSE and own <= PASS_RELMSE:
         return {}
-    return {"table error": (
-        f"the tables' unshadowed in-scatter has a relMSE of {fig:.2g} against a quadrature of "
-        f"the kernel on sampled rays, above {TABLE_RELMSE:g}: the image may be wrong (a thick "
-        "medium in front of where the rays start amplifies the tables' error, and so does a "
-        "light's cone or texture that lights only a dim part of the rays; a higher rank or "
-        "kernel_grid lowers it)")}
+    said = [f"the tables' unshadowed in-scatter has a relMSE of {fig:.2g} against a quadrature "
+            f"of the kernel on sampled rays" + (f", above {TABLE_RELMSE:g}" if fig > TABLE_RELMSE
+                                                 else "")]
+    if own > PASS_RELMSE:
+        said.append(f"one light's alone has {own:.2g} against its own in-scatter, above "
+                    f"{PASS_RELMSE:g} (its tables do not stand for it, and between the sampled "
+                    "rays it may be far off)")
+    return {"table error": "; ".join(said) + (
+        ": the image may be wrong (a thick medium in front of where the rays start amplifies "
+        "the tables' error, and so does a light's cone or texture that lights only a dim part "
+        "of the rays; a higher rank or kernel_grid lowers it)")}

@@ -153,8 +153,9 @@ def test_uniform_weights_are_the_unweighted_check():
 
 def test_the_figure_is_the_image_s():
     """``table_relmse`` sums the passes (lights, channels) before the floored relMSE: a dim
-    light whose tables are 50 % off alone is a small part of the image; a ray within CORE of
-    any light is left out; ``floor`` raises the scale."""
+    light whose tables are 50 % off alone is a small part of the image; but one off by more
+    than its own in-scatter (``PASS_RELMSE``) warns, however dim; a ray within CORE of any
+    light is left out; ``floor`` raises the scale."""
     ref = np.ones((3, 4))
     bright = envelope.TableCheck(ref * 100, ref * 100, np.zeros(4, bool), np.zeros((3, 4)))
     dim = envelope.TableCheck(ref * 0.5, ref, np.zeros(4, bool), np.zeros((3, 4)))
@@ -162,6 +163,11 @@ def test_the_figure_is_the_image_s():
     assert envelope.table_relmse([bright, dim]) == pytest.approx(
         envelope.floored_relmse(ref * 100.5, ref * 101), rel=1e-12)
     assert envelope.table_error([bright, dim]) == {} and envelope.table_error([dim])
+    sun = bright._replace(ours=ref * 1e4, ref=ref * 1e4)      # a light without tables, say
+    garbage = dim._replace(ours=ref * 3.0)       # off by twice its own in-scatter: warns
+    assert envelope.table_relmse([sun, garbage]) < envelope.TABLE_RELMSE
+    assert envelope.table_relmse([garbage]) > envelope.PASS_RELMSE
+    assert "one light's alone" in envelope.table_error([sun, garbage])["table error"]
     core = dim._replace(ours=np.where([0, 0, 0, 1], 1e9, 0.5) * ref,
                         core=np.array([0, 0, 0, 1], bool))
     assert envelope.table_relmse([bright, core]) == pytest.approx(
