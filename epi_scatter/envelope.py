@@ -131,7 +131,9 @@ class Weights(NamedTuple):
     """A pass whose light weighs its light rays (a spot's falloff, a texture, a light shining
     into a fog volume): its rectified map (``rect.weight``), slices, the slice angle of every
     camera ray, linear slice interpolation or not, and ``Settings.table_tolerance`` (the
-    tables' nominal error relative to the unweighted kernel: ``TableCheck.floor``)."""
+    tables' nominal error relative to the unweighted kernel: ``TableCheck.floor``; 0 for a
+    light shining into a fog volume, whose map's weights hold ``exp(sigma_t r_in)`` too: their
+    largest times the unweighted kernel would overstate the in-scatter it stands for)."""
     rect: object
     slices: object
     alpha: object

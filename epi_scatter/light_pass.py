@@ -20,6 +20,7 @@ from .minmax import build_tree, corrupt_slices
 from .radiance import inscatter_at_light, integrate
 from .rectify import COARSE, rectify
 from .shadow_map import render_shadow_map
+from .volume import ShiningIn
 
 U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
 SAMPLE_SHARE = 0.5   # epipolar samples are used when they are at most this share of the rays
@@ -340,7 +341,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         frame, tables, sigma_s_I, rays.direction, beta, gamma_min, gamma_max, beta_min,
         med.sigma_t, med.g, *fog, out.offset, None if rect is None or rect.weight is None
         else envelope.Weights(rect, slices, alpha, settings.slice_interpolation == "linear",
-                              settings.table_tolerance))
+                              0.0 if isinstance(light, ShiningIn) else settings.table_tolerance))
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (
