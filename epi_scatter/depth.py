@@ -113,45 +113,76 @@ def nonplanar_pixels(values: np.ndarray):
     return np.nonzero(flag)
 
 
-def fine_rays(setup: SceneSetup, py, px, subpixels: int, refine: int):
-    """Camera rays of a ``refine x refine`` grid of cell centres inside each of the n x n
-    sub-pixel cells of the pixels (py, px): per pixel, per cell, per fine position."""
-    cam, n, m = setup.camera, subpixels, refine
-    k = np.arange(n * n * m * m)
-    sub, fine = k // (m * m), k % (m * m)
-    ox = ((sub % n) + ((fine % m) + 0.5) / m) / n
-    oy = ((sub // n) + ((fine // m) + 0.5) / m) / n
-    x = (px[:, None] + ox[None, :]).ravel() / cam.width
-    y = (py[:, None] + oy[None, :]).ravel() / cam.height
+def fine_offsets(subpixels: int, refine: int, latin: bool = False) -> np.ndarray:
+    """Positions in the unit pixel, (count, 2): ``m^2`` per sub-pixel cell (cells row-major),
+    the centres of the cell's ``m x m`` grid; or (``latin``) the pixel's Fibonacci lattice of
+    ``K = F_k`` points, the least Fibonacci number >= ``n^2 m^2``, point ``j`` at
+    ``((j + 1/2) / K, ((j F_(k-1) mod K) + 1/2) / K)``. The lattice's points project onto the
+    ``K`` midpoints of both axes: an edge along a pixel row or column (a sliver thinner than a
+    grid square) is integrated to within ``1/(2K)`` of its jump, against ``1/(2nm)`` on the
+    grid."""
+    n, m = subpixels, refine
+    if latin:
+        g, K = 1, 2
+        while K < n * n * m * m:
+            g, K = K, g + K
+        j = np.arange(K)
+        return np.column_stack([(j + 0.5) / K, ((j * g) % K + 0.5) / K])
+    cell, j = np.divmod(np.arange(n * n * m * m), m * m)
+    cy, cx = np.divmod(cell, n)
+    return np.column_stack([(cx + (j % m + 0.5) / m) / n, (cy + (j // m + 0.5) / m) / n])
+
+
+def fine_rays(setup: SceneSetup, py, px, offsets: np.ndarray):
+    """Camera rays through the points ``offsets`` (``fine_offsets``) of each pixel (py, px),
+    pixel-major."""
+    cam = setup.camera
+    x = (px[:, None] + offsets[None, :, 0]).ravel() / cam.width
+    y = (py[:, None] + offsets[None, :, 1]).ravel() / cam.height
     return setup.scene.sensors()[0].sample_ray(
         0.0, 0.0, mi.Point2f(mi.Float(x.astype(np.float32)), mi.Float(y.astype(np.float32))),
         mi.Point2f(0.5))[0]
 
 
 def refine_cells(setup: SceneSetup, values: mi.Color3f, subpixels: int, refine: int, pick,
-                 fine_values):
+                 fine_values, latin: bool = False):
     """``values`` of n x n sub-pixel rays (Dr.Jit colours, pixel-major), with the pixels that
-    ``pick`` selects (from them as H x W x n^2 x 3; ``edge_pixels``, ``nonplanar_pixels``)
-    recomputed as the mean of a ``refine x refine`` grid inside each sub-pixel cell, whose
-    colours ``fine_values(rays)`` gives for their ``fine_rays``. Returns (values, number of
-    refined pixels)."""
+    ``pick`` selects (from them as H x W x n^2 x 3; ``surface_pixels``, ``nonplanar_pixels``)
+    recomputed from the colours ``fine_values(rays)`` of their ``fine_rays`` through the
+    ``fine_offsets``: each cell the mean of its ``refine^2`` grid points, or (``latin``) every
+    cell the mean of the pixel's lattice. Returns (values, number of refined pixels)."""
     cam, n, m = setup.camera, subpixels, refine
     s = np.asarray(values, np.float64).T.reshape(cam.height, cam.width, n * n, 3)
     py, px = pick(s)
     if py.size == 0:
         return values, 0
-    fine = np.asarray(fine_values(fine_rays(setup, py, px, n, m)), np.float64).T
-    s[py, px] = fine.reshape(py.size, n * n, m * m, 3).mean(axis=2)
+    off = fine_offsets(n, m, latin)
+    fine = np.asarray(fine_values(fine_rays(setup, py, px, off)), np.float64).T
+    s[py, px] = fine.reshape(py.size, 1 if latin else n * n, -1, 3).mean(axis=2)
     flat = s.reshape(-1, 3).astype(np.float32)
     return mi.Color3f(*(mi.Float(flat[:, c]) for c in range(3))), int(py.size)
 
 
+def surface_pixels(values: np.ndarray):
+    """(py, px) of the pixels whose surface term is refined: ``edge_pixels`` (sub-samples that
+    differ) and ``nonplanar_pixels`` (whose neighbour test also finds an edge that passes
+    between the sub-samples, e.g. a lit face seen edge-on, thinner than a cell, that no
+    sub-sample of the pixel or of its neighbours hits)."""
+    flag = np.zeros(values.shape[:2], bool)
+    flag[edge_pixels(values)] = True
+    flag[nonplanar_pixels(values)] = True
+    return np.nonzero(flag)
+
+
 def refine_surface(setup: SceneSetup, surface: mi.Color3f, subpixels: int, refine: int,
                    lights):
-    """Surface term of n x n sub-pixel rays, with the ``edge_pixels`` recomputed on a finer
-    grid (``refine_cells``). Returns (surface, number of refined pixels)."""
-    return refine_cells(setup, surface, subpixels, refine, edge_pixels,
-                        lambda ray: _shade(setup, ray, lights)[2])
+    """Surface term of n x n sub-pixel rays, with the ``surface_pixels`` recomputed on the
+    pixel's Fibonacci lattice of at least ``n^2 refine^2`` points (``refine_cells``, latin:
+    faces seen edge-on leave lit slivers along pixel rows and columns, thinner than a grid
+    square), every cell set to the pixel's mean. Returns (surface, number of refined
+    pixels)."""
+    return refine_cells(setup, surface, subpixels, refine, surface_pixels,
+                        lambda ray: _shade(setup, ray, lights)[2], latin=True)
 
 
 def ray_extent(setup: SceneSetup, ray, hit, t):
@@ -165,7 +196,7 @@ def trace_camera(setup: SceneSetup, subpixels: int = 1, surface_refine: int = 1,
                  lights=None) -> CameraRays:
     """Camera rays, their depth and the surface term of ``lights`` (default: the scene's) (see
     module docstring); with ``subpixels > 1`` and ``surface_refine > 1`` the surface term of
-    edge pixels is refined (``refine_surface``)."""
+    ``surface_pixels`` is refined (``refine_surface``)."""
     lights = setup.lights if lights is None else lights
     cam = setup.camera
     sensor = setup.scene.sensors()[0]
