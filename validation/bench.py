@@ -146,6 +146,34 @@ MODES = {
 }
 
 
+def _distinct(points):
+    """``points`` (method, params) without those whose ``Settings`` equal an earlier one's."""
+    from epi_scatter import Settings
+    seen, out = [], []
+    for m, p in points:
+        if (m, Settings(**p)) not in seen:
+            seen.append((m, Settings(**p)))
+            out.append((m, p))
+    return out
+
+
+#: the presets sweep (``presets``' input): ours alone on the full mode's scenes, its points,
+#: a grid of slice spacing x gamma samples, and 2048 samples with finer epipolar sampling
+#: (towards 1e-5)
+MODES["presets"] = dict(
+    MODES["full"], points=_distinct(
+        [pt for pt in MODES["full"]["points"] if pt[0] == OURS] + [
+            (OURS, {"slice_spacing": s, "gamma_samples": g}) for s in (16.0, 8.0, 4.0, 2.0, 1.0)
+            for g in (128, 256, 512, 1024, 2048)] + [
+            (OURS, dict(p, gamma_samples=2048)) for p in (
+                {"sample_spacing": 0}, {"sample_spacing": 0, "resolve_edges": False},
+                {"sample_spacing": 4.0}, {"sample_tolerance": 0.05},
+                {"slice_spacing": 4.0, "sample_spacing": 0},
+                {"slice_spacing": 4.0, "sample_spacing": 0, "resolve_edges": False})] + [
+            (OURS, {"gamma_samples": 4096, "sample_spacing": 0})]),
+    scaling={"scene": "shafts_point", "res": [256], "repeats": 3, "slice_res": 256,
+             "slice_spacing": []})
+
 def knob(method: str, params: dict) -> str:
     """A short label of a point's settings."""
     if method in ("epipolar", "epipolar scan"):
