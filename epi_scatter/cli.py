@@ -19,9 +19,14 @@ def _boolean(text: str) -> bool:
 
 
 def add_settings_arguments(p: argparse.ArgumentParser) -> None:
-    """One ``--flag`` per field of ``Settings`` (read back by ``settings_from_args``)."""
-    from .pipeline import Settings
+    """``--preset`` and one ``--flag`` per field of ``Settings`` (read back by
+    ``settings_from_args``)."""
+    from .pipeline import PRESET_LEVELS, Settings
     g = p.add_argument_group("algorithm settings (defaults: epi_scatter.Settings)")
+    g.add_argument("--preset", choices=list(PRESET_LEVELS), help="start from a preset, which "
+                   "the flags below override: " + ", ".join(
+                       f"{k} (in-scatter relMSE <= {v:g} on the bench scenes)"
+                       for k, v in PRESET_LEVELS.items()))
     for f in dataclasses.fields(Settings):
         flag = "--" + f.name.replace("_", "-")
         if isinstance(f.default, tuple):
@@ -35,9 +40,12 @@ def add_settings_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def settings_from_args(args, base=None):
-    """``base`` (default: the defaults) with the fields given on the command line replaced."""
+    """``base`` (default: the defaults) with the fields of ``--preset`` (if given), then those
+    given on the command line, replaced."""
     from .integrator import kernel_grid
     from .pipeline import Settings
+    if args.preset is not None:
+        base = Settings.preset(args.preset, base)
     kw = {}
     for f in dataclasses.fields(Settings):
         v = getattr(args, f.name)

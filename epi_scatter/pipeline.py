@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import drjit as dr
 import mitsuba as mi
@@ -88,6 +88,23 @@ class Settings:
         need(self.validate in VALIDATE, "validate", f"supported: {', '.join(VALIDATE)}")
         need(self.unsupported_emitters in UNSUPPORTED_EMITTERS, "unsupported_emitters",
              f"supported: {', '.join(UNSUPPORTED_EMITTERS)}")
+
+    @classmethod
+    def preset(cls, name: str, base: Settings | None = None) -> Settings:
+        """``base`` (default ``Settings()``) with the fields of ``PRESETS[name]`` replaced."""
+        if name not in PRESETS:
+            raise ValueError(f"preset {name!r}: supported: {', '.join(PRESETS)}")
+        return replace(base or cls(), **PRESETS[name])
+
+
+#: in-scatter relMSE against the oracle (256x256) that each preset reaches on every bench scene
+#: (shafts_point, facing_light, spot_window, colonnade; other scenes are not checked by it)
+PRESET_LEVELS = {"draft": 1e-3, "standard": 1e-4, "reference": 1e-5}
+#: the cheapest settings of the presets sweep that reach PRESET_LEVELS (the fields that differ
+#: from the defaults), as ``python -m validation.bench presets`` selects them (reports/presets.md)
+PRESETS = {"draft": {"slice_spacing": 4.0, "gamma_samples": 256},
+           "standard": {"slice_spacing": 4.0, "gamma_samples": 512},
+           "reference": {"gamma_samples": 2048, "resolve_edges": False, "sample_spacing": 0.0}}
 
 
 class Stages(Mapping):

@@ -2,6 +2,7 @@
 laws; a tiny end-to-end sweep (child processes, outputs); bad input."""
 import json
 import math
+import pathlib
 
 import numpy as np
 import pytest
@@ -187,3 +188,104 @@ def test_a_mode_sets_its_own_targets():
     assert lines[0].endswith("| met |") and "undecided" in lines[1]
     default = bench.target_lines({"ratios": {"sun_room": terms}, "config": {}})
     assert [ln.split(" | ")[1] for ln in default] == ["raymarch equiangular"] * 2
+
+
+def _sweep_doc(measured):
+    """A sweep document of OURS's rows: {params json: {scene: (ms, in-scatter relMSE)}}."""
+    rows = [{"scene": s, "method": bench.OURS, "params": json.loads(p), "time_ms": {"full": t},
+             "errors": {"inscatter": {"relmse": e, "flip": 0.01}}}
+            for p, per in measured.items() for s, (t, e) in per.items()]
+    return {"config": {"scenes": ["s1", "s2"], "res": 16}, "rows": rows, "command": "sweep",
+            "provenance": {"commit": "abc", "cores": 2}}
+
+
+SWEEP = _sweep_doc({
+    '{"gamma_samples": 32}': {"s1": (10, 5e-4), "s2": (10, 2e-3)},        # misses 1e-3 on s2
+    '{"slice_spacing": 2.0, "gamma_samples": 64}': {"s1": (1, 5e-4), "s2": (20, 5e-4)},
+    '{"gamma_samples": 128}': {"s1": (14, 5e-5), "s2": (14, 5e-5)},
+    '{"gamma_samples": 8}': {"s1": (1, 1e-9)}})                            # s2 not measured
+
+
+def test_presets_cheapest_reaching_every_scene():
+    """Cheapest by the sum (21 ms) or by the slowest scene (14 ms); a setting measured on one
+    scene only is no candidate; a level that none reaches names the closest setting; times
+    measured again replace the sweep's, errors measured again count with them."""
+    levels = {"a": 1e-3, "b": 1e-4, "c": 1e-6}
+    cands = bench.preset_candidates(SWEEP)
+    assert [c["params"] for c in cands] == [{"gamma_samples": 32}, {"gamma_samples": 64},
+                                            {"gamma_samples": 128}]     # defaults left out
+    by_sum, by_max = (bench.select_presets(cands, levels, by) for by in ("sum", "max"))
+    assert by_sum["a"]["params"] == {"gamma_samples": 64}
+    assert by_sum["a"]["by_other"] == {"gamma_samples": 128} == by_max["a"]["params"]
+    assert by_max["a"]["by_other"] == {"gamma_samples": 64}
+    assert (by_sum["a"]["sum_ms"], by_sum["a"]["max_ms"], by_sum["a"]["reaching"],
+            by_sum["a"]["candidates"]) == (21, 20, 2, 3)
+    assert by_sum["b"]["params"] == by_max["b"]["params"] == {"gamma_samples": 128}
+    assert by_sum["c"]["params"] is None and by_sum["c"]["closest"]["worst"] == 5e-5
+    cands[1]["again"] = {"s1": {"relmse": 5e-4, "ms": 15}, "s2": {"relmse": 5e-4, "ms": 15}}
+    cands[2]["again"] = {"s1": {"relmse": 2e-3, "ms": 1}, "s2": {"relmse": 5e-5, "ms": 1}}
+    again = bench.select_presets(cands, levels, "sum")
+    assert again["a"]["params"] == {"gamma_samples": 64} and again["a"]["sum_ms"] == 30
+    assert again["b"]["params"] is None and again["b"]["closest"]["worst"] == 5e-4
+    with pytest.raises(ValueError, match="supported: sum, max"):
+        bench.select_presets(cands, levels, "mean")
+
+
+def test_presets_command_writes_both_or_nothing(tmp_path, capsys, monkeypatch):
+    """The command on a sweep (the renders in turns replaced by the sweep's own figures):
+    JSON and Markdown with every preset; bad input: exit 2, nothing written."""
+    from epi_scatter.pipeline import PRESET_LEVELS
+
+    def again(cands, scenes, res, repeats):
+        for c in cands:
+            c["again"] = c["sweep"]
+    monkeypatch.setattr(bench, "time_candidates", again)
+    (tmp_path / "sweep.json").write_text(json.dumps(SWEEP))
+    out = tmp_path / "p"
+    assert bench.main(["presets", str(tmp_path / "sweep.json"), "-o", str(out)]) == 0
+    doc = json.loads((tmp_path / "p.json").read_text())
+    assert list(doc["presets"]) == list(PRESET_LEVELS)
+    assert doc["presets"]["draft"]["params"] == {"gamma_samples": 64}
+    md = (tmp_path / "p.md").read_text()
+    assert all(f"| {name} |" in md for name in doc["presets"])
+    (tmp_path / "bad.json").write_text(json.dumps({"rows": []}))
+    for bad, message in (("bad.json", "not a bench sweep"), ("none.json", "none.json")):
+        assert bench.main(["presets", str(tmp_path / bad), "-o", str(tmp_path / "q")]) == 2
+        assert message in capsys.readouterr().err
+    assert bench.main(["presets", str(tmp_path / "sweep.json"), "--repeats", "0", "-o",
+                       str(tmp_path / "q")]) == 2
+    assert "--repeats 0" in capsys.readouterr().err
+    assert not (tmp_path / "q.json").exists() and not (tmp_path / "q.md").exists()
+
+
+def test_committed_presets_are_the_package_s():
+    """reports/presets.json is what ``presets`` selects: its candidates are the committed
+    sweep's settings that reach the loosest level on every scene, with the sweep's figures,
+    and its choice follows from them and its figures in turns; epi_scatter.PRESETS holds the
+    same settings (editing one without the other fails here); every preset, rendered again,
+    was within its level on every scene."""
+    from epi_scatter.pipeline import PRESET_LEVELS, PRESETS
+    root = pathlib.Path(bench.ROOT)
+    doc = json.loads((root / "reports" / "presets.json").read_text())
+    sweep = json.loads((root / doc["sweep"]["path"]).read_text())
+    assert doc["levels"] == PRESET_LEVELS
+    loosest = max(PRESET_LEVELS.values())
+    assert [{k: c[k] for k in ("params", "knob", "sweep")} for c in doc["candidates"]] == [
+        c for c in bench.preset_candidates(sweep) if bench._worst(c) <= loosest]
+    assert bench.select_presets(doc["candidates"], PRESET_LEVELS, doc["by"]) == doc["presets"]
+    assert {k: v["params"] for k, v in doc["presets"].items()} == PRESETS
+    for name, p in doc["presets"].items():
+        c = next(c for c in doc["candidates"] if c["params"] == p["params"])
+        assert set(c["again"]) == set(sweep["config"]["scenes"])
+        assert all(v["relmse"] <= PRESET_LEVELS[name] for v in c["again"].values()), name
+
+
+@pytest.mark.slow   # the three presets on the four bench scenes at 256x256, about a minute
+def test_presets_reach_their_level_on_every_bench_scene():
+    from epi_scatter.pipeline import PRESET_LEVELS, PRESETS
+    cands = [{"params": v} for v in PRESETS.values()]
+    bench.time_candidates(cands, bench.MODES["presets"]["scenes"],
+                          bench.MODES["presets"]["res"], repeats=1)
+    for name, c in zip(PRESETS, cands):
+        for s, v in c["again"].items():
+            assert v["relmse"] <= PRESET_LEVELS[name], (name, s, v)

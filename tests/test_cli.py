@@ -1,6 +1,7 @@
 """Command line of the renderer: outputs on success; clear message, exit code 2 and no output
 on bad input; no module of epi_scatter imports validation."""
 import ast
+import dataclasses
 import os
 import pathlib
 import subprocess
@@ -161,6 +162,27 @@ def test_boolean_settings_parse_false(tmp_path):
     out = tmp_path / "o.exr"
     with pytest.raises(SystemExit):
         main(["render", SCENE, "--res", "8", "-o", str(out), "--resolve-edges", "maybe"])
+    assert not out.exists()
+
+
+def test_preset_then_flags(tmp_path, capsys):
+    """--preset gives the preset's fields over the base (the scene's settings), the flags
+    override both; an unknown preset is refused by name, listing the supported ones."""
+    from epi_scatter import Settings
+    from epi_scatter.cli import parser, settings_from_args
+    ap = parser()[0]
+    args = ap.parse_args(["render", SCENE, "-o", "x.exr", "--preset", "draft",
+                          "--sample-spacing", "5"])
+    base = Settings(subpixels=2)
+    got = settings_from_args(args, base)
+    assert got == dataclasses.replace(Settings.preset("draft", base), sample_spacing=5.0)
+    assert got.subpixels == 2 and settings_from_args(ap.parse_args(
+        ["render", SCENE, "-o", "x.exr"])) == Settings()
+    out = tmp_path / "o.exr"
+    with pytest.raises(SystemExit):
+        main(["render", SCENE, "--res", "8", "-o", str(out), "--preset", "fast"])
+    err = capsys.readouterr().err
+    assert "--preset: invalid choice: 'fast'" in err and "'draft', 'standard', 'reference'" in err
     assert not out.exists()
 
 

@@ -221,6 +221,18 @@ def test_rank_bound_follows_the_kernel_grid():
         Settings(rank=17, kernel_grid=(16, 32))
 
 
+def test_a_preset_replaces_its_fields_and_keeps_the_base_s():
+    from epi_scatter.pipeline import PRESET_LEVELS, PRESETS
+    assert list(PRESETS) == list(PRESET_LEVELS) and Settings().gamma_samples == 1024
+    base = Settings(subpixels=2, validate="off")
+    for name, fields in PRESETS.items():
+        for s, b in ((Settings.preset(name, base), base), (Settings.preset(name), Settings())):
+            for f in dataclasses.fields(Settings):
+                assert getattr(s, f.name) == fields.get(f.name, getattr(b, f.name)), (name, f)
+    with pytest.raises(ValueError, match="preset 'fast': supported: draft, standard, reference"):
+        Settings.preset("fast")
+
+
 # ------------------------------------------------------------------------------------------
 # Slice interpolation, sub-pixels, resampling
 # ------------------------------------------------------------------------------------------

@@ -806,15 +806,19 @@ def untextured_twin(light):
                      cutoff, beam)
 
 
-def in_turns(variants: dict, settings, repeats: int) -> dict:
+def in_turns(variants: dict, settings, repeats: int, last: dict | None = None) -> dict:
     """Median warm ``Result.timings["total"]`` (ms; each stage Dr.Jit synchronised) of each
-    ``SceneSetup`` of ``variants``, rendered once per round in turns over ``repeats`` rounds
-    after one that compiles."""
+    of ``variants`` (name -> ``SceneSetup`` rendered with ``settings``, or -> (SceneSetup,
+    Settings) with its own), rendered once per round in turns over ``repeats`` rounds after
+    one that compiles; ``last``, if given, receives each one's last in-scatter (numpy)."""
     from epi_scatter import render
     times = {k: [] for k in variants}
     for _ in range(repeats + 1):               # the first round compiles
         for k, v in variants.items():
-            times[k].append(render(v, settings).timings["total"])
+            r = render(*(v if isinstance(v, tuple) else (v, settings)))
+            times[k].append(r.timings["total"])
+            if last is not None:
+                last[k] = r.inscatter
     return {k: 1e3 * float(np.median(t[1:])) for k, t in times.items()}
 
 
@@ -877,6 +881,183 @@ def lights_cost(scene: str, res: int = 256, repeats: int = 7, settings=None) -> 
             "provenance": provenance()}
 
 
+# ------------------------------------------------------------------------------------------
+# Presets: the cheapest settings of a sweep that reach each level on every scene
+# ------------------------------------------------------------------------------------------
+PRESET_BY = ("sum", "max")   # cost of a setting: the sum of its scenes' times, or the slowest
+PRESET_REPEATS = 7           # rounds of the candidates' renders in turns (after one compiling)
+
+
+def _overrides(params: dict) -> dict:
+    """The fields of ``params`` that differ from ``Settings()``'s, in field order."""
+    import dataclasses
+
+    from epi_scatter import Settings
+    default, given = Settings(), Settings(**params)
+    return {f.name: getattr(given, f.name) for f in dataclasses.fields(Settings)
+            if getattr(given, f.name) != getattr(default, f.name)}
+
+
+def preset_candidates(doc) -> list[dict]:
+    """OURS's settings in sweep ``doc`` measured on every one of its scenes, in the sweep's
+    order: {params (the fields besides the defaults), knob, sweep: {scene: {relmse, flip,
+    ms}}} (in-scatter relMSE and FLIP against the oracle, whole-frame median ms)."""
+    scenes = doc["config"]["scenes"]
+    by = {}
+    for r in doc["rows"]:
+        if r["method"] == OURS and "errors" in r:
+            key = json.dumps(_overrides(r["params"]))
+            by.setdefault(key, {})[r["scene"]] = {
+                "relmse": r["errors"]["inscatter"]["relmse"],
+                "flip": r["errors"]["inscatter"]["flip"], "ms": r["time_ms"]["full"]}
+    return [{"params": json.loads(k), "knob": knob(OURS, json.loads(k)),
+             "sweep": {s: per[s] for s in scenes}}
+            for k, per in by.items() if set(per) >= set(scenes)]
+
+
+def _worst(c) -> float:
+    """A candidate's largest in-scatter relMSE over its scenes, sweep and ``again`` both."""
+    return max(v["relmse"] for m in ("sweep", "again") for v in c.get(m, {}).values())
+
+
+def _cost(c, by: str) -> float:
+    """A candidate's cost: the sum or max of its scenes' ms (``again``'s where measured)."""
+    ms = [v["ms"] for v in c.get("again", c["sweep"]).values()]
+    return sum(ms) if by == "sum" else max(ms)
+
+
+def select_presets(cands: list, levels: dict, by: str = "sum") -> dict:
+    """{name: choice} for each ``levels`` entry (name -> in-scatter relMSE): among ``cands``
+    (``preset_candidates``, maybe with ``again``) those whose relMSE is <= level on every
+    scene, the cheapest by ``by`` ("sum" of the scenes' ms or "max", the slowest scene's;
+    ties: the first). A choice: the candidate's params, knob, sum_ms, max_ms, ``reaching``
+    (how many candidates reach the level, of ``candidates``) and ``by_other`` (the params
+    that the other cost picks); where none reaches it, ``params`` None and ``closest`` (the
+    knob and worst relMSE of the candidate of least worst relMSE)."""
+    if by not in PRESET_BY:
+        raise ValueError(f"--by {by!r}: supported: {', '.join(PRESET_BY)}")
+    other = "max" if by == "sum" else "sum"
+    out = {}
+    for name, level in levels.items():
+        ok = [c for c in cands if _worst(c) <= level]
+        if not ok:
+            c = min(cands, key=_worst)
+            out[name] = {"level": level, "params": None, "reaching": 0,
+                         "candidates": len(cands),
+                         "closest": {"knob": c["knob"], "worst": _worst(c)}}
+            continue
+        best = min(ok, key=lambda c: _cost(c, by))
+        out[name] = {"level": level, "params": best["params"], "knob": best["knob"],
+                     "sum_ms": _cost(best, "sum"), "max_ms": _cost(best, "max"),
+                     "reaching": len(ok), "candidates": len(cands),
+                     "by_other": min(ok, key=lambda c: _cost(c, other))["params"]}
+    return out
+
+
+def time_candidates(cands: list, scenes, res: int, repeats: int = PRESET_REPEATS) -> None:
+    """Add ``again`` = {scene: {relmse, flip, ms}} to each of ``cands``: per scene, every
+    candidate rendered in turns (``in_turns``: median ms of ``repeats`` rounds, so that a
+    stretch of load from other jobs hits all alike), its last in-scatter against the committed
+    oracle reference (relMSE, FLIP)."""
+    from epi_scatter import Settings, load_scene
+    from epi_scatter.exr import read_exr
+    from validation import metrics
+    with tempfile.TemporaryDirectory() as cache:
+        for s in scenes:
+            ref = read_exr(references(s, res, cache)["px"]["inscatter"])
+            setup, last = load_scene(scene_path(s), res=res), {}
+            ms = in_turns({i: (setup, Settings(**c["params"])) for i, c in enumerate(cands)},
+                          None, repeats, last)
+            for i, c in enumerate(cands):
+                c.setdefault("again", {})[s] = {
+                    "relmse": float(metrics.compute("relmse", ref, last[i])),
+                    "flip": float(metrics.compute("flip", ref, last[i])), "ms": ms[i]}
+
+
+def presets(sweep_json: str, output: str, by: str = "sum",
+            repeats: int = PRESET_REPEATS) -> dict:
+    """Choose ``epi_scatter.PRESET_LEVELS``' presets from the sweep ``sweep_json``: its
+    settings that reach the loosest level on every scene (``preset_candidates``), rendered
+    again in turns (``time_candidates``), ``select_presets`` on both; write ``output``.json
+    and .md."""
+    from epi_scatter.pipeline import PRESET_LEVELS
+    if by not in PRESET_BY:
+        raise ValueError(f"--by {by!r}: supported: {', '.join(PRESET_BY)}")
+    if repeats < 1:
+        raise ValueError(f"--repeats {repeats}: must be >= 1")
+    with open(sweep_json) as f:
+        sweep_doc = json.load(f)
+    if "rows" not in sweep_doc or "config" not in sweep_doc:
+        raise ValueError(f"{sweep_json}: not a bench sweep's bench.json (no rows or config)")
+    cfg = sweep_doc["config"]
+    loosest = max(PRESET_LEVELS.values())
+    cands = [c for c in preset_candidates(sweep_doc) if _worst(c) <= loosest]
+    if not cands:
+        raise ValueError(f"{sweep_json}: no {OURS} setting reaches in-scatter relMSE "
+                         f"{loosest:g} on every scene ({', '.join(cfg['scenes'])})")
+    t0 = time.perf_counter()
+    time_candidates(cands, cfg["scenes"], cfg["res"], repeats)
+    doc = {"command": f"python -m validation.bench presets {os.path.relpath(sweep_json, ROOT)}"
+                      f" --by {by} --repeats {repeats} -o {os.path.relpath(output, ROOT)}",
+           "sweep": {"path": os.path.relpath(sweep_json, ROOT), "command": sweep_doc["command"],
+                     "provenance": sweep_doc["provenance"], "scenes": cfg["scenes"],
+                     "res": cfg["res"], "settings": len(preset_candidates(sweep_doc))},
+           "by": by, "repeats": repeats, "levels": PRESET_LEVELS,
+           "presets": select_presets(cands, PRESET_LEVELS, by), "candidates": cands,
+           "seconds": round(time.perf_counter() - t0, 1),
+           "provenance": dict(provenance(), uncommitted=_uncommitted())}
+    _atomic(output + ".json", lambda p: _write(p, json.dumps(doc, indent=1)))
+    _atomic(output + ".md", lambda p: _write(p, presets_markdown(doc)))
+    return doc
+
+
+def presets_markdown(doc) -> str:
+    """reports/presets.md of a ``presets`` document."""
+    sw, other = doc["sweep"], "max" if doc["by"] == "sum" else "sum"
+    what = {"sum": "the sum of the scenes' frame times", "max": "the slowest scene's frame time"}
+    lv = max(doc["levels"].values())
+    ls = ["# Settings presets from the bench sweep", "",
+          f"Produced by `{doc['command']}` (commit {doc['provenance']['commit']}, "
+          f"{doc['seconds']:.0f} s) from the sweep `{sw['command']}` (commit "
+          f"{sw['provenance']['commit']}, {sw['res']}x{sw['res']}, {sw['settings']} settings of "
+          f"ours on {', '.join(sw['scenes'])}). The {len(doc['candidates'])} settings that reach "
+          f"in-scatter relMSE {lv:g} on every scene in the sweep are rendered again, per scene "
+          f"in turns ({doc['repeats']} rounds after one that compiles; "
+          f"{doc['provenance']['cores']} cores, the machine shared with other jobs: medians, "
+          "comparable within a scene of this run); their error against the committed oracle "
+          "references is measured again. Each preset: the cheapest of the settings whose "
+          "relMSE, in the sweep and again, is at most its level on every scene, cheapest by "
+          f"{what[doc['by']]} in turns. `epi_scatter.PRESETS` holds them "
+          "(`Settings.preset(name)`, `--preset NAME`); `tests/test_bench.py` checks that it "
+          "equals this choice.", "",
+          f"| preset | level | settings (besides the defaults) | reaching | sum ms | max ms | "
+          f"by {other} |", "|---|---|---|---|---|---|---|"]
+    for name, c in doc["presets"].items():
+        if c["params"] is None:
+            ls.append(f"| {name} | {c['level']:g} | none of the {c['candidates']} settings "
+                      f"reaches it (closest: {c['closest']['knob']}, worst relMSE "
+                      f"{c['closest']['worst']:.2e}) | 0 | - | - | - |")
+            continue
+        same = "same" if c["by_other"] == c["params"] else knob(OURS, c["by_other"])
+        ls.append(f"| {name} | {c['level']:g} | {c['knob']} | {c['reaching']} of "
+                  f"{c['candidates']} | {c['sum_ms']:.1f} | {c['max_ms']:.1f} | {same} |")
+    scenes = sw["scenes"]
+    ls += ["", "Every candidate: in-scatter relMSE again (the sweep's where it differs) and ms "
+           "in turns, per scene; sum and max of the ms.", "",
+           "| settings | " + " | ".join(scenes) + " | sum ms | max ms | presets |",
+           "|---|" + "---|" * (len(scenes) + 3)]
+    for c in sorted(doc["candidates"], key=lambda c: _cost(c, doc["by"])):
+        cells = []
+        for s in scenes:
+            a, w = c["again"][s], c["sweep"][s]
+            cells.append(f"{a['relmse']:.2e}" + ("" if w["relmse"] == a["relmse"] else
+                                                 f" (sweep {w['relmse']:.2e})")
+                         + f", {a['ms']:.1f} ms")
+        names = [n for n, p in doc["presets"].items() if p["params"] == c["params"]]
+        ls.append(f"| {c['knob']} | " + " | ".join(cells) + f" | {_cost(c, 'sum'):.1f} | "
+                  f"{_cost(c, 'max'):.1f} | {', '.join(names)} |")
+    return "\n".join(ls) + "\n"
+
 def write_report(doc, output):
     """bench.md and the PNGs of a sweep's ``doc`` into ``output`` (also from a saved JSON)."""
     _atomic(os.path.join(output, "bench.md"), lambda p: _write(p, markdown(doc)))
@@ -936,6 +1117,16 @@ def main(argv=None) -> int:
     p.add_argument("--repeats", type=int, default=15)
     p.add_argument("-o", "--output", help="also write the result as JSON here")
     add_settings_arguments(p)
+    p = sub.add_parser("presets", help="the Settings presets from a sweep: the cheapest "
+                       "settings that reach each level on every scene, rendered again")
+    p.add_argument("json", help="bench.json of a sweep (python -m validation.bench sweep "
+                   "--mode presets -o reports/presets_sweep)")
+    p.add_argument("--by", default="sum", choices=PRESET_BY,
+                   help="a setting's cost: the sum of its scenes' times, or the slowest's")
+    p.add_argument("--repeats", type=int, default=PRESET_REPEATS,
+                   help="rounds of the candidates' renders in turns, per scene")
+    p.add_argument("-o", "--output", default=os.path.join(ROOT, "reports", "presets"),
+                   help="path without extension (default reports/presets)")
     p = sub.add_parser("point", help="(internal) measure one point, print it as JSON")
     p.add_argument("spec")
     args = ap.parse_args(argv)
@@ -946,6 +1137,13 @@ def main(argv=None) -> int:
         elif args.command == "report":
             with open(args.json) as f:
                 write_report(json.load(f), os.path.dirname(os.path.abspath(args.json)))
+        elif args.command == "presets":
+            out = presets(args.json, os.path.abspath(args.output), args.by, args.repeats)
+            for name, c in out["presets"].items():
+                print(f"{name} (<= {c['level']:g}): " + (
+                    f"{c['knob']}, {c['sum_ms']:.1f} ms summed over the scenes"
+                    if c["params"] is not None else "no setting of the sweep reaches it"))
+            print(f"wrote {args.output}.json, .md")
         elif args.command == "floor":
             out = floor_cost(args.scene, args.res, args.repeats)
             print(f"{out['scene']} {out['resolution']}^2: frame {out['ms']['frame']:.1f} ms, "
