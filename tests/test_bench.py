@@ -280,7 +280,7 @@ def test_committed_presets_are_the_package_s():
         assert all(v["relmse"] <= PRESET_LEVELS[name] for v in c["again"].values()), name
 
 
-@pytest.mark.slow   # the three presets on the four bench scenes at 256x256, about a minute
+@pytest.mark.slow   # the three presets on the four bench scenes at 256x256: about 20 s
 def test_presets_reach_their_level_on_every_bench_scene():
     from epi_scatter.pipeline import PRESET_LEVELS, PRESETS
     cands = [{"params": v} for v in PRESETS.values()]
