@@ -229,6 +229,9 @@ def test_presets_cheapest_reaching_every_scene():
     assert again["b"]["params"] is None and again["b"]["closest"]["worst"] == 5e-4
     with pytest.raises(ValueError, match="supported: sum, max"):
         bench.select_presets(cands, levels, "mean")
+    blended = _sweep_doc({'{"resolve_edges": false}': {"s1": (1, 1e-9), "s2": (1, 1e-9)},
+                          '{"resolve_edges": true}': {"s1": (2, 1e-9), "s2": (2, 1e-9)}})
+    assert [c["params"] for c in bench.preset_pool(blended, 1e-3)] == [{}]   # PRESET_EXCLUDED
 
 
 def test_presets_command_writes_both_or_nothing(tmp_path, capsys, monkeypatch):
@@ -270,8 +273,9 @@ def test_committed_presets_are_the_package_s():
     sweep = json.loads((root / doc["sweep"]["path"]).read_text())
     assert doc["levels"] == PRESET_LEVELS
     loosest = max(PRESET_LEVELS.values())
-    assert [{k: c[k] for k in ("params", "knob", "sweep")} for c in doc["candidates"]] == [
-        c for c in bench.preset_candidates(sweep) if bench._worst(c) <= loosest]
+    assert doc["excluded"] == bench.PRESET_EXCLUDED
+    assert [{k: c[k] for k in ("params", "knob", "sweep")} for c in doc["candidates"]] == \
+        bench.preset_pool(sweep, loosest)
     assert bench.select_presets(doc["candidates"], PRESET_LEVELS, doc["by"]) == doc["presets"]
     assert {k: v["params"] for k, v in doc["presets"].items()} == PRESETS
     for name, p in doc["presets"].items():

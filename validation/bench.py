@@ -886,6 +886,12 @@ def lights_cost(scene: str, res: int = 256, repeats: int = 7, settings=None) -> 
 # ------------------------------------------------------------------------------------------
 PRESET_BY = ("sum", "max")   # cost of a setting: the sum of its scenes' times, or the slowest
 PRESET_REPEATS = 7           # rounds of the candidates' renders in turns (after one compiling)
+#: fields that a preset may not take: with slice edges blended, not traced, 2048 samples and
+#: every ray integrated reached 7.1e-6 on the bench scenes but lost accuracy without a
+#: warning elsewhere (``epi-scatter accuracy --gamma-samples 2048 --resolve-edges false
+#: --sample-spacing 0 -o reports/presets_accuracy_blended``: chromatic_back in-scatter relMSE
+#: 1.9e-3, sun_behind 5.3e-3, against the defaults' 1.8e-5 and 9.7e-6)
+PRESET_EXCLUDED = {"resolve_edges": False}
 
 
 def _overrides(params: dict) -> dict:
@@ -913,6 +919,13 @@ def preset_candidates(doc) -> list[dict]:
     return [{"params": json.loads(k), "knob": knob(OURS, json.loads(k)),
              "sweep": {s: per[s] for s in scenes}}
             for k, per in by.items() if set(per) >= set(scenes)]
+
+
+def preset_pool(doc, loosest: float) -> list[dict]:
+    """The ``preset_candidates`` of sweep ``doc`` that reach ``loosest`` on every scene and
+    take no field value of ``PRESET_EXCLUDED``."""
+    return [c for c in preset_candidates(doc) if _worst(c) <= loosest and not any(
+        c["params"].get(k, not v) == v for k, v in PRESET_EXCLUDED.items())]
 
 
 def _worst(c) -> float:
@@ -991,10 +1004,11 @@ def presets(sweep_json: str, output: str, by: str = "sum",
         raise ValueError(f"{sweep_json}: not a bench sweep's bench.json (no rows or config)")
     cfg = sweep_doc["config"]
     loosest = max(PRESET_LEVELS.values())
-    cands = [c for c in preset_candidates(sweep_doc) if _worst(c) <= loosest]
+    cands = preset_pool(sweep_doc, loosest)
     if not cands:
-        raise ValueError(f"{sweep_json}: no {OURS} setting reaches in-scatter relMSE "
-                         f"{loosest:g} on every scene ({', '.join(cfg['scenes'])})")
+        raise ValueError(f"{sweep_json}: no {OURS} setting (but those with "
+                         f"{PRESET_EXCLUDED}) reaches in-scatter relMSE {loosest:g} on every "
+                         f"scene ({', '.join(cfg['scenes'])})")
     t0 = time.perf_counter()
     time_candidates(cands, cfg["scenes"], cfg["res"], repeats)
     doc = {"command": f"python -m validation.bench presets {os.path.relpath(sweep_json, ROOT)}"
@@ -1002,7 +1016,7 @@ def presets(sweep_json: str, output: str, by: str = "sum",
            "sweep": {"path": os.path.relpath(sweep_json, ROOT), "command": sweep_doc["command"],
                      "provenance": sweep_doc["provenance"], "scenes": cfg["scenes"],
                      "res": cfg["res"], "settings": len(preset_candidates(sweep_doc))},
-           "by": by, "repeats": repeats, "levels": PRESET_LEVELS,
+           "by": by, "repeats": repeats, "levels": PRESET_LEVELS, "excluded": PRESET_EXCLUDED,
            "presets": select_presets(cands, PRESET_LEVELS, by), "candidates": cands,
            "seconds": round(time.perf_counter() - t0, 1),
            "provenance": dict(provenance(), uncommitted=_uncommitted())}
@@ -1021,7 +1035,9 @@ def presets_markdown(doc) -> str:
           f"{doc['seconds']:.0f} s) from the sweep `{sw['command']}` (commit "
           f"{sw['provenance']['commit']}, {sw['res']}x{sw['res']}, {sw['settings']} settings of "
           f"ours on {', '.join(sw['scenes'])}). The {len(doc['candidates'])} settings that reach "
-          f"in-scatter relMSE {lv:g} on every scene in the sweep are rendered again, per scene "
+          f"in-scatter relMSE {lv:g} on every scene in the sweep (but those with "
+          f"{', '.join(f'{k}={v}' for k, v in doc['excluded'].items())}: "
+          "`validation.bench.PRESET_EXCLUDED` says why) are rendered again, per scene "
           f"in turns ({doc['repeats']} rounds after one that compiles; "
           f"{doc['provenance']['cores']} cores, the machine shared with other jobs: medians, "
           "comparable within a scene of this run); their error against the committed oracle "
