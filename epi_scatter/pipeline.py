@@ -102,9 +102,9 @@ class Settings:
 PRESET_LEVELS = {"draft": 1e-3, "standard": 1e-4, "reference": 1e-5}
 #: the cheapest settings of the presets sweep that reach PRESET_LEVELS (the fields that differ
 #: from the defaults), as ``python -m validation.bench presets`` selects them (reports/presets.md)
-PRESETS = {"draft": {"slice_spacing": 4.0, "gamma_samples": 256},
-           "standard": {"slice_spacing": 4.0, "gamma_samples": 512},
-           "reference": {"gamma_samples": 2048, "resolve_edges": False, "sample_spacing": 0.0}}
+PRESETS = {"draft": {"gamma_samples": 256},
+           "standard": {"slice_spacing": 8.0, "gamma_samples": 512},
+           "reference": {"gamma_samples": 2048, "sample_spacing": 4.0}}
 
 
 class Stages(Mapping):
