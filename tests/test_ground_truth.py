@@ -282,3 +282,70 @@ def test_blacken_surfaces_keeps_null_fog_boundaries():
                          optimize=False)
     n = gt.blacken_surfaces(scene)
     assert n == len(scene.shapes()) - 1 > 0                 # every shape but the fog box
+
+
+# ------------------------------------------------------------------------------------------------
+# The reference oracles' quadrature steps (peak_steps, reference_oracles)
+# ------------------------------------------------------------------------------------------------
+
+def _worst_peak_error(g, steps, cuts=41):
+    """Largest relative error of the ``steps``-point midpoint rule for ``rho(theta)`` over a
+    range of pi rad whose end cuts the HG peak at ``0 .. 4 (1 - |g|)`` from its top (the gamma
+    quadrature of ``validation.oracle``: a light seen just off the view ray), against the
+    same rule at 16x the points (its own error 1/256 of the figure)."""
+    from validation.oracle import hg_phase
+
+    def mid(a, n):
+        x = a + (np.arange(n) + 0.5) * (np.pi / n)
+        return hg_phase(np.cos(x), abs(g)).sum() * (np.pi / n)
+
+    return max(abs(mid(c, steps) / mid(c, 16 * steps) - 1)
+               for c in np.linspace(0.0, 4.0 * (1.0 - abs(g)), cuts))
+
+
+@pytest.mark.parametrize("g", [0.9, -0.95, 0.99])
+def test_peak_midpoints_bound_the_quadrature_error(g):
+    """PEAK_MIDPOINTS midpoints per peak width keep the worst relative error of the peak's
+    quadrature near 0.075 / k^2 (<= 1.3e-3 at k = 8), whatever g; the old 512 steps at
+    g = 0.99 (1.6 midpoints per width) are 2.5 % off."""
+    k = gt.PEAK_MIDPOINTS
+    n = int(np.ceil(k * np.pi / (1.0 - abs(g))))
+    err = _worst_peak_error(g, n)
+    assert 0.8 * 0.075 / k ** 2 < err <= 1.3e-3
+    assert _worst_peak_error(g, gt.peak_steps(g, 1)) <= err
+    if g == 0.99:
+        assert _worst_peak_error(g, 512) > 2e-2
+
+
+def test_peak_steps_rule():
+    assert gt.peak_steps(0.0, 512) == 512 and gt.peak_steps(0.99, 4096) == 4096
+    assert gt.peak_steps(0.99, 512) == 4096 and gt.peak_steps(-0.99, 1) == 4096
+    assert gt.peak_steps(-0.95, 512) == 512 and gt.peak_steps(-0.96, 512) == 1024
+    for g in np.linspace(-0.995, 0.995, 41):
+        s = gt.peak_steps(g, 1)
+        assert s & (s - 1) == 0 and s * (1 - abs(g)) / np.pi >= gt.PEAK_MIDPOINTS
+        assert s == 1 or (s // 2) * (1 - abs(g)) / np.pi < gt.PEAK_MIDPOINTS
+
+
+def test_reference_oracles_follow_the_fog_and_are_committed():
+    """Of the bundled scenes only forward_fog (g = 0.99) has its aa steps raised (512 -> 4096);
+    every committed reference records the steps the rule gives; the g of a bounded fog is read
+    from the interior of its null shape."""
+    from validation.oracle import load_setup
+
+    base = dict(gt.REFERENCE_ORACLES)
+    for stem in gt.reference_stems():
+        setup = load_setup(os.path.join(gt.SCENE_DIR, stem + ".xml"), res=gt.REFERENCE_RES)
+        rule = dict(gt.reference_oracles(setup))
+        raised = {k for k in rule if rule[k] != base[k]}
+        assert raised == ({"aa"} if stem == "forward_fog" else set()), stem
+        with open(os.path.join(gt.REFERENCE_ROOT, stem, stem + ".json")) as f:
+            saved = json.load(f)["oracle"]
+        for kind, kw in rule.items():
+            assert {k: saved[kind]["settings"][k] for k in kw} == kw, (stem, kind)
+    bounded = load_setup(os.path.join(gt.SCENE_DIR, "sun_forest.xml"), res=16)
+    params = mi.traverse(bounded.scene)
+    key = next(k for k in params.keys() if k.endswith("phase_function.g"))
+    params[key] = 0.99
+    params.update()
+    assert dict(gt.reference_oracles(bounded))["aa"]["steps"] == 4096

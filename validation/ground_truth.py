@@ -47,6 +47,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import math
 import os
 import shutil
 import sys
@@ -92,11 +93,19 @@ REFERENCE_DIAGNOSTICS = {
     "thin_haze": {"crop32x": ("volpath", 65536, (96, 96, 64)),
                   "light32x": ("volpath", 65536, (95, 0, 64))},   # the window around the light
 }
-#: oracle settings of the references: (name, render_oracle keyword arguments)
+#: oracle settings of the references: (name, render_oracle keyword arguments); "steps" is the
+#: floor that ``reference_oracles`` raises for a sharp phase peak
 REFERENCE_ORACLES = (
     ("px", {"steps": 4096, "subpixels": 1}),
     ("aa", {"steps": 512, "subpixels": 4, "surface_subpixels": 16, "refine": 4, "halo": "cell"}),
 )
+#: midpoints k of the oracle's gamma quadrature per HG peak width ``1 - |g|`` (rad) over a
+#: range of pi: the midpoint rule's relative error on the peak is about 0.075 / k^2 at worst
+#: (the peak cut by the range's end at 0.85 widths; ``tests/test_ground_truth.py``), 1.2e-3
+#: at k = 8: in a pixel at the 99th percentile it adds 1.4e-6 to relMSE, < 1 % of the 2e-4
+#: threshold (a shadow edge inside the peak adds a first-order error that the sub-pixel
+#: average, not k, reduces)
+PEAK_MIDPOINTS = 8
 LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
 
 
@@ -412,6 +421,27 @@ def load_ground_truth(out_dir, stem, variant, integrator="volpath", crop=None):
 # The committed references
 # ------------------------------------------------------------------------------------------------
 
+def peak_steps(g: float, floor: int) -> int:
+    """Quadrature steps for HG asymmetry ``g``: the power of two
+    ``>= PEAK_MIDPOINTS pi / (1 - |g|)``, and at least ``floor``. The gamma quadrature spans
+    ``theta = beta + gamma`` over at most pi rad (``validation.oracle``), so its spacing is
+    ``<= pi / steps`` and the phase peak, about ``1 - |g|`` rad wide, holds at least
+    ``PEAK_MIDPOINTS`` midpoints."""
+    need = PEAK_MIDPOINTS * math.pi / (1.0 - abs(float(g)))
+    return max(int(floor), 1 << max(0, math.ceil(math.log2(need))))
+
+
+def reference_oracles(setup) -> list[tuple[str, dict]]:
+    """``REFERENCE_ORACLES`` for the scene of ``setup`` (``validation.oracle.load_setup``):
+    each ``steps`` raised to ``peak_steps`` of the fog's HG ``g`` (the sensor's medium, or the
+    interior of the null shape that bounds the fog)."""
+    from validation.oracle import fog_bounds
+    bounds = fog_bounds(setup.scene, setup.source)
+    med = setup.medium if bounds is None else bounds.medium
+    g = 0.0 if med is None else med.g
+    return [(kind, dict(kw, steps=peak_steps(g, kw["steps"]))) for kind, kw in REFERENCE_ORACLES]
+
+
 def reference_stems(scene_dir=SCENE_DIR) -> list[str]:
     return sorted(stem_of(f) for f in os.listdir(scene_dir) if f.endswith(".xml"))
 
@@ -427,7 +457,7 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
 
     Layout of ``out_root/<stem>/``: ``<stem>_{full,inscatter}_{mean,variance}.exr`` and
     ``<stem>_{full,inscatter}.json`` (volpath), ``<stem>_oracle_{px,aa}_{full,inscatter}.exr``
-    (oracle, ``REFERENCE_ORACLES``), the follow-up renders of ``REFERENCE_DIAGNOSTICS``
+    (oracle, ``REFERENCE_ORACLES`` with the steps of ``reference_oracles``), the follow-up renders of ``REFERENCE_DIAGNOSTICS``
     (``render_tag`` names, e.g. ``dense_full_crop96_96_64_mean.exr``) and ``<stem>.json``
     (everything: scene hash, volpath metadata, diagnostics, oracle settings and timings).
     ``cluster``: the volpath chunks on it (``render_ground_truth``); the oracles here.
@@ -458,7 +488,8 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
                                     for v in VARIANTS}
         sha = file_sha256(path)
         oracles = {}
-        for kind, kw in REFERENCE_ORACLES:
+        setup = load_setup(path, res=res)
+        for kind, kw in reference_oracles(setup):
             old = index.get("oracle", {}).get(kind)
             settings = dict(kw, shadow_epsilon=mitsuba_shadow_epsilon(), resolution=[res, res],
                             scene_sha256=sha)
@@ -467,7 +498,6 @@ def build_references(stems=None, spp=REFERENCE_SPP, chunks=REFERENCE_CHUNKS, res
                     and all(os.path.isfile(f) for f in files)):
                 oracles[kind] = old
                 continue
-            setup = load_setup(path, res=res)
             img = render_oracle(setup, progress=progress, **kw)
             for term, f in zip(VARIANTS, files):
                 write_exr(f, img.full if term == "full" else img.inscatter, stem=stem,
