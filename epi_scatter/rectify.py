@@ -33,7 +33,7 @@ import mitsuba as mi
 import numpy as np
 
 from .epipolar import Frame, Slices, light_direction
-from .scene import divide, opaque, vec3
+from .scene import corners, divide, opaque, vec3
 from .shadow_map import ShadowMap, trace_distance
 
 
@@ -100,7 +100,7 @@ def shapes_gamma(scene: mi.Scene, frame: Frame) -> float:
     lo, hi = lo - grow, hi + grow
     if np.all((frame.L >= lo) & (frame.L <= hi)):
         return math.pi
-    p = np.array([[(lo, hi)[k >> i & 1][i] for i in range(3)] for k in range(8)]) - frame.L
+    p = corners(lo, hi) - frame.L
     cos = (p @ -frame.a) / np.linalg.norm(p, axis=1)
     gamma = float(np.arccos(np.clip(cos, -1.0, 1.0)).max())
     return gamma if gamma < 0.5 * math.pi else math.pi

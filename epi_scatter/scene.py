@@ -225,10 +225,12 @@ def read_vector(x) -> np.ndarray:
     return np.repeat(a, 3) if a.size == 1 else a[:3]
 
 
-def corners(bbox) -> np.ndarray:
-    """The 8 corners (8 x 3, float64) of a Mitsuba bounding box."""
-    return np.array([[(bbox.min, bbox.max)[k >> i & 1][i] for i in range(3)]
-                     for k in range(8)], np.float64)
+def corners(bbox, hi=None) -> np.ndarray:
+    """The 8 corners (8 x 3, float64) of a Mitsuba bounding box, or of the box ``[bbox,
+    hi]`` given by its least and greatest corner."""
+    lo, hi = (bbox.min, bbox.max) if hi is None else (bbox, hi)
+    return np.array([[(lo, hi)[k >> i & 1][i] for i in range(3)] for k in range(8)],
+                    np.float64)
 
 
 def read_matrix(transform) -> np.ndarray:
