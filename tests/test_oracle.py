@@ -634,6 +634,19 @@ def _slab(o, d, lo, hi):
     return np.maximum(t0, 0.0), np.maximum(t1, np.maximum(t0, 0.0))
 
 
+def test_fog_bounds_holds_only_the_last_scene():
+    """A scene that ``fog_bounds`` has seen is let go when the next one comes: every live
+    shape is traced in each symbolic call of every later kernel (see ``_FOG_BOUNDS``)."""
+    import sys
+    from validation.oracle import fog_bounds
+    a = load_setup(_fog_box_scene(light=(0.3, 0.9, 0.2), shapes=False)).scene
+    b = load_setup(_fog_box_scene(light=(3.2, 1.5, 0.4), shapes=False)).scene
+    alone = sys.getrefcount(a)
+    assert fog_bounds(a).shape_id == "box" and sys.getrefcount(a) > alone
+    assert fog_bounds(a) is not None and sys.getrefcount(a) == alone + 1    # built once
+    assert fog_bounds(b).shape_id == "box" and sys.getrefcount(a) == alone
+
+
 @pytest.mark.parametrize("light", [(0.3, 0.9, 0.2), (3.2, 1.5, 0.4)])
 def test_bounded_fog_matches_brute_force(light):
     """Camera outside a fog box, a light inside it or outside it; single rays without

@@ -437,8 +437,11 @@ class FogBounds:
     camera_inside: bool
 
 
-_FOG_BOUNDS: dict = {}      # id(scene) -> (scene, geometry | None), built once per scene
-FOG_BOUNDS_KEPT = 32        # scenes whose fog geometry is kept (each holds its scene alive)
+#: the last scene's fog geometry: {"scene": scene, "geometry": ... | None}. One scene only:
+#: an entry holds its scene (and the shell and occluder scenes) alive, and Dr.Jit traces every
+#: live shape in each symbolic call of every later kernel of the process (32 kept scenes made
+#: a 24x24 volpath render 0.3 s -> 23 s)
+_FOG_BOUNDS: dict = {}
 
 
 def fog_bounds(scene, source: str = "<Scene>") -> FogBounds | None:
@@ -447,15 +450,12 @@ def fog_bounds(scene, source: str = "<Scene>") -> FogBounds | None:
     cannot integrate: several bounding shapes, a medium on a non-null shape, a null shape
     without an interior medium or with an exterior one, a sensor medium other than the
     interior one, or a camera inside the shape whose sensor does not reference the medium."""
-    key = id(scene)
-    hit = _FOG_BOUNDS.get(key)
-    if hit is None or hit[0] is not scene:
-        if len(_FOG_BOUNDS) >= FOG_BOUNDS_KEPT:
-            _FOG_BOUNDS.clear()
-        hit = _FOG_BOUNDS[key] = (scene, _fog_geometry(scene, source))
-    if hit[1] is None:
+    if _FOG_BOUNDS.get("scene") is not scene:
+        _FOG_BOUNDS.clear()             # the old scene's shapes go before the new are built
+        _FOG_BOUNDS.update(scene=scene, geometry=_fog_geometry(scene, source))
+    if _FOG_BOUNDS["geometry"] is None:
         return None
-    shell, occ, sh, inside = hit[1]
+    shell, occ, sh, inside = _FOG_BOUNDS["geometry"]
     # the medium is read now (a traverse update of its parameters is seen), the rest is kept
     medium = _medium_of(sh.interior_medium(), source, f"the interior of '{sh.id()}'")
     return FogBounds(shell, occ, medium, sh.id(), inside)
