@@ -320,7 +320,8 @@ def measure(stems, res: int = 64, workers: int = 2, noop: int = 500,
     spp, chunks = gt.REFERENCE_SPP, gt.REFERENCE_CHUNKS
     paths = [os.path.join(gt.SCENE_DIR, s + ".xml") for s in stems]
     doc = {"scenes": list(stems), "res": res, "spp": spp, "chunks": chunks, "workers": workers,
-           "cores": cores(), "noop": noop}
+           "cores": cores(), "noop": noop, "whole_set": sorted(stems) == gt.reference_stems(),
+           "load_before": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory() as tmp:
         def run(folder, conn=None):
             t0 = time.perf_counter()
@@ -359,7 +360,7 @@ def measure(stems, res: int = 64, workers: int = 2, noop: int = 500,
         result_bytes={"res": _bytes({"image": np.zeros((res, res, 3), np.float32),
                                      "seconds": 0.0}), "reference_res": _bytes(big)},
         reference_res=reference_res,
-        reference_chunk_s=round(big["seconds"], 3))
+        reference_chunk_s=round(big["seconds"], 3), load_after=round(os.getloadavg()[0], 2))
     renders, oracle_s = [], 0.0
     for index in sorted(glob.glob(os.path.join(gt.REFERENCE_ROOT, "*", "*.json"))):
         stem = os.path.basename(os.path.dirname(index))
@@ -389,25 +390,29 @@ def markdown(doc: dict, command: str) -> str:
     c = doc["overhead_per_task_s"] + kb / NET_KB_PER_S
     mean_s = m["volpath_s"] / m["renders"]
     k100 = chunks_for(mean_s, doc["spp"], 100, c)
+    nxt = min(k for k in range(k100 + 1, doc["spp"] + 1) if doc["spp"] % k == 0)
     return "\n".join([
         "# References on Dask: serial against a LocalCluster, and the scaling model", "",
         f"Command: `{command}`", "",
-        f"Measured once on this {doc['cores']}-core machine, **shared with other sessions** "
-        "(their load is in every figure). A **subset** of the reference set: "
-        f"{', '.join(doc['scenes'])}, variant full, at {doc['res']}x{doc['res']} with the "
-        f"committed {doc['spp']} spp in {doc['chunks']} chunks (the whole set at 256x256 is "
+        f"Measured once on this {doc['cores']}-core machine (1-minute load average "
+        f"{doc.get('load_before', '?')} before the run, {doc.get('load_after', '?')} after it). "
+        + (f"**Every bundled scene** ({len(doc['scenes'])})" if doc.get("whole_set") else
+           f"A **subset** of the bundled scenes: {', '.join(doc['scenes'])}")
+        + f", variant full, at {doc['res']}x{doc['res']} with the committed {doc['spp']} spp in "
+        f"{doc['chunks']} chunks (the committed references, 256x256 and every variant, are "
         f"{m['volpath_s'] / 60:.0f} min of volpath and {m['oracle_s'] / 60:.0f} min of oracle "
-        "here, by the committed references' own times: too long for a shared machine).", "",
+        "here, by their own recorded times).", "",
         "| | wall s |", "|---|---|",
         f"| serial, in one process ({doc['cores']} Dr.Jit threads) | {doc['serial_s']} |",
         f"| `--cluster local:{doc['workers']}` (1 thread per worker), renders | "
         f"{doc['cluster_s']} |",
         f"| its LocalCluster start | {doc['cluster_start_s']} |", "",
-        f"Speed-up {doc['speedup']:.2f}x; the images are "
+        f"Speed-up {doc['speedup']:.2f}x ({doc['serial_s'] / len(doc['scenes']):.1f} s per "
+        "render serial); the images are "
         + ("identical bit for bit" if doc["identical"] else "**not** identical") + ". "
         f"Time per chunk: {doc['chunk_s']['serial']} s serial, {doc['chunk_s']['cluster']} s "
         "on a worker (each render's own clock). The workers share the cores that the serial "
-        "run already uses through Dr.Jit's thread pool, so one machine gains nothing: "
+        "run already uses through Dr.Jit's thread pool, so one machine gains little: "
         "`local:N` checks a set-up, and helps only where one process does not use all cores; "
         "the gain is in more machines (below).", "",
         "## Scaling model", "",
@@ -418,8 +423,9 @@ def markdown(doc: dict, command: str) -> str:
         f"process, all cores); the committed set averages {per:.1f} s per chunk",
         f"- bytes per task: {doc['task_bytes']} B to the worker (function reference, scene path "
         "and settings, the expected environment), "
-        f"{doc['result_bytes']['reference_res']} B back at {doc['reference_res']}^2 "
-        f"({doc['result_bytes']['res']} B at {doc['res']}^2): the float32 image, 12 B per pixel",
+        f"{doc['result_bytes']['reference_res']} B back at {doc['reference_res']}^2"
+        + (f" ({doc['result_bytes']['res']} B at {doc['res']}^2)" if doc["res"] != doc[
+            "reference_res"] else "") + ": the float32 image, 12 B per pixel",
         f"- scheduler overhead per task: {1e3 * doc['overhead_per_task_s']:.2f} ms ({doc['noop']} "
         "no-op tasks through the same path as a chunk, `completed`: submitted at once, "
         "gathered one by one); Dask alone (`client.map` + `gather` of the same no-op): "
@@ -432,9 +438,9 @@ def markdown(doc: dict, command: str) -> str:
         + ", ".join(f"W={w}: {s / 60:.1f} min" for w, s in m["volpath_wall_s"].items()), "",
         f"With 100 workers the volpath part falls to about one chunk per render, and the "
         f"oracles ({m['oracle_s'] / 60:.0f} min, still in one process) are nearly all that is "
-        "left: they are the next thing to distribute. With 32 chunks per render, 68 of 100 "
-        "workers idle; at this render size more chunks are not the cure (below), several "
-        "renders at once are.", "",
+        f"left: they are the next thing to distribute. With {doc['chunks']} chunks per render, "
+        f"{100 - doc['chunks']} of 100 workers idle; the rule below gives {k100} chunks "
+        f"({100 - k100} idle), and several renders at once would fill the rest.", "",
         "## Choosing the chunk size", "",
         f"A chunk costs its work t = S / K (S: the render's seconds, K: chunks) plus c = "
         f"{1e3 * doc['overhead_per_task_s']:.1f} ms of scheduling and its {kb:.0f} kB at the "
@@ -443,8 +449,10 @@ def markdown(doc: dict, command: str) -> str:
         "wall time S / K) whose chunks stay at t >= 100 c (overhead under 1 %), and K >= 32 "
         "(the variance of the mean is estimated from the K chunk means; the committed "
         f"choice). For the set's mean render (S = {mean_s:.0f} s at 256^2, {doc['spp']} spp) "
-        f"on W = 100 that gives K = {k100} ({mean_s / k100:.2f} s per chunk): K = 64 would "
-        f"give {mean_s / 64:.2f} s, under 100 c = {100 * c:.2f} s. A render then occupies "
+        f"on W = 100 that gives K = {k100} ({mean_s / k100:.2f} s per chunk): the next "
+        f"divisor, K = {nxt}, " + (f"exceeds W" if nxt > 100 else
+                                   f"would give {mean_s / nxt:.2f} s, under 100 c = "
+                                   f"{100 * c:.2f} s") + ". A render then occupies "
         f"{k100} workers; filling 100 needs several renders at once, which `--all` does not "
         "do yet (it renders one after another). Another K gives other seeds per chunk: a "
         "different, equally valid estimate, bitwise the same only for the same spp and "
@@ -466,7 +474,8 @@ def main(argv=None) -> int:
         "\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("measure", help="references serial against local:N; the scaling model")
-    p.add_argument("--scenes", nargs="+", default=["shafts_point", "spot_window", "two_lights"])
+    p.add_argument("--scenes", nargs="+", default=["shafts_point", "spot_window", "two_lights"],
+                   help="scene stems, or 'all' (every bundled scene)")
     p.add_argument("--res", type=int, default=64)
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--noop", type=int, default=500, help="no-op tasks for the overhead")
@@ -477,7 +486,9 @@ def main(argv=None) -> int:
     command = "python -m validation.cluster " + " ".join(argv if argv is not None else
                                                           __import__("sys").argv[1:])
     from validation import cluster      # this file runs as __main__: tasks need the module's
-    doc = dict(cluster.measure(args.scenes, args.res, args.workers, args.noop,
+    from validation.ground_truth import reference_stems
+    stems = reference_stems() if args.scenes == ["all"] else args.scenes
+    doc = dict(cluster.measure(stems, args.res, args.workers, args.noop,
                                args.reference_res), command=command)   # own functions
     with open(args.output + ".md", "w") as f:
         f.write(cluster.markdown(doc, command) + "\n")
