@@ -174,6 +174,56 @@ def light_checks(parts: dict, inscatter) -> list:
     return [TableCheck(own, own, np.zeros(own.shape[1], bool), np.zeros_like(own))]
 
 
+def unshadowed_launch(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> list:
+    """``unshadowed`` as one Dr.Jit Float64 launch (and one block sum), per channel a Float64
+    per ray, for rays from ``C`` (3, numpy) along ``w`` (Vector3f) over ``[t0, t1]`` (Float; t1
+    may be inf). Lanes are (ray, panel, node); the ends need no sort, their order is known:
+    0, ``tc - b 4^k`` (k descending), ``tc``, ``tc + b 4^k``, ``t_max``, each clipped to
+    ``[0, t_max]`` (the panels ``unshadowed`` leaves out have zero width here). The frame's
+    values and the medium's are opaque (a new camera reuses the kernel)."""
+    from .lowrank import phase_hg
+    F, K, N = mi.Float64, len(PANELS), len(NODES[0])
+    P = 2 * K + 2                                       # panels per ray
+    i = dr.arange(mi.UInt32, dr.width(t0) * P * N)
+    ray, j, node = i // (P * N), (i // N) % P, i % N
+    C, L = ([opaque(v, F) for v in np.asarray(x, np.float64)] for x in (C, L))
+    w = [F(dr.gather(mi.Float, w[k], ray)) for k in range(3)]
+    start, end = (F(dr.gather(mi.Float, v, ray)) for v in (t0, t1))
+    o = [c + start * d for c, d in zip(C, w)]
+    t_max = dr.minimum(end - start, 1e30)
+    p = sum((l - a) * d for l, a, d in zip(L, o, w))
+    tc = dr.clip(p, 0.0, t_max)
+    b = dr.maximum(dr.sqrt(sum(dr.square(l - a - tc * d) for l, a, d in zip(L, o, w))), 1e-12)
+    b2 = sum(dr.square(l - a - p * d) for l, a, d in zip(L, o, w))
+    table = _constants()
+
+    def at(e):                                          # the e-th end, e in [0, P]
+        s = mi.Int32(e) - (K + 1)
+        k = mi.UInt32(dr.clip(dr.abs(s) - 1, 0, K - 1))
+        x = tc + dr.select(s < 0, -b, b) * dr.gather(F, table["panels"], k)
+        x = dr.select(s == 0, tc, dr.select(e == 0, 0.0, dr.select(e == P, t_max, x)))
+        return dr.clip(x, 0.0, t_max)
+    lo, hi = at(j), at(j + 1)
+    t = 0.5 * (hi - lo) * dr.gather(F, table["x"], node) + 0.5 * (hi + lo)
+    r = dr.maximum(dr.sqrt(b2 + dr.square(p - t)), 1e-300)
+    f = phase_hg((p - t) / r, g) / (r * r) * 0.5 * (hi - lo) * dr.gather(F, table["w"], node)
+    sums = {st: dr.block_sum(f * dr.exp(-opaque(st, F) * (t + r)), P * N)
+            for st in set(np.asarray(sigma_t, np.float64).tolist())}
+    return [opaque(s, F) * sums[st] for s, st in zip(np.asarray(sigma_s_I, np.float64).tolist(),
+                                                      np.asarray(sigma_t, np.float64).tolist())]
+
+
+_CONSTANTS: dict = {}
+
+
+def _constants() -> dict:
+    """``PANELS`` and the Gauss-Legendre ``NODES`` as Float64 Dr.Jit arrays (made once)."""
+    if not _CONSTANTS:
+        _CONSTANTS.update({k: _upload(v, mi.Float64) for k, v in
+                           (("panels", PANELS), ("x", NODES[0]), ("w", NODES[1]))})
+    return _CONSTANTS
+
+
 def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t,
                 g: float, t0, t1, offset=0.0, weights=None) -> TableCheck | None:
     """The tables of a pass against ``L_u`` over every k-th camera ray (k the smallest giving
@@ -183,8 +233,9 @@ def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_mi
     ``offset`` (``LightPass.offset``: 0, or per ray where their rows start at
     ``lowrank.Start``), so the image's factor is ``exp(sigma_t (t0 - offset))``. A light whose
     weight is 1: ``sigma_s I h(beta) sum_m A_m(beta) (G_m(u_b) - G_m(u_a))`` against
-    ``unshadowed``. A light that weighs its light rays (``weights``, ``Weights``):
-    ``weighted_values``. None where the tables are exact (a closed form)."""
+    ``unshadowed_launch``, all on the device and read back once. A light that weighs its
+    light rays (``weights``, ``Weights``): ``weighted_values``. None where the tables are
+    exact (a closed form)."""
     from .radiance import _accumulator, _picks, _zeros, combine
     n = dr.width(beta)
     if n == 0 or tables.exact:
@@ -195,36 +246,42 @@ def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_mi
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
     inner = (b > CORE) & (b < dr.pi - CORE)
     seen = (g1 > g0) & inner
+    sig = np.broadcast_to(np.asarray(sigma_t, np.float64), 3)
+    s_I = np.broadcast_to(np.asarray(sigma_s_I, np.float64), 3)
+    acc = _accumulator(tables, b)
+    sums = _zeros(tables.channels * tables.rank, dr.width(idx))
+    dirs = dr.gather(mi.Vector3f, w, idx)
+    if weights is None:
+        sums = acc(acc(sums, g1, 1.0, seen), g0, -1.0, seen)
+        ours = combine(frame, tables, s_I, b, sums, beta_min)
+        ref = unshadowed_launch(frame.C, frame.L, dirs, s0, s1, s_I, sig, g)
+        span = mi.Float64(s0) - mi.Float64(off)
+        ours, ref = ([dr.select(seen, v, 0.0) for v in vs] for vs in (
+            [mi.Float64(ours[c]) * dr.exp(opaque(sig[c], mi.Float64) * span) for c in range(3)],
+            ref))
+        dr.eval(ours, ref, inner)
+        return TableCheck(*(np.array([np.asarray(v, np.float64) for v in vs]) for vs in
+                            (ours, ref)), ~np.asarray(inner, bool), np.zeros((3, dr.width(idx))))
     dr.eval(b, g0, g1, s0, s1, off, inner, seen)
     keep, core = np.asarray(seen, bool), ~np.asarray(inner, bool)
     out = TableCheck(*np.zeros((2, 3, len(keep))), core, np.zeros((3, len(keep))))
     if not keep.any():
         return out
     bk, ga, gb, start, end = (np.asarray(v, np.float64)[keep] for v in (b, g0, g1, s0, s1))
-    dirs = np.asarray(dr.gather(mi.Vector3f, w, idx), np.float64).reshape(3, -1).T[keep]
-    sig = np.broadcast_to(np.asarray(sigma_t, np.float64), 3)
-    s_I = np.broadcast_to(np.asarray(sigma_s_I, np.float64), 3)
-    acc = _accumulator(tables, b)
-    sums = _zeros(tables.channels * tables.rank, len(keep))
-    if weights is None:
-        sums = acc(acc(sums, g1, 1.0, seen), g0, -1.0, seen)
-        ref = unshadowed(frame.C, frame.L, dirs, start, end, s_I, sig, g)
-    else:
-        picks = _picks(weights.slices, dr.gather(mi.Float, weights.alpha, idx),
-                       weights.interpolate)
-        peak = dr.max(weights.rect.weight)
-        dr.eval(picks, peak)
-        picks = [(np.asarray(i, np.int64)[keep], np.asarray(f, np.float64)[keep])
-                 for i, f in picks]
-        gamma, coeff, ref, free = weighted_values(frame, weights.rect, picks, s_I, sig, g, dirs,
-                                                  bk, ga, gb, start, end)
-        out.floor[:, keep] = weights.tolerance * float(peak[0]) * free
-        E = coeff.shape[1]
-        records = np.zeros((2, len(keep), E))     # the rays not seen: coefficients 0
-        records[:, keep] = gamma, coeff
-        sums = fold_records(sums, acc, tuple(mi.Float(v.ravel()) for v in records),
-                            dr.arange(mi.UInt32, len(keep)) * opaque(E, mi.UInt32),
-                            opaque(E, mi.UInt32), "table_check")
+    picks = _picks(weights.slices, dr.gather(mi.Float, weights.alpha, idx), weights.interpolate)
+    peak = dr.max(weights.rect.weight)
+    dr.eval(picks, peak, dirs)
+    picks = [(np.asarray(i, np.int64)[keep], np.asarray(f, np.float64)[keep]) for i, f in picks]
+    gamma, coeff, ref, free = weighted_values(
+        frame, weights.rect, picks, s_I, sig, g,
+        np.asarray(dirs, np.float64).reshape(3, -1).T[keep], bk, ga, gb, start, end)
+    out.floor[:, keep] = weights.tolerance * float(peak[0]) * free
+    E = coeff.shape[1]
+    records = np.zeros((2, len(keep), E))     # the rays not seen: coefficients 0
+    records[:, keep] = gamma, coeff
+    sums = fold_records(sums, acc, tuple(mi.Float(v.ravel()) for v in records),
+                        dr.arange(mi.UInt32, len(keep)) * opaque(E, mi.UInt32),
+                        opaque(E, mi.UInt32), "table_check")
     ours = np.asarray(combine(frame, tables, s_I, b, sums, beta_min), np.float64).reshape(3, -1)
     with np.errstate(over="ignore", invalid="ignore"):
         out.ours[:, keep] = ours[:, keep] * np.exp(

@@ -41,10 +41,25 @@ class Inscatter:
     sums: tuple | None = None   # sum_intervals dG_m per [channel, rank] (``combine``)
 
 
+_PACKED: dict = {}   # a table's shape and bytes -> its packets: a still scene's tables recur
+PACKED_KEPT = 16     # per frame (KEYED_BY_INPUTS), read by several stages
+
+
 def _packed(T: np.ndarray):
     """A table T (C, r, n) as packets: per channel and sample i, ``T(i)`` then ``T(i+1)``,
     each padded to a multiple of 4 ranks, so that one lerp reads 2 packets of 4 per block of
-    ranks (``_lerp``). Returns (packets, blocks, n)."""
+    ranks (``_lerp``). Returns (packets, blocks, n); made once per table content (``_PACKED``,
+    keyed by its shape, type and bytes: the same values give the same packets)."""
+    key = (T.shape, T.dtype.str, T.tobytes())
+    if (hit := _PACKED.get(key)) is None:
+        if len(_PACKED) >= PACKED_KEPT:
+            _PACKED.clear()
+        hit = _PACKED[key] = _pack(T)
+    return hit
+
+
+def _pack(T: np.ndarray):
+    """``_packed`` made anew."""
     C, r, n = T.shape
     blocks = -(-r // 4)
     pad = np.zeros((C, n + 1, 4 * blocks), np.float32)

@@ -44,6 +44,28 @@ def test_unshadowed_matches_brute_force(rng):
     assert sky[:, 0] == pytest.approx(far[:, 0], rel=1e-9)   # exp(-sigma_t 60) is nothing
 
 
+
+def test_unshadowed_launch_matches_quadrature(rng):
+    """``unshadowed_launch`` (one Dr.Jit launch, the ends in their known order) is
+    ``unshadowed`` (numpy, sorted ends; itself against the brute force above) on random rays,
+    one aimed at the light and one to the sky: 1e-12 relative, 1e-8 on the ray through the
+    light's neighbourhood (its distance b to the light from a difference of close values)."""
+    import mitsuba as mi
+    C, L, n = np.array([0.1, -0.2, 0.3]), np.array([0.3, 0.8, -2.0]), 64
+    w = rng.normal(size=(n, 3))
+    w[0] = L - C
+    w = (w / np.linalg.norm(w, axis=1)[:, None]).astype(np.float32).astype(np.float64)
+    t0 = rng.uniform(0.0, 0.5, n).astype(np.float32).astype(np.float64)
+    t1 = (t0 + rng.uniform(0.01, 50.0, n)).astype(np.float32).astype(np.float64)
+    t1[1] = np.inf
+    sig_t, sig_s_I, g = np.array([0.4, 0.6, 0.4]), np.array([3.0, 5.0, 7.0]), 0.6
+    want = envelope.unshadowed(C, L, w, t0, t1, sig_s_I, sig_t, g)
+    got = np.array([np.asarray(v) for v in envelope.unshadowed_launch(
+        C, L, mi.Vector3f(*w.T), mi.Float(t0), mi.Float(t1), sig_s_I, sig_t, g)])
+    assert np.all(want > 0)
+    assert got[:, 1:] == pytest.approx(want[:, 1:], rel=1e-12)
+    assert got[:, 0] == pytest.approx(want[:, 0], rel=1e-8)
+
 def _fog(sigma_t, g=0.0, near_clip=None, light=(0.8, 1.2, 0.0), res=12):
     cam = camera_dict((0, 0, 6), (0, 0, 0), fov=50, width=res, height=res, sigma_t=sigma_t,
                       albedo=0.8, g=g, near_clip=near_clip)
