@@ -12,7 +12,8 @@ at ``lowrank.Start``). On every k-th camera ray (``SAMPLE_RAYS`` at most) the re
 form, ``sigma_s I h(beta) sum_m A_m(beta) sum_pieces w (G_m(u_b) - G_m(u_a))`` read from the
 float32 tables as the radiance stage reads them (``radiance.combine``), is compared with
 ``L_u`` by a float64 Gauss-Legendre quadrature in t (``unshadowed``: panels graded
-geometrically around the point nearest the light; a weighted light: ``weighted_values``).
+geometrically around the point nearest the light; on the device, ``unshadowed_launch``; a
+weighted light: ``weighted_values``).
 The figure (``table_relmse``) is the floored relMSE ``mean((ours - L_u)^2 / (L_u^2 + eps
 S^2))`` of the passes summed, i.e. of the image's in-scatter, S the 99th percentile of
 ``L_u`` (at least ``table_tolerance`` x that of the weighted lights' unweighted kernel,
