@@ -359,8 +359,11 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
         out.skipped["light"] = "reaches no visible point: zero intensity"
         return out
     frame = sun_frame(cam.origin, light.axis)
-    slices = screen_slices(frame, cam, setup.scene.sensors()[0], settings.slices,
-                           settings.slice_spacing)
+    slicing = lambda: screen_slices(frame, cam, setup.scene.sensors()[0],  # noqa: E731
+                                  settings.slices, settings.slice_spacing)
+    key = (cam.to_world.tobytes(), cam.window, cam.width, cam.height, light.key(),
+           settings.slices, settings.slice_spacing)
+    slices = slicing() if cache is None else cache.get("slices", key, slicing, slot=light.id)[0]
     beta, alpha = view_angles(frame, rays.direction)
     t0, t1 = fog
     s1 = t1 * sin_beta(beta)

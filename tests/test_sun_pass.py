@@ -244,7 +244,8 @@ def test_settings_reach_the_sun_pass():
 def test_result_freed_without_the_cycle_collector():
     """The sun's pass leaves no reference cycle: a dropped Result frees its stage arrays at
     once (a cycle held every frame's arrays until Python's cycle collector ran, so that each
-    new frame allocated fresh memory)."""
+    new frame allocated fresh memory). The slices are the frame cache's (reused by the next
+    frame of the same view, as the point lights' are)."""
     import gc
     import weakref
     setup = load(sun_scene())
@@ -252,9 +253,11 @@ def test_result_freed_without_the_cycle_collector():
     gc.disable()
     try:
         r = epi_scatter.render(setup, Settings())
-        kept = [weakref.ref(r.parts[k]) for k in ("rectified", "minmax", "slices")]
+        kept = [weakref.ref(r.parts[k]) for k in ("rectified", "minmax")]
+        slices = weakref.ref(r.parts["slices"])
         del r
-        assert [k() for k in kept] == [None] * 3
+        assert [k() for k in kept] == [None] * 2
+        assert epi_scatter.render(setup, Settings()).parts["slices"] is slices()
     finally:
         gc.enable()
 
