@@ -289,24 +289,39 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
         traced += trace(inside, False)
         q = dr.arange(mi.UInt32, dr.width(fine) * m)
         start = dr.gather(mi.UInt32, fine, q // m) + (q % m) * step
-    L = step
+    close = lambda r0, r1, L: dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)  # noqa: E731
+    traced += split_chords(start, step, (r, shape, prim, planar), close, fill,
+                           lambda cells: trace(cells, False))
+    return B, int(traced[0])          # one read: the counts stay on the device until here
+
+
+def split_chords(start, L: int, hits, close, fill, trace) -> mi.UInt32:
+    """The intervals ``[start, start + L]`` (cells of the traced rays' ``hits = (distance,
+    shape, prim, planar)``) whose two rays hit the same planar primitive at distances that
+    ``close(d0, d1, L)`` accepts, or at equal distances (two misses), are chords:
+    ``fill(first cells, L)``; every other one has its middle ray traced (``trace(cells)``,
+    scattered rays: incoherent; it returns the number traced, on the device) and is split in
+    two, down to single samples (``trace_adaptive``, ``sun_pass.rectify_sun``). Returns the
+    number traced."""
+    r, shape, prim, planar = hits
+    traced = mi.UInt32(0)
     while L > 1:
         r0, r1 = dr.gather(mi.Float, r, start), dr.gather(mi.Float, r, start + L)
         chord = (dr.gather(mi.Bool, planar, start)
                  & (dr.gather(mi.UInt32, shape, start) == dr.gather(mi.UInt32, shape, start + L))
                  & (dr.gather(mi.UInt32, prim, start) == dr.gather(mi.UInt32, prim, start + L))
-                 & ((dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)) | (r0 == r1)))
-        dr.eval(chord, r0, r1)    # evaluated, as s0 and s1 above
+                 & (close(r0, r1, L) | (r0 == r1)))
+        dr.eval(chord, r0, r1)    # evaluated: lazy gathers of arrays that are scattered
         on, split = dr.compress(chord), dr.gather(mi.UInt32, start, dr.compress(~chord))
         if dr.width(on):
             fill(dr.gather(mi.UInt32, start, on), L)
         if not dr.width(split):
             break
         L //= 2
-        traced += trace(split + L, False)          # scattered rays: incoherent
+        traced += trace(split + L)
         half = dr.arange(mi.UInt32, 2 * dr.width(split))
         start = dr.gather(mi.UInt32, split, half // 2) + (half % 2) * L   # the two halves
-    return B, int(traced[0])          # one read: the counts stay on the device until here
+    return traced
 
 
 def _angle(frame: Frame, r, sin_g, cos_g):

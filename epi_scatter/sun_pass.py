@@ -42,7 +42,7 @@ from .epipolar import Frame, screen_slices, sin_beta, view_angles
 from .light_pass import LightPass, _slice_gamma_limit, check_stage_data
 from .lowrank import phase_hg
 from .minmax import build_tree
-from .rectify import Rectified
+from .rectify import NO_SHAPE, PLANAR, Rectified, _of_kind, split_chords
 from .radiance import (RECORD_RUNS, SHORT_LEAVES, SHORT_STEPS, WALKERS, _picks, _zeros,
                        correct_edges, spread)
 from .scene import corners, opaque, vec3
@@ -69,42 +69,97 @@ def top(scene: mi.Scene, frame: Frame) -> float:
         if scene.shapes() else 0.0
 
 
-def sun_rays(frame: Frame, slices, n: int, ds: float, p_top: float):
-    """(origins, offsets s) of the rectified sun rays, flattened ``[slice, j]``: the points
-    ``C + s_j e(alpha_i) + p_top a``, ``s_j = (j + 1/2) ds``; each is traced along ``-a``."""
-    idx = dr.arange(mi.UInt32, slices.count * n)
-    alpha = slices.alpha(idx // n)
-    s = (mi.Float(idx % n) + 0.5) * opaque(ds)
+def sun_rays(frame: Frame, slices, row, j, ds: float, p_top: float):
+    """(origins, offsets s) of the sun rays ``(slice row, j)``: the points
+    ``C + s_j e(alpha_row) + p_top a``, ``s_j = (j + 1/2) ds``; each is traced along ``-a``."""
+    alpha = slices.alpha(row)
+    s = (mi.Float(j) + 0.5) * opaque(ds)
     e = dr.cos(alpha) * vec3(frame.e1) + dr.sin(alpha) * vec3(frame.e2)
     return vec3(frame.C + p_top * frame.a, mi.Point3f) + s * e, s
 
 
+CHORD_SLOPE = 8.0   # rectify_sun: a chord where |t1 - t0| <= this x its length in s (the
+                    # plane is not grazed by the sun rays, whose hits then move fast with s)
+
+
 def rectify_sun(source, frame: Frame, slices, n: int, ds: float,
-                s_limit: mi.Float | None = None) -> Rectified:
+                s_limit: mi.Float | None = None, step: int = 1) -> Rectified:
     """``B[slice, j] = atan2(s_j, p_occ)`` (+inf where the sun ray meets nothing), the sun
     rays traced from beyond the scene along ``-a`` (``source`` the scene) or looked up in an
     orthographic ``SunMap``; in the scene, those whose cell starts beyond their slice's
-    ``s_limit`` are not traced (no view ray of the slice reaches them)."""
+    ``s_limit`` are not traced (no view ray of the slice reaches them).
+
+    ``step`` > 1 (a power of two; ``Settings.rectify_step``): the rays ``j = 0, step, ...``
+    of each slice are traced (up to one at or past the last). An interval between two traced
+    rays that hit the same planar primitive (``rectify.PLANAR``: a triangle, a rectangle, a
+    disk) with ``|t1 - t0| <= CHORD_SLOPE (j1 - j0) ds``, or that both miss, gives the rays
+    inside it the chord: in the slice plane the sun rays are parallel lines at offsets s, so
+    the distance t along ``-a`` to a plane is linear in s (exact), and two misses leave them
+    at +inf; any other interval has its middle ray traced and is split in two, down to single
+    samples. As for the point lights (``rectify.trace_adaptive``), an occluder that lies
+    wholly between two traced rays which both hit one primitive behind it (narrower than
+    ``step`` samples) is missed; ``step`` = 1 traces them all."""
+    S = slices.count
     if isinstance(source, SunMap):
-        p_top = 0.0
-        o, s = sun_rays(frame, slices, n, ds, p_top)
+        idx = dr.arange(mi.UInt32, S * n)
+        o, s = sun_rays(frame, slices, idx // n, idx % n, ds, 0.0)
         p_occ = source.occluder(o) - opaque(float(frame.C @ frame.a))
         B = dr.select(dr.isfinite(p_occ), dr.atan2(s, p_occ), dr.inf)
         dr.eval(B)
-        return Rectified(B, None, slices.count, n, ds, 0)
+        return Rectified(B, None, S, n, ds, 0)
     p_top = top(source, frame)
-    o, s = sun_rays(frame, slices, n, ds, p_top)
-    active = mi.Bool(True)
-    if s_limit is not None:
-        active = s - opaque(0.5 * ds) < dr.gather(mi.Float, s_limit,
-                                                  dr.arange(mi.UInt32, dr.width(s)) // n)
-    pi = source.ray_intersect_preliminary(mi.Ray3f(o, vec3(-frame.a)), coherent=True,
-                                          active=active)
-    hit = pi.is_valid() & active
-    B = dr.select(hit, dr.atan2(s, opaque(p_top) - pi.t), dr.inf)
-    dr.eval(B)
-    traced = int(dr.count(active)[0]) if s_limit is not None else dr.width(s)
-    return Rectified(B, None, slices.count, n, ds, traced)
+    step = min(step, n)
+    k = -(-n // step)                     # intervals of a slice; cells j = 0 .. k step
+    w = k * step + 1
+    flat = _of_kind(source, PLANAR)
+    shapes = len(source.shapes())
+    B = dr.empty(mi.Float, S * n)
+    t_hit, planar = dr.empty(mi.Float, S * w), dr.empty(mi.Bool, S * w)
+    shape, prim = dr.empty(mi.UInt32, S * w), dr.empty(mi.UInt32, S * w)
+
+    def trace(cell, coherent):
+        """Trace the sun rays of ``cell`` (positions in ``[slice, j]``, j < w) into the
+        arrays; the number traced (on the device)."""
+        row, j = cell // w, cell % w
+        o, s = sun_rays(frame, slices, row, j, ds, p_top)
+        active = mi.Bool(True) if s_limit is None else \
+            s - opaque(0.5 * ds) < dr.gather(mi.Float, s_limit, row)
+        pi = source.ray_intersect_preliminary(mi.Ray3f(o, vec3(-frame.a)),
+                                              coherent=coherent, active=active)
+        hit = pi.is_valid() & active
+        t = dr.select(hit, pi.t, dr.inf)
+        known = hit & (pi.shape_index < shapes)          # an instance: no chord
+        dr.scatter(t_hit, t, cell)
+        dr.scatter(shape, dr.select(hit, pi.shape_index, NO_SHAPE), cell)
+        dr.scatter(prim, dr.select(hit, pi.prim_index, 0), cell)
+        dr.scatter(planar, ~hit | dr.gather(mi.Bool, flat, pi.shape_index, known), cell)
+        dr.scatter(B, dr.select(hit, dr.atan2(s, opaque(p_top) - t), dr.inf), row * n + j,
+                   j < n)
+        dr.eval(t_hit, shape, prim, planar, B)
+        return dr.count(active) if s_limit is not None else mi.UInt32(dr.width(cell))
+
+    def fill(first, L):
+        """B of the L - 1 rays inside the chords that start at the cells ``first``: the
+        distance ``t`` linear in s between the two traced rays' (+inf: two misses)."""
+        q = dr.arange(mi.UInt32, dr.width(first) * (L - 1))
+        c0 = dr.gather(mi.UInt32, first, q // (L - 1))
+        x = mi.Float(q % (L - 1) + 1) * (1.0 / L)
+        a, b = (dr.gather(mi.Float, t_hit, c0 + d) for d in (0, L))
+        row, j = c0 // w, c0 % w + q % (L - 1) + 1
+        s = (mi.Float(j) + 0.5) * opaque(ds)
+        t = a + (b - a) * x
+        dr.scatter(B, dr.select(dr.isfinite(a), dr.atan2(s, opaque(p_top) - t), dr.inf),
+                   row * n + j, j < n)
+        dr.eval(B)
+
+    c = dr.arange(mi.UInt32, S * (k + 1))
+    traced = trace((c // (k + 1)) * w + (c % (k + 1)) * step, True)
+    start = dr.arange(mi.UInt32, S * k)
+    start = (start // k) * w + (start % k) * step        # intervals [start, start + step]
+    traced += split_chords(start, step, (t_hit, shape, prim, planar),
+                           lambda t0, t1, L: dr.abs(t1 - t0) <= opaque(CHORD_SLOPE * L * ds),
+                           fill, lambda cells: trace(cells, False))
+    return Rectified(B, None, S, n, ds, int(traced[0]))
 
 
 def _decay(c, x):
@@ -388,8 +443,14 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
             out.skipped["shadow_map"] = "rectification='trace' traces the rectified sun rays"
             if settings.skips:
                 limit = _slice_gamma_limit(slices, alpha, s1)
-        rect = rectify_sun(source, frame, slices, n, ds, limit)
+        rect = rectify_sun(source, frame, slices, n, ds, limit,
+                           settings.rectify_step if settings.skips else 1)
         clock.lap("rectify", rect.B)
+        if source is setup.scene and settings.skips and settings.rectify_step > 1:
+            out.skipped["sun rays"] = (
+                f"{rect.traced} of {rect.n_slices * n} traced: one in "
+                f"{min(settings.rectify_step, n)}, and those between that may not take the "
+                "chord of one planar primitive")
         tree = build_tree(rect, leaves_only=settings.traversal == "scan")
         clock.lap("minmax", tree.nodes)
         check_stage_data(settings, rect, tree, slices, alpha, clock, out)

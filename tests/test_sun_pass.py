@@ -161,6 +161,29 @@ def test_lit_test_matches_shadow_rays():
     assert np.array_equal(predicted[~near], lit[~near])
 
 
+def test_adaptive_rectification_matches_tracing_every_ray():
+    """``rectify_sun`` with ``step`` 4 and 16 (every step-th sun ray traced, chords on planar
+    primitives, the other intervals split) against every sun ray traced: the same ``B`` (the
+    posts and the roof are planar: chords are exact to float32), with fewer rays traced;
+    likewise with an ``s_limit`` per slice."""
+    setup = load(sun_scene())
+    frame = sun_frame(setup.camera.origin, setup.lights[0].axis)
+    slices = screen_slices(frame, setup.camera, setup.scene.sensors()[0], 64)
+    n, ds = 256, 0.05
+    limit = mi.Float(np.linspace(3.0, 14.0, slices.count).astype(np.float32))
+    for s_limit in (None, limit):
+        every = rectify_sun(setup.scene, frame, slices, n, ds, s_limit)
+        ref = np.asarray(every.B)
+        assert np.isinf(ref).mean() > 0.1 and np.isfinite(ref).mean() > 0.1   # both occur
+        for step in (4, 16):
+            rect = rectify_sun(setup.scene, frame, slices, n, ds, s_limit, step)
+            B = np.asarray(rect.B)
+            assert np.array_equal(np.isinf(B), np.isinf(ref))
+            np.testing.assert_allclose(B[np.isfinite(B)], ref[np.isfinite(ref)], rtol=1e-5,
+                                       atol=1e-6)
+            assert rect.traced < 0.6 * every.traced
+
+
 @pytest.mark.parametrize("case", [
     dict(),                                            # camera inside a fog box, sun ahead
     dict(volume="sphere"),
