@@ -86,6 +86,26 @@ def test_every_full_mode_point_is_a_valid_setting():
     assert len(bench.MODES["full"]["scenes"]) >= 4
 
 
+def test_full_mode_has_points_of_ours_coarser_than_the_default():
+    """Points no finer than Settings() in any knob that sets the cost (so the front can reach
+    above 1e-3): one strictly coarser in slice spacing, gamma samples, rank and sample spacing
+    at once, edges blended."""
+    from epi_scatter import Settings
+    d = Settings()
+    ours = [Settings(**p) for m, p in bench.MODES["full"]["points"] if m == bench.OURS]
+
+    def no_finer(s):
+        return (s.slice_spacing >= d.slice_spacing and s.gamma_samples <= d.gamma_samples
+                and s.rank <= d.rank and s.sample_spacing >= d.sample_spacing
+                and s.resolve_edges <= d.resolve_edges)
+    coarse = [s for s in ours if no_finer(s) and s != d]
+    assert any(s.slice_spacing > d.slice_spacing and s.gamma_samples < d.gamma_samples
+               and s.rank < d.rank and s.sample_spacing > d.sample_spacing
+               and not s.resolve_edges for s in coarse)
+    assert min(s.gamma_samples for s in coarse) <= d.gamma_samples // 32
+    assert max(s.slice_spacing for s in coarse) >= 8 * d.slice_spacing
+
+
 def test_tiny_sweep_end_to_end(tmp_path):
     """One scene at 16x16, one point of four methods, a two-resolution scaling: every output
     is written, every row has times, errors and memory, the ratios have both levels."""

@@ -97,8 +97,14 @@ def _points(ours, scan, equi, uni, spp, oracle):
 
 LADDER = [{"slice_spacing": s, "gamma_samples": g}
           for s, g in ((8.0, 64), (4.0, 128), (2.0, 256), (1.0, 512), (1.0, 1024), (0.5, 2048))]
+#: coarser than the ladder, towards and above 1e-3 (so that 1e-3 is interpolated on every bench
+#: scene, not bounded): wide slices, few gamma samples, rank 1; the last ones also blend edges
+#: (no rays traced where slices disagree) and place epipolar samples twice as far apart
 COARSE = [{"slice_spacing": 16.0, "gamma_samples": 32}, {"slice_spacing": 16.0, "gamma_samples": 32,
-          "rank": 1}, {"slice_spacing": 8.0, "gamma_samples": 64, "rank": 1}]   # towards 1e-3
+          "rank": 1}, {"slice_spacing": 8.0, "gamma_samples": 64, "rank": 1}] + [
+    {"slice_spacing": s, "gamma_samples": g, "rank": 1, "resolve_edges": False, **extra}
+    for s, g, extra in ((16.0, 32, {}), (8.0, 32, {"sample_spacing": 22.0}),
+                        (16.0, 32, {"sample_spacing": 22.0}), (16.0, 16, {"sample_spacing": 22.0}))]
 BLEND = [dict(p, resolve_edges=False) for p in LADDER[:3]]   # edges blended, not traced
 PER_RAY = [dict(p, sample_spacing=0) for p in LADDER[:3] + BLEND]   # no epipolar sampling
 MODES = {
