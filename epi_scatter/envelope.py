@@ -214,8 +214,8 @@ def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_mi
                        weights.interpolate)
         peak = dr.max(weights.rect.weight)
         dr.eval(picks, peak)
-        picks = [(np.asarray(i, np.int64)[keep], np.asarray(f, np.float64)[keep])
-                 for i, f in picks]
+        picks = [tuple(np.broadcast_to(np.asarray(v, t), keep.shape)[keep]   # nearest: f = 1
+                       for v, t in ((i, np.int64), (f, np.float64))) for i, f in picks]
         gamma, coeff, ref, free = weighted_values(frame, weights.rect, picks, s_I, sig, g, dirs,
                                                   bk, ga, gb, start, end)
         out.floor[:, keep] = weights.tolerance * float(peak[0]) * free

@@ -121,12 +121,14 @@ def _pass_parts(result):
             lr.stages, result.parts["rays"])
 
 
-def test_uniform_weights_are_the_unweighted_check():
+@pytest.mark.parametrize("interpolate", [True, False])
+def test_uniform_weights_are_the_unweighted_check(interpolate):
     """``weighted_values`` (panels cut evenly in gamma, weights per panel, the tables folded
     over every panel end) with every light ray of weight c is c times the unweighted check
     (two table reads, ``unshadowed``): the same tables and integral by another path (the
     quadratures on their two sets of panels agree to 1e-6, the tables' sums to 1e-5 of the
-    image's scale in float32)."""
+    image's scale in float32); with the slices interpolated or the nearest one picked (its
+    weight a scalar 1: the check failed on it)."""
     import drjit as dr
     import mitsuba as mi
     from epi_scatter.rectify import Rectified
@@ -142,8 +144,8 @@ def test_uniform_weights_are_the_unweighted_check():
     c = 0.375                          # exact in float32, as the map holds it
     flat = Rectified(rect.B, dr.full(mi.Float, c, dr.width(rect.B)), rect.n_slices,
                      rect.n_gamma, rect.dgamma)
-    weighted = envelope.table_check(*args, weights=envelope.Weights(flat, slices, alpha, True,
-                                                                   1e-3))
+    weighted = envelope.table_check(*args, weights=envelope.Weights(flat, slices, alpha,
+                                                                   interpolate, 1e-3))
     assert np.array_equal(plain.core, weighted.core) and plain.ref.max() > 0
     np.testing.assert_allclose(weighted.ref, c * plain.ref, rtol=1e-6, atol=0)
     S = np.percentile(plain.ours, 99)
