@@ -210,6 +210,25 @@ def test_a_mode_sets_its_own_targets():
     assert [ln.split(" | ")[1] for ln in default] == ["raymarch equiangular"] * 2
 
 
+def test_level_targets_judge_each_level_on_every_scene():
+    """``level_target_lines``: issue 21's least ratio per level (1.5x at 1e-3, 3x at 1e-4) on
+    every scene, thin shafts or not; a bound in the wrong direction leaves it undecided; a
+    mode's ``level_targets`` replaces the default."""
+    two = {"ratio": 2.0, "status": "interpolated"}
+    low = {"ratio": None, "status": "out of range",
+           "bound": {"ratio_at_least": 0.9, "why": "ours is below the level"}}
+    doc = {"ratios": {"colonnade": {"inscatter": {"raymarch equiangular": {
+        "0.0001": two, "0.001": two}}}, "facing_light": {"inscatter": {
+            "raymarch equiangular": {"0.0001": low, "0.001": two}}}}, "config": {}}
+    lines = bench.level_target_lines(doc)
+    assert [ln.split(" | ")[2:4] + [ln.split(" | ")[-1]] for ln in lines] == [
+        ["0.0001", ">= 3x", "missed (ours 1.5x too slow) |"], ["0.001", ">= 1.5x", "met |"],
+        ["0.0001", ">= 3x", "undecided (out of range) |"], ["0.001", ">= 1.5x", "met |"]]
+    doc["config"] = {"level_targets": {"raymarch equiangular": {"0.001": 2.5}}}
+    assert [ln.split(" | ")[-1] for ln in bench.level_target_lines(doc)] == [
+        "missed (ours 1.2x too slow) |"] * 2
+
+
 def _sweep_doc(measured):
     """A sweep document of OURS's rows: {params json: {scene: (ms, in-scatter relMSE)}}."""
     rows = [{"scene": s, "method": bench.OURS, "params": json.loads(p), "time_ms": {"full": t},

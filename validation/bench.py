@@ -81,6 +81,9 @@ REPEAT_BUDGET_S = 8.0
 THIN_SHAFTS = ("shafts_point", "colonnade")   # the scenes with many thin shafts
 #: the issue's targets: peer -> least ratio (thin-shaft scenes: the second value)
 TARGETS = {"raymarch equiangular": (1.0, 3.0), "volpath": (1000.0, 1000.0)}
+#: issue 21 ("Real time on a CPU"): peer -> {level: least ratio} on every bench scene (a mode's
+#: ``level_targets`` replaces it)
+LEVEL_TARGETS = {"raymarch equiangular": {"0.001": 1.5, "0.0001": 3.0}}
 MARK = "BENCH_ROW "
 
 
@@ -501,26 +504,43 @@ def _fmt_ratio(r) -> str:
     return f"out of range ({op} {v:.3g}x: {b['why']})"
 
 
-def target_lines(doc) -> list[str]:
-    """Each target of the mode's ``targets`` (default ``TARGETS``; in-scatter, both levels):
+def _verdict(r, goal: float) -> tuple[str, str]:
+    """(measured, verdict) of a ratio ``r`` (``ratio_at``) against the least ratio ``goal``:
     met, missed (by how much), or undecided (out of range and no bound that decides it)."""
+    b = r.get("bound") or {}
+    if r["ratio"] is not None:
+        return f"{r['ratio']:.3g}x", ("met" if r["ratio"] >= goal else
+                                      f"missed (ours {goal / r['ratio']:.2g}x too slow)")
+    if "ratio_at_least" in b and b["ratio_at_least"] >= goal:
+        return f">= {b['ratio_at_least']:.3g}x", "met (bound)"
+    if "ratio_at_most" in b and b["ratio_at_most"] < goal:
+        return f"<= {b['ratio_at_most']:.3g}x", "missed (bound)"
+    return _fmt_ratio(r), "undecided (out of range)"
+
+
+def target_lines(doc) -> list[str]:
+    """Each target of the mode's ``targets`` (default ``TARGETS``; in-scatter, both levels),
+    judged by ``_verdict``."""
     out = []
     for s, terms in doc["ratios"].items():
         for peer, (need, thin) in doc["config"].get("targets", TARGETS).items():
             goal = thin if s in THIN_SHAFTS else need
             for lv, r in terms["inscatter"].get(peer, {}).items():
-                b = r.get("bound") or {}
-                if r["ratio"] is not None:
-                    verdict = ("met" if r["ratio"] >= goal else
-                               f"missed (ours {goal / r['ratio']:.2g}x too slow)")
-                    got = f"{r['ratio']:.3g}x"
-                elif "ratio_at_least" in b and b["ratio_at_least"] >= goal:
-                    verdict, got = "met (bound)", f">= {b['ratio_at_least']:.3g}x"
-                elif "ratio_at_most" in b and b["ratio_at_most"] < goal:
-                    verdict, got = "missed (bound)", f"<= {b['ratio_at_most']:.3g}x"
-                else:
-                    verdict, got = "undecided (out of range)", _fmt_ratio(r)
+                got, verdict = _verdict(r, goal)
                 out.append(f"| {s} | {peer} | {lv} | >= {goal:g}x | {got} | {verdict} |")
+    return out
+
+
+def level_target_lines(doc) -> list[str]:
+    """Each target of the mode's ``level_targets`` (default ``LEVEL_TARGETS``: a least ratio
+    per in-scatter level, on every scene), judged by ``_verdict``."""
+    out = []
+    for s, terms in doc["ratios"].items():
+        for peer, goals in doc["config"].get("level_targets", LEVEL_TARGETS).items():
+            for lv, r in terms["inscatter"].get(peer, {}).items():
+                if lv in goals:
+                    got, verdict = _verdict(r, goals[lv])
+                    out.append(f"| {s} | {peer} | {lv} | >= {goals[lv]:g}x | {got} | {verdict} |")
     return out
 
 
@@ -557,6 +577,11 @@ def markdown(doc) -> str:
     ls += ["", "## Targets (in-scatter relMSE; not enforced by tests)", "",
            "| scene | peer | level | target | measured | verdict |", "|---|---|---|---|---|---|"]
     ls += target_lines(doc)
+    level = level_target_lines(doc)
+    if level:
+        ls += ["", "## Issue 21 targets: per level, on every scene (in-scatter relMSE; not "
+               "enforced by tests)", "", "| scene | peer | level | target | measured | verdict |",
+               "|---|---|---|---|---|---|"] + level
     ls += ["", "## Where our time goes (default settings, median ms per stage)", "",
            "| scene | " + " | ".join(stages) + " |", "|---|" + "---|" * len(stages)]
     from epi_scatter import Settings
