@@ -272,7 +272,8 @@ def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_mi
     picks = _picks(weights.slices, dr.gather(mi.Float, weights.alpha, idx), weights.interpolate)
     peak = dr.max(weights.rect.weight)
     dr.eval(picks, peak, dirs)
-    picks = [(np.asarray(i, np.int64)[keep], np.asarray(f, np.float64)[keep]) for i, f in picks]
+    picks = [tuple(np.broadcast_to(np.asarray(v, t), keep.shape)[keep]   # nearest: f = 1
+                   for v, t in ((i, np.int64), (f, np.float64))) for i, f in picks]
     gamma, coeff, ref, free = weighted_values(
         frame, weights.rect, picks, s_I, sig, g,
         np.asarray(dirs, np.float64).reshape(3, -1).T[keep], bk, ga, gb, start, end)

@@ -86,6 +86,26 @@ def test_every_full_mode_point_is_a_valid_setting():
     assert len(bench.MODES["full"]["scenes"]) >= 4
 
 
+def test_full_mode_has_points_of_ours_coarser_than_the_default():
+    """Points no finer than Settings() in any knob that sets the cost (so the front can reach
+    above 1e-3): one strictly coarser in slice spacing, gamma samples, rank and sample spacing
+    at once, edges blended."""
+    from epi_scatter import Settings
+    d = Settings()
+    ours = [Settings(**p) for m, p in bench.MODES["full"]["points"] if m == bench.OURS]
+
+    def no_finer(s):
+        return (s.slice_spacing >= d.slice_spacing and s.gamma_samples <= d.gamma_samples
+                and s.rank <= d.rank and s.sample_spacing >= d.sample_spacing
+                and s.resolve_edges <= d.resolve_edges)
+    coarse = [s for s in ours if no_finer(s) and s != d]
+    assert any(s.slice_spacing > d.slice_spacing and s.gamma_samples < d.gamma_samples
+               and s.rank < d.rank and s.sample_spacing > d.sample_spacing
+               and not s.resolve_edges for s in coarse)
+    assert min(s.gamma_samples for s in coarse) <= d.gamma_samples // 32
+    assert max(s.slice_spacing for s in coarse) >= 8 * d.slice_spacing
+
+
 def test_tiny_sweep_end_to_end(tmp_path):
     """One scene at 16x16, one point of four methods, a two-resolution scaling: every output
     is written, every row has times, errors and memory, the ratios have both levels."""
@@ -188,6 +208,25 @@ def test_a_mode_sets_its_own_targets():
     assert lines[0].endswith("| met |") and "undecided" in lines[1]
     default = bench.target_lines({"ratios": {"sun_room": terms}, "config": {}})
     assert [ln.split(" | ")[1] for ln in default] == ["raymarch equiangular"] * 2
+
+
+def test_level_targets_judge_each_level_on_every_scene():
+    """``level_target_lines``: issue 21's least ratio per level (1.5x at 1e-3, 3x at 1e-4) on
+    every scene, thin shafts or not; a bound in the wrong direction leaves it undecided; a
+    mode's ``level_targets`` replaces the default."""
+    two = {"ratio": 2.0, "status": "interpolated"}
+    low = {"ratio": None, "status": "out of range",
+           "bound": {"ratio_at_least": 0.9, "why": "ours is below the level"}}
+    doc = {"ratios": {"colonnade": {"inscatter": {"raymarch equiangular": {
+        "0.0001": two, "0.001": two}}}, "facing_light": {"inscatter": {
+            "raymarch equiangular": {"0.0001": low, "0.001": two}}}}, "config": {}}
+    lines = bench.level_target_lines(doc)
+    assert [ln.split(" | ")[2:4] + [ln.split(" | ")[-1]] for ln in lines] == [
+        ["0.0001", ">= 3x", "missed (ours 1.5x too slow) |"], ["0.001", ">= 1.5x", "met |"],
+        ["0.0001", ">= 3x", "undecided (out of range) |"], ["0.001", ">= 1.5x", "met |"]]
+    doc["config"] = {"level_targets": {"raymarch equiangular": {"0.001": 2.5}}}
+    assert [ln.split(" | ")[-1] for ln in bench.level_target_lines(doc)] == [
+        "missed (ours 1.2x too slow) |"] * 2
 
 
 def _sweep_doc(measured):
