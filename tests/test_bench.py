@@ -193,6 +193,24 @@ def test_sun_times_the_scene_and_shafts_point(tmp_path):
     assert doc["ratio"] == pytest.approx(doc["total_ms"]["sun_forest"] / doc["total_ms"]["shafts_point"])
 
 
+def test_in_turns_loads_a_function_variant_anew_each_round(scene_path):
+    """A variant given as a loader is called once per round (the compiling one too) and
+    in_turns keeps none of the scenes it loaded: they are referenced as often as a control
+    loaded after it."""
+    import sys
+    from epi_scatter import Settings, load_scene
+    loaded = []
+
+    def load():
+        loaded.append(load_scene(scene_path("open_fog"), res=8))
+        return loaded[-1]
+    other = load_scene(scene_path("shafts_point"), res=8)
+    ms = bench.in_turns({"fn": load, "other": other}, Settings(), 2)
+    assert len(loaded) == 3 and set(ms) == {"fn", "other"} and min(ms.values()) > 0
+    load()                                      # a control that in_turns never saw
+    assert len({sys.getrefcount(x) for x in loaded}) == 1
+
+
 def test_a_mode_sets_its_own_targets():
     """``target_lines`` judges the peers of the mode's ``targets`` (the sun mode: the uniform
     marcher, the sun's only one) and defaults to ``TARGETS``; a bound below the target does

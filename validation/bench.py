@@ -58,6 +58,7 @@ with the fitted exponent ``p`` of ``time ~ work^p`` (least squares in log-log) p
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -839,16 +840,30 @@ def untextured_twin(light):
 def in_turns(variants: dict, settings, repeats: int, last: dict | None = None) -> dict:
     """Median warm ``Result.timings["total"]`` (ms; each stage Dr.Jit synchronised) of each
     of ``variants`` (name -> ``SceneSetup`` rendered with ``settings``, or -> (SceneSetup,
-    Settings) with its own), rendered once per round in turns over ``repeats`` rounds after
-    one that compiles; ``last``, if given, receives each one's last in-scatter (numpy)."""
+    Settings) with its own, or -> a function that loads a SceneSetup), rendered once per
+    round in turns over ``repeats`` rounds after one that compiles; ``last``, if given,
+    receives each one's last in-scatter (numpy).
+
+    A function is called anew in every round and its scene rendered once untimed before the
+    timed frame, then dropped before the next variant's: Dr.Jit traces every live shape of
+    the process in each symbolic call, so a frame timed while another scene is loaded pays
+    for that scene's shapes too (``scripts/live_shapes.py`` measures it). Variants that
+    share one Mitsuba scene need no function."""
     from epi_scatter import render
     times = {k: [] for k in variants}
     for _ in range(repeats + 1):               # the first round compiles
         for k, v in variants.items():
-            r = render(*(v if isinstance(v, tuple) else (v, settings)))
+            if callable(v):
+                setup = v()
+                render(setup, settings)
+                r = render(setup, settings)
+                del setup
+            else:
+                r = render(*(v if isinstance(v, tuple) else (v, settings)))
             times[k].append(r.timings["total"])
             if last is not None:
                 last[k] = r.inscatter
+            del r
     return {k: 1e3 * float(np.median(t[1:])) for k, t in times.items()}
 
 
@@ -874,12 +889,13 @@ SUN_PEER = "shafts_point"   # issue 17: the sun forest's frame no slower than th
 
 
 def sun_cost(scene: str, res: int = 512, repeats: int = 10, settings=None) -> dict:
-    """Warm total ms (``in_turns``) of ``scene``'s frame and of SUN_PEER's at the same size;
-    ``ratio`` = scene / SUN_PEER (issue 17's criterion for sun_forest: at most 1)."""
+    """Warm total ms (``in_turns``, each scene loaded alone in its turn) of ``scene``'s frame
+    and of SUN_PEER's at the same size; ``ratio`` = scene / SUN_PEER (issue 17's criterion for
+    sun_forest: at most 1)."""
     from epi_scatter import Settings, load_scene
     settings = settings or Settings()
-    ms = in_turns({sc: load_scene(scene_path(sc), res=res) for sc in (scene, SUN_PEER)},
-                  settings, repeats)
+    ms = in_turns({sc: functools.partial(load_scene, scene_path(sc), res=res)
+                   for sc in (scene, SUN_PEER)}, settings, repeats)
     return {"scene": scene, "resolution": res, "repeats": repeats, "total_ms": ms,
             "ratio": ms[scene] / ms[SUN_PEER],
             "settings": {k: str(v) for k, v in vars(settings).items()},
