@@ -184,7 +184,8 @@ def provenance() -> dict:
     except (OSError, subprocess.CalledProcessError):
         commit = "unknown"
     return {"commit": commit, "mitsuba": mitsuba.__version__, "drjit": drjit.__version__,
-            "cores": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version()}
+            "cores": os.cpu_count(), "machine": platform.machine(), "python": platform.python_version(),
+            "load_1min": round(os.getloadavg()[0], 2)}     # at the start: others' load too
 
 
 def accuracy_table(stems=None, settings: Settings | None = None,

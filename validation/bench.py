@@ -556,8 +556,9 @@ def markdown(doc) -> str:
     prov = doc["provenance"]
     ls = ["# Run time against error: ours beside the peers", "",
           f"Produced by `{doc['command']}` (mode {doc['mode']}, {cfg['res']}x{cfg['res']}, commit "
-          f"{prov['commit']}, {prov['cores']} cores; the machine was shared with other jobs, so "
-          "times are medians of warm runs and ratios come from the same run). Method, timing, "
+          f"{prov['commit']}, {prov['cores']} cores, 1-minute load average "
+          f"{prov.get('load_1min', 'not recorded')} at the start; times are medians of warm runs "
+          "and ratios come from the same run). Method, timing, "
           "memory and reference: `validation/bench.py`'s docstring. Time = whole frame "
           "(every stage the method needs, shadow maps included).", ""]
     if "cluster" in doc:
@@ -1085,7 +1086,8 @@ def presets_markdown(doc) -> str:
           f"{', '.join(f'{k}={v}' for k, v in doc['excluded'].items())}: "
           "`validation.bench.PRESET_EXCLUDED` says why) are rendered again, per scene "
           f"in turns ({doc['repeats']} rounds after one that compiles; "
-          f"{doc['provenance']['cores']} cores, the machine shared with other jobs: medians, "
+          f"{doc['provenance']['cores']} cores, 1-minute load average "
+          f"{doc['provenance'].get('load_1min', 'not recorded')} at the start: medians, "
           "comparable within a scene of this run); their error against the committed oracle "
           "references is measured again. Each preset: the cheapest of the settings whose "
           "relMSE, in the sweep and again, is at most its level on every scene, cheapest by "
