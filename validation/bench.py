@@ -117,7 +117,7 @@ MODES = {
         "res": 256, "repeats": 3,
         "points": _points(
             COARSE + LADDER + BLEND + PER_RAY + [
-                {"gamma_samples": 2048}, {"rank": 1}, {"rank": 2}, {"rank": 8},
+                {}, {"gamma_samples": 2048}, {"rank": 1}, {"rank": 2}, {"rank": 8},
                 {"rectification": "resample", "shadow_map_size": 512},
                 {"rectification": "resample", "shadow_map_size": 1024},
                 {"slice_interpolation": "nearest"}],
