@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import drjit as dr
 import mitsuba as mi
@@ -319,6 +319,8 @@ class LowRankTables:
     peak: PeakGrid = PeakGrid()   # the axes' warps (then A, G sample them evenly in x)
     row_error: tuple = ()      # per channel: max_i |M_i - (U_r S_r V_r^T)_i| / |M_i| of the grid
     start: Start | None = None   # rows from the rays' start (then G samples each row's v)
+    packets: dict = field(default_factory=dict, repr=False, compare=False)   # A and G uploaded
+                               # for the radiance stage (``radiance._packed``), when first read
 
     def beta_index(self, beta):
         """Sample coordinate of ``beta`` in A (Dr.Jit Float, opaque scalars)."""

@@ -41,32 +41,22 @@ class Inscatter:
     sums: tuple | None = None   # sum_intervals dG_m per [channel, rank] (``combine``)
 
 
-_PACKED: dict = {}   # a table's shape and bytes -> its packets: a still scene's tables recur
-PACKED_KEPT = 16     # per frame (KEYED_BY_INPUTS), read by several stages
-
-
-def _packed(T: np.ndarray):
-    """A table T (C, r, n) as packets: per channel and sample i, ``T(i)`` then ``T(i+1)``,
-    each padded to a multiple of 4 ranks, so that one lerp reads 2 packets of 4 per block of
-    ranks (``_lerp``). Returns (packets, blocks, n); made once per table content (``_PACKED``,
-    keyed by its shape, type and bytes: the same values give the same packets)."""
-    key = (T.shape, T.dtype.str, T.tobytes())
-    if (hit := _PACKED.get(key)) is None:
-        if len(_PACKED) >= PACKED_KEPT:
-            _PACKED.clear()
-        hit = _PACKED[key] = _pack(T)
-    return hit
-
-
-def _pack(T: np.ndarray):
-    """``_packed`` made anew."""
-    C, r, n = T.shape
-    blocks = -(-r // 4)
-    pad = np.zeros((C, n + 1, 4 * blocks), np.float32)
-    pad[:, :n, :r] = np.moveaxis(T, 1, 2)
-    pad[:, n, :r] = T[:, :, -1]
-    pairs = np.stack([pad[:, :n], pad[:, 1:]], axis=2)          # (C, n, 2, 4 blocks)
-    return mi.Float(pairs.reshape(-1)), blocks, n
+def _packed(tables: LowRankTables, name: str):
+    """Table ``name`` ("A" or "G", (C, r, n)) of ``tables`` as packets: per channel and
+    sample i, ``T(i)`` then ``T(i+1)``, each padded to a multiple of 4 ranks, so that one lerp
+    reads 2 packets of 4 per block of ranks (``_lerp``). Returns (packets, blocks, n), made
+    once per tables object (``tables.packets``: the stages of a frame, and the frames that
+    reuse the tables, read the same upload)."""
+    if name not in tables.packets:
+        T = getattr(tables, name)
+        C, r, n = T.shape
+        blocks = -(-r // 4)
+        pad = np.zeros((C, n + 1, 4 * blocks), np.float32)
+        pad[:, :n, :r] = np.moveaxis(T, 1, 2)
+        pad[:, n, :r] = T[:, :, -1]
+        pairs = np.stack([pad[:, :n], pad[:, 1:]], axis=2)          # (C, n, 2, 4 blocks)
+        tables.packets[name] = mi.Float(pairs.reshape(-1)), blocks, n
+    return tables.packets[name]
 
 
 def _lerp(packed, c: int, ranks: int, x, active=True) -> list:
@@ -116,7 +106,7 @@ def _accumulator(tables: LowRankTables, beta):
     """``accumulate(acc, gamma, coeff, active)``: acc_m += coeff * G_m(gamma / (pi - beta)),
     for the kept ranks of each channel (``tables.ranks``; G of row beta with ``tables.start``)."""
     C, r = tables.channels, tables.rank
-    G = _packed(tables.G)
+    G = _packed(tables, "G")
     inv_span = 1.0 / dr.maximum(dr.pi - beta, 1e-7)
     row = None if tables.start is None else tables.start.row(beta)   # once, not per read
 
@@ -408,6 +398,6 @@ def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, su
 
 def _table_sums(tables: LowRankTables, beta, sums) -> list:
     """Per channel ``sum_m A_m(beta) sums_m`` (``sums`` flattened ``[channel, rank]``)."""
-    r, A, fb = tables.rank, _packed(tables.A), tables.beta_index(beta)
+    r, A, fb = tables.rank, _packed(tables, "A"), tables.beta_index(beta)
     return [sum(a * sums[c * r + q] for q, a in enumerate(_lerp(A, c, tables.ranks[c], fb)))
             for c in range(tables.channels)]
