@@ -272,6 +272,17 @@ def halo_floor(camera, k: int) -> float:
     return 0.25 * camera.pixel_angle / k if k > 1 else 1e-6
 
 
+def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
+    """``screen_slices`` of ``frame`` on the sensor, from ``cache`` (None: built) where one is
+    given: keyed by the camera's pose, window and pixels, ``epipole_key`` (what places the
+    epipole: a light's position, the sun's axis) and the slice settings, one entry per light."""
+    build = lambda: screen_slices(frame, cam, setup.scene.sensors()[0],  # noqa: E731
+                                  settings.slices, settings.slice_spacing)
+    key = (cam.to_world.tobytes(), cam.window, cam.width, cam.height, epipole_key,
+           settings.slices, settings.slice_spacing)
+    return build() if cache is None else cache.get("slices", key, build, slot=light.id)[0]
+
+
 def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far: float,
                depth_max: float) -> LightPass:
     """The in-scatter of ``light`` over the camera rays ``rays`` (``depth.CameraRays``), on
@@ -296,12 +307,8 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         skipped["epipolar stages"] = (f"the camera is at the light (D = {frame.D:.3g} <= "
                                       f"{AT_LIGHT} x near clip): integrated along each view ray")
         return out
-    sensor = setup.scene.sensors()[0]
-    build = lambda: screen_slices(frame, cam, sensor, settings.slices,  # noqa: E731
-                                  settings.slice_spacing)
-    key = (cam.to_world.tobytes(), cam.window, cam.width, cam.height,
-           tuple(np.ravel(light.position).tolist()), settings.slices, settings.slice_spacing)
-    slices = build() if cache is None else cache.get("slices", key, build, slot=light.id)[0]
+    slices = frame_slices(setup, frame, cam, settings, cache, light,
+                          tuple(np.ravel(light.position).tolist()))
     beta, alpha = view_angles(frame, rays.direction)
     gamma_min = gamma_at(beta, fog[0], frame.D)
     gamma_max = gamma_at(beta, fog[1], frame.D)

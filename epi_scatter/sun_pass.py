@@ -38,8 +38,8 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .epipolar import Frame, screen_slices, sin_beta, view_angles
-from .light_pass import LightPass, _slice_gamma_limit, check_stage_data
+from .epipolar import Frame, sin_beta, view_angles
+from .light_pass import LightPass, _slice_gamma_limit, check_stage_data, frame_slices
 from .lowrank import phase_hg
 from .minmax import build_tree
 from .rectify import NO_SHAPE, PLANAR, Rectified, _of_kind, split_chords
@@ -414,11 +414,7 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
         out.skipped["light"] = "reaches no visible point: zero intensity"
         return out
     frame = sun_frame(cam.origin, light.axis)
-    slicing = lambda: screen_slices(frame, cam, setup.scene.sensors()[0],  # noqa: E731
-                                  settings.slices, settings.slice_spacing)
-    key = (cam.to_world.tobytes(), cam.window, cam.width, cam.height, light.key(),
-           settings.slices, settings.slice_spacing)
-    slices = slicing() if cache is None else cache.get("slices", key, slicing, slot=light.id)[0]
+    slices = frame_slices(setup, frame, cam, settings, cache, light, light.key())
     beta, alpha = view_angles(frame, rays.direction)
     t0, t1 = fog
     s1 = t1 * sin_beta(beta)
