@@ -2,13 +2,14 @@
 project promises (README: in-scatter relMSE <= 2e-4 at the default settings), each naming its
 figure in ``Result.warnings`` next to the passes' own ("phase peak", "sun path", "corrupt
 stage data", "near-clip overflow"). ``light_pass`` records each pass's ``table_check`` (one
-line), ``pipeline.render`` warns of the image's ``table_error`` (one line).
+line) and ``visibility check``, ``pipeline.render`` warns of the image's ``table_error`` and
+``visibility_error``.
 
 Table error. The low-rank tables stand for the visibility-free kernel integral of each ray,
 ``L_u = sigma_s I Int_t0^t1 w rho(theta) / r^2 exp(-sigma_t (t - t0 + r)) dt`` (w the
 light's weight of the light ray through the point, 1 for a point light; the near-clip factor
 ``exp(sigma_t (t0 - offset))`` included, as the image has it; ``offset`` where the rows start
-at ``lowrank.Start``). On every k-th camera ray (``SAMPLE_RAYS`` at most) the render's closed
+at ``lowrank.Start``). On ``SAMPLE_RAYS`` camera rays spread over the image the render's closed
 form, ``sigma_s I h(beta) sum_m A_m(beta) sum_pieces w (G_m(u_b) - G_m(u_a))`` read from the
 float32 tables as the radiance stage reads them (``radiance.combine``), is compared with
 ``L_u`` by a float64 Gauss-Legendre quadrature in t (``unshadowed``: panels graded
@@ -27,9 +28,19 @@ is then far above their error over the whole row). It does not see visibility (t
 occluders). Rays within ``CORE`` of a light (where the halo is clamped,
 ``light_pass.halo_floor``) or of its antipode are left out, as the validation leaves them out.
 Lights without tables (the sun, a camera at the light) are not in the figure.
+
+Visibility error. On the same rays each pass's in-scatter, as the render made it (its map's
+leaves, slices, chords, epipolar samples), is compared with the same kernel over the rays' own
+traced light rays (``visibility_sums``: the segment in parts of equal unshadowed in-scatter,
+each part's edge found by tracing; the point lights' tables, the sun's closed form). Its
+floored relMSE (``table_relmse`` of those pairs, the passes summed) above TABLE_RELMSE warns
+"visibility error" (``visibility_error``): shadows that the slices or the rectified samples
+do not resolve, a shadow map's texels. It does not see the tables' error (the same kernel
+on both sides), nor a shadow narrower than a part that lies inside one.
 """
 from __future__ import annotations
 
+import math
 from typing import NamedTuple
 
 import drjit as dr
@@ -45,11 +56,15 @@ PASS_RELMSE = 1.0       # a pass's own figure above this (its tables' error abov
                         # not bound the others) warns, however small its part of the image
 RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS)
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
-SAMPLE_RAYS = 128       # rays checked: every k-th, k the smallest giving at most this many
+SAMPLE_RAYS = 128       # rays checked (``checked_rays``)
 CORE = 1e-5             # rays within this angle (rad) of the light or its antipode: not checked
 PANELS = 4.0 ** np.arange(-3, 26)   # panel ends tc +- b 4^k around the nearest point
 NODES = np.polynomial.legendre.leggauss(8)
 WEIGHT_CUTS = 16        # weighted lights: each checked ray cut in this many parts of gamma
+CHECK_PARTS = 128       # visibility_sums: equal parts of each checked ray's segment
+CHECK_PARTS_EDGES = 512  # ... for a light whose weight has edges (a texture's texels)
+CHECK_SUBPARTS = 32     # ... a part whose ends differ: traced at this many sub-parts' ends
+CHECK_BISECTIONS = 24   # ... the parts' ends: bisections of the segment (float32's digits)
 
 
 def floored_relmse(ours: np.ndarray, ref: np.ndarray, floor: float = 0.0) -> float:
@@ -116,8 +131,8 @@ def unshadowed(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> np.ndarray:
 
 
 class TableCheck(NamedTuple):
-    """One pass's tables against the quadrature on the checked camera rays (every k-th, at
-    most SAMPLE_RAYS): ``ours`` and ``ref`` (3 x N, float64, 0 on a ray without a segment in
+    """One pass's tables against the quadrature on the checked camera rays
+    (``checked_rays``): ``ours`` and ``ref`` (3 x N, float64, 0 on a ray without a segment in
     the medium), ``core`` (N: within CORE of the pass's light or its antipode, where the
     figure leaves the ray out), ``floor`` (3 x N: ``Weights.tolerance`` x the in-scatter
     the tables approximate, unweighted at the light's largest weight; 0 for a light of
@@ -158,21 +173,116 @@ def _gamma(beta, t, D: float) -> np.ndarray:
 
 
 def checked_rays(n: int) -> mi.UInt32:
-    """Every k-th of ``n`` camera rays, k the smallest giving at most SAMPLE_RAYS."""
-    return dr.arange(mi.UInt32, 0, n, -(-n // SAMPLE_RAYS))
+    """SAMPLE_RAYS of ``n`` camera rays (all, if fewer), ascending: ray ``floor(n frac(1/2 +
+    j / phi))`` for j = 0, 1, ..., phi the golden ratio, spread over the image's rows and
+    columns alike (every k-th ray, with k a multiple of the image's width, would check one
+    column)."""
+    if n <= SAMPLE_RAYS:
+        return dr.arange(mi.UInt32, n)
+    j = np.arange(SAMPLE_RAYS)
+    return mi.UInt32(np.unique((n * ((0.5 + j * (math.sqrt(5.0) - 1.0) / 2.0) % 1.0))
+                               .astype(np.uint32)))
 
 
-def light_checks(parts: dict, inscatter) -> list:
-    """The ``TableCheck``s of one light's passes (``parts[...table check]``); for a light
-    without tables (the sun, a camera at the light, exact tables) its in-scatter on the
-    checked rays (``inscatter``: Dr.Jit, per camera ray, as the image has it) as both
-    ``ours`` and ``ref``: no error of the tables, but part of the image's scale."""
-    found = [c for k, c in parts.items() if k.endswith("table check") and c is not None]
+def light_checks(parts: dict, inscatter, kind: str = "table check") -> list:
+    """The ``TableCheck``s of one light's passes (``parts[...<kind>]``: "table check" or
+    "visibility check"); for a light without them (no tables: the sun, a camera at the light,
+    exact tables; no map: nothing occludes) its in-scatter on the checked rays
+    (``inscatter``: Dr.Jit, per camera ray, as the image has it) as both ``ours`` and
+    ``ref``: no error, but part of the image's scale."""
+    found = [c for k, c in parts.items() if k.endswith(kind) and c is not None]
     if found:
         return found
     own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter))),
                      np.float64).reshape(3, -1)
     return [TableCheck(own, own, np.zeros(own.shape[1], bool), np.zeros_like(own))]
+
+
+def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int,
+                    edges: bool = False):
+    """Per checked ray (``beta``, its map coordinate segment ``[lo, hi]``: gamma of a point
+    light, ``s = t sin(beta)`` of the sun), the ``sums``-tuple ``Int v dF`` of its own light
+    rays' weight ``v = [lit] w`` (``visible(ray, x, active) -> (lit, w)``, traced; ``F`` of
+    ``accumulator(ray) -> accumulate``, ``acc += coeff F(x)``; both take the lanes' ray
+    indices). The segment is cut in CHECK_PARTS parts of equal unshadowed in-scatter
+    (CHECK_PARTS_EDGES for a light whose weight has ``edges``, a texture's; ``mass(ray,
+    sums)``: the in-scatter's scale of ``sums``, increasing along the ray; the ends found by
+    CHECK_BISECTIONS bisections), traced at their ends; a part whose ends differ
+    in ``lit`` (with ``edges``, or in ``w``) is traced at the ends of CHECK_SUBPARTS
+    sub-parts and its edge placed in the middle of the first that changes. Each side of the
+    edge takes its end's ``lit`` and the weight at its middle (``visible`` with ``active``
+    False: the weight of a light ray not traced). A shadow narrower than a part, lying inside
+    it, is missed, and so is a second edge inside a part."""
+    M = CHECK_PARTS_EDGES if edges else CHECK_PARTS
+    n = dr.width(beta)
+    point = dr.arange(mi.UInt32, n * (M + 1))              # the parts' ends, traced once
+    ray = point // (M + 1)
+    x0, x1 = (dr.gather(mi.Float, v, ray) for v in (lo, hi))
+    accumulate = accumulator(ray)
+    zero = tuple(dr.zeros(mi.Float, dr.width(point)) for _ in range(sums))
+    F = lambda x: mass(ray, accumulate(zero, x, 1.0, True))   # noqa: E731
+    f0, f1 = F(x0), F(x1)
+    goal = f0 + mi.Float(point % (M + 1)) * (1.0 / M) * (f1 - f0)
+    a, b = mi.Float(x0), mi.Float(x1)
+    for _ in range(CHECK_BISECTIONS):
+        m = 0.5 * (a + b)
+        low = F(m) < goal
+        a, b = dr.select(low, m, a), dr.select(low, b, m)
+    x = dr.select(point % (M + 1) == 0, x0, dr.select(point % (M + 1) == M, x1, 0.5 * (a + b)))
+    lit, w = visible(ray, x, x1 > x0)
+    w = dr.select(lit, w, 0.0)              # an array also where ``visible`` gives w = 1
+    dr.eval(x, lit, w)
+    lane = dr.arange(mi.UInt32, n * M)
+    ray, end = lane // M, lane + lane // M                  # ``point`` of the part's first end
+    active = dr.gather(mi.Float, hi, ray) > dr.gather(mi.Float, lo, ray)
+    xa, xb = dr.gather(mi.Float, x, end), dr.gather(mi.Float, x, end + 1)
+    (la, wa), (lb, wb) = ((dr.gather(mi.Bool, lit, i), dr.gather(mi.Float, w, i))
+                          for i in (end, end + 1))
+    edge = active & ((la != lb) | ((wa != wb) if edges else False))
+    e = mi.Float(xb)                        # where the part's first end's state ends
+    width = xb - xa
+    dr.eval(e, xa, width, la, lb, wa, edge)  # one kernel: the gathers below read them
+    at = dr.compress(edge)                  # the parts whose ends differ: their edge
+    if dr.width(at):
+        S = CHECK_SUBPARTS
+        sub = dr.arange(mi.UInt32, dr.width(at) * (S - 1))
+        part, i = dr.gather(mi.UInt32, at, sub // (S - 1)), sub % (S - 1) + 1
+        ls, ws = visible(part // M, dr.gather(mi.Float, xa, part) + mi.Float(i) * (1.0 / S)
+                         * dr.gather(mi.Float, width, part), True)
+        ws = dr.select(ls, ws, 0.0)
+        dr.eval(ls, ws)
+        p, d, l0, w0 = (dr.gather(type(v), v, at) for v in (xa, width, la, wa))
+        first = mi.Float(S - 0.5)           # the first sub-point that differs from the start
+        base = dr.arange(mi.UInt32, dr.width(at)) * (S - 1) - 1
+        for j in range(S - 1, 0, -1):
+            lj, wj = dr.gather(mi.Bool, ls, base + j), dr.gather(mi.Float, ws, base + j)
+            first = dr.select((lj != l0) | ((wj != w0) if edges else False), j - 0.5, first)
+        dr.scatter(e, p + first * (1.0 / S) * d, at)
+    no = mi.Bool(False)                     # the weights at the sides' middles, untraced
+    va = dr.select(la, visible(ray, 0.5 * (xa + e), no)[1], 0.0)
+    vb = dr.select(lb, visible(ray, 0.5 * (e + xb), no)[1], 0.0)
+    accumulate = accumulator(ray)
+    acc = tuple(dr.zeros(mi.Float, dr.width(lane)) for _ in range(sums))
+    acc = accumulate(accumulate(accumulate(acc, xa, -va, active), e, va - vb, active), xb, vb,
+                     active)
+    dr.eval(acc)                            # one kernel, then the block sums
+    return tuple(dr.block_sum(c, M) for c in acc)
+
+
+def visibility_error(checks) -> dict:
+    """``{"visibility error": message}`` when ``table_relmse(checks)`` of the passes'
+    visibility checks (``TableCheck``: the render's in-scatter against ``visibility_sums``
+    through the same kernel) exceeds ``TABLE_RELMSE`` (the promise), else {}."""
+    fig = table_relmse(checks)
+    if fig <= TABLE_RELMSE:
+        return {}
+    n = checks[0].ours.shape[1]
+    return {"visibility error": (
+        f"on {n} sampled rays the in-scatter has a relMSE of {fig:.2g} against the same "
+        f"kernel over the rays' own traced light rays, above {TABLE_RELMSE:g}: the shadows "
+        "are not resolved (narrower than the slices' spacing or the rectified samples, a "
+        "shadow map's texels; smaller slice_spacing, more gamma_samples, "
+        "rectification='trace' lower it)")}
 
 
 def unshadowed_launch(C, L, w, t0, t1, sigma_s_I, sigma_t, g: float) -> list:
@@ -225,11 +335,29 @@ def _constants() -> dict:
     return _CONSTANTS
 
 
+def read_check(ours, ref, inner=None) -> TableCheck:
+    """A ``TableCheck`` of per-channel Dr.Jit ``ours`` and ``ref`` (floor 0), read in one
+    evaluation; ``inner``: the rays outside a light's core (None: every ray)."""
+    dr.eval(ours, ref, inner)
+    n = dr.width(ours[0])
+    core = np.zeros(n, bool) if inner is None else ~np.asarray(inner, bool)
+    return TableCheck(*(np.array([np.asarray(v, np.float64) for v in vs]) for vs in
+                        (ours, ref)), core, np.zeros((3, n)))
+
+
+def at_image(color, sigma_t, span) -> list:
+    """Per channel, ``color`` (a pass's in-scatter) times ``exp(sigma_t span)`` in Float64:
+    the near-clip factor of ``pipeline._near_clip`` (``span`` = the fog's start minus the
+    pass's ``offset``), as the image has it."""
+    return [mi.Float64(color[c]) * dr.exp(opaque(float(sigma_t[c]), mi.Float64) * span)
+            for c in range(3)]
+
+
 def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_min, sigma_t,
                 g: float, t0, t1, offset=0.0, weights=None) -> TableCheck | None:
-    """The tables of a pass against ``L_u`` over every k-th camera ray (k the smallest giving
-    at most SAMPLE_RAYS): directions ``w``, ``beta``, ``[gamma_min, gamma_max]``, camera
-    distances ``[t0, t1]`` in the medium (Dr.Jit), for a pass with ``tables`` and
+    """The tables of a pass against ``L_u`` over the checked camera rays (``checked_rays``):
+    directions ``w``, ``beta``, ``[gamma_min, gamma_max]``, camera distances ``[t0, t1]`` in
+    the medium (Dr.Jit), for a pass with ``tables`` and
     ``sigma_s_I``, ``sigma_t`` (RGB), HG ``g``, whose tables count the view attenuation from
     ``offset`` (``LightPass.offset``: 0, or per ray where their rows start at
     ``lowrank.Start``), so the image's factor is ``exp(sigma_t (t0 - offset))``. A light whose
@@ -256,13 +384,9 @@ def table_check(frame, tables, sigma_s_I, w, beta, gamma_min, gamma_max, beta_mi
         sums = acc(acc(sums, g1, 1.0, seen), g0, -1.0, seen)
         ours = combine(frame, tables, s_I, b, sums, beta_min)
         ref = unshadowed_launch(frame.C, frame.L, dirs, s0, s1, s_I, sig, g)
-        span = mi.Float64(s0) - mi.Float64(off)
         ours, ref = ([dr.select(seen, v, 0.0) for v in vs] for vs in (
-            [mi.Float64(ours[c]) * dr.exp(opaque(sig[c], mi.Float64) * span) for c in range(3)],
-            ref))
-        dr.eval(ours, ref, inner)
-        return TableCheck(*(np.array([np.asarray(v, np.float64) for v in vs]) for vs in
-                            (ours, ref)), ~np.asarray(inner, bool), np.zeros((3, dr.width(idx))))
+            at_image(ours, sig, mi.Float64(s0) - mi.Float64(off)), ref))
+        return read_check(ours, ref, inner)
     dr.eval(b, g0, g1, s0, s1, off, inner, seen)
     keep, core = np.asarray(seen, bool), ~np.asarray(inner, bool)
     out = TableCheck(*np.zeros((2, 3, len(keep))), core, np.zeros((3, len(keep))))

@@ -17,7 +17,8 @@ from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sample
                                 trace_samples)
 from .lowrank import PEAK_ROW_ERROR, Start, build_tables
 from .minmax import build_tree, corrupt_slices
-from .radiance import inscatter_at_light, integrate
+from .radiance import (_accumulator, _table_sums, combine, inscatter_at_light, integrate,
+                       own_light_ray)
 from .rectify import COARSE, rectify, shapes_gamma
 from .shadow_map import render_shadow_map
 from .volume import ShiningIn
@@ -283,6 +284,32 @@ def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
     return build() if cache is None else cache.get("slices", key, build, slot=light.id)[0]
 
 
+def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, alpha,
+                     gamma_min, gamma_max, beta_min, sigma_t, t0, offset):
+    """The pass's ``inscatter`` on the checked camera rays (``envelope.checked_rays``)
+    against the same tables over the rays' own traced light rays (``envelope.
+    visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
+    ``TableCheck``."""
+    idx = envelope.checked_rays(dr.width(beta))
+    b, a, g0, g1, s0 = (dr.gather(mi.Float, v, idx) for v in
+                        (beta, alpha, gamma_min, gamma_max, t0))
+    off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
+    inner = (b > envelope.CORE) & (b < dr.pi - envelope.CORE)
+    dr.eval(b, a, g0, g1, s0, off, inner)     # one kernel (the check's gathers read them)
+    sums = envelope.visibility_sums(
+        b, g0, dr.select(inner, g1, g0),
+        lambda ray, x, on: own_light_ray(frame, scene, light, dr.gather(mi.Float, b, ray),
+                                         dr.gather(mi.Float, a, ray), x, on),
+        lambda ray: _accumulator(tables, dr.gather(mi.Float, b, ray)),
+        lambda ray, sums: sum(_table_sums(tables, dr.gather(mi.Float, b, ray), sums)),
+        tables.channels * tables.rank, light.weight_edges)
+    span = mi.Float64(s0) - mi.Float64(off)
+    ours, ref = (envelope.at_image(v, sigma_t, span) for v in (
+        dr.gather(mi.Color3f, inscatter, idx), combine(frame, tables, sigma_s_I, b, sums,
+                                                       beta_min)))
+    return envelope.read_check(ours, ref, inner)
+
+
 def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far: float,
                depth_max: float) -> LightPass:
     """The in-scatter of ``light`` over the camera rays ``rays`` (``depth.CameraRays``), on
@@ -376,6 +403,10 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         med.sigma_t, med.g, *fog, out.offset, None if rect is None or rect.weight is None
         else envelope.Weights(rect, slices, alpha, settings.slice_interpolation == "linear",
                               0.0 if isinstance(light, ShiningIn) else settings.table_tolerance))
+    if occluders and settings.validate != "off":
+        out.parts["visibility check"] = visibility_check(
+            frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
+            gamma_max, beta_min, med.sigma_t, fog[0], out.offset)
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -48,7 +48,8 @@ class Settings:
     sample_spacing: float = 11.0       # pixels between epipolar samples along a slice (0: off)
     sample_tolerance: float = 0.15     # interpolate where misplaced gamma <= this x lit length
     table_tolerance: float = 1e-3      # adaptive rank and attenuation-free tables (relative error)
-    validate: str = "map"              # report rays on invalid data: "map", "trees" (also), "off"
+    validate: str = "map"              # report rays on invalid data: "map", "trees" (also);
+                                       # and check visibility on sampled rays; "off": neither
     skips: bool = True                 # skip what the scene does not need (False: run everything,
                                        # every ray integrated itself: no epipolar sampling)
     unsupported_emitters: str = "error"  # "error", or "ignore": render the supported lights and
@@ -404,7 +405,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         skipped["inscatter"] = "no view ray meets the fog volume"
     else:
         depth_max = float(dr.max(fog[1])[0])
-        checks = []      # each light's tables against their quadrature (envelope)
+        checks, seen = [], []   # each light's tables against their quadrature, its map
+                                # against its own light rays (envelope)
         for light in setup.lights:
             lights[light.id], ins = _light_result(setup, settings, light, rays, fog, med, near,
                                                   far, depth_max,
@@ -412,7 +414,9 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                                                   if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
             checks += envelope.light_checks(lights[light.id].parts, ins)
+            seen += envelope.light_checks(lights[light.id].parts, ins, "visibility check")
         warnings.update(envelope.table_error(checks))
+        warnings.update(envelope.visibility_error(seen))
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
         _pixels(inscatter, cam, n)

@@ -38,6 +38,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
+from . import envelope
 from .epipolar import Frame, sin_beta, view_angles
 from .light_pass import LightPass, _slice_gamma_limit, check_stage_data, frame_slices
 from .lowrank import phase_hg
@@ -331,6 +332,25 @@ def sun_path(volume, sigma_t, axis, origin, w, t0, t1, rho, warnings: dict,
     return path
 
 
+def _accumulator(path: SunPath, ray, inv):
+    """``accumulate(acc, s, coeff, active)``: ``acc_c += coeff H_c(s inv)`` of the view rays
+    ``ray`` of ``path`` (None: the lanes'), ``inv = 1 / sin(beta)``."""
+    def accumulate(acc, s, coeff, active):
+        H = path.at(s * inv, ray, active)
+        return tuple(dr.select(active, dr.fma(coeff, h, a), a) for a, h in zip(acc, H))
+    return accumulate
+
+
+def _visible(scene, frame: Frame, w, inv):
+    """``visible(s, active) -> (lit, 1)``: whether the view rays ``w``'s point at ``t = s
+    inv`` sees the sun (a shadow ray along ``a``)."""
+    def visible(s, active):
+        x = vec3(frame.C, mi.Point3f) + (s * inv) * w
+        return ~scene.ray_test(mi.Ray3f(x, dr.zeros(mi.Vector3f, dr.width(x)) + vec3(frame.a)),
+                               active), 1.0
+    return visible
+
+
 def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direction, beta,
                   alpha, t0, t1, settings):
     """Per view ray, ``[sum_c]`` of ``Int_lit exp(-sigma_t ((t - t0) + l(t))) dt`` over
@@ -345,18 +365,11 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
     if tree is None:
         return path.at(t1), None, 0
     inv = 1.0 / dr.maximum(sb, 1e-30)
-    origin, axis = vec3(frame.C, mi.Point3f), vec3(frame.a)
-
-    def accumulator(ray, inv):
-        def accumulate(acc, s, coeff, active):
-            H = path.at(s * inv, ray, active)
-            return tuple(dr.select(active, dr.fma(coeff, h, a), a) for a, h in zip(acc, H))
-        return accumulate
-
     interpolate = settings.slice_interpolation == "linear"
     resolve = interpolate and settings.resolve_edges
     walk = WALKERS[settings.traversal](tree, rect, _picks(slices, alpha, interpolate), beta,
-                                       t0 * sb, t1 * sb, _zeros(3, N), accumulator(None, inv),
+                                       t0 * sb, t1 * sb, _zeros(3, N),
+                                       _accumulator(path, None, inv),
                                        RECORD_RUNS if resolve else 0)
     acc = walk.acc
     idx = dr.compress(walk.mixed > 0)
@@ -365,13 +378,9 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
                                  for v in (beta, alpha, direction, t0, t1, inv))
         runs = [[dr.gather(mi.UInt32, v, idx) for v in vs]
                 for vs in (walk.run_start, walk.run_length)]
-
-        def visible(s, active):
-            x = origin + (s * inv_) * w
-            return ~scene.ray_test(mi.Ray3f(x, dr.zeros(mi.Vector3f, dr.width(x)) + axis),
-                                   active), 1.0
         delta = correct_edges(rect, _picks(slices, a, True), *runs, b, c0 * sin_beta(b),
-                              c1 * sin_beta(b), visible, accumulator(idx, inv_), 3)
+                              c1 * sin_beta(b), _visible(scene, frame, w, inv_),
+                              _accumulator(path, idx, inv_), 3)
         acc = tuple(v + d for v, d in zip(acc, spread(delta, idx, N)))
     short = (t1 > t0) & ((t1 - t0) * sb < opaque(SHORT_LEAVES * rect.dgamma))
     idx = dr.compress(short)
@@ -464,6 +473,10 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
                                         out.warnings)
     out.inscatter, out.inscatter_of = radiance, inscatter_of
     clock.lap("radiance", radiance)
+    if rect is not None and settings.validate != "off":
+        out.parts["visibility check"] = visibility_check(frame, setup, med, sigma_s_E,
+                                                         radiance, beta, t0, t1, rays.direction)
+        clock.lap("envelope")
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
                               "(sun_pass): no table")
     if short:
@@ -482,6 +495,32 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
                           minmax_max=lambda: nodes()[:, :, 1])
     out.parts.update(frame=frame, slices=slices, rectified=rect, minmax=tree)
     return out
+
+
+def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, direction):
+    """The pass's ``inscatter`` on the checked camera rays (``envelope.checked_rays``)
+    against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
+    towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
+    image's near-clip factor ``exp(sigma_t t0)``, as ``TableCheck``."""
+    idx = envelope.checked_rays(dr.width(beta))
+    b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
+    w = dr.gather(mi.Vector3f, direction, idx)
+    sb = sin_beta(b)
+    inv = 1.0 / dr.maximum(sb, 1e-30)
+    rho = phase_hg(dr.cos(b), med.g)
+    dr.eval(b, c0, c1, w, sb, inv, rho)     # one kernel (the check's gathers read them)
+    path = sun_path(setup.volume, med.sigma_t, frame.a, frame.C, w, c0, c1, rho, {})
+    gather = lambda ray, v: dr.gather(type(v), v, ray)   # noqa: E731
+    sums = envelope.visibility_sums(
+        b, c0 * sb, c1 * sb,
+        lambda ray, x, on: _visible(setup.scene, frame, gather(ray, w), gather(ray, inv))(x, on),
+        lambda ray: _accumulator(path, ray, gather(ray, inv)),
+        lambda ray, sums: sum(float(k) * v for k, v in zip(sigma_s_E, sums)), 3)
+    ref = [dr.maximum(float(sigma_s_E[c]) * rho * dr.exp(-opaque(float(med.sigma_t[c])) * c0)
+                      * sums[c], 0.0) for c in range(3)]
+    ours, ref = (envelope.at_image(v, med.sigma_t, mi.Float64(c0)) for v in (
+        dr.gather(mi.Color3f, inscatter, idx), ref))
+    return envelope.read_check(ours, ref)
 
 
 FOGLESS_SHARE = 0.125   # rays outside the fog at least this share: the others are compacted

@@ -205,13 +205,70 @@ def test_the_figure_is_the_image_s():
 
 def test_a_light_without_tables_counts_in_the_scale():
     """``light_checks``: a light's passes' checks where it has tables; else (the sun, a camera
-    at the light, exact tables) its in-scatter on the checked rays (every k-th of 300: 3rd)
-    as both ours and ref, so that a bright sun keeps a dim lamp's table error in proportion."""
+    at the light, exact tables) its in-scatter on the checked rays as both ours and ref, so
+    that a bright sun keeps a dim lamp's table error in proportion."""
     import mitsuba as mi
     ins = mi.Color3f(*(mi.Float(np.arange(300, dtype=np.float32) + c) for c in (0, 1, 2)))
     own, = envelope.light_checks({"frame": None, "table check": None}, ins)
-    want = np.arange(0, 300, 3)[None, :] + np.arange(3)[:, None]
+    want = np.asarray(envelope.checked_rays(300))[None, :] + np.arange(3)[:, None]
     assert np.array_equal(own.ours, want) and np.array_equal(own.ref, want)
     assert not own.core.any() and not own.floor.any()
     tc = envelope.TableCheck(*np.zeros((2, 3, 100)), np.zeros(100, bool), np.zeros((3, 100)))
     assert envelope.light_checks({"r/table check": tc, "g/table check": tc}, ins) == [tc, tc]
+    assert envelope.light_checks({"r/visibility check": tc}, ins, "visibility check") == [tc]
+
+
+def test_checked_rays_spread_over_rows_and_columns():
+    """``checked_rays``: SAMPLE_RAYS distinct rays, ascending, all of a small image; on a
+    256^2 image they fall in many columns and rows (every k-th ray, k = 512, took one
+    column)."""
+    small = np.asarray(envelope.checked_rays(100))
+    assert np.array_equal(small, np.arange(100))
+    idx = np.asarray(envelope.checked_rays(256 * 256))
+    assert len(idx) == envelope.SAMPLE_RAYS and np.all(np.diff(idx) > 0) and idx[-1] < 256 ** 2
+    assert len(np.unique(idx % 256)) > 64 and len(np.unique(idx // 256)) > 64
+
+
+def _synthetic_sums(shadows, weight, F, rays=3, edges=False):
+    """``visibility_sums`` of ``rays`` rays on [0, 1] with the given shadows ([a, b] pairs),
+    weight function and antiderivative F (numpy-like on Dr.Jit arrays)."""
+    import drjit as dr
+    import mitsuba as mi
+
+    def visible(ray, x, active):
+        lit = mi.Bool(True)
+        for a, b in shadows:
+            lit &= ~((x > a) & (x < b))
+        return lit, weight(x)
+
+    def accumulator(ray):
+        def accumulate(acc, x, coeff, active):
+            return (dr.select(active, acc[0] + coeff * F(x), acc[0]),)
+        return accumulate
+    zeros, ones = dr.zeros(mi.Float, rays), dr.full(mi.Float, 1.0, rays)
+    out, = envelope.visibility_sums(zeros, zeros, ones, visible, accumulator,
+                                    lambda ray, sums: sums[0], 1, edges)
+    return np.asarray(out)
+
+
+def test_visibility_sums_integrate_the_traced_visibility():
+    """``Int v dF`` against the exact integral: F(x) = x, shadows wider than a part (and one
+    narrower, across a part's end) are found to a sub-part; a smooth weight is taken at the
+    sides' middles; F(x) = x^3 puts the parts at equal F, so a shadow near x = 0 (where F
+    hardly grows) that is narrower than an equal-x part is still whole; a shadow inside one
+    part is missed (the documented limit); a texture-like step of the weight (``edges``) is
+    found."""
+    shadows = [(0.30, 0.31), (0.6, 0.7)]
+    got = _synthetic_sums(shadows, lambda x: 1.0, lambda x: x)
+    assert np.allclose(got, 0.89, atol=2.0 / (envelope.CHECK_PARTS * envelope.CHECK_SUBPARTS))
+    smooth = _synthetic_sums(shadows, lambda x: 1.0 + x, lambda x: x)
+    exact = 1.5 - (0.31 ** 2 - 0.3 ** 2) / 2 - 0.01 - (0.7 ** 2 - 0.6 ** 2) / 2 - 0.1
+    assert np.allclose(smooth, exact, atol=1e-3)
+    cubic = _synthetic_sums([(0.80, 0.805)], lambda x: 1.0, lambda x: x * x * x)
+    assert np.allclose(cubic, 1.0 - (0.805 ** 3 - 0.8 ** 3), rtol=2e-3)
+    inside = _synthetic_sums([(0.5001, 0.5002)], lambda x: 1.0, lambda x: x)
+    assert np.allclose(inside, 1.0, atol=1e-6)
+    import drjit as dr
+    step = _synthetic_sums([], lambda x: dr.select(x < 0.4321, 1.0, 3.0), lambda x: x,
+                           edges=True)
+    assert np.allclose(step, 0.4321 + 3 * (1 - 0.4321), atol=2e-3)

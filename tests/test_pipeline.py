@@ -427,7 +427,7 @@ def test_far_light_resolved_or_warned(kind):
     the shapes (``rectify.shapes_gamma``) and is within 1e-5 of the converged oracle, no
     warning. A spot there (3 degree cone) must cover the rays beyond the shapes (its weight
     varies there), the shapes span 1.5 cells: it warns "coarse visibility" with the figure,
-    and rightly (relMSE 8e-4)."""
+    and rightly (relMSE 8.0e-4), and "visibility error" with its figure (8.2e-4)."""
     from validation import stress
     from validation.oracle import load_setup
     L = (3110.0, -2082.0, 165.8)
@@ -441,8 +441,8 @@ def test_far_light_resolved_or_warned(kind):
     if kind == "point":
         assert not r.warnings and err <= 1e-5, (r.warnings, err)
     else:
-        assert set(r.warnings) == {"coarse visibility"} and "1.5" in r.warnings[
-            "coarse visibility"] and err > 2e-4, (r.warnings, err)
+        assert set(r.warnings) == {"coarse visibility", "visibility error"} and "1.5" in \
+            r.warnings["coarse visibility"] and err > 2e-4, (r.warnings, err)
 
 
 def _scene(stem):
@@ -602,8 +602,12 @@ def test_rays_on_a_corrupt_slice_are_reported(monkeypatch):
 
 
 def test_valid_renders_have_no_warnings():
-    r = render(load_scene(_scene("spot_window"), res=16), Settings(gamma_samples=256))
+    """At the defaults (relMSE 4.2e-5 against the converged oracle at 16^2); with 256 gamma
+    samples the same image is 5.0e-4 off, and warns "visibility error" (4.7e-4)."""
+    r = render(load_scene(_scene("spot_window"), res=16))
     assert not r.warnings and not r.stages["corrupt"].any()
+    coarse = render(load_scene(_scene("spot_window"), res=16), Settings(gamma_samples=256))
+    assert set(coarse.warnings) == {"visibility error"} and not coarse.stages["corrupt"].any()
 
 
 def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):

@@ -574,7 +574,8 @@ def test_spots_lighting_a_dim_part_of_dense_fog_warn():
     was over its bound without a warning: two grey-textured spots in fog of sigma_t 4.8, the
     camera 4.8 away, whose cones light only a dim part of the tables' rows (relMSE 0.011,
     bound 0.01); the tables' check under the lights' weights (``envelope.weighted_values``)
-    names it."""
+    names it (the visibility check also warns, with 3.6e-3: its two sides read the same
+    tables, which are off where the cones light the rows)."""
     L = stress.Lamp
     case = stress.LampCase(
         (L("spot", (-1.7078053669787252, 0.8924095577423832, -2.570345396703808),
@@ -587,7 +588,7 @@ def test_spots_lighting_a_dim_part_of_dense_fog_warn():
         (0.02967965545893997, 2.1541535683181534, -0.006108647067384065), 1.474529760176752,
         0.0, (4.765245837617255,) * 3, 0.4078574541594441, 0.01257218854916213, 9, 22, True)
     rec = stress.check_case(case, steps=256)
-    assert stress.over_bound(rec) and rec["warnings"] == ["table error"], rec
+    assert stress.over_bound(rec) and "table error" in rec["warnings"], rec
     assert stress.verdict(rec) == "warned" and rec["ok"], rec
 
 

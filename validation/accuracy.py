@@ -24,10 +24,11 @@ import json
 import os
 import platform
 import subprocess
+from collections import Counter
 
 import numpy as np
 
-from epi_scatter import Settings, load_scene, render
+from epi_scatter import Settings, envelope, load_scene, render
 from epi_scatter.dump import pass_prefixes
 from epi_scatter.exr import read_exr, write_exr
 from validation import metrics
@@ -98,6 +99,15 @@ def volpath_images(setup, stem: str):
             if mean.shape[:2] == (setup.camera.height, setup.camera.width):
                 out[term] = (mean, read_exr(base + "variance.exr"))
     return out
+
+
+def envelope_verdict(row: dict) -> str:
+    """"within", "warned" (over the promise, with a warning), "**silent**" (over it without
+    one) or "false alarm" (a warning, within it) of an accuracy row."""
+    over = row["inscatter"]["relmse"] > envelope.TABLE_RELMSE
+    if row["warnings"]:
+        return "warned" if over else "false alarm"
+    return "**silent**" if over else "within"
 
 
 def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | None = None,
@@ -226,6 +236,13 @@ def accuracy_table(stems=None, settings: Settings | None = None,
                          f"{m['delta_e_itp']:.3f} | {m['bias_percent']:+.3f} | "
                          + (f"{m['volpath_ztest']:.4f}" if "volpath_ztest" in m else "–")
                          + f" | {'yes' if r['pass'] else '**no**'} |")
+    lines += ["", "Warnings against the promise (in-scatter relMSE <= "
+              f"{envelope.TABLE_RELMSE:g}, docs/design.md §6b): "
+              + ", ".join(f"{v} {k}" for k, v in Counter(
+                  envelope_verdict(r) for r in rows).items()) + ".", "",
+              "| scene | in-scatter relMSE | warnings | verdict |", "|---|---|---|---|"]
+    lines += [f"| {r['scene']} | {r['inscatter']['relmse']:.2e} | "
+              f"{', '.join(r['warnings']) or '–'} | {envelope_verdict(r)} |" for r in rows]
     lines += ["", "Time per stage (ms, warm median):", "",
               "| scene | " + " | ".join(stages) + " |", "|---" * (len(stages) + 1) + "|"]
     for r in rows:
