@@ -83,6 +83,18 @@ CHORD_SLOPE = 8.0   # rectify_sun: a chord where |t1 - t0| <= this x its length 
                     # plane is not grazed by the sun rays, whose hits then move fast with s)
 
 
+CHORD_SAMPLES = 1024    # chord_step: the sun-ray count at which rectify_step is the stride
+
+
+def chord_step(rectify_step: int, n: int) -> int:
+    """The stride of ``rectify_sun``'s traced sun rays for ``n`` samples a slice:
+    ``rectify_step`` at CHORD_SAMPLES, proportionally less with fewer samples (at least 1),
+    so that the traced rays lie at most ``rectify_step`` / CHORD_SAMPLES of the range apart
+    whatever ``gamma_samples``: two misses that far apart can hide a thin occluder (sun_behind
+    at 64 samples: in-scatter relMSE 3.5e-3 with a stride of 4, 8.0e-4 tracing every ray)."""
+    return max(1, min(rectify_step, rectify_step * n // CHORD_SAMPLES, n))
+
+
 def rectify_sun(source, frame: Frame, slices, n: int, ds: float,
                 s_limit: mi.Float | None = None, step: int = 1) -> Rectified:
     """``B[slice, j] = atan2(s_j, p_occ)`` (+inf where the sun ray meets nothing), the sun
@@ -90,9 +102,9 @@ def rectify_sun(source, frame: Frame, slices, n: int, ds: float,
     orthographic ``SunMap``; in the scene, those whose cell starts beyond their slice's
     ``s_limit`` are not traced (no view ray of the slice reaches them).
 
-    ``step`` > 1 (a power of two; ``Settings.rectify_step``): the rays ``j = 0, step, ...``
-    of each slice are traced (up to one at or past the last). An interval between two traced
-    rays that hit the same planar primitive (``rectify.PLANAR``: a triangle, a rectangle, a
+    ``step`` > 1 (a power of two; ``chord_step`` of ``Settings.rectify_step``): the rays
+    ``j = 0, step, ...`` of each slice are traced (up to one at or past the last). An interval
+    between two traced rays that hit the same planar primitive (``rectify.PLANAR``: a triangle, a rectangle, a
     disk) with ``|t1 - t0| <= CHORD_SLOPE (j1 - j0) ds``, or that both miss, gives the rays
     inside it the chord: in the slice plane the sun rays are parallel lines at offsets s, so
     the distance t along ``-a`` to a plane is linear in s (exact), and two misses leave them
@@ -448,14 +460,13 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
             out.skipped["shadow_map"] = "rectification='trace' traces the rectified sun rays"
             if settings.skips:
                 limit = _slice_gamma_limit(slices, alpha, s1)
-        rect = rectify_sun(source, frame, slices, n, ds, limit,
-                           settings.rectify_step if settings.skips else 1)
+        step = chord_step(settings.rectify_step, n) if settings.skips else 1
+        rect = rectify_sun(source, frame, slices, n, ds, limit, step)
         clock.lap("rectify", rect.B)
-        if source is setup.scene and settings.skips and settings.rectify_step > 1:
+        if source is setup.scene and step > 1:
             out.skipped["sun rays"] = (
-                f"{rect.traced} of {rect.n_slices * n} traced: one in "
-                f"{min(settings.rectify_step, n)}, and those between that may not take the "
-                "chord of one planar primitive")
+                f"{rect.traced} of {rect.n_slices * n} traced: one in {step}, and those "
+                "between that may not take the chord of one planar primitive")
         tree = build_tree(rect, leaves_only=settings.traversal == "scan")
         clock.lap("minmax", tree.nodes)
         check_stage_data(settings, rect, tree, slices, alpha, clock, out)

@@ -329,3 +329,12 @@ def test_short_segments_match_a_loop():
     whole = np.array([np.asarray(h) - np.asarray(l) for l, h in zip(path.at(ta), path.at(tb))])
     assert (want > 0.99 * whole).any() and (want < 0.01 * whole).any()   # lit, shadowed
     np.testing.assert_allclose(got, want, rtol=1e-4, atol=1e-6 * want.max())
+
+
+def test_chord_step_scales_with_the_samples():
+    """``chord_step``: ``rectify_step`` at CHORD_SAMPLES sun rays a slice, proportionally less
+    below (traced rays never further apart than at the defaults), never above it."""
+    from epi_scatter.sun_pass import CHORD_SAMPLES, chord_step
+    assert chord_step(4, CHORD_SAMPLES) == 4 and chord_step(4, 4 * CHORD_SAMPLES) == 4
+    assert chord_step(4, CHORD_SAMPLES // 2) == 2 and chord_step(4, CHORD_SAMPLES // 8) == 1
+    assert chord_step(1, CHORD_SAMPLES) == 1 and chord_step(8, 4) == 1
