@@ -56,15 +56,16 @@ PASS_RELMSE = 1.0       # a pass's own figure above this (its tables' error abov
                         # not bound the others) warns, however small its part of the image
 RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS)
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
-SAMPLE_RAYS = 128       # rays checked (``checked_rays``)
+SAMPLE_RAYS = 256       # rays the tables' check takes (``checked_rays``)
+CHECK_RAYS = 128        # rays the visibility check takes (each traced at CHECK_PARTS + 1 points)
 CORE = 1e-5             # rays within this angle (rad) of the light or its antipode: not checked
 PANELS = 4.0 ** np.arange(-3, 26)   # panel ends tc +- b 4^k around the nearest point
 NODES = np.polynomial.legendre.leggauss(8)
 WEIGHT_CUTS = 16        # weighted lights: each checked ray cut in this many parts of gamma
 CHECK_PARTS = 128       # visibility_sums: equal parts of each checked ray's segment
-CHECK_PARTS_EDGES = 512  # ... for a light whose weight has edges (a texture's texels)
 CHECK_SUBPARTS = 32     # ... a part whose ends differ: traced at this many sub-parts' ends
-CHECK_BISECTIONS = 24   # ... the parts' ends: bisections of the segment (float32's digits)
+CHECK_BISECTIONS = 12   # ... the parts' ends: bisections of the segment (any partition is
+                        # exact; these place the ends within 2^-12 of equal in-scatter)
 
 
 def floored_relmse(ours: np.ndarray, ref: np.ndarray, floor: float = 0.0) -> float:
@@ -172,14 +173,14 @@ def _gamma(beta, t, D: float) -> np.ndarray:
     return np.arctan2(t * np.sin(beta), (D - t) + 2.0 * t * np.sin(0.5 * beta) ** 2)
 
 
-def checked_rays(n: int) -> mi.UInt32:
-    """SAMPLE_RAYS of ``n`` camera rays (all, if fewer), ascending: ray ``floor(n frac(1/2 +
+def checked_rays(n: int, count: int = SAMPLE_RAYS) -> mi.UInt32:
+    """``count`` of ``n`` camera rays (all, if fewer), ascending: ray ``floor(n frac(1/2 +
     j / phi))`` for j = 0, 1, ..., phi the golden ratio, spread over the image's rows and
     columns alike (every k-th ray, with k a multiple of the image's width, would check one
     column)."""
-    if n <= SAMPLE_RAYS:
+    if n <= count:
         return dr.arange(mi.UInt32, n)
-    j = np.arange(SAMPLE_RAYS)
+    j = np.arange(count)
     return mi.UInt32(np.unique((n * ((0.5 + j * (math.sqrt(5.0) - 1.0) / 2.0) % 1.0))
                                .astype(np.uint32)))
 
@@ -193,27 +194,26 @@ def light_checks(parts: dict, inscatter, kind: str = "table check") -> list:
     found = [c for k, c in parts.items() if k.endswith(kind) and c is not None]
     if found:
         return found
-    own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter))),
+    count = CHECK_RAYS if kind == "visibility check" else SAMPLE_RAYS
+    own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter), count)),
                      np.float64).reshape(3, -1)
     return [TableCheck(own, own, np.zeros(own.shape[1], bool), np.zeros_like(own))]
 
 
-def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int,
-                    edges: bool = False):
+def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int):
     """Per checked ray (``beta``, its map coordinate segment ``[lo, hi]``: gamma of a point
     light, ``s = t sin(beta)`` of the sun), the ``sums``-tuple ``Int v dF`` of its own light
     rays' weight ``v = [lit] w`` (``visible(ray, x, active) -> (lit, w)``, traced; ``F`` of
     ``accumulator(ray) -> accumulate``, ``acc += coeff F(x)``; both take the lanes' ray
     indices). The segment is cut in CHECK_PARTS parts of equal unshadowed in-scatter
-    (CHECK_PARTS_EDGES for a light whose weight has ``edges``, a texture's; ``mass(ray,
-    sums)``: the in-scatter's scale of ``sums``, increasing along the ray; the ends found by
-    CHECK_BISECTIONS bisections), traced at their ends; a part whose ends differ
-    in ``lit`` (with ``edges``, or in ``w``) is traced at the ends of CHECK_SUBPARTS
-    sub-parts and its edge placed in the middle of the first that changes. Each side of the
+    (``mass(ray, sums)``: the in-scatter's scale of ``sums``, increasing along the ray; the
+    ends found by CHECK_BISECTIONS bisections), traced at their ends; a part whose ends
+    differ in ``lit`` is traced at the ends of CHECK_SUBPARTS sub-parts and its edge placed
+    in the middle of the first that changes. Each side of the
     edge takes its end's ``lit`` and the weight at its middle (``visible`` with ``active``
     False: the weight of a light ray not traced). A shadow narrower than a part, lying inside
     it, is missed, and so is a second edge inside a part."""
-    M = CHECK_PARTS_EDGES if edges else CHECK_PARTS
+    M = CHECK_PARTS
     n = dr.width(beta)
     point = dr.arange(mi.UInt32, n * (M + 1))              # the parts' ends, traced once
     ray = point // (M + 1)
@@ -229,34 +229,30 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int,
         low = F(m) < goal
         a, b = dr.select(low, m, a), dr.select(low, b, m)
     x = dr.select(point % (M + 1) == 0, x0, dr.select(point % (M + 1) == M, x1, 0.5 * (a + b)))
-    lit, w = visible(ray, x, x1 > x0)
-    w = dr.select(lit, w, 0.0)              # an array also where ``visible`` gives w = 1
-    dr.eval(x, lit, w)
+    lit = visible(ray, x, x1 > x0)[0]
+    dr.eval(x, lit)
     lane = dr.arange(mi.UInt32, n * M)
     ray, end = lane // M, lane + lane // M                  # ``point`` of the part's first end
     active = dr.gather(mi.Float, hi, ray) > dr.gather(mi.Float, lo, ray)
     xa, xb = dr.gather(mi.Float, x, end), dr.gather(mi.Float, x, end + 1)
-    (la, wa), (lb, wb) = ((dr.gather(mi.Bool, lit, i), dr.gather(mi.Float, w, i))
-                          for i in (end, end + 1))
-    edge = active & ((la != lb) | ((wa != wb) if edges else False))
+    la, lb = dr.gather(mi.Bool, lit, end), dr.gather(mi.Bool, lit, end + 1)
+    edge = active & (la != lb)
     e = mi.Float(xb)                        # where the part's first end's state ends
     width = xb - xa
-    dr.eval(e, xa, width, la, lb, wa, edge)  # one kernel: the gathers below read them
+    dr.eval(e, xa, width, la, lb, edge)     # one kernel: the gathers below read them
     at = dr.compress(edge)                  # the parts whose ends differ: their edge
     if dr.width(at):
         S = CHECK_SUBPARTS
         sub = dr.arange(mi.UInt32, dr.width(at) * (S - 1))
         part, i = dr.gather(mi.UInt32, at, sub // (S - 1)), sub % (S - 1) + 1
-        ls, ws = visible(part // M, dr.gather(mi.Float, xa, part) + mi.Float(i) * (1.0 / S)
-                         * dr.gather(mi.Float, width, part), True)
-        ws = dr.select(ls, ws, 0.0)
-        dr.eval(ls, ws)
-        p, d, l0, w0 = (dr.gather(type(v), v, at) for v in (xa, width, la, wa))
+        ls = visible(part // M, dr.gather(mi.Float, xa, part) + mi.Float(i) * (1.0 / S)
+                     * dr.gather(mi.Float, width, part), True)[0]
+        dr.eval(ls)
+        p, d, l0 = (dr.gather(type(v), v, at) for v in (xa, width, la))
         first = mi.Float(S - 0.5)           # the first sub-point that differs from the start
         base = dr.arange(mi.UInt32, dr.width(at)) * (S - 1) - 1
         for j in range(S - 1, 0, -1):
-            lj, wj = dr.gather(mi.Bool, ls, base + j), dr.gather(mi.Float, ws, base + j)
-            first = dr.select((lj != l0) | ((wj != w0) if edges else False), j - 0.5, first)
+            first = dr.select(dr.gather(mi.Bool, ls, base + j) != l0, j - 0.5, first)
         dr.scatter(e, p + first * (1.0 / S) * d, at)
     no = mi.Bool(False)                     # the weights at the sides' middles, untraced
     va = dr.select(la, visible(ray, 0.5 * (xa + e), no)[1], 0.0)
@@ -272,11 +268,14 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int,
 def visibility_error(checks) -> dict:
     """``{"visibility error": message}`` when ``table_relmse(checks)`` of the passes'
     visibility checks (``TableCheck``: the render's in-scatter against ``visibility_sums``
-    through the same kernel) exceeds ``TABLE_RELMSE`` (the promise), else {}."""
+    through the same kernel, floored as the tables' check is: at the unshadowed in-scatter,
+    ``table_tolerance`` x it for a weighted light, so that a leak of 1e-10 out of a black
+    image is no error, as in the stress suite) exceeds ``TABLE_RELMSE`` (the promise), else
+    {}."""
     fig = table_relmse(checks)
     if fig <= TABLE_RELMSE:
         return {}
-    n = checks[0].ours.shape[1]
+    n = int(np.isfinite(sum(c.ref for c in checks)).all(axis=0).sum())
     return {"visibility error": (
         f"on {n} sampled rays the in-scatter has a relMSE of {fig:.2g} against the same "
         f"kernel over the rays' own traced light rays, above {TABLE_RELMSE:g}: the shadows "
@@ -335,14 +334,16 @@ def _constants() -> dict:
     return _CONSTANTS
 
 
-def read_check(ours, ref, inner=None) -> TableCheck:
-    """A ``TableCheck`` of per-channel Dr.Jit ``ours`` and ``ref`` (floor 0), read in one
-    evaluation; ``inner``: the rays outside a light's core (None: every ray)."""
-    dr.eval(ours, ref, inner)
+def read_check(ours, ref, inner=None, floor=None) -> TableCheck:
+    """A ``TableCheck`` of per-channel Dr.Jit ``ours``, ``ref`` and ``floor`` (None: 0), read
+    in one evaluation; ``inner``: the rays outside a light's core (None: every ray)."""
+    dr.eval(ours, ref, inner, floor)
     n = dr.width(ours[0])
     core = np.zeros(n, bool) if inner is None else ~np.asarray(inner, bool)
-    return TableCheck(*(np.array([np.asarray(v, np.float64) for v in vs]) for vs in
-                        (ours, ref)), core, np.zeros((3, n)))
+    ours, ref = (np.array([np.asarray(v, np.float64) for v in vs]) for vs in (ours, ref))
+    floor = np.zeros((3, n)) if floor is None else np.array([np.asarray(v, np.float64)
+                                                             for v in floor])
+    return TableCheck(ours, ref, core, floor)
 
 
 def at_image(color, sigma_t, span) -> list:

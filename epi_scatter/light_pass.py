@@ -285,12 +285,12 @@ def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
 
 
 def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, alpha,
-                     gamma_min, gamma_max, beta_min, sigma_t, t0, offset):
+                     gamma_min, gamma_max, beta_min, sigma_t, t0, offset, floor: float):
     """The pass's ``inscatter`` on the checked camera rays (``envelope.checked_rays``)
     against the same tables over the rays' own traced light rays (``envelope.
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
-    ``TableCheck``."""
-    idx = envelope.checked_rays(dr.width(beta))
+    ``TableCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter)."""
+    idx = envelope.checked_rays(dr.width(beta), envelope.CHECK_RAYS)
     b, a, g0, g1, s0 = (dr.gather(mi.Float, v, idx) for v in
                         (beta, alpha, gamma_min, gamma_max, t0))
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
@@ -302,12 +302,16 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
                                          dr.gather(mi.Float, a, ray), x, on),
         lambda ray: _accumulator(tables, dr.gather(mi.Float, b, ray)),
         lambda ray, sums: sum(_table_sums(tables, dr.gather(mi.Float, b, ray), sums)),
-        tables.channels * tables.rank, light.weight_edges)
-    span = mi.Float64(s0) - mi.Float64(off)
-    ours, ref = (envelope.at_image(v, sigma_t, span) for v in (
+        tables.channels * tables.rank)
+    acc = _accumulator(tables, b)
+    free = acc(acc(tuple(dr.zeros(mi.Float, dr.width(b)) for _ in sums), g1, 1.0, True), g0,
+               -1.0, True)                                     # unshadowed: the scale's floor
+    span = mi.Float64(dr.select(g1 > g0, s0 - off, 0.0))   # no fog: 0, not inf x 0
+    ours, ref, floor = (envelope.at_image(v, sigma_t, span) for v in (
         dr.gather(mi.Color3f, inscatter, idx), combine(frame, tables, sigma_s_I, b, sums,
-                                                       beta_min)))
-    return envelope.read_check(ours, ref, inner)
+                                                       beta_min),
+        combine(frame, tables, sigma_s_I * floor, b, free, beta_min)))
+    return envelope.read_check(ours, ref, inner, floor)
 
 
 def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far: float,
@@ -403,10 +407,11 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         med.sigma_t, med.g, *fog, out.offset, None if rect is None or rect.weight is None
         else envelope.Weights(rect, slices, alpha, settings.slice_interpolation == "linear",
                               0.0 if isinstance(light, ShiningIn) else settings.table_tolerance))
-    if occluders and settings.validate != "off":
+    if occluders and not light.weight_edges and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
-            gamma_max, beta_min, med.sigma_t, fog[0], out.offset)
+            gamma_max, beta_min, med.sigma_t, fog[0], out.offset,
+            settings.table_tolerance if light.weighted else 1.0)
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

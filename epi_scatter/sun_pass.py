@@ -512,8 +512,9 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
     """The pass's ``inscatter`` on the checked camera rays (``envelope.checked_rays``)
     against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
     towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
-    image's near-clip factor ``exp(sigma_t t0)``, as ``TableCheck``."""
-    idx = envelope.checked_rays(dr.width(beta))
+    image's near-clip factor ``exp(sigma_t t0)``, as ``TableCheck`` (its floor: the
+    unshadowed ``H(t1)``)."""
+    idx = envelope.checked_rays(dr.width(beta), envelope.CHECK_RAYS)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
     w = dr.gather(mi.Vector3f, direction, idx)
     sb = sin_beta(b)
@@ -527,11 +528,13 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
         lambda ray, x, on: _visible(setup.scene, frame, gather(ray, w), gather(ray, inv))(x, on),
         lambda ray: _accumulator(path, ray, gather(ray, inv)),
         lambda ray, sums: sum(float(k) * v for k, v in zip(sigma_s_E, sums)), 3)
-    ref = [dr.maximum(float(sigma_s_E[c]) * rho * dr.exp(-opaque(float(med.sigma_t[c])) * c0)
-                      * sums[c], 0.0) for c in range(3)]
-    ours, ref = (envelope.at_image(v, med.sigma_t, mi.Float64(c0)) for v in (
-        dr.gather(mi.Color3f, inscatter, idx), ref))
-    return envelope.read_check(ours, ref)
+    ref, free = ([dr.maximum(float(sigma_s_E[c]) * rho * dr.exp(-opaque(float(med.sigma_t[c]))
+                                                                * c0) * v[c], 0.0)
+                  for c in range(3)] for v in (sums, path.at(c1)))   # free: the floor
+    span = mi.Float64(dr.select(c1 > c0, c0, 0.0))         # no fog: 0, not inf x 0
+    ours, ref, floor = (envelope.at_image(v, med.sigma_t, span) for v in (
+        dr.gather(mi.Color3f, inscatter, idx), ref, free))
+    return envelope.read_check(ours, ref, floor=floor)
 
 
 FOGLESS_SHARE = 0.125   # rays outside the fog at least this share: the others are compacted

@@ -229,7 +229,7 @@ def test_checked_rays_spread_over_rows_and_columns():
     assert len(np.unique(idx % 256)) > 64 and len(np.unique(idx // 256)) > 64
 
 
-def _synthetic_sums(shadows, weight, F, rays=3, edges=False):
+def _synthetic_sums(shadows, weight, F, rays=3):
     """``visibility_sums`` of ``rays`` rays on [0, 1] with the given shadows ([a, b] pairs),
     weight function and antiderivative F (numpy-like on Dr.Jit arrays)."""
     import drjit as dr
@@ -247,7 +247,7 @@ def _synthetic_sums(shadows, weight, F, rays=3, edges=False):
         return accumulate
     zeros, ones = dr.zeros(mi.Float, rays), dr.full(mi.Float, 1.0, rays)
     out, = envelope.visibility_sums(zeros, zeros, ones, visible, accumulator,
-                                    lambda ray, sums: sums[0], 1, edges)
+                                    lambda ray, sums: sums[0], 1)
     return np.asarray(out)
 
 
@@ -256,8 +256,7 @@ def test_visibility_sums_integrate_the_traced_visibility():
     narrower, across a part's end) are found to a sub-part; a smooth weight is taken at the
     sides' middles; F(x) = x^3 puts the parts at equal F, so a shadow near x = 0 (where F
     hardly grows) that is narrower than an equal-x part is still whole; a shadow inside one
-    part is missed (the documented limit); a texture-like step of the weight (``edges``) is
-    found."""
+    part is missed (the documented limit)."""
     shadows = [(0.30, 0.31), (0.6, 0.7)]
     got = _synthetic_sums(shadows, lambda x: 1.0, lambda x: x)
     assert np.allclose(got, 0.89, atol=2.0 / (envelope.CHECK_PARTS * envelope.CHECK_SUBPARTS))
@@ -268,7 +267,3 @@ def test_visibility_sums_integrate_the_traced_visibility():
     assert np.allclose(cubic, 1.0 - (0.805 ** 3 - 0.8 ** 3), rtol=2e-3)
     inside = _synthetic_sums([(0.5001, 0.5002)], lambda x: 1.0, lambda x: x)
     assert np.allclose(inside, 1.0, atol=1e-6)
-    import drjit as dr
-    step = _synthetic_sums([], lambda x: dr.select(x < 0.4321, 1.0, 3.0), lambda x: x,
-                           edges=True)
-    assert np.allclose(step, 0.4321 + 3 * (1 - 0.4321), atol=2e-3)
