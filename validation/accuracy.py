@@ -113,7 +113,9 @@ def envelope_verdict(row: dict) -> str:
 def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | None = None,
                   res: int | None = None, repeats: int = 3, measures=METRICS) -> dict:
     """Metrics (``measures``, which must hold the thresholds' relmse and flip), thresholds and
-    warm stage times (ms) of one scene; see the module docstring."""
+    warm stage times (ms) of one scene; see the module docstring. ``visibility_figure``: the
+    figure that "visibility error" weighs (``envelope.table_relmse`` of the passes' visibility
+    checks; None where only some lights have one, whose figure needs the others' in-scatter)."""
     settings = settings or Settings()
     path = scene_path(scene)
     stem = os.path.splitext(os.path.basename(path))[0]
@@ -136,6 +138,9 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
             row[term]["volpath_bias_percent"] = float(metrics.compute("bias_percent", mean, img))
     row["pass"] = bool(ok)
     row["warnings"] = sorted(result.warnings)
+    seen = [c for k, c in result.parts.items() if k.endswith("visibility check") and c is not None]
+    row["visibility_figure"] = (envelope.table_relmse(seen)  # what "visibility error" weighs
+                                if len(seen) in (0, len(result.lights)) else None)
     timed = runs[1:] or runs           # repeats = 0: the one (compiling) render
     row["timings_ms"] = {}
     for k in result.timings:           # each stage over the lights ("<id>/<stage>")
@@ -240,9 +245,11 @@ def accuracy_table(stems=None, settings: Settings | None = None,
               f"{envelope.TABLE_RELMSE:g}, docs/design.md §6b): "
               + ", ".join(f"{v} {k}" for k, v in Counter(
                   envelope_verdict(r) for r in rows).items()) + ".", "",
-              "| scene | in-scatter relMSE | warnings | verdict |", "|---|---|---|---|"]
+              "| scene | in-scatter relMSE | visibility figure | warnings | verdict |",
+              "|---|---|---|---|---|"]
     lines += [f"| {r['scene']} | {r['inscatter']['relmse']:.2e} | "
-              f"{', '.join(r['warnings']) or '–'} | {envelope_verdict(r)} |" for r in rows]
+              + ("–" if r["visibility_figure"] is None else f"{r['visibility_figure']:.2e}")
+              + f" | {', '.join(r['warnings']) or '–'} | {envelope_verdict(r)} |" for r in rows]
     lines += ["", "Time per stage (ms, warm median):", "",
               "| scene | " + " | ".join(stages) + " |", "|---" * (len(stages) + 1) + "|"]
     for r in rows:
