@@ -57,7 +57,9 @@ PASS_RELMSE = 1.0       # a pass's own figure above this (its tables' error abov
 RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS)
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 SAMPLE_RAYS = 256       # rays the tables' check takes (``checked_rays``)
-CHECK_RAYS = 128        # rays the visibility check takes (each traced at CHECK_PARTS + 1 points)
+CHECK_RAYS = 128        # rays the visibility check spreads over the image (``visibility_rays``)
+HALO_PIXELS = 16.0      # ... and those within this many pixels of the light's image or its
+HALO_RAYS = 64          # antipode (this many of them), where errors gather in the brightest pixels
 CORE = 1e-5             # rays within this angle (rad) of the light or its antipode: not checked
 PANELS = 4.0 ** np.arange(-3, 26)   # panel ends tc +- b 4^k around the nearest point
 NODES = np.polynomial.legendre.leggauss(8)
@@ -185,19 +187,85 @@ def checked_rays(n: int, count: int = SAMPLE_RAYS) -> mi.UInt32:
                                .astype(np.uint32)))
 
 
-def light_checks(parts: dict, inscatter, kind: str = "table check") -> list:
-    """The ``TableCheck``s of one light's passes (``parts[...<kind>]``: "table check" or
-    "visibility check"); for a light without them (no tables: the sun, a camera at the light,
-    exact tables; no map: nothing occludes) its in-scatter on the checked rays
-    (``inscatter``: Dr.Jit, per camera ray, as the image has it) as both ``ours`` and
-    ``ref``: no error, but part of the image's scale."""
-    found = [c for k, c in parts.items() if k.endswith(kind) and c is not None]
+def light_checks(parts: dict, inscatter) -> list:
+    """The ``TableCheck``s of one light's passes (``parts[...table check]``); for a light
+    without tables (the sun, a camera at the light, exact tables) its in-scatter on the
+    checked rays (``inscatter``: Dr.Jit, per camera ray, as the image has it) as both
+    ``ours`` and ``ref``: no error of the tables, but part of the image's scale."""
+    found = [c for k, c in parts.items() if k.endswith("table check") and c is not None]
     if found:
         return found
-    count = CHECK_RAYS if kind == "visibility check" else SAMPLE_RAYS
-    own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter), count)),
+    own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter))),
                      np.float64).reshape(3, -1)
     return [TableCheck(own, own, np.zeros(own.shape[1], bool), np.zeros_like(own))]
+
+
+class VisibilityCheck(NamedTuple):
+    """One pass's in-scatter on its checked camera rays (``visibility_rays``): ``idx`` (N),
+    ``weight`` (N: the image's rays each stands for), ``ours`` (as rendered), ``ref`` (the
+    same kernel over the rays' own traced light rays, ``visibility_sums``) and ``floor``
+    (the unshadowed in-scatter's share that floors the scale; 3 x N each, float64, as the
+    image has them)."""
+    idx: np.ndarray
+    weight: np.ndarray
+    ours: np.ndarray
+    ref: np.ndarray
+    floor: np.ndarray
+
+
+def visibility_rays(beta, pixel_angle: float) -> tuple:
+    """(rays, weights) of a pass's visibility check, two strata: the camera rays within
+    HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``; HALO_RAYS
+    of them spread as ``checked_rays`` spreads, each standing for count / HALO_RAYS) outside
+    its CORE, and
+    CHECK_RAYS ``checked_rays`` spread over the image without those, standing for the rest
+    alike (an error confined to the halo, the brightest pixels, falls between spread rays)."""
+    n = dr.width(beta)
+    side = dr.minimum(beta, dr.pi - beta)
+    near = (side < HALO_PIXELS * pixel_angle) & (side > CORE)
+    count = int(dr.count(near)[0])
+    halo = np.asarray(dr.compress(near), np.uint32) if count else np.zeros(0, np.uint32)
+    halo = halo[np.asarray(checked_rays(len(halo), HALO_RAYS), np.int64)]
+    spread = np.asarray(checked_rays(n, CHECK_RAYS), np.uint32)
+    spread = spread[~np.asarray(dr.gather(mi.Bool, near, mi.UInt32(spread)), bool)]
+    weight = np.concatenate([np.full(len(halo), count / max(len(halo), 1)),
+                             np.full(len(spread), (n - count) / max(len(spread), 1))])
+    return mi.UInt32(np.concatenate([halo, spread])), weight
+
+
+def _weighted_p99(values: np.ndarray, weight: np.ndarray) -> float:
+    """The 99th percentile of ``values`` (3 x N) with each ray counted ``weight`` times (a
+    halo ray once, a spread one for the image's rays it stands for)."""
+    v = values.ravel()
+    w = np.broadcast_to(weight, values.shape).ravel()
+    order = np.argsort(v)
+    cum = np.cumsum(w[order])
+    return float(v[order][min(np.searchsorted(cum, 0.99 * cum[-1]), len(v) - 1)])
+
+
+def visibility_relmse(checks, inscatter) -> float:
+    """The image's visibility figure: per pass, the weighted mean over its checked rays of
+    ``((ours - ref) / S)^2 / ((I / S)^2 + eps)`` (I the image's in-scatter there, all lights:
+    ``inscatter``, Dr.Jit per camera ray), summed over the passes; S the P99 of I on the spread
+    rays, at least that of each pass's ``floor``; 0 where S is below float32's normal range; a
+    non-finite difference counts as infinite, a ray with a non-finite ``ref`` as exact."""
+    if not checks:
+        return 0.0
+    spread = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter),
+                                                                      CHECK_RAYS)), np.float64)
+    S = max([float(np.percentile(np.abs(spread), 99) or np.abs(spread).max())] +
+            [_weighted_p99(c.floor, c.weight) for c in checks if c.floor.size])
+    if S < FLOAT32_TINY:
+        return 0.0
+    total = 0.0
+    for c in checks:
+        image = np.asarray(dr.gather(mi.Color3f, inscatter, mi.UInt32(c.idx)),
+                           np.float64).reshape(3, -1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            q = ((c.ours - c.ref) / S) ** 2 / ((image / S) ** 2 + RELMSE_EPS)
+        q = np.where(np.isfinite(c.ref), np.where(np.isfinite(q), q, np.inf), 0.0)
+        total += float(np.sum(q.mean(axis=0) * c.weight) / np.sum(c.weight))
+    return total
 
 
 def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int):
@@ -265,17 +333,12 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int):
     return tuple(dr.block_sum(c, M) for c in acc)
 
 
-def visibility_error(checks) -> dict:
-    """``{"visibility error": message}`` when ``table_relmse(checks)`` of the passes'
-    visibility checks (``TableCheck``: the render's in-scatter against ``visibility_sums``
-    through the same kernel, floored as the tables' check is: at the unshadowed in-scatter,
-    ``table_tolerance`` x it for a weighted light, so that a leak of 1e-10 out of a black
-    image is no error, as in the stress suite) exceeds ``TABLE_RELMSE`` (the promise), else
-    {}."""
-    fig = table_relmse(checks)
+def visibility_error(checks, fig: float) -> dict:
+    """``{"visibility error": message}`` when ``fig`` (``visibility_relmse`` of the passes'
+    ``VisibilityCheck``s) exceeds ``TABLE_RELMSE`` (the promise), else {}."""
     if fig <= TABLE_RELMSE:
         return {}
-    n = int(np.isfinite(sum(c.ref for c in checks)).all(axis=0).sum())
+    n = sum(len(c.idx) for c in checks)
     return {"visibility error": (
         f"on {n} sampled rays the in-scatter has a relMSE of {fig:.2g} against the same "
         f"kernel over the rays' own traced light rays, above {TABLE_RELMSE:g}: the shadows "
@@ -334,16 +397,21 @@ def _constants() -> dict:
     return _CONSTANTS
 
 
-def read_check(ours, ref, inner=None, floor=None) -> TableCheck:
-    """A ``TableCheck`` of per-channel Dr.Jit ``ours``, ``ref`` and ``floor`` (None: 0), read
-    in one evaluation; ``inner``: the rays outside a light's core (None: every ray)."""
-    dr.eval(ours, ref, inner, floor)
+def read_check(ours, ref, inner) -> TableCheck:
+    """A ``TableCheck`` of per-channel Dr.Jit ``ours`` and ``ref`` (floor 0), read in one
+    evaluation; ``inner``: the rays outside a light's core."""
+    dr.eval(ours, ref, inner)
     n = dr.width(ours[0])
-    core = np.zeros(n, bool) if inner is None else ~np.asarray(inner, bool)
-    ours, ref = (np.array([np.asarray(v, np.float64) for v in vs]) for vs in (ours, ref))
-    floor = np.zeros((3, n)) if floor is None else np.array([np.asarray(v, np.float64)
-                                                             for v in floor])
-    return TableCheck(ours, ref, core, floor)
+    return TableCheck(*(np.array([np.asarray(v, np.float64) for v in vs]) for vs in
+                        (ours, ref)), ~np.asarray(inner, bool), np.zeros((3, n)))
+
+
+def read_visibility(idx, weight, ours, ref, floor) -> VisibilityCheck:
+    """A ``VisibilityCheck`` of per-channel Dr.Jit ``ours``, ``ref``, ``floor``, read in one
+    evaluation."""
+    dr.eval(ours, ref, floor)
+    return VisibilityCheck(np.asarray(idx, np.uint32), weight, *(
+        np.array([np.asarray(v, np.float64) for v in vs]) for vs in (ours, ref, floor)))
 
 
 def at_image(color, sigma_t, span) -> list:

@@ -285,12 +285,14 @@ def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
 
 
 def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, alpha,
-                     gamma_min, gamma_max, beta_min, sigma_t, t0, offset, floor: float):
-    """The pass's ``inscatter`` on the checked camera rays (``envelope.checked_rays``)
+                     gamma_min, gamma_max, beta_min, sigma_t, t0, offset, floor: float,
+                     pixel_angle: float):
+    """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against the same tables over the rays' own traced light rays (``envelope.
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
-    ``TableCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter)."""
-    idx = envelope.checked_rays(dr.width(beta), envelope.CHECK_RAYS)
+    ``VisibilityCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter; rays in the
+    light's core, where the halo is clamped, count as exact)."""
+    idx, weight = envelope.visibility_rays(beta, pixel_angle)
     b, a, g0, g1, s0 = (dr.gather(mi.Float, v, idx) for v in
                         (beta, alpha, gamma_min, gamma_max, t0))
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
@@ -311,7 +313,8 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
         dr.gather(mi.Color3f, inscatter, idx), combine(frame, tables, sigma_s_I, b, sums,
                                                        beta_min),
         combine(frame, tables, sigma_s_I * floor, b, free, beta_min)))
-    return envelope.read_check(ours, ref, inner, floor)
+    ref = [dr.select(inner, r, o) for r, o in zip(ref, ours)]
+    return envelope.read_visibility(idx, weight, ours, ref, floor)
 
 
 def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far: float,
@@ -411,7 +414,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         out.parts["visibility check"] = visibility_check(
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
             gamma_max, beta_min, med.sigma_t, fog[0], out.offset,
-            settings.table_tolerance if light.weighted else 1.0)
+            settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle)
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -389,7 +389,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     clock.lap("depth", rays.depth, rays.surface)
     sensor = setup.scene.sensors()[0]
     near, far = float(sensor.near_clip()), float(sensor.far_clip())
-    skipped, warnings, lights = {}, {}, {}
+    skipped, warnings, lights, figures = {}, {}, {}, {}
     if setup.ignored:
         warnings["ignored emitters"] = (
             f"{', '.join(setup.ignored)} not rendered (unsupported kind; Settings."
@@ -414,9 +414,11 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                                                   if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
             checks += envelope.light_checks(lights[light.id].parts, ins)
-            seen += envelope.light_checks(lights[light.id].parts, ins, "visibility check")
+            seen += [c for k, c in lights[light.id].parts.items()
+                     if k.endswith("visibility check") and c is not None]
         warnings.update(envelope.table_error(checks))
-        warnings.update(envelope.visibility_error(seen))
+        figures["visibility figure"] = envelope.visibility_relmse(seen, inscatter)
+        warnings.update(envelope.visibility_error(seen, figures["visibility figure"]))
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
         _pixels(inscatter, cam, n)
@@ -427,7 +429,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     timings = _merged(clock.timings, {lid: lr.timings for lid, lr in lights.items()})
     timings["total"] = sum(timings.values())
     return Result(surface + ins_img, ins_img, surface, Stages(stages),
-                  _merged({"rays": rays}, {lid: lr.parts for lid, lr in lights.items()}),
+                  _merged({"rays": rays, **figures},
+                          {lid: lr.parts for lid, lr in lights.items()}),
                   timings, asdict(settings),
                   _merged(skipped, {lid: lr.skipped for lid, lr in lights.items()}),
                   _merged(warnings, {lid: lr.warnings for lid, lr in lights.items()}), lights)

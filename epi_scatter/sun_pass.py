@@ -486,7 +486,8 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     clock.lap("radiance", radiance)
     if rect is not None and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(frame, setup, med, sigma_s_E,
-                                                         radiance, beta, t0, t1, rays.direction)
+                                                         radiance, beta, t0, t1, rays.direction,
+                                                         cam.pixel_angle)
         clock.lap("envelope")
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
                               "(sun_pass): no table")
@@ -508,13 +509,14 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     return out
 
 
-def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, direction):
-    """The pass's ``inscatter`` on the checked camera rays (``envelope.checked_rays``)
+def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, direction,
+                     pixel_angle: float):
+    """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
     towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
-    image's near-clip factor ``exp(sigma_t t0)``, as ``TableCheck`` (its floor: the
+    image's near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor: the
     unshadowed ``H(t1)``)."""
-    idx = envelope.checked_rays(dr.width(beta), envelope.CHECK_RAYS)
+    idx, weight = envelope.visibility_rays(beta, pixel_angle)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
     w = dr.gather(mi.Vector3f, direction, idx)
     sb = sin_beta(b)
@@ -534,7 +536,7 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
     span = mi.Float64(dr.select(c1 > c0, c0, 0.0))         # no fog: 0, not inf x 0
     ours, ref, floor = (envelope.at_image(v, med.sigma_t, span) for v in (
         dr.gather(mi.Color3f, inscatter, idx), ref, free))
-    return envelope.read_check(ours, ref, floor=floor)
+    return envelope.read_visibility(idx, weight, ours, ref, floor)
 
 
 FOGLESS_SHARE = 0.125   # rays outside the fog at least this share: the others are compacted

@@ -215,7 +215,6 @@ def test_a_light_without_tables_counts_in_the_scale():
     assert not own.core.any() and not own.floor.any()
     tc = envelope.TableCheck(*np.zeros((2, 3, 100)), np.zeros(100, bool), np.zeros((3, 100)))
     assert envelope.light_checks({"r/table check": tc, "g/table check": tc}, ins) == [tc, tc]
-    assert envelope.light_checks({"r/visibility check": tc}, ins, "visibility check") == [tc]
 
 
 def test_checked_rays_spread_over_rows_and_columns():
@@ -267,3 +266,35 @@ def test_visibility_sums_integrate_the_traced_visibility():
     assert np.allclose(cubic, 1.0 - (0.805 ** 3 - 0.8 ** 3), rtol=2e-3)
     inside = _synthetic_sums([(0.5001, 0.5002)], lambda x: 1.0, lambda x: x)
     assert np.allclose(inside, 1.0, atol=1e-6)
+
+
+def test_visibility_rays_and_figure():
+    """``visibility_rays``: the rays within HALO_PIXELS of the light's image (or its
+    antipode), HALO_RAYS of them, each standing for its share of that disc, and the spread
+    rays outside it standing for the rest: the weights sum to the image's rays.
+    ``visibility_relmse``: an error on the halo rays only counts by the halo's share of the
+    image, an error of every spread ray counts whole; a ray with a non-finite reference counts
+    as exact."""
+    import drjit as dr
+    import mitsuba as mi
+    n, pixel = 100 * 100, 1e-3
+    y, x = np.mgrid[:100, :100]
+    beta = mi.Float((np.hypot(x - 30.0, y - 40.0) * pixel).ravel().astype(np.float32) + 2e-5)
+    idx, weight = envelope.visibility_rays(beta, pixel)
+    b = np.asarray(dr.gather(mi.Float, beta, idx))
+    halo = b < envelope.HALO_PIXELS * pixel
+    disc = int(np.sum(np.asarray(beta) < envelope.HALO_PIXELS * pixel))
+    assert halo.sum() == envelope.HALO_RAYS and np.allclose(weight[halo], disc / 64)
+    assert np.isclose(weight.sum(), n) and len(np.unique(np.asarray(idx))) == len(b)
+    image = mi.Color3f(*(dr.full(mi.Float, 1.0, n) for _ in range(3)))
+    ones = np.ones((3, len(b)))
+    bad_halo = envelope.VisibilityCheck(np.asarray(idx), weight, ones + 0.1 * halo, ones,
+                                        0 * ones)
+    want = disc / n * 0.01 / (1 + envelope.RELMSE_EPS)
+    assert np.isclose(envelope.visibility_relmse([bad_halo], image), want, rtol=1e-6)
+    bad_all = bad_halo._replace(ours=ones * 1.1)
+    assert np.isclose(envelope.visibility_relmse([bad_all], image),
+                      0.01 / (1 + envelope.RELMSE_EPS), rtol=1e-6)
+    unknown = bad_all._replace(ref=np.where(halo, np.nan, ones))
+    assert np.isclose(envelope.visibility_relmse([unknown], image),
+                      (n - disc) / n * 0.01 / (1 + envelope.RELMSE_EPS), rtol=1e-6)

@@ -114,8 +114,8 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
                   res: int | None = None, repeats: int = 3, measures=METRICS) -> dict:
     """Metrics (``measures``, which must hold the thresholds' relmse and flip), thresholds and
     warm stage times (ms) of one scene; see the module docstring. ``visibility_figure``: the
-    figure that "visibility error" weighs (``envelope.table_relmse`` of the passes' visibility
-    checks; None where only some lights have them: the others' in-scatter is part of its scale)."""
+    figure that "visibility error" weighs (``Result.parts["visibility figure"]``,
+    ``envelope.visibility_relmse``; None where the medium does not scatter)."""
     settings = settings or Settings()
     path = scene_path(scene)
     stem = os.path.splitext(os.path.basename(path))[0]
@@ -138,10 +138,7 @@ def compare_scene(scene: str, settings: Settings | None = None, out_dir: str | N
             row[term]["volpath_bias_percent"] = float(metrics.compute("bias_percent", mean, img))
     row["pass"] = bool(ok)
     row["warnings"] = sorted(result.warnings)
-    seen = [[c for k, c in light.parts.items() if k.endswith("visibility check") and c is not None]
-            for light in result.lights.values()]       # each light's passes' checks
-    row["visibility_figure"] = (envelope.table_relmse(sum(seen, []))  # "visibility error"'s
-                                if all(seen) or not any(seen) else None)
+    row["visibility_figure"] = result.parts.get("visibility figure")   # "visibility error"'s
     timed = runs[1:] or runs           # repeats = 0: the one (compiling) render
     row["timings_ms"] = {}
     for k in result.timings:           # each stage over the lights ("<id>/<stage>")
