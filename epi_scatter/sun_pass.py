@@ -514,8 +514,8 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
     towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
-    image's near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor: the
-    unshadowed ``H(t1)``)."""
+    image's near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor:
+    SUN_FLOOR x the unshadowed ``H(t1)``)."""
     idx, weight = envelope.visibility_rays(beta, pixel_angle)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
     w = dr.gather(mi.Vector3f, direction, idx)
@@ -532,13 +532,16 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
         lambda ray, sums: sum(float(k) * v for k, v in zip(sigma_s_E, sums)), 3)
     ref, free = ([dr.maximum(float(sigma_s_E[c]) * rho * dr.exp(-opaque(float(med.sigma_t[c]))
                                                                 * c0) * v[c], 0.0)
-                  for c in range(3)] for v in (sums, path.at(c1)))   # free: the floor
+                  for c in range(3)] for v in (sums, [SUN_FLOOR * h for h in path.at(c1)]))
     span = mi.Float64(dr.select(c1 > c0, c0, 0.0))         # no fog: 0, not inf x 0
     ours, ref, floor = (envelope.at_image(v, med.sigma_t, span) for v in (
         dr.gather(mi.Color3f, inscatter, idx), ref, free))
     return envelope.read_visibility(idx, weight, ours, ref, floor)
 
 
+SUN_FLOOR = 1e-2   # visibility_check: the scale's floor, this x the unshadowed in-scatter (a
+                   # room lit through its windows is far darker than the sun unshadowed:
+                   # sun_room at 4 px / 128 samples, relMSE 8.0e-4, figure 3.5e-5 floored at 1)
 FOGLESS_SHARE = 0.125   # rays outside the fog at least this share: the others are compacted
 
 
