@@ -175,12 +175,12 @@ def _visibility(setup, light, settings, cache, clock, frame, slices, alpha, gamm
         if untraced > 0:
             skipped["rectified rays"] = (f"{untraced:.1%} not traced: beyond every "
                                          "visible point of their slice")
-    if step > 1 and source is setup.scene:
+    if rect.chords:
         skipped["light rays"] = (
             f"{rect.traced} of {rect.n_slices * rect.n_gamma} traced: one in "
-            f"{max(step, min(COARSE, rect.n_gamma))}, one in {step} where bounding boxes "
-            "of other shapes are near, and those between that may not take the chord of "
-            "one planar primitive")
+            f"{min(COARSE, rect.n_gamma)}, and every one of the intervals between those "
+            "that meet the bounding box of another shape than the one rectangle or disk "
+            "both their ends hit (the others miss, or are one chord of that plane)")
     tree = build_tree(rect, leaves_only=settings.traversal == "scan")
     clock.lap("minmax", tree.nodes)
     check_stage_data(settings, rect, tree, slices, alpha, clock, out)

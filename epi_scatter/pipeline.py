@@ -33,8 +33,9 @@ class Settings:
     slice_spacing: float = 2.0         # auto slices: largest distance between slices, pixels
     gamma_samples: int = 1024          # rectified samples per slice (power of two: tree leaves)
     rectification: str = "trace"       # "trace" the light rays, or "resample" a shadow map
-    rectify_step: int = 4              # trace: every k-th light ray traced, the others from chords
-                                       # of one planar primitive where they may (1: all traced)
+    rectify_step: int = 4              # trace, > 1: point lights take exact chords over free
+                                       # intervals where rectify.chords_pay, the sun traces every
+                                       # k-th ray and chords of a planar primitive between (1: all)
     shadow_map_size: int = 1024        # texels per face edge (resample mode only)
     kernel_grid: tuple[int, int] = (64, 64)   # (K_beta, K_u) samples for the SVD
     rank: int = 4                      # kept singular values

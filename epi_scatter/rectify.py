@@ -9,19 +9,14 @@ Modes: ``"trace"`` traces the rectified light rays, ``"resample"`` looks the dis
 shadow map (nearest texel), as the report does. With no source (a scene without shapes)
 nothing is hit: ``B = +inf``.
 
-Trace mode with ``step`` > 1 (``trace_adaptive``): a first fan traces every ``COARSE``-th
-light ray of a slice (and one past the last). An interval between two of them is a chord when
-both rays hit one rectangle or disk and the interval's wedge meets no other shape's bounding
-box, or both miss and it meets none (``free_intervals``; exact: nothing else can be hit in it).
-In the other intervals every ``step``-th light ray is traced. An interval between two traced
-rays that hit the same planar primitive (a triangle of a mesh, a rectangle, a disk; not a
-sphere or cylinder) at distances within ``CHORD_TOLERANCE`` of each other gives the rays
-inside it the distance to the chord of the two hits in the slice plane, ``1/r(g) = (sin(g1 - g) / r0 +
-sin(g - g0) / r1) / sin(g1 - g0)`` (exact for a planar primitive: in polar coordinates about L
-a line has ``1/r = A cos g + B sin g``; two misses leave them at +inf); any other interval (an edge, two shapes, a hit and a
-miss) has its middle ray traced and is split in two, down to single samples. An occluder that
-lies wholly between two traced rays which both hit one primitive behind it (narrower than
-``step`` samples, seen from the light) is missed; ``step`` = 1 traces them all.
+Trace mode with ``step`` > 1 on a point light: where ``chords_pay`` (a scene with a curved
+shape and at most ``CHORD_MAX_SHAPES`` shapes), ``trace_adaptive``: a first fan traces every
+``COARSE``-th light ray of a slice (and one past the last). An interval between two of them is a
+chord when both rays hit one rectangle or disk and the interval's wedge meets no other shape's
+bounding box, or both miss and it meets none (``free_intervals``; exact: nothing else can be
+hit in it); every ray of the other intervals is traced. Elsewhere, and with ``step`` = 1, every
+light ray is traced in one coherent launch. Both give the exact map. ``split_chords``, the
+bisection between ``step``-spaced traced rays, serves the sun (``sun_pass.rectify_sun``).
 """
 from __future__ import annotations
 
@@ -37,7 +32,7 @@ from .scene import corners, divide, opaque, vec3
 from .shadow_map import ShadowMap, trace_distance
 
 
-CHORD_TOLERANCE = 0.05   # trace_adaptive: |r0 - r1| <= this x min(r0, r1) for a chord
+CHORD_MAX_SHAPES = 32    # chords_pay: the most shapes for which the chords pay
 PLANAR = {int(mi.ShapeType.Mesh), int(mi.ShapeType.Rectangle), int(mi.ShapeType.Disk)}
 SINGLE_PLANE = {int(mi.ShapeType.Rectangle), int(mi.ShapeType.Disk)}   # one convex plane each
 COARSE = 64              # trace_adaptive: samples between the rays of the first fan
@@ -55,6 +50,7 @@ class Rectified:
     traced: int = 0            # light rays traced (trace mode)
     weight_edges: bool = False  # the weight has edges (a texture), not only a smooth falloff
     open_end: bool = False     # every light ray beyond the map misses every shape: lit
+    chords: bool = False       # trace mode: the free intervals took chords (``trace_adaptive``)
 
 
 def _ray(frame: Frame, slices: Slices, dgamma: float, row, j):
@@ -183,116 +179,91 @@ def free_intervals(scene: mi.Scene, frame: Frame, slices: Slices, dgamma: float,
     return occupied <= 1, occupied == 0
 
 
-def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
-                   gamma_range: float, step: int, gamma_limit: mi.Float | None = None):
-    """(B, traced): ``occluder_angle`` of every rectified light ray (flattened ``[slice,
-    gamma]``; +inf: no hit, or beyond ``gamma_limit``) with the rays ``j = 0, C, ...,
-    n_gamma`` of each slice traced (``C = COARSE``; ``j = n_gamma`` lies one past the end);
-    an interval of C that is free of other shapes (``free_intervals``) and whose two rays hit
-    one rectangle or disk, or miss, or lie beyond the limit, is a chord; in the others every
-    ``step``-th ray is traced, and the intervals of ``step`` split where no chord may stand
-    (module docstring); the number of rays traced.
-
-    The traced rays' hits are kept per ``[slice, j]``, ``j <= n_gamma``. On a chord of length
-    ``h = L dgamma``, the ray at ``x = (j - j0) dgamma`` has ``1/r = w0(x) / r0 + w1(x) / r1``,
-    ``w0 = cos x - sin x cot h``, ``w1 = sin x / sin h``, and ``B = atan2(sin g, D / r - cos g)``
-    (the arguments of ``occluder_angle`` times 1/r > 0)."""
-    n, S, dg = n_gamma, slices.count, gamma_range / n_gamma
-    step, w = min(step, n), n + 1
+def chords_pay(scene: mi.Scene) -> bool:
+    """The rule that picks ``trace_adaptive`` over tracing every light ray of a point light
+    (``rectify`` with ``step`` > 1): the scene holds a curved shape (one not in ``PLANAR``: a
+    sphere, a cylinder, a curve, an instance) and at most ``CHORD_MAX_SHAPES`` shapes. A traced
+    ray costs most on curved shapes (Embree user geometry: ~11 ns per ray on facing_light's
+    cylinders, 3.5-5.6 ns on shafts_point's triangles, docs/design.md §8), so only there do the
+    chords save more than their own passes cost (~1 ms: the fan, ``free_intervals``, two
+    compressions); with many shapes few intervals are free of other boxes (colonnade, 110:
+    a third) while ``free_intervals`` grows with shapes x slices."""
     shapes = scene.shapes()
-    flat, single = _of_kind(scene, PLANAR), _of_kind(scene, SINGLE_PLANE)
-    jg = (np.arange(n + 1) + 0.5) * dg
-    sin_g, cos_g = (mi.Float(f(jg).astype(np.float32)) for f in (np.sin, np.cos))
-    B = dr.empty(mi.Float, S * n)                  # every entry is traced or on a chord
-    r, planar = dr.empty(mi.Float, S * w), dr.empty(mi.Bool, S * w)
-    shape, prim = dr.empty(mi.UInt32, S * w), dr.empty(mi.UInt32, S * w)
+    return 0 < len(shapes) <= CHORD_MAX_SHAPES and any(
+        int(x.shape_type()) not in PLANAR for x in shapes)
 
-    def trace(cell, coherent):
-        """Trace the light rays of ``cell`` (positions in ``[slice, j]``) into the arrays."""
-        row, j = cell // w, cell % w
+
+def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
+                   gamma_range: float, gamma_limit: mi.Float | None = None):
+    """(B, traced): ``occluder_angle`` of every rectified light ray (flattened ``[slice,
+    gamma]``; +inf: no hit, or beyond ``gamma_limit``), the same as tracing every one (to
+    float32 on the chords), and the number of light rays traced.
+
+    A first fan traces the rays ``j = 0, C, ..., n_gamma`` of each slice (``C = min(COARSE,
+    n_gamma)``; ``j = n_gamma`` lies one past the end), its lanes ordered ``[j, slice]`` so
+    that neighbours are neighbouring rays. The interval ``[j0, j0 + C]`` is a chord where
+    ``free_intervals`` finds its wedge free of every other shape's bounding box and both rays
+    hit one rectangle or disk (``1/r = w0 / r0 + w1 / r1`` at ``x = (j - j0) dgamma``,
+    ``w0 = cos x - sin x cot h``, ``w1 = sin x / sin h``, ``h = C dgamma``: a line in polar
+    coordinates about L), or both miss and it meets no box (+inf), or it starts beyond the
+    limit (+inf). Every ray of the other intervals is traced, in one coherent launch of whole
+    intervals; each chord and each traced ray is written once into the map."""
+    n, S, dg = n_gamma, slices.count, gamma_range / n_gamma
+    C = min(COARSE, n)
+    k, h = n // C, C * dg
+    shapes, single = scene.shapes(), _of_kind(scene, SINGLE_PLANE)
+    origin, S_ = vec3(frame.L, mi.Point3f), opaque(S, mi.UInt32)
+    col, row = divide(dr.arange(mi.UInt32, (k + 1) * S), S, (k + 1) * S)   # fan lane col S + row
+    d, gamma = _ray(frame, slices, dg, row, col * C)
+    active = _before_limit(gamma_limit, row, gamma, dg)
+    pi = scene.ray_intersect_preliminary(mi.Ray3f(origin, d), coherent=True, active=active)
+    hit = pi.is_valid()
+    r_fan = dr.select(hit, pi.t, dr.inf)
+    on_plane = hit & dr.gather(mi.Bool, single, pi.shape_index,
+                               hit & (pi.shape_index < len(shapes)))   # an instance: no chord
+    code = dr.select(on_plane, pi.shape_index, dr.select(hit, mi.UInt32(NO_SHAPE - 1),
+                                                         mi.UInt32(NO_SHAPE)))
+    traced = dr.count(active) if gamma_limit is not None else mi.UInt32((k + 1) * S)
+    dr.eval(r_fan, code, traced)
+    one, none = free_intervals(scene, frame, slices, dg, C, k)
+    row, c = divide(dr.arange(mi.UInt32, S * k), k, S * k)        # interval row k + c
+    s0 = dr.gather(mi.UInt32, code, c * S_ + row)
+    s1 = dr.gather(mi.UInt32, code, (c + 1) * S_ + row)
+    plane = (s0 == s1) & (s0 < NO_SHAPE - 1) & one
+    blank = (s0 == NO_SHAPE) & (s1 == NO_SHAPE) & none
+    if gamma_limit is not None:                # beyond the limit: +inf, whatever is there
+        beyond = ~_before_limit(gamma_limit, row, (mi.Float(c * C) + 0.5) * opaque(dg), dg)
+        blank, plane = blank | beyond, plane & ~beyond
+    fine = ~plane & ~blank
+    dr.eval(plane, fine)
+    B = dr.full(mi.Float, dr.inf, S * n)
+
+    def rays(intervals):
+        """(row, j, offset in the interval) of every ray of ``intervals``, interval-major."""
+        q = dr.arange(mi.UInt32, dr.width(intervals) * C)
+        iv, o = dr.gather(mi.UInt32, intervals, q // C), q % C
+        return iv // k, (iv % k) * C + o, o
+
+    listed = dr.compress(plane)
+    if dr.width(listed):
+        row, j, o = rays(listed)
+        r0, r1 = (dr.gather(mi.Float, r_fan, (j // C + e) * S_ + row) for e in (0, 1))
+        sx, cx = dr.sincos(mi.Float(o) * opaque(dg))
+        inv = (cx - sx * opaque(1.0 / math.tan(h))) / r0 + sx * opaque(1.0 / math.sin(h)) / r1
+        dr.scatter(B, occluder_angle(frame, dr.select(inv > 0, dr.rcp(inv), dr.inf),
+                                     (mi.Float(j) + 0.5) * opaque(dg)), row * n + j)
+        dr.eval(B)
+    listed = dr.compress(fine)
+    if dr.width(listed):
+        row, j, _ = rays(listed)
         d, gamma = _ray(frame, slices, dg, row, j)
         active = _before_limit(gamma_limit, row, gamma, dg)
-        pi = scene.ray_intersect_preliminary(mi.Ray3f(vec3(frame.L, mi.Point3f), d),
-                                             coherent=coherent, active=active)
-        hit = pi.is_valid()
-        t = dr.select(hit, pi.t, dr.inf)
-        dr.scatter(r, t, cell)
-        dr.scatter(shape, dr.select(hit, pi.shape_index, NO_SHAPE), cell)
-        dr.scatter(prim, dr.select(hit, pi.prim_index, 0), cell)
-        known = hit & (pi.shape_index < len(shapes))     # an instance: no chord
-        dr.scatter(planar, ~hit | dr.gather(mi.Bool, flat, pi.shape_index, known), cell)
-        dr.scatter(B, _angle(frame, t, dr.gather(mi.Float, sin_g, j),
-                             dr.gather(mi.Float, cos_g, j)), row * n + j, j < n)
-        dr.eval(r, shape, prim, planar, B)
-        return dr.count(active) if gamma_limit is not None else mi.UInt32(dr.width(cell))
-
-    def fill(first, L, blank=False):
-        """B of the rays ``[j0, j0 + L)`` on the chords that start at the cells ``first``
-        (``j0`` a multiple of L; the traced j0 recomputed): a thread per chord and packet of
-        4 (2 for L = 2) rays, ``x`` from sin/cos of the packet's first offset rotated by o
-        dgamma; ``blank``: +inf (chords between two misses, or beyond the limit)."""
-        size = min(L, 4)
-        P = L // size
-        q = dr.arange(mi.UInt32, dr.width(first) * P)
-        c0, p = dr.gather(mi.UInt32, first, q // P), q % P
-        packet = mi.Array4f if size == 4 else mi.Array2f
-        at = ((c0 // w) * n + c0 % w) // size + p
-        if blank:
-            dr.scatter(B, packet(dr.inf), at)
-            return dr.eval(B)
-        inv0, inv1 = (dr.rcp(dr.gather(mi.Float, r, c)) for c in (c0, c0 + L))
-        j0 = c0 % w
-        sin0, cos0 = dr.gather(mi.Float, sin_g, j0), dr.gather(mi.Float, cos_g, j0)
-        xp = np.arange(P) * size * dg               # the packets' first offsets
-        sin_p, cos_p = dr.gather(mi.Array2f, mi.Float(np.stack([np.sin(xp), np.cos(xp)], 1)
-                                                      .ravel().astype(np.float32)), p)
-        cot_h, csc_h = opaque(1.0 / math.tan(L * dg)), opaque(1.0 / math.sin(L * dg))
-        angles = []
-        for o in range(size):
-            sx, cx = sin_p, cos_p                                        # x = p size dg + o dg
-            if o:
-                so, co = opaque(math.sin(o * dg)), opaque(math.cos(o * dg))
-                sx, cx = sin_p * co + cos_p * so, cos_p * co - sin_p * so
-            inv = (cx - sx * cot_h) * inv0 + (sx * csc_h) * inv1
-            angles.append(dr.select(inv > 0, dr.atan2(
-                sin0 * cx + cos0 * sx, opaque(frame.D) * inv - (cos0 * cx - sin0 * sx)), dr.inf))
-        dr.scatter(B, packet(*angles), at)
-        dr.eval(B)
-
-    C = max(step, min(COARSE, n))
-    k = n // C
-    c = dr.arange(mi.UInt32, S * (k + 1))
-    traced = trace((c // (k + 1)) * w + (c % (k + 1)) * C, False)   # a gamma fan per slice
-    start = dr.arange(mi.UInt32, S * k)
-    start = (start // k) * w + (start % k) * C     # intervals [start, start + C]
-    if C > step:
-        one, none = free_intervals(scene, frame, slices, dg, C, k)
-        s0, s1 = dr.gather(mi.UInt32, shape, start), dr.gather(mi.UInt32, shape, start + C)
-        hit = s0 != NO_SHAPE
-        plane = hit & (s0 == s1) & dr.gather(mi.Bool, single, s0, hit) & one
-        long = plane | (~hit & (s1 == NO_SHAPE) & none)
-        if gamma_limit is not None:                # beyond the limit: +inf, whatever is there
-            row = start // w
-            beyond = ~_before_limit(gamma_limit, row, (mi.Float(start % w) + 0.5) * opaque(dg),
-                                    dg)
-            long, plane = long | beyond, plane & ~beyond
-        dr.eval(long, plane, s0, s1)   # evaluated: a lazy gather of an array that is scattered
-        for on, blank in ((dr.compress(plane), False), (dr.compress(long & ~plane), True)):
-            if dr.width(on):
-                fill(dr.gather(mi.UInt32, start, on), C, blank)
-        fine = dr.gather(mi.UInt32, start, dr.compress(~long))
-        m = C // step                              # the step intervals of the others
-        if not dr.width(fine):
-            return B, int(traced[0])
-        q = dr.arange(mi.UInt32, dr.width(fine) * (m - 1))
-        inside = dr.gather(mi.UInt32, fine, q // (m - 1)) + (q % (m - 1) + 1) * step
-        traced += trace(inside, False)
-        q = dr.arange(mi.UInt32, dr.width(fine) * m)
-        start = dr.gather(mi.UInt32, fine, q // m) + (q % m) * step
-    close = lambda r0, r1, L: dr.abs(r0 - r1) <= CHORD_TOLERANCE * dr.minimum(r0, r1)  # noqa: E731
-    traced += split_chords(start, step, (r, shape, prim, planar), close, fill,
-                           lambda cells: trace(cells, False))
-    return B, int(traced[0])          # one read: the counts stay on the device until here
+        pi = scene.ray_intersect_preliminary(mi.Ray3f(origin, d), coherent=True, active=active)
+        dr.scatter(B, occluder_angle(frame, dr.select(pi.is_valid(), pi.t, dr.inf), gamma),
+                   row * n + j)
+        traced += dr.count(active) if gamma_limit is not None else mi.UInt32(dr.width(j))
+        dr.eval(B, traced)
+    return B, int(traced[0])
 
 
 def split_chords(start, L: int, hits, close, fill, trace) -> mi.UInt32:
@@ -301,8 +272,7 @@ def split_chords(start, L: int, hits, close, fill, trace) -> mi.UInt32:
     ``close(d0, d1, L)`` accepts, or at equal distances (two misses), are chords:
     ``fill(first cells, L)``; every other one has its middle ray traced (``trace(cells)``,
     scattered rays: incoherent; it returns the number traced, on the device) and is split in
-    two, down to single samples (``trace_adaptive``, ``sun_pass.rectify_sun``). Returns the
-    number traced."""
+    two, down to single samples (``sun_pass.rectify_sun``). Returns the number traced."""
     r, shape, prim, planar = hits
     traced = mi.UInt32(0)
     while L > 1:
@@ -345,20 +315,21 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
 
     ``source`` is the scene (mode "trace"), a ShadowMap (mode "resample") or None (no occluder).
     ``gamma_limit`` (per slice, radians): samples whose cell starts beyond it are not traced
-    (``B = +inf``); no view ray of the slice reaches them. ``step`` (trace mode): every
-    ``step``-th light ray traced, chords between (``trace_adaptive``); 1: every one traced.
+    (``B = +inf``); no view ray of the slice reaches them. ``step`` (trace mode) > 1: the
+    chords of ``trace_adaptive`` where ``chords_pay``; 1: every light ray traced.
     ``gamma_open`` (``shapes_gamma``, an unweighted light): light rays beyond it miss every
     shape; the map is ``open_end`` (its walks take the rays' parts beyond it as lit) when its
     range reaches it.
     """
     d, gamma = light_rays(frame, slices, n_gamma, gamma_range)
-    traced = 0
+    traced, chords = 0, False
     if source is None:
         B = dr.full(mi.Float, dr.inf, dr.width(gamma))
     elif isinstance(source, ShadowMap):
         B = occluder_angle(frame, source.lookup(d), gamma)
-    elif step > 1:
-        B, traced = trace_adaptive(source, frame, slices, n_gamma, gamma_range, step, gamma_limit)
+    elif step > 1 and chords_pay(source):
+        B, traced = trace_adaptive(source, frame, slices, n_gamma, gamma_range, gamma_limit)
+        chords = True
     else:
         active = _before_limit(gamma_limit, dr.arange(mi.UInt32, dr.width(gamma)) // n_gamma,
                                gamma, gamma_range / n_gamma)
@@ -373,4 +344,4 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
     else:
         dr.eval(B)
     return Rectified(B, weight, slices.count, n_gamma, gamma_range / n_gamma, traced,
-                     light.weight_edges, gamma_open <= gamma_range)
+                     light.weight_edges, gamma_open <= gamma_range, chords)

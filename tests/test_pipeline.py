@@ -556,17 +556,18 @@ def test_skips_disabled_runs_every_stage():
 
 
 def test_light_ray_chords_are_a_skip():
-    """By default one light ray in rectify_step is traced and the rest take chords where
-    they may (reported); skips=False and rectify_step=1 trace every one; the images agree
-    (measured: 2.8e-5 of the maximum at 64x64; bound 1e-4)."""
-    setup = load_scene(_scene("shafts_point"), res=64)
+    """By default a point light in a scene where ``rectify.chords_pay`` (facing_light) takes
+    chords over the free intervals (reported); skips=False and rectify_step=1 trace every
+    light ray; the images agree (the chords are exact to float32; measured: equal at 64x64;
+    bound 1e-6 of the maximum)."""
+    setup = load_scene(_scene("facing_light"), res=64)
     on, off = render(setup), render(setup, Settings(skips=False))
     one = render(setup, Settings(rectify_step=1))
     cells = on.parts["rectified"].n_slices * on.parts["rectified"].n_gamma
     assert "light rays" in on.skipped and on.parts["rectified"].traced < 0.5 * cells
     assert "light rays" not in off.skipped and off.parts["rectified"].traced == cells
     assert "light rays" not in one.skipped
-    assert np.abs(on.inscatter - one.inscatter).max() <= 1e-4 * one.inscatter.max()
+    assert np.abs(on.inscatter - one.inscatter).max() <= 1e-6 * one.inscatter.max()
 
 
 # ------------------------------------------------------------------------------------------

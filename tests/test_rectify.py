@@ -10,7 +10,8 @@ import pytest
 from conftest import (camera_dict, diffuse, floor_dict, point_light, scene_dict, setup_of,
                       to_np, trace_numpy_rays)
 from epi_scatter.epipolar import make_frame, screen_slices
-from epi_scatter.rectify import light_rays, rectify, shape_gammas, shapes_gamma
+from epi_scatter.rectify import (chords_pay, light_rays, rectify, shape_gammas, shapes_gamma,
+                                 trace_adaptive)
 from epi_scatter.shadow_map import render_shadow_map
 
 N_SLICES, N_GAMMA = 64, 128
@@ -63,29 +64,51 @@ def test_trace_matches_brute_force(small_setup, stem):
     np.testing.assert_allclose(got[fin], beta_x, atol=2e-4)
 
 
-@pytest.mark.parametrize("step", [4, 8])
-@pytest.mark.parametrize("stem", ["shafts_point", "light_behind", "colonnade", "spot_window"])
-def test_adaptive_trace_matches_brute_force(small_setup, stem, step):
-    """Every ``step``-th light ray traced, chords of one triangle between (``trace_adaptive``):
-    the same B as the brute force (as many entries as the full trace), with fewer rays; the
-    cells beyond a slice's gamma limit stay +inf."""
+def _adaptive(setup, f, sl, n, gr, limit=None):
+    """``trace_adaptive`` (whatever ``chords_pay`` says) as numpy, and its count of rays."""
+    B, traced = trace_adaptive(setup.scene, f, sl, n, gr, limit)
+    return to_np(B), traced
+
+
+@pytest.mark.parametrize("stem", ["shafts_point", "light_behind", "colonnade", "spot_window",
+                                  "facing_light"])
+def test_adaptive_trace_matches_brute_force(small_setup, stem):
+    """The chords over free intervals, every ray traced in the others (``trace_adaptive``):
+    the B of tracing every light ray (to 1e-4 rad; the chords are float32), as close to the
+    brute force, with fewer rays; the cells beyond a slice's gamma limit stay +inf. (A spot's
+    rays of weight 0, -inf in ``rectify``, are left out.)"""
     setup = small_setup(stem, 16)
     f, sl, gr = _prepare(setup)
     n = 4 * N_GAMMA
     full = rectify(f, sl, n, gr, setup.light, setup.scene)
-    rect = rectify(f, sl, n, gr, setup.light, setup.scene, step=step)
-    B = brute_force(setup, f, sl, n, gr)[4]
-    got, want = to_np(rect.B), to_np(full.B)
-    same, same_full = _equal(got, B, 1e-4), _equal(want, B, 1e-4)
-    assert same.mean() >= same_full.mean() - 2e-3, (same.mean(), same_full.mean())
-    assert rect.traced < full.traced == sl.count * n
+    got, traced = _adaptive(setup, f, sl, n, gr)
+    lit = np.ones(full.B.shape[0], bool) if full.weight is None else to_np(full.weight) > 0
+    got, want, B = got[lit], to_np(full.B)[lit], brute_force(setup, f, sl, n, gr)[4][lit]
+    assert _equal(got, want, 1e-4).mean() >= 0.9995
+    assert _equal(got, B, 1e-4).mean() >= _equal(want, B, 1e-4).mean() - 5e-4
+    assert traced < full.traced == sl.count * n
     limit = mi.Float(np.linspace(0.2, 1.0, sl.count) * gr)
-    cut = to_np(rectify(f, sl, n, gr, setup.light, setup.scene, limit, step).B).reshape(sl.count, n)
+    cut = _adaptive(setup, f, sl, n, gr, limit)[0].reshape(sl.count, n)
     ref = to_np(rectify(f, sl, n, gr, setup.light, setup.scene, limit).B).reshape(sl.count, n)
     start = np.arange(n) * gr / n
     beyond = start[None, :] >= to_np(limit)[:, None]
     assert np.all(np.isinf(cut[beyond])) and beyond.mean() > 0.2
-    assert _equal(cut[~beyond], ref[~beyond], 1e-4).mean() >= 0.99
+    keep = ~beyond & lit.reshape(sl.count, n)
+    assert _equal(cut[keep], ref[keep], 1e-4).mean() >= 0.9995
+
+
+@pytest.mark.parametrize("stem, pays", [("facing_light", True), ("shafts_point", False),
+                                        ("spot_window", False), ("colonnade", False)])
+def test_chords_pay_where_the_scene_has_few_shapes_and_a_curved_one(small_setup, stem, pays):
+    """``chords_pay``: facing_light (12 shapes, cylinders) takes the chords; shafts_point and
+    spot_window (meshes and a rectangle) and colonnade (110 shapes) trace every light ray.
+    ``rectify`` at step 4 follows it (``Rectified.chords``), at step 1 never takes chords."""
+    setup = small_setup(stem, 16)
+    f, sl, gr = _prepare(setup, 16)
+    assert chords_pay(setup.scene) == pays
+    rect = rectify(f, sl, 256, gr, setup.light, setup.scene, step=4)
+    assert rect.chords == pays and (rect.traced < sl.count * 256) == pays
+    assert not rectify(f, sl, 256, gr, setup.light, setup.scene).chords
 
 
 def _boxes_room(rng, count=6, size=(0.05, 0.6), around=False):
@@ -164,17 +187,17 @@ def test_shapes_gamma_bounds_every_light_ray_that_meets_a_shape(rng, distance):
 def test_adaptive_trace_takes_long_chords_only_where_free(rng):
     """Among random boxes, ``trace_adaptive`` (coarse intervals of ``COARSE`` samples free of
     other boxes take one chord over the floor, or over nothing) gives the B of tracing every
-    light ray, and traces fewer rays than one in ``step``. The boxes are small: many lie
-    wholly between two rays of the first fan (one chord over the floor would miss them)."""
+    light ray, and traces fewer rays. The boxes are small: many lie wholly between two rays
+    of the first fan (one chord over the floor would miss them)."""
     from epi_scatter.rectify import COARSE
     setup = _boxes_room(rng, 40, (0.02, 0.08))
     f, sl, gr = _prepare(setup, 48)
-    n, step = 1024, 4
+    n = 1024
     assert COARSE < n
     full = to_np(rectify(f, sl, n, gr, setup.light, setup.scene).B)
-    rect = rectify(f, sl, n, gr, setup.light, setup.scene, step=step)
-    assert _equal(to_np(rect.B), full, 1e-4).mean() >= 0.999
-    assert rect.traced < 0.7 * sl.count * n / step
+    got, traced = _adaptive(setup, f, sl, n, gr)
+    assert _equal(got, full, 1e-4).mean() >= 0.9995
+    assert traced < 0.7 * sl.count * n
 
 
 def _bar_room(width=None):
@@ -189,22 +212,23 @@ def _bar_room(width=None):
                                **shapes))
 
 
-@pytest.mark.parametrize("width, found", [(0.3, 1.0), (0.02, 0.5)])
-def test_adaptive_trace_finds_what_a_traced_ray_hits(width, found):
-    """``trace_adaptive`` at step 8 (256 samples over ~2.6 rad, 8 are ~0.08 rad): a bar 0.3
-    wide (0.3 rad from the light) is hit by traced rays, so every light ray that hits it gets
-    its exact B; a bar 0.02 wide (~2 samples) can lie wholly between two traced rays that hit
-    the floor, and is missed there (the documented limit: measured, 4 of its 20 rays found)."""
+@pytest.mark.parametrize("width", [0.3, 0.02])
+def test_adaptive_trace_finds_every_occluder(width):
+    """``trace_adaptive`` with 256 samples over ~2.6 rad: a bar 0.3 wide (0.3 rad from the
+    light) and a bar 0.02 wide (~2 samples, which a chord between two traced rays on the floor
+    would miss) both get the exact B of every light ray that hits them: the interval around
+    the bar meets its bounding box, so every ray of it is traced. With a gamma limit of 0
+    nothing is traced and every entry is +inf."""
     setup, bare = _bar_room(width), _bar_room()
     f, sl, gr = _prepare(setup, 32)
     exact = to_np(rectify(f, sl, 256, gr, setup.light, setup.scene).B)
-    chords = to_np(rectify(f, sl, 256, gr, setup.light, setup.scene, step=8).B)
-    floor = to_np(rectify(f, sl, 256, gr, bare.light, bare.scene, step=8).B)
+    got, traced = _adaptive(setup, f, sl, 256, gr)
+    floor = to_np(rectify(f, sl, 256, gr, bare.light, bare.scene).B)
     bar = ~_equal(exact, floor, 1e-4)                  # the light rays that hit the bar
     assert bar.sum() >= 16
-    assert _equal(chords[~bar], exact[~bar], 1e-4).all()
-    share = _equal(chords[bar], exact[bar], 1e-4).mean()
-    assert share == 1.0 if found == 1.0 else share < found
+    assert _equal(got, exact, 1e-4).all() and traced < sl.count * 256
+    none, traced = _adaptive(setup, f, sl, 256, gr, mi.Float(np.zeros(sl.count)))
+    assert np.all(np.isinf(none)) and traced == 0        # every ray beyond the limit
 
 
 def test_lit_iff_beta_below_B(small_setup, rng):
