@@ -10,7 +10,8 @@ shadow map (nearest texel), as the report does. With no source (a scene without 
 nothing is hit: ``B = +inf``.
 
 Trace mode with ``step`` > 1 on a point light: where ``chords_pay`` (a scene with a curved
-shape and at most ``CHORD_MAX_SHAPES`` shapes), ``trace_adaptive``: a first fan traces every
+shape and at most ``CHORD_MAX_SHAPES`` shapes) and at least ``CHORD_MIN_FREE`` of the
+intervals below are free, ``trace_adaptive``: a first fan traces every
 ``COARSE``-th light ray of a slice (and one past the last). An interval between two of them is a
 chord when both rays hit one rectangle or disk and the interval's wedge meets no other shape's
 bounding box, or both miss and it meets none (``free_intervals``; exact: nothing else can be
@@ -33,6 +34,7 @@ from .shadow_map import ShadowMap, trace_distance
 
 
 CHORD_MAX_SHAPES = 32    # chords_pay: the most shapes for which the chords pay
+CHORD_MIN_FREE = 0.5     # trace_adaptive: the least share of free intervals that it takes
 PLANAR = {int(mi.ShapeType.Mesh), int(mi.ShapeType.Rectangle), int(mi.ShapeType.Disk)}
 SINGLE_PLANE = {int(mi.ShapeType.Rectangle), int(mi.ShapeType.Disk)}   # one convex plane each
 COARSE = 64              # trace_adaptive: samples between the rays of the first fan
@@ -194,10 +196,13 @@ def chords_pay(scene: mi.Scene) -> bool:
 
 
 def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
-                   gamma_range: float, gamma_limit: mi.Float | None = None):
+                   gamma_range: float, gamma_limit: mi.Float | None = None,
+                   min_free: float = CHORD_MIN_FREE):
     """(B, traced): ``occluder_angle`` of every rectified light ray (flattened ``[slice,
     gamma]``; +inf: no hit, or beyond ``gamma_limit``), the same as tracing every one (to
-    float32 on the chords), and the number of light rays traced.
+    float32 on the chords), and the number of light rays traced; None (nothing traced) where
+    fewer than ``min_free`` of the intervals below are free of boxes but one rectangle's or
+    disk's (``free_intervals``) or lie beyond the limit: few could be chords.
 
     A first fan traces the rays ``j = 0, C, ..., n_gamma`` of each slice (``C = min(COARSE,
     n_gamma)``; ``j = n_gamma`` lies one past the end), its lanes ordered ``[j, slice]`` so
@@ -213,9 +218,15 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
     k, h = n // C, C * dg
     shapes, single = scene.shapes(), _of_kind(scene, SINGLE_PLANE)
     origin, S_ = vec3(frame.L, mi.Point3f), opaque(S, mi.UInt32)
-    col, row = divide(dr.arange(mi.UInt32, (k + 1) * S), S, (k + 1) * S)   # fan lane col S + row
-    d, gamma = _ray(frame, slices, dg, row, col * C)
-    active = _before_limit(gamma_limit, row, gamma, dg)
+    one, none = free_intervals(scene, frame, slices, dg, C, k)
+    row, c = divide(dr.arange(mi.UInt32, S * k), k, S * k)        # interval row k + c
+    beyond = mi.Bool(False) if gamma_limit is None else ~_before_limit(   # +inf, whatever is there
+        gamma_limit, row, (mi.Float(c * C) + 0.5) * opaque(dg), dg)
+    if dr.count(one | beyond)[0] < min_free * S * k:
+        return None
+    col, frow = divide(dr.arange(mi.UInt32, (k + 1) * S), S, (k + 1) * S)  # fan lane col S + row
+    d, gamma = _ray(frame, slices, dg, frow, col * C)
+    active = _before_limit(gamma_limit, frow, gamma, dg)
     pi = scene.ray_intersect_preliminary(mi.Ray3f(origin, d), coherent=True, active=active)
     hit = pi.is_valid()
     r_fan = dr.select(hit, pi.t, dr.inf)
@@ -225,15 +236,10 @@ def trace_adaptive(scene: mi.Scene, frame: Frame, slices: Slices, n_gamma: int,
                                                          mi.UInt32(NO_SHAPE)))
     traced = dr.count(active) if gamma_limit is not None else mi.UInt32((k + 1) * S)
     dr.eval(r_fan, code, traced)
-    one, none = free_intervals(scene, frame, slices, dg, C, k)
-    row, c = divide(dr.arange(mi.UInt32, S * k), k, S * k)        # interval row k + c
     s0 = dr.gather(mi.UInt32, code, c * S_ + row)
     s1 = dr.gather(mi.UInt32, code, (c + 1) * S_ + row)
-    plane = (s0 == s1) & (s0 < NO_SHAPE - 1) & one
-    blank = (s0 == NO_SHAPE) & (s1 == NO_SHAPE) & none
-    if gamma_limit is not None:                # beyond the limit: +inf, whatever is there
-        beyond = ~_before_limit(gamma_limit, row, (mi.Float(c * C) + 0.5) * opaque(dg), dg)
-        blank, plane = blank | beyond, plane & ~beyond
+    plane = (s0 == s1) & (s0 < NO_SHAPE - 1) & one & ~beyond
+    blank = ((s0 == NO_SHAPE) & (s1 == NO_SHAPE) & none) | beyond
     fine = ~plane & ~blank
     dr.eval(plane, fine)
     B = dr.full(mi.Float, dr.inf, S * n)
@@ -316,20 +322,21 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
     ``source`` is the scene (mode "trace"), a ShadowMap (mode "resample") or None (no occluder).
     ``gamma_limit`` (per slice, radians): samples whose cell starts beyond it are not traced
     (``B = +inf``); no view ray of the slice reaches them. ``step`` (trace mode) > 1: the
-    chords of ``trace_adaptive`` where ``chords_pay``; 1: every light ray traced.
+    chords of ``trace_adaptive`` where ``chords_pay`` and it finds enough free intervals;
+    1: every light ray traced.
     ``gamma_open`` (``shapes_gamma``, an unweighted light): light rays beyond it miss every
     shape; the map is ``open_end`` (its walks take the rays' parts beyond it as lit) when its
     range reaches it.
     """
     d, gamma = light_rays(frame, slices, n_gamma, gamma_range)
-    traced, chords = 0, False
+    traced, adaptive = 0, None
     if source is None:
         B = dr.full(mi.Float, dr.inf, dr.width(gamma))
     elif isinstance(source, ShadowMap):
         B = occluder_angle(frame, source.lookup(d), gamma)
-    elif step > 1 and chords_pay(source):
-        B, traced = trace_adaptive(source, frame, slices, n_gamma, gamma_range, gamma_limit)
-        chords = True
+    elif step > 1 and chords_pay(source) and (adaptive := trace_adaptive(
+            source, frame, slices, n_gamma, gamma_range, gamma_limit)) is not None:
+        B, traced = adaptive
     else:
         active = _before_limit(gamma_limit, dr.arange(mi.UInt32, dr.width(gamma)) // n_gamma,
                                gamma, gamma_range / n_gamma)
@@ -344,4 +351,4 @@ def rectify(frame: Frame, slices: Slices, n_gamma: int, gamma_range: float, ligh
     else:
         dr.eval(B)
     return Rectified(B, weight, slices.count, n_gamma, gamma_range / n_gamma, traced,
-                     light.weight_edges, gamma_open <= gamma_range, chords)
+                     light.weight_edges, gamma_open <= gamma_range, adaptive is not None)

@@ -65,8 +65,9 @@ def test_trace_matches_brute_force(small_setup, stem):
 
 
 def _adaptive(setup, f, sl, n, gr, limit=None):
-    """``trace_adaptive`` (whatever ``chords_pay`` says) as numpy, and its count of rays."""
-    B, traced = trace_adaptive(setup.scene, f, sl, n, gr, limit)
+    """``trace_adaptive`` (whatever ``chords_pay`` and the share of free intervals say) as
+    numpy, and its count of rays."""
+    B, traced = trace_adaptive(setup.scene, f, sl, n, gr, limit, min_free=0.0)
     return to_np(B), traced
 
 
@@ -109,6 +110,20 @@ def test_chords_pay_where_the_scene_has_few_shapes_and_a_curved_one(small_setup,
     rect = rectify(f, sl, 256, gr, setup.light, setup.scene, step=4)
     assert rect.chords == pays and (rect.traced < sl.count * 256) == pays
     assert not rectify(f, sl, 256, gr, setup.light, setup.scene).chords
+
+
+@pytest.mark.parametrize("stem, free", [("facing_light", True), ("colonnade", False)])
+def test_adaptive_trace_declines_where_few_intervals_are_free(small_setup, stem, free):
+    """``trace_adaptive`` returns None where fewer than ``CHORD_MIN_FREE`` of the intervals
+    are free of other boxes (``free_intervals``): colonnade's 110 boxes leave 0.27 of them
+    free here (``rectify`` then traces every light ray), facing_light 0.65."""
+    from epi_scatter.rectify import COARSE, CHORD_MIN_FREE, free_intervals
+    setup = small_setup(stem, 16)
+    f, sl, gr = _prepare(setup)
+    n = 4 * N_GAMMA
+    one = to_np(free_intervals(setup.scene, f, sl, gr / n, COARSE, n // COARSE)[0])
+    assert (one.mean() >= CHORD_MIN_FREE + 0.1) if free else (one.mean() < CHORD_MIN_FREE - 0.1)
+    assert (trace_adaptive(setup.scene, f, sl, n, gr) is not None) == free
 
 
 def _boxes_room(rng, count=6, size=(0.05, 0.6), around=False):
