@@ -185,11 +185,12 @@ def chords_pay(scene: mi.Scene) -> bool:
     """The rule that picks ``trace_adaptive`` over tracing every light ray of a point light
     (``rectify`` with ``step`` > 1): the scene holds a curved shape (one not in ``PLANAR``: a
     sphere, a cylinder, a curve, an instance) and at most ``CHORD_MAX_SHAPES`` shapes. A traced
-    ray costs most on curved shapes (Embree user geometry: ~11 ns per ray on facing_light's
-    cylinders, 3.5-5.6 ns on shafts_point's triangles, docs/design.md §8), so only there do the
-    chords save more than their own passes cost (~1 ms: the fan, ``free_intervals``, two
-    compressions); with many shapes few intervals are free of other boxes (colonnade, 110:
-    a third) while ``free_intervals`` grows with shapes x slices."""
+    ray costs most on curved shapes, which Mitsuba intersects in its own code (coherent, at
+    512^2: 9.5 ns per ray on facing_light, 3.4-3.5 ns on shafts_point's and spot_window's
+    triangles; ``scripts/ray_cost.py``, docs/design.md §8), so only there do the chords save
+    more than their own passes cost (about 1 ms: the fan, ``free_intervals``, the host
+    waits); with many shapes few intervals are free of other boxes (colonnade, 110: 0.34)
+    while ``free_intervals`` grows with shapes x slices."""
     shapes = scene.shapes()
     return 0 < len(shapes) <= CHORD_MAX_SHAPES and any(
         int(x.shape_type()) not in PLANAR for x in shapes)
