@@ -1,0 +1,61 @@
+"""The figures behind a stress report's false alarms and silent cases, which its JSON records
+by name only: each such case of an ``epi-scatter stress`` JSON is drawn again from the
+report's seed and family (``stress.FAMILIES``), rendered (``stress.settings_of``), and
+printed with the report's relMSE and bound, its warnings' messages, and the two checks'
+figures as ``pipeline.render`` sums them over the lights: ``envelope.table_relmse`` of the
+passes' "table check"s ("table error") and of their "visibility check"s ("visibility
+error"); either warns above ``envelope.TABLE_RELMSE``.
+
+    PYTHONPATH=. .venv/bin/python scripts/warning_figures.py reports/stress_lamps.json
+"""
+import json
+import sys
+from dataclasses import asdict
+
+import epi_scatter  # noqa: F401  (LLVM first)
+import mitsuba as mi
+import numpy as np
+from epi_scatter import envelope
+from epi_scatter.pipeline import render
+from epi_scatter.scene import load_scene
+from validation.stress import FAMILIES, scene_of, settings_of
+
+
+def figures(r) -> dict:
+    """{"table error": figure, "visibility error": figure} of a render ``r`` (``Result``),
+    each light's checks taken as ``pipeline.render`` takes them (``envelope.light_checks``)."""
+    out = {}
+    for kind, name in (("table check", "table error"), ("visibility check", "visibility error")):
+        checks = []
+        for lr in r.lights.values():
+            ins = mi.Color3f(*np.asarray(lr.inscatter, np.float32).reshape(-1, 3).T)
+            checks += envelope.light_checks(lr.parts, ins, kind)
+        out[name] = envelope.table_relmse(checks)
+    return out
+
+
+def flagged(summary: dict) -> list:
+    """(verdict, record) of the report's false alarms and silent cases (over the bound, no
+    warning)."""
+    alarms = [("false alarm", w) for w in summary["warned_cases"] if w["verdict"] == "false alarm"]
+    return alarms + [("silent", f) for f in summary["failures"] if "error" in f["failures"]]
+
+
+def main(path: str) -> None:
+    with open(path) as f:
+        summary = json.load(f)
+    rng = np.random.default_rng(summary["seed"])
+    drawn = [FAMILIES[summary["family"]](rng) for _ in range(summary["cases"])]
+    index = {json.dumps(asdict(c), sort_keys=True): i for i, c in enumerate(drawn)}
+    for verdict, rec in flagged(summary):
+        i = index[json.dumps(rec["case"], sort_keys=True)]
+        r = render(load_scene(scene_of(drawn[i])), settings_of(drawn[i]))
+        figs = ", ".join(f"{k} figure {v:.3g}" for k, v in figures(r).items())
+        print(f"case {i}: {verdict}, relMSE {rec['relmse']:.3g} (bound {rec['bound']:.3g}); {figs}")
+        for k, msg in sorted(r.warnings.items()):
+            print(f"    {k}: {msg}")
+        print(f"    {rec['case']}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1])
