@@ -2,9 +2,9 @@
 by name only: each such case of an ``epi-scatter stress`` JSON is drawn again from the
 report's seed and family (``stress.FAMILIES``), rendered (``stress.settings_of``), and
 printed with the report's relMSE and bound, its warnings' messages, and the two checks'
-figures as ``pipeline.render`` sums them over the lights: ``envelope.table_relmse`` of the
-passes' "table check"s ("table error") and of their "visibility check"s ("visibility
-error"); either warns above ``envelope.TABLE_RELMSE``.
+figures as ``pipeline.render`` makes them: ``envelope.table_relmse`` of the passes' "table
+check"s ("table error") and ``envelope.visibility_relmse`` ("visibility error"); either warns
+above ``envelope.TABLE_RELMSE``.
 
     PYTHONPATH=. .venv/bin/python scripts/warning_figures.py reports/stress_lamps.json
 """
@@ -22,16 +22,15 @@ from validation.stress import FAMILIES, scene_of, settings_of
 
 
 def figures(r) -> dict:
-    """{"table error": figure, "visibility error": figure} of a render ``r`` (``Result``),
-    each light's checks taken as ``pipeline.render`` takes them (``envelope.light_checks``)."""
-    out = {}
-    for kind, name in (("table check", "table error"), ("visibility check", "visibility error")):
-        checks = []
-        for lr in r.lights.values():
-            ins = mi.Color3f(*np.asarray(lr.inscatter, np.float32).reshape(-1, 3).T)
-            checks += envelope.light_checks(lr.parts, ins, kind)
-        out[name] = envelope.table_relmse(checks)
-    return out
+    """{"table error": figure, "visibility error": figure} of a render ``r`` (``Result``): the
+    lights' table checks as ``pipeline.render`` sums them (``envelope.light_checks``), and
+    the visibility figure it records (``Result.parts["visibility figure"]``)."""
+    checks = []
+    for lr in r.lights.values():
+        ins = mi.Color3f(*np.asarray(lr.inscatter, np.float32).reshape(-1, 3).T)
+        checks += envelope.light_checks(lr.parts, ins)
+    return {"table error": envelope.table_relmse(checks),
+            "visibility error": r.parts.get("visibility figure", 0.0)}
 
 
 def flagged(summary: dict) -> list:
