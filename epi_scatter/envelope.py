@@ -29,14 +29,17 @@ occluders). Rays within ``CORE`` of a light (where the halo is clamped,
 ``light_pass.halo_floor``) or of its antipode are left out, as the validation leaves them out.
 Lights without tables (the sun, a camera at the light) are not in the figure.
 
-Visibility error. On the same rays each pass's in-scatter, as the render made it (its map's
-leaves, slices, chords, epipolar samples), is compared with the same kernel over the rays' own
-traced light rays (``visibility_sums``: the segment in parts of equal unshadowed in-scatter,
-each part's edge found by tracing; the point lights' tables, the sun's closed form). Its
-floored relMSE (``table_relmse`` of those pairs, the passes summed) above TABLE_RELMSE warns
-"visibility error" (``visibility_error``): shadows that the slices or the rectified samples
-do not resolve, a shadow map's texels. It does not see the tables' error (the same kernel
-on both sides), nor a shadow narrower than a part that lies inside one.
+Visibility error. On each pass's own rays (``visibility_rays``: HALO_RAYS near its light's
+image or antipode and CHECK_RAYS spread over the rest, each weighed by the image rays it
+stands for) the pass's in-scatter, as the render made it (its map's leaves, slices, chords,
+epipolar samples), is compared with the same kernel over the rays' own traced light rays
+(``visibility_sums``: the segment in parts of equal unshadowed in-scatter, each part's edge
+found by tracing; the point lights' tables, the sun's closed form). The image's floored
+relMSE so estimated (``visibility_relmse``, the passes summed against the image's in-scatter)
+above TABLE_RELMSE warns "visibility error" (``visibility_error``): shadows that the slices
+or the rectified samples do not resolve, a shadow map's texels. It does not see the tables'
+error (the same kernel on both sides), nor a shadow narrower than a part that lies inside
+one; lights whose weight has edges are not checked (``light_pass.light_pass``).
 """
 from __future__ import annotations
 
