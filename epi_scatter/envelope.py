@@ -190,12 +190,18 @@ def checked_rays(n: int, count: int = SAMPLE_RAYS) -> mi.UInt32:
                                .astype(np.uint32)))
 
 
+def pass_checks(parts: dict, kind: str) -> list:
+    """The checks of one light's passes (``parts[...<kind>]``, "table check" or "visibility
+    check": one pass's, or ``"<r|g|b>/<kind>"`` for a coloured texture's), those made."""
+    return [c for k, c in parts.items() if k.endswith(kind) and c is not None]
+
+
 def light_checks(parts: dict, inscatter) -> list:
     """The ``TableCheck``s of one light's passes (``parts[...table check]``); for a light
     without tables (the sun, a camera at the light, exact tables) its in-scatter on the
     checked rays (``inscatter``: Dr.Jit, per camera ray, as the image has it) as both
     ``ours`` and ``ref``: no error of the tables, but part of the image's scale."""
-    found = [c for k, c in parts.items() if k.endswith("table check") and c is not None]
+    found = pass_checks(parts, "table check")
     if found:
         return found
     own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter))),
@@ -218,11 +224,11 @@ class VisibilityCheck(NamedTuple):
 
 def visibility_rays(beta, pixel_angle: float) -> tuple:
     """(rays, weights) of a pass's visibility check, two strata: the camera rays within
-    HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``; HALO_RAYS
-    of them spread as ``checked_rays`` spreads, each standing for count / HALO_RAYS) outside
-    its CORE, and
-    CHECK_RAYS ``checked_rays`` spread over the image without those, standing for the rest
-    alike (an error confined to the halo, the brightest pixels, falls between spread rays)."""
+    HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``) outside
+    its CORE, HALO_RAYS of them spread as ``checked_rays`` spreads, each standing for count /
+    HALO_RAYS; and CHECK_RAYS ``checked_rays`` spread over the image without those, standing
+    for the rest alike (an error confined to the halo, the brightest pixels, falls between
+    spread rays)."""
     n = dr.width(beta)
     side = dr.minimum(beta, dr.pi - beta)
     near = (side < HALO_PIXELS * pixel_angle) & (side > CORE)
@@ -280,9 +286,9 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int):
     (``mass(ray, sums)``: the in-scatter's scale of ``sums``, increasing along the ray; the
     ends found by CHECK_BISECTIONS bisections), traced at their ends; a part whose ends
     differ in ``lit`` is traced at the ends of CHECK_SUBPARTS sub-parts and its edge placed
-    in the middle of the first that changes. Each side of the
-    edge takes its end's ``lit`` and the weight at its middle (``visible`` with ``active``
-    False: the weight of a light ray not traced). A shadow narrower than a part, lying inside
+    in the middle of the first that changes. Each side of the edge takes its end's ``lit``
+    and the weight at its middle (``visible`` with ``active`` False: the weight of a light
+    ray not traced). A shadow narrower than a part, lying inside
     it, is missed, and so is a second edge inside a part."""
     M = CHECK_PARTS
     n = dr.width(beta)

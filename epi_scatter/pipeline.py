@@ -415,8 +415,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                                                   if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
             checks += envelope.light_checks(lights[light.id].parts, ins)
-            seen += [c for k, c in lights[light.id].parts.items()
-                     if k.endswith("visibility check") and c is not None]
+            seen += envelope.pass_checks(lights[light.id].parts, "visibility check")
         warnings.update(envelope.table_error(checks))
         figures["visibility figure"] = envelope.visibility_relmse(seen, inscatter)
         warnings.update(envelope.visibility_error(seen, figures["visibility figure"]))

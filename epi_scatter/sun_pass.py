@@ -104,14 +104,14 @@ def rectify_sun(source, frame: Frame, slices, n: int, ds: float,
 
     ``step`` > 1 (a power of two; ``chord_step`` of ``Settings.rectify_step``): the rays
     ``j = 0, step, ...`` of each slice are traced (up to one at or past the last). An interval
-    between two traced rays that hit the same planar primitive (``rectify.PLANAR``: a triangle, a rectangle, a
-    disk) with ``|t1 - t0| <= CHORD_SLOPE (j1 - j0) ds``, or that both miss, gives the rays
-    inside it the chord: in the slice plane the sun rays are parallel lines at offsets s, so
-    the distance t along ``-a`` to a plane is linear in s (exact), and two misses leave them
-    at +inf; any other interval has its middle ray traced and is split in two, down to single
-    samples. As for the point lights (``rectify.trace_adaptive``), an occluder that lies
-    wholly between two traced rays which both hit one primitive behind it (narrower than
-    ``step`` samples) is missed; ``step`` = 1 traces them all."""
+    between two traced rays that hit the same planar primitive (``rectify.PLANAR``: a
+    triangle, a rectangle, a disk) with ``|t1 - t0| <= CHORD_SLOPE (j1 - j0) ds``, or that
+    both miss, gives the rays inside it the chord: in the slice plane the sun rays are
+    parallel lines at offsets s, so the distance t along ``-a`` to a plane is linear in s
+    (exact), and two misses leave them at +inf; any other interval has its middle ray traced
+    and is split in two, down to single samples (``rectify.split_chords``). An occluder that
+    lies wholly between two traced rays which both hit one primitive behind it, or both miss
+    (narrower than ``step`` samples), is missed; ``step`` = 1 traces them all."""
     S = slices.count
     if isinstance(source, SunMap):
         idx = dr.arange(mi.UInt32, S * n)
