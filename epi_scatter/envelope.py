@@ -37,9 +37,10 @@ epipolar samples), is compared with the same kernel over the rays' own traced li
 found by tracing; the point lights' tables, the sun's closed form). The image's floored
 relMSE so estimated (``visibility_relmse``, the passes summed against the image's in-scatter)
 above TABLE_RELMSE warns "visibility error" (``visibility_error``): shadows that the slices
-or the rectified samples do not resolve, a shadow map's texels. It does not see the tables'
-error (the same kernel on both sides), nor a shadow narrower than a part that lies inside
-one; lights whose weight has edges are not checked (``light_pass.light_pass``).
+or the rectified samples do not resolve, a shadow map's texels, a texture's or a fog volume's
+edges that the map's leaves blur (a light whose weight has edges: its weight's steps are
+placed as a shadow's edges are). It does not see the tables' error (the same kernel on both
+sides), nor a shadow or a texel narrower than a part that lies inside one.
 """
 from __future__ import annotations
 
@@ -71,6 +72,10 @@ CHECK_PARTS = 128       # visibility_sums: equal parts of each checked ray's seg
 CHECK_SUBPARTS = 32     # ... a part whose ends differ: traced at this many sub-parts' ends
 CHECK_BISECTIONS = 12   # ... the parts' ends: bisections of the segment (any partition is
                         # exact; these place the ends within 2^-12 of equal in-scatter)
+WEIGHT_STEP = 1e-2      # ... a light whose weight has edges: a part whose ends' weights
+                        # differ by more than this share of the larger holds an edge;
+EDGE_PARTS = 256        # its parts (a slide's texels: projector_slide's figure at the
+                        # defaults 1.1e-4 in 128 parts, 2.4e-5 in 256, real 7.9e-6)
 
 
 def floored_relmse(ours: np.ndarray, ref: np.ndarray, floor: float = 0.0) -> float:
@@ -277,20 +282,24 @@ def visibility_relmse(checks, inscatter) -> float:
     return total
 
 
-def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int):
+def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: bool = False):
     """Per checked ray (``beta``, its map coordinate segment ``[lo, hi]``: gamma of a point
     light, ``s = t sin(beta)`` of the sun), the ``sums``-tuple ``Int v dF`` of its own light
     rays' weight ``v = [lit] w`` (``visible(ray, x, active) -> (lit, w)``, traced; ``F`` of
     ``accumulator(ray) -> accumulate``, ``acc += coeff F(x)``; both take the lanes' ray
-    indices). The segment is cut in CHECK_PARTS parts of equal unshadowed in-scatter
-    (``mass(ray, sums)``: the in-scatter's scale of ``sums``, increasing along the ray; the
-    ends found by CHECK_BISECTIONS bisections), traced at their ends; a part whose ends
+    indices). The segment is cut in CHECK_PARTS (EDGE_PARTS with ``edges``) parts of equal
+    unshadowed in-scatter (``mass(ray, sums)``: the in-scatter's scale of ``sums``,
+    increasing along the ray; the ends found by CHECK_BISECTIONS bisections), traced at
+    their ends; a part whose ends
     differ in ``lit`` is traced at the ends of CHECK_SUBPARTS sub-parts and its edge placed
-    in the middle of the first that changes. Each side of the edge takes its end's ``lit``
-    and the weight at its middle (``visible`` with ``active`` False: the weight of a light
-    ray not traced). A shadow narrower than a part, lying inside
-    it, is missed, and so is a second edge inside a part."""
-    M = CHECK_PARTS
+    in the middle of the first that changes. With ``edges`` (the light's weight has edges: a
+    texture, a fog volume's silhouette) a part whose ends' weights differ by more than
+    WEIGHT_STEP of the larger is an edge too, placed where the weight first leaves the
+    nearer half of that difference. Each side of the edge takes its end's ``lit`` and the
+    weight at its middle (``visible`` with ``active`` False: the weight of a light ray not
+    traced). A shadow narrower than a part, lying inside it, is missed, and so is a second
+    edge inside a part."""
+    M = EDGE_PARTS if edges else CHECK_PARTS
     n = dr.width(beta)
     point = dr.arange(mi.UInt32, n * (M + 1))              # the parts' ends, traced once
     ray = point // (M + 1)
@@ -306,30 +315,38 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int):
         low = F(m) < goal
         a, b = dr.select(low, m, a), dr.select(low, b, m)
     x = dr.select(point % (M + 1) == 0, x0, dr.select(point % (M + 1) == M, x1, 0.5 * (a + b)))
-    lit = visible(ray, x, x1 > x0)[0]
-    dr.eval(x, lit)
+    lit, v = visible(ray, x, x1 > x0)
+    v = v if edges else dr.zeros(mi.Float, dr.width(point))   # a weight without edges: unread
+    dr.eval(x, lit, v)
     lane = dr.arange(mi.UInt32, n * M)
     ray, end = lane // M, lane + lane // M                  # ``point`` of the part's first end
     active = dr.gather(mi.Float, hi, ray) > dr.gather(mi.Float, lo, ray)
     xa, xb = dr.gather(mi.Float, x, end), dr.gather(mi.Float, x, end + 1)
     la, lb = dr.gather(mi.Bool, lit, end), dr.gather(mi.Bool, lit, end + 1)
-    edge = active & (la != lb)
+    wa, wb = dr.gather(mi.Float, v, end), dr.gather(mi.Float, v, end + 1)
+    step = (dr.abs(wb - wa) > WEIGHT_STEP * dr.maximum(wa, wb)) if edges else mi.Bool(False)
+    edge = active & ((la != lb) | step)
     e = mi.Float(xb)                        # where the part's first end's state ends
     width = xb - xa
-    dr.eval(e, xa, width, la, lb, edge)     # one kernel: the gathers below read them
+    dr.eval(e, xa, width, la, lb, wa, wb, step, edge)   # one kernel: the gathers read them
     at = dr.compress(edge)                  # the parts whose ends differ: their edge
     if dr.width(at):
         S = CHECK_SUBPARTS
         sub = dr.arange(mi.UInt32, dr.width(at) * (S - 1))
         part, i = dr.gather(mi.UInt32, at, sub // (S - 1)), sub % (S - 1) + 1
-        ls = visible(part // M, dr.gather(mi.Float, xa, part) + mi.Float(i) * (1.0 / S)
-                     * dr.gather(mi.Float, width, part), True)[0]
-        dr.eval(ls)
-        p, d, l0 = (dr.gather(type(v), v, at) for v in (xa, width, la))
+        ls, vs = visible(part // M, dr.gather(mi.Float, xa, part) + mi.Float(i) * (1.0 / S)
+                         * dr.gather(mi.Float, width, part), True)
+        dr.eval(ls, vs)
+        p, d, l0, w0, w1, jump = (dr.gather(type(u), u, at) for u in (xa, width, la, wa, wb,
+                                                                      step))
         first = mi.Float(S - 0.5)           # the first sub-point that differs from the start
         base = dr.arange(mi.UInt32, dr.width(at)) * (S - 1) - 1
         for j in range(S - 1, 0, -1):
-            first = dr.select(dr.gather(mi.Bool, ls, base + j) != l0, j - 0.5, first)
+            k = base + j
+            differs = dr.gather(mi.Bool, ls, k) != l0
+            if edges:
+                differs |= jump & (dr.abs(dr.gather(mi.Float, vs, k) - w0) > 0.5 * dr.abs(w1 - w0))
+            first = dr.select(differs, j - 0.5, first)
         dr.scatter(e, p + first * (1.0 / S) * d, at)
     no = mi.Bool(False)                     # the weights at the sides' middles, untraced
     va = dr.select(la, visible(ray, 0.5 * (xa + e), no)[1], 0.0)

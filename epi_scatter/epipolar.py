@@ -89,6 +89,27 @@ def light_direction(frame: Frame, alpha, gamma) -> mi.Vector3f:
     return -dr.cos(gamma) * vec3(frame.a) + dr.sin(gamma) * e
 
 
+def cone_gammas(frame: Frame, alpha, axis, half_angle: float):
+    """(lo, hi): the light rays ``(alpha, gamma)``, gamma in [0, pi], within ``half_angle`` of
+    the unit ``axis`` have ``gamma`` in [lo, hi] (lo > hi: none). ``axis . d = R cos(gamma -
+    phi)`` with ``R cos(phi) = -axis.a``, ``R sin(phi) = axis.e(alpha)``, so they are those
+    within ``delta = acos(cos(half_angle) / R)`` of ``phi`` modulo 2 pi: [lo, hi] is the hull
+    of that arc's parts in [0, pi]."""
+    k = np.asarray(axis, np.float64)
+    p = -float(k @ frame.a)
+    q = dr.cos(alpha) * float(k @ frame.e1) + dr.sin(alpha) * float(k @ frame.e2)
+    R = dr.sqrt(p * p + dr.square(q))
+    phi = dr.atan2(q, p)
+    c = math.cos(half_angle)
+    delta = dr.select(R <= -c, 2.0 * dr.pi, dr.acos(dr.clip(c / dr.maximum(R, 1e-30), -1, 1)))
+    delta = dr.select(R <= c, -1.0, delta)          # no direction of the plane is in the cone
+    lo, hi = mi.Float(dr.pi), mi.Float(0.0)
+    for turn in (-TWO_PI, 0.0, TWO_PI):
+        a, b = dr.maximum(phi - delta + turn, 0.0), dr.minimum(phi + delta + turn, dr.pi)
+        lo, hi = dr.select(a <= b, dr.minimum(lo, a), lo), dr.select(a <= b, dr.maximum(hi, b), hi)
+    return lo, hi
+
+
 @dataclass(frozen=True)
 class Slices:
     """Epipolar slices covering the arc ``[alpha0, alpha0 + width]`` of slice angles.

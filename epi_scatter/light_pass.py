@@ -12,7 +12,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import envelope
-from .epipolar import gamma_at, make_frame, screen_slices, view_angles
+from .epipolar import cone_gammas, gamma_at, make_frame, screen_slices, view_angles
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
 from .lowrank import PEAK_ROW_ERROR, Start, build_tables
@@ -291,20 +291,28 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
     against the same tables over the rays' own traced light rays (``envelope.
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
     ``VisibilityCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter; rays in the
-    light's core, where the halo is clamped, count as exact)."""
+    light's core, where the halo is clamped, count as exact). A light with a cone: each ray's
+    segment cut to the light rays inside it (``cone_gammas``), so that a beam lighting a
+    short stretch of a ray gets all the parts and not a few (a projector behind the camera's
+    rays' nearest point to it lit 3e-4 of their unweighted in-scatter)."""
     idx, weight = envelope.visibility_rays(beta, pixel_angle)
     b, a, g0, g1, s0 = (dr.gather(mi.Float, v, idx) for v in
                         (beta, alpha, gamma_min, gamma_max, t0))
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
     inner = (b > envelope.CORE) & (b < dr.pi - envelope.CORE)
-    dr.eval(b, a, g0, g1, s0, off, inner)     # one kernel (the check's gathers read them)
+    lo, hi = g0, dr.select(inner, g1, g0)
+    if light.cone() is not None:          # the parts cut only where the light shines
+        c0, c1 = cone_gammas(frame, a, *light.cone())
+        lo = dr.maximum(lo, c0)
+        hi = dr.maximum(dr.minimum(hi, c1), lo)
+    dr.eval(b, a, g0, g1, s0, off, inner, lo, hi)   # one kernel (the check's gathers read them)
     sums = envelope.visibility_sums(
-        b, g0, dr.select(inner, g1, g0),
+        b, lo, hi,
         lambda ray, x, on: own_light_ray(frame, scene, light, dr.gather(mi.Float, b, ray),
                                          dr.gather(mi.Float, a, ray), x, on),
         lambda ray: _accumulator(tables, dr.gather(mi.Float, b, ray)),
         lambda ray, sums: sum(_table_sums(tables, dr.gather(mi.Float, b, ray), sums)),
-        tables.channels * tables.rank)
+        tables.channels * tables.rank, light.weight_edges)
     acc = _accumulator(tables, b)
     free = acc(acc(tuple(dr.zeros(mi.Float, dr.width(b)) for _ in sums), g1, 1.0, True), g0,
                -1.0, True)                                     # unshadowed: the scale's floor
@@ -410,7 +418,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         med.sigma_t, med.g, *fog, out.offset, None if rect is None or rect.weight is None
         else envelope.Weights(rect, slices, alpha, settings.slice_interpolation == "linear",
                               0.0 if isinstance(light, ShiningIn) else settings.table_tolerance))
-    if occluders and not light.weight_edges and settings.validate != "off":
+    if (occluders or light.weight_edges) and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
             gamma_max, beta_min, med.sigma_t, fog[0], out.offset,

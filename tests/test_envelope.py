@@ -228,9 +228,10 @@ def test_checked_rays_spread_over_rows_and_columns():
     assert len(np.unique(idx % 256)) > 64 and len(np.unique(idx // 256)) > 64
 
 
-def _synthetic_sums(shadows, weight, F, rays=3):
+def _synthetic_sums(shadows, weight, F, rays=3, edges=False):
     """``visibility_sums`` of ``rays`` rays on [0, 1] with the given shadows ([a, b] pairs),
-    weight function and antiderivative F (numpy-like on Dr.Jit arrays)."""
+    weight function and antiderivative F (numpy-like on Dr.Jit arrays); ``edges``: the
+    weight has edges."""
     import drjit as dr
     import mitsuba as mi
 
@@ -246,7 +247,7 @@ def _synthetic_sums(shadows, weight, F, rays=3):
         return accumulate
     zeros, ones = dr.zeros(mi.Float, rays), dr.full(mi.Float, 1.0, rays)
     out, = envelope.visibility_sums(zeros, zeros, ones, visible, accumulator,
-                                    lambda ray, sums: sums[0], 1)
+                                    lambda ray, sums: sums[0], 1, edges)
     return np.asarray(out)
 
 
@@ -266,6 +267,23 @@ def test_visibility_sums_integrate_the_traced_visibility():
     assert np.allclose(cubic, 1.0 - (0.805 ** 3 - 0.8 ** 3), rtol=2e-3)
     inside = _synthetic_sums([(0.5001, 0.5002)], lambda x: 1.0, lambda x: x)
     assert np.allclose(inside, 1.0, atol=1e-6)
+
+
+def test_visibility_sums_place_the_edges_of_a_weight():
+    """A weight with steps (a texture's texels: 1 up to 0.3001, 5 up to 0.7001, 2 after, and
+    a shadow on [0.6, 0.65]) inside parts: with ``edges`` each step is placed to a sub-part,
+    as a shadow's edge is; without, a part holding a step takes the weight at its middle, off
+    by up to a part's share of the step."""
+    import drjit as dr
+
+    def weight(x):
+        return dr.select(x < 0.3001, 1.0, dr.select(x < 0.7001, 5.0, 2.0))
+    exact = 0.3001 + 5 * (0.7001 - 0.3001 - 0.05) + 2 * (1 - 0.7001)
+    tol = 5.0 / (envelope.EDGE_PARTS * envelope.CHECK_SUBPARTS)
+    got = _synthetic_sums([(0.6, 0.65)], weight, lambda x: x, edges=True)
+    assert np.allclose(got, exact, atol=tol)
+    blind = _synthetic_sums([(0.6, 0.65)], weight, lambda x: x)
+    assert np.abs(blind - exact).max() > 10 * tol
 
 
 def test_visibility_rays_and_figure():

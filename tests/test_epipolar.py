@@ -9,8 +9,8 @@ import pytest
 
 from conftest import (camera_dict, camera_directions, film_grid, film_point_direction,
                       point_light, scene_dict, setup_of, slice_coordinate, to_np, to_vec3)
-from epi_scatter.epipolar import (MIN_DISTANCE, TWO_PI, Slices, gamma_at, light_direction,
-                                  make_frame, screen_slices, view_angles)
+from epi_scatter.epipolar import (MIN_DISTANCE, TWO_PI, Slices, cone_gammas, gamma_at,
+                                  light_direction, make_frame, screen_slices, view_angles)
 
 
 def random_unit(rng, n):
@@ -359,3 +359,27 @@ def test_auto_slices_random_placements():
         d = camera_directions(setup.camera, u, v)
         s = to_np(sl.coordinate(mi.Float(np.arctan2(d @ frame.e2, d @ frame.e1))))
         assert s.min() >= -0.5 - 1e-3 and s.max() <= sl.count - 0.5 + 1e-3
+
+
+def test_cone_gammas_hold_the_cone_and_touch_it():
+    """``cone_gammas``: every light ray (alpha, gamma) within the cone has gamma in [lo, hi]
+    (random frames, axes, half-angles up to 3 rad); where [lo, hi] ends inside (0, pi) its end
+    rays lie on the cone's surface (the interval is no wider than the cone)."""
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        frame = make_frame(rng.normal(size=3), rng.normal(size=3))
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        half = float(rng.uniform(0.05, 3.0))
+        alpha = mi.Float(rng.uniform(-np.pi, np.pi, 500))
+        gamma = mi.Float(rng.uniform(0, np.pi, 500))
+        d = np.asarray(light_direction(frame, alpha, gamma), np.float64).reshape(3, -1).T
+        lo, hi = (np.asarray(v, np.float64) for v in cone_gammas(frame, alpha, axis, half))
+        g = np.asarray(gamma, np.float64)
+        inside = d @ axis >= np.cos(half)
+        assert np.all((g[inside] >= lo[inside] - 1e-5) & (g[inside] <= hi[inside] + 1e-5))
+        for end in (lo, hi):
+            interior = (end > 1e-3) & (end < np.pi - 1e-3) & (lo <= hi)
+            e = np.asarray(light_direction(frame, alpha, mi.Float(end)), np.float64)
+            cos = e.reshape(3, -1).T @ axis
+            assert np.allclose(cos[interior], np.cos(half), atol=1e-4)

@@ -611,6 +611,19 @@ def test_valid_renders_have_no_warnings():
     assert set(coarse.warnings) == {"visibility error"} and not coarse.stages["corrupt"].any()
 
 
+@pytest.mark.parametrize("stem", ["projector_slide", "gobo_spot", "fog_box_window"])
+def test_lights_whose_weight_has_edges_are_checked(stem):
+    """A slide, a gobo and a light shining into a fog box (weights with edges): at 16 px
+    slices and 128 gamma samples these 16^2 images are 5.1e-4, 4.8e-4 and 1.0e-2 off the
+    oracle (4096 steps) and warn "visibility error" (figures 3.9e-4, 5.7e-4, 7.4e-3); at the
+    defaults (6.1e-6, 6.4e-6, 9.9e-6) they do not warn."""
+    setup = load_scene(_scene(stem), res=16)
+    coarse = render(setup, Settings(slice_spacing=16, gamma_samples=128))
+    assert "visibility error" in coarse.warnings and coarse.parts["visibility figure"] > 2e-4
+    fine = render(setup)
+    assert not fine.warnings and fine.parts["visibility figure"] < 1e-4
+
+
 def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):
     """NaN and negative angles in one slice's rectified map (as a broken shadow map gives) are
     found by the default check; the image stays finite and >= 0."""
