@@ -29,9 +29,9 @@ occluders). Rays within ``CORE`` of a light (where the halo is clamped,
 ``light_pass.halo_floor``) or of its antipode are left out, as the validation leaves them out.
 Lights without tables (the sun, a camera at the light) are not in the figure.
 
-Visibility error. On each pass's own rays (``visibility_rays``: HALO_RAYS near its light's
-image or antipode and CHECK_RAYS spread over the rest, each weighed by the image rays it
-stands for) the pass's in-scatter, as the render made it (its map's leaves, slices, chords,
+Visibility error. On each pass's own rays (``visibility_rays``: EDGE_RAYS near its light's
+image or antipode, as many along its shadows' edges and CHECK_RAYS spread over the rest,
+each weighed by the image rays it stands for) the pass's in-scatter, as the render made it (its map's leaves, slices, chords,
 epipolar samples), is compared with the same kernel over the rays' own traced light rays
 (``visibility_sums``: the segment in parts of equal unshadowed in-scatter, each part's edge
 found by tracing; the point lights' tables, the sun's closed form). The image's floored
@@ -63,7 +63,8 @@ FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 SAMPLE_RAYS = 256       # rays the tables' check takes (``checked_rays``)
 CHECK_RAYS = 128        # rays the visibility check spreads over the image (``visibility_rays``)
 HALO_PIXELS = 16.0      # ... and those within this many pixels of the light's image or its
-HALO_RAYS = 64          # antipode (this many of them), where errors gather in the brightest pixels
+EDGE_RAYS = 64          # antipode (this many of them), where errors gather in the brightest
+                        # pixels, and as many along the shadows' edges (``visibility_rays``)
 CORE = 1e-5             # rays within this angle (rad) of the light or its antipode: not checked
 PANELS = 4.0 ** np.arange(-3, 26)   # panel ends tc +- b 4^k around the nearest point
 NODES = np.polynomial.legendre.leggauss(8)
@@ -227,24 +228,43 @@ class VisibilityCheck(NamedTuple):
     floor: np.ndarray
 
 
-def visibility_rays(beta, pixel_angle: float) -> tuple:
-    """(rays, weights) of a pass's visibility check, two strata: the camera rays within
-    HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``) outside
-    its CORE, HALO_RAYS of them spread as ``checked_rays`` spreads, each standing for count /
-    HALO_RAYS; and CHECK_RAYS ``checked_rays`` spread over the image without those, standing
-    for the rest alike (an error confined to the halo, the brightest pixels, falls between
-    spread rays)."""
+def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
+    """(rays, weights) of a pass's visibility check, in strata: EDGE_RAYS of the camera rays
+    within HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``)
+    outside its CORE, spread as ``checked_rays`` spreads, each standing for count /
+    EDGE_RAYS; EDGE_RAYS of the others whose walk met leaves where the two blended slices
+    disagree (``mixed``, per ray; None: no such stratum), drawn with probability in
+    proportion to ``mixed`` (systematic sampling along its cumulative sum; a ray drawn k
+    times is taken once, k times weighed), each standing for ``sum(mixed) / (EDGE_RAYS
+    mixed)`` rays, so that the figure is unbiased; and CHECK_RAYS ``checked_rays`` spread
+    over the image without those, standing for the rest alike. An error confined to the
+    halo, the brightest pixels, or to the rays that run along a shadow's edge falls between
+    spread rays (blended slices on two_lights: 99 % of the error on the 4 % of the rays with
+    64 or more mixed leaves)."""
     n = dr.width(beta)
     side = dr.minimum(beta, dr.pi - beta)
     near = (side < HALO_PIXELS * pixel_angle) & (side > CORE)
     count = int(dr.count(near)[0])
     halo = np.asarray(dr.compress(near), np.uint32) if count else np.zeros(0, np.uint32)
-    halo = halo[np.asarray(checked_rays(len(halo), HALO_RAYS), np.int64)]
+    rays = [halo[np.asarray(checked_rays(len(halo), EDGE_RAYS), np.int64)]]
+    weights = [np.full(len(rays[0]), count / max(len(rays[0]), 1))]
+    taken = near
+    if mixed is not None:
+        m = np.where(np.asarray(near, bool), 0, np.asarray(mixed, np.float64))
+        total = m.sum()
+        if total > 0:
+            drawn = np.searchsorted(np.cumsum(m), total * (np.arange(EDGE_RAYS) + 0.5) / EDGE_RAYS,
+                                    side="right")
+            picked, times = np.unique(drawn, return_counts=True)
+            rays.append(picked.astype(np.uint32))
+            weights.append(times * total / (EDGE_RAYS * m[picked]))
+            taken = near | (mixed > 0)
+            count += int(np.count_nonzero(m))
     spread = np.asarray(checked_rays(n, CHECK_RAYS), np.uint32)
-    spread = spread[~np.asarray(dr.gather(mi.Bool, near, mi.UInt32(spread)), bool)]
-    weight = np.concatenate([np.full(len(halo), count / max(len(halo), 1)),
-                             np.full(len(spread), (n - count) / max(len(spread), 1))])
-    return mi.UInt32(np.concatenate([halo, spread])), weight
+    spread = spread[~np.asarray(dr.gather(mi.Bool, taken, mi.UInt32(spread)), bool)]
+    rays.append(spread)
+    weights.append(np.full(len(spread), (n - count) / max(len(spread), 1)))
+    return mi.UInt32(np.concatenate(rays)), np.concatenate(weights)
 
 
 def _weighted_p99(values: np.ndarray, weight: np.ndarray) -> float:
@@ -258,8 +278,9 @@ def _weighted_p99(values: np.ndarray, weight: np.ndarray) -> float:
 
 
 def visibility_relmse(checks, inscatter) -> float:
-    """The image's visibility figure: per pass, the weighted mean over its checked rays of
-    ``((ours - ref) / S)^2 / ((I / S)^2 + eps)`` (I the image's in-scatter there, all lights:
+    """The image's visibility figure: per pass, the sum over its checked rays of their
+    weights (the image's rays each stands for) times ``((ours - ref) / S)^2 / ((I / S)^2 +
+    eps)``, divided by the image's rays (I the image's in-scatter there, all lights:
     ``inscatter``, Dr.Jit per camera ray), summed over the passes; S the P99 of I on the spread
     rays, at least that of each pass's ``floor``; 0 where S is below float32's normal range; a
     non-finite difference counts as infinite, a ray with a non-finite ``ref`` as exact."""
@@ -278,7 +299,7 @@ def visibility_relmse(checks, inscatter) -> float:
         with np.errstate(over="ignore", invalid="ignore"):
             q = ((c.ours - c.ref) / S) ** 2 / ((image / S) ** 2 + RELMSE_EPS)
         q = np.where(np.isfinite(c.ref), np.where(np.isfinite(q), q, np.inf), 0.0)
-        total += float(np.sum(q.mean(axis=0) * c.weight) / np.sum(c.weight))
+        total += float(np.sum(q.mean(axis=0) * c.weight)) / dr.width(inscatter)
     return total
 
 

@@ -286,16 +286,17 @@ def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
 
 def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, alpha,
                      gamma_min, gamma_max, beta_min, sigma_t, t0, offset, floor: float,
-                     pixel_angle: float):
+                     pixel_angle: float, mixed):
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against the same tables over the rays' own traced light rays (``envelope.
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
     ``VisibilityCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter; rays in the
-    light's core, where the halo is clamped, count as exact). A light with a cone: each ray's
+    light's core, where the halo is clamped, count as exact; ``mixed``: the walk's leaves per
+    ray where the blended slices disagree, a stratum). A light with a cone: each ray's
     segment cut to the light rays inside it (``cone_gammas``), so that a beam lighting a
     short stretch of a ray gets all the parts and not a few (a projector behind the camera's
     rays' nearest point to it lit 3e-4 of their unweighted in-scatter)."""
-    idx, weight = envelope.visibility_rays(beta, pixel_angle)
+    idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed)
     b, a, g0, g1, s0 = (dr.gather(mi.Float, v, idx) for v in
                         (beta, alpha, gamma_min, gamma_max, t0))
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
@@ -422,7 +423,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         out.parts["visibility check"] = visibility_check(
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
             gamma_max, beta_min, med.sigma_t, fog[0], out.offset,
-            settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle)
+            settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle, ins.mixed)
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -485,9 +485,9 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     out.inscatter, out.inscatter_of = radiance, inscatter_of
     clock.lap("radiance", radiance)
     if rect is not None and settings.validate != "off":
-        out.parts["visibility check"] = visibility_check(frame, setup, med, sigma_s_E,
-                                                         radiance, beta, t0, t1, rays.direction,
-                                                         cam.pixel_angle)
+        out.parts["visibility check"] = visibility_check(
+            frame, setup, med, sigma_s_E, radiance, beta, t0, t1, rays.direction,
+            cam.pixel_angle, None if walked is None else walked["mixed_leaves"])
         clock.lap("envelope")
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
                               "(sun_pass): no table")
@@ -510,13 +510,14 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
 
 
 def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, direction,
-                     pixel_angle: float):
+                     pixel_angle: float, mixed=None):
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
     towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
     image's near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor:
-    SUN_FLOOR x the unshadowed ``H(t1)``)."""
-    idx, weight = envelope.visibility_rays(beta, pixel_angle)
+    SUN_FLOOR x the unshadowed ``H(t1)``; ``mixed``: the walk's leaves per ray where the
+    blended slices disagree, a stratum)."""
+    idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
     w = dr.gather(mi.Vector3f, direction, idx)
     sb = sin_beta(b)
@@ -550,7 +551,7 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     """(in-scatter, walk figures or None, short rays) of view rays ``direction`` = (beta,
     alpha) on ``[t0, t1]``: the module docstring's ``L_in``; ``warnings`` gets
     ``sun_path``'s. Walk figures: per ray ``intervals`` (lit runs), ``iterations``,
-    ``unfinished``. With ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss the
+    ``unfinished``, ``mixed_leaves`` (where the blended slices disagree). With ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss the
     fog (``t1 <= t0``: no in-scatter, 0 in every figure), only the others are integrated
     (gathered, then scattered back: the same values)."""
     N = dr.width(beta)
@@ -571,11 +572,11 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     radiance = [dr.maximum(k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0) * sums[c],
                            0.0) for c in range(3)]
     figures = None if walk is None else [mi.Float(walk.lit_runs), mi.Float(walk.iterations),
-                                         mi.Float(~walk.finished)]
+                                         mi.Float(~walk.finished), mi.Float(walk.mixed)]
     if idx is not None:             # back among all N rays (counts exact in float32)
         radiance = spread(radiance, idx, N)
         figures = None if figures is None else spread(figures, idx, N)
     if figures is not None:
         figures = dict(intervals=mi.UInt32(figures[0]), iterations=mi.UInt32(figures[1]),
-                       unfinished=figures[2] > 0.5)
+                       unfinished=figures[2] > 0.5, mixed_leaves=mi.UInt32(figures[3]))
     return mi.Color3f(*radiance), figures, short

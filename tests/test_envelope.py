@@ -288,11 +288,13 @@ def test_visibility_sums_place_the_edges_of_a_weight():
 
 def test_visibility_rays_and_figure():
     """``visibility_rays``: the rays within HALO_PIXELS of the light's image (or its
-    antipode), HALO_RAYS of them, each standing for its share of that disc, and the spread
-    rays outside it standing for the rest: the weights sum to the image's rays.
+    antipode), EDGE_RAYS of them, each standing for its share of that disc, as many of the
+    others whose walk met mixed leaves (a band of columns), and the spread rays outside both
+    standing for the rest: the weights sum to the image's rays.
     ``visibility_relmse``: an error on the halo rays only counts by the halo's share of the
     image, an error of every spread ray counts whole; a ray with a non-finite reference counts
-    as exact."""
+    as exact; drawn in proportion to ``mixed`` (a ray drawn twice taken once), an error whose
+    square is in proportion to it is estimated exactly."""
     import drjit as dr
     import mitsuba as mi
     n, pixel = 100 * 100, 1e-3
@@ -302,8 +304,14 @@ def test_visibility_rays_and_figure():
     b = np.asarray(dr.gather(mi.Float, beta, idx))
     halo = b < envelope.HALO_PIXELS * pixel
     disc = int(np.sum(np.asarray(beta) < envelope.HALO_PIXELS * pixel))
-    assert halo.sum() == envelope.HALO_RAYS and np.allclose(weight[halo], disc / 64)
+    assert halo.sum() == envelope.EDGE_RAYS and np.allclose(weight[halo], disc / 64)
     assert np.isclose(weight.sum(), n) and len(np.unique(np.asarray(idx))) == len(b)
+    band = (x >= 70) & (x < 73)
+    mixed = mi.UInt32(np.where(band, 3, 0).ravel().astype(np.uint32))
+    idx3, weight3 = envelope.visibility_rays(beta, pixel, mixed)
+    on = band.ravel()[np.asarray(idx3)]
+    assert on.sum() == envelope.EDGE_RAYS and np.allclose(weight3[on], band.sum() / 64)
+    assert np.isclose(weight3.sum(), n) and len(np.unique(np.asarray(idx3))) == len(idx3)
     image = mi.Color3f(*(dr.full(mi.Float, 1.0, n) for _ in range(3)))
     ones = np.ones((3, len(b)))
     bad_halo = envelope.VisibilityCheck(np.asarray(idx), weight, ones + 0.1 * halo, ones,
@@ -316,3 +324,13 @@ def test_visibility_rays_and_figure():
     unknown = bad_all._replace(ref=np.where(halo, np.nan, ones))
     assert np.isclose(envelope.visibility_relmse([unknown], image),
                       (n - disc) / n * 0.01 / (1 + envelope.RELMSE_EPS), rtol=1e-6)
+    m = np.where(band, 1 + (y * 7 + x) % 50, 0).ravel()    # drawn in proportion to mixed
+    m[72] = 10 ** 5                                          # drawn many times, taken once
+    idx4, weight4 = envelope.visibility_rays(beta, pixel, mi.UInt32(m.astype(np.uint32)))
+    picked = m[np.asarray(idx4)] > 0
+    assert picked.sum() < envelope.EDGE_RAYS and np.isclose(weight4[~picked].sum(), n - band.sum())
+    d = 0.01 * np.sqrt(m[np.asarray(idx4)])     # an error whose square follows mixed: exact
+    along = envelope.VisibilityCheck(np.asarray(idx4), weight4, np.ones((3, len(d))) + d,
+                                     np.ones((3, len(d))), np.zeros((3, len(d))))
+    assert np.isclose(envelope.visibility_relmse([along], image),
+                      1e-4 * m.sum() / n / (1 + envelope.RELMSE_EPS), rtol=1e-5)
