@@ -233,7 +233,8 @@ def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
     within HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``)
     outside its CORE, spread as ``checked_rays`` spreads, each standing for count /
     EDGE_RAYS; EDGE_RAYS of the others whose walk met leaves where the two blended slices
-    disagree (``mixed``, per ray; None: no such stratum), drawn with probability in
+    disagree (``mixed``, per ray; None: no such stratum, as where those leaves are resolved
+    by tracing: their error then does not follow the count), drawn with probability in
     proportion to ``mixed`` (systematic sampling along its cumulative sum; a ray drawn k
     times is taken once, k times weighed), each standing for ``sum(mixed) / (EDGE_RAYS
     mixed)`` rays, so that the figure is unbiased; and CHECK_RAYS ``checked_rays`` spread

@@ -292,7 +292,7 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
     ``VisibilityCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter; rays in the
     light's core, where the halo is clamped, count as exact; ``mixed``: the walk's leaves per
-    ray where the blended slices disagree, a stratum). A light with a cone: each ray's
+    ray where the blended slices disagree, a stratum where they are blended, not resolved). A light with a cone: each ray's
     segment cut to the light rays inside it (``cone_gammas``), so that a beam lighting a
     short stretch of a ray gets all the parts and not a few (a projector behind the camera's
     rays' nearest point to it lit 3e-4 of their unweighted in-scatter)."""
@@ -423,7 +423,8 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
         out.parts["visibility check"] = visibility_check(
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
             gamma_max, beta_min, med.sigma_t, fog[0], out.offset,
-            settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle, ins.mixed)
+            settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle,
+            None if settings.resolve_edges else ins.mixed)
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

@@ -487,7 +487,8 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     if rect is not None and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(
             frame, setup, med, sigma_s_E, radiance, beta, t0, t1, rays.direction,
-            cam.pixel_angle, None if walked is None else walked["mixed_leaves"])
+            cam.pixel_angle, None if walked is None or settings.resolve_edges
+            else walked["mixed_leaves"])
         clock.lap("envelope")
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
                               "(sun_pass): no table")
@@ -516,7 +517,7 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
     towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
     image's near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor:
     SUN_FLOOR x the unshadowed ``H(t1)``; ``mixed``: the walk's leaves per ray where the
-    blended slices disagree, a stratum)."""
+    blended slices disagree, a stratum where they are blended, not resolved)."""
     idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
     w = dr.gather(mi.Vector3f, direction, idx)
