@@ -30,9 +30,10 @@ occluders). Rays within ``CORE`` of a light (where the halo is clamped,
 Lights without tables (the sun, a camera at the light) are not in the figure.
 
 Visibility error. On each pass's own rays (``visibility_rays``: EDGE_RAYS near its light's
-image or antipode, as many along its shadows' edges and CHECK_RAYS spread over the rest,
-each weighed by the image rays it stands for) the pass's in-scatter, as the render made it (its map's leaves, slices, chords,
-epipolar samples), is compared with the same kernel over the rays' own traced light rays
+image or antipode, as many along its shadows' edges where the slices are blended, and
+CHECK_RAYS spread over the rest, each weighed by the image rays it stands for) the pass's
+in-scatter, as the render made it (its map's leaves, slices, chords, epipolar samples), is
+compared with the same kernel over the rays' own traced light rays
 (``visibility_sums``: the segment in parts of equal unshadowed in-scatter, each part's edge
 found by tracing; the point lights' tables, the sun's closed form). The image's floored
 relMSE so estimated (``visibility_relmse``, the passes summed against the image's in-scatter)
@@ -233,15 +234,15 @@ def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
     within HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``)
     outside its CORE, spread as ``checked_rays`` spreads, each standing for count /
     EDGE_RAYS; EDGE_RAYS of the others whose walk met leaves where the two blended slices
-    disagree (``mixed``, per ray; None: no such stratum, as where those leaves are resolved
-    by tracing: their error then does not follow the count), drawn with probability in
-    proportion to ``mixed`` (systematic sampling along its cumulative sum; a ray drawn k
-    times is taken once, k times weighed), each standing for ``sum(mixed) / (EDGE_RAYS
-    mixed)`` rays, so that the figure is unbiased; and CHECK_RAYS ``checked_rays`` spread
-    over the image without those, standing for the rest alike. An error confined to the
-    halo, the brightest pixels, or to the rays that run along a shadow's edge falls between
-    spread rays (blended slices on two_lights: 99 % of the error on the 4 % of the rays with
-    64 or more mixed leaves)."""
+    disagree, drawn with probability in proportion to ``mixed`` (per ray, > 0 there: the
+    unshadowed in-scatter of those leaves, ``radiance.mixed_sums``, which bounds what the blend
+    may get wrong; None: no such stratum, as where those leaves are resolved by tracing) by
+    systematic sampling along its cumulative sum (a ray drawn k times is taken once, k times
+    weighed), each standing for ``sum(mixed) / (EDGE_RAYS mixed)`` rays, so that the figure
+    is unbiased; and CHECK_RAYS ``checked_rays`` spread over the image without those,
+    standing for the rest alike. An error confined to the halo, the brightest pixels, or to
+    the rays that run along a shadow's edge falls between spread rays (blended slices on
+    sun_behind: 98 % of the error on 100 of the 65536 rays)."""
     n = dr.width(beta)
     side = dr.minimum(beta, dr.pi - beta)
     near = (side < HALO_PIXELS * pixel_angle) & (side > CORE)

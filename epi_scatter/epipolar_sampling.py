@@ -220,8 +220,8 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
     integrates rays (the samples, on their slices: ``interpolate=False``); ``sigma_t`` (RGB)
     and ``g``: the medium the tables were built for (the kernel at the samples' ends,
     ``lowrank.kernel_terms``).
-    Interpolated rays report ``iterations = mixed = 0``, their samples' most ``intervals``
-    and whether one of their samples' walks was ``unfinished``.
+    Interpolated rays report ``iterations = mixed = 0`` (and ``mixed_mass``), their samples'
+    most ``intervals`` and whether one of their samples' walks was ``unfinished``.
     """
     at = integrate_rays(samples.beta, samples.alpha, samples.gamma_min, samples.gamma_max,
                         interpolate=False)
@@ -240,12 +240,17 @@ def sampled_inscatter(frame: Frame, tables: LowRankTables, sigma_s_I, sigma_t, g
     dr.eval(fields, valid)                  # one kernel: the blends share their gathers
     rest = dr.compress(~valid)
     resolved = closed = 0
+    blended = None
     if dr.width(rest):
         sub = integrate_rays(*(dr.gather(mi.Float, v, rest) for v in
                                (beta, alpha, gamma_min, gamma_max)))
+        if sub.mixed_mass is not None:
+            blended = dr.zeros(mi.Float, N)
+            fields.append(blended)
         for dst, src in zip(fields, (sub.radiance, sub.intervals, sub.iterations,
-                                     sub.unfinished, sub.mixed)):
+                                     sub.unfinished, sub.mixed, sub.mixed_mass)):
             dr.scatter(dst, src, rest)
         resolved, closed = sub.resolved, sub.closed_form
     dr.eval(fields)
-    return Inscatter(*fields, resolved, closed, sampled=valid, samples=dr.width(samples.index))
+    return Inscatter(*fields[:5], resolved, closed, sampled=valid,
+                     samples=dr.width(samples.index), mixed_mass=blended)

@@ -17,8 +17,7 @@ from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sample
                                 trace_samples)
 from .lowrank import PEAK_ROW_ERROR, Start, build_tables
 from .minmax import build_tree, corrupt_slices
-from .radiance import (_accumulator, _table_sums, combine, inscatter_at_light, integrate,
-                       own_light_ray)
+from .radiance import _accumulator, combine, inscatter_at_light, integrate, mass, own_light_ray
 from .rectify import COARSE, rectify, shapes_gamma
 from .shadow_map import render_shadow_map
 from .volume import ShiningIn
@@ -286,13 +285,14 @@ def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
 
 def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, alpha,
                      gamma_min, gamma_max, beta_min, sigma_t, t0, offset, floor: float,
-                     pixel_angle: float, mixed):
+                     pixel_angle: float, mixed=None):
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against the same tables over the rays' own traced light rays (``envelope.
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
     ``VisibilityCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter; rays in the
-    light's core, where the halo is clamped, count as exact; ``mixed``: the walk's leaves per
-    ray where the blended slices disagree, a stratum where they are blended, not resolved). A light with a cone: each ray's
+    light's core, where the halo is clamped, count as exact; ``mixed``: per ray the mass of
+    the leaves where the blended slices disagree, ``Inscatter.mixed_mass``, a stratum where
+    they are blended, not resolved; None: none). A light with a cone: each ray's
     segment cut to the light rays inside it (``cone_gammas``), so that a beam lighting a
     short stretch of a ray gets all the parts and not a few (a projector behind the camera's
     rays' nearest point to it lit 3e-4 of their unweighted in-scatter)."""
@@ -312,7 +312,7 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
         lambda ray, x, on: own_light_ray(frame, scene, light, dr.gather(mi.Float, b, ray),
                                          dr.gather(mi.Float, a, ray), x, on),
         lambda ray: _accumulator(tables, dr.gather(mi.Float, b, ray)),
-        lambda ray, sums: sum(_table_sums(tables, dr.gather(mi.Float, b, ray), sums)),
+        lambda ray, sums: mass(tables, dr.gather(mi.Float, b, ray), sums),
         tables.channels * tables.rank, light.weight_edges)
     acc = _accumulator(tables, b)
     free = acc(acc(tuple(dr.zeros(mi.Float, dr.width(b)) for _ in sums), g1, 1.0, True), g0,
@@ -384,7 +384,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
                          setup.scene if settings.resolve_edges and (occluders or light.weighted)
                          else None, light,
                          beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
-                         traversal=settings.traversal)
+                         traversal=settings.traversal, mixed_mass=settings.validate != "off")
 
     def inscatter_of(direction, start, depth):      # the rays of refined cells: finer
         b, a = view_angles(frame, direction)
@@ -424,7 +424,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
             gamma_max, beta_min, med.sigma_t, fog[0], out.offset,
             settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle,
-            None if settings.resolve_edges else ins.mixed)
+            ins.mixed_mass)
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

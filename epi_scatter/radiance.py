@@ -39,6 +39,8 @@ class Inscatter:
     samples: int = 0         # epipolar samples integrated for them
     lit_length: mi.Float | None = None     # Int w dgamma over the segment (radians)
     sums: tuple | None = None   # sum_intervals dG_m per [channel, rank] (``combine``)
+    mixed_mass: mi.Float | None = None     # blended, not resolved: the unshadowed in-scatter
+                                           # of the leaves where they disagree (``mixed_sums``)
 
 
 def _packed(tables: LowRankTables, name: str):
@@ -293,11 +295,25 @@ def spread(values, idx, width: int) -> list:
     return [dr.gather(mi.Float, v, at) for v in out]
 
 
+def mixed_sums(walk, rect: Rectified, gamma_min, gamma_max, accumulate, sums: int) -> tuple:
+    """Per ray, ``sum_runs F(hi) - F(lo)`` (``accumulate``, a ``sums``-tuple) over the walk's
+    recorded runs of leaves where the two blended slices disagree, each clipped to the ray's
+    ``[gamma_min, gamma_max]``: the sums of the unshadowed in-scatter that the blend may get
+    wrong there (a ray along a shadow's edge), by which the visibility check draws rays."""
+    acc, dg = _zeros(sums, dr.width(gamma_min)), opaque(rect.dgamma)
+    for start, length in zip(walk.run_start, walk.run_length):
+        lo = dr.clip(mi.Float(start) * dg, gamma_min, gamma_max)
+        hi = dr.clip(mi.Float(start + length) * dg, gamma_min, gamma_max)
+        on = (length > 0) & (hi > lo)
+        acc = accumulate(accumulate(acc, hi, 1.0, on), lo, -1.0, on)
+    return acc
+
+
 def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMaxTree | None,
               tables: LowRankTables, sigma_s_I: np.ndarray, beta, alpha, gamma_min, gamma_max,
               interpolate: bool = True, scene=None, light=None,
               beta_min: float = 1e-6, skip_uniform: bool = True,
-              traversal: str = "tree") -> Inscatter:
+              traversal: str = "tree", mixed_mass: bool = False) -> Inscatter:
     """In-scatter of view rays (beta, alpha) over the segment ``[gamma_min, gamma_max]`` (radians).
 
     ``beta_min``: the halo factor ``1 / sin(beta)`` is evaluated at ``max(beta, beta_min)``.
@@ -315,11 +331,14 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
     when at least ``UNIFORM_SHARE`` of the rays are uniform (the walk would spend one
     iteration on each; compacting the others costs gathers and scatters of every ray).
     ``rect = tree = None``: no occluder (requires ``skip_uniform``).
+    ``mixed_mass`` (blended slices, no ``scene``): ``Inscatter.mixed_mass``, the unshadowed
+    in-scatter (channels summed) of the leaves where they disagree (``mixed_sums``).
     """
     C, r = tables.channels, tables.rank
     N = dr.width(beta)
     K = 0
-    if interpolate and scene is not None:
+    mixed_mass = mixed_mass and interpolate and scene is None and rect is not None
+    if interpolate and (scene is not None or mixed_mass):
         K = RECORD_RUNS_EDGES if rect is not None and rect.weight_edges else RECORD_RUNS
     uniform = None
     if skip_uniform:
@@ -339,6 +358,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
         whole, acc, todo, w = dr.full(mi.Bool, False, N), _zeros(C * r, N), None, 1.0
     intervals, iterations = mi.UInt32(whole), dr.zeros(mi.UInt32, N)
     unfinished, mixed = dr.full(mi.Bool, False, N), dr.zeros(mi.UInt32, N)
+    blended = dr.zeros(mi.Float, N) if mixed_mass else None
     lit_length = dr.select(whole, w * (gamma_max - gamma_min), 0.0)
     resolved = 0
     if todo is None or dr.width(todo):
@@ -349,7 +369,11 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                                   _zeros(C * r, dr.width(sb)), _accumulator(tables, sb), K)
         part = [walk.acc, walk.lit_runs, walk.iterations, ~walk.finished, walk.mixed,
                 walk.lit_length]
-        if K:
+        if mixed_mass:
+            free = combine(frame, tables, sigma_s_I, sb, mixed_sums(
+                walk, rect, s0, s1, _accumulator(tables, sb), C * r), beta_min)
+            part.append(free[0] + free[1] + free[2])
+        elif K:
             idx = dr.compress(walk.mixed > 0)
             resolved = dr.width(idx)
             if resolved:
@@ -362,12 +386,14 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                     _accumulator(tables, sb_), C * r)
                 part[0] = tuple(a + d for a, d in zip(walk.acc, spread(delta, idx, dr.width(sb))))
         if todo is None:
-            acc, intervals, iterations, unfinished, mixed, lit_length = part
+            acc, intervals, iterations, unfinished, mixed, lit_length, *rest = part
+            blended = rest[0] if rest else blended
         else:
-            for dst, src in zip((*acc, intervals, iterations, unfinished, mixed, lit_length),
-                                (*part[0], *part[1:])):
+            fields = (*acc, intervals, iterations, unfinished, mixed, lit_length) + (
+                (blended,) if mixed_mass else ())
+            for dst, src in zip(fields, (*part[0], *part[1:])):
                 dr.scatter(dst, src, todo)
-            dr.eval(acc, intervals, iterations, unfinished, mixed, lit_length)   # not dirty
+            dr.eval(fields)   # not dirty
     if scene is not None and rect is not None:      # segments too short for the leaves
         short = (gamma_max > gamma_min) & (gamma_max - gamma_min
                                            < opaque(SHORT_LEAVES * rect.dgamma))
@@ -380,7 +406,8 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
             dr.eval(acc)
     return Inscatter(combine(frame, tables, sigma_s_I, beta, acc, beta_min), intervals,
                      iterations, unfinished, mixed, resolved,
-                     0 if todo is None else N - dr.width(todo), lit_length=lit_length, sums=acc)
+                     0 if todo is None else N - dr.width(todo), lit_length=lit_length, sums=acc,
+                     mixed_mass=blended)
 
 
 def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, sums,
@@ -394,6 +421,12 @@ def combine(frame: Frame, tables: LowRankTables, sigma_s_I: np.ndarray, beta, su
         total = total * 3
     k = mi.Color3f(*total) * (halo(frame, beta, beta_min) * tables.span(beta))
     return dr.maximum(k * vec3(sigma_s_I, mi.Color3f), 0.0)
+
+
+def mass(tables: LowRankTables, beta, sums):
+    """The in-scatter's scale of the tables' ``sums``: ``sum_channels sum_m A_m(beta)
+    sums_m`` (the kernel's, without the light's and the halo's factors)."""
+    return sum(_table_sums(tables, beta, sums))
 
 
 def _table_sums(tables: LowRankTables, beta, sums) -> list:

@@ -45,7 +45,7 @@ from .lowrank import phase_hg
 from .minmax import build_tree
 from .rectify import NO_SHAPE, PLANAR, Rectified, _of_kind, split_chords
 from .radiance import (RECORD_RUNS, SHORT_LEAVES, SHORT_STEPS, WALKERS, _picks, _zeros,
-                       correct_edges, spread)
+                       correct_edges, mixed_sums, spread)
 from .scene import corners, opaque, vec3
 from .shadow_map import SunMap, render_sun_map
 from .volume import exit_length
@@ -371,19 +371,24 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
     disagree, the ray's own visibility towards the sun decides (``radiance.correct_edges``,
     with ``Settings.resolve_edges``); rays whose segment spans
     fewer than ``SHORT_LEAVES`` leaves trace it at ``SHORT_STEPS`` midpoints instead. Without
-    a tree (nothing occludes) ``H(t1)``. Returns (sums, walk or None, short rays)."""
+    a tree (nothing occludes) ``H(t1)``. Returns (sums, walk or None, short rays, the sums
+    over the leaves where the blended slices disagree or None: ``radiance.mixed_sums`` where
+    they are not resolved and ``Settings.validate`` is on)."""
     N = dr.width(beta)
     sb = sin_beta(beta)
     if tree is None:
-        return path.at(t1), None, 0
+        return path.at(t1), None, 0, None
     inv = 1.0 / dr.maximum(sb, 1e-30)
     interpolate = settings.slice_interpolation == "linear"
     resolve = interpolate and settings.resolve_edges
+    blended = interpolate and not resolve and settings.validate != "off"
     walk = WALKERS[settings.traversal](tree, rect, _picks(slices, alpha, interpolate), beta,
                                        t0 * sb, t1 * sb, _zeros(3, N),
                                        _accumulator(path, None, inv),
-                                       RECORD_RUNS if resolve else 0)
+                                       RECORD_RUNS if resolve or blended else 0)
     acc = walk.acc
+    mixed = mixed_sums(walk, rect, t0 * sb, t1 * sb, _accumulator(path, None, inv), 3) \
+        if blended else None
     idx = dr.compress(walk.mixed > 0)
     if resolve and dr.width(idx):
         b, a, w, c0, c1, inv_ = (dr.gather(type(v), v, idx)
@@ -401,7 +406,7 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
                                                   for v in (direction, t0, t1)))
         acc = tuple(dr.select(short, e, v) for v, e in zip(acc, spread(exact, idx, N)))
     dr.eval(acc)
-    return list(acc), walk, dr.width(idx)
+    return list(acc), walk, dr.width(idx), mixed
 
 
 def _short(scene, frame: Frame, path: SunPath, ray, w, t0, t1):
@@ -487,8 +492,7 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     if rect is not None and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(
             frame, setup, med, sigma_s_E, radiance, beta, t0, t1, rays.direction,
-            cam.pixel_angle, None if walked is None or settings.resolve_edges
-            else walked["mixed_leaves"])
+            cam.pixel_angle, None if walked is None else walked.get("mixed_mass"))
         clock.lap("envelope")
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
                               "(sun_pass): no table")
@@ -516,8 +520,9 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
     against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
     towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
     image's near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor:
-    SUN_FLOOR x the unshadowed ``H(t1)``; ``mixed``: the walk's leaves per ray where the
-    blended slices disagree, a stratum where they are blended, not resolved)."""
+    SUN_FLOOR x the unshadowed ``H(t1)``; ``mixed``: per ray the mass of the leaves where
+    the blended slices disagree, a stratum where they are blended, not resolved; None:
+    none)."""
     idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
     w = dr.gather(mi.Vector3f, direction, idx)
@@ -552,9 +557,11 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     """(in-scatter, walk figures or None, short rays) of view rays ``direction`` = (beta,
     alpha) on ``[t0, t1]``: the module docstring's ``L_in``; ``warnings`` gets
     ``sun_path``'s. Walk figures: per ray ``intervals`` (lit runs), ``iterations``,
-    ``unfinished``, ``mixed_leaves`` (where the blended slices disagree). With ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss the
-    fog (``t1 <= t0``: no in-scatter, 0 in every figure), only the others are integrated
-    (gathered, then scattered back: the same values)."""
+    ``unfinished``, ``mixed_leaves`` (where the blended slices disagree), ``mixed_mass``
+    (their unshadowed in-scatter, where not resolved: ``integrate_sun``). With
+    ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss the fog (``t1 <= t0``:
+    no in-scatter, 0 in every figure), only the others are integrated (gathered, then
+    scattered back: the same values)."""
     N = dr.width(beta)
     fog = t1 > t0
     idx = None
@@ -567,17 +574,21 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     rho = phase_hg(dr.cos(beta), med.g)
     path = sun_path(setup.volume, med.sigma_t, frame.a, frame.C, direction, t0, t1, rho,
                     warnings, N)
-    sums, walk, short = integrate_sun(frame, slices, rect, tree, setup.scene, path, direction,
-                                      beta, alpha, t0, t1, settings)
+    sums, walk, short, blended = integrate_sun(frame, slices, rect, tree, setup.scene, path,
+                                               direction, beta, alpha, t0, t1, settings)
     k = [float(v) for v in sigma_s_E]
-    radiance = [dr.maximum(k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0) * sums[c],
-                           0.0) for c in range(3)]
+    factor = [k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0) for c in range(3)]
+    radiance = [dr.maximum(factor[c] * sums[c], 0.0) for c in range(3)]
+    if blended is not None:       # the unshadowed in-scatter of the leaves where they disagree
+        blended = sum(dr.abs(factor[c] * blended[c]) for c in range(3))
     figures = None if walk is None else [mi.Float(walk.lit_runs), mi.Float(walk.iterations),
-                                         mi.Float(~walk.finished), mi.Float(walk.mixed)]
+                                         mi.Float(~walk.finished), mi.Float(walk.mixed)] + (
+        [] if blended is None else [blended])
     if idx is not None:             # back among all N rays (counts exact in float32)
         radiance = spread(radiance, idx, N)
         figures = None if figures is None else spread(figures, idx, N)
     if figures is not None:
         figures = dict(intervals=mi.UInt32(figures[0]), iterations=mi.UInt32(figures[1]),
-                       unfinished=figures[2] > 0.5, mixed_leaves=mi.UInt32(figures[3]))
+                       unfinished=figures[2] > 0.5, mixed_leaves=mi.UInt32(figures[3]),
+                       **({} if blended is None else {"mixed_mass": figures[4]}))
     return mi.Color3f(*radiance), figures, short

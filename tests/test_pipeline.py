@@ -624,6 +624,18 @@ def test_lights_whose_weight_has_edges_are_checked(stem):
     assert not fine.warnings and fine.parts["visibility figure"] < 1e-4
 
 
+@pytest.mark.parametrize("stem", ["sun_behind", "chromatic_back"])
+def test_blended_slice_edges_are_checked(stem):
+    """Blended slices (``resolve_edges=False``) at 32^2: sun_behind 1.0e-3 and chromatic_back
+    1.1e-3 off the oracle (4096 steps), their errors on the rays along the shadows' edges;
+    the visibility check draws rays by the in-scatter of their mixed leaves and warns; with
+    the edges resolved (9.7e-6, 1.1e-5) it does not."""
+    setup = load_scene(_scene(stem), res=32)
+    blended = render(setup, Settings(resolve_edges=False))
+    assert "visibility error" in blended.warnings and blended.parts["visibility figure"] > 2e-4
+    assert not render(setup).warnings
+
+
 def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):
     """NaN and negative angles in one slice's rectified map (as a broken shadow map gives) are
     found by the default check; the image stays finite and >= 0."""

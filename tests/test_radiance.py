@@ -189,6 +189,42 @@ def test_integrate_vs_brute_force_over_lit_leaves(staged, case):
     assert (ref < 0.9 * free).mean() > 0.05                  # the occluders matter here
 
 
+def test_mixed_mass_is_the_kernel_over_the_disagreeing_leaves(staged):
+    """``Inscatter.mixed_mass`` (blended slices): per ray the unshadowed in-scatter of the
+    leaves where the two slices disagree (numpy: ``sigma_s I / (D sin beta)`` times
+    ``k_numpy`` by Gauss-Legendre over each such leaf, clipped to the segment, the channels
+    summed), on the rays with at most
+    ``RECORD_RUNS`` runs of them (the walk records those); 0 on rays with none; the image is
+    that of the walk without it."""
+    from epi_scatter.radiance import RECORD_RUNS
+    st = staged("shafts_point", 0.12, 0.0, 16)
+    plain = st.integrate(True)
+    ins = integrate(st.frame, st.slices, st.rect, st.tree, st.tables, SIGMA_S_I, st.beta,
+                    st.alpha, st.gmin, st.gmax, True, mixed_mass=True)
+    assert np.array_equal(to_np(ins.radiance), to_np(plain.radiance)) and plain.mixed_mass is None
+    beta, alpha, g0, g1 = (to_np(v) for v in (st.beta, st.alpha, st.gmin, st.gmax))
+    S, n, dg = st.rect.n_slices, st.rect.n_gamma, st.rect.dgamma
+    B = to_np(st.rect.B).reshape(S, n).astype(np.float32)
+    (i0, _), (i1, _) = numpy_picks(st.slices, alpha, True)
+    want, runs, prev = np.zeros(beta.size), np.zeros(beta.size, int), np.zeros(beta.size, bool)
+    for j in range(n):
+        lo, hi = np.maximum(j * dg, g0), np.minimum((j + 1) * dg, g1)
+        differ = ((B[i0, j] > beta.astype(np.float32)) != (B[i1, j] > beta.astype(np.float32))) \
+            & (hi > lo)
+        runs += differ & ~prev
+        prev = differ
+        gam = 0.5 * (hi - lo)[:, None] * XG + 0.5 * (hi + lo)[:, None]
+        for c in range(3):
+            kint = 0.5 * (hi - lo) * np.sum(WG * k_numpy(beta[:, None], gam,
+                                                         st.sigma_t[c] * st.frame.D, st.g), 1)
+            want += np.where(differ, SIGMA_S_I[c] / (st.frame.D * np.sin(beta)) * kint, 0.0)
+    got = to_np(ins.mixed_mass)
+    few = (runs > 0) & (runs <= RECORD_RUNS)
+    assert few.sum() > 20 and np.all(got[runs == 0] == 0)
+    assert np.allclose(got[few], want[few], rtol=2e-3, atol=1e-4 * want.max()), \
+        np.max(np.abs(got[few] - want[few]) / want[few])
+
+
 def test_chromatic_channels_differ(small_setup):
     st = Staged(small_setup("chromatic_back", 16), [0.5, 0.25, 0.1], -0.4)
     assert st.tables.channels == 3
