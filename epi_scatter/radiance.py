@@ -11,6 +11,8 @@ own light rays decide (``correct_edges``).
 """
 from __future__ import annotations
 
+import functools
+
 from dataclasses import dataclass
 
 import drjit as dr
@@ -295,17 +297,24 @@ def spread(values, idx, width: int) -> list:
     return [dr.gather(mi.Float, v, at) for v in out]
 
 
-def mixed_sums(walk, rect: Rectified, gamma_min, gamma_max, accumulate, sums: int) -> tuple:
-    """Per ray, ``sum_runs F(hi) - F(lo)`` (``accumulate``, a ``sums``-tuple) over the walk's
-    recorded runs of leaves where the two blended slices disagree, each clipped to the ray's
-    ``[gamma_min, gamma_max]``: the sums of the unshadowed in-scatter that the blend may get
-    wrong there (a ray along a shadow's edge), by which the visibility check draws rays."""
+def mixed_sums(walk, rect: Rectified, picks, gamma_min, gamma_max, accumulate,
+               sums: int) -> tuple:
+    """Per ray, ``sum_runs w (F(hi) - F(lo))`` (``accumulate``, a ``sums``-tuple) over the
+    walk's recorded runs of leaves where the two blended slices disagree, each clipped to the
+    ray's ``[gamma_min, gamma_max]``, ``w`` the larger of the two slices' weights at the run's
+    middle leaf (``picks``; 1 without weights): the sums of the in-scatter that the blend may
+    get wrong there (a ray along a shadow's edge), by which the visibility check draws rays."""
     acc, dg = _zeros(sums, dr.width(gamma_min)), opaque(rect.dgamma)
     for start, length in zip(walk.run_start, walk.run_length):
         lo = dr.clip(mi.Float(start) * dg, gamma_min, gamma_max)
         hi = dr.clip(mi.Float(start + length) * dg, gamma_min, gamma_max)
         on = (length > 0) & (hi > lo)
-        acc = accumulate(accumulate(acc, hi, 1.0, on), lo, -1.0, on)
+        w = 1.0
+        if rect.weight is not None:
+            mid = start + length // 2
+            w = functools.reduce(dr.maximum, [dr.gather(mi.Float, rect.weight, i * rect.n_gamma
+                                                        + mid, on) for i, _ in picks])
+        acc = accumulate(accumulate(acc, hi, w, on), lo, -w, on)
     return acc
 
 
@@ -371,7 +380,8 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                 walk.lit_length]
         if mixed_mass:
             free = combine(frame, tables, sigma_s_I, sb, mixed_sums(
-                walk, rect, s0, s1, _accumulator(tables, sb), C * r), beta_min)
+                walk, rect, _picks(slices, sa, True), s0, s1, _accumulator(tables, sb), C * r),
+                beta_min)
             part.append(free[0] + free[1] + free[2])
         elif K:
             idx = dr.compress(walk.mixed > 0)

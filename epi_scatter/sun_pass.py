@@ -387,8 +387,8 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
                                        _accumulator(path, None, inv),
                                        RECORD_RUNS if resolve or blended else 0)
     acc = walk.acc
-    mixed = mixed_sums(walk, rect, t0 * sb, t1 * sb, _accumulator(path, None, inv), 3) \
-        if blended else None
+    mixed = mixed_sums(walk, rect, None, t0 * sb, t1 * sb, _accumulator(path, None, inv),
+                       3) if blended else None
     idx = dr.compress(walk.mixed > 0)
     if resolve and dr.width(idx):
         b, a, w, c0, c1, inv_ = (dr.gather(type(v), v, idx)
