@@ -63,7 +63,7 @@ RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 SAMPLE_RAYS = 256       # rays the tables' check takes (``checked_rays``)
 CHECK_RAYS = 128        # rays the visibility check spreads over the image (``visibility_rays``)
-HALO_PIXELS = 16.0      # ... and those within this many pixels of the light's image or its
+HALO_PIXELS = 32.0      # ... and those within this many pixels of the light's image or its
 EDGE_RAYS = 64          # antipode (this many of them), where errors gather in the brightest
                         # pixels, and as many along the shadows' edges (``visibility_rays``)
 CORE = 1e-5             # rays within this angle (rad) of the light or its antipode: not checked
