@@ -1,11 +1,12 @@
 """Where a render's in-scatter error lies, by the visibility check's strata: per bundled scene,
 the image's relMSE against the committed oracle reference (``validation.accuracy``'s metric),
 the visibility figure the render recorded, and the share of the error on the rays whose walk
-met mixed leaves (the two blended slices disagree; ``Result.lights[...].stages
-["mixed_leaves"]`` summed over the lights), on those with 64 or more, and on the 100 worst
-rays.
+met mixed leaves (the two blended slices disagree; the most of any pass's ``Result.lights
+[...].stages["...mixed_leaves"]``), on those with 64 or more, on the 100 worst rays,
+and on the rays 0-16, 16-32 and 32-64 pixels from the nearest light's image or antipode.
 
     PYTHONPATH=. .venv/bin/python scripts/error_strata.py --resolve-edges false chromatic_back
+    PYTHONPATH=. .venv/bin/python scripts/error_strata.py --gamma-samples 256 forward_fog
 """
 import argparse
 
@@ -24,21 +25,37 @@ def strata(stem: str, settings: Settings) -> dict:
     ours = np.asarray(r.inscatter, np.float64).reshape(-1, 3)
     S = np.percentile(ref, 99)
     q = (((ours - ref) / S) ** 2 / ((ref / S) ** 2 + RELMSE_EPS)).mean(axis=1)
-    mixed = sum((np.asarray(lr.stages["mixed_leaves"]).ravel() for lr in r.lights.values()
-                 if "mixed_leaves" in lr.stages), np.zeros(len(q)))
+    mixed = np.zeros(len(q))
+    for lr in r.lights.values():
+        for k in lr.stages:
+            if k.endswith("mixed_leaves"):
+                mixed = np.maximum(mixed, np.asarray(lr.stages[k], np.float64).ravel())
     share = lambda sel: float(q[sel].sum() / q.sum()) if q.sum() > 0 else 0.0   # noqa: E731
-    return {"relmse": float(q.mean()), "figure": r.parts.get("visibility figure"),
-            "mixed rays": float(np.mean(mixed > 0)), "error on them": share(mixed > 0),
-            "rays >= 64": float(np.mean(mixed >= 64)), "error on those": share(mixed >= 64),
-            "error on the 100 worst": share(np.argsort(-q)[:100])}
+    side = np.full(len(q), np.inf)
+    for lr in r.lights.values():
+        for k in lr.stages:
+            if k.endswith("beta"):
+                b = np.asarray(lr.stages[k], np.float64).ravel()
+                side = np.minimum(side, np.minimum(b, np.pi - b) / setup.camera.pixel_angle)
+    row = {"relmse": float(q.mean()), "figure": r.parts.get("visibility figure"),
+           "mixed rays": float(np.mean(mixed > 0)), "error on them": share(mixed > 0),
+           "rays >= 64": float(np.mean(mixed >= 64)), "error on those": share(mixed >= 64),
+           "error on the 100 worst": share(np.argsort(-q)[:100])}
+    for lo, hi in ((0, 16), (16, 32), (32, 64)):
+        row[f"error {lo}-{hi} px"] = share((side >= lo) & (side < hi))
+    return row
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("scenes", nargs="+")
     ap.add_argument("--resolve-edges", default="true", choices=["true", "false"])
+    ap.add_argument("--gamma-samples", type=int, default=Settings.gamma_samples)
+    ap.add_argument("--slice-spacing", type=float, default=Settings.slice_spacing)
+    ap.add_argument("--sample-spacing", type=float, default=Settings.sample_spacing)
     a = ap.parse_args()
-    settings = Settings(resolve_edges=a.resolve_edges == "true")
+    settings = Settings(resolve_edges=a.resolve_edges == "true", gamma_samples=a.gamma_samples,
+                        slice_spacing=a.slice_spacing, sample_spacing=a.sample_spacing)
     for stem in a.scenes:
         row = strata(stem, settings)
         print(stem, ", ".join(f"{k} {v:.3g}" for k, v in row.items() if v is not None))

@@ -427,7 +427,7 @@ def test_far_light_resolved_or_warned(kind):
     the shapes (``rectify.shapes_gamma``) and is within 1e-5 of the converged oracle, no
     warning. A spot there (3 degree cone) must cover the rays beyond the shapes (its weight
     varies there), the shapes span 1.5 cells: it warns "coarse visibility" with the figure,
-    and rightly (relMSE 8.0e-4), and "visibility error" with its figure (8.2e-4)."""
+    and rightly (relMSE 8.0e-4), and "visibility error" with its figure (7.8e-4)."""
     from validation import stress
     from validation.oracle import load_setup
     L = (3110.0, -2082.0, 165.8)
@@ -604,7 +604,7 @@ def test_rays_on_a_corrupt_slice_are_reported(monkeypatch):
 
 def test_valid_renders_have_no_warnings():
     """At the defaults (relMSE 4.2e-5 against the converged oracle at 16^2); with 256 gamma
-    samples the same image is 5.0e-4 off, and warns "visibility error" (4.7e-4)."""
+    samples the same image is 5.0e-4 off, and warns "visibility error" (5.3e-4)."""
     r = render(load_scene(_scene("spot_window"), res=16))
     assert not r.warnings and not r.stages["corrupt"].any()
     coarse = render(load_scene(_scene("spot_window"), res=16), Settings(gamma_samples=256))
@@ -615,7 +615,7 @@ def test_valid_renders_have_no_warnings():
 def test_lights_whose_weight_has_edges_are_checked(stem):
     """A slide, a gobo and a light shining into a fog box (weights with edges): at 16 px
     slices and 128 gamma samples these 16^2 images are 5.1e-4, 4.8e-4 and 1.0e-2 off the
-    oracle (4096 steps) and warn "visibility error" (figures 3.9e-4, 5.7e-4, 7.4e-3); at the
+    oracle (4096 steps) and warn "visibility error" (figures 2.5e-4, 7.3e-4, 2.0e-2); at the
     defaults (6.1e-6, 6.4e-6, 9.9e-6) they do not warn."""
     setup = load_scene(_scene(stem), res=16)
     coarse = render(setup, Settings(slice_spacing=16, gamma_samples=128))
