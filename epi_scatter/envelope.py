@@ -76,6 +76,7 @@ CHECK_BISECTIONS = 12   # ... the parts' ends: bisections of the segment (any pa
                         # exact; these place the ends within 2^-12 of equal in-scatter)
 WEIGHT_STEP = 1e-2      # ... a light whose weight has edges: a part whose ends' weights
                         # differ by more than this share of the larger holds an edge;
+LIT_NODES = np.polynomial.legendre.leggauss(4)   # visibility_sums' quadrature of a side
 EDGE_PARTS = 256        # its parts (a slide's texels: projector_slide's figure at the
                         # defaults 1.1e-4 in 128 parts, 2.4e-5 in 256, real 7.9e-6)
 
@@ -219,21 +220,24 @@ def light_checks(parts: dict, inscatter) -> list:
 class VisibilityCheck(NamedTuple):
     """One pass's in-scatter on its checked camera rays (``visibility_rays``): ``idx`` (N),
     ``weight`` (N: the image's rays each stands for), ``ours`` (as rendered), ``ref`` (the
-    same kernel over the rays' own traced light rays, ``visibility_sums``) and ``floor``
-    (the unshadowed in-scatter's share that floors the scale; 3 x N each, float64, as the
-    image has them)."""
+    same kernel over the rays' own traced light rays, ``visibility_sums``), ``floor`` (the
+    unshadowed in-scatter's share that floors the scale) and ``exact`` (the exact kernel
+    over the same lit parts: ``visibility_sums``' ``density``; ``ref`` where the kernel is
+    exact); 3 x N each, float64, as the image has them."""
     idx: np.ndarray
     weight: np.ndarray
     ours: np.ndarray
     ref: np.ndarray
     floor: np.ndarray
+    exact: np.ndarray
 
 
 def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
     """(rays, weights) of a pass's visibility check, in strata: EDGE_RAYS of the camera rays
     within HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``)
-    outside its CORE, spread as ``checked_rays`` spreads, each standing for count /
-    EDGE_RAYS; EDGE_RAYS of the others whose walk met leaves where the two blended slices
+    outside its CORE, and the halo's share of CHECK_RAYS besides (a small image may lie
+    within it whole), spread as ``checked_rays`` spreads, each standing for count / their
+    number; EDGE_RAYS of the others whose walk met leaves where the two blended slices
     disagree, drawn with probability in proportion to ``mixed`` (per ray, > 0 there: the
     unshadowed in-scatter of those leaves, ``radiance.mixed_sums``, which bounds what the blend
     may get wrong; None: no such stratum, as where those leaves are resolved by tracing) by
@@ -248,7 +252,8 @@ def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
     near = (side < HALO_PIXELS * pixel_angle) & (side > CORE)
     count = int(dr.count(near)[0])
     halo = np.asarray(dr.compress(near), np.uint32) if count else np.zeros(0, np.uint32)
-    rays = [halo[np.asarray(checked_rays(len(halo), EDGE_RAYS), np.int64)]]
+    share = int(round(CHECK_RAYS * count / max(n, 1)))      # the spread rays' share of it too
+    rays = [halo[np.asarray(checked_rays(len(halo), EDGE_RAYS + share), np.int64)]]
     weights = [np.full(len(rays[0]), count / max(len(rays[0]), 1))]
     taken = near
     if mixed is not None:
@@ -279,7 +284,7 @@ def _weighted_p99(values: np.ndarray, weight: np.ndarray) -> float:
     return float(v[order][min(np.searchsorted(cum, 0.99 * cum[-1]), len(v) - 1)])
 
 
-def visibility_relmse(checks, inscatter) -> float:
+def visibility_relmse(checks, inscatter, against: str = "ref") -> float:
     """The image's visibility figure: per pass, the sum over its checked rays of their
     weights (the image's rays each stands for) times ``((ours - ref) / S)^2 / ((I / S)^2 +
     eps)``, divided by the image's rays (I the image's in-scatter there, all lights:
@@ -298,14 +303,16 @@ def visibility_relmse(checks, inscatter) -> float:
     for c in checks:
         image = np.asarray(dr.gather(mi.Color3f, inscatter, mi.UInt32(c.idx)),
                            np.float64).reshape(3, -1)
+        ref = getattr(c, against)
         with np.errstate(over="ignore", invalid="ignore"):
-            q = ((c.ours - c.ref) / S) ** 2 / ((image / S) ** 2 + RELMSE_EPS)
-        q = np.where(np.isfinite(c.ref), np.where(np.isfinite(q), q, np.inf), 0.0)
+            q = ((c.ours - ref) / S) ** 2 / ((image / S) ** 2 + RELMSE_EPS)
+        q = np.where(np.isfinite(ref), np.where(np.isfinite(q), q, np.inf), 0.0)
         total += float(np.sum(q.mean(axis=0) * c.weight)) / dr.width(inscatter)
     return total
 
 
-def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: bool = False):
+def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: bool = False,
+                    density=None):
     """Per checked ray (``beta``, its map coordinate segment ``[lo, hi]``: gamma of a point
     light, ``s = t sin(beta)`` of the sun), the ``sums``-tuple ``Int v dF`` of its own light
     rays' weight ``v = [lit] w`` (``visible(ray, x, active) -> (lit, w)``, traced; ``F`` of
@@ -379,7 +386,56 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: 
     acc = accumulate(accumulate(accumulate(acc, xa, -va, active), e, va - vb, active), xb, vb,
                      active)
     dr.eval(acc)                            # one kernel, then the block sums
-    return tuple(dr.block_sum(c, M) for c in acc)
+    out = tuple(dr.block_sum(c, M) for c in acc)
+    if density is None:
+        return out
+    dr.eval(e, xa, xb, la, lb, active)
+    return out, _lit_quadrature(n, M, e, xa, xb, la, lb, active, density)
+
+
+def _lit_quadrature(n: int, M: int, e, xa, xb, la, lb, active, density) -> list:
+    """Per ray and channel (Float64), ``Int density`` over the lit sides of its parts
+    (``visibility_sums``: ``[xa, e]`` lit where ``la``, ``[e, xb]`` where ``lb``) by
+    Gauss-Legendre at LIT_NODES nodes a side; ``density(ray, x, active) -> [3 Float64]``."""
+    Q = len(LIT_NODES[0])
+    lane = dr.arange(mi.UInt32, n * M * 2 * Q)
+    part, second, node = lane // (2 * Q), (lane // Q) % 2 == 1, lane % Q
+    lo = mi.Float64(dr.select(second, dr.gather(mi.Float, e, part), dr.gather(mi.Float, xa, part)))
+    hi = mi.Float64(dr.select(second, dr.gather(mi.Float, xb, part), dr.gather(mi.Float, e, part)))
+    lit = dr.select(second, dr.gather(mi.Bool, lb, part), dr.gather(mi.Bool, la, part)) \
+        & dr.gather(mi.Bool, active, part) & (hi > lo)
+    table = _lit_constants()
+    x = 0.5 * (hi - lo) * dr.gather(mi.Float64, table["x"], node) + 0.5 * (hi + lo)
+    half = 0.5 * (hi - lo) * dr.gather(mi.Float64, table["w"], node)
+    f = density(part // M, x, lit)
+    values = [dr.select(lit, v * half, 0.0) for v in f]
+    dr.eval(values)
+    return [dr.block_sum(v, M * 2 * Q) for v in values]
+
+
+_LIT: dict = {}
+
+
+def _lit_constants() -> dict:
+    """LIT_NODES as Float64 Dr.Jit arrays (made once)."""
+    if not _LIT:
+        _LIT.update({k: _upload(v, mi.Float64) for k, v in zip(("x", "w"), LIT_NODES)})
+    return _LIT
+
+
+def lit_error(checks, fig: float, warnings: dict) -> dict:
+    """``{"table error": message}`` when ``fig`` (``visibility_relmse`` of the passes'
+    ``VisibilityCheck``s against their ``exact``: the exact kernel over the rays' own lit
+    parts) exceeds ``TABLE_RELMSE`` and neither "table error" nor "visibility error" is in
+    ``warnings`` already (the tables' error where the light reaches, which the unshadowed
+    check can read as small against the unshadowed in-scatter of a shadowed image), else {}."""
+    if fig <= TABLE_RELMSE or {"table error", "visibility error"} & set(warnings):
+        return {}
+    n = sum(len(c.idx) for c in checks)
+    return {"table error": (
+        f"on {n} sampled rays the in-scatter has a relMSE of {fig:.2g} against the exact "
+        f"kernel over the rays' own lit parts, above {TABLE_RELMSE:g}: the tables' error "
+        "where the light reaches (a thick medium, a dark image; a higher rank lowers it)")}
 
 
 def visibility_error(checks, fig: float) -> dict:
@@ -455,12 +511,13 @@ def read_check(ours, ref, inner) -> TableCheck:
                         (ours, ref)), ~np.asarray(inner, bool), np.zeros((3, n)))
 
 
-def read_visibility(idx, weight, ours, ref, floor) -> VisibilityCheck:
-    """A ``VisibilityCheck`` of per-channel Dr.Jit ``ours``, ``ref``, ``floor``, read in one
-    evaluation."""
-    dr.eval(ours, ref, floor)
+def read_visibility(idx, weight, ours, ref, floor, exact=None) -> VisibilityCheck:
+    """A ``VisibilityCheck`` of per-channel Dr.Jit ``ours``, ``ref``, ``floor``, ``exact``
+    (None: ``ref``), read in one evaluation."""
+    exact = ref if exact is None else exact
+    dr.eval(ours, ref, floor, exact)
     return VisibilityCheck(np.asarray(idx, np.uint32), weight, *(
-        np.array([np.asarray(v, np.float64) for v in vs]) for vs in (ours, ref, floor)))
+        np.array([np.asarray(v, np.float64) for v in vs]) for vs in (ours, ref, floor, exact)))
 
 
 def at_image(color, sigma_t, span) -> list:

@@ -12,7 +12,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import envelope
-from .epipolar import cone_gammas, gamma_at, make_frame, screen_slices, view_angles
+from .epipolar import (cone_gammas, gamma_at, light_direction, make_frame, screen_slices,
+                       sin_beta, view_angles)
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
 from .lowrank import PEAK_ROW_ERROR, Start, build_tables
@@ -20,6 +21,7 @@ from .minmax import build_tree, corrupt_slices
 from .radiance import _accumulator, combine, inscatter_at_light, integrate, mass, own_light_ray
 from .rectify import COARSE, rectify, shapes_gamma
 from .shadow_map import render_shadow_map
+from .scene import opaque
 from .volume import ShiningIn
 
 U_TRIM = 0.01     # table u range: an end moves to the visible range when that drops >= 1 %
@@ -284,8 +286,8 @@ def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
 
 
 def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, alpha,
-                     gamma_min, gamma_max, beta_min, sigma_t, t0, offset, floor: float,
-                     pixel_angle: float, mixed=None):
+                     gamma_min, gamma_max, beta_min, sigma_t, g: float, t0, offset,
+                     floor: float, pixel_angle: float, mixed=None):
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against the same tables over the rays' own traced light rays (``envelope.
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
@@ -307,13 +309,16 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
         lo = dr.maximum(lo, c0)
         hi = dr.maximum(dr.minimum(hi, c1), lo)
     dr.eval(b, a, g0, g1, s0, off, inner, lo, hi)   # one kernel (the check's gathers read them)
-    sums = envelope.visibility_sums(
+    def density(ray, gamma, on):              # the exact kernel per unit gamma, weighed
+        return lit_density(frame, light, sigma_s_I, sigma_t, g, dr.gather(mi.Float, b, ray),
+                           dr.gather(mi.Float, a, ray), dr.gather(mi.Float, s0, ray), gamma, on)
+    sums, exact = envelope.visibility_sums(
         b, lo, hi,
         lambda ray, x, on: own_light_ray(frame, scene, light, dr.gather(mi.Float, b, ray),
                                          dr.gather(mi.Float, a, ray), x, on),
         lambda ray: _accumulator(tables, dr.gather(mi.Float, b, ray)),
         lambda ray, sums: mass(tables, dr.gather(mi.Float, b, ray), sums),
-        tables.channels * tables.rank, light.weight_edges)
+        tables.channels * tables.rank, light.weight_edges, density)
     acc = _accumulator(tables, b)
     free = acc(acc(tuple(dr.zeros(mi.Float, dr.width(b)) for _ in sums), g1, 1.0, True), g0,
                -1.0, True)                                     # unshadowed: the scale's floor
@@ -323,7 +328,26 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
                                                        beta_min),
         combine(frame, tables, sigma_s_I * floor, b, free, beta_min)))
     ref = [dr.select(inner, r, o) for r, o in zip(ref, ours)]
-    return envelope.read_visibility(idx, weight, ours, ref, floor)
+    exact = [dr.select(inner, x, o) for x, o in zip(exact, ours)]
+    return envelope.read_visibility(idx, weight, ours, ref, floor, exact)
+
+
+def lit_density(frame, light, sigma_s_I, sigma_t, g: float, beta, alpha, t0, gamma, active):
+    """Per channel (Float64), the in-scatter per unit gamma of the view ray (beta, alpha) at
+    ``gamma`` as the image has it, the light ray lit: ``sigma_s I w rho(beta + gamma) exp(
+    -sigma_t (t - t0 + r)) / (D sin beta)`` (``dt / r^2 = dgamma / (D sin beta)``; ``t = D
+    sin(gamma) / sin(beta + gamma)``, ``r = D sin(beta) / sin(beta + gamma)``; w the light's
+    weight of the light ray), the exact kernel that the tables stand for."""
+    from .lowrank import phase_hg
+    F = mi.Float64
+    b, gam = F(beta), F(gamma)
+    sb, sbg = F(sin_beta(beta)), dr.sin(b + gam)
+    D = opaque(frame.D, F)
+    t, r = D * dr.sin(gam) / sbg, D * sb / sbg
+    w = F(light.weight(light_direction(frame, alpha, mi.Float(gamma))))
+    k = w * phase_hg(dr.cos(b + gam), g) / (D * sb)
+    return [opaque(float(si), F) * k * dr.exp(-opaque(float(st), F) * (t - F(t0) + r))
+            for si, st in zip(np.broadcast_to(sigma_s_I, 3), np.broadcast_to(sigma_t, 3))]
 
 
 def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far: float,
@@ -422,7 +446,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     if (occluders or light.weight_edges) and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
-            gamma_max, beta_min, med.sigma_t, fog[0], out.offset,
+            gamma_max, beta_min, med.sigma_t, med.g, fog[0], out.offset,
             settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle,
             ins.mixed_mass)
     clock.lap("envelope")

@@ -419,6 +419,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         warnings.update(envelope.table_error(checks))
         figures["visibility figure"] = envelope.visibility_relmse(seen, inscatter)
         warnings.update(envelope.visibility_error(seen, figures["visibility figure"]))
+        figures["lit figure"] = envelope.visibility_relmse(seen, inscatter, "exact")
+        warnings.update(envelope.lit_error(seen, figures["lit figure"], warnings))
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
         _pixels(inscatter, cam, n)

@@ -269,6 +269,33 @@ def test_visibility_sums_integrate_the_traced_visibility():
     assert np.allclose(inside, 1.0, atol=1e-6)
 
 
+def test_visibility_sums_integrate_the_exact_kernel_over_the_lit_parts():
+    """With a ``density``, ``visibility_sums`` also returns ``Int density`` over the lit sides
+    of its parts (Gauss-Legendre): x^2 on [0, 1] with shadows on [0.3, 0.31] and [0.6, 0.7]
+    is exact up to the edges' placement (a sub-part)."""
+    import drjit as dr
+    import mitsuba as mi
+    shadows = [(0.30, 0.31), (0.6, 0.7)]
+
+    def visible(ray, x, active):
+        lit = mi.Bool(True)
+        for a, b in shadows:
+            lit &= ~((x > a) & (x < b))
+        return lit, 1.0
+
+    def accumulator(ray):
+        def accumulate(acc, x, coeff, active):
+            return (dr.select(active, acc[0] + coeff * x, acc[0]),)
+        return accumulate
+    zeros, ones = dr.zeros(mi.Float, 3), dr.full(mi.Float, 1.0, 3)
+    _, exact = envelope.visibility_sums(zeros, zeros, ones, visible, accumulator,
+                                        lambda ray, sums: sums[0], 1,
+                                        density=lambda ray, x, on: [x * x] * 3)
+    want = 1 / 3 - (0.31 ** 3 - 0.3 ** 3) / 3 - (0.7 ** 3 - 0.6 ** 3) / 3
+    tol = 2.0 / (envelope.CHECK_PARTS * envelope.CHECK_SUBPARTS)
+    assert all(np.allclose(np.asarray(v), want, atol=tol) for v in exact)
+
+
 def test_visibility_sums_place_the_edges_of_a_weight():
     """A weight with steps (a texture's texels: 1 up to 0.3001, 5 up to 0.7001, 2 after, and
     a shadow on [0.6, 0.65]) inside parts: with ``edges`` each step is placed to a sub-part,
@@ -288,7 +315,8 @@ def test_visibility_sums_place_the_edges_of_a_weight():
 
 def test_visibility_rays_and_figure():
     """``visibility_rays``: the rays within HALO_PIXELS of the light's image (or its
-    antipode), EDGE_RAYS of them, each standing for its share of that disc, as many of the
+    antipode), EDGE_RAYS of them and the disc's share of CHECK_RAYS, each standing for its
+    share of that disc, as many of the
     others whose walk met mixed leaves (a band of columns), and the spread rays outside both
     standing for the rest: the weights sum to the image's rays.
     ``visibility_relmse``: an error on the halo rays only counts by the halo's share of the
@@ -304,7 +332,8 @@ def test_visibility_rays_and_figure():
     b = np.asarray(dr.gather(mi.Float, beta, idx))
     halo = b < envelope.HALO_PIXELS * pixel
     disc = int(np.sum(np.asarray(beta) < envelope.HALO_PIXELS * pixel))
-    assert halo.sum() == envelope.EDGE_RAYS and np.allclose(weight[halo], disc / 64)
+    want = envelope.EDGE_RAYS + round(envelope.CHECK_RAYS * disc / n)   # and its spread share
+    assert halo.sum() == want and np.allclose(weight[halo], disc / want)
     assert np.isclose(weight.sum(), n) and len(np.unique(np.asarray(idx))) == len(b)
     band = (x >= 70) & (x < 73)
     mixed = mi.UInt32(np.where(band, 3, 0).ravel().astype(np.uint32))
@@ -315,7 +344,7 @@ def test_visibility_rays_and_figure():
     image = mi.Color3f(*(dr.full(mi.Float, 1.0, n) for _ in range(3)))
     ones = np.ones((3, len(b)))
     bad_halo = envelope.VisibilityCheck(np.asarray(idx), weight, ones + 0.1 * halo, ones,
-                                        0 * ones)
+                                        0 * ones, ones)
     want = disc / n * 0.01 / (1 + envelope.RELMSE_EPS)
     assert np.isclose(envelope.visibility_relmse([bad_halo], image), want, rtol=1e-6)
     bad_all = bad_halo._replace(ours=ones * 1.1)
@@ -331,6 +360,9 @@ def test_visibility_rays_and_figure():
     assert picked.sum() < envelope.EDGE_RAYS and np.isclose(weight4[~picked].sum(), n - band.sum())
     d = 0.01 * np.sqrt(m[np.asarray(idx4)])     # an error whose square follows mixed: exact
     along = envelope.VisibilityCheck(np.asarray(idx4), weight4, np.ones((3, len(d))) + d,
-                                     np.ones((3, len(d))), np.zeros((3, len(d))))
+                                     np.ones((3, len(d))), np.zeros((3, len(d))),
+                                     np.ones((3, len(d))) + 2 * d)
     assert np.isclose(envelope.visibility_relmse([along], image),
                       1e-4 * m.sum() / n / (1 + envelope.RELMSE_EPS), rtol=1e-5)
+    assert np.isclose(envelope.visibility_relmse([along], image, "exact"),      # ours - exact
+                      1e-4 * m.sum() / n / (1 + envelope.RELMSE_EPS), rtol=1e-5)   # = -d

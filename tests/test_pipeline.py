@@ -636,6 +636,24 @@ def test_blended_slice_edges_are_checked(stem):
     assert not render(setup).warnings
 
 
+def test_the_tables_under_the_shadows_are_checked():
+    """The defaults-family case of reports/stress_defaults.json that was silent (12 x 17, a
+    light on the view axis 0.84 in front of the camera, sigma_t 5.4, g -0.5: relMSE 1.0e-3
+    at rank 4): the unshadowed tables' figure is under 2e-4 (their error against the
+    unshadowed in-scatter, far brighter than the shadowed image), the visibility figure far
+    under; against the exact kernel over the checked rays' own lit parts the figure is above
+    2e-4, and it warns "table error"; at rank 8 (3e-6 off) it does not."""
+    from validation import stress
+    case = stress.Case("axis_front", (0.0, 0.0, -0.8449493529278369), 5.368910613003852,
+                       0.8607014095476777, -0.5006494541622272, None, 1024, 4, 12, 17, True,
+                       "trace", defaults=True)
+    setup = load_scene(stress.scene_of(case))
+    r = render(setup)
+    assert "table error" in r.warnings and "lit parts" in r.warnings["table error"]
+    assert r.parts["lit figure"] > 2e-4 > r.parts["visibility figure"]
+    assert "table error" not in render(setup, Settings(rank=8)).warnings
+
+
 def test_a_corrupt_rectified_map_is_reported_by_default(monkeypatch):
     """NaN and negative angles in one slice's rectified map (as a broken shadow map gives) are
     found by the default check; the image stays finite and >= 0."""

@@ -107,7 +107,8 @@ def main(argv=None) -> int:
                         "fog filling the scene or inside a null cube or sphere "
                         "(lamp_case_from_unit); sun: a directional light in a fog volume "
                         "(sun_case_from_unit); defaults: the point family's scenes at "
-                        "Settings() defaults, bound the README's 2e-4")
+                        "Settings() defaults, bound the README's 2e-4; blended: the same with "
+                        "resolve_edges=False")
     p.add_argument("-o", "--output", help="path without extension (default "
                    "reports/stress_summary; other families: reports/stress_FAMILY)")
     from validation.cluster import HELP as CLUSTER_HELP

@@ -1,6 +1,6 @@
 """Stress cases (issue 6): random placements, media and settings, each rendered and checked.
 
-Four families of cases share the checks, records and summaries. The point family (``Case``):
+Five families of cases share the checks, records and summaries. The point family (``Case``):
 one point light in fog filling the scene. A case is a point of the unit cube
 ``[0, 1]^N_UNIT`` plus a light placement (``PLACEMENTS``); ``case_from_unit`` maps it to a
 scene and settings, so that the random long mode (numpy) and the property-based tests
@@ -11,8 +11,9 @@ projector (uniform or bitmap) lights, the fog filling the scene or inside a null
 cube or sphere with the camera and the lights inside, outside or within 1e-3 of its
 boundary, default settings but for 1 case in 5. The sun family (``sun_case_from_unit``): a
 directional light among them. The defaults family (``default_case_from_unit``): the point
-family's scenes at ``Settings()``, bound: the README's promise. ``check_case`` renders a case
-and checks:
+family's scenes at ``Settings()``, bound: the README's promise; the blended family
+(``random_blended_case``) the same scenes with the slices' edges blended
+(``resolve_edges=False``). ``check_case`` renders a case and checks:
 the image is finite and >= 0, every tree walk ended within its bound (``2 n`` nodes, n the
 gamma samples used), and the in-scatter relMSE against the oracle (physical light paths,
 ``shadow_epsilon = 0``), floored at the unshadowed scale (``floored_relmse``, ``unshadowed``),
@@ -63,6 +64,7 @@ class Case:
     occluder: bool
     rectification: str
     defaults: bool = False      # rendered with ``Settings()`` (the defaults family)
+    blended: bool = False       # ... with ``resolve_edges=False`` (the blended family)
 
     @property
     def distance(self) -> float:
@@ -157,6 +159,21 @@ def random_default_case(rng: np.random.Generator) -> Case:
     return default_case_from_unit(PLACEMENTS[rng.integers(len(PLACEMENTS))], rng.random(N_UNIT))
 
 
+BLENDED_SIZES = (32, 96)        # the blended family's image sides (pixels)
+
+
+def random_blended_case(rng: np.random.Generator) -> Case:
+    """A defaults-family scene, BLENDED_SIZES pixels a side (edges cross more of its rays than
+    of the defaults family's), rendered with the slices' edges blended, not traced
+    (``Settings(resolve_edges=False)``): its visibility check must warn where the blend is
+    off by more than the promise."""
+    c = random_default_case(rng)
+    lo, hi = DEFAULT_SIZES
+    grow = lambda side: BLENDED_SIZES[0] + (side - lo) * (BLENDED_SIZES[1] - BLENDED_SIZES[0]) \
+        // (hi - lo)   # noqa: E731
+    return replace(c, width=grow(c.width), height=grow(c.height), blended=True)
+
+
 def scene_of(case) -> dict:
     """The case's Mitsuba scene dict: camera in the medium, the point light, a floor at y = -1
     and (``occluder``) a sphere between them (a ``LampCase``: ``_lamp_scene``)."""
@@ -195,7 +212,7 @@ def settings_of(case: Case):
     resample mode's shadow map at 64^2)."""
     from epi_scatter.pipeline import Settings
     if getattr(case, "defaults", False):
-        return Settings()
+        return Settings(resolve_edges=not case.blended)
     return Settings(slices=case.slices, gamma_samples=case.gamma_samples, rank=case.rank,
                     rectification=case.rectification, shadow_map_size=64)
 
@@ -915,7 +932,7 @@ def run(cases: int, seed: int = 0, progress: bool = True, steps: int = 1024,
 
 
 FAMILIES = {"point": random_case, "lamps": random_lamp_case, "sun": random_sun_case,
-            "defaults": random_default_case}
+            "defaults": random_default_case, "blended": random_blended_case}
 
 
 def _ratio(rec: dict) -> float:
