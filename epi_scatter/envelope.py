@@ -42,6 +42,13 @@ or the rectified samples do not resolve, a shadow map's texels, a texture's or a
 edges that the map's leaves blur (a light whose weight has edges: its weight's steps are
 placed as a shadow's edges are). It does not see the tables' error (the same kernel on both
 sides), nor a shadow or a texel narrower than a part that lies inside one.
+
+The tables under the shadows. On the same rays and lit parts the exact kernel is integrated
+too (``visibility_sums``' ``density``: the point lights' ``light_pass.lit_density``, the
+sun's closed form as it is), and the image's figure against it (``visibility_relmse(...,
+"exact")``) above TABLE_RELMSE warns "table error" where neither check has (``lit_error``):
+the tables' error where the light reaches, which the unshadowed table check reads against
+the unshadowed in-scatter, far brighter than a shadowed image.
 """
 from __future__ import annotations
 

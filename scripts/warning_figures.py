@@ -4,9 +4,11 @@ report's seed and family (``stress.FAMILIES``), rendered (``stress.settings_of``
 printed with the report's relMSE and bound, the raw relMSE (``metrics.relmse`` against the
 image's own scale, not floored at the unshadowed one: the promise's metric, which the checks
 estimate; the oracle converged as the suite converges it, ``--steps``, default 1024), its
-warnings' messages, and the two checks' figures as ``pipeline.render`` makes them: ``envelope.table_relmse`` of the passes' "table
-check"s ("table error") and ``envelope.visibility_relmse`` ("visibility error"); either warns
-above ``envelope.TABLE_RELMSE``.
+warnings' messages, and the checks' figures as ``pipeline.render`` makes them:
+``envelope.table_relmse`` of the passes' "table check"s ("table error"),
+``envelope.visibility_relmse`` ("visibility error") and the same against the exact kernel
+over the lit parts (``Result.parts["lit figure"]``, "table error" too); each warns above
+``envelope.TABLE_RELMSE``.
 
     PYTHONPATH=. .venv/bin/python scripts/warning_figures.py reports/stress_lamps.json [--steps N]
 """
@@ -34,7 +36,8 @@ def figures(r) -> dict:
         ins = mi.Color3f(*np.asarray(lr.inscatter, np.float32).reshape(-1, 3).T)
         checks += envelope.light_checks(lr.parts, ins)
     return {"table error": envelope.table_relmse(checks),
-            "visibility error": r.parts.get("visibility figure", 0.0)}
+            "visibility error": r.parts.get("visibility figure", 0.0),
+            "table error on the lit parts": r.parts.get("lit figure", 0.0)}
 
 
 def flagged(summary: dict) -> list:
