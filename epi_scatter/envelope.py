@@ -2,8 +2,8 @@
 project promises (README: in-scatter relMSE <= 2e-4 at the default settings), each naming its
 figure in ``Result.warnings`` next to the passes' own ("phase peak", "sun path", "corrupt
 stage data", "near-clip overflow"). ``light_pass`` records each pass's ``table_check`` (one
-line) and ``visibility check``, ``pipeline.render`` warns of the image's ``table_error`` and
-``visibility_error``.
+line) and ``visibility check``, ``pipeline.render`` warns of the image's ``table_error``,
+``visibility_error`` and ``lit_error``.
 
 Table error. The low-rank tables stand for the visibility-free kernel integral of each ray,
 ``L_u = sigma_s I Int_t0^t1 w rho(theta) / r^2 exp(-sigma_t (t - t0 + r)) dt`` (w the
@@ -411,23 +411,14 @@ def _lit_quadrature(n: int, M: int, e, xa, xb, la, lb, active, density) -> list:
     hi = mi.Float64(dr.select(second, dr.gather(mi.Float, xb, part), dr.gather(mi.Float, e, part)))
     lit = dr.select(second, dr.gather(mi.Bool, lb, part), dr.gather(mi.Bool, la, part)) \
         & dr.gather(mi.Bool, active, part) & (hi > lo)
-    table = _lit_constants()
-    x = 0.5 * (hi - lo) * dr.gather(mi.Float64, table["x"], node) + 0.5 * (hi + lo)
-    half = 0.5 * (hi - lo) * dr.gather(mi.Float64, table["w"], node)
+    table = _constants()
+    x = 0.5 * (hi - lo) * dr.gather(mi.Float64, table["lit_x"], node) + 0.5 * (hi + lo)
+    half = 0.5 * (hi - lo) * dr.gather(mi.Float64, table["lit_w"], node)
     f = density(part // M, x, lit)
     values = [dr.select(lit, v * half, 0.0) for v in f]
     dr.eval(values)
     return [dr.block_sum(v, M * 2 * Q) for v in values]
 
-
-_LIT: dict = {}
-
-
-def _lit_constants() -> dict:
-    """LIT_NODES as Float64 Dr.Jit arrays (made once)."""
-    if not _LIT:
-        _LIT.update({k: _upload(v, mi.Float64) for k, v in zip(("x", "w"), LIT_NODES)})
-    return _LIT
 
 
 def lit_error(checks, fig: float, warnings: dict) -> dict:
@@ -502,10 +493,12 @@ _CONSTANTS: dict = {}
 
 
 def _constants() -> dict:
-    """``PANELS`` and the Gauss-Legendre ``NODES`` as Float64 Dr.Jit arrays (made once)."""
+    """``PANELS`` and the Gauss-Legendre ``NODES`` and ``LIT_NODES`` as Float64 Dr.Jit arrays
+    (made once)."""
     if not _CONSTANTS:
         _CONSTANTS.update({k: _upload(v, mi.Float64) for k, v in
-                           (("panels", PANELS), ("x", NODES[0]), ("w", NODES[1]))})
+                           (("panels", PANELS), ("x", NODES[0]), ("w", NODES[1]),
+                            ("lit_x", LIT_NODES[0]), ("lit_w", LIT_NODES[1]))})
     return _CONSTANTS
 
 
