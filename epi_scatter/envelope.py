@@ -70,6 +70,8 @@ RELMSE_EPS = 1e-2       # the floor of the relMSE (validation.metrics.RELMSE_EPS
 FLOAT32_TINY = float(np.finfo(np.float32).tiny)
 SAMPLE_RAYS = 256       # rays the tables' check takes (``checked_rays``)
 CHECK_RAYS = 128        # rays the visibility check spreads over the image (``visibility_rays``)
+SCALE_RAYS = 4096       # ... and those its scale, the image's P99, is read on (forward_fog at
+                        # 256 samples: 0.68 on 128 rays, 0.33 on all, visibility_relmse)
 HALO_PIXELS = 32.0      # ... and those within this many pixels of the light's image or its
 EDGE_RAYS = 64          # antipode (this many of them), where errors gather in the brightest
                         # pixels, and as many along the shadows' edges (``visibility_rays``)
@@ -295,13 +297,13 @@ def visibility_relmse(checks, inscatter, against: str = "ref") -> float:
     """The image's visibility figure: per pass, the sum over its checked rays of their
     weights (the image's rays each stands for) times ``((ours - ref) / S)^2 / ((I / S)^2 +
     eps)``, divided by the image's rays (I the image's in-scatter there, all lights:
-    ``inscatter``, Dr.Jit per camera ray), summed over the passes; S the P99 of I on the spread
-    rays, at least that of each pass's ``floor``; 0 where S is below float32's normal range; a
+    ``inscatter``, Dr.Jit per camera ray), summed over the passes; S the P99 of I on SCALE_RAYS
+    ``checked_rays``, at least that of each pass's ``floor``; 0 where S is below float32's normal range; a
     non-finite difference counts as infinite, a ray with a non-finite ``ref`` as exact."""
     if not checks:
         return 0.0
     spread = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter),
-                                                                      CHECK_RAYS)), np.float64)
+                                                                      SCALE_RAYS)), np.float64)
     S = max([float(np.percentile(np.abs(spread), 99) or np.abs(spread).max())] +
             [_weighted_p99(c.floor, c.weight) for c in checks if c.floor.size])
     if S < FLOAT32_TINY:
