@@ -3,7 +3,8 @@ the image's relMSE against the committed oracle reference (``validation.accuracy
 the visibility figure the render recorded, and the share of the error on the rays whose walk
 met mixed leaves (the two blended slices disagree; the most of any pass's ``Result.lights
 [...].stages["...mixed_leaves"]``), on those with 64 or more, on the 100 worst rays,
-and on the rays 0-16, 16-32 and 32-64 pixels from the nearest light's image or antipode.
+and on the rays 0-16, 16-32 and 32-64 pixels from the nearest light's image or antipode; and
+the image's P99, the check's scale, on CHECK_RAYS and SCALE_RAYS rays and on all.
 
     PYTHONPATH=. .venv/bin/python scripts/error_strata.py --resolve-edges false chromatic_back
     PYTHONPATH=. .venv/bin/python scripts/error_strata.py --gamma-samples 256 forward_fog
@@ -12,7 +13,7 @@ import argparse
 
 import epi_scatter  # noqa: F401  (LLVM first)
 import numpy as np
-from epi_scatter import Settings, load_scene, render
+from epi_scatter import Settings, envelope, load_scene, render
 from validation.accuracy import oracle_images, scene_path
 from validation.metrics import RELMSE_EPS
 
@@ -43,6 +44,10 @@ def strata(stem: str, settings: Settings) -> dict:
            "error on the 100 worst": share(np.argsort(-q)[:100])}
     for lo, hi in ((0, 16), (16, 32), (32, 64)):
         row[f"error {lo}-{hi} px"] = share((side >= lo) & (side < hi))
+    for count in (envelope.CHECK_RAYS, envelope.SCALE_RAYS):   # the check's scale, sampled
+        row[f"image P99 on {count} rays"] = float(np.percentile(
+            np.abs(ours[np.asarray(envelope.checked_rays(len(q), count))]), 99))
+    row["image P99 on all"] = float(np.percentile(ours, 99))
     return row
 
 
