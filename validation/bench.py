@@ -938,7 +938,7 @@ PRESET_REPEATS = 7           # rounds of the candidates' renders in turns (after
 #: warning elsewhere (``epi-scatter accuracy --gamma-samples 2048 --resolve-edges false
 #: --sample-spacing 0 -o reports/presets_accuracy_blended``: chromatic_back in-scatter relMSE
 #: 1.9e-3, sun_behind 5.3e-3, against the defaults' 1.8e-5 and 9.7e-6; the visibility check
-#: warns of those now, but not of fog_box_window's 1.21e-3)
+#: warns of those now, with thin margins: fog_box_window's 1.21e-3 at a figure of 2.7e-4)
 PRESET_EXCLUDED = {"resolve_edges": False}
 
 
