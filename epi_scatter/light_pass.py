@@ -402,18 +402,18 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
     sigma_s_I = med.sigma_s * light.intensity
 
     def integrate_rays(b, a, g0, g1, interpolate=settings.slice_interpolation == "linear",
-                       beta_min=beta_min):
+                       beta_min=beta_min, mixed_mass=settings.validate != "off"):
         return integrate(frame, slices, rect, tree, tables, sigma_s_I, b, a, g0, g1,
                          interpolate,
                          setup.scene if settings.resolve_edges and (occluders or light.weighted)
                          else None, light,
                          beta_min=beta_min, skip_uniform=skips and settings.traversal == "tree",
-                         traversal=settings.traversal, mixed_mass=settings.validate != "off")
+                         traversal=settings.traversal, mixed_mass=mixed_mass)
 
-    def inscatter_of(direction, start, depth):      # the rays of refined cells: finer
-        b, a = view_angles(frame, direction)
+    def inscatter_of(direction, start, depth):      # the rays of refined cells: finer, and
+        b, a = view_angles(frame, direction)        # not checked (no mixed_mass)
         return integrate_rays(b, a, gamma_at(b, start, frame.D), gamma_at(b, depth, frame.D),
-                              beta_min=halo_floor(cam, settings.subpixels
+                              mixed_mass=False, beta_min=halo_floor(cam, settings.subpixels
                                                   * settings.inscatter_refine)).radiance
     ins = None
     if light.weight_edges:       # a texture's edges cross the slices: no interpolation

@@ -364,7 +364,7 @@ def _visible(scene, frame: Frame, w, inv):
 
 
 def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direction, beta,
-                  alpha, t0, t1, settings):
+                  alpha, t0, t1, settings, checked: bool = False):
     """Per view ray, ``[sum_c]`` of ``Int_lit exp(-sigma_t ((t - t0) + l(t))) dt`` over
     ``[t0, t1]``: the walk (``radiance.WALKERS[settings.traversal]``) over ``s = t
     sin(beta)``, each lit run adding ``H(t_b) - H(t_a)``; where the two blended slices
@@ -373,7 +373,7 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
     fewer than ``SHORT_LEAVES`` leaves trace it at ``SHORT_STEPS`` midpoints instead. Without
     a tree (nothing occludes) ``H(t1)``. Returns (sums, walk or None, short rays, the sums
     over the leaves where the blended slices disagree or None: ``radiance.mixed_sums`` where
-    they are not resolved and ``Settings.validate`` is on)."""
+    they are not resolved and the rays are ``checked``)."""
     N = dr.width(beta)
     sb = sin_beta(beta)
     if tree is None:
@@ -381,7 +381,7 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
     inv = 1.0 / dr.maximum(sb, 1e-30)
     interpolate = settings.slice_interpolation == "linear"
     resolve = interpolate and settings.resolve_edges
-    blended = interpolate and not resolve and settings.validate != "off"
+    blended = checked and interpolate and not resolve
     walk = WALKERS[settings.traversal](tree, rect, _picks(slices, alpha, interpolate), beta,
                                        t0 * sb, t1 * sb, _zeros(3, N),
                                        _accumulator(path, None, inv),
@@ -486,7 +486,7 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
                          start, depth, direction, warnings)[0]
     radiance, walked, short = _radiance(frame, slices, rect, tree, setup, med, sigma_s_E,
                                         settings, beta, alpha, t0, t1, rays.direction,
-                                        out.warnings)
+                                        out.warnings, settings.validate != "off")
     out.inscatter, out.inscatter_of = radiance, inscatter_of
     clock.lap("radiance", radiance)
     if rect is not None and settings.validate != "off":
@@ -537,13 +537,20 @@ def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, dire
         lambda ray, x, on: _visible(setup.scene, frame, gather(ray, w), gather(ray, inv))(x, on),
         lambda ray: _accumulator(path, ray, gather(ray, inv)),
         lambda ray, sums: sum(float(k) * v for k, v in zip(sigma_s_E, sums)), 3)
-    ref, free = ([dr.maximum(float(sigma_s_E[c]) * rho * dr.exp(-opaque(float(med.sigma_t[c]))
-                                                                * c0) * v[c], 0.0)
-                  for c in range(3)] for v in (sums, [SUN_FLOOR * h for h in path.at(c1)]))
+    factor = _factors(sigma_s_E, med.sigma_t, rho, c0)
+    ref, free = ([dr.maximum(f * v, 0.0) for f, v in zip(factor, vs)]
+                 for vs in (sums, [SUN_FLOOR * h for h in path.at(c1)]))
     span = mi.Float64(dr.select(c1 > c0, c0, 0.0))         # no fog: 0, not inf x 0
     ours, ref, floor = (envelope.at_image(v, med.sigma_t, span) for v in (
         dr.gather(mi.Color3f, inscatter, idx), ref, free))
     return envelope.read_visibility(idx, weight, ours, ref, floor)
+
+
+def _factors(sigma_s_E, sigma_t, rho, t0) -> list:
+    """Per channel, ``sigma_s E rho exp(-sigma_t t0)``: what turns the sums of ``H`` into the
+    in-scatter of a view ray (the module docstring's ``L_in``)."""
+    return [float(k) * rho * dr.exp(-opaque(float(st)) * t0)
+            for k, st in zip(sigma_s_E, sigma_t)]
 
 
 SUN_FLOOR = 1e-2   # visibility_check: the scale's floor, this x the unshadowed in-scatter (a
@@ -553,12 +560,12 @@ FOGLESS_SHARE = 0.125   # rays outside the fog at least this share: the others a
 
 
 def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, alpha, t0, t1,
-              direction, warnings):
+              direction, warnings, checked: bool = False):
     """(in-scatter, walk figures or None, short rays) of view rays ``direction`` = (beta,
     alpha) on ``[t0, t1]``: the module docstring's ``L_in``; ``warnings`` gets
     ``sun_path``'s. Walk figures: per ray ``intervals`` (lit runs), ``iterations``,
     ``unfinished``, ``mixed_leaves`` (where the blended slices disagree), ``mixed_mass``
-    (their unshadowed in-scatter, where not resolved: ``integrate_sun``). With
+    (their in-scatter, where not resolved, for ``checked`` rays: ``integrate_sun``). With
     ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss the fog (``t1 <= t0``:
     no in-scatter, 0 in every figure), only the others are integrated (gathered, then
     scattered back: the same values)."""
@@ -575,10 +582,10 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     path = sun_path(setup.volume, med.sigma_t, frame.a, frame.C, direction, t0, t1, rho,
                     warnings, N)
     sums, walk, short, blended = integrate_sun(frame, slices, rect, tree, setup.scene, path,
-                                               direction, beta, alpha, t0, t1, settings)
-    k = [float(v) for v in sigma_s_E]
-    factor = [k[c] * rho * dr.exp(-opaque(float(med.sigma_t[c])) * t0) for c in range(3)]
-    radiance = [dr.maximum(factor[c] * sums[c], 0.0) for c in range(3)]
+                                               direction, beta, alpha, t0, t1, settings,
+                                               checked)
+    factor = _factors(sigma_s_E, med.sigma_t, rho, t0)
+    radiance = [dr.maximum(f * v, 0.0) for f, v in zip(factor, sums)]
     if blended is not None:       # the unshadowed in-scatter of the leaves where they disagree
         blended = sum(dr.abs(factor[c] * blended[c]) for c in range(3))
     figures = None if walk is None else [mi.Float(walk.lit_runs), mi.Float(walk.iterations),
