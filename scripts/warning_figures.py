@@ -28,9 +28,10 @@ from validation.stress import FAMILIES, converged_reference, scene_of, settings_
 
 
 def figures(r) -> dict:
-    """{"table error": figure, "visibility error": figure} of a render ``r`` (``Result``): the
+    """The checks' figures of a render ``r`` (``Result``), by the warning each raises: the
     lights' table checks as ``pipeline.render`` sums them (``envelope.light_checks``), and
-    the visibility figure it records (``Result.parts["visibility figure"]``)."""
+    the visibility and lit figures it records (``Result.parts["visibility figure"]``,
+    ``["lit figure"]``)."""
     checks = []
     for lr in r.lights.values():
         ins = mi.Color3f(*np.asarray(lr.inscatter, np.float32).reshape(-1, 3).T)
