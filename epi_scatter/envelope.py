@@ -348,11 +348,14 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: 
     F = lambda x: mass(ray, accumulate(zero, x, 1.0, True))   # noqa: E731
     f0, f1 = F(x0), F(x1)
     goal = f0 + mi.Float(point % (M + 1)) * (1.0 / M) * (f1 - f0)
-    a, b = mi.Float(x0), mi.Float(x1)
-    for _ in range(CHECK_BISECTIONS):
+
+    def bisect(i, a, b):
         m = 0.5 * (a + b)
         low = F(m) < goal
-        a, b = dr.select(low, m, a), dr.select(low, b, m)
+        return i + 1, dr.select(low, m, a), dr.select(low, b, m)
+    _, a, b = dr.while_loop((mi.UInt32(0), mi.Float(x0), mi.Float(x1)),
+                            lambda i, a, b: i < CHECK_BISECTIONS, bisect,
+                            label="visibility_bisections")   # traced once, not per bisection
     x = dr.select(point % (M + 1) == 0, x0, dr.select(point % (M + 1) == M, x1, 0.5 * (a + b)))
     lit, v = visible(ray, x, x1 > x0)
     v = v if edges else dr.zeros(mi.Float, dr.width(point))   # a weight without edges: unread
