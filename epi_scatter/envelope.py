@@ -379,16 +379,13 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: 
         ls, vs = visible(part // M, dr.gather(mi.Float, xa, part) + mi.Float(i) * (1.0 / S)
                          * dr.gather(mi.Float, width, part), True)
         dr.eval(ls, vs)
-        p, d, l0, w0, w1, jump = (dr.gather(type(u), u, at) for u in (xa, width, la, wa, wb,
-                                                                      step))
-        first = mi.Float(S - 0.5)           # the first sub-point that differs from the start
-        base = dr.arange(mi.UInt32, dr.width(at)) * (S - 1) - 1
-        for j in range(S - 1, 0, -1):
-            k = base + j
-            differs = dr.gather(mi.Bool, ls, k) != l0
-            if edges:
-                differs |= jump & (dr.abs(dr.gather(mi.Float, vs, k) - w0) > 0.5 * dr.abs(w1 - w0))
-            first = dr.select(differs, j - 0.5, first)
+        p, d = (dr.gather(mi.Float, u, at) for u in (xa, width))
+        l0, w0, w1, jump = (dr.gather(type(u), u, part) for u in (la, wa, wb, step))
+        differs = ls != l0                  # per sub-point i of its part
+        if edges:
+            differs |= jump & (dr.abs(vs - w0) > 0.5 * dr.abs(w1 - w0))
+        first = dr.block_reduce(dr.ReduceOp.Min, dr.select(differs, mi.Float(i) - 0.5, S - 0.5),
+                                S - 1)      # the first sub-point that differs from the start
         dr.scatter(e, p + first * (1.0 / S) * d, at)
     no = mi.Bool(False)                     # the weights at the sides' middles, untraced
     va = dr.select(la, visible(ray, 0.5 * (xa + e), no)[1], 0.0)
