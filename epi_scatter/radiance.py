@@ -148,14 +148,16 @@ def short_segments(frame: Frame, tables: LowRankTables, light, scene, beta, alph
     wall leaked into the pixels around its image); the parts place such an edge to 1/16 of
     the segment instead of to a leaf."""
     accumulate = _accumulator(tables, beta)
-    acc = _zeros(tables.channels * tables.rank, dr.width(beta))
     step = (gamma_max - gamma_min) * (1.0 / SHORT_STEPS)
-    for j in range(SHORT_STEPS):
-        lit, w = own_light_ray(frame, scene, light, beta, alpha, gamma_min + (j + 0.5) * step)
+
+    def part(j, acc):                       # one Dr.Jit loop: the parts traced once
+        x = mi.Float(j)
+        lit, w = own_light_ray(frame, scene, light, beta, alpha, gamma_min + (x + 0.5) * step)
         w = dr.select(lit, w, 0.0)
-        acc = accumulate(accumulate(acc, gamma_min + (j + 1) * step, w, True),
-                         gamma_min + j * step, -w, True)
-    return acc
+        return j + 1, accumulate(accumulate(acc, gamma_min + (x + 1.0) * step, w, True),
+                                 gamma_min + x * step, -w, True)
+    return dr.while_loop((mi.UInt32(0), _zeros(tables.channels * tables.rank, dr.width(beta))),
+                         lambda j, acc: j < SHORT_STEPS, part, label="short_segments")[1]
 
 
 def own_light_ray(frame: Frame, scene, light, beta, alpha, gamma, active=True):
