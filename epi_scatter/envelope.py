@@ -297,27 +297,36 @@ def visibility_relmse(checks, inscatter, against: str = "ref") -> float:
     """The image's visibility figure: per pass, the sum over its checked rays of their
     weights (the image's rays each stands for) times ``((ours - ref) / S)^2 / ((I / S)^2 +
     eps)``, divided by the image's rays (I the image's in-scatter there, all lights:
-    ``inscatter``, Dr.Jit per camera ray), summed over the passes; S the P99 of I on SCALE_RAYS
-    ``checked_rays``, at least that of each pass's ``floor``; 0 where S is below float32's normal range; a
-    non-finite difference counts as infinite, a ray with a non-finite ``ref`` as exact."""
+    ``inscatter``, Dr.Jit per camera ray), summed over the passes; S the P99 of I on
+    SCALE_RAYS ``checked_rays``, at least that of each pass's ``floor``; 0 where S is below
+    float32's normal range; a non-finite difference counts as infinite, a ray with a
+    non-finite ``ref`` as exact. ``against``: the ``VisibilityCheck`` field in ref's place."""
+    return visibility_figures(checks, inscatter, (against,))[0]
+
+
+def visibility_figures(checks, inscatter, against=("ref", "exact")) -> list:
+    """``visibility_relmse`` against each field of ``against``, the image read once."""
     if not checks:
-        return 0.0
+        return [0.0] * len(against)
     spread = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter),
                                                                       SCALE_RAYS)), np.float64)
     S = max([float(np.percentile(np.abs(spread), 99) or np.abs(spread).max())] +
             [_weighted_p99(c.floor, c.weight) for c in checks if c.floor.size])
     if S < FLOAT32_TINY:
-        return 0.0
-    total = 0.0
-    for c in checks:
-        image = np.asarray(dr.gather(mi.Color3f, inscatter, mi.UInt32(c.idx)),
-                           np.float64).reshape(3, -1)
-        ref = getattr(c, against)
-        with np.errstate(over="ignore", invalid="ignore"):
-            q = ((c.ours - ref) / S) ** 2 / ((image / S) ** 2 + RELMSE_EPS)
-        q = np.where(np.isfinite(ref), np.where(np.isfinite(q), q, np.inf), 0.0)
-        total += float(np.sum(q.mean(axis=0) * c.weight)) / dr.width(inscatter)
-    return total
+        return [0.0] * len(against)
+    images = [np.asarray(dr.gather(mi.Color3f, inscatter, mi.UInt32(c.idx)),
+                         np.float64).reshape(3, -1) for c in checks]
+    totals = []
+    for name in against:
+        total = 0.0
+        for c, image in zip(checks, images):
+            ref = getattr(c, name)
+            with np.errstate(over="ignore", invalid="ignore"):
+                q = ((c.ours - ref) / S) ** 2 / ((image / S) ** 2 + RELMSE_EPS)
+            q = np.where(np.isfinite(ref), np.where(np.isfinite(q), q, np.inf), 0.0)
+            total += float(np.sum(q.mean(axis=0) * c.weight)) / dr.width(inscatter)
+        totals.append(total)
+    return totals
 
 
 def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: bool = False,

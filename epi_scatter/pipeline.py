@@ -417,9 +417,9 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             checks += envelope.light_checks(lights[light.id].parts, ins)
             seen += envelope.pass_checks(lights[light.id].parts, "visibility check")
         warnings.update(envelope.table_error(checks))
-        figures["visibility figure"] = envelope.visibility_relmse(seen, inscatter)
+        figures["visibility figure"], figures["lit figure"] = envelope.visibility_figures(
+            seen, inscatter)
         warnings.update(envelope.visibility_error(seen, figures["visibility figure"]))
-        figures["lit figure"] = envelope.visibility_relmse(seen, inscatter, "exact")
         warnings.update(envelope.lit_error(seen, figures["lit figure"], warnings))
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
