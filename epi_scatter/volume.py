@@ -210,19 +210,30 @@ def _sphere(to_world, o, d, t0, t1):
     return dr.select(miss, dr.inf, dr.maximum(t0, tc - h)), dr.minimum(t1, tc + h)
 
 
+UNROLLED_PLANES = 8   # _planes: volumes with at most this many faces (a cube: 6) unrolled
+
+
 def _planes(planes, o, d, t0, t1):
     """Clip ``[t0, t1]`` by the half-spaces ``n . (o + t d) <= c``: ``t <= (c - n.o) / n.d``
-    where ``n.d > 0``, ``t >=`` it where ``n.d < 0``, empty where ``n.d = 0 < n.o - c``."""
+    where ``n.d > 0``, ``t >=`` it where ``n.d < 0``, empty where ``n.d = 0 < n.o - c``. Up to
+    UNROLLED_PLANES faces unrolled (their coefficients opaque scalars), more in a loop."""
+    def clip(n, c, t0, t1):
+        den, num = dr.dot(n, d), c - dr.dot(n, o)
+        t = num / den
+        t0 = dr.select(den < 0, dr.maximum(t0, t), dr.select((den == 0) & (num < 0), dr.inf, t0))
+        return t0, dr.select(den > 0, dr.minimum(t1, t), t1)
+
+    if len(planes) <= UNROLLED_PLANES:
+        for p in np.asarray(planes, np.float32):
+            t0, t1 = clip(mi.Vector3f(*(opaque(float(v)) for v in p[:3])), opaque(float(p[3])),
+                          t0, t1)
+        return t0, t1
     coef = [mi.Float(planes[:, k].astype(np.float32)) for k in range(4)]
     count = opaque(len(planes), mi.UInt32)
 
     def body(i, t0, t1):
         nx, ny, nz, c = (dr.gather(mi.Float, k, i) for k in coef)
-        n = mi.Vector3f(nx, ny, nz)
-        den, num = dr.dot(n, d), c - dr.dot(n, o)
-        t = num / den
-        t0 = dr.select(den < 0, dr.maximum(t0, t), dr.select((den == 0) & (num < 0), dr.inf, t0))
-        return i + 1, t0, dr.select(den > 0, dr.minimum(t1, t), t1)
+        return i + 1, *clip(mi.Vector3f(nx, ny, nz), c, t0, t1)
 
     _, t0, t1 = dr.while_loop((dr.zeros(mi.UInt32, dr.width(t0)), t0, t1),
                               lambda i, t0, t1: i < count, body)
