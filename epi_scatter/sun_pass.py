@@ -241,6 +241,8 @@ class SunPath:
         #: the channel whose integrals each channel reads (a grey fog: channel 0's)
         self.alike = [int(np.flatnonzero(np.asarray(sigma_t) == v)[0]) for v in sigma_t]
         c_max = self.alike[int(np.argmax(sigma_t))]
+        chans = sorted(set(self.alike))
+        N = dr.width(t0)
         if self.exact:
             lines, taus = _kinks(faces, origin, w, t0, t1)
             self.ends = dr.ravel(mi.Array4f(*(taus[1:] + [t1] * (5 - len(taus)))))
@@ -250,33 +252,57 @@ class SunPath:
                                                                 for a, b in lines]), 0.0)
         else:
             self.h = h = (t1 - t0) * (1.0 / nodes)
-            taus = [t0 + k * h for k in range(nodes + 1)]
 
-            def exit_at(k):
-                return exit_length(volume, vec3(origin, mi.Point3f) + taus[k] * w, axis)
-        self.K = K = len(taus) - 1
-        l = [exit_at(0)]
-        E = {c: dr.exp(-self.sig[c] * l[0]) for c in set(self.alike)}   # exp(-sig (t - t0 + l))
-        H = {c: dr.zeros(mi.Float, dr.width(t0)) for c in E}
-        nodes, err, E_pair, part_prev = [l[0], *(H[c] for c in self.alike)], 0.0, E[c_max], None
-        for k in range(1, K + 1):
-            l.append(exit_at(k))
-            hk = taus[k] - taus[k - 1] if self.exact else h
+            def exit_at(x):                 # at t0 + x h
+                return exit_length(volume, vec3(origin, mi.Point3f) + (t0 + x * h) * w, axis)
+        self.K = K = len(taus) - 1 if self.exact else nodes
+        l0 = exit_at(0)
+        E = [dr.exp(-self.sig[c] * l0) for c in chans]   # exp(-sig (t - t0 + l)) at the node
+        H = [dr.zeros(mi.Float, N) for _ in chans]
+
+        def part(l_a, l_b, hk, E, H):
+            """Node k from node k-1: (E, H, the channels' integrals over the part)."""
             inv_h = dr.select(hk > 0, 1.0 / dr.select(hk > 0, hk, 1.0), 0.0)
-            m = (l[k] - l[k - 1]) * inv_h
-            part = {}
-            for c in E:                        # E at node k from node k-1's: one exp a part
+            m = (l_b - l_a) * inv_h
+            parts, E_out = [], []
+            for c, e in zip(chans, E):        # one exp a part
                 e1, decay = _decay(self.sig[c] * (1.0 + m), hk)
-                part[c], E[c] = E[c] * e1, E[c] * decay
-                H[c] = H[c] + part[c]
-            if not self.exact and k % 2 == 0:  # Richardson on pairs: one part of 2h against two
-                e1, _ = _decay(self.sig[c_max] * (1.0 + (l[k] - l[k - 2]) * 0.5 * inv_h), 2 * h)
-                err += dr.abs(E_pair * e1 - part_prev - part[c_max]) * (1.0 / 3.0)
-                E_pair = E[c_max]
-            part_prev = part[c_max]
-            nodes += [l[k], *(H[c] for c in self.alike)]
-        self.packets = dr.ravel(mi.ArrayXf(*nodes))   # one launch: every node of every ray
-        self.error = err / dr.maximum(H[c_max], 1e-30)
+                parts.append(e * e1)
+                E_out.append(e * decay)
+            return E_out, [v + q for v, q in zip(H, parts)], parts
+
+        def packet(l, H):
+            return [l, *(H[chans.index(c)] for c in self.alike)]
+        top = chans.index(c_max)
+        if self.exact:                          # the kinks: at most 4 parts, unrolled
+            nodes_, err, l_prev = packet(l0, H), 0.0, l0
+            for k in range(1, K + 1):
+                l_k = exit_at(k)
+                E, H, _ = part(l_prev, l_k, taus[k] - taus[k - 1], E, H)
+                nodes_ += packet(l_k, H)
+                l_prev = l_k
+            self.packets = dr.ravel(mi.ArrayXf(*nodes_))   # one launch: every node of every ray
+        else:                                   # one Dr.Jit loop over the parts
+            self.packets = dr.empty(mi.Float, N * (K + 1) * 4)
+            ray = dr.arange(mi.UInt32, N)
+            dr.scatter(self.packets, mi.Array4f(*packet(l0, H)), ray * (K + 1))
+
+            def body(k, l_prev, l_prev2, E, H, err, E_pair, part_prev):
+                l_k = exit_at(mi.Float(k))
+                E, H, parts = part(l_prev, l_k, h, E, H)
+                even = k % 2 == 0               # Richardson on pairs: one part of 2h against two
+                e1, _ = _decay(self.sig[c_max] * (1.0 + (l_k - l_prev2) * 0.5 * dr.select(
+                    h > 0, 1.0 / dr.select(h > 0, h, 1.0), 0.0)), 2 * h)
+                err = dr.select(even, err + dr.abs(E_pair * e1 - part_prev - parts[top])
+                                * (1.0 / 3.0), err)
+                E_pair = dr.select(even, E[top], E_pair)
+                dr.scatter(self.packets, mi.Array4f(*packet(l_k, H)), ray * (K + 1) + k)
+                return k + 1, l_k, l_prev, E, H, err, E_pair, parts[top]
+            zero = dr.zeros(mi.Float, N)
+            _, _, _, E, H, err, _, _ = dr.while_loop(
+                (mi.UInt32(1), l0, mi.Float(l0), E, H, mi.Float(zero), mi.Float(E[top]),
+                 mi.Float(zero)), lambda k, *_: k <= K, body, label="sun_path")
+        self.error = err / dr.maximum(H[top], 1e-30)
         dr.eval(self.packets, self.error, *([self.ends] if self.exact else []))
 
     def _part(self, c: int, start, l_a, l_b, x, h):
