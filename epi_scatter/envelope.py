@@ -431,7 +431,6 @@ def _lit_quadrature(n: int, M: int, e, xa, xb, la, lb, active, density) -> list:
     return [dr.block_sum(v, M * 2 * Q) for v in values]
 
 
-
 def lit_error(checks, fig: float, warnings: dict) -> dict:
     """``{"table error": message}`` when ``fig`` (``visibility_relmse`` of the passes'
     ``VisibilityCheck``s against their ``exact``: the exact kernel over the rays' own lit

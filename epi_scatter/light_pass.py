@@ -16,7 +16,7 @@ from .epipolar import (cone_gammas, gamma_at, light_direction, make_frame, scree
                        sin_beta, view_angles)
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
-from .lowrank import PEAK_ROW_ERROR, Start, build_tables
+from .lowrank import PEAK_ROW_ERROR, Start, build_tables, phase_hg
 from .minmax import build_tree, corrupt_slices
 from .radiance import _accumulator, combine, inscatter_at_light, integrate, mass, own_light_ray
 from .rectify import COARSE, rectify, shapes_gamma
@@ -309,6 +309,7 @@ def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, al
         lo = dr.maximum(lo, c0)
         hi = dr.maximum(dr.minimum(hi, c1), lo)
     dr.eval(b, a, g0, g1, s0, off, inner, lo, hi)   # one kernel (the check's gathers read them)
+
     def density(ray, gamma, on):              # the exact kernel per unit gamma, weighed
         return lit_density(frame, light, sigma_s_I, sigma_t, g, dr.gather(mi.Float, b, ray),
                            dr.gather(mi.Float, a, ray), dr.gather(mi.Float, s0, ray), gamma, on)
@@ -338,7 +339,6 @@ def lit_density(frame, light, sigma_s_I, sigma_t, g: float, beta, alpha, t0, gam
     -sigma_t (t - t0 + r)) / (D sin beta)`` (``dt / r^2 = dgamma / (D sin beta)``; ``t = D
     sin(gamma) / sin(beta + gamma)``, ``r = D sin(beta) / sin(beta + gamma)``; w the light's
     weight of the light ray), the exact kernel that the tables stand for."""
-    from .lowrank import phase_hg
     F = mi.Float64
     b, gam = F(beta), F(gamma)
     sb, sbg = F(sin_beta(beta)), dr.sin(b + gam)

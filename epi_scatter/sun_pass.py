@@ -185,6 +185,11 @@ def _decay(c, x):
     return dr.select(dr.abs(cx) < SERIES, series, exact), decay
 
 
+def _inverse(x):
+    """``1 / x`` where ``x > 0``, else 0 (an empty part)."""
+    return dr.select(x > 0, 1.0 / dr.select(x > 0, x, 1.0), 0.0)
+
+
 EXACT_FACES = 3   # a planar volume whose sun rays leave through at most this many faces (a
                   # box): l is exact between the kinks of its exit faces (``exit_faces``)
 
@@ -260,9 +265,9 @@ class SunPath:
         E = [dr.exp(-self.sig[c] * l0) for c in chans]   # exp(-sig (t - t0 + l)) at the node
         H = [dr.zeros(mi.Float, N) for _ in chans]
 
-        def part(l_a, l_b, hk, E, H):
-            """Node k from node k-1: (E, H, the channels' integrals over the part)."""
-            inv_h = dr.select(hk > 0, 1.0 / dr.select(hk > 0, hk, 1.0), 0.0)
+        def part(l_a, l_b, hk, inv_h, E, H):
+            """Node k from node k-1 over a part of length ``hk`` (``inv_h``: ``_inverse(hk)``):
+            (E, H, the channels' integrals over the part)."""
             m = (l_b - l_a) * inv_h
             parts, E_out = [], []
             for c, e in zip(chans, E):        # one exp a part
@@ -278,7 +283,8 @@ class SunPath:
             nodes_, err, l_prev = packet(l0, H), 0.0, l0
             for k in range(1, K + 1):
                 l_k = exit_at(k)
-                E, H, _ = part(l_prev, l_k, taus[k] - taus[k - 1], E, H)
+                hk = taus[k] - taus[k - 1]
+                E, H, _ = part(l_prev, l_k, hk, _inverse(hk), E, H)
                 nodes_ += packet(l_k, H)
                 l_prev = l_k
             self.packets = dr.ravel(mi.ArrayXf(*nodes_))   # one launch: every node of every ray
@@ -286,13 +292,13 @@ class SunPath:
             self.packets = dr.empty(mi.Float, N * (K + 1) * 4)
             ray = dr.arange(mi.UInt32, N)
             dr.scatter(self.packets, mi.Array4f(*packet(l0, H)), ray * (K + 1))
+            inv_h = _inverse(h)
 
             def body(k, l_prev, l_prev2, E, H, err, E_pair, part_prev):
                 l_k = exit_at(mi.Float(k))
-                E, H, parts = part(l_prev, l_k, h, E, H)
+                E, H, parts = part(l_prev, l_k, h, inv_h, E, H)
                 even = k % 2 == 0               # Richardson on pairs: one part of 2h against two
-                e1, _ = _decay(self.sig[c_max] * (1.0 + (l_k - l_prev2) * 0.5 * dr.select(
-                    h > 0, 1.0 / dr.select(h > 0, h, 1.0), 0.0)), 2 * h)
+                e1, _ = _decay(self.sig[c_max] * (1.0 + (l_k - l_prev2) * 0.5 * inv_h), 2 * h)
                 err = dr.select(even, err + dr.abs(E_pair * e1 - part_prev - parts[top])
                                 * (1.0 / 3.0), err)
                 E_pair = dr.select(even, E[top], E_pair)
