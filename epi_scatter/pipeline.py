@@ -164,7 +164,10 @@ class Result:
     and shadow_map (F x res x res) in resample mode. Tables: lowrank_A (C x r x n_beta),
     lowrank_G (C x r x n_u), singular_values (C x K).
     ``parts``: the stages' own result objects (Slices, Rectified, MinMaxTree, LowRankTables,
-    ...), to call single stages again. ``timings``: seconds per stage (Dr.Jit synchronised).
+    ...), to call single stages again. ``timings``: seconds per stage (Dr.Jit synchronised);
+    ``image``: the rest of the frame, outside the stages' clocks (the fog segments, the
+    near-clip factor, the image's checks and warnings, the numpy images); ``total``: the whole
+    ``render`` call, what a caller waits.
     ``skipped``: stages not run, with the reason. ``warnings``: what may be wrong and where.
     ``stages``, ``parts``, ``timings``, ``skipped`` and ``warnings`` hold the camera pass's
     entries and every light's: under their own names when the scene has one light, as
@@ -235,6 +238,7 @@ class _Clock:
 
     def __init__(self):
         self.timings, self._t = {}, time.perf_counter()
+        self.start = self._t
 
     def lap(self, name, *values):
         """Time since the last lap, added to ``name``'s (a stage run once per pass)."""
@@ -429,7 +433,10 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     stages = _merged(per_ray, {lid: {k: (lambda s=lr.stages, k=k: s[k]) for k in lr.stages}
                                for lid, lr in lights.items()})
     timings = _merged(clock.timings, {lid: lr.timings for lid, lr in lights.items()})
-    timings["total"] = sum(timings.values())
+    dr.sync_thread()
+    total = time.perf_counter() - clock.start
+    timings["image"] = total - sum(timings.values())   # outside the stages' clocks
+    timings["total"] = total
     return Result(surface + ins_img, ins_img, surface, Stages(stages),
                   _merged({"rays": rays, **figures},
                           {lid: lr.parts for lid, lr in lights.items()}),

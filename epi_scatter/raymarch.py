@@ -108,7 +108,8 @@ def march_sun(setup: SceneSetup, rays, smap, steps: int) -> mi.Color3f:
 
 def render_raymarch(scene, steps: int = 64, shadow_map_size: int = 1024,
                     placement: str = "equiangular"):
-    """(image, inscatter, timings) of the ray-marching peer; images numpy HxWx3."""
+    """(image, inscatter, timings) of the ray-marching peer; images numpy HxWx3; timings: s
+    per stage (depth, shadow_map, march, image: the numpy images) and their total."""
     setup = scene if isinstance(scene, SceneSetup) else load_scene(scene)
     cam = setup.camera
     timings, t = {}, time.perf_counter()
@@ -129,9 +130,11 @@ def render_raymarch(scene, steps: int = 64, shadow_map_size: int = 1024,
                                                                      placement)
     dr.eval(ins)
     dr.sync_thread()
-    timings["march"] = time.perf_counter() - t
-    timings["total"] = sum(timings.values())
+    timings["march"], t = time.perf_counter() - t, time.perf_counter()
     shape = (cam.height, cam.width, 3)
     inscatter = np.asarray(ins).T.reshape(shape).astype(np.float32)
     surface = np.asarray(rays.surface).T.reshape(shape).astype(np.float32)
-    return surface + inscatter, inscatter, timings
+    image = surface + inscatter
+    timings["image"] = time.perf_counter() - t            # the numpy images, as ``render``'s
+    timings["total"] = sum(timings.values())
+    return image, inscatter, timings

@@ -174,7 +174,9 @@ def test_render_every_scene(small_setup, stem):
             assert light.weighted == ("spot_weight" in st)
         assert all(k in lr.timings and lr.timings[k] >= 0 for k in TIMINGS[1:-1]
                    if k not in lr.skipped), lr.timings
-    assert r.timings["total"] >= r.timings["depth"]
+    assert r.timings["total"] >= r.timings["depth"] and r.timings["image"] >= 0
+    stages = sum(v for k, v in r.timings.items() if k != "total")   # "image": the rest
+    assert stages == pytest.approx(r.timings["total"], rel=1e-9), r.timings
     assert r.settings["gamma_samples"] == 256
 
 

@@ -26,9 +26,10 @@ Per point (one fresh child process each, ``python -m validation.bench point SPEC
 
 * **time**: one warm-up render (compiles the kernels), then up to ``repeats`` timed renders
   (fewer when they exceed ``REPEAT_BUDGET_S`` together, at least one); the median, in ms.
-  Ours: the sum of ``Result.timings`` (each stage is synchronised with ``dr.eval`` +
-  ``dr.sync_thread`` before its clock stops); the marcher: depth + shadow map + march (same
-  synchronisation); volpath: ``mi.render`` + ``dr.eval`` + ``dr.sync_thread`` of the full scene
+  Ours: ``Result.timings["total"]``, the whole ``render`` call (each stage is synchronised
+  with ``dr.eval`` + ``dr.sync_thread`` before its clock stops; ``image``, the rest: the
+  image's checks, the numpy images); the marcher: depth + shadow map + march + its numpy
+  images (same synchronisation); volpath: ``mi.render`` + ``dr.eval`` + ``dr.sync_thread`` of the full scene
   and, separately, of the in-scatter-only scene (every reflectance 0), each with its own time;
   oracle: ``render_oracle``. Every method builds everything it needs per frame (shadow maps
   included) and reports its stages.
@@ -715,8 +716,8 @@ def sweep(mode: str = "full", output: str = os.path.join(ROOT, "reports", "bench
 def frame(scene: str = "shafts_point", res: int = 512, repeats: int = 10,
           settings=None, moving: bool = False) -> dict:
     """Median/min/max ms per stage of ``repeats`` warm renders of ``scene`` at ``res``^2;
-    ``total``: their sum (``Result.timings``), ``wall``: the whole ``render`` call (also what
-    runs between the stages' clocks: the images copied to numpy, the Result assembled).
+    ``total``: the whole frame (``Result.timings``: the stages and ``image``, what runs
+    outside their clocks), ``wall``: the ``render`` call timed from outside.
 
     ``moving``: each render sees the scene from a new camera position on the 10-degree orbit
     of ``validation.skips`` (random, so that no kernel cache has seen its constants): the
