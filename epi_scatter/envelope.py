@@ -52,6 +52,7 @@ the unshadowed in-scatter, far brighter than a shadowed image.
 """
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -202,9 +203,16 @@ def checked_rays(n: int, count: int = SAMPLE_RAYS) -> mi.UInt32:
     column)."""
     if n <= count:
         return dr.arange(mi.UInt32, n)
+    return mi.UInt32(_golden(n, count))
+
+
+@functools.lru_cache(maxsize=64)
+def _golden(n: int, count: int) -> np.ndarray:
+    """``checked_rays``' indices (numpy, made once per ``n, count``: every frame asks again)."""
     j = np.arange(count)
-    return mi.UInt32(np.unique((n * ((0.5 + j * (math.sqrt(5.0) - 1.0) / 2.0) % 1.0))
-                               .astype(np.uint32)))
+    idx = np.unique((n * ((0.5 + j * (math.sqrt(5.0) - 1.0) / 2.0) % 1.0)).astype(np.uint32))
+    idx.flags.writeable = False
+    return idx
 
 
 def pass_checks(parts: dict, kind: str) -> list:
@@ -213,17 +221,24 @@ def pass_checks(parts: dict, kind: str) -> list:
     return [c for k, c in parts.items() if k.endswith(kind) and c is not None]
 
 
-def light_checks(parts: dict, inscatter) -> list:
-    """The ``TableCheck``s of one light's passes (``parts[...table check]``); for a light
-    without tables (the sun, a camera at the light, exact tables) its in-scatter on the
-    checked rays (``inscatter``: Dr.Jit, per camera ray, as the image has it) as both
-    ``ours`` and ``ref``: no error of the tables, but part of the image's scale."""
-    found = pass_checks(parts, "table check")
-    if found:
-        return found
-    own = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter))),
-                     np.float64).reshape(3, -1)
-    return [TableCheck(own, own, np.zeros(own.shape[1], bool), np.zeros_like(own))]
+def light_checks(lights: list) -> list:
+    """The ``TableCheck``s of the image's lights, ``lights`` = [(parts, inscatter)]: each
+    light's passes' (``parts[...table check]``); for a light without tables (the sun, a
+    camera at the light, exact tables) its in-scatter on the checked rays (``inscatter``:
+    Dr.Jit, per camera ray, as the image has it) as both ``ours`` and ``ref``: no error of the
+    tables, but part of the image's scale. None of the lights has tables: [] (the figure is
+    0, nothing is read)."""
+    found = [pass_checks(parts, "table check") for parts, _ in lights]
+    if not any(found):
+        return []
+    checks = []
+    for own, (_, inscatter) in zip(found, lights):
+        if not own:
+            v = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter))),
+                           np.float64).reshape(3, -1)
+            own = [TableCheck(v, v, np.zeros(v.shape[1], bool), np.zeros_like(v))]
+        checks += own
+    return checks
 
 
 class VisibilityCheck(NamedTuple):

@@ -410,7 +410,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
         skipped["inscatter"] = "no view ray meets the fog volume"
     else:
         depth_max = float(dr.max(fog[1])[0])
-        checks, seen = [], []   # each light's tables against their quadrature, its map
+        checked, seen = [], []  # each light's tables against their quadrature, its map
                                 # against its own light rays (envelope)
         for light in setup.lights:
             lights[light.id], ins = _light_result(setup, settings, light, rays, fog, med, near,
@@ -418,9 +418,9 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
                                                   (cache or KEYED_BY_INPUTS)
                                                   if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
-            checks += envelope.light_checks(lights[light.id].parts, ins)
+            checked.append((lights[light.id].parts, ins))
             seen += envelope.pass_checks(lights[light.id].parts, "visibility check")
-        warnings.update(envelope.table_error(checks))
+        warnings.update(envelope.table_error(envelope.light_checks(checked)))
         figures["visibility figure"], figures["lit figure"] = envelope.visibility_figures(
             seen, inscatter)
         warnings.update(envelope.visibility_error(seen, figures["visibility figure"]))

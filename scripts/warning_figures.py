@@ -32,10 +32,9 @@ def figures(r) -> dict:
     lights' table checks as ``pipeline.render`` sums them (``envelope.light_checks``), and
     the visibility and lit figures it records (``Result.parts["visibility figure"]``,
     ``["lit figure"]``)."""
-    checks = []
-    for lr in r.lights.values():
-        ins = mi.Color3f(*np.asarray(lr.inscatter, np.float32).reshape(-1, 3).T)
-        checks += envelope.light_checks(lr.parts, ins)
+    checks = envelope.light_checks([
+        (lr.parts, mi.Color3f(*np.asarray(lr.inscatter, np.float32).reshape(-1, 3).T))
+        for lr in r.lights.values()])
     return {"table error": envelope.table_relmse(checks),
             "visibility error": r.parts.get("visibility figure", 0.0),
             "table error on the lit parts": r.parts.get("lit figure", 0.0)}

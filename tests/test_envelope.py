@@ -206,15 +206,19 @@ def test_the_figure_is_the_image_s():
 def test_a_light_without_tables_counts_in_the_scale():
     """``light_checks``: a light's passes' checks where it has tables; else (the sun, a camera
     at the light, exact tables) its in-scatter on the checked rays as both ours and ref, so
-    that a bright sun keeps a dim lamp's table error in proportion."""
+    that a bright sun keeps a dim lamp's table error in proportion; no light with tables:
+    none (the figure is 0)."""
     import mitsuba as mi
     ins = mi.Color3f(*(mi.Float(np.arange(300, dtype=np.float32) + c) for c in (0, 1, 2)))
-    own, = envelope.light_checks({"frame": None, "table check": None}, ins)
+    sun = {"frame": None, "table check": None}
+    tc = envelope.TableCheck(*np.zeros((2, 3, 100)), np.zeros(100, bool), np.zeros((3, 100)))
+    lamp = {"r/table check": tc, "g/table check": tc}
+    first, second, own = envelope.light_checks([(lamp, ins), (sun, ins)])
+    assert first is tc and second is tc
     want = np.asarray(envelope.checked_rays(300))[None, :] + np.arange(3)[:, None]
     assert np.array_equal(own.ours, want) and np.array_equal(own.ref, want)
     assert not own.core.any() and not own.floor.any()
-    tc = envelope.TableCheck(*np.zeros((2, 3, 100)), np.zeros(100, bool), np.zeros((3, 100)))
-    assert envelope.light_checks({"r/table check": tc, "g/table check": tc}, ins) == [tc, tc]
+    assert envelope.light_checks([(sun, ins), (sun, ins)]) == []
 
 
 def test_checked_rays_spread_over_rows_and_columns():
