@@ -428,6 +428,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     surface = _pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
         _pixels(inscatter, cam, n)
+    image = surface + ins_img
     per_ray = {k: (lambda v=v: _per_ray(v, cam, n)) for k, v in
                (("depth", rays.depth), ("surface", rays.surface))}
     stages = _merged(per_ray, {lid: {k: (lambda s=lr.stages, k=k: s[k]) for k in lr.stages}
@@ -437,7 +438,7 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     total = time.perf_counter() - clock.start
     timings["image"] = total - sum(timings.values())   # outside the stages' clocks
     timings["total"] = total
-    return Result(surface + ins_img, ins_img, surface, Stages(stages),
+    return Result(image, ins_img, surface, Stages(stages),
                   _merged({"rays": rays, **figures},
                           {lid: lr.parts for lid, lr in lights.items()}),
                   timings, asdict(settings),
