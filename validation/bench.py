@@ -29,8 +29,9 @@ Per point (one fresh child process each, ``python -m validation.bench point SPEC
   Ours: ``Result.timings["total"]``, the whole ``render`` call (each stage is synchronised
   with ``dr.eval`` + ``dr.sync_thread`` before its clock stops; ``image``, the rest: the
   image's checks, the numpy images); the marcher: depth + shadow map + march + its numpy
-  images (same synchronisation); volpath: ``mi.render`` + ``dr.eval`` + ``dr.sync_thread`` of the full scene
-  and, separately, of the in-scatter-only scene (every reflectance 0), each with its own time;
+  images (same synchronisation); volpath: ``mi.render`` + ``dr.eval`` + ``dr.sync_thread``
+  of the full scene and, separately, of the in-scatter-only scene (every reflectance 0),
+  each with its own time;
   oracle: ``render_oracle``. Every method builds everything it needs per frame (shadow maps
   included) and reports its stages.
 * **memory**: ``peak_rss_mb`` = ``ru_maxrss`` of the child after its renders, before the
