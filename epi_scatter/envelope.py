@@ -539,10 +539,11 @@ def read_check(ours, ref, inner) -> TableCheck:
 def read_visibility(idx, weight, ours, ref, floor, exact=None) -> VisibilityCheck:
     """A ``VisibilityCheck`` of per-channel Dr.Jit ``ours``, ``ref``, ``floor``, ``exact``
     (None: ``ref``), read in one evaluation."""
-    exact = ref if exact is None else exact
-    dr.eval(ours, ref, floor, exact)
-    return VisibilityCheck(np.asarray(idx, np.uint32), weight, *(
-        np.array([np.asarray(v, np.float64) for v in vs]) for vs in (ours, ref, floor, exact)))
+    dr.eval(ours, ref, floor, () if exact is None else exact)
+    read = lambda vs: np.array([np.asarray(v, np.float64) for v in vs])   # noqa: E731
+    ours, ref, floor = map(read, (ours, ref, floor))
+    return VisibilityCheck(np.asarray(idx, np.uint32), weight, ours, ref, floor,
+                           ref if exact is None else read(exact))
 
 
 def at_image(color, sigma_t, span) -> list:
