@@ -160,6 +160,11 @@ def short_segments(frame: Frame, tables: LowRankTables, light, scene, beta, alph
                          lambda j, acc: j < SHORT_STEPS, part, label="short_segments")[1]
 
 
+def short_rays(rect: Rectified, gamma_min, gamma_max):
+    """The rays whose segment spans fewer than SHORT_LEAVES leaves (``short_segments``)."""
+    return (gamma_max > gamma_min) & (gamma_max - gamma_min < opaque(SHORT_LEAVES * rect.dgamma))
+
+
 def own_light_ray(frame: Frame, scene, light, beta, alpha, gamma, active=True):
     """(lit, weight) of the view ray (beta, alpha)'s own light ray at ``gamma``: traced, lit
     where the camera sees its first hit under an angle above beta; the light's weight of it."""
@@ -385,8 +390,8 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                 walk, rect, _picks(slices, sa, True), s0, s1, _accumulator(tables, sb), C * r),
                 beta_min)
             part.append(free[0] + free[1] + free[2])
-        elif K:
-            idx = dr.compress(walk.mixed > 0)
+        elif K:        # not the short rays: ``short_segments`` replaces their sums
+            idx = dr.compress((walk.mixed > 0) & ~short_rays(rect, s0, s1))
             resolved = dr.width(idx)
             if resolved:
                 sb_, sa_, s0_, s1_ = (dr.gather(mi.Float, v, idx) for v in (sb, sa, s0, s1))
@@ -407,8 +412,7 @@ def integrate(frame: Frame, slices: Slices, rect: Rectified | None, tree: MinMax
                 dr.scatter(dst, src, todo)
             dr.eval(fields)   # not dirty
     if scene is not None and rect is not None:      # segments too short for the leaves
-        short = (gamma_max > gamma_min) & (gamma_max - gamma_min
-                                           < opaque(SHORT_LEAVES * rect.dgamma))
+        short = short_rays(rect, gamma_min, gamma_max)
         idx = dr.compress(short)
         if dr.width(idx):
             exact = short_segments(frame, tables, light, scene,

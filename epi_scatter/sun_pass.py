@@ -421,7 +421,8 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
     acc = walk.acc
     mixed = mixed_sums(walk, rect, None, t0 * sb, t1 * sb, _accumulator(path, None, inv),
                        3) if blended else None
-    idx = dr.compress(walk.mixed > 0)
+    short = (t1 > t0) & ((t1 - t0) * sb < opaque(SHORT_LEAVES * rect.dgamma))
+    idx = dr.compress((walk.mixed > 0) & ~short)      # ``_short`` replaces the short rays' sums
     if resolve and dr.width(idx):
         b, a, w, c0, c1, inv_ = (dr.gather(type(v), v, idx)
                                  for v in (beta, alpha, direction, t0, t1, inv))
@@ -431,7 +432,6 @@ def integrate_sun(frame: Frame, slices, rect, tree, scene, path: SunPath, direct
                               c1 * sin_beta(b), _visible(scene, frame, w, inv_),
                               _accumulator(path, idx, inv_), 3)
         acc = tuple(v + d for v, d in zip(acc, spread(delta, idx, N)))
-    short = (t1 > t0) & ((t1 - t0) * sb < opaque(SHORT_LEAVES * rect.dgamma))
     idx = dr.compress(short)
     if dr.width(idx):
         exact = _short(scene, frame, path, idx, *(dr.gather(type(v), v, idx)
@@ -458,7 +458,9 @@ def _short(scene, frame: Frame, path: SunPath, ray, w, t0, t1):
     dr.eval(lit)
     before = dr.gather(mi.Float, lit, lane - 1, k > 0)            # 0 at k = 0
     H = path.at(t0_ + mi.Float(k) * step, dr.gather(mi.UInt32, ray, r))
-    return [dr.block_sum((before - lit) * h, K + 1) for h in H]
+    terms = [(before - lit) * h for h in H]
+    dr.eval(terms)      # one kernel (each sum would evaluate its channel's H apart)
+    return [dr.block_sum(v, K + 1) for v in terms]
 
 
 def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
