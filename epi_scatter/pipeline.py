@@ -281,14 +281,19 @@ def _near_clip(inscatter, start, medium):
 FLOAT32_EXP = 88.0   # exp beyond this overflows float32
 
 
-def _overflow(inscatter, clipped, start, medium, warnings) -> None:
+def _overflow(inscatter, clipped, start, medium, entry: float, warnings) -> None:
     """Name in ``warnings`` the rays whose factor ``exp(sigma_t start)`` overflowed float32 in
     ``_near_clip`` (``clipped``: its result), their in-scatter set to 0: the medium in front
     of where the rays start (the near clip, a fog volume's entry) is so thick that the tables'
     kernel, which counts it, underflows. The factor is >= 1, so a positive ``inscatter``
     clipped to 0 overflowed. Looked at only when ``sigma_t start`` can exceed
-    ``FLOAT32_EXP``."""
-    depth = float(np.max(medium.sigma_t)) * float(dr.max(start)[0])
+    ``FLOAT32_EXP``: bounded first, with no reduction, by ``entry``, the farthest entry into
+    the fog of the rays that meet it (``start`` = that entry - an offset >= 0; a ray that
+    misses the fog has no in-scatter)."""
+    sigma = float(np.max(medium.sigma_t))
+    if sigma * entry <= FLOAT32_EXP - 8:
+        return
+    depth = sigma * float(dr.max(start)[0])
     if depth <= FLOAT32_EXP - 8:
         return
     bad = (inscatter > 0) & (clipped == 0)
@@ -304,6 +309,12 @@ def _overflow(inscatter, clipped, start, medium, warnings) -> None:
 def _fog(setup: SceneSetup, direction, start, depth):
     """The camera rays' segments in the medium (``volume.fog_segment``)."""
     return fog_segment(setup.volume, setup.camera.origin, direction, start, depth)
+
+
+def _entry(fog) -> float:
+    """The farthest entry ``t0`` into the fog of the rays whose segment ``(t0, t1)`` is not
+    empty; -1 where none is."""
+    return float(dr.max(dr.select(fog[1] > fog[0], fog[0], -1.0))[0])
 
 
 def _fine_inscatter(setup: SceneSetup, ray, p: LightPass, medium):
@@ -348,7 +359,7 @@ def _channel_passes(passes: list) -> LightPass:
     return out
 
 
-def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, cache):
+def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, entry, cache):
     """(LightResult, per-ray in-scatter) of one light: its ``light_pass`` (one per colour
     channel for a coloured texture, ``Light.passes``; as the fog volume receives it,
     ``volume.seen_from_inside``), the near-clip factor, and the refinement of supersampled
@@ -361,7 +372,7 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
                                     depth_max)
                          for view in seen_from_inside(setup.volume, light).passes()])
     ins = _near_clip(p.inscatter, fog[0] - p.offset, med)
-    _overflow(p.inscatter, ins, fog[0] - p.offset, med, p.warnings)
+    _overflow(p.inscatter, ins, fog[0] - p.offset, med, entry, p.warnings)
     if n > 1 and settings.inscatter_refine > 1 and p.inscatter_of is not None:
         ins, p.parts["inscatter_refined"] = refine_cells(
             setup, ins, n, settings.inscatter_refine, nonplanar_pixels,
@@ -406,15 +417,16 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     if med is None or not np.any(med.sigma_s > 0):
         skipped["inscatter"] = ("the scene has no medium" if med is None
                                 else "the medium does not scatter (sigma_s = 0)")
-    elif setup.volume is not None and not dr.any(fog[1] > fog[0])[0]:
-        skipped["inscatter"] = "no view ray meets the fog volume"
+    elif (entry := _entry(fog)) < 0:
+        skipped["inscatter"] = ("no view ray meets the fog volume" if setup.volume is not None
+                                else "no view ray has a segment in the medium")
     else:
         depth_max = float(dr.max(fog[1])[0])
         checked, seen = [], []  # each light's tables against their quadrature, its map
                                 # against its own light rays (envelope)
         for light in setup.lights:
             lights[light.id], ins = _light_result(setup, settings, light, rays, fog, med, near,
-                                                  far, depth_max,
+                                                  far, depth_max, entry,
                                                   (cache or KEYED_BY_INPUTS)
                                                   if settings.skips else None)
             inscatter = ins if len(setup.lights) == 1 else inscatter + ins
