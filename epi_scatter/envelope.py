@@ -323,14 +323,14 @@ def visibility_figures(checks, inscatter, against=("ref", "exact")) -> list:
     """``visibility_relmse`` against each field of ``against``, the image read once."""
     if not checks:
         return [0.0] * len(against)
-    spread = np.asarray(dr.gather(mi.Color3f, inscatter, checked_rays(dr.width(inscatter),
-                                                                      SCALE_RAYS)), np.float64)
+    idx = [np.asarray(checked_rays(dr.width(inscatter), SCALE_RAYS))] + [c.idx for c in checks]
+    values = np.asarray(dr.gather(mi.Color3f, inscatter, mi.UInt32(np.concatenate(idx))),
+                        np.float64).reshape(3, -1)          # one gather, one read
+    spread, *images = np.split(values, np.cumsum([i.size for i in idx[:-1]]), axis=1)
     S = max([float(np.percentile(np.abs(spread), 99) or np.abs(spread).max())] +
             [_weighted_p99(c.floor, c.weight) for c in checks if c.floor.size])
     if S < FLOAT32_TINY:
         return [0.0] * len(against)
-    images = [np.asarray(dr.gather(mi.Color3f, inscatter, mi.UInt32(c.idx)),
-                         np.float64).reshape(3, -1) for c in checks]
     totals = []
     for name in against:
         total = 0.0
