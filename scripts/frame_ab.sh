@@ -2,6 +2,7 @@
 # Before/after warm frame times of several scenes in one sitting, alternating two checkouts
 # round by round so that both see the same load:
 #   scripts/frame_ab.sh BEFORE_CHECKOUT AFTER_CHECKOUT OUT_DIR RES ROUNDS SCENE...
+# (BENCH_ARGS: more arguments of bench frame, e.g. "--slice-spacing 4 --gamma-samples 64")
 # Per round, checkout and scene: bench frame (15 renders) as <name>_<scene>_<round>.json;
 # then OUT_DIR/summary.md: per scene the median over rounds of each checkout's median frame
 # and envelope stage (the checks), and the frames' ratio (after / before).
@@ -15,7 +16,7 @@ for i in $(seq "$rounds"); do
         name=$([ "$tree" = "$before" ] && echo before || echo after)
         for scene in "$@"; do
             (cd "$tree" && PYTHONPATH="$tree" "$py" -m validation.bench frame --scene "$scene" \
-                --res "$res" --repeats 15 -o "$out/${name}_${scene}_$i.json" >/dev/null)
+                --res "$res" --repeats 15 ${BENCH_ARGS:-} -o "$out/${name}_${scene}_$i.json" >/dev/null)
         done
         echo "round $i $name: load $(cut -d' ' -f1 /proc/loadavg)" | tee -a "$out/load.txt"
     done
