@@ -518,15 +518,15 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
         b, a = view_angles(frame, direction)
         return _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, b, a,
                          start, depth, direction, warnings)[0]
-    radiance, walked, short = _radiance(frame, slices, rect, tree, setup, med, sigma_s_E,
-                                        settings, beta, alpha, t0, t1, rays.direction,
-                                        out.warnings, settings.validate != "off")
+    radiance, walked, short, path, rows = _radiance(
+        frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, alpha, t0, t1,
+        rays.direction, out.warnings, settings.validate != "off")
     out.inscatter, out.inscatter_of = radiance, inscatter_of
     clock.lap("radiance", radiance)
-    if rect is not None and settings.validate != "off":
+    if rect is not None and path is not None and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(
-            frame, setup, med, sigma_s_E, radiance, beta, t0, t1, rays.direction,
-            cam.pixel_angle, None if walked is None else walked.get("mixed_mass"))
+            frame, setup, sigma_s_E, radiance, beta, t0, t1, rays.direction, cam.pixel_angle,
+            None if walked is None else walked.get("mixed_mass"), path, rows)
         clock.lap("envelope")
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
                               "(sun_pass): no table")
@@ -548,33 +548,35 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     return out
 
 
-def visibility_check(frame, setup, med, sigma_s_E, inscatter, beta, t0, t1, direction,
-                     pixel_angle: float, mixed=None):
+def visibility_check(frame, setup, sigma_s_E, inscatter, beta, t0, t1, direction,
+                     pixel_angle: float, mixed, path: SunPath, rows):
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
-    towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``), both with the
-    image's near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor:
-    SUN_FLOOR x the unshadowed ``H(t1)``; ``mixed``: per ray the mass of the leaves where
-    the blended slices disagree, a stratum where they are blended, not resolved; None:
-    none)."""
+    towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``; ``H`` of the
+    in-scatter's ``path``, whose ray ``rows(i)`` is camera ray i), both with the image's
+    near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor: SUN_FLOOR x the
+    unshadowed ``H(t1)``; ``mixed``: per ray the mass of the leaves where the blended slices
+    disagree, a stratum where they are blended, not resolved; None: none)."""
+    med = setup.medium
     idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
-    w = dr.gather(mi.Vector3f, direction, idx)
+    w, row = dr.gather(mi.Vector3f, direction, idx), rows(idx)
     sb = sin_beta(b)
     inv = 1.0 / dr.maximum(sb, 1e-30)
     rho = phase_hg(dr.cos(b), med.g)
-    dr.eval(b, c0, c1, w, sb, inv, rho)     # one kernel (the check's gathers read them)
-    path = sun_path(setup.volume, med.sigma_t, frame.a, frame.C, w, c0, c1, rho, {})
+    dr.eval(b, c0, c1, w, row, sb, inv, rho)     # one kernel (the check's gathers read them)
     gather = lambda ray, v: dr.gather(type(v), v, ray)   # noqa: E731
     sums = envelope.visibility_sums(
         b, c0 * sb, c1 * sb,
         lambda ray, x, on: _visible(setup.scene, frame, gather(ray, w), gather(ray, inv))(x, on),
-        lambda ray: _accumulator(path, ray, gather(ray, inv)),
+        lambda ray: _accumulator(path, gather(ray, row), gather(ray, inv)),
         lambda ray, sums: sum(float(k) * v for k, v in zip(sigma_s_E, sums)), 3)
     factor = _factors(sigma_s_E, med.sigma_t, rho, c0)
+    fog = c1 > c0                       # a ray without fog has no row of its own in ``path``
     ref, free = ([dr.maximum(f * v, 0.0) for f, v in zip(factor, vs)]
-                 for vs in (sums, [SUN_FLOOR * h for h in path.at(c1)]))
-    span = mi.Float64(dr.select(c1 > c0, c0, 0.0))         # no fog: 0, not inf x 0
+                 for vs in (sums, [dr.select(fog, SUN_FLOOR * h, 0.0)
+                                   for h in path.at(c1, row, fog)]))
+    span = mi.Float64(dr.select(fog, c0, 0.0))              # no fog: 0, not inf x 0
     ours, ref, floor = (envelope.at_image(v, med.sigma_t, span) for v in (
         dr.gather(mi.Color3f, inscatter, idx), ref, free))
     return envelope.read_visibility(idx, weight, ours, ref, floor)
@@ -595,21 +597,27 @@ FOGLESS_SHARE = 0.125   # rays outside the fog at least this share: the others a
 
 def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, alpha, t0, t1,
               direction, warnings, checked: bool = False):
-    """(in-scatter, walk figures or None, short rays) of view rays ``direction`` = (beta,
-    alpha) on ``[t0, t1]``: the module docstring's ``L_in``; ``warnings`` gets
-    ``sun_path``'s. Walk figures: per ray ``intervals`` (lit runs), ``iterations``,
-    ``unfinished``, ``mixed_leaves`` (where the blended slices disagree), ``mixed_mass``
-    (their in-scatter, where not resolved, for ``checked`` rays: ``integrate_sun``). With
-    ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss the fog (``t1 <= t0``:
-    no in-scatter, 0 in every figure), only the others are integrated (gathered, then
-    scattered back: the same values)."""
+    """(in-scatter, walk figures or None, short rays, ``SunPath`` or None, ``rows``) of view
+    rays ``direction`` = (beta, alpha) on ``[t0, t1]``: the module docstring's ``L_in``;
+    ``warnings`` gets ``sun_path``'s. Walk figures: per ray ``intervals`` (lit runs),
+    ``iterations``, ``unfinished``, ``mixed_leaves`` (where the blended slices disagree),
+    ``mixed_mass`` (their in-scatter, where not resolved, for ``checked`` rays:
+    ``integrate_sun``). With ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss
+    the fog (``t1 <= t0``: no in-scatter, 0 in every figure), only the others are integrated
+    (gathered, then scattered back: the same values); ``rows(i)``: the path's ray of view
+    ray i (UInt32 indices; one that misses the fog has none: no path where none meets it)."""
     N = dr.width(beta)
     fog = t1 > t0
-    idx = None
+    idx, rows = None, lambda i: i       # noqa: E731
     if settings.skips and dr.count(fog)[0] <= (1 - FOGLESS_SHARE) * N:
         idx = dr.compress(fog)
         if not dr.width(idx):
-            return dr.zeros(mi.Color3f, N), None, 0
+            return dr.zeros(mi.Color3f, N), None, 0, None, rows
+
+        def rows(i):
+            row = dr.zeros(mi.UInt32, N)
+            dr.scatter(row, dr.arange(mi.UInt32, dr.width(idx)), idx)
+            return dr.gather(mi.UInt32, row, i)
         beta, alpha, t0, t1 = (dr.gather(mi.Float, v, idx) for v in (beta, alpha, t0, t1))
         direction = dr.gather(mi.Vector3f, direction, idx)
     rho = phase_hg(dr.cos(beta), med.g)
@@ -632,4 +640,4 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
         figures = dict(intervals=mi.UInt32(figures[0]), iterations=mi.UInt32(figures[1]),
                        unfinished=figures[2] > 0.5, mixed_leaves=mi.UInt32(figures[3]),
                        **({} if blended is None else {"mixed_mass": figures[4]}))
-    return mi.Color3f(*radiance), figures, short
+    return mi.Color3f(*radiance), figures, short, path, rows
