@@ -604,7 +604,7 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     ``mixed_mass`` (their in-scatter, where not resolved, for ``checked`` rays:
     ``integrate_sun``). With ``Settings.skips``, when at least FOGLESS_SHARE of the rays miss
     the fog (``t1 <= t0``: no in-scatter, 0 in every figure), only the others are integrated
-    (gathered, then scattered back: the same values); ``rows(i)``: the path's ray of view
+    (gathered, then gathered back: the same values); ``rows(i)``: the path's ray of view
     ray i (UInt32 indices; one that misses the fog has none: no path where none meets it)."""
     N = dr.width(beta)
     fog = t1 > t0
@@ -614,10 +614,8 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
         if not dr.width(idx):
             return dr.zeros(mi.Color3f, N), None, 0, None, rows
 
-        def rows(i):
-            row = dr.zeros(mi.UInt32, N)
-            dr.scatter(row, dr.arange(mi.UInt32, dr.width(idx)), idx)
-            return dr.gather(mi.UInt32, row, i)
+        row = dr.select(fog, dr.prefix_sum(mi.UInt32(fog)), 0)  # its place
+        rows = lambda i: dr.gather(mi.UInt32, row, i)       # noqa: E731
         beta, alpha, t0, t1 = (dr.gather(mi.Float, v, idx) for v in (beta, alpha, t0, t1))
         direction = dr.gather(mi.Vector3f, direction, idx)
     rho = phase_hg(dr.cos(beta), med.g)
@@ -630,14 +628,12 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
     radiance = [dr.maximum(f * v, 0.0) for f, v in zip(factor, sums)]
     if blended is not None:       # the unshadowed in-scatter of the leaves where they disagree
         blended = sum(dr.abs(factor[c] * blended[c]) for c in range(3))
-    figures = None if walk is None else [mi.Float(walk.lit_runs), mi.Float(walk.iterations),
-                                         mi.Float(~walk.finished), mi.Float(walk.mixed)] + (
-        [] if blended is None else [blended])
-    if idx is not None:             # back among all N rays (counts exact in float32)
-        radiance = spread(radiance, idx, N)
-        figures = None if figures is None else spread(figures, idx, N)
-    if figures is not None:
-        figures = dict(intervals=mi.UInt32(figures[0]), iterations=mi.UInt32(figures[1]),
-                       unfinished=figures[2] > 0.5, mixed_leaves=mi.UInt32(figures[3]),
-                       **({} if blended is None else {"mixed_mass": figures[4]}))
+    figures = None if walk is None else dict(
+        intervals=mi.UInt32(walk.lit_runs), iterations=mi.UInt32(walk.iterations),
+        unfinished=~walk.finished, mixed_leaves=mi.UInt32(walk.mixed),
+        **({} if blended is None else {"mixed_mass": blended}))
+    if idx is not None:     # back among all N rays: gathered where read (0 outside the fog)
+        back = lambda v: dr.gather(type(v), v, row, fog)   # noqa: E731
+        radiance = [back(v) for v in radiance]
+        figures = None if figures is None else {k: back(v) for k, v in figures.items()}
     return mi.Color3f(*radiance), figures, short, path, rows
