@@ -2,7 +2,8 @@
 # Before/after warm frame times of several scenes in one sitting, alternating two checkouts
 # round by round so that both see the same load:
 #   scripts/frame_ab.sh BEFORE_CHECKOUT AFTER_CHECKOUT OUT_DIR RES ROUNDS SCENE...
-# (BENCH_ARGS: more arguments of bench frame, e.g. "--slice-spacing 4 --gamma-samples 64")
+# (BENCH_ARGS: more arguments of bench frame, e.g. "--slice-spacing 4 --gamma-samples 64";
+# ROUNDS 0 only rewrites the summary of the rounds already in OUT_DIR)
 # Per round, checkout and scene: bench frame (15 renders) as <name>_<scene>_<round>.json;
 # then OUT_DIR/summary.md: per scene the median over rounds of each checkout's median frame
 # and envelope stage (the checks), and the frames' ratio (after / before).
@@ -21,13 +22,15 @@ for i in $(seq "$rounds"); do
         echo "round $i $name: load $(cut -d' ' -f1 /proc/loadavg)" | tee -a "$out/load.txt"
     done
 done
-"$py" - "$out" "$res" "$@" <<'PY'
-import glob, json, statistics, sys
+BENCH_ARGS=${BENCH_ARGS:-} "$py" - "$out" "$res" "$@" <<'PY'
+import glob, json, os, statistics, sys
 out, res, scenes = sys.argv[1], sys.argv[2], sys.argv[3:]
+extra = os.environ["BENCH_ARGS"]
 def stage(path, name):
     return json.load(open(path))["stages_ms"][name]["median"]
 lines = [f"# Frame A/B at {res}^2 (scripts/frame_ab.sh: medians over the rounds of each "
-         "round's median, ms; envelope: the checks' stage)", "",
+         "round's median, ms; envelope: the checks' stage)" + (
+             f", bench frame {extra}" if extra else ""), "",
          "| scene | frame before | frame after | after / before | envelope before | "
          "envelope after |", "|---|---|---|---|---|---|"]
 for s in scenes:
