@@ -613,8 +613,7 @@ def _radiance(frame, slices, rect, tree, setup, med, sigma_s_E, settings, beta, 
         idx = dr.compress(fog)
         if not dr.width(idx):
             return dr.zeros(mi.Color3f, N), None, 0, None, rows
-
-        row = dr.select(fog, dr.prefix_sum(mi.UInt32(fog)), 0)  # its place
+        row = dr.select(fog, dr.prefix_sum(mi.UInt32(fog)), 0)  # a fog ray's place in idx
         rows = lambda i: dr.gather(mi.UInt32, row, i)       # noqa: E731
         beta, alpha, t0, t1 = (dr.gather(mi.Float, v, idx) for v in (beta, alpha, t0, t1))
         direction = dr.gather(mi.Vector3f, direction, idx)
