@@ -417,9 +417,8 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
     if med is None or not np.any(med.sigma_s > 0):
         skipped["inscatter"] = ("the scene has no medium" if med is None
                                 else "the medium does not scatter (sigma_s = 0)")
-    elif (entry := _entry(fog)) < 0:
-        skipped["inscatter"] = ("no view ray meets the fog volume" if setup.volume is not None
-                                else "no view ray has a segment in the medium")
+    elif (entry := _entry(fog)) < 0 and setup.volume is not None:
+        skipped["inscatter"] = "no view ray meets the fog volume"
     else:
         depth_max = float(dr.max(fog[1])[0])
         checked, seen = [], []  # each light's tables against their quadrature, its map
