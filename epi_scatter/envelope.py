@@ -197,20 +197,22 @@ def _gamma(beta, t, D: float) -> np.ndarray:
 
 
 def checked_rays(n: int, count: int = SAMPLE_RAYS) -> mi.UInt32:
-    """``count`` of ``n`` camera rays (all, if fewer), ascending: ray ``floor(n frac(1/2 +
-    j / phi))`` for j = 0, 1, ..., phi the golden ratio, spread over the image's rows and
-    columns alike (every k-th ray, with k a multiple of the image's width, would check one
-    column)."""
-    if n <= count:
-        return dr.arange(mi.UInt32, n)
-    return mi.UInt32(_golden(n, count))
+    """``checked_indices`` as Dr.Jit indices."""
+    return mi.UInt32(checked_indices(n, count))
 
 
 @functools.lru_cache(maxsize=64)
-def _golden(n: int, count: int) -> np.ndarray:
-    """``checked_rays``' indices (numpy, made once per ``n, count``: every frame asks again)."""
-    j = np.arange(count)
-    idx = np.unique((n * ((0.5 + j * (math.sqrt(5.0) - 1.0) / 2.0) % 1.0)).astype(np.uint32))
+def checked_indices(n: int, count: int = SAMPLE_RAYS) -> np.ndarray:
+    """``count`` of ``n`` camera rays (all, if fewer), ascending: ray ``floor(n frac(1/2 +
+    j / phi))`` for j = 0, 1, ..., phi the golden ratio, spread over the image's rows and
+    columns alike (every k-th ray, with k a multiple of the image's width, would check one
+    column). Numpy uint32, read-only, made once per ``n, count`` (every frame asks again)."""
+    if n <= count:
+        idx = np.arange(n, dtype=np.uint32)
+    else:
+        j = np.arange(count)
+        idx = np.unique((n * ((0.5 + j * (math.sqrt(5.0) - 1.0) / 2.0) % 1.0))
+                        .astype(np.uint32))
     idx.flags.writeable = False
     return idx
 
@@ -277,7 +279,7 @@ def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
     halo = np.asarray(dr.compress(near), np.uint32)            # its size: the count
     count = len(halo)
     share = int(round(CHECK_RAYS * count / max(n, 1)))      # the spread rays' share of it too
-    rays = [halo[np.asarray(checked_rays(len(halo), EDGE_RAYS + share), np.int64)]]
+    rays = [halo[checked_indices(len(halo), EDGE_RAYS + share)]]
     weights = [np.full(len(rays[0]), count / max(len(rays[0]), 1))]
     taken = near
     if mixed is not None:
@@ -291,7 +293,7 @@ def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
             weights.append(times * total / (EDGE_RAYS * m[picked]))
             taken = near | (mixed > 0)
             count += int(np.count_nonzero(m))
-    spread = np.asarray(checked_rays(n, CHECK_RAYS), np.uint32)
+    spread = checked_indices(n, CHECK_RAYS)
     spread = spread[~np.asarray(dr.gather(mi.Bool, taken, mi.UInt32(spread)), bool)]
     rays.append(spread)
     weights.append(np.full(len(spread), (n - count) / max(len(spread), 1)))
@@ -323,7 +325,7 @@ def visibility_figures(checks, inscatter, against=("ref", "exact")) -> list:
     """``visibility_relmse`` against each field of ``against``, the image read once."""
     if not checks:
         return [0.0] * len(against)
-    idx = [np.asarray(checked_rays(dr.width(inscatter), SCALE_RAYS))] + [c.idx for c in checks]
+    idx = [checked_indices(dr.width(inscatter), SCALE_RAYS)] + [c.idx for c in checks]
     values = np.asarray(dr.gather(mi.Color3f, inscatter, mi.UInt32(np.concatenate(idx))),
                         np.float64).reshape(3, -1)          # one gather, one read
     spread, *images = np.split(values, np.cumsum([i.size for i in idx[:-1]]), axis=1)

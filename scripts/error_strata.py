@@ -46,7 +46,7 @@ def strata(stem: str, settings: Settings) -> dict:
         row[f"error {lo}-{hi} px"] = share((side >= lo) & (side < hi))
     for count in (envelope.CHECK_RAYS, envelope.SCALE_RAYS):   # the check's scale, sampled
         row[f"image P99 on {count} rays"] = float(np.percentile(
-            np.abs(ours[np.asarray(envelope.checked_rays(len(q), count))]), 99))
+            np.abs(ours[envelope.checked_indices(len(q), count)]), 99))
     row["image P99 on all"] = float(np.percentile(ours, 99))
     return row
 
