@@ -45,6 +45,25 @@ def pixel_samples(width: int, height: int, subpixels: int = 1) -> mi.Point2f:
     return mi.Point2f(x / width, y / height)
 
 
+def per_ray(values, cam, n: int = 1) -> np.ndarray:
+    """Per-ray Dr.Jit values (``pixel_samples``' order) as numpy HxW(xN)(x3), N = n*n
+    subpixel rays."""
+    a = np.asarray(values)
+    a = a.T if a.ndim == 2 else a
+    a = a.reshape(cam.height, cam.width, n * n, *a.shape[1:])
+    return a[:, :, 0] if n == 1 else a
+
+
+def pixels(values, cam, n: int = 1) -> np.ndarray:
+    """Per-ray values as an HxW(x3) numpy image (float32), the mean of each pixel's n x n
+    subpixel rays."""
+    if n == 1:                          # one ray per pixel: its value
+        return per_ray(values, cam, 1).astype(np.float32)
+    a = np.asarray(values, dtype=np.float64)
+    a = a.T if a.ndim == 2 else a
+    return a.reshape(cam.height, cam.width, n * n, *a.shape[1:]).mean(axis=2).astype(np.float32)
+
+
 def _shade(setup: SceneSetup, ray, lights):
     """(hit, t, surface) of camera rays: the module docstring's attenuated, shadowed surface
     term, summed over ``lights``."""

@@ -13,7 +13,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import envelope
-from .depth import nonplanar_pixels, ray_extent, refine_cells, trace_camera
+from .depth import nonplanar_pixels, per_ray, pixels, ray_extent, refine_cells, trace_camera
 from .light_pass import LightPass, light_pass
 from .sun_pass import sun_pass
 from .lowrank import BLAS
@@ -249,23 +249,6 @@ class _Clock:
         self._t = now
 
 
-def _per_ray(values, cam, n) -> np.ndarray:
-    """Per-ray Dr.Jit values as numpy HxW(xN)(x3), N = n*n subpixel rays."""
-    a = np.asarray(values)
-    a = a.T if a.ndim == 2 else a
-    a = a.reshape(cam.height, cam.width, n * n, *a.shape[1:])
-    return a[:, :, 0] if n == 1 else a
-
-
-def _pixels(values, cam, n) -> np.ndarray:
-    """Average n x n subpixel rays into an HxW(x3) numpy image (float32)."""
-    if n == 1:                          # one ray per pixel: its value
-        return _per_ray(values, cam, 1).astype(np.float32)
-    a = np.asarray(values, dtype=np.float64)
-    a = a.T if a.ndim == 2 else a
-    return a.reshape(cam.height, cam.width, n * n, *a.shape[1:]).mean(axis=2).astype(np.float32)
-
-
 def _near_clip(inscatter, start, medium):
     """Mitsuba's camera rays start at the near clip, and enter a fog volume where they meet
     it: the medium in front neither scatters (gamma_min) nor attenuates, as in volpath, so
@@ -378,9 +361,9 @@ def _light_result(setup, settings, light, rays, fog, med, near, far, depth_max, 
             setup, ins, n, settings.inscatter_refine, nonplanar_pixels,
             lambda ray: _fine_inscatter(setup, ray, p, med))
         clock.lap("refine", ins)
-    stages = Stages({**p.stages, **{k: (lambda v=v: _per_ray(v, cam, n))
+    stages = Stages({**p.stages, **{k: (lambda v=v: per_ray(v, cam, n))
                                     for k, v in p.per_ray.items()}})
-    return LightResult(light.kind, _pixels(ins, cam, n), stages, p.parts, clock.timings,
+    return LightResult(light.kind, pixels(ins, cam, n), stages, p.parts, clock.timings,
                        p.skipped, p.warnings), ins
 
 
@@ -436,14 +419,14 @@ def render(scene, settings: Settings | None = None, cache: FrameCache | None = N
             seen, inscatter)
         warnings.update(envelope.visibility_error(seen, figures["visibility figure"]))
         warnings.update(envelope.lit_error(seen, figures["lit figure"], warnings))
-    surface = _pixels(rays.surface, cam, n)
+    surface = pixels(rays.surface, cam, n)
     ins_img = next(iter(lights.values())).inscatter if len(lights) == 1 else \
-        _pixels(inscatter, cam, n)
+        pixels(inscatter, cam, n)
     image = surface + ins_img
-    per_ray = {k: (lambda v=v: _per_ray(v, cam, n)) for k, v in
-               (("depth", rays.depth), ("surface", rays.surface))}
-    stages = _merged(per_ray, {lid: {k: (lambda s=lr.stages, k=k: s[k]) for k in lr.stages}
-                               for lid, lr in lights.items()})
+    own = {k: (lambda v=v: per_ray(v, cam, n)) for k, v in
+           (("depth", rays.depth), ("surface", rays.surface))}
+    stages = _merged(own, {lid: {k: (lambda s=lr.stages, k=k: s[k]) for k in lr.stages}
+                           for lid, lr in lights.items()})
     timings = _merged(clock.timings, {lid: lr.timings for lid, lr in lights.items()})
     dr.sync_thread()
     total = time.perf_counter() - clock.start

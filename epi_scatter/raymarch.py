@@ -26,7 +26,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .depth import trace_camera
+from .depth import pixels, trace_camera
 from .epipolar import gamma_at, make_frame, view_angles
 from .lowrank import phase_hg
 from .scene import SceneSetup, load_scene, vec3
@@ -131,9 +131,7 @@ def render_raymarch(scene, steps: int = 64, shadow_map_size: int = 1024,
     dr.eval(ins)
     dr.sync_thread()
     timings["march"], t = time.perf_counter() - t, time.perf_counter()
-    shape = (cam.height, cam.width, 3)
-    inscatter = np.asarray(ins).T.reshape(shape).astype(np.float32)
-    surface = np.asarray(rays.surface).T.reshape(shape).astype(np.float32)
+    inscatter, surface = pixels(ins, cam), pixels(rays.surface, cam)
     image = surface + inscatter
     timings["image"] = time.perf_counter() - t            # the numpy images, as ``render``'s
     timings["total"] = sum(timings.values())

@@ -15,8 +15,9 @@ import pytest
 from conftest import (camera_dict, camera_directions, camera_local_directions, film_grid,
                       floor_dict, point_light, scene_dict, setup_of, sphere_dict, spot_light,
                       to_np)
-from epi_scatter.depth import (edge_pixels, fine_offsets, nonplanar_pixels,
-                               pixel_samples, refine_cells, surface_pixels, trace_camera)
+from epi_scatter.depth import (edge_pixels, fine_offsets, nonplanar_pixels, per_ray,
+                               pixel_samples, pixels, refine_cells, surface_pixels,
+                               trace_camera)
 
 WIDTH, HEIGHT = 32, 24
 HALF = 3.0                                  # floor |x|, |z| <= HALF at y = 0
@@ -97,6 +98,27 @@ def test_pixel_samples_match_film_grid():
         p = to_np(pixel_samples(5, 3, n))
         u, v = film_grid(5, 3, n)
         np.testing.assert_allclose(p, np.stack([u, v], 1), atol=1e-7)
+
+
+def test_pixels_average_each_pixels_subpixel_rays():
+    """``per_ray`` and ``pixels`` read the rays in ``pixel_samples``' order: pixel-major, the
+    n x n subpixel rays of pixel (y, x) at ``(y W + x) n^2 + k``; against a loop over them."""
+    class Cam:
+        width, height = 5, 3
+    for n in (1, 2, 3):
+        rng = np.random.default_rng(n)
+        v = rng.random((Cam.height * Cam.width * n * n, 3)).astype(np.float32)
+        colour = mi.Color3f(*(mi.Float(v[:, c]) for c in range(3)))
+        want = np.zeros((Cam.height, Cam.width, 3))
+        for y in range(Cam.height):
+            for x in range(Cam.width):
+                want[y, x] = v[(y * Cam.width + x) * n * n:(y * Cam.width + x + 1) * n * n].mean(0)
+        got = pixels(colour, Cam, n)
+        assert got.dtype == np.float32 and got.shape == (Cam.height, Cam.width, 3)
+        np.testing.assert_allclose(got, want, rtol=1e-6)
+        rays = per_ray(mi.Float(v[:, 0]), Cam, n)
+        assert rays.shape == ((Cam.height, Cam.width) if n == 1 else (Cam.height, Cam.width, n * n))
+        np.testing.assert_array_equal(rays.reshape(-1), v[:, 0])
 
 
 def test_camera_rays_direction_and_start():
