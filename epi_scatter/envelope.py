@@ -258,7 +258,7 @@ class VisibilityCheck(NamedTuple):
     exact: np.ndarray
 
 
-def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
+def visibility_rays(beta, pixel_angle: float, mixed=None, hidden=None) -> tuple:
     """(rays, weights) of a pass's visibility check, in strata: EDGE_RAYS of the camera rays
     within HALO_PIXELS pixels of the light's image or its antipode (``min(beta, pi - beta)``)
     outside its CORE, and the halo's share of CHECK_RAYS besides (a small image may lie
@@ -269,9 +269,12 @@ def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
     may get wrong; None: no such stratum, as where those leaves are resolved by tracing) by
     systematic sampling along its cumulative sum (a ray drawn k times is taken once, k times
     weighed), each standing for ``sum(mixed) / (EDGE_RAYS mixed)`` rays, so that the figure
-    is unbiased; and CHECK_RAYS ``checked_rays`` spread over the image without those,
-    standing for the rest alike. An error confined to the halo, the brightest pixels, or to
-    the rays that run along a shadow's edge falls between spread rays (blended slices on
+    is unbiased; EDGE_RAYS of the others where ``hidden`` (per ray: in the alpha arc of a
+    shape between two slices, ``epipolar.hidden_arcs``, whose shadow the map lacks; None:
+    none), spread alike, each standing for count / their number; and CHECK_RAYS
+    ``checked_rays`` spread over the image without those, standing for the rest alike. An
+    error confined to the halo, the brightest pixels, the rays that run along a shadow's edge
+    or the shadow of a shape between slices falls between spread rays (blended slices on
     sun_behind: 98 % of the error on 100 of the 65536 rays)."""
     n = dr.width(beta)
     side = dr.minimum(beta, dr.pi - beta)
@@ -293,6 +296,12 @@ def visibility_rays(beta, pixel_angle: float, mixed=None) -> tuple:
             weights.append(times * total / (EDGE_RAYS * m[picked]))
             taken = near | (mixed > 0)
             count += int(np.count_nonzero(m))
+    if hidden is not None:
+        inside = np.asarray(dr.compress(hidden & ~taken), np.uint32)
+        if len(inside):
+            rays.append(inside[checked_indices(len(inside), EDGE_RAYS)])
+            weights.append(np.full(len(rays[-1]), len(inside) / len(rays[-1])))
+            taken, count = taken | hidden, count + len(inside)
     spread = checked_indices(n, CHECK_RAYS)
     spread = spread[~np.asarray(dr.gather(mi.Bool, taken, mi.UInt32(spread)), bool)]
     rays.append(spread)
@@ -312,9 +321,12 @@ def _weighted_p99(values: np.ndarray, weight: np.ndarray) -> float:
 
 def visibility_relmse(checks, inscatter, against: str = "ref") -> float:
     """The image's visibility figure: per pass, the sum over its checked rays of their
-    weights (the image's rays each stands for) times ``((ours - ref) / S)^2 / ((I / S)^2 +
-    eps)``, divided by the image's rays (I the image's in-scatter there, all lights:
-    ``inscatter``, Dr.Jit per camera ray), summed over the passes; S the P99 of I on
+    weights (the image's rays each stands for) times ``((ours - ref) / S)^2 / ((R / S)^2 +
+    eps)``, divided by the image's rays, summed over the passes. R is the reference the
+    metric divides by: the image's in-scatter there (all lights: ``inscatter``, Dr.Jit per
+    camera ray) with the pass's own term replaced by ``ref``, so that a ray the render lights
+    and the reference leaves dark counts as much as in the validation's relMSE (with the
+    image itself in R's place, such a ray counted at most 1). S is the P99 of the image on
     SCALE_RAYS ``checked_rays``, at least that of each pass's ``floor``; 0 where S is below
     float32's normal range; a non-finite difference counts as infinite, a ray with a
     non-finite ``ref`` as exact. ``against``: the ``VisibilityCheck`` field in ref's place."""
@@ -339,7 +351,7 @@ def visibility_figures(checks, inscatter, against=("ref", "exact")) -> list:
         for c, image in zip(checks, images):
             ref = getattr(c, name)
             with np.errstate(over="ignore", invalid="ignore"):
-                q = ((c.ours - ref) / S) ** 2 / ((image / S) ** 2 + RELMSE_EPS)
+                q = ((c.ours - ref) / S) ** 2 / (((image - c.ours + ref) / S) ** 2 + RELMSE_EPS)
             q = np.where(np.isfinite(ref), np.where(np.isfinite(q), q, np.inf), 0.0)
             total += float(np.sum(q.mean(axis=0) * c.weight)) / dr.width(inscatter)
         totals.append(total)

@@ -15,7 +15,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .scene import opaque, vec3
+from .scene import corners, opaque, vec3
 
 TWO_PI = 2.0 * math.pi
 MIN_DISTANCE = 1e-4   # world units: a camera closer than this to the light is "at the light"
@@ -174,6 +174,59 @@ class Slices:
             r = m - q * n
             return mi.UInt32(dr.select(r < 0, r + n, dr.select(r >= n, r - n, r)))
         return mi.UInt32(dr.clip(m, 0, n - 1))
+
+
+HIDDEN_ARCS = 16   # hidden_arcs: at most this many (the widest), merged where they overlap
+
+
+def hidden_arcs(frame: Frame, slices: Slices, scene) -> np.ndarray:
+    """``(start, width)`` (k x 2, radians) of the alpha arcs of the shapes whose bounding boxes
+    lie wholly between two neighbouring slices (or between the screen's edge and the nearest
+    slice). No slice's light rays meet such a shape, so the rectified map lacks its shadow,
+    and that shadow falls on the view rays of the shape's own alphas: every slice plane holds
+    the axis, the light or the sun's direction through the camera. A box's arc is the least
+    one holding its 8 corners (the extreme azimuths about the axis lie at vertices); a box the
+    axis line crosses (an arc of pi or more) is never hidden."""
+    shapes = scene.shapes()
+    if not shapes:
+        return np.zeros((0, 2))
+    c = np.array([corners(s.bbox()) for s in shapes]) - frame.C            # (m, 8, 3)
+    az = np.sort(np.arctan2(c @ frame.e2, c @ frame.e1) % TWO_PI, axis=1)
+    gaps = np.diff(np.concatenate([az, az[:, :1] + TWO_PI], axis=1), axis=1)
+    k, rows = gaps.argmax(axis=1), np.arange(len(az))
+    start, width = az[rows, (k + 1) % 8], TWO_PI - gaps[rows, k]
+    ends = np.sort((slices.alphas - slices.alpha0) % TWO_PI)     # the slices, from alpha0
+    r0 = (start - slices.alpha0) % TWO_PI
+    j = np.searchsorted(ends, r0)
+    nxt = np.where(j < len(ends), ends[np.minimum(j, len(ends) - 1)], ends[0] + TWO_PI)
+    seen_by_rays = (r0 <= slices.width) | (r0 + width >= TWO_PI)   # meets the screen's arc
+    hidden = (nxt > r0 + width) & seen_by_rays & (width < math.pi)
+    return _merged_arcs(start[hidden], width[hidden])
+
+
+def _merged_arcs(start, width) -> np.ndarray:
+    """The arcs ``(start, width)``, those that overlap merged, the HIDDEN_ARCS widest."""
+    out = []
+    for s, w in sorted(zip(start, width)):
+        if out and s <= out[-1][0] + out[-1][1]:
+            out[-1][1] = max(out[-1][1], s + w - out[-1][0])
+        else:
+            out.append([s, w])
+    out.sort(key=lambda a: -a[1])
+    return np.array(out[:HIDDEN_ARCS], np.float64).reshape(-1, 2)
+
+
+def hidden_rays(frame: Frame, slices: Slices, scene, alpha) -> mi.Bool | None:
+    """Per view ray: whether its ``alpha`` lies in one of the ``hidden_arcs``; None where
+    there are none."""
+    arcs = hidden_arcs(frame, slices, scene)
+    if not len(arcs):
+        return None
+    out = dr.full(mi.Bool, False, dr.width(alpha))
+    for start, width in arcs:
+        rel = alpha - opaque(float(start))
+        out |= rel - TWO_PI * dr.floor(rel * (1.0 / TWO_PI)) <= opaque(float(width))
+    return out
 
 
 def _film_directions(sensor, u, v) -> np.ndarray:

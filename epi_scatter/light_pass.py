@@ -12,8 +12,8 @@ import mitsuba as mi
 import numpy as np
 
 from . import envelope
-from .epipolar import (cone_gammas, gamma_at, light_direction, make_frame, screen_slices,
-                       sin_beta, view_angles)
+from .epipolar import (cone_gammas, gamma_at, hidden_rays, light_direction, make_frame,
+                       screen_slices, sin_beta, view_angles)
 from .epipolar_sampling import (needed_samples, ray_corners, sample_grid, sampled_inscatter,
                                 trace_samples)
 from .lowrank import PEAK_ROW_ERROR, Start, build_tables, phase_hg
@@ -287,18 +287,19 @@ def frame_slices(setup, frame, cam, settings, cache, light, epipole_key):
 
 def visibility_check(frame, tables, scene, light, sigma_s_I, inscatter, beta, alpha,
                      gamma_min, gamma_max, beta_min, sigma_t, g: float, t0, offset,
-                     floor: float, pixel_angle: float, mixed=None):
+                     floor: float, pixel_angle: float, mixed=None, hidden=None):
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against the same tables over the rays' own traced light rays (``envelope.
     visibility_sums``, ``radiance.combine``), both with the image's near-clip factor, as
     ``VisibilityCheck`` (its floor: ``floor`` x the tables' unshadowed in-scatter; rays in the
     light's core, where the halo is clamped, count as exact; ``mixed``: per ray the mass of
     the leaves where the blended slices disagree, ``Inscatter.mixed_mass``, a stratum where
-    they are blended, not resolved; None: none). A light with a cone: each ray's
+    they are blended, not resolved; None: none; ``hidden``: the rays in the arcs of shapes
+    between slices, a stratum, ``epipolar.hidden_rays``). A light with a cone: each ray's
     segment cut to the light rays inside it (``cone_gammas``), so that a beam lighting a
     short stretch of a ray gets all the parts and not a few (a projector behind the camera's
     rays' nearest point to it lit 3e-4 of their unweighted in-scatter)."""
-    idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed)
+    idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed, hidden)
     b, a, g0, g1, s0 = (dr.gather(mi.Float, v, idx) for v in
                         (beta, alpha, gamma_min, gamma_max, t0))
     off = dr.gather(mi.Float, offset, idx) if isinstance(offset, mi.Float) else mi.Float(offset)
@@ -448,7 +449,7 @@ def light_pass(setup, light, rays, fog, settings, cache, clock, near: float, far
             frame, tables, setup.scene, light, sigma_s_I, ins.radiance, beta, alpha, gamma_min,
             gamma_max, beta_min, med.sigma_t, med.g, fog[0], out.offset,
             settings.table_tolerance if light.weighted else 1.0, cam.pixel_angle,
-            ins.mixed_mass)
+            ins.mixed_mass, hidden_rays(frame, slices, setup.scene, alpha) if occluders else None)
     clock.lap("envelope")
     if ins.sampled is not None:
         skipped["per-ray integration"] = (

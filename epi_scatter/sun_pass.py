@@ -39,7 +39,7 @@ import mitsuba as mi
 import numpy as np
 
 from . import envelope
-from .epipolar import Frame, sin_beta, view_angles
+from .epipolar import Frame, hidden_rays, sin_beta, view_angles
 from .light_pass import LightPass, _slice_gamma_limit, check_stage_data, frame_slices
 from .lowrank import phase_hg
 from .minmax import build_tree
@@ -526,7 +526,8 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
     if rect is not None and path is not None and settings.validate != "off":
         out.parts["visibility check"] = visibility_check(
             frame, setup, sigma_s_E, radiance, beta, t0, t1, rays.direction, cam.pixel_angle,
-            None if walked is None else walked.get("mixed_mass"), path, rows)
+            None if walked is None else walked.get("mixed_mass"), path, rows,
+            hidden_rays(frame, slices, setup.scene, alpha))
         clock.lap("envelope")
     out.skipped["lowrank"] = ("the sun's kernel has a closed form along each view ray "
                               "(sun_pass): no table")
@@ -549,16 +550,17 @@ def sun_pass(setup, light, rays, fog, settings, cache, clock) -> LightPass:
 
 
 def visibility_check(frame, setup, sigma_s_E, inscatter, beta, t0, t1, direction,
-                     pixel_angle: float, mixed, path: SunPath, rows):
+                     pixel_angle: float, mixed, path: SunPath, rows, hidden=None):
     """The pass's ``inscatter`` on its checked camera rays (``envelope.visibility_rays``)
     against ``sigma_s E rho exp(-sigma_t t0) Int V dH`` over the rays' own shadow rays
     towards the sun (``envelope.visibility_sums`` in ``s = t sin(beta)``; ``H`` of the
     in-scatter's ``path``, whose ray ``rows(i)`` is camera ray i), both with the image's
     near-clip factor ``exp(sigma_t t0)``, as ``VisibilityCheck`` (its floor: SUN_FLOOR x the
     unshadowed ``H(t1)``; ``mixed``: per ray the mass of the leaves where the blended slices
-    disagree, a stratum where they are blended, not resolved; None: none)."""
+    disagree, a stratum where they are blended, not resolved; None: none; ``hidden``: the
+    rays in the arcs of shapes between slices, a stratum, ``epipolar.hidden_rays``)."""
     med = setup.medium
-    idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed)
+    idx, weight = envelope.visibility_rays(beta, pixel_angle, mixed, hidden)
     b, c0, c1 = (dr.gather(mi.Float, v, idx) for v in (beta, t0, t1))
     w, row = dr.gather(mi.Vector3f, direction, idx), rows(idx)
     sb = sin_beta(b)

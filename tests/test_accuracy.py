@@ -26,6 +26,18 @@ def test_bundled_scene_within_thresholds_and_its_record(stem):
     assert row["warnings"] == [], row["warnings"]     # within the envelope: no warning
 
 
+def test_the_figure_sees_a_beam_between_slices():
+    """sun_behind at 16-pixel slices x 32 samples: one of its thin beams lies wholly between
+    two slices, so the rectified map lacks its shadow, which holds nearly all of the image's
+    error (in-scatter relMSE about 0.11). The check samples the rays of the beam's azimuths
+    (``epipolar.hidden_arcs``) and weighs each against the reference, as the relMSE does, so
+    "visibility error" names a figure within a factor 2 of the real one (0.0054 before)."""
+    row = compare_scene("sun_behind", Settings(slice_spacing=16.0, gamma_samples=32))
+    real = row["inscatter"]["relmse"]
+    assert real > 0.05 and "visibility error" in row["warnings"]
+    assert real / 2 <= row["visibility_figure"] <= 2 * real, (row["visibility_figure"], real)
+
+
 def test_the_check_bites():
     """shafts_point with 8 slices crosses its thresholds; with slices 4 pixels apart it stays
     below them but its relMSE is twice the record (measured 7.5e-6 against 3.6e-6): both fail."""

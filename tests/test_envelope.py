@@ -324,8 +324,10 @@ def test_visibility_rays_and_figure():
     others whose walk met mixed leaves (a band of columns), and the spread rays outside both
     standing for the rest: the weights sum to the image's rays.
     ``visibility_relmse``: an error on the halo rays only counts by the halo's share of the
-    image, an error of every spread ray counts whole; a ray with a non-finite reference counts
-    as exact; drawn in proportion to ``mixed`` (a ray drawn twice taken once), an error whose
+    image, an error of every spread ray counts whole, each divided by the reference's square
+    (the image with the pass's own term replaced by ``ref``: 0.9 here, where the image reads
+    1 and ours 1.1 against a reference of 1); a ray with a non-finite reference counts as
+    exact; drawn in proportion to ``mixed`` (a ray drawn twice taken once), an error whose
     square is in proportion to it is estimated exactly."""
     import drjit as dr
     import mitsuba as mi
@@ -349,14 +351,13 @@ def test_visibility_rays_and_figure():
     ones = np.ones((3, len(b)))
     bad_halo = envelope.VisibilityCheck(np.asarray(idx), weight, ones + 0.1 * halo, ones,
                                         0 * ones, ones)
-    want = disc / n * 0.01 / (1 + envelope.RELMSE_EPS)
-    assert np.isclose(envelope.visibility_relmse([bad_halo], image), want, rtol=1e-6)
+    per = 0.01 / (0.9 ** 2 + envelope.RELMSE_EPS)    # (ours - ref)^2 / (R^2 + eps), S = 1
+    assert np.isclose(envelope.visibility_relmse([bad_halo], image), disc / n * per, rtol=1e-6)
     bad_all = bad_halo._replace(ours=ones * 1.1)
-    assert np.isclose(envelope.visibility_relmse([bad_all], image),
-                      0.01 / (1 + envelope.RELMSE_EPS), rtol=1e-6)
+    assert np.isclose(envelope.visibility_relmse([bad_all], image), per, rtol=1e-6)
     unknown = bad_all._replace(ref=np.where(halo, np.nan, ones))
-    assert np.isclose(envelope.visibility_relmse([unknown], image),
-                      (n - disc) / n * 0.01 / (1 + envelope.RELMSE_EPS), rtol=1e-6)
+    assert np.isclose(envelope.visibility_relmse([unknown], image), (n - disc) / n * per,
+                      rtol=1e-6)
     m = np.where(band, 1 + (y * 7 + x) % 50, 0).ravel()    # drawn in proportion to mixed
     m[72] = 10 ** 5                                          # drawn many times, taken once
     idx4, weight4 = envelope.visibility_rays(beta, pixel, mi.UInt32(m.astype(np.uint32)))
@@ -366,7 +367,44 @@ def test_visibility_rays_and_figure():
     along = envelope.VisibilityCheck(np.asarray(idx4), weight4, np.ones((3, len(d))) + d,
                                      np.ones((3, len(d))), np.zeros((3, len(d))),
                                      np.ones((3, len(d))) + 2 * d)
+    lit = 1.0 + 0.01 * np.sqrt(m).astype(np.float32)     # the image holds ours: R = ref = 1
+    image = mi.Color3f(*(mi.Float(lit) for _ in range(3)))
+    S = np.percentile(lit[envelope.checked_indices(n, envelope.SCALE_RAYS)], 99)
     assert np.isclose(envelope.visibility_relmse([along], image),
-                      1e-4 * m.sum() / n / (1 + envelope.RELMSE_EPS), rtol=1e-5)
-    assert np.isclose(envelope.visibility_relmse([along], image, "exact"),      # ours - exact
-                      1e-4 * m.sum() / n / (1 + envelope.RELMSE_EPS), rtol=1e-5)   # = -d
+                      1e-4 * m.sum() / n / (1 + envelope.RELMSE_EPS * S ** 2), rtol=1e-5)
+    lit = 1.0 - 0.01 * np.sqrt(m).astype(np.float32)     # ours - exact = -d, and R = 1 again
+    image = mi.Color3f(*(mi.Float(lit) for _ in range(3)))
+    S = np.percentile(lit[envelope.checked_indices(n, envelope.SCALE_RAYS)], 99)
+    assert np.isclose(envelope.visibility_relmse([along], image, "exact"),
+                      1e-4 * m.sum() / n / (1 + envelope.RELMSE_EPS * S ** 2), rtol=1e-5)
+
+
+def test_figure_counts_a_ray_lit_where_the_reference_is_dark():
+    """A checked ray that the render lights (1) and whose own light rays are blocked (0)
+    counts as in the validation's relMSE, ``1 / eps`` at scale 1, not as ``1 / (1 + eps)``
+    (as when the image, which holds the error, stood for the reference)."""
+    import drjit as dr
+    import mitsuba as mi
+    n = 64
+    image = mi.Color3f(*(dr.full(mi.Float, 1.0, n) for _ in range(3)))
+    ours, ref = np.ones((3, 1)), np.zeros((3, 1))
+    check = envelope.VisibilityCheck(np.array([5], np.uint32), np.array([1.0]), ours, ref,
+                                     np.zeros((3, 1)), ref)
+    assert np.isclose(envelope.visibility_relmse([check], image),
+                      1.0 / envelope.RELMSE_EPS / n, rtol=1e-6)
+
+
+def test_visibility_rays_hidden_stratum():
+    """``hidden`` (rays in the arc of a shape between slices): EDGE_RAYS of them, each
+    standing for its share, none of them among the spread rays; the weights still sum to the
+    image's rays."""
+    import mitsuba as mi
+    n, pixel = 100 * 100, 1e-3
+    y, x = np.mgrid[:100, :100]
+    beta = mi.Float((np.hypot(x - 30.0, y - 40.0) * pixel).ravel().astype(np.float32) + 0.5)
+    strip = ((x >= 10) & (x < 14)).ravel()                    # 400 rays, beyond the halo
+    idx, weight = envelope.visibility_rays(beta, pixel, None, mi.Bool(strip))
+    on = strip[np.asarray(idx)]
+    assert on.sum() == envelope.EDGE_RAYS and np.allclose(weight[on], strip.sum() / 64)
+    assert np.isclose(weight.sum(), n) and len(np.unique(np.asarray(idx))) == len(idx)
+    assert np.allclose(weight[~on], (n - strip.sum()) / (~on).sum())

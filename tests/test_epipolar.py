@@ -10,7 +10,8 @@ import pytest
 from conftest import (camera_dict, camera_directions, film_grid, film_point_direction,
                       point_light, scene_dict, setup_of, slice_coordinate, to_np, to_vec3)
 from epi_scatter.epipolar import (MIN_DISTANCE, TWO_PI, Slices, cone_gammas, gamma_at,
-                                  light_direction, make_frame, screen_slices, view_angles)
+                                  hidden_arcs, hidden_rays, light_direction, make_frame,
+                                  screen_slices, view_angles)
 
 
 def random_unit(rng, n):
@@ -383,3 +384,49 @@ def test_cone_gammas_hold_the_cone_and_touch_it():
             e = np.asarray(light_direction(frame, alpha, mi.Float(end)), np.float64)
             cos = e.reshape(3, -1).T @ axis
             assert np.allclose(cos[interior], np.cos(half), atol=1e-4)
+
+
+# ------------------------------------------------------------------------------------------
+# Shapes between slices
+# ------------------------------------------------------------------------------------------
+class _Boxes:
+    """A scene stand-in: ``shapes()`` with their ``bbox()``, boxes of half-size ``h`` around
+    the points ``centres``."""
+    def __init__(self, centres, h):
+        self._shapes = [type("Box", (), {"bbox": lambda self, c=c: mi.ScalarBoundingBox3f(
+            mi.ScalarPoint3f(*(c - h)), mi.ScalarPoint3f(*(c + h)))})() for c in centres]
+
+    def shapes(self):
+        return self._shapes
+
+
+def test_hidden_arcs_are_the_boxes_between_slices():
+    """Around the axis C -> L, a small box at the azimuth alpha of the frame: hidden when no
+    slice angle lies in its arc of azimuths (between two slices, or between the screen's edge
+    and the first slice of an arc), not when one does, when it lies off the screen's arc, or
+    when the axis line runs through it (every azimuth); its arc holds the box's corners, and
+    ``hidden_rays`` marks the view rays of those azimuths only."""
+    frame = make_frame(np.zeros(3), np.array([0.0, 0.0, 10.0]))
+
+    def at(alpha, r=5.0, z=3.0):
+        return r * (np.cos(alpha) * frame.e1 + np.sin(alpha) * frame.e2) + np.array([0, 0, z])
+    circle = Slices.even(8, 0.0, TWO_PI, True, (0.0, math.pi))     # slices at (i + 0.5) pi / 4
+    h = np.array([0.05, 0.05, 0.05])
+    arcs = hidden_arcs(frame, circle, _Boxes([at(0.0), at(math.pi / 8), at(2.0)], h))
+    assert len(arcs) == 2                       # at 0 and at 2.0; pi / 8 holds a slice
+    corner_alphas = []
+    for c in (at(0.0), at(2.0)):
+        d = np.array([[c[i] + s * h[i] for i in range(3)] for s in (-1, 1)])   # two corners
+        corner_alphas.append(np.arctan2(d @ frame.e2, d @ frame.e1) % TWO_PI)
+    for (start, width), alphas in zip(sorted(arcs, key=lambda a: (a[0] + 1) % TWO_PI),
+                                      corner_alphas):
+        assert all((a - start + 1e-6) % TWO_PI <= width + 2e-6 for a in alphas)   # float32 box
+        assert width < math.pi / 4
+    assert not len(hidden_arcs(frame, circle, _Boxes([np.array([0.0, 0.0, 5.0])], h)))
+    screen = Slices.even(4, 0.0, 1.0, False, (0.0, math.pi))       # slices at 0.125 ... 0.875
+    arcs = hidden_arcs(frame, screen, _Boxes([at(0.06), at(0.5), at(2.5)], h / 10))
+    assert len(arcs) == 2                       # 0.06: before the first slice; 0.5: between
+    alpha = mi.Float(np.array([0.06, 0.5, 0.3, 2.5], np.float32))
+    assert to_np(hidden_rays(frame, screen, _Boxes([at(0.06), at(0.5), at(2.5)], h / 10),
+                             alpha)).tolist() == [True, True, False, False]
+    assert hidden_rays(frame, screen, _Boxes([at(0.375)], h / 10), alpha) is None   # a slice
