@@ -30,13 +30,15 @@ occluders). Rays within ``CORE`` of a light (where the halo is clamped,
 Lights without tables (the sun, a camera at the light) are not in the figure.
 
 Visibility error. On each pass's own rays (``visibility_rays``: EDGE_RAYS near its light's
-image or antipode, as many along its shadows' edges where the slices are blended, and
-CHECK_RAYS spread over the rest, each weighed by the image rays it stands for) the pass's
+image or antipode, as many along its shadows' edges where the slices are blended, as many in
+the azimuths of shapes that lie between slices, and CHECK_RAYS spread over the rest, each
+weighed by the image rays it stands for) the pass's
 in-scatter, as the render made it (its map's leaves, slices, chords, epipolar samples), is
 compared with the same kernel over the rays' own traced light rays
 (``visibility_sums``: the segment in parts of equal unshadowed in-scatter, each part's edge
 found by tracing; the point lights' tables, the sun's closed form). The image's floored
-relMSE so estimated (``visibility_relmse``, the passes summed against the image's in-scatter)
+relMSE so estimated (``visibility_relmse``, the passes summed, each divided as the relMSE
+divides: by the image's in-scatter with the pass's own term replaced by the reference)
 above TABLE_RELMSE warns "visibility error" (``visibility_error``): shadows that the slices
 or the rectified samples do not resolve, a shadow map's texels, a texture's or a fog volume's
 edges that the map's leaves blur (a light whose weight has edges: its weight's steps are

@@ -15,7 +15,7 @@ import drjit as dr
 import mitsuba as mi
 import numpy as np
 
-from .scene import corners, opaque, vec3
+from .scene import opaque, vec3
 
 TWO_PI = 2.0 * math.pi
 MIN_DISTANCE = 1e-4   # world units: a camera closer than this to the light is "at the light"
@@ -190,7 +190,10 @@ def hidden_arcs(frame: Frame, slices: Slices, scene) -> np.ndarray:
     shapes = scene.shapes()
     if not shapes:
         return np.zeros((0, 2))
-    c = np.array([corners(s.bbox()) for s in shapes]) - frame.C            # (m, 8, 3)
+    boxes = [s.bbox() for s in shapes]
+    lo, hi = (np.array([tuple(getattr(b, k)) for b in boxes], np.float64) for k in ("min", "max"))
+    bits = (np.arange(8)[:, None] >> np.arange(3)) & 1                      # corner k, axis i
+    c = np.where(bits, hi[:, None], lo[:, None]) - frame.C                 # (m, 8, 3)
     az = np.sort(np.arctan2(c @ frame.e2, c @ frame.e1) % TWO_PI, axis=1)
     gaps = np.diff(np.concatenate([az, az[:, :1] + TWO_PI], axis=1), axis=1)
     k, rows = gaps.argmax(axis=1), np.arange(len(az))
