@@ -84,8 +84,6 @@ NODES = np.polynomial.legendre.leggauss(8)
 WEIGHT_CUTS = 16        # weighted lights: each checked ray cut in this many parts of gamma
 CHECK_PARTS = 128       # visibility_sums: equal parts of each checked ray's segment
 CHECK_SUBPARTS = 32     # ... a part whose ends differ: traced at this many sub-parts' ends
-CHECK_BISECTIONS = 12   # ... the parts' ends: bisections of the segment (any partition is
-                        # exact; these place the ends within 2^-12 of equal in-scatter)
 WEIGHT_STEP = 1e-2      # ... a light whose weight has edges: a part whose ends' weights
                         # differ by more than this share of the larger holds an edge;
 LIT_NODES = np.polynomial.legendre.leggauss(4)   # visibility_sums' quadrature of a side
@@ -368,8 +366,9 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: 
     ``accumulator(ray) -> accumulate``, ``acc += coeff F(x)``; both take the lanes' ray
     indices). The segment is cut in CHECK_PARTS (EDGE_PARTS with ``edges``) parts of equal
     unshadowed in-scatter (``mass(ray, sums)``: the in-scatter's scale of ``sums``,
-    increasing along the ray; the ends found by CHECK_BISECTIONS bisections), traced at
-    their ends; a part whose ends
+    increasing along the ray; its inverse read from a table of it at as many equal steps of
+    the segment, linear between them: any partition is exact, this one only spreads the
+    parts), traced at their ends; a part whose ends
     differ in ``lit`` is traced at the ends of CHECK_SUBPARTS sub-parts and its edge placed
     in the middle of the first that changes. With ``edges`` (the light's weight has edges: a
     texture, a fog volume's silhouette) a part whose ends' weights differ by more than
@@ -381,22 +380,23 @@ def visibility_sums(beta, lo, hi, visible, accumulator, mass, sums: int, edges: 
     M = EDGE_PARTS if edges else CHECK_PARTS
     n = dr.width(beta)
     point = dr.arange(mi.UInt32, n * (M + 1))              # the parts' ends, traced once
-    ray = point // (M + 1)
+    ray, j = point // (M + 1), point % (M + 1)
+    base = ray * (M + 1)
     x0, x1 = (dr.gather(mi.Float, v, ray) for v in (lo, hi))
     accumulate = accumulator(ray)
     zero = tuple(dr.zeros(mi.Float, dr.width(point)) for _ in range(sums))
-    F = lambda x: mass(ray, accumulate(zero, x, 1.0, True))   # noqa: E731
-    f0, f1 = F(x0), F(x1)
-    goal = f0 + mi.Float(point % (M + 1)) * (1.0 / M) * (f1 - f0)
-
-    def bisect(i, a, b):
-        m = 0.5 * (a + b)
-        low = F(m) < goal
-        return i + 1, dr.select(low, m, a), dr.select(low, b, m)
-    _, a, b = dr.while_loop((mi.UInt32(0), mi.Float(x0), mi.Float(x1)),
-                            lambda i, a, b: i < CHECK_BISECTIONS, bisect,
-                            label="visibility_bisections")   # traced once, not per bisection
-    x = dr.select(point % (M + 1) == 0, x0, dr.select(point % (M + 1) == M, x1, 0.5 * (a + b)))
+    step = (x1 - x0) * (1.0 / M)
+    table = mass(ray, accumulate(zero, dr.select(j == M, x1, dr.fma(mi.Float(j), step, x0)),
+                                 1.0, True))                # F at M + 1 equal steps
+    dr.eval(table)
+    f0, f1 = (dr.gather(mi.Float, table, base + k) for k in (0, M))
+    goal = f0 + mi.Float(j) * (1.0 / M) * (f1 - f0)
+    k = mi.UInt32(0)                   # the last step whose F is at most the goal: halving
+    for half in (M >> (i + 1) for i in range(M.bit_length() - 1)):
+        k = dr.select(dr.gather(mi.Float, table, base + k + half) <= goal, k + half, k)
+    fa, fb = (dr.gather(mi.Float, table, base + k + d) for d in (0, 1))
+    u = dr.select(fb > fa, dr.clip((goal - fa) / dr.select(fb > fa, fb - fa, 1.0), 0.0, 1.0), 0.0)
+    x = dr.select(j == 0, x0, dr.select(j == M, x1, dr.fma(mi.Float(k) + u, step, x0)))
     lit, v = visible(ray, x, x1 > x0)
     v = v if edges else dr.zeros(mi.Float, dr.width(point))   # a weight without edges: unread
     dr.eval(x, lit, v)
