@@ -1,13 +1,11 @@
-"""How much of ours' cheapest sun frame could any cut of the edge correction or the check's
-bisections buy? (Issue 17's sweep: sun_behind at in-scatter relMSE 1e-3.)
+"""How much of ours' cheapest sun frame could any cut of the edge correction buy? (Issue
+17's sweep: sun_behind at in-scatter relMSE 1e-3.)
 
 Times, in one process and in turns (``validation.bench.measure``, the sweep's own timing),
-ours at the given settings as it is, and ours with parts taken out so that they cost
-nothing: ``edges`` (``radiance.correct_edges`` returns 0: the leaves where the two slices
-disagree keep the blend), ``bisections`` (``envelope.CHECK_BISECTIONS = 0``: the check's part
-ends at their first guess), beside the directional ray marcher at 32 and 64 steps. The
-ablated images are wrong (their error is printed too), their times are a floor: no faster
-edge correction or check partition can make the frame cheaper than that.
+ours at the given settings as it is, and ours with ``radiance.correct_edges`` at no cost (it
+returns 0: the leaves where the two slices disagree keep the blend), beside the directional
+ray marcher at 32 and 64 steps. The ablated image is wrong (its error is printed too), its
+time is a floor: no faster edge correction can make the frame cheaper than that.
 
     PYTHONPATH=. .venv/bin/python scripts/sun_ablation.py --rounds 3 > reports/sun_ablation.md
 """
@@ -19,7 +17,7 @@ import statistics
 import epi_scatter  # noqa: F401  (LLVM first)
 import drjit as dr
 import mitsuba as mi
-from epi_scatter import envelope, sun_pass
+from epi_scatter import sun_pass
 from validation.bench import measure, references
 
 OURS = "epipolar"
@@ -33,17 +31,15 @@ def _no_edges(rect, picks, run_start, run_length, beta, *args):
 
 
 def ablated(parts: tuple):
-    """Context: ``parts`` of ours cost nothing while inside."""
+    """Context: ``parts`` of ours ("edges") cost nothing while inside."""
     class Ablation:
         def __enter__(self):
-            self.saved = sun_pass.correct_edges, envelope.CHECK_BISECTIONS
+            self.saved = sun_pass.correct_edges
             if "edges" in parts:
                 sun_pass.correct_edges = _no_edges
-            if "bisections" in parts:
-                envelope.CHECK_BISECTIONS = 0
 
         def __exit__(self, *exc):
-            sun_pass.correct_edges, envelope.CHECK_BISECTIONS = self.saved
+            sun_pass.correct_edges = self.saved
     return Ablation()
 
 
@@ -60,8 +56,7 @@ def main():
     refs = references(a.scene, a.res, a.cache)
     settings = json.loads(a.settings)
     rows = [(f"ours {a.settings}", OURS, settings, ()),
-            ("ours, edges at no cost", OURS, settings, ("edges",)),
-            ("ours, edges and bisections at no cost", OURS, settings, ("edges", "bisections"))]
+            ("ours, edges at no cost", OURS, settings, ("edges",))]
     rows += [(f"{m} {p_['steps']} steps, map {p_['shadow_map_size']}", m, p_, ())
              for m, p_ in PEERS]
     times = {r[0]: [] for r in rows}
@@ -73,11 +68,11 @@ def main():
                                  repeats=a.repeats, references=refs))
             times[label].append(r["time_ms"]["inscatter"])
             errors[label] = r["errors"]["inscatter"]["relmse"]
-    print(f"# What the sun's edge correction and check bisections could buy ({a.scene}, "
+    print(f"# What the sun's edge correction could buy ({a.scene}, "
           f"{a.res}^2)\n")
     print(f"`PYTHONPATH=. python scripts/sun_ablation.py --scene {a.scene} --res {a.res} "
           f"--settings '{a.settings}' --rounds {a.rounds} --repeats {a.repeats}` (its docstring "
-          "says what is taken out; the ablated images are wrong, their times a floor). "
+          "says what is taken out; the ablated image is wrong, its time a floor). "
           "Median of the rounds' medians, the rows in turns in one process.\n")
     print("| method | frame ms (median of rounds) | rounds | in-scatter relMSE |")
     print("|---|---|---|---|")
