@@ -1,19 +1,24 @@
 """Where a render's in-scatter error lies, by the visibility check's strata: per bundled scene,
 the image's relMSE against the committed oracle reference (``validation.accuracy``'s metric),
-the visibility figure the render recorded, and the share of the error on the rays whose walk
-met mixed leaves (the two blended slices disagree; the most of any pass's ``Result.lights
+the visibility figure the render recorded, and the share of the error on the rays in the
+azimuths of shapes between slices (``epipolar.hidden_rays``, and their number), on the rays
+whose walk met mixed leaves (the two blended slices disagree; the most of any pass's ``Result.lights
 [...].stages["...mixed_leaves"]``), on those with 64 or more, on the 100 worst rays,
 and on the rays 0-16, 16-32 and 32-64 pixels from the nearest light's image or antipode; and
 the image's P99, the check's scale, on CHECK_RAYS and SCALE_RAYS rays and on all.
 
     PYTHONPATH=. .venv/bin/python scripts/error_strata.py --resolve-edges false chromatic_back
     PYTHONPATH=. .venv/bin/python scripts/error_strata.py --gamma-samples 256 forward_fog
+    PYTHONPATH=. .venv/bin/python scripts/error_strata.py --slice-spacing 16 --gamma-samples 32 \
+        sun_behind
 """
 import argparse
 
 import epi_scatter  # noqa: F401  (LLVM first)
 import numpy as np
+import mitsuba as mi
 from epi_scatter import Settings, envelope, load_scene, render
+from epi_scatter.epipolar import hidden_rays
 from validation.accuracy import oracle_images, scene_path
 from validation.metrics import RELMSE_EPS
 
@@ -38,8 +43,16 @@ def strata(stem: str, settings: Settings) -> dict:
             if k.endswith("beta"):
                 b = np.asarray(lr.stages[k], np.float64).ravel()
                 side = np.minimum(side, np.minimum(b, np.pi - b) / setup.camera.pixel_angle)
+    hidden = np.zeros(len(q), bool)        # in the azimuths of shapes between slices
+    for lr in r.lights.values():
+        frames = {k[:-len("frame")]: v for k, v in lr.parts.items() if k.endswith("frame")}
+        for prefix, frame in frames.items():
+            h = hidden_rays(frame, lr.parts[prefix + "slices"], setup.scene,
+                            mi.Float(np.asarray(lr.stages[prefix + "alpha"], np.float32).ravel()))
+            hidden |= False if h is None else np.asarray(h, bool)
     row = {"relmse": float(q.mean()), "figure": r.parts.get("visibility figure"),
-           "mixed rays": float(np.mean(mixed > 0)), "error on them": share(mixed > 0),
+           "rays between slices": float(hidden.sum()), "error on them": share(hidden),
+           "mixed rays": float(np.mean(mixed > 0)), "error on those mixed": share(mixed > 0),
            "rays >= 64": float(np.mean(mixed >= 64)), "error on those": share(mixed >= 64),
            "error on the 100 worst": share(np.argsort(-q)[:100])}
     for lo, hi in ((0, 16), (16, 32), (32, 64)):
