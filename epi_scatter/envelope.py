@@ -279,11 +279,18 @@ def visibility_rays(beta, pixel_angle: float, mixed=None, hidden=None) -> tuple:
     n = dr.width(beta)
     side = dr.minimum(beta, dr.pi - beta)
     near = (side < HALO_PIXELS * pixel_angle) & (side > CORE)
+    rays, weights = [], []
+
+    def spread_over(members: np.ndarray, k: int):
+        """A stratum: ``k`` of ``members`` spread as ``checked_indices`` spreads, each
+        standing for its share of them."""
+        picked = members[checked_indices(len(members), k)]
+        rays.append(picked)
+        weights.append(np.full(len(picked), len(members) / max(len(picked), 1)))
     halo = np.asarray(dr.compress(near), np.uint32)            # its size: the count
     count = len(halo)
     share = int(round(CHECK_RAYS * count / max(n, 1)))      # the spread rays' share of it too
-    rays = [halo[checked_indices(len(halo), EDGE_RAYS + share)]]
-    weights = [np.full(len(rays[0]), count / max(len(rays[0]), 1))]
+    spread_over(halo, EDGE_RAYS + share)
     taken = near
     if mixed is not None:
         m = np.where(np.asarray(near, bool), 0, np.asarray(mixed, np.float64))
@@ -299,8 +306,7 @@ def visibility_rays(beta, pixel_angle: float, mixed=None, hidden=None) -> tuple:
     if hidden is not None:
         inside = np.asarray(dr.compress(hidden & ~taken), np.uint32)
         if len(inside):
-            rays.append(inside[checked_indices(len(inside), EDGE_RAYS)])
-            weights.append(np.full(len(rays[-1]), len(inside) / len(rays[-1])))
+            spread_over(inside, EDGE_RAYS)
             taken, count = taken | hidden, count + len(inside)
     spread = checked_indices(n, CHECK_RAYS)
     spread = spread[~np.asarray(dr.gather(mi.Bool, taken, mi.UInt32(spread)), bool)]
